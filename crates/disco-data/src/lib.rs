@@ -1,0 +1,1 @@
+//! Episode datasets on disk in LeRobot's v3 layout.
