@@ -1,1 +1,42 @@
-//! Neural networks and schedulers (burn).
+//! Neural networks and schedulers of DiSCo, in burn 0.22 (Flex CPU backend by default).
+//!
+//! - [`ConditionalUnet1D`]: the diffusion policy's noise-prediction network, exactly the
+//!   reference's architecture and weight-compatible with its PyTorch state dicts (original and
+//!   LeRobot naming) through [`TensorMap`] and the key walk in [`keys`].
+//! - [`DdpmScheduler`], [`DdimScheduler`]: diffusers' samplers as the reference configures
+//!   them, on the [`NoiseSchedule`] (`squaredcos_cap_v2`).
+//! - [`LinearNormalizer`] ("limits" mode) and [`EmaModel`].
+//!
+//! Shapes follow the reference: samples are `[batch, horizon, channels]`.
+
+mod conv1d_block;
+mod ddim;
+mod ddpm;
+mod ema;
+mod error;
+pub mod keys;
+mod noise_schedule;
+mod normalizer;
+mod resample;
+mod residual_block;
+mod step_embedding;
+mod tensor_map;
+mod unet;
+
+pub use conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
+pub use ddim::{DdimConfig, DdimScheduler};
+pub use ddpm::{DdpmConfig, DdpmScheduler};
+pub use ema::{EmaConfig, EmaModel};
+pub use error::{KeyProblem, WeightsError};
+pub use keys::{keyed_tensors, load_keyed, KeyNaming, KeyedModule};
+pub use noise_schedule::NoiseSchedule;
+pub use normalizer::{InputStats, LinearNormalizer};
+pub use resample::{Downsample1d, Upsample1d};
+pub use residual_block::{ConditionalResidualBlock1D, ConditionalResidualBlock1DConfig};
+pub use step_embedding::{DiffusionStepEncoder, SinusoidalPosEmb};
+pub use tensor_map::{HostTensor, TensorMap};
+pub use unet::{ConditionalUnet1D, ConditionalUnet1DConfig};
+
+/// Re-exported so dependents build against the same burn (0.22: no backend type parameters;
+/// the backend is chosen at run time through [`burn::tensor::Device`]).
+pub use burn;
