@@ -44,9 +44,10 @@ pub const TABLE_BOXES: &[BoxSpec] = &[
     // cabinet: left wall, back wall, roof
     bx([-0.44, 0.02, DESK_TOP_Z], [-0.42, 0.18, CABINET_TOP_Z]),
     bx([-0.44, 0.16, DESK_TOP_Z], [0.44, 0.18, CABINET_TOP_Z]),
-    bx([-0.44, 0.02, 0.628], [0.44, 0.18, CABINET_TOP_Z]),
-    // switch housing, set back from the lever's rail (CALVIN's is an inclined face)
-    bx([0.20, 0.10, DESK_TOP_Z], [0.44, 0.18, 0.628]),
+    bx([-0.44, 0.02, 0.628], [0.20, 0.18, CABINET_TOP_Z]),
+    // switch housing, set back from the lever's rail (CALVIN's is an inclined face) and open
+    // above it, so the gripper can press the raised lever down from above
+    bx([0.20, 0.10, DESK_TOP_Z], [0.44, 0.18, CABINET_TOP_Z]),
     // button pedestal: 0.08 × 0.08, top at 0.46
     bx([-0.16, -0.16, DESK_TOP_Z], [-0.08, -0.08, 0.46]),
 ];

@@ -17,3 +17,4 @@ pub use task::{Side, Task};
 pub mod geometry;
 pub mod robot;
 pub mod scene;
+pub mod skills;

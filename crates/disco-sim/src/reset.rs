@@ -47,15 +47,17 @@ pub const TABLE: Surface = Surface {
     min: [0.0, -0.15],
     max: [0.35, -0.03],
 };
-/// CALVIN D's `slider_left` box: the left part of the plank behind the sliding door.
+/// CALVIN D's `slider_left` box: the left part of the plank behind the sliding door. CALVIN's
+/// box spans y ∈ [0.05, 0.12]; our door panel leans back over the plank's front, so blocks
+/// start behind it, y ∈ [0.09, 0.115] (the cabinet's back wall is at 0.16).
 pub const SLIDER_LEFT: Surface = Surface {
-    min: [-0.32, 0.05],
-    max: [-0.16, 0.12],
+    min: [-0.32, 0.09],
+    max: [-0.16, 0.115],
 };
-/// CALVIN D's `slider_right` box: the right part of the plank.
+/// CALVIN D's `slider_right` box: the right part of the plank (y narrowed as `SLIDER_LEFT`).
 pub const SLIDER_RIGHT: Surface = Surface {
-    min: [-0.05, 0.05],
-    max: [0.13, 0.12],
+    min: [-0.05, 0.09],
+    max: [0.13, 0.115],
 };
 /// Where a block not fixed by the task may start, each chosen with equal probability.
 pub const SURFACES: [Surface; 3] = [TABLE, SLIDER_LEFT, SLIDER_RIGHT];

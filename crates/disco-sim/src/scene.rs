@@ -300,6 +300,10 @@ impl Scene {
             robot::build(&mut world, gripper_cfg, tcp, width, groups(G_ROBOT), Part::Robot as u128);
         gripper.command_fingers(&mut world, gripper_cfg, reset.gripper_open);
 
+        // One 1/240 s physics step computes the contacts of the initial condition, which task
+        // predicates compare against. (`detect_collisions` alone leaves rapier 0.36's
+        // freshly inserted bodies in a state the next `step` resolves violently.)
+        world.step();
         Scene { world, door, drawer, button, switch, blocks, block_colliders, gripper }
     }
 
