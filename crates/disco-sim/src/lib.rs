@@ -16,5 +16,6 @@ pub use state::{BlockPose, Contacts, Proprio, ResetState, SceneObs, Snapshot};
 pub use task::{Side, Task};
 pub mod geometry;
 pub mod robot;
+pub mod play;
 pub mod scene;
 pub mod skills;

@@ -282,7 +282,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
             w.push(wp([start, y, CRUISE_Z], yaw0, false, st.speed, 1));
             if !abandon {
                 w.push(wp([start, y, BLOCK_Z], yaw0, false, st.slow, 1));
-                let travel = frac(0.125) + 0.025;
+                let travel = frac(0.15) + 0.025;
                 w.push(wp([start + sign * travel, y, BLOCK_Z], yaw0, false, st.slow, 1));
                 w.push(wp([start + sign * (travel - 0.02), y, CRUISE_Z], yaw0, false, st.speed, 0));
             } else {

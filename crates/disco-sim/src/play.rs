@@ -1,0 +1,154 @@
+//! Undirected play data: random feasible skills from random resets, recorded every control
+//! step, each frame labelled with its behaviour segment.
+//!
+//! Like CALVIN's teleoperated play, the data is not a set of perfect demonstrations. The
+//! default mix ([`PlayConfig::default`]) is 75 % completed skills, 12 % pushes or pulls that
+//! stop part way, 13 % approaches abandoned before contact, with a free motion before a skill
+//! half of the time. Completed skills dominate so every behaviour is well covered; partial and
+//! abandoned attempts teach the base policy (and the dynamics model) that approaching an object
+//! does not imply finishing the behaviour, which is what makes the base policy undirected
+//! rather than a collection of task experts. Behaviours are drawn by *category* (button,
+//! switch, drawer, door, lift, push) and then uniformly among the feasible tasks in it, so no
+//! category dominates because it has more task variants.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::env::{PlayTable, SimError};
+use crate::layout::ACTION_DIM;
+use crate::reset::{rng_for, sample_reset};
+use crate::skills::{free_motion, plan, Extent, Script};
+use crate::state::{Proprio, SceneObs};
+use crate::task::Task;
+
+/// Settings of a play episode generator.
+#[derive(Clone, Debug)]
+pub struct PlayConfig {
+    /// Skill attempts per episode.
+    pub skills_per_episode: usize,
+    pub partial_fraction: f64,
+    pub abandon_fraction: f64,
+    /// Probability of a free motion before each skill attempt.
+    pub free_motion_prob: f64,
+}
+
+impl Default for PlayConfig {
+    fn default() -> Self {
+        PlayConfig {
+            skills_per_episode: 7,
+            partial_fraction: 0.12,
+            abandon_fraction: 0.13,
+            free_motion_prob: 0.5,
+        }
+    }
+}
+
+/// Label of a segment where no behaviour reached its threshold (DynaGuide's "other").
+pub const OTHER: &str = "other";
+
+/// A behaviour segment: frames `[start, end)` of an episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Segment {
+    pub start: usize,
+    pub end: usize,
+    /// The task name when the attempt succeeded (CALVIN predicate between the segment's first
+    /// and last frame), otherwise [`OTHER`].
+    pub label: String,
+}
+
+/// One recorded episode. `proprio[t]` and `scene[t]` are observed before `action[t]` is applied.
+#[derive(Clone, Debug, Default)]
+pub struct PlayEpisode {
+    pub proprio: Vec<Proprio>,
+    pub scene: Vec<SceneObs>,
+    pub action: Vec<[f32; ACTION_DIM]>,
+    pub segments: Vec<Segment>,
+}
+
+impl PlayEpisode {
+    pub fn len(&self) -> usize {
+        self.action.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.action.is_empty()
+    }
+}
+
+/// Categories of behaviour, drawn uniformly before a task within the category.
+const CATEGORIES: [&[Task]; 6] = [
+    &[Task::ButtonOn, Task::ButtonOff],
+    &[Task::SwitchOn, Task::SwitchOff],
+    &[Task::DrawerOpen, Task::DrawerClose],
+    &[Task::DoorLeft, Task::DoorRight],
+    &[Task::Lift(crate::Block::Red), Task::Lift(crate::Block::Blue), Task::Lift(crate::Block::Pink)],
+    &[
+        Task::Push(crate::Block::Red, crate::task::Side::Left),
+        Task::Push(crate::Block::Red, crate::task::Side::Right),
+        Task::Push(crate::Block::Blue, crate::task::Side::Left),
+        Task::Push(crate::Block::Blue, crate::task::Side::Right),
+        Task::Push(crate::Block::Pink, crate::task::Side::Left),
+        Task::Push(crate::Block::Pink, crate::task::Side::Right),
+    ],
+];
+
+fn run_script(
+    env: &mut PlayTable,
+    script: &mut Script,
+    ep: &mut PlayEpisode,
+    rng: &mut ChaCha8Rng,
+) -> Result<(), SimError> {
+    loop {
+        let proprio = env.proprio();
+        let Some(a) = script.act(env.target(), &proprio, rng) else { return Ok(()) };
+        ep.proprio.push(proprio);
+        ep.scene.push(env.scene_obs());
+        ep.action.push(a);
+        env.step(&a)?;
+    }
+}
+
+/// Generates play episode `index` of the stream `seed`. Episodes are independent of each
+/// other (each has its own RNG stream), so they can be generated in parallel and in any order.
+pub fn play_episode(cfg: &PlayConfig, seed: u64, index: u64) -> Result<PlayEpisode, SimError> {
+    let mut rng = rng_for(seed, index);
+    let reset = sample_reset(None, &mut rng);
+    let mut env = PlayTable::new(&reset);
+    let mut ep = PlayEpisode::default();
+    for _ in 0..cfg.skills_per_episode {
+        let seg_start = ep.len();
+        let start = env.snapshot();
+        if rng.random_bool(cfg.free_motion_prob) {
+            run_script(&mut env, &mut free_motion(&mut rng), &mut ep, &mut rng)?;
+        }
+        let snap = env.snapshot();
+        let category = CATEGORIES[rng.random_range(0..CATEGORIES.len())];
+        let feasible: Vec<Task> =
+            category.iter().copied().filter(|t| t.feasible(&snap.scene)).collect();
+        let r: f64 = rng.random();
+        let extent = if r < cfg.abandon_fraction {
+            Extent::Abandon
+        } else if r < cfg.abandon_fraction + cfg.partial_fraction {
+            Extent::Partial(rng.random_range(0.2..0.6))
+        } else {
+            Extent::Complete
+        };
+        let mut attempted = None;
+        if !feasible.is_empty() {
+            let task = feasible[rng.random_range(0..feasible.len())];
+            if let Some(mut script) = plan(task, &snap, extent, &mut rng) {
+                run_script(&mut env, &mut script, &mut ep, &mut rng)?;
+                attempted = Some(task);
+            }
+        }
+        if ep.len() == seg_start {
+            continue;
+        }
+        let end = env.snapshot();
+        let label = match attempted {
+            Some(t) if t.success(&start, &end) => t.name().to_string(),
+            _ => OTHER.to_string(),
+        };
+        ep.segments.push(Segment { start: seg_start, end: ep.len(), label });
+    }
+    Ok(ep)
+}
