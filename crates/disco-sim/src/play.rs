@@ -18,7 +18,7 @@ use crate::env::{PlayTable, SimError};
 use crate::layout::ACTION_DIM;
 use crate::reset::{rng_for, sample_reset};
 use crate::skills::{free_motion, plan, Extent, Script};
-use crate::state::{Proprio, SceneObs};
+use crate::state::{Proprio, SceneObs, Snapshot};
 use crate::task::Task;
 
 /// Settings of a play episode generator.
@@ -51,8 +51,8 @@ pub const OTHER: &str = "other";
 pub struct Segment {
     pub start: usize,
     pub end: usize,
-    /// The task name when the attempt succeeded (CALVIN predicate between the segment's first
-    /// and last frame), otherwise [`OTHER`].
+    /// The task name when the attempted task's CALVIN predicate holds between the segment's
+    /// first and last frame, otherwise [`OTHER`].
     pub label: String,
 }
 
@@ -91,34 +91,70 @@ const CATEGORIES: [&[Task]; 6] = [
     ],
 ];
 
-fn run_script(
-    env: &mut PlayTable,
-    script: &mut Script,
-    ep: &mut PlayEpisode,
-    rng: &mut ChaCha8Rng,
-) -> Result<(), SimError> {
-    loop {
-        let proprio = env.proprio();
-        let Some(a) = script.act(env.target(), &proprio, rng) else { return Ok(()) };
-        ep.proprio.push(proprio);
-        ep.scene.push(env.scene_obs());
-        ep.action.push(a);
-        env.step(&a)?;
+/// Records frames and cuts them into behaviour segments.
+struct Recorder {
+    ep: PlayEpisode,
+    seg_start: usize,
+    seg_snapshot: Snapshot,
+}
+
+impl Recorder {
+    /// Ends the current segment here, labelled `task` if its predicate holds between the
+    /// segment's first frame and now, otherwise [`OTHER`].
+    fn cut(&mut self, env: &PlayTable, task: Option<Task>) {
+        let now = env.snapshot();
+        if self.ep.len() > self.seg_start {
+            let label = match task {
+                Some(t) if t.success(&self.seg_snapshot, &now) => t.name(),
+                _ => OTHER,
+            };
+            self.ep.segments.push(Segment { start: self.seg_start, end: self.ep.len(), label: label.to_string() });
+        }
+        self.seg_start = self.ep.len();
+        self.seg_snapshot = now;
+    }
+
+    /// Runs `script` to its end, recording every step; cuts the segment when the script's
+    /// behaviour is done (the moved object has stopped), so its retreat starts the next one.
+    fn run(
+        &mut self,
+        env: &mut PlayTable,
+        script: &mut Script,
+        task: Option<Task>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), SimError> {
+        let mut cut = false;
+        loop {
+            if !cut && task.is_some() && script.behaviour_done() {
+                self.cut(env, task);
+                cut = true;
+            }
+            let proprio = env.proprio();
+            let Some(a) = script.act(env.target(), &proprio, rng) else { return Ok(()) };
+            self.ep.proprio.push(proprio);
+            self.ep.scene.push(env.scene_obs());
+            self.ep.action.push(a);
+            env.step(&a)?;
+        }
     }
 }
 
 /// Generates play episode `index` of the stream `seed`. Episodes are independent of each
 /// other (each has its own RNG stream), so they can be generated in parallel and in any order.
+///
+/// Segments follow DynaGuide's rule that a segment ends when the moving object stops: each
+/// skill's segment runs from the end of the previous behaviour (its retreat, any free motion,
+/// the approach) to the end of the manipulation. An abandoned approach moves nothing, so it
+/// merges into the next segment.
 pub fn play_episode(cfg: &PlayConfig, seed: u64, index: u64) -> Result<PlayEpisode, SimError> {
     let mut rng = rng_for(seed, index);
     let reset = sample_reset(None, &mut rng);
     let mut env = PlayTable::new(&reset);
-    let mut ep = PlayEpisode::default();
+    let mut rec = Recorder { ep: PlayEpisode::default(), seg_start: 0, seg_snapshot: env.snapshot() };
+    let mut last_task = None;
     for _ in 0..cfg.skills_per_episode {
-        let seg_start = ep.len();
-        let start = env.snapshot();
         if rng.random_bool(cfg.free_motion_prob) {
-            run_script(&mut env, &mut free_motion(&mut rng), &mut ep, &mut rng)?;
+            rec.run(&mut env, &mut free_motion(&mut rng), None, &mut rng)?;
         }
         let snap = env.snapshot();
         let category = CATEGORIES[rng.random_range(0..CATEGORIES.len())];
@@ -132,23 +168,15 @@ pub fn play_episode(cfg: &PlayConfig, seed: u64, index: u64) -> Result<PlayEpiso
         } else {
             Extent::Complete
         };
-        let mut attempted = None;
-        if !feasible.is_empty() {
-            let task = feasible[rng.random_range(0..feasible.len())];
-            if let Some(mut script) = plan(task, &snap, extent, &mut rng) {
-                run_script(&mut env, &mut script, &mut ep, &mut rng)?;
-                attempted = Some(task);
-            }
-        }
-        if ep.len() == seg_start {
+        if feasible.is_empty() {
             continue;
         }
-        let end = env.snapshot();
-        let label = match attempted {
-            Some(t) if t.success(&start, &end) => t.name().to_string(),
-            _ => OTHER.to_string(),
-        };
-        ep.segments.push(Segment { start: seg_start, end: ep.len(), label });
+        let task = feasible[rng.random_range(0..feasible.len())];
+        if let Some(mut script) = plan(task, &snap, extent, &mut rng) {
+            rec.run(&mut env, &mut script, Some(task), &mut rng)?;
+            last_task = Some(task);
+        }
     }
-    Ok(ep)
+    rec.cut(&env, last_task);
+    Ok(rec.ep)
 }

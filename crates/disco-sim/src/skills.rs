@@ -26,6 +26,9 @@ pub struct Waypoint {
     /// Control steps to keep commanding this waypoint once the target has reached it (lets the
     /// gripper settle, the fingers close, or a press complete).
     pub hold: u32,
+    /// The manipulated object has stopped once this waypoint is done: the behaviour segment
+    /// ends here and the retreat belongs to what follows (DynaGuide's segmentation).
+    pub ends_behaviour: bool,
 }
 
 /// How far a skill goes: to completion, part way (a push that stops short), or an approach
@@ -77,6 +80,11 @@ impl Script {
 
     pub fn waypoints(&self) -> &[Waypoint] {
         &self.waypoints
+    }
+
+    /// True once the waypoint that ends the behaviour (if any) has been completed.
+    pub fn behaviour_done(&self) -> bool {
+        self.waypoints[..self.index.min(self.waypoints.len())].iter().any(|w| w.ends_behaviour)
     }
 
     pub fn is_done(&self) -> bool {
@@ -148,7 +156,14 @@ impl Style {
 }
 
 fn wp(pos: [f32; 3], yaw: f32, open: bool, speed: f32, hold: u32) -> Waypoint {
-    Waypoint { pos, yaw, open, speed, hold }
+    Waypoint { pos, yaw, open, speed, hold, ends_behaviour: false }
+}
+
+/// Marks the last waypoint pushed so far as the end of the behaviour.
+fn end_behaviour(w: &mut [Waypoint]) {
+    if let Some(last) = w.last_mut() {
+        last.ends_behaviour = true;
+    }
 }
 
 /// Default action-noise standard deviation on the position axes (in action units).
@@ -181,6 +196,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                 // Cap top is 0.484; full travel needs the tips at 0.464 (TCP 0.474). Aim lower
                 // and let the button's limit stop the gripper.
                 w.push(wp([x, y, 0.452], yaw0, false, st.slow, 4));
+                end_behaviour(&mut w);
             }
             w.push(wp([x, y, CRUISE_Z], yaw0, false, st.speed, 0));
         }
@@ -200,6 +216,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                     let d = (frac(SWITCH_RANGE.1 - q) + 0.012).min(SWITCH_RANGE.1 - q + 0.012);
                     let pushed = [x, touch[1] + axis[1] * d + 0.004, touch[2] + axis[2] * d];
                     w.push(wp(pushed, yaw0, false, st.slow, 2));
+                    end_behaviour(&mut w);
                     w.push(wp([x, pushed[1] - 0.06, pushed[2] + 0.01], yaw0, false, st.speed, 0));
                 } else {
                     w.push(wp([x, face_y - 0.08, c[2] + 0.03], yaw0, false, st.speed, 0));
@@ -214,6 +231,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                     let d = frac(q) + 0.012;
                     let pushed = [x, over[1] - axis[1] * d, over[2] - axis[2] * d - 0.004];
                     w.push(wp(pushed, yaw0, false, st.slow, 2));
+                    end_behaviour(&mut w);
                     w.push(wp([x, pushed[1] - 0.05, pushed[2] + 0.05], yaw0, false, st.speed, 0));
                 } else {
                     w.push(wp([x, c[1] - 0.08, top + 0.07], yaw0, false, st.speed, 0));
@@ -233,6 +251,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                     let goal = q + frac(DRAWER_RANGE.1 - q);
                     let y1 = -0.205 - goal;
                     w.push(wp([x, y1, 0.375], yaw0, false, st.slow, 2));
+                    end_behaviour(&mut w);
                     w.push(wp([x, y1, 0.375], yaw0, true, st.slow, 6));
                     w.push(wp([x, y1 - 0.02, 0.45], yaw0, true, st.speed, 0));
                 } else {
@@ -246,6 +265,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                     w.push(wp([x, y, 0.375], yaw0, false, st.slow, 1));
                     let y1 = -0.255 - (q - frac(q)) + 0.006;
                     w.push(wp([x, y1, 0.375], yaw0, false, st.slow, 3));
+                    end_behaviour(&mut w);
                     w.push(wp([x, y1 - 0.05, 0.45], yaw0, false, st.speed, 0));
                 } else {
                     w.push(wp([x, y - 0.05, 0.47], yaw0, false, st.speed, 0));
@@ -265,6 +285,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                 let d = frac(room) + 0.008;
                 let x1 = hx - side * d + side * (0.012 + CLOSED_HALF);
                 w.push(wp([x1, y, z], yaw0, false, st.slow, 2));
+                end_behaviour(&mut w);
                 w.push(wp([x1, -0.06, z + 0.01], yaw0, false, st.speed, 0));
             } else {
                 w.push(wp([beside, -0.08, z + 0.02], yaw0, false, st.speed, 0));
@@ -284,6 +305,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                 w.push(wp([start, y, BLOCK_Z], yaw0, false, st.slow, 1));
                 let travel = frac(0.15) + 0.025;
                 w.push(wp([start + sign * travel, y, BLOCK_Z], yaw0, false, st.slow, 1));
+                end_behaviour(&mut w);
                 w.push(wp([start + sign * (travel - 0.02), y, CRUISE_Z], yaw0, false, st.speed, 0));
             } else {
                 w.push(wp([start - sign * 0.05, y, CRUISE_Z + 0.02], yaw0, false, st.speed, 0));
@@ -302,6 +324,7 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                 w.push(wp([px, py, BLOCK_Z], yaw, false, st.slow, 12));
                 let lift_z = BLOCK_Z + frac(0.07) + 0.01;
                 w.push(wp([px, py, lift_z], yaw, false, st.slow, 6));
+                end_behaviour(&mut w);
                 // Put it back down where it was, as a player returning the block.
                 w.push(wp([px, py, BLOCK_Z + 0.004], yaw, false, st.slow, 2));
                 w.push(wp([px, py, BLOCK_Z + 0.004], yaw, true, st.slow, 6));
