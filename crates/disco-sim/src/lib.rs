@@ -5,6 +5,7 @@
 pub mod env;
 pub mod events;
 pub mod layout;
+pub mod render;
 pub mod reset;
 pub mod state;
 pub mod task;

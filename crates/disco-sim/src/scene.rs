@@ -22,7 +22,9 @@ pub enum Part {
     Led,
     Bulb,
     Door,
+    DoorHandle,
     Drawer,
+    DrawerHandle,
     Button,
     Switch,
     Robot,
@@ -32,14 +34,16 @@ pub enum Part {
 }
 
 impl Part {
-    const ALL: [Part; 13] = [
+    const ALL: [Part; 15] = [
         Part::Floor,
         Part::Table,
         Part::Plank,
         Part::Led,
         Part::Bulb,
         Part::Door,
+        Part::DoorHandle,
         Part::Drawer,
+        Part::DrawerHandle,
         Part::Button,
         Part::Switch,
         Part::Robot,
@@ -66,8 +70,8 @@ impl Part {
             Part::Floor => Contacts::FLOOR,
             Part::Table | Part::Led | Part::Bulb => Contacts::TABLE,
             Part::Plank => Contacts::PLANK,
-            Part::Door => Contacts::DOOR,
-            Part::Drawer => Contacts::DRAWER,
+            Part::Door | Part::DoorHandle => Contacts::DOOR,
+            Part::Drawer | Part::DrawerHandle => Contacts::DRAWER,
             Part::Button | Part::Switch => Contacts::CONTROL,
             Part::Robot => Contacts::ROBOT,
             Part::RedBlock | Part::BlueBlock | Part::PinkBlock => Contacts::BLOCK,
@@ -226,18 +230,19 @@ impl Scene {
                 ColliderBuilder::cuboid(h[0], h[1], h[2]).user_data(Part::Door as u128),
                 ColliderBuilder::cuboid(hh[0], hh[1], hh[2])
                     .translation(Vector::new(0.0, 0.0, geometry::DOOR_HANDLE_OFFSET))
-                    .user_data(Part::Door as u128),
+                    .user_data(Part::DoorHandle as u128),
             ],
             false,
         );
+        let drawer_box = |b: &BoxSpec, part: Part| {
+            ColliderBuilder::cuboid(b.half[0], b.half[1], b.half[2])
+                .translation(v(b.centre))
+                .user_data(part as u128)
+        };
         let drawer_parts: Vec<ColliderBuilder> = geometry::DRAWER_PARTS
             .iter()
-            .chain(geometry::DRAWER_HANDLE)
-            .map(|b| {
-                ColliderBuilder::cuboid(b.half[0], b.half[1], b.half[2])
-                    .translation(v(b.centre))
-                    .user_data(Part::Drawer as u128)
-            })
+            .map(|b| drawer_box(b, Part::Drawer))
+            .chain(geometry::DRAWER_HANDLE.iter().map(|b| drawer_box(b, Part::DrawerHandle)))
             .collect();
         let drawer = articulated(
             &mut world,

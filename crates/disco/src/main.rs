@@ -1,1 +1,125 @@
-fn main() {}
+//! The `disco` command line.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use disco::play_data::{write_play_dataset, PlayArgs};
+use disco_sim::play::PlayConfig;
+use disco_sim::render::{Camera, Renderer};
+use disco_sim::reset::{rng_for, sample_reset};
+use disco_sim::task::Task;
+
+#[derive(Parser)]
+#[command(name = "disco", version, about = "DiSCo: steer diffusion policies with DynaGuide, then make the steering permanent")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate undirected scripted play data (LeRobot v3 dataset + goal examples).
+    Play {
+        /// Output dataset directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of play episodes (7 skill attempts each by default).
+        #[arg(long, default_value_t = 400)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Fraction of episodes held out for goal examples.
+        #[arg(long, default_value_t = 0.2)]
+        heldout: f64,
+        /// Goal examples (success segments) per behaviour, from the held-out episodes.
+        #[arg(long, default_value_t = 20)]
+        goal_examples: usize,
+        /// Skill attempts per episode.
+        #[arg(long, default_value_t = PlayConfig::default().skills_per_episode)]
+        skills_per_episode: usize,
+        /// Replace an existing dataset at --out.
+        #[arg(long)]
+        overwrite: bool,
+    },
+    /// Render one camera frame of a seeded reset to PNG.
+    Render {
+        /// Seed of the random reset to render.
+        #[arg(long, default_value_t = 0)]
+        reset_seed: u64,
+        /// Make the reset feasible for this task (e.g. drawer_open); random otherwise.
+        #[arg(long)]
+        task: Option<Task>,
+        #[arg(long, value_enum, default_value_t = CameraKind::Static)]
+        camera: CameraKind,
+        /// Image width and height in pixels.
+        #[arg(long, default_value_t = 128)]
+        size: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum CameraKind {
+    /// CALVIN's static camera.
+    Static,
+    /// The camera on the gripper.
+    Gripper,
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Play { out, episodes, seed, heldout, goal_examples, skills_per_episode, overwrite } => {
+            let config = PlayConfig { skills_per_episode, ..PlayConfig::default() };
+            let t0 = std::time::Instant::now();
+            let args = PlayArgs { out, episodes, seed, heldout, goal_examples, overwrite, config };
+            let s = write_play_dataset(&args)?;
+            let segments: usize = s.label_counts.iter().map(|(_, n)| n).sum();
+            println!(
+                "wrote {}: {} episodes, {} frames, {} segments in {:.1}s",
+                s.dataset.path.display(),
+                s.dataset.total_episodes,
+                s.dataset.total_frames,
+                segments,
+                t0.elapsed().as_secs_f64()
+            );
+            let counts: Vec<String> = s.label_counts.iter().map(|(l, n)| format!("{l} {n}")).collect();
+            println!("segments per behaviour: {}", counts.join(", "));
+            println!("goal examples ({} per behaviour, from {} held-out episodes): {}", goal_examples, s.heldout_episodes, s.goal_labels.join(", "));
+            if !s.goal_labels_skipped.is_empty() {
+                let skipped: Vec<String> =
+                    s.goal_labels_skipped.iter().map(|(l, n)| format!("{l} ({n})")).collect();
+                println!("no goal examples for (too few held-out segments): {}", skipped.join(", "));
+            }
+        }
+        Command::Render { reset_seed, task, camera, size, out } => {
+            disco::output::check_writable_file(&out)?;
+            let reset = sample_reset(task, &mut rng_for(reset_seed, 0));
+            let env = disco_sim::env::PlayTable::new(&reset);
+            let cam = match camera {
+                CameraKind::Static => Camera::static_calvin(size, size),
+                CameraKind::Gripper => Camera::gripper(&env, size, size),
+            };
+            let img = Renderer::new().render(&env, &cam);
+            img.save_png(&out).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
+            println!("wrote {} ({size}x{size})", out.display());
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

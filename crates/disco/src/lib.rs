@@ -1,0 +1,8 @@
+//! DiSCo — Distilled Steering via Consolidation.
+//!
+//! The method crate: where the simulator (`disco-sim`), the datasets (`disco-data`) and the
+//! networks (`disco-nn`) meet. The `disco` binary is a thin command-line layer over it.
+
+pub mod output;
+pub mod play_data;
+pub mod progress;
