@@ -6,3 +6,4 @@
 pub mod output;
 pub mod play_data;
 pub mod progress;
+pub mod rollout;

@@ -1,0 +1,126 @@
+//! The rollout engine: metrics semantics, early stop, batching independence, recording.
+
+use anyhow::Result;
+use disco::rollout::{run_rollouts, CellSummary, ChunkPolicy, ObsFrame, RolloutConfig, StopReason};
+use disco_sim::{EarlyStop, Event, Task, ACTION_DIM};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// Pushes the door handle left with a proportional controller on the observed tool position
+/// and door state: approach beside the handle, then sweep left.
+struct DoorPusher {
+    calls: usize,
+    batch_sizes: Vec<usize>,
+}
+
+impl ChunkPolicy for DoorPusher {
+    fn obs_horizon(&self) -> usize {
+        2
+    }
+    fn executed_steps(&self) -> usize {
+        4
+    }
+    fn act(&mut self, obs: &[ObsFrame], rngs: &mut [&mut ChaCha8Rng], out: &mut Vec<[f32; ACTION_DIM]>) -> Result<()> {
+        self.calls += 1;
+        self.batch_sizes.push(rngs.len());
+        for row in obs.chunks(2) {
+            let now = &row[1];
+            let (tcp, door) = ([now[0], now[1], now[2]], now[8]);
+            let handle_x = 0.04 - door;
+            let beside = [handle_x + 0.045, 0.03, 0.555];
+            let goal = if (tcp[0] - beside[0]).abs() < 0.01 && (tcp[1] - beside[1]).abs() < 0.01 || tcp[1] > 0.0 {
+                [handle_x - 0.1, 0.03, 0.555]
+            } else if tcp[1] < -0.05 {
+                [beside[0], -0.06, 0.565]
+            } else {
+                beside
+            };
+            for _ in 0..4 {
+                let mut a = [0.0; ACTION_DIM];
+                for i in 0..3 {
+                    a[i] = ((goal[i] - tcp[i]) / 0.02).clamp(-0.5, 0.5);
+                }
+                a[6] = -1.0;
+                out.push(a);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Random actions from each row's own noise stream.
+struct Random;
+
+impl ChunkPolicy for Random {
+    fn obs_horizon(&self) -> usize {
+        1
+    }
+    fn executed_steps(&self) -> usize {
+        8
+    }
+    fn act(&mut self, _obs: &[ObsFrame], rngs: &mut [&mut ChaCha8Rng], out: &mut Vec<[f32; ACTION_DIM]>) -> Result<()> {
+        for rng in rngs.iter_mut() {
+            for _ in 0..8 {
+                out.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn early_stop_cuts_strict_success_but_keeps_target_first() {
+    let mut cfg = RolloutConfig::new(Task::DoorLeft, 4, 11);
+    cfg.horizon = 150;
+    cfg.parallel_envs = 4;
+    let mut policy = DoorPusher { calls: 0, batch_sizes: vec![] };
+    let (stopped, _) = run_rollouts(&mut policy, &cfg, |_| {}).unwrap();
+    // One batched call per decision: all four environments in the first call.
+    assert_eq!(policy.batch_sizes[0], 4);
+    for o in &stopped {
+        assert_eq!(o.first_event.map(|f| f.event), Some(Event::DoorLeft), "{o:?}");
+        assert!(o.target_first);
+        assert_eq!(o.stop, StopReason::EarlyStop, "{o:?}");
+        assert!(!o.success, "the midpoint (0.14) comes before success (Δ 0.15): {o:?}");
+    }
+    cfg.early_stop = EarlyStop::None;
+    let (full, _) = run_rollouts(&mut DoorPusher { calls: 0, batch_sizes: vec![] }, &cfg, |_| {}).unwrap();
+    for o in &full {
+        assert!(o.success && o.stop == StopReason::Success, "{o:?}");
+        assert_eq!(o.steps, o.steps_to_success.unwrap());
+    }
+    let s = CellSummary::from_outcomes(&full);
+    assert_eq!((s.strict_success, s.target_first_motion), (1.0, 1.0));
+    assert_eq!(s.first_events.get("door_left"), Some(&1.0));
+}
+
+#[test]
+fn results_do_not_depend_on_how_many_environments_run_together() {
+    let mut cfg = RolloutConfig::new(Task::DrawerOpen, 6, 3);
+    cfg.horizon = 40;
+    cfg.early_stop = EarlyStop::None;
+    cfg.parallel_envs = 1;
+    let (one, _) = run_rollouts(&mut Random, &cfg, |_| {}).unwrap();
+    cfg.parallel_envs = 4;
+    let (four, _) = run_rollouts(&mut Random, &cfg, |_| {}).unwrap();
+    assert_eq!(one, four);
+    assert!(one.iter().all(|o| o.steps == 40 && o.stop == StopReason::Horizon));
+}
+
+#[test]
+fn recording_keeps_every_step_with_its_chunk() {
+    let mut cfg = RolloutConfig::new(Task::DoorLeft, 2, 5);
+    cfg.horizon = 30;
+    cfg.early_stop = EarlyStop::None;
+    cfg.record = true;
+    let mut seen = 0;
+    let (outcomes, recorded) = run_rollouts(&mut DoorPusher { calls: 0, batch_sizes: vec![] }, &cfg, |_| seen += 1).unwrap();
+    assert_eq!(seen, 2, "progress called once per episode");
+    for (o, r) in outcomes.iter().zip(&recorded) {
+        assert_eq!(o.episode, r.episode);
+        assert_eq!(r.action.len(), o.steps);
+        assert_eq!(r.proprio.len(), o.steps);
+        // Four actions per chunk, counted from 0.
+        assert_eq!(r.chunk, (0..o.steps as u32).map(|t| t / 4).collect::<Vec<_>>());
+    }
+}
