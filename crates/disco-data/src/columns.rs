@@ -12,9 +12,9 @@ use std::sync::Arc;
 
 use arrow::array::{
     Array, ArrayRef, FixedSizeListArray, Float32Array, Int64Array, LargeListArray,
-    LargeStringArray, ListArray, ListBuilder, StringArray, StringBuilder,
+    LargeStringArray, ListArray, ListBuilder, PrimitiveArray, StringArray, StringBuilder,
 };
-use arrow::datatypes::{DataType, Field, FieldRef};
+use arrow::datatypes::{ArrowPrimitiveType, DataType, Field, FieldRef, Float32Type, Int64Type};
 use arrow::record_batch::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
@@ -168,9 +168,9 @@ fn flat_values(a: &ArrayRef, dim: usize, name: &str, path: &Path) -> Result<Arra
     }
 }
 
-/// Appends the values of a `dim`-long float32 feature column to `out`.
-pub(crate) fn extend_f32(
-    out: &mut Vec<f32>,
+/// Appends the values of a `dim`-long feature column of primitive type `T` to `out`.
+fn extend_primitive<T: ArrowPrimitiveType>(
+    out: &mut Vec<T::Native>,
     a: &ArrayRef,
     dim: usize,
     name: &str,
@@ -178,34 +178,24 @@ pub(crate) fn extend_f32(
 ) -> Result<()> {
     let v = flat_values(a, dim, name, path)?;
     no_nulls(v.as_ref(), name, path)?;
-    let f = v.as_any().downcast_ref::<Float32Array>().ok_or_else(|| {
+    let f = v.as_any().downcast_ref::<PrimitiveArray<T>>().ok_or_else(|| {
         DataError::invalid(
             path,
-            format!("column '{name}' holds {}, expected float32", v.data_type()),
+            format!("column '{name}' holds {}, expected {}", v.data_type(), T::DATA_TYPE),
         )
     })?;
     out.extend_from_slice(f.values());
     Ok(())
 }
 
+/// Appends the values of a `dim`-long float32 feature column to `out`.
+pub(crate) fn extend_f32(out: &mut Vec<f32>, a: &ArrayRef, dim: usize, name: &str, path: &Path) -> Result<()> {
+    extend_primitive::<Float32Type>(out, a, dim, name, path)
+}
+
 /// Appends the values of a `dim`-long int64 feature column to `out`.
-pub(crate) fn extend_i64(
-    out: &mut Vec<i64>,
-    a: &ArrayRef,
-    dim: usize,
-    name: &str,
-    path: &Path,
-) -> Result<()> {
-    let v = flat_values(a, dim, name, path)?;
-    no_nulls(v.as_ref(), name, path)?;
-    let f = v.as_any().downcast_ref::<Int64Array>().ok_or_else(|| {
-        DataError::invalid(
-            path,
-            format!("column '{name}' holds {}, expected int64", v.data_type()),
-        )
-    })?;
-    out.extend_from_slice(f.values());
-    Ok(())
+pub(crate) fn extend_i64(out: &mut Vec<i64>, a: &ArrayRef, dim: usize, name: &str, path: &Path) -> Result<()> {
+    extend_primitive::<Int64Type>(out, a, dim, name, path)
 }
 
 /// Reads a scalar integer column of a metadata table.
