@@ -5,5 +5,6 @@
 
 pub mod output;
 pub mod play_data;
+pub mod policy;
 pub mod progress;
 pub mod rollout;

@@ -43,6 +43,11 @@ enum Command {
         #[arg(long)]
         overwrite: bool,
     },
+    /// Train a model.
+    Train {
+        #[command(subcommand)]
+        what: TrainCommand,
+    },
     /// Render one camera frame of a seeded reset to PNG.
     Render {
         /// Seed of the random reset to render.
@@ -59,6 +64,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+#[derive(Subcommand)]
+enum TrainCommand {
+    /// The low-dim diffusion policy (proprio + scene state -> 16-step action chunks).
+    Policy(disco::policy::cli::TrainPolicyArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -94,6 +105,7 @@ fn run(cli: Cli) -> Result<()> {
                 println!("no goal examples for (too few held-out segments): {}", skipped.join(", "));
             }
         }
+        Command::Train { what: TrainCommand::Policy(args) } => disco::policy::cli::run_train_policy(args)?,
         Command::Render { reset_seed, task, camera, size, out } => {
             disco::output::check_writable_file(&out)?;
             let reset = sample_reset(task, &mut rng_for(reset_seed, 0));

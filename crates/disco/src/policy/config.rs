@@ -1,0 +1,251 @@
+//! What a policy is (architecture, horizons, sampler) and how it is trained, with the `cpu` and
+//! `paper` presets. Both configurations are burn `Config`s: builders (`with_*`) and serde, so a
+//! checkpoint's sidecar stores them verbatim and a resumed run continues with exactly them.
+
+use burn::config::Config;
+use disco_data::{ACTION, OBS_ENV_STATE, OBS_STATE};
+use disco_nn::burn;
+use disco_nn::{ConditionalUnet1DConfig, DdimConfig, EmaConfig};
+use serde::{Deserialize, Serialize};
+
+use super::optim::AdamWConfig;
+
+/// The playtable's observation row: proprio (8) then scene state (24).
+pub const OBS_FEATURES: [&str; 2] = [OBS_STATE, OBS_ENV_STATE];
+/// The feature a playtable policy predicts.
+pub const ACTION_FEATURE: &str = ACTION;
+
+/// A low-dimensional diffusion policy (the reference's `DiffusionUnetLowdimPolicy` with
+/// `obs_as_global_cond`): the last `n_obs_steps` observation rows, normalised and flattened
+/// time-major, condition a U-Net that denoises a chunk of `horizon` actions.
+///
+/// Chunk slot `k` is the action at time `t − (n_obs_steps − 1) + k`, where `t` is the time of
+/// the newest observation: slot `n_obs_steps − 1` is "now" (the reference's
+/// `oa_step_convention`), slot 0 is `t − 1` for two observation steps.
+#[derive(Config, Debug, PartialEq)]
+pub struct PolicyConfig {
+    /// The noise-prediction network: `input_dim` is the action dimension and
+    /// `global_cond_dim` is `n_obs_steps ×` the observation dimension.
+    pub unet: ConditionalUnet1DConfig,
+    /// Dataset features concatenated, in this order, into one observation row
+    /// (proprio then the 24-D scene state for the playtable).
+    #[config(default = "OBS_FEATURES.map(String::from).to_vec()")]
+    pub obs_features: Vec<String>,
+    /// The dataset feature the policy predicts.
+    #[config(default = "ACTION_FEATURE.to_string()")]
+    pub action_feature: String,
+    /// Observation frames in the condition (To).
+    #[config(default = 2)]
+    pub n_obs_steps: usize,
+    /// Actions per predicted chunk (Tp).
+    #[config(default = 16)]
+    pub horizon: usize,
+    /// Actions executed per chunk by default (Ta), from the "now" slot on. It also sets the
+    /// training windows' end padding (`Ta − 1`), as in the reference. DynaGuide's guided path
+    /// executes 14 instead (slots 1..15): pass that to [`super::ActionChunks::executed`].
+    #[config(default = 8)]
+    pub n_action_steps: usize,
+    /// DDIM steps per sampled chunk.
+    #[config(default = 10)]
+    pub num_inference_steps: usize,
+    /// The noise schedule and DDIM settings (shared by training's forward process).
+    #[config(default = "DdimConfig::new()")]
+    pub ddim: DdimConfig,
+}
+
+impl PolicyConfig {
+    /// Width of one observation row.
+    pub fn obs_dim(&self) -> usize {
+        self.unet.global_cond_dim / self.n_obs_steps.max(1)
+    }
+
+    /// Width of one action.
+    pub fn action_dim(&self) -> usize {
+        self.unet.input_dim
+    }
+
+    /// The chunk slot of the current time step (`n_obs_steps − 1`).
+    pub fn now_slot(&self) -> usize {
+        self.n_obs_steps - 1
+    }
+
+    /// Checks the horizons against each other and the network, so that a bad configuration
+    /// fails before training instead of as a panic inside the U-Net.
+    pub fn validate(&self) -> Result<(), String> {
+        let levels = self.unet.down_dims.len();
+        if levels == 0 {
+            return Err("unet.down_dims is empty".into());
+        }
+        if self.n_obs_steps == 0 || self.n_action_steps == 0 || self.horizon == 0 {
+            return Err("n_obs_steps, n_action_steps and horizon must be positive".into());
+        }
+        let factor = 1 << (levels - 1);
+        if !self.horizon.is_multiple_of(factor) {
+            return Err(format!(
+                "horizon {} is not divisible by 2^(levels − 1) = {factor} for down_dims {:?}",
+                self.horizon, self.unet.down_dims
+            ));
+        }
+        if self.now_slot() + self.n_action_steps > self.horizon {
+            return Err(format!(
+                "n_obs_steps − 1 + n_action_steps = {} exceeds the horizon {}",
+                self.now_slot() + self.n_action_steps,
+                self.horizon
+            ));
+        }
+        if !self.unet.global_cond_dim.is_multiple_of(self.n_obs_steps) {
+            return Err(format!(
+                "unet.global_cond_dim {} is not n_obs_steps ({}) × an observation width",
+                self.unet.global_cond_dim, self.n_obs_steps
+            ));
+        }
+        let n_train = self.ddim.num_train_timesteps;
+        if !(1..=n_train).contains(&self.num_inference_steps) {
+            return Err(format!(
+                "num_inference_steps {} is outside 1..={n_train}",
+                self.num_inference_steps
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// How a policy is trained: the reference's lowdim settings by default (ε-MSE, AdamW
+/// lr 1e-4 with betas 0.95/0.999 and weight decay 1e-6, cosine schedule after 500 warmup steps,
+/// EMA with power 0.75, batch 256, seed 42).
+#[derive(Config, Debug, PartialEq)]
+pub struct TrainConfig {
+    /// Optimiser updates in the whole run (the cosine schedule's length).
+    #[config(default = 10_000)]
+    pub steps: u64,
+    #[config(default = 256)]
+    pub batch_size: usize,
+    /// Peak learning rate.
+    #[config(default = 1e-4)]
+    pub lr: f64,
+    /// Linear warmup from 0 to `lr` over this many updates.
+    #[config(default = 500)]
+    pub warmup_steps: u64,
+    #[config(default = "AdamWConfig::new()")]
+    pub optimizer: AdamWConfig,
+    #[config(default = "EmaConfig::new()")]
+    pub ema: EmaConfig,
+    /// Seeds the initial weights, the window order and the per-step noise.
+    #[config(default = 42)]
+    pub seed: u64,
+    /// A checkpoint every this many updates (and always at the end).
+    #[config(default = 1000)]
+    pub checkpoint_every: u64,
+    /// Checkpoints kept on disk (the newest); older ones are deleted.
+    #[config(default = 2)]
+    pub keep_checkpoints: usize,
+    /// A metrics line every this many updates.
+    #[config(default = 50)]
+    pub log_every: u64,
+}
+
+impl TrainConfig {
+    /// The learning rate of update `step` (0-based): diffusers' `cosine` schedule,
+    /// `lr·s/w` for `s < w`, then `lr·max(0, ½(1 + cos(π·(s − w)/max(1, S − w))))`, stepped
+    /// every update (so the very first update has rate 0 when there is a warmup).
+    pub fn lr_at(&self, step: u64) -> f64 {
+        let w = self.warmup_steps;
+        if step < w {
+            return self.lr * step as f64 / w as f64;
+        }
+        let progress = (step - w) as f64 / self.steps.saturating_sub(w).max(1) as f64;
+        self.lr * (0.5 * (1.0 + (std::f64::consts::PI * progress).cos())).max(0.0)
+    }
+
+    /// Checks the settings that would otherwise fail deep inside a run.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.steps == 0 || self.batch_size == 0 {
+            return Err("steps and batch_size must be positive".into());
+        }
+        if self.checkpoint_every == 0 || self.log_every == 0 {
+            return Err("checkpoint_every and log_every must be positive".into());
+        }
+        if self.keep_checkpoints == 0 {
+            return Err("keep_checkpoints must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Named architecture + training settings.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// down_dims [64, 128, 256]: trains on a laptop CPU in hours; tests and the quick pipeline.
+    Cpu,
+    /// The reference's lowdim network: down_dims [256, 512, 1024].
+    Paper,
+}
+
+impl Preset {
+    /// The policy for observation rows of `obs_dim` and actions of `action_dim` (kernel 5,
+    /// FiLM, step embedding 256, GroupNorm 8 in both presets, as DynaGuide's base policy).
+    pub fn policy(self, obs_dim: usize, action_dim: usize) -> PolicyConfig {
+        let down_dims = match self {
+            Preset::Cpu => vec![64, 128, 256],
+            Preset::Paper => vec![256, 512, 1024],
+        };
+        let n_obs_steps = 2;
+        let unet = ConditionalUnet1DConfig::new(action_dim, n_obs_steps * obs_dim)
+            .with_down_dims(down_dims)
+            .with_kernel_size(5)
+            .with_diffusion_step_embed_dim(256)
+            .with_cond_predict_scale(true);
+        PolicyConfig::new(unet).with_n_obs_steps(n_obs_steps)
+    }
+
+    /// The training settings: the reference's, with a run length and checkpoint interval
+    /// that suit each size (override with the builder or the command line).
+    pub fn training(self) -> TrainConfig {
+        match self {
+            Preset::Cpu => TrainConfig::new()
+                .with_steps(10_000)
+                .with_checkpoint_every(1000),
+            Preset::Paper => TrainConfig::new()
+                .with_steps(100_000)
+                .with_checkpoint_every(5000),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cosine_schedule_matches_diffusers() {
+        let c = TrainConfig::new()
+            .with_lr(1.0)
+            .with_warmup_steps(10)
+            .with_steps(110);
+        assert_eq!(c.lr_at(0), 0.0);
+        assert_eq!(c.lr_at(5), 0.5);
+        assert_eq!(c.lr_at(10), 1.0);
+        assert!((c.lr_at(60) - 0.5).abs() < 1e-12);
+        assert!(c.lr_at(110).abs() < 1e-12);
+    }
+
+    #[test]
+    fn presets_validate_and_bad_horizons_are_rejected() {
+        for p in [Preset::Cpu, Preset::Paper] {
+            let c = p.policy(32, 7);
+            c.validate().unwrap();
+            assert_eq!((c.obs_dim(), c.action_dim(), c.now_slot()), (32, 7, 1));
+        }
+        let c = Preset::Cpu.policy(32, 7).with_n_action_steps(16);
+        assert!(c.validate().unwrap_err().contains("exceeds the horizon"));
+        let c = Preset::Cpu.policy(32, 7).with_horizon(10);
+        assert!(c.validate().unwrap_err().contains("not divisible"));
+        // DynaGuide's 14 executed steps fit: slots 1..15 of 16.
+        Preset::Cpu
+            .policy(32, 7)
+            .with_n_action_steps(14)
+            .validate()
+            .unwrap();
+    }
+}

@@ -1,0 +1,280 @@
+//! Training data for the policy: observation rows built from the dataset's features, the two
+//! normalizers fitted on the training episodes, and batches of windows from disco-data's
+//! `SequenceSampler` (the reference's edge padding), in a seeded epoch order.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use disco_data::{Dataset, SequenceSampler};
+use disco_nn::LinearNormalizer;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::config::PolicyConfig;
+use crate::play_data::SPLIT_FILE;
+
+/// The policy's two normalizers ("limits" mode), stored in every checkpoint and never refitted
+/// at load: `obs` for the concatenated observation row, `action` for the action.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normalizers {
+    pub obs: LinearNormalizer,
+    pub action: LinearNormalizer,
+}
+
+/// The training episodes listed in the dataset's split file (written by `disco play`).
+pub fn read_train_episodes(root: &Path) -> Result<Vec<usize>> {
+    #[derive(Deserialize)]
+    struct Split {
+        train: Vec<usize>,
+    }
+    let path = root.join(SPLIT_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "cannot read the episode split {} (written by `disco play`)",
+            path.display()
+        )
+    })?;
+    let split: Split =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a split", path.display()))?;
+    if split.train.is_empty() {
+        bail!("{}: no training episodes", path.display());
+    }
+    Ok(split.train)
+}
+
+/// One row per frame of the features named in `names`, concatenated in that order.
+fn feature_rows<S: AsRef<str>>(dataset: &Dataset, names: &[S]) -> Result<(Vec<f32>, usize)> {
+    let views = names
+        .iter()
+        .map(|n| dataset.require_f32(n.as_ref()))
+        .collect::<disco_data::Result<Vec<_>>>()?;
+    let dim: usize = views.iter().map(|v| v.dim()).sum();
+    let mut rows = Vec::with_capacity(dataset.num_frames() * dim);
+    for frame in 0..dataset.num_frames() {
+        for view in &views {
+            rows.extend_from_slice(view.row(frame));
+        }
+    }
+    Ok((rows, dim))
+}
+
+/// The observation width of `features` in `dataset` (what a policy config must match).
+pub fn feature_dim<S: AsRef<str>>(dataset: &Dataset, features: &[S]) -> Result<usize> {
+    features
+        .iter()
+        .map(|n| Ok(dataset.require_f32(n.as_ref())?.dim()))
+        .sum()
+}
+
+/// The dataset's frames, normalised, and the windows over the training episodes.
+pub struct TrainingData {
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    obs_dim: usize,
+    action_dim: usize,
+    n_obs_steps: usize,
+    sampler: SequenceSampler,
+}
+
+impl TrainingData {
+    /// Loads `episodes` of `dataset` for `config`; fits the normalizers on those episodes'
+    /// frames unless `normalizers` are given (a resumed run keeps its checkpoint's).
+    pub fn new(
+        dataset: &Dataset,
+        episodes: &[usize],
+        config: &PolicyConfig,
+        normalizers: Option<Normalizers>,
+    ) -> Result<(Self, Normalizers)> {
+        let (mut obs, obs_dim) = feature_rows(dataset, &config.obs_features)?;
+        let (mut actions, action_dim) =
+            feature_rows(dataset, std::slice::from_ref(&config.action_feature))?;
+        if (obs_dim, action_dim) != (config.obs_dim(), config.action_dim()) {
+            bail!(
+                "{}: observation {:?} is {obs_dim}-D and action `{}` {action_dim}-D, \
+                 but the policy expects {} and {}",
+                dataset.root().display(),
+                config.obs_features,
+                config.action_feature,
+                config.obs_dim(),
+                config.action_dim()
+            );
+        }
+        let sampler = SequenceSampler::for_policy(
+            dataset,
+            episodes,
+            config.horizon,
+            config.n_obs_steps,
+            config.n_action_steps,
+        )?;
+        if sampler.is_empty() {
+            bail!(
+                "{}: the {} training episodes give no window of {} steps",
+                dataset.root().display(),
+                episodes.len(),
+                config.horizon
+            );
+        }
+        let normalizers = match normalizers {
+            Some(n) => n,
+            None => {
+                let fit = |rows: &[f32], dim: usize| {
+                    let mut train = Vec::new();
+                    for &e in episodes {
+                        let ep = &dataset.episodes()[e];
+                        train.extend_from_slice(&rows[ep.start * dim..ep.end * dim]);
+                    }
+                    LinearNormalizer::fit_limits(&train, dim)
+                };
+                Normalizers {
+                    obs: fit(&obs, obs_dim),
+                    action: fit(&actions, action_dim),
+                }
+            }
+        };
+        if (normalizers.obs.dim(), normalizers.action.dim()) != (obs_dim, action_dim) {
+            bail!(
+                "the stored normalizers are {}-D / {}-D, the data {obs_dim}-D / {action_dim}-D",
+                normalizers.obs.dim(),
+                normalizers.action.dim()
+            );
+        }
+        normalizers.obs.normalize_in_place(&mut obs);
+        normalizers.action.normalize_in_place(&mut actions);
+        let data = Self {
+            obs,
+            actions,
+            obs_dim,
+            action_dim,
+            n_obs_steps: config.n_obs_steps,
+            sampler,
+        };
+        Ok((data, normalizers))
+    }
+
+    /// Number of training windows (one epoch).
+    pub fn num_windows(&self) -> usize {
+        self.sampler.len()
+    }
+
+    /// Writes the normalised batch of `window_ids`: the condition `[B, To·obs_dim]`
+    /// (time-major) into `cond` and the actions `[B, horizon, action_dim]` into `actions`.
+    /// `frames` is scratch space.
+    pub fn batch(
+        &self,
+        window_ids: &[usize],
+        frames: &mut Vec<usize>,
+        cond: &mut Vec<f32>,
+        actions: &mut Vec<f32>,
+    ) {
+        frames.clear();
+        cond.clear();
+        actions.clear();
+        self.sampler
+            .gather(window_ids, frames)
+            .expect("window ids come from this sampler");
+        let (od, ad) = (self.obs_dim, self.action_dim);
+        for window in frames.chunks_exact(self.sampler.horizon()) {
+            for &f in &window[..self.n_obs_steps] {
+                cond.extend_from_slice(&self.obs[f * od..(f + 1) * od]);
+            }
+            for &f in window {
+                actions.extend_from_slice(&self.actions[f * ad..(f + 1) * ad]);
+            }
+        }
+    }
+}
+
+/// The order in which windows are visited: epoch `e` is a permutation of all windows shuffled
+/// by a generator keyed on `(seed, e)`, and the batches tile the epochs back to back (a batch
+/// may span two epochs). Update `s` always sees the same windows, so a resumed run continues
+/// the exact sequence without saving any generator state.
+pub struct WindowOrder {
+    seed: u64,
+    len: usize,
+    epoch: Option<(u64, Vec<usize>)>,
+}
+
+/// What a random stream of a training run is for; each purpose has its own key.
+#[derive(Clone, Copy, Debug)]
+#[repr(u64)]
+pub(super) enum Purpose {
+    /// The window permutation of one epoch.
+    Shuffle = 1,
+    /// The diffusion timesteps and noise of one update.
+    Noise = 2,
+}
+
+/// The random stream for `(seed, purpose, index)`: ChaCha8 keyed on the seed and the purpose,
+/// on stream `index`, so no two epochs or updates share draws and each can be regenerated alone.
+pub(super) fn stream(seed: u64, purpose: Purpose, index: u64) -> ChaCha8Rng {
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    key[8..16].copy_from_slice(&(purpose as u64).to_le_bytes());
+    let mut rng = ChaCha8Rng::from_seed(key);
+    rng.set_stream(index);
+    rng
+}
+
+impl WindowOrder {
+    pub fn new(seed: u64, len: usize) -> Self {
+        assert!(len > 0, "WindowOrder: no windows");
+        Self {
+            seed,
+            len,
+            epoch: None,
+        }
+    }
+
+    /// The window ids of update `step` with `batch_size` windows, into `out`.
+    pub fn batch(&mut self, step: u64, batch_size: usize, out: &mut Vec<usize>) {
+        out.clear();
+        let start = step as u128 * batch_size as u128;
+        for pos in start..start + batch_size as u128 {
+            let epoch = (pos / self.len as u128) as u64;
+            let i = (pos % self.len as u128) as usize;
+            out.push(self.permutation(epoch)[i]);
+        }
+    }
+
+    fn permutation(&mut self, epoch: u64) -> &[usize] {
+        if self.epoch.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            let mut rng = stream(self.seed, Purpose::Shuffle, epoch);
+            let mut perm: Vec<usize> = (0..self.len).collect();
+            perm.shuffle(&mut rng);
+            self.epoch = Some((epoch, perm));
+        }
+        &self.epoch.as_ref().expect("just set").1
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn window_order_covers_each_epoch_once_and_is_reproducible() {
+        let mut order = WindowOrder::new(7, 10);
+        let mut seen = Vec::new();
+        let mut batch = Vec::new();
+        for step in 0..5 {
+            order.batch(step, 4, &mut batch);
+            seen.extend_from_slice(&batch);
+        }
+        // 20 positions = two epochs, each a permutation of 0..10.
+        for epoch in seen.chunks(10) {
+            let mut e = epoch.to_vec();
+            e.sort_unstable();
+            assert_eq!(e, (0..10).collect::<Vec<_>>());
+        }
+        assert_ne!(seen[..10], seen[10..], "epochs are shuffled differently");
+        let mut fresh = WindowOrder::new(7, 10);
+        fresh.batch(3, 4, &mut batch);
+        assert_eq!(
+            batch,
+            seen[12..16],
+            "update 3 sees the same windows from scratch"
+        );
+    }
+}

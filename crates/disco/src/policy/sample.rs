@@ -1,0 +1,265 @@
+//! Sampling action chunks from a trained policy: DDIM over the EMA weights, batched, with no
+//! autodiff tape, and an optional guidance term on ε (DynaGuide's hook).
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use burn::tensor::{Device, Tensor, TensorData};
+use disco_nn::burn;
+use disco_nn::{ConditionalUnet1D, DdimScheduler};
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use super::checkpoint::{self, Loaded};
+use super::config::PolicyConfig;
+use super::data::Normalizers;
+
+/// A steering term for the denoising loop (classifier guidance on ε, as DynaGuide applies it).
+///
+/// At every DDIM timestep `t` the sampler runs [`repeats`](Self::repeats) updates, each one
+/// ```text
+/// ε  = U-Net(x, t, obs)
+/// ε' = ε − √(1 − ᾱ_t) · gradient(x, t)
+/// x  ← DDIM(ε', t, x)          (t does not decrease between repeats)
+/// ```
+/// so `repeats() = 1` is plain classifier guidance and DynaGuide's M = 4 repeats each step.
+pub trait Guidance {
+    /// Updates per DDIM timestep (≥ 1).
+    fn repeats(&self) -> usize;
+
+    /// `∇ₓ G` at the current noisy chunk `sample` (`[B, horizon, action_dim]`, in the
+    /// normalised action space the U-Net works in; [`DiffusionPolicy::normalizers`] maps it
+    /// back), for train timestep `t`. Same shape as `sample`, on its device.
+    fn gradient(&mut self, sample: &Tensor<3>, t: usize) -> Tensor<3>;
+}
+
+/// Sampled chunks: `[batch, horizon, action_dim]` row-major, in the dataset's action units.
+///
+/// Slot `k` of a chunk is the action for time `t − now_slot + k`, `t` being the time of the
+/// newest observation given: slot [`now_slot`](Self::now_slot) (= `n_obs_steps − 1`, 1 by
+/// default) is the action to execute now, slot 0 the one for `t − 1`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActionChunks {
+    batch: usize,
+    horizon: usize,
+    action_dim: usize,
+    now_slot: usize,
+    values: Vec<f32>,
+}
+
+impl ActionChunks {
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// The slot of the current time step.
+    pub fn now_slot(&self) -> usize {
+        self.now_slot
+    }
+
+    /// All values, `[batch, horizon, action_dim]`.
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
+
+    /// Chunk `b`: `horizon` actions of `action_dim` values.
+    pub fn chunk(&self, b: usize) -> &[f32] {
+        let n = self.horizon * self.action_dim;
+        &self.values[b * n..(b + 1) * n]
+    }
+
+    /// The `n_steps` actions of chunk `b` to execute from now on: slots
+    /// `now_slot .. now_slot + n_steps` (the reference's `action_pred[:, To−1 : To−1+Ta]`; 8 by
+    /// default, 14 on DynaGuide's path), `n_steps × action_dim` values.
+    ///
+    /// # Panics
+    /// If the slots run past the horizon.
+    pub fn executed(&self, b: usize, n_steps: usize) -> &[f32] {
+        assert!(
+            self.now_slot + n_steps <= self.horizon,
+            "{n_steps} actions from slot {} exceed the horizon {}",
+            self.now_slot,
+            self.horizon
+        );
+        let d = self.action_dim;
+        &self.chunk(b)[self.now_slot * d..(self.now_slot + n_steps) * d]
+    }
+}
+
+/// A trained low-dim diffusion policy, ready to sample: EMA weights on the CPU (Flex) device
+/// without autodiff, its normalizers and a DDIM scheduler.
+#[derive(Debug)]
+pub struct DiffusionPolicy {
+    config: PolicyConfig,
+    normalizers: Normalizers,
+    unet: ConditionalUnet1D,
+    scheduler: DdimScheduler,
+    device: Device,
+    step: u64,
+}
+
+impl DiffusionPolicy {
+    /// Loads the newest checkpoint of a run directory, or the checkpoint whose sidecar
+    /// (`checkpoints/step-N.json`) `path` names. The normalizers come from the checkpoint.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let sidecar_file = checkpoint::resolve(path.as_ref())?;
+        let Loaded {
+            sidecar,
+            policy_weights,
+        } = checkpoint::read_policy(&sidecar_file)?;
+        let config = sidecar.policy;
+        config
+            .validate()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", sidecar_file.display()))?;
+        let n = &sidecar.normalizer;
+        if (n.obs.dim(), n.action.dim()) != (config.obs_dim(), config.action_dim()) {
+            bail!(
+                "{}: normalizers are {}-D / {}-D for a {}-D / {}-D policy",
+                sidecar_file.display(),
+                n.obs.dim(),
+                n.action.dim(),
+                config.obs_dim(),
+                config.action_dim()
+            );
+        }
+        let device = Device::flex();
+        let unet = ConditionalUnet1D::from_tensors(
+            &config.unet,
+            &policy_weights,
+            &sidecar.unet_prefix,
+            sidecar.key_naming,
+            &device,
+        )
+        .with_context(|| format!("loading the policy weights of {}", sidecar_file.display()))?;
+        Ok(Self {
+            scheduler: config.ddim.init(config.num_inference_steps),
+            config,
+            normalizers: sidecar.normalizer,
+            unet,
+            device,
+            step: sidecar.step,
+        })
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    pub fn normalizers(&self) -> &Normalizers {
+        &self.normalizers
+    }
+
+    /// The denoising network (EMA weights).
+    pub fn unet(&self) -> &ConditionalUnet1D {
+        &self.unet
+    }
+
+    /// The device the policy computes on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Training updates behind the weights.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// Samples one chunk per observation history.
+    ///
+    /// `obs` is `[B, n_obs_steps, obs_dim]` row-major in dataset units, oldest frame first
+    /// (each row proprio then scene for the playtable; `&[ObsFrame]::as_flattened()` fits).
+    /// Chunk `b`'s initial noise is drawn from `rngs[b]` alone, so a chunk depends on its own
+    /// history and generator, not on the rest of the batch, and seeded generators repeat it.
+    ///
+    /// # Panics
+    /// If `obs` is not `rngs.len()` histories (or `rngs` is empty).
+    pub fn sample_chunks<R: Rng + ?Sized>(&self, obs: &[f32], rngs: &mut [&mut R]) -> ActionChunks {
+        self.sample(obs, rngs, None)
+    }
+
+    /// [`sample_chunks`](Self::sample_chunks) with `guidance` steering every denoising step.
+    pub fn sample_chunks_guided<R: Rng + ?Sized>(
+        &self,
+        obs: &[f32],
+        rngs: &mut [&mut R],
+        guidance: &mut dyn Guidance,
+    ) -> ActionChunks {
+        self.sample(obs, rngs, Some(guidance))
+    }
+
+    fn sample<R: Rng + ?Sized>(
+        &self,
+        obs: &[f32],
+        rngs: &mut [&mut R],
+        guidance: Option<&mut dyn Guidance>,
+    ) -> ActionChunks {
+        let c = &self.config;
+        let row = c.n_obs_steps * c.obs_dim();
+        let batch = rngs.len();
+        assert!(
+            batch > 0 && obs.len() == batch * row,
+            "sample_chunks: {} values for {batch} histories of {} × {}",
+            obs.len(),
+            c.n_obs_steps,
+            c.obs_dim()
+        );
+        let mut cond = obs.to_vec();
+        self.normalizers.obs.normalize_in_place(&mut cond);
+        let cond = Tensor::<2>::from_data(TensorData::new(cond, [batch, row]), &self.device);
+        let shape = [batch, c.horizon, c.action_dim()];
+        let per_chunk = c.horizon * c.action_dim();
+        let mut noise = Vec::with_capacity(batch * per_chunk);
+        for rng in rngs.iter_mut() {
+            noise.extend((0..per_chunk).map(|_| rng.sample::<f32, _>(StandardNormal)));
+        }
+        let x = Tensor::<3>::from_data(TensorData::new(noise, shape), &self.device);
+        let x = self.denoise(x, cond, guidance);
+        let mut values = x
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("float actions");
+        self.normalizers.action.unnormalize_in_place(&mut values);
+        ActionChunks {
+            batch,
+            horizon: c.horizon,
+            action_dim: c.action_dim(),
+            now_slot: c.now_slot(),
+            values,
+        }
+    }
+
+    /// The DDIM loop from noise `x` (see [`Guidance`] for the guided update).
+    fn denoise(
+        &self,
+        mut x: Tensor<3>,
+        cond: Tensor<2>,
+        mut guidance: Option<&mut dyn Guidance>,
+    ) -> Tensor<3> {
+        let alphas_cumprod = self.scheduler.schedule().alphas_cumprod();
+        let repeats = guidance.as_ref().map_or(1, |g| g.repeats());
+        assert!(repeats >= 1, "Guidance::repeats must be at least 1");
+        for &t in self.scheduler.timesteps() {
+            let timestep =
+                Tensor::<1>::from_data(TensorData::new(vec![t as f32], [1]), &self.device);
+            for _ in 0..repeats {
+                let mut eps = self
+                    .unet
+                    .forward(x.clone(), timestep.clone(), Some(cond.clone()));
+                if let Some(g) = guidance.as_deref_mut() {
+                    let scale = (1.0 - alphas_cumprod[t]).sqrt();
+                    eps = eps - g.gradient(&x, t).mul_scalar(scale);
+                }
+                x = self.scheduler.step(eps, t, x);
+            }
+        }
+        x
+    }
+}

@@ -1,0 +1,562 @@
+//! The low-dim diffusion policy end to end on small datasets written in the play format:
+//! learning (two modes, falling loss), checkpoints (bit-exact reload, named key errors),
+//! divergence handling, exact resume, the CLI and the guidance hook.
+
+use std::path::{Path, PathBuf};
+
+use disco::play_data::{state_spec, SPLIT_FILE};
+use disco::policy::checkpoint::{self, Sidecar};
+use disco::policy::cli::{run_train_policy, TrainPolicyArgs};
+use disco::policy::{
+    ActionChunks, DiffusionPolicy, Guidance, MetricsLine, PolicyConfig, Preset, ResumeOptions,
+    TrainConfig, TrainError, TrainSummary, Trainer, METRICS_FILE,
+};
+use disco_data::{Dataset, DatasetSpec, DatasetWriter, FeatureSpec};
+use disco_nn::burn::tensor::Tensor;
+use disco_nn::{ConditionalUnet1DConfig, HostTensor, LinearNormalizer, TensorMap};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+const OBS_DIM: usize = 32;
+const ACTION_DIM: usize = 7;
+
+/// One frame: proprio (8), scene (24), action (7).
+type Frame = ([f32; 8], [f32; 24], [f32; ACTION_DIM]);
+
+/// Writes a dataset of `spec` with one episode per element of `lengths`, frame `t` of episode
+/// `e` holding the float features `frame(e, t)` in declaration order, and a split that trains
+/// on every episode.
+fn write_dataset(
+    dir: &Path,
+    spec: DatasetSpec,
+    lengths: &[usize],
+    frame: impl Fn(usize, usize) -> Vec<Vec<f32>>,
+) -> Dataset {
+    let labelled = spec.segment_labels.is_some();
+    let mut writer = DatasetWriter::create(dir, spec).unwrap();
+    for (e, &len) in lengths.iter().enumerate() {
+        let mut buf = writer.new_episode("play");
+        if labelled {
+            buf.begin_segment("other").unwrap();
+        }
+        for t in 0..len {
+            let values = frame(e, t);
+            let refs: Vec<&[f32]> = values.iter().map(Vec::as_slice).collect();
+            buf.push_frame(&refs).unwrap();
+        }
+        writer.add_episode(&buf).unwrap();
+    }
+    writer.finish().unwrap();
+    write_split(dir, &(0..lengths.len()).collect::<Vec<_>>(), &[]);
+    Dataset::open(dir).unwrap()
+}
+
+/// A play-format dataset (proprio 8, scene 24, action 7) of smooth trajectories.
+fn play_dataset(dir: &Path, lengths: &[usize]) -> Dataset {
+    write_dataset(dir, state_spec(), lengths, |e, t| {
+        let (p, s, a) = smooth_frame(e, t);
+        vec![p.to_vec(), s.to_vec(), a.to_vec()]
+    })
+}
+
+/// A 2-D state / `A`-D action dataset: the learning tests' size, where a tiny U-Net learns
+/// in a few hundred updates (seven action channels need a wider one and many more).
+fn toy_dataset<const A: usize>(
+    dir: &Path,
+    lengths: &[usize],
+    frame: impl Fn(usize, usize) -> ([f32; 2], [f32; A]),
+) -> Dataset {
+    let spec = DatasetSpec::new(10)
+        .with_feature(FeatureSpec::float32(TOY_OBS, 2))
+        .with_feature(FeatureSpec::float32(disco_data::ACTION, A));
+    write_dataset(dir, spec, lengths, |e, t| {
+        let (o, a) = frame(e, t);
+        vec![o.to_vec(), a.to_vec()]
+    })
+}
+
+const TOY_OBS: &str = disco_data::OBS_STATE;
+
+fn write_split(dir: &Path, train: &[usize], heldout: &[usize]) {
+    let json = serde_json::json!({ "train": train, "heldout": heldout });
+    std::fs::write(dir.join(SPLIT_FILE), json.to_string()).unwrap();
+}
+
+/// A smooth, fully determined toy trajectory: the action is a function of the state.
+fn smooth_frame(e: usize, t: usize) -> Frame {
+    let phase = e as f32 * 0.7 + t as f32 * 0.15;
+    let mut p = [0.0; 8];
+    let mut s = [0.0; 24];
+    let mut a = [0.0; ACTION_DIM];
+    for (i, v) in p.iter_mut().enumerate() {
+        *v = (phase + i as f32).sin();
+    }
+    for (i, v) in s.iter_mut().enumerate() {
+        *v = 0.3 * (0.5 * phase + i as f32).cos();
+    }
+    for (i, v) in a.iter_mut().enumerate() {
+        *v = 0.5 * (phase + 0.3 * i as f32).cos();
+    }
+    (p, s, a)
+}
+
+/// A policy small enough for tests (two levels, so horizon 16 works) on `obs_dim`-D
+/// observations of `obs_features` and `action_dim`-D actions.
+fn tiny_policy(obs_features: &[&str], obs_dim: usize, action_dim: usize) -> PolicyConfig {
+    let unet = ConditionalUnet1DConfig::new(action_dim, 2 * obs_dim)
+        .with_down_dims(vec![16, 32])
+        .with_diffusion_step_embed_dim(32)
+        .with_kernel_size(3)
+        .with_cond_predict_scale(true);
+    PolicyConfig::new(unet).with_obs_features(obs_features.iter().map(|f| f.to_string()).collect())
+}
+
+fn play_policy() -> PolicyConfig {
+    tiny_policy(&disco::policy::OBS_FEATURES, OBS_DIM, ACTION_DIM)
+}
+
+fn toy_policy(action_dim: usize) -> PolicyConfig {
+    tiny_policy(&[TOY_OBS], 2, action_dim)
+}
+
+fn tiny_training(steps: u64, batch_size: usize) -> TrainConfig {
+    TrainConfig::new()
+        .with_steps(steps)
+        .with_batch_size(batch_size)
+        .with_seed(3)
+        .with_log_every(1)
+}
+
+fn all_episodes(data: &Dataset) -> Vec<usize> {
+    (0..data.num_episodes()).collect()
+}
+
+fn train(data: &Dataset, policy: PolicyConfig, run: &Path, train: TrainConfig) -> TrainSummary {
+    Trainer::new(data, all_episodes(data), policy, train, run)
+        .unwrap()
+        .run()
+        .unwrap()
+}
+
+fn metrics(run: &Path) -> Vec<MetricsLine> {
+    std::fs::read_to_string(run.join(METRICS_FILE))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// The files of the checkpoint whose sidecar is `sidecar_file`.
+fn weight_files(sidecar_file: &Path) -> (PathBuf, PathBuf) {
+    let s = Sidecar::read(sidecar_file).unwrap();
+    (
+        sidecar_file.with_file_name(s.policy_weights),
+        sidecar_file.with_file_name(s.training.weights),
+    )
+}
+
+fn seeded_rngs(n: usize, seed: u64) -> Vec<ChaCha8Rng> {
+    (0..n)
+        .map(|i| {
+            let mut r = ChaCha8Rng::seed_from_u64(seed);
+            r.set_stream(i as u64);
+            r
+        })
+        .collect()
+}
+
+fn sample(policy: &DiffusionPolicy, obs: &[f32], rngs: &mut [ChaCha8Rng]) -> ActionChunks {
+    let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+    policy.sample_chunks(obs, &mut refs)
+}
+
+#[test]
+fn checkpoints_reload_bit_for_bit_without_the_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = tmp.path().join("data");
+    let data = play_dataset(&data_dir, &[30, 25, 40]);
+    let run = tmp.path().join("run");
+    let summary = train(
+        &data,
+        play_policy(),
+        &run,
+        tiny_training(3, 8).with_checkpoint_every(2),
+    );
+    let steps: Vec<u64> = checkpoint::list(&run)
+        .unwrap()
+        .iter()
+        .map(|c| c.0)
+        .collect();
+    assert_eq!(steps, vec![2, 3], "periodic and final checkpoints");
+
+    // The normalizers a fresh fit gives, to compare with what the checkpoint stored.
+    let rows = |name: &str| data.require_f32(name).unwrap();
+    let (state, env) = (rows(disco_data::OBS_STATE), rows(disco_data::OBS_ENV_STATE));
+    let obs: Vec<f32> = (0..data.num_frames())
+        .flat_map(|f| state.row(f).iter().chain(env.row(f)).copied())
+        .collect();
+    let expected_obs = LinearNormalizer::fit_limits(&obs, OBS_DIM);
+    let expected_action = LinearNormalizer::fit_limits(rows(disco_data::ACTION).values, ACTION_DIM);
+    drop(data);
+    std::fs::remove_dir_all(&data_dir).unwrap();
+
+    let policy = DiffusionPolicy::load(&run).unwrap();
+    assert_eq!(policy.step(), 3);
+    assert_eq!(policy.normalizers().obs, expected_obs);
+    assert_eq!(policy.normalizers().action, expected_action);
+    let (policy_file, _) = weight_files(&summary.checkpoint);
+    let on_disk = TensorMap::read(&policy_file).unwrap();
+    assert_eq!(
+        policy.unet().to_tensors("model."),
+        on_disk,
+        "EMA weights bit for bit"
+    );
+    // An explicit sidecar selects an older checkpoint.
+    let older = DiffusionPolicy::load(&checkpoint::list(&run).unwrap()[0].1).unwrap();
+    assert_eq!(older.step(), 2);
+    assert_ne!(older.unet().to_tensors("model."), on_disk);
+}
+
+#[test]
+fn missing_or_misshaped_tensors_are_named_with_their_shapes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = play_dataset(&tmp.path().join("data"), &[24]);
+    let run = tmp.path().join("run");
+    let summary = train(&data, play_policy(), &run, tiny_training(1, 4));
+    let (policy_file, _) = weight_files(&summary.checkpoint);
+    let good = TensorMap::read(&policy_file).unwrap();
+    let mut bad = TensorMap::new();
+    for (key, t) in good.iter() {
+        match key {
+            "model.final_conv.1.bias" => {}
+            "model.mid_modules.0.blocks.0.block.0.weight" => {
+                bad.insert(
+                    key,
+                    HostTensor::new(vec![32, 32, 5], vec![0.0; 32 * 32 * 5]),
+                );
+            }
+            _ => bad.insert(key, t.clone()),
+        }
+    }
+    assert_eq!(
+        good.get("model.mid_modules.0.blocks.0.block.0.weight")
+            .unwrap()
+            .shape,
+        vec![32, 32, 3]
+    );
+    bad.write(&policy_file, None).unwrap();
+    let err = format!("{:#}", DiffusionPolicy::load(&run).unwrap_err());
+    assert!(
+        err.contains("missing tensor `model.final_conv.1.bias`"),
+        "{err}"
+    );
+    assert!(
+        err.contains("`model.mid_modules.0.blocks.0.block.0.weight` has shape [32, 32, 5]")
+            && err.contains("expects [32, 32, 3]"),
+        "{err}"
+    );
+}
+
+/// Every episode starts from the same state and either goes left (dx = +0.8) or right
+/// (dx = −0.8): a regression to the mean would predict dx ≈ 0, which no episode does.
+///
+/// Sharp modes need an accurate ε at high noise, which takes a U-Net thousands of updates at
+/// horizon 16; a one-level U-Net (no down/up-sampling) on an 8-step horizon gets there in 600
+/// (seeds 3–7 all give ≥ 28 chunks per mode and ≤ 3 in between, of 64). Same code either way.
+#[test]
+fn two_mode_data_gives_both_modes_and_not_their_average() {
+    let tmp = tempfile::tempdir().unwrap();
+    let state = [0.1, 0.2];
+    let data = toy_dataset(&tmp.path().join("data"), &[24; 8], |e, _| {
+        (state, [if e % 2 == 0 { 0.8 } else { -0.8 }])
+    });
+    let run = tmp.path().join("run");
+    let mut policy = toy_policy(1).with_horizon(8).with_n_action_steps(4);
+    policy.unet.down_dims = vec![32];
+    let config = tiny_training(600, 32)
+        .with_lr(1e-3)
+        .with_warmup_steps(20)
+        .with_log_every(100)
+        .with_checkpoint_every(1000);
+    train(&data, policy, &run, config);
+    let policy = DiffusionPolicy::load(&run).unwrap();
+    let n = 64;
+    let obs = state.repeat(2 * n);
+    let chunks = sample(&policy, &obs, &mut seeded_rngs(n, 11));
+    let dx: Vec<f32> = (0..n)
+        .map(|b| chunks.executed(b, 4).iter().sum::<f32>() / 4.0)
+        .collect();
+    let left = dx.iter().filter(|&&v| v > 0.6).count();
+    let right = dx.iter().filter(|&&v| v < -0.6).count();
+    let between = dx.iter().filter(|&&v| v.abs() < 0.4).count();
+    assert!(
+        left >= n / 5 && right >= n / 5,
+        "modes {left} / {right} of {n}: {dx:?}"
+    );
+    assert!(
+        between <= n / 10,
+        "{between} of {n} chunks near the average: {dx:?}"
+    );
+}
+
+#[test]
+fn loss_falls_tenfold_on_a_tiny_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = toy_dataset(&tmp.path().join("data"), &[40, 40], |e, t| {
+        let phase = e as f32 * 0.7 + t as f32 * 0.15;
+        (
+            [phase.sin(), phase.cos()],
+            [0.5 * phase.cos(), 0.5 * (phase + 0.3).cos()],
+        )
+    });
+    let run = tmp.path().join("run");
+    let config = tiny_training(300, 16)
+        .with_lr(3e-3)
+        .with_warmup_steps(20)
+        .with_log_every(30)
+        .with_checkpoint_every(1000);
+    let summary = train(&data, toy_policy(2), &run, config);
+    let log = metrics(&run);
+    assert_eq!(log.last().unwrap().step, 300);
+    let last = log.last().unwrap().loss;
+    assert!(
+        last * 10.0 < summary.first_loss,
+        "loss {} → {last} (mean of the last 30 updates)",
+        summary.first_loss
+    );
+    assert!(log.iter().all(|l| l.samples_per_s > 0.0 && l.lr > 0.0));
+}
+
+#[test]
+fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = play_dataset(&tmp.path().join("data"), &[30, 30]);
+    let run = tmp.path().join("run");
+    train(
+        &data,
+        play_policy(),
+        &run,
+        tiny_training(2, 8).with_checkpoint_every(1),
+    );
+    let good = checkpoint::list(&run).unwrap();
+    // A NaN learning rate turns every weight into NaN at the first update after step 2.
+    let options = ResumeOptions {
+        steps: Some(6),
+        lr: Some(f64::NAN),
+    };
+    let err = Trainer::resume(&data, &run, options)
+        .unwrap()
+        .run()
+        .unwrap_err();
+    let message = err.to_string();
+    match err.downcast::<TrainError>().unwrap() {
+        TrainError::NonFiniteLoss {
+            step,
+            loss,
+            last_checkpoint,
+        } => {
+            assert_eq!(step, 3);
+            assert!(loss.is_nan());
+            assert_eq!(last_checkpoint.as_ref(), Some(&good.last().unwrap().1));
+        }
+    }
+    assert!(
+        message.contains("loss is NaN at step 3") && message.contains("step-00000002.json"),
+        "{message}"
+    );
+    assert_eq!(
+        checkpoint::list(&run).unwrap(),
+        good,
+        "no checkpoint written after the NaN"
+    );
+    let policy = DiffusionPolicy::load(&run).unwrap();
+    assert_eq!(policy.step(), 2);
+    let chunks = sample(&policy, &vec![0.0; 2 * OBS_DIM], &mut seeded_rngs(1, 0));
+    assert!(chunks.values().iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn resume_repeats_the_uninterrupted_run_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = play_dataset(&tmp.path().join("data"), &[30, 20, 26]);
+    let straight = tmp.path().join("straight");
+    let config = tiny_training(4, 8)
+        .with_checkpoint_every(2)
+        .with_keep_checkpoints(5)
+        .with_warmup_steps(2);
+    train(&data, play_policy(), &straight, config);
+
+    // A run that stopped at step 2: its first checkpoint and log, plus a stale log line from
+    // after that checkpoint (work lost in the interruption).
+    let resumed = tmp.path().join("resumed");
+    let ckpts = checkpoint::list(&straight).unwrap();
+    let (two, four) = (&ckpts[0].1, &ckpts[1].1);
+    std::fs::create_dir_all(resumed.join(checkpoint::CHECKPOINT_DIR)).unwrap();
+    let (p2, t2) = weight_files(two);
+    for f in [two, &p2, &t2] {
+        std::fs::copy(
+            f,
+            resumed
+                .join(checkpoint::CHECKPOINT_DIR)
+                .join(f.file_name().unwrap()),
+        )
+        .unwrap();
+    }
+    let log = std::fs::read_to_string(straight.join(METRICS_FILE)).unwrap();
+    let lines: Vec<&str> = log.lines().collect();
+    std::fs::write(resumed.join(METRICS_FILE), lines[..3].join("\n") + "\n").unwrap();
+
+    let mut trainer = Trainer::resume(&data, &resumed, ResumeOptions::default()).unwrap();
+    assert_eq!(trainer.step(), 2);
+    let summary = trainer.run().unwrap();
+    assert_eq!((summary.start_step, summary.steps), (2, 4));
+
+    let (p4, t4) = weight_files(four);
+    let (rp4, rt4) = weight_files(&summary.checkpoint);
+    assert_eq!(
+        TensorMap::read(&rp4).unwrap(),
+        TensorMap::read(&p4).unwrap(),
+        "EMA weights"
+    );
+    assert_eq!(
+        TensorMap::read(&rt4).unwrap(),
+        TensorMap::read(&t4).unwrap(),
+        "weights + AdamW"
+    );
+    let (a, b) = (
+        Sidecar::read(four).unwrap(),
+        Sidecar::read(&summary.checkpoint).unwrap(),
+    );
+    assert_eq!(a.training, b.training);
+    let deterministic = |run: &Path| -> Vec<(u64, f32, f64, f64)> {
+        metrics(run)
+            .iter()
+            .map(|l| (l.step, l.loss, l.lr, l.ema_decay))
+            .collect()
+    };
+    assert_eq!(
+        deterministic(&resumed),
+        deterministic(&straight),
+        "log continued, stale line dropped"
+    );
+}
+
+#[test]
+fn cli_trains_on_the_train_split_and_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = tmp.path().join("data");
+    play_dataset(&data_dir, &[20, 20, 20]);
+    write_split(&data_dir, &[0, 2], &[1]);
+    let run = tmp.path().join("run");
+    let args = TrainPolicyArgs {
+        data: data_dir.clone(),
+        out: run.clone(),
+        preset: Preset::Cpu,
+        steps: Some(1),
+        batch_size: Some(2),
+        lr: None,
+        seed: Some(5),
+        checkpoint_every: None,
+        resume: false,
+    };
+    run_train_policy(args.clone()).unwrap();
+    let err = run_train_policy(args.clone()).unwrap_err().to_string();
+    assert!(err.contains("already has checkpoints"), "{err}");
+    run_train_policy(TrainPolicyArgs {
+        steps: Some(2),
+        resume: true,
+        ..args
+    })
+    .unwrap();
+    let sidecar = Sidecar::read(&checkpoint::resolve(&run).unwrap()).unwrap();
+    assert_eq!(sidecar.step, 2);
+    assert_eq!(sidecar.training.train_episodes, vec![0, 2]);
+    assert_eq!(sidecar.training.config.seed, 5);
+    assert_eq!(sidecar.policy, Preset::Cpu.policy(OBS_DIM, ACTION_DIM));
+}
+
+/// Pulls every action dimension 0 upward with a constant gradient, counting its calls.
+struct PushDx {
+    calls: usize,
+}
+
+impl Guidance for PushDx {
+    fn repeats(&self) -> usize {
+        2
+    }
+
+    fn gradient(&mut self, sample: &Tensor<3>, _t: usize) -> Tensor<3> {
+        self.calls += 1;
+        let [b, h, a] = sample.dims();
+        let mut g = vec![0.0f32; b * h * a];
+        g.iter_mut().step_by(a).for_each(|v| *v = 5.0);
+        Tensor::from_data(
+            disco_nn::burn::tensor::TensorData::new(g, [b, h, a]),
+            &sample.device(),
+        )
+    }
+}
+
+#[test]
+fn sampling_is_seeded_per_chunk_and_guidance_steers_every_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = play_dataset(&tmp.path().join("data"), &[30, 30]);
+    let run = tmp.path().join("run");
+    train(&data, play_policy(), &run, tiny_training(2, 8));
+    let policy = DiffusionPolicy::load(&run).unwrap();
+    let history: Vec<f32> = (0..2)
+        .flat_map(|t| {
+            let (p, s, _) = smooth_frame(0, t);
+            p.into_iter().chain(s)
+        })
+        .collect();
+    let obs = history.repeat(3);
+
+    let a = sample(&policy, &obs, &mut seeded_rngs(3, 1));
+    assert_eq!(
+        a,
+        sample(&policy, &obs, &mut seeded_rngs(3, 1)),
+        "same seeds, same chunks"
+    );
+    assert_eq!(
+        (a.batch(), a.horizon(), a.action_dim(), a.now_slot()),
+        (3, 16, 7, 1)
+    );
+    assert_eq!(a.executed(2, 8), &a.chunk(2)[7..9 * 7], "slots 1..9");
+    assert_eq!(
+        a.executed(0, 14).len(),
+        14 * 7,
+        "DynaGuide's 14 steps: slots 1..15"
+    );
+    // Chunk 1 alone, with chunk 1's generator, is chunk 1 of the batch.
+    let single = sample(&policy, &history, &mut seeded_rngs(3, 1)[1..2]);
+    let diff = single
+        .chunk(0)
+        .iter()
+        .zip(a.chunk(1))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
+    assert!(diff < 1e-4, "batch composition changed a chunk by {diff}");
+
+    let mut push = PushDx { calls: 0 };
+    let mut rngs = seeded_rngs(3, 1);
+    let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+    let guided = policy.sample_chunks_guided(&obs, &mut refs, &mut push);
+    assert_eq!(push.calls, 2 * policy.config().num_inference_steps);
+    let mean_dx = |c: &ActionChunks| c.values().iter().step_by(7).sum::<f32>() / 48.0;
+    let max_dx = policy.normalizers().action.input_stats.max[0];
+    assert!(
+        mean_dx(&guided) > mean_dx(&a) + 0.1,
+        "{} vs {}",
+        mean_dx(&guided),
+        mean_dx(&a)
+    );
+    assert!(
+        guided
+            .values()
+            .iter()
+            .step_by(7)
+            .all(|&v| v <= max_dx + 1e-5),
+        "x₀ stays clipped"
+    );
+}
