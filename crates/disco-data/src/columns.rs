@@ -11,8 +11,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, FixedSizeListArray, Float32Array, Int64Array, LargeListArray,
-    LargeStringArray, ListArray, ListBuilder, PrimitiveArray, StringArray, StringBuilder,
+    Array, ArrayRef, FixedSizeListArray, Float32Array, GenericListArray, Int64Array,
+    LargeListArray, LargeStringArray, ListArray, ListBuilder, OffsetSizeTrait, PrimitiveArray,
+    StringArray, StringBuilder,
 };
 use arrow::datatypes::{ArrowPrimitiveType, DataType, Field, FieldRef, Float32Type, Int64Type};
 use arrow::record_batch::RecordBatch;
@@ -118,6 +119,29 @@ fn no_nulls(a: &dyn Array, name: &str, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The flat values of a `List` / `LargeList` column (offsets of type `O`) whose every row holds
+/// `dim` items; the error text describes the first row that does not.
+fn variable_list_values<O: OffsetSizeTrait>(
+    a: &ArrayRef,
+    dim: usize,
+) -> std::result::Result<ArrayRef, String> {
+    let l = a
+        .as_any()
+        .downcast_ref::<GenericListArray<O>>()
+        .expect("type checked");
+    let offs = l.value_offsets();
+    if let Some(w) = offs
+        .windows(2)
+        .find(|w| w[1].as_usize() - w[0].as_usize() != dim)
+    {
+        return Err(format!(
+            "a row with {} values",
+            w[1].as_usize() - w[0].as_usize()
+        ));
+    }
+    Ok(l.values().slice(offs[0].as_usize(), l.len() * dim))
+}
+
 /// The flat values of a list-like column whose every row holds `dim` items.
 fn flat_values(a: &ArrayRef, dim: usize, name: &str, path: &Path) -> Result<ArrayRef> {
     let wrong = |found: String| {
@@ -139,30 +163,8 @@ fn flat_values(a: &ArrayRef, dim: usize, name: &str, path: &Path) -> Result<Arra
             // A sliced list array shares its child: take the window this array covers.
             Ok(l.values().slice(l.offset() * dim, l.len() * dim))
         }
-        DataType::List(_) => {
-            let l = a
-                .as_any()
-                .downcast_ref::<ListArray>()
-                .expect("type checked");
-            let offs = l.value_offsets();
-            if let Some(w) = offs.windows(2).find(|w| (w[1] - w[0]) as usize != dim) {
-                return Err(wrong(format!("a row with {} values", w[1] - w[0])));
-            }
-            let start = offs[0] as usize;
-            Ok(l.values().slice(start, l.len() * dim))
-        }
-        DataType::LargeList(_) => {
-            let l = a
-                .as_any()
-                .downcast_ref::<LargeListArray>()
-                .expect("type checked");
-            let offs = l.value_offsets();
-            if let Some(w) = offs.windows(2).find(|w| (w[1] - w[0]) as usize != dim) {
-                return Err(wrong(format!("a row with {} values", w[1] - w[0])));
-            }
-            let start = offs[0] as usize;
-            Ok(l.values().slice(start, l.len() * dim))
-        }
+        DataType::List(_) => variable_list_values::<i32>(a, dim).map_err(wrong),
+        DataType::LargeList(_) => variable_list_values::<i64>(a, dim).map_err(wrong),
         _ if dim == 1 => Ok(a.clone()),
         other => Err(wrong(format!("type {other}"))),
     }
@@ -178,23 +180,42 @@ fn extend_primitive<T: ArrowPrimitiveType>(
 ) -> Result<()> {
     let v = flat_values(a, dim, name, path)?;
     no_nulls(v.as_ref(), name, path)?;
-    let f = v.as_any().downcast_ref::<PrimitiveArray<T>>().ok_or_else(|| {
-        DataError::invalid(
-            path,
-            format!("column '{name}' holds {}, expected {}", v.data_type(), T::DATA_TYPE),
-        )
-    })?;
+    let f = v
+        .as_any()
+        .downcast_ref::<PrimitiveArray<T>>()
+        .ok_or_else(|| {
+            DataError::invalid(
+                path,
+                format!(
+                    "column '{name}' holds {}, expected {}",
+                    v.data_type(),
+                    T::DATA_TYPE
+                ),
+            )
+        })?;
     out.extend_from_slice(f.values());
     Ok(())
 }
 
 /// Appends the values of a `dim`-long float32 feature column to `out`.
-pub(crate) fn extend_f32(out: &mut Vec<f32>, a: &ArrayRef, dim: usize, name: &str, path: &Path) -> Result<()> {
+pub(crate) fn extend_f32(
+    out: &mut Vec<f32>,
+    a: &ArrayRef,
+    dim: usize,
+    name: &str,
+    path: &Path,
+) -> Result<()> {
     extend_primitive::<Float32Type>(out, a, dim, name, path)
 }
 
 /// Appends the values of a `dim`-long int64 feature column to `out`.
-pub(crate) fn extend_i64(out: &mut Vec<i64>, a: &ArrayRef, dim: usize, name: &str, path: &Path) -> Result<()> {
+pub(crate) fn extend_i64(
+    out: &mut Vec<i64>,
+    a: &ArrayRef,
+    dim: usize,
+    name: &str,
+    path: &Path,
+) -> Result<()> {
     extend_primitive::<Int64Type>(out, a, dim, name, path)
 }
 
@@ -264,4 +285,41 @@ pub(crate) fn string_list_values(
         .windows(2)
         .map(|w| strings[w[0]..w[1]].to_vec())
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{Float32Builder, GenericListBuilder};
+
+    fn list<O: OffsetSizeTrait>(rows: &[&[f32]]) -> ArrayRef {
+        let mut b = GenericListBuilder::<O, _>::new(Float32Builder::new());
+        for r in rows {
+            b.values().append_slice(r);
+            b.append(true);
+        }
+        Arc::new(b.finish())
+    }
+
+    #[test]
+    fn list_and_large_list_columns_read_like_fixed_size_ones() {
+        let path = Path::new("data/x.parquet");
+        for a in [
+            list::<i32>(&[&[1.0, 2.0], &[3.0, 4.0]]),
+            list::<i64>(&[&[1.0, 2.0], &[3.0, 4.0]]),
+        ] {
+            let mut out = Vec::new();
+            extend_f32(&mut out, &a.slice(1, 1), 2, "action", path).unwrap();
+            assert_eq!(out, [3.0, 4.0], "a sliced array reads only its own rows");
+            let err = extend_f32(
+                &mut out,
+                &list::<i32>(&[&[1.0, 2.0], &[3.0]]),
+                2,
+                "action",
+                path,
+            )
+            .unwrap_err();
+            assert!(err.to_string().contains("a row with 1 values"), "{err}");
+        }
+    }
 }
