@@ -7,8 +7,10 @@
 //! (reset and policy noise), derived from (seed, episode), so a cell's results do not depend on
 //! how many environments run side by side.
 
+mod actor;
 mod engine;
 mod outcome;
 
+pub use actor::DiffusionActor;
 pub use engine::{run_rollouts, ChunkPolicy, ObsFrame, RolloutConfig, OBS_DIM};
 pub use outcome::{CellSummary, EpisodeOutcome, RecordedEpisode, StopReason};

@@ -1,0 +1,43 @@
+//! A trained diffusion policy as a rollout actor.
+
+use anyhow::Result;
+use disco_sim::ACTION_DIM;
+use rand_chacha::ChaCha8Rng;
+
+use super::engine::{ChunkPolicy, ObsFrame};
+use crate::policy::DiffusionPolicy;
+
+/// Samples one chunk per environment and executes `executed_steps` actions of it from the
+/// "now" slot: 8 by default (the reference low-dim policy), 14 on DynaGuide's path.
+pub struct DiffusionActor {
+    pub policy: DiffusionPolicy,
+    pub executed_steps: usize,
+}
+
+impl DiffusionActor {
+    /// Executes the policy's configured `n_action_steps` per chunk.
+    pub fn new(policy: DiffusionPolicy) -> Self {
+        let executed_steps = policy.config().n_action_steps;
+        DiffusionActor { policy, executed_steps }
+    }
+}
+
+impl ChunkPolicy for DiffusionActor {
+    fn obs_horizon(&self) -> usize {
+        self.policy.config().n_obs_steps
+    }
+
+    fn executed_steps(&self) -> usize {
+        self.executed_steps
+    }
+
+    fn act(&mut self, obs: &[ObsFrame], rngs: &mut [&mut ChaCha8Rng], out: &mut Vec<[f32; ACTION_DIM]>) -> Result<()> {
+        let chunks = self.policy.sample_chunks(obs.as_flattened(), rngs);
+        for b in 0..chunks.batch() {
+            for a in chunks.executed(b, self.executed_steps).chunks_exact(ACTION_DIM) {
+                out.push(a.try_into().expect("chunks_exact yields ACTION_DIM values"));
+            }
+        }
+        Ok(())
+    }
+}
