@@ -2,11 +2,11 @@
 
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::conv::{Conv1d, Conv1dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig1d};
-use burn::tensor::activation::mish;
+use burn::nn::{GroupNorm, GroupNormConfig};
+use crate::mish::mish;
 use burn::tensor::{Device, Tensor};
 
+use crate::channels_last::{self, ChannelsLastConv1d};
 use crate::keys::{join_key, KeyMapper, KeyedModule};
 
 /// Configuration of a [`Conv1dBlock`].
@@ -24,8 +24,7 @@ pub struct Conv1dBlockConfig {
 }
 
 impl Conv1dBlockConfig {
-    /// A block with PyTorch's default initialisation (burn's Kaiming-uniform default has the
-    /// same bounds: ±1/√fan_in), GroupNorm affine = (1, 0).
+    /// A block with PyTorch's default initialisation (±1/√fan_in), GroupNorm affine = (1, 0).
     ///
     /// # Panics
     /// If `n_groups` does not divide `channels_out`.
@@ -38,9 +37,7 @@ impl Conv1dBlockConfig {
         );
         let pad = self.kernel_size / 2;
         Conv1dBlock {
-            conv: Conv1dConfig::new(self.channels_in, self.channels_out, self.kernel_size)
-                .with_padding(PaddingConfig1d::Explicit(pad, pad))
-                .init(device),
+            conv: ChannelsLastConv1d::new(self.channels_in, self.channels_out, self.kernel_size, 1, pad, device),
             norm: GroupNormConfig::new(self.n_groups, self.channels_out).init(device),
         }
     }
@@ -51,14 +48,14 @@ impl Conv1dBlockConfig {
 /// Keys: `block.0.{weight,bias}` (conv), `block.1.{weight,bias}` (GroupNorm γ, β).
 #[derive(Module, Debug)]
 pub struct Conv1dBlock {
-    conv: Conv1d,
+    conv: ChannelsLastConv1d,
     norm: GroupNorm,
 }
 
 impl Conv1dBlock {
-    /// `[B, C_in, T]` → `[B, C_out, T]`.
+    /// `[B, T, C_in]` → `[B, T, C_out]` (channels last: see [`crate::channels_last`]).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(self.norm.forward(self.conv.forward(x)))
+        mish(channels_last::group_norm(self.conv.forward(x), &self.norm))
     }
 }
 

@@ -8,7 +8,6 @@
 use std::collections::HashSet;
 
 use burn::module::Param;
-use burn::nn::conv::{Conv1d, ConvTranspose1d};
 use burn::nn::{GroupNorm, Linear};
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -23,6 +22,72 @@ pub enum Layout {
     Same,
     /// A 2-D matrix stored transposed: burn's `Linear` keeps `[in, out]`, PyTorch `[out, in]`.
     Transposed,
+    /// A convolution kernel stored `[K, C_in, C_out]` for PyTorch's `Conv1d` `[C_out, C_in, K]`
+    /// (all axes reversed), so it is the GEMM operand `[K·C_in, C_out]` as a view.
+    KernelMajor,
+    /// A transposed convolution's kernel as its equivalent ordinary convolution's,
+    /// `[K, C_in, C_out]` with the taps reversed, for PyTorch's `ConvTranspose1d`
+    /// `[C_in, C_out, K]`.
+    FlippedKernelMajor,
+}
+
+impl Layout {
+    /// The PyTorch shape of a parameter of burn shape `dims`.
+    pub fn torch_shape(self, dims: &[usize]) -> Vec<usize> {
+        match self {
+            Layout::Same => dims.to_vec(),
+            Layout::Transposed | Layout::KernelMajor => dims.iter().rev().copied().collect(),
+            Layout::FlippedKernelMajor => vec![dims[1], dims[2], dims[0]],
+        }
+    }
+
+    /// For each element of the burn tensor of shape `dims` (row-major), the row-major index
+    /// of the same value in the PyTorch tensor.
+    fn torch_index(self, dims: &[usize]) -> Vec<usize> {
+        match self {
+            Layout::Same => (0..dims.iter().product()).collect(),
+            Layout::Transposed => {
+                let (rows, cols) = (dims[0], dims[1]);
+                (0..rows * cols).map(|i| (i % cols) * rows + i / cols).collect()
+            }
+            Layout::KernelMajor | Layout::FlippedKernelMajor => {
+                let (k, c_in, c_out) = (dims[0], dims[1], dims[2]);
+                let mut index = Vec::with_capacity(k * c_in * c_out);
+                for j in 0..k {
+                    for i in 0..c_in {
+                        for o in 0..c_out {
+                            index.push(if self == Layout::KernelMajor {
+                                (o * c_in + i) * k + j // torch [o][i][j]
+                            } else {
+                                (i * c_out + o) * k + (k - 1 - j) // torch [i][o][K-1-j]
+                            });
+                        }
+                    }
+                }
+                index
+            }
+        }
+    }
+
+    /// PyTorch-ordered values → burn order.
+    fn from_torch(self, torch: &[f32], dims: &[usize]) -> Vec<f32> {
+        match self {
+            Layout::Same => torch.to_vec(),
+            _ => self.torch_index(dims).into_iter().map(|t| torch[t]).collect(),
+        }
+    }
+
+    /// burn-ordered values → PyTorch order.
+    fn to_torch(self, burn: Vec<f32>, dims: &[usize]) -> Vec<f32> {
+        if self == Layout::Same {
+            return burn;
+        }
+        let mut torch = vec![0.0; burn.len()];
+        for (b, t) in self.torch_index(dims).into_iter().enumerate() {
+            torch[t] = burn[b];
+        }
+        torch
+    }
 }
 
 /// Receives every parameter of a module with its key (original naming, relative to the
@@ -110,7 +175,7 @@ impl KeyMapper for Loader<'_> {
     ) -> Param<Tensor<D>> {
         let full = format!("{}{}", self.prefix, self.naming.rename(key));
         let dims: [usize; D] = param.lazy_shape().dims();
-        let expected = torch_shape(&dims, layout);
+        let expected = layout.torch_shape(&dims);
         self.used.insert(full.clone());
         let Some(host) = self.tensors.get(&full) else {
             self.problems.push(match self.tensors.other_dtype(&full) {
@@ -130,10 +195,7 @@ impl KeyMapper for Loader<'_> {
             });
             return param;
         }
-        let data = match layout {
-            Layout::Same => host.data.clone(),
-            Layout::Transposed => transpose(&host.data, expected[0], expected[1]),
-        };
+        let data = layout.from_torch(&host.data, &dims);
         let device = param.lazy_device();
         let tensor = Tensor::from_data(TensorData::new(data, dims), &device);
         let id = param.id;
@@ -160,33 +222,12 @@ impl KeyMapper for Saver {
             .into_data()
             .try_into_vec_as::<f32>()
             .expect("float parameter");
-        let data = match layout {
-            Layout::Same => data,
-            Layout::Transposed => transpose(&data, dims[0], dims[1]),
-        };
+        let data = layout.to_torch(data, &dims);
         let key = format!("{}{}", self.prefix, key);
         self.tensors
-            .insert(key, HostTensor::new(torch_shape(&dims, layout), data));
+            .insert(key, HostTensor::new(layout.torch_shape(&dims), data));
         param
     }
-}
-
-fn torch_shape(dims: &[usize], layout: Layout) -> Vec<usize> {
-    match layout {
-        Layout::Same => dims.to_vec(),
-        Layout::Transposed => dims.iter().rev().copied().collect(),
-    }
-}
-
-/// Row-major `[rows, cols]` → row-major `[cols, rows]`.
-fn transpose(data: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut out = vec![0.0; data.len()];
-    for r in 0..rows {
-        for c in 0..cols {
-            out[c * rows + r] = data[r * cols + c];
-        }
-    }
-    out
 }
 
 /// Loads `module`'s parameters from `tensors`, looking each up as `prefix` + its key in
@@ -241,23 +282,6 @@ fn map_bias<M: KeyMapper>(
     mapper: &mut M,
 ) -> Option<Param<Tensor<1>>> {
     bias.map(|b| mapper.map(&join_key(prefix, "bias"), Layout::Same, b))
-}
-
-impl KeyedModule for Conv1d {
-    fn map_keys<M: KeyMapper>(mut self, prefix: &str, mapper: &mut M) -> Self {
-        self.weight = mapper.map(&join_key(prefix, "weight"), Layout::Same, self.weight);
-        self.bias = map_bias(self.bias, prefix, mapper);
-        self
-    }
-}
-
-impl KeyedModule for ConvTranspose1d {
-    /// PyTorch and burn both store a transposed convolution's weight as `[in, out, k]`.
-    fn map_keys<M: KeyMapper>(mut self, prefix: &str, mapper: &mut M) -> Self {
-        self.weight = mapper.map(&join_key(prefix, "weight"), Layout::Same, self.weight);
-        self.bias = map_bias(self.bias, prefix, mapper);
-        self
-    }
 }
 
 impl KeyedModule for Linear {

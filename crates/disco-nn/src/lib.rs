@@ -9,7 +9,9 @@
 //!
 //! Shapes follow the reference: samples are `[batch, horizon, channels]`.
 
+pub mod channels_last;
 mod conv1d_block;
+mod mish;
 mod ddim;
 mod ddpm;
 mod ema;

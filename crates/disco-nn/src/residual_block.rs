@@ -3,10 +3,10 @@
 
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
+use crate::channels_last::ChannelsLastConv1d;
 use crate::conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
 use crate::keys::{join_key, KeyMapper, KeyedModule};
 
@@ -48,7 +48,7 @@ impl ConditionalResidualBlock1DConfig {
             block2: block(self.channels_out),
             cond_linear: LinearConfig::new(self.cond_dim, cond_channels).init(device),
             residual_conv: (self.channels_in != self.channels_out)
-                .then(|| Conv1dConfig::new(self.channels_in, self.channels_out, 1).init(device)),
+                .then(|| ChannelsLastConv1d::new(self.channels_in, self.channels_out, 1, 1, 0, device)),
             channels_out: self.channels_out,
             cond_predict_scale: self.cond_predict_scale,
         }
@@ -70,25 +70,26 @@ pub struct ConditionalResidualBlock1D {
     block1: Conv1dBlock,
     block2: Conv1dBlock,
     cond_linear: Linear,
-    residual_conv: Option<Conv1d>,
+    residual_conv: Option<ChannelsLastConv1d>,
     channels_out: usize,
     cond_predict_scale: bool,
 }
 
 impl ConditionalResidualBlock1D {
-    /// `x`: `[B, C_in, T]`; `mish_cond`: `[B, cond_dim]`, the condition with Mish *already
-    /// applied* — every block of a U-Net sees the same condition, so the U-Net applies the
-    /// cond encoder's Mish once per forward instead of once per block. Returns `[B, C_out, T]`.
+    /// `x`: `[B, T, C_in]` (channels last); `mish_cond`: `[B, cond_dim]`, the condition with
+    /// Mish *already applied* — every block of a U-Net sees the same condition, so the U-Net
+    /// applies the cond encoder's Mish once per forward instead of once per block. Returns
+    /// `[B, T, C_out]`.
     pub fn forward(&self, x: Tensor<3>, mish_cond: Tensor<2>) -> Tensor<3> {
         let h = self.block1.forward(x.clone());
         let e = self.cond_linear.forward(mish_cond);
         let c = self.channels_out;
         let h = if self.cond_predict_scale {
-            let scale = e.clone().narrow(1, 0, c).unsqueeze_dim::<3>(2);
-            let bias = e.narrow(1, c, c).unsqueeze_dim::<3>(2);
+            let scale = e.clone().narrow(1, 0, c).unsqueeze_dim::<3>(1);
+            let bias = e.narrow(1, c, c).unsqueeze_dim::<3>(1);
             h * scale + bias
         } else {
-            h + e.unsqueeze_dim::<3>(2)
+            h + e.unsqueeze_dim::<3>(1)
         };
         let h = self.block2.forward(h);
         let residual = match &self.residual_conv {

@@ -2,7 +2,7 @@
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::mish;
+use crate::mish::mish;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::keys::{join_key, KeyMapper, KeyedModule};

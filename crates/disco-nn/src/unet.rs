@@ -3,10 +3,10 @@
 
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::conv::{Conv1d, Conv1dConfig};
-use burn::tensor::activation::mish;
+use crate::mish::mish;
 use burn::tensor::{Device, Tensor};
 
+use crate::channels_last::ChannelsLastConv1d;
 use crate::conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
 use crate::error::WeightsError;
 use crate::keys::{join_key, keyed_tensors, load_keyed, KeyMapper, KeyNaming, KeyedModule};
@@ -104,7 +104,7 @@ impl ConditionalUnet1DConfig {
             final_block: Conv1dBlockConfig::new(d0, d0, self.kernel_size)
                 .with_n_groups(FINAL_BLOCK_GROUPS)
                 .init(device),
-            final_conv: Conv1dConfig::new(d0, self.input_dim, 1).init(device),
+            final_conv: ChannelsLastConv1d::new(d0, self.input_dim, 1, 1, 0, device),
             config: self.clone(),
         }
     }
@@ -141,7 +141,7 @@ pub struct ConditionalUnet1D {
     mid: Vec<ConditionalResidualBlock1D>,
     up: Vec<UpLevel>,
     final_block: Conv1dBlock,
-    final_conv: Conv1d,
+    final_conv: ChannelsLastConv1d,
     #[module(skip)]
     config: ConditionalUnet1DConfig,
 }
@@ -229,7 +229,9 @@ impl ConditionalUnet1D {
         // Every cond encoder starts with the same Mish of the same g.
         let g = mish(g);
 
-        let mut x = sample.swap_dims(1, 2);
+        // Channels last throughout (see `crate::channels_last`): `[B, T, C]` needs no
+        // transposes.
+        let mut x = sample;
         let mut skips = Vec::with_capacity(self.down.len());
         for (i, level) in self.down.iter().enumerate() {
             x = level.res1.forward(x, g.clone());
@@ -247,13 +249,12 @@ impl ConditionalUnet1D {
         }
         for level in &self.up {
             let skip = skips.pop().expect("one skip per up level");
-            x = Tensor::cat(vec![x, skip], 1);
+            x = Tensor::cat(vec![x, skip], 2);
             x = level.res1.forward(x, g.clone());
             x = level.res2.forward(x, g.clone());
             x = level.upsample.forward(x);
         }
-        let x = self.final_conv.forward(self.final_block.forward(x));
-        x.swap_dims(1, 2)
+        self.final_conv.forward(self.final_block.forward(x))
     }
 }
 

@@ -100,10 +100,7 @@ impl KeyMapper for Shapes {
         layout: Layout,
         param: Param<Tensor<D>>,
     ) -> Param<Tensor<D>> {
-        let mut dims = param.lazy_shape().dims::<D>().to_vec();
-        if layout == Layout::Transposed {
-            dims.reverse();
-        }
+        let dims = layout.torch_shape(&param.lazy_shape().dims::<D>());
         self.0.push((key.to_string(), dims));
         param
     }
