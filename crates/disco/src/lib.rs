@@ -3,6 +3,8 @@
 //! The method crate: where the simulator (`disco-sim`), the datasets (`disco-data`) and the
 //! networks (`disco-nn`) meet. The `disco` binary is a thin command-line layer over it.
 
+pub mod bench;
+pub mod eval;
 pub mod output;
 pub mod play_data;
 pub mod policy;

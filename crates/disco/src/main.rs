@@ -48,6 +48,13 @@ enum Command {
         #[command(subcommand)]
         what: TrainCommand,
     },
+    /// Roll out a trained policy: one JSON per (task, early-stop rule, seed) cell.
+    Eval(disco::eval::EvalArgs),
+    /// Time the policy and the rollouts (figures for results/).
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Render one camera frame of a seeded reset to PNG.
     Render {
         /// Seed of the random reset to render.
@@ -70,6 +77,14 @@ enum Command {
 enum TrainCommand {
     /// The low-dim diffusion policy (proprio + scene state -> 16-step action chunks).
     Policy(disco::policy::cli::TrainPolicyArgs),
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// DDIM-10 chunk latency per batch size and training throughput, per preset.
+    Policy(disco::bench::PolicyBenchArgs),
+    /// Rollout throughput for 1, 8, 50 parallel environments; policy vs physics time.
+    Rollouts(disco::bench::RolloutBenchArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -106,6 +121,9 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Train { what: TrainCommand::Policy(args) } => disco::policy::cli::run_train_policy(args)?,
+        Command::Eval(args) => disco::eval::run_eval(&args)?,
+        Command::Bench { what: BenchCommand::Policy(args) } => disco::bench::run_policy_bench(&args)?,
+        Command::Bench { what: BenchCommand::Rollouts(args) } => disco::bench::run_rollout_bench(&args)?,
         Command::Render { reset_seed, task, camera, size, out } => {
             disco::output::check_writable_file(&out)?;
             let reset = sample_reset(task, &mut rng_for(reset_seed, 0));

@@ -1,6 +1,9 @@
-//! Checks on output paths, made before any work so a long run never fails at its last step.
+//! Writing outputs safely: checks on output paths made before any work (so a long run never
+//! fails at its last step), atomic writes (a crash never leaves a half-written file under the
+//! final name), and the provenance recorded beside results.
 
-use std::path::Path;
+use std::fs::File;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
@@ -21,6 +24,35 @@ pub fn check_writable_file(path: &Path) -> Result<()> {
     std::fs::write(&probe, b"").with_context(|| format!("cannot write {}: directory {} is not writable", path.display(), dir.display()))?;
     std::fs::remove_file(&probe).ok();
     Ok(())
+}
+
+/// Writes `path` through `path.tmp` (filled by `write`), synced to disk, then renamed into
+/// place.
+pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    write(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("syncing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+}
+
+/// [`write_atomic`] of a byte string.
+pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomic(path, |tmp| Ok(std::fs::write(tmp, bytes)?))
+}
+
+/// `git describe --always --dirty` of the tree this binary was built from, if it is still there.
+pub fn git_revision() -> Option<String> {
+    let out = std::process::Command::new("git")
+        .args(["-C", env!("CARGO_MANIFEST_DIR")])
+        .args(["describe", "--always", "--dirty", "--abbrev=40"])
+        .output()
+        .ok()?;
+    let rev = String::from_utf8(out.stdout).ok()?.trim().to_string();
+    (out.status.success() && !rev.is_empty()).then_some(rev)
 }
 
 #[cfg(test)]

@@ -151,8 +151,5 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
 fn write_split(root: &Path, split: &EpisodeSplit) -> Result<()> {
     let path = root.join(SPLIT_FILE);
     let json = serde_json::json!({ "train": split.train, "heldout": split.val });
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_vec_pretty(&json)?).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    crate::output::write_file_atomic(&path, &serde_json::to_vec_pretty(&json)?)
 }

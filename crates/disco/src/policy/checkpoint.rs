@@ -12,7 +12,6 @@
 //!   never leaves a half-written file under a checkpoint's name.
 
 use std::collections::HashMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -21,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{PolicyConfig, TrainConfig};
 use super::data::Normalizers;
+use crate::output::write_atomic;
 
 /// Subdirectory of a run that holds its checkpoints.
 pub const CHECKPOINT_DIR: &str = "checkpoints";
@@ -192,29 +192,6 @@ pub(super) fn prune(run_dir: &Path, keep: usize) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// Writes `path` through `path.tmp`, synced to disk, then renamed into place.
-fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    write(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .with_context(|| format!("syncing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
-}
-
-/// `git describe --always --dirty` of the tree this binary was built from, if it is still there.
-pub(super) fn git_revision() -> Option<String> {
-    let out = std::process::Command::new("git")
-        .args(["-C", env!("CARGO_MANIFEST_DIR")])
-        .args(["describe", "--always", "--dirty", "--abbrev=40"])
-        .output()
-        .ok()?;
-    let rev = String::from_utf8(out.stdout).ok()?.trim().to_string();
-    (out.status.success() && !rev.is_empty()).then_some(rev)
 }
 
 /// Weights and sidecar of one checkpoint, as read back.

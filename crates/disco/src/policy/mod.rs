@@ -29,4 +29,4 @@ pub use config::{PolicyConfig, Preset, TrainConfig, ACTION_FEATURE, OBS_FEATURES
 pub use data::{feature_dim, read_train_episodes, Normalizers};
 pub use optim::{AdamW, AdamWConfig};
 pub use sample::{ActionChunks, DiffusionPolicy, Guidance};
-pub use train::{MetricsLine, ResumeOptions, TrainError, TrainSummary, Trainer, METRICS_FILE};
+pub use train::{epsilon_mse, MetricsLine, ResumeOptions, TrainError, TrainSummary, Trainer, METRICS_FILE};

@@ -115,37 +115,51 @@ impl DiffusionPolicy {
             sidecar,
             policy_weights,
         } = checkpoint::read_policy(&sidecar_file)?;
-        let config = sidecar.policy;
-        config
-            .validate()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", sidecar_file.display()))?;
-        let n = &sidecar.normalizer;
-        if (n.obs.dim(), n.action.dim()) != (config.obs_dim(), config.action_dim()) {
-            bail!(
-                "{}: normalizers are {}-D / {}-D for a {}-D / {}-D policy",
-                sidecar_file.display(),
-                n.obs.dim(),
-                n.action.dim(),
-                config.obs_dim(),
-                config.action_dim()
-            );
-        }
+        let invalid = |e: String| anyhow::anyhow!("{}: {e}", sidecar_file.display());
+        sidecar.policy.validate().map_err(invalid)?;
         let device = Device::flex();
         let unet = ConditionalUnet1D::from_tensors(
-            &config.unet,
+            &sidecar.policy.unet,
             &policy_weights,
             &sidecar.unet_prefix,
             sidecar.key_naming,
             &device,
         )
         .with_context(|| format!("loading the policy weights of {}", sidecar_file.display()))?;
+        Self::new(sidecar.policy, sidecar.normalizer, unet, sidecar.step)
+            .map_err(|e| invalid(e.to_string()))
+    }
+
+    /// A policy from its parts (`step`: training updates behind `unet`'s weights), checked
+    /// for agreement: the configuration must validate and the normalizers must fit its
+    /// observation and action dimensions. The network computes on the CPU (Flex) device.
+    pub fn new(
+        config: PolicyConfig,
+        normalizers: Normalizers,
+        unet: ConditionalUnet1D,
+        step: u64,
+    ) -> Result<Self> {
+        config.validate().map_err(anyhow::Error::msg)?;
+        if unet.config() != &config.unet {
+            bail!("the network's configuration differs from the policy's");
+        }
+        let n = &normalizers;
+        if (n.obs.dim(), n.action.dim()) != (config.obs_dim(), config.action_dim()) {
+            bail!(
+                "normalizers are {}-D / {}-D for a {}-D / {}-D policy",
+                n.obs.dim(),
+                n.action.dim(),
+                config.obs_dim(),
+                config.action_dim()
+            );
+        }
         Ok(Self {
             scheduler: config.ddim.init(config.num_inference_steps),
             config,
-            normalizers: sidecar.normalizer,
+            normalizers,
             unet,
-            device,
-            step: sidecar.step,
+            device: Device::flex(),
+            step,
         })
     }
 

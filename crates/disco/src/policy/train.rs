@@ -157,7 +157,7 @@ impl Trainer {
             model,
             step: 0,
             last_checkpoint: None,
-            git_revision: checkpoint::git_revision(),
+            git_revision: crate::output::git_revision(),
         })
     }
 
@@ -241,7 +241,7 @@ impl Trainer {
             model,
             step,
             last_checkpoint: Some(sidecar_file),
-            git_revision: checkpoint::git_revision(),
+            git_revision: crate::output::git_revision(),
         })
     }
 
@@ -363,11 +363,7 @@ impl Trainer {
         let noise = Tensor::<3>::from_data(TensorData::new(batch.noise.clone(), [b, h, a]), d);
         let cond_dim = batch.cond.len() / b;
         let cond = Tensor::<2>::from_data(TensorData::new(batch.cond.clone(), [b, cond_dim]), d);
-        let t_float: Vec<f32> = timesteps.iter().map(|&t| t as f32).collect();
-        let t_tensor = Tensor::<1>::from_data(TensorData::new(t_float, [b]), d);
-        let noisy = self.schedule.add_noise(actions, noise.clone(), &timesteps);
-        let pred = self.model.forward(noisy, t_tensor, Some(cond));
-        (pred - noise).square().mean()
+        epsilon_mse(&self.model, &self.schedule, actions, noise, cond, &timesteps)
     }
 
     /// Writes the checkpoint of the current step (`loss`: these weights on this step's batch)
@@ -405,6 +401,23 @@ impl Trainer {
         self.last_checkpoint = Some(path);
         Ok(())
     }
+}
+
+/// The diffusion objective: the mean squared error of `model`'s ε prediction for the clean
+/// `actions` `[B, horizon, action_dim]` noised with `noise` at `timesteps` (one per row),
+/// conditioned on `cond` `[B, cond_dim]`.
+pub fn epsilon_mse(
+    model: &ConditionalUnet1D,
+    schedule: &NoiseSchedule,
+    actions: Tensor<3>,
+    noise: Tensor<3>,
+    cond: Tensor<2>,
+    timesteps: &[usize],
+) -> Tensor<1> {
+    let t: Vec<f32> = timesteps.iter().map(|&t| t as f32).collect();
+    let t = Tensor::<1>::from_data(TensorData::new(t, [timesteps.len()]), &cond.device());
+    let noisy = schedule.add_noise(actions, noise.clone(), timesteps);
+    (model.forward(noisy, t, Some(cond)) - noise).square().mean()
 }
 
 /// Host buffers of one batch, reused across updates.
@@ -451,7 +464,5 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<()> {
             kept.push('\n');
         }
     }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, kept).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+    crate::output::write_file_atomic(path, kept.as_bytes())
 }

@@ -1,10 +1,10 @@
 //! A trained diffusion policy as a rollout actor.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use disco_sim::ACTION_DIM;
 use rand_chacha::ChaCha8Rng;
 
-use super::engine::{ChunkPolicy, ObsFrame};
+use super::engine::{ChunkPolicy, ObsFrame, OBS_DIM};
 use crate::policy::DiffusionPolicy;
 
 /// Samples one chunk per environment and executes `executed_steps` actions of it from the
@@ -15,10 +15,20 @@ pub struct DiffusionActor {
 }
 
 impl DiffusionActor {
-    /// Executes the policy's configured `n_action_steps` per chunk.
-    pub fn new(policy: DiffusionPolicy) -> Self {
-        let executed_steps = policy.config().n_action_steps;
-        DiffusionActor { policy, executed_steps }
+    /// Executes the policy's configured `n_action_steps` per chunk. Fails, naming both
+    /// shapes, when the policy was trained for other observations or actions than the
+    /// playtable's, so a mismatched checkpoint stops before any rollout.
+    pub fn new(policy: DiffusionPolicy) -> Result<Self> {
+        let c = policy.config();
+        if (c.obs_dim(), c.action_dim()) != (OBS_DIM, ACTION_DIM) {
+            bail!(
+                "the policy takes {}-D observations and gives {}-D actions; the playtable has {OBS_DIM}-D observations (proprio + scene) and {ACTION_DIM}-D actions",
+                c.obs_dim(),
+                c.action_dim()
+            );
+        }
+        let executed_steps = c.n_action_steps;
+        Ok(DiffusionActor { policy, executed_steps })
     }
 }
 

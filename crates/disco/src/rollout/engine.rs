@@ -79,7 +79,6 @@ struct Slot {
     success_step: Option<usize>,
     steps: usize,
     stop: Option<StopReason>,
-    reported: bool,
     record: Option<RecordedEpisode>,
 }
 
@@ -109,7 +108,6 @@ impl Slot {
             success_step: None,
             steps: 0,
             stop: None,
-            reported: false,
             record: cfg.record.then(|| RecordedEpisode { episode, ..Default::default() }),
         }
     }
@@ -171,9 +169,11 @@ impl Slot {
     }
 }
 
-/// Runs `cfg.episodes` episodes of `cfg.task` with `policy`, `cfg.parallel_envs` at a time.
-/// Returns the outcomes (in episode order) and, with `cfg.record`, the recorded episodes.
-/// `progress` is called after each finished episode with its outcome.
+/// Runs `cfg.episodes` episodes of `cfg.task` with `policy`, up to `cfg.parallel_envs` at a
+/// time: a finished episode's slot is refilled with the next episode at once, so the policy's
+/// batch stays full until the last episodes. Returns the outcomes (in episode order) and, with
+/// `cfg.record`, the recorded episodes (also in episode order). `progress` is called after
+/// each finished episode with its outcome.
 pub fn run_rollouts(
     policy: &mut dyn ChunkPolicy,
     cfg: &RolloutConfig,
@@ -187,50 +187,54 @@ pub fn run_rollouts(
     let mut obs: Vec<ObsFrame> = Vec::new();
     let mut actions: Vec<[f32; ACTION_DIM]> = Vec::new();
     let width = cfg.parallel_envs.max(1) as u64;
-    for wave_start in (0..cfg.episodes).step_by(width as usize) {
-        let wave_end = (wave_start + width).min(cfg.episodes);
-        let mut slots: Vec<Slot> = (wave_start..wave_end).into_par_iter().map(|e| Slot::new(cfg, e, to)).collect();
-        while slots.iter().any(|s| s.stop.is_none()) {
-            obs.clear();
-            actions.clear();
-            let mut rngs: Vec<&mut ChaCha8Rng> = Vec::new();
-            let mut needy: Vec<usize> = Vec::new();
-            for (i, s) in slots.iter_mut().enumerate() {
-                if s.needs_chunk() {
-                    obs.extend_from_slice(&s.history);
-                    rngs.push(&mut s.policy_rng);
-                    needy.push(i);
-                }
-            }
-            if !needy.is_empty() {
-                policy.act(&obs, &mut rngs, &mut actions)?;
-                anyhow::ensure!(
-                    actions.len() == needy.len() * exec,
-                    "policy returned {} actions for {} environments × {exec} steps",
-                    actions.len(),
-                    needy.len()
-                );
-                for (row, &i) in needy.iter().enumerate() {
-                    let s = &mut slots[i];
-                    s.queue.clear();
-                    s.queue.extend_from_slice(&actions[row * exec..(row + 1) * exec]);
-                    s.next = 0;
-                    s.chunks += 1;
-                }
-            }
-            slots
-                .par_iter_mut()
-                .filter(|s| s.stop.is_none())
-                .try_for_each(|s| s.step(cfg))?;
-            for s in slots.iter_mut().filter(|s| s.stop.is_some() && !s.reported) {
-                s.reported = true;
-                progress(&s.outcome(cfg.task));
+    let mut next_episode = width.min(cfg.episodes);
+    let mut slots: Vec<Slot> = (0..next_episode).into_par_iter().map(|e| Slot::new(cfg, e, to)).collect();
+    while !slots.is_empty() {
+        obs.clear();
+        actions.clear();
+        let mut rngs: Vec<&mut ChaCha8Rng> = Vec::new();
+        let mut needy: Vec<usize> = Vec::new();
+        for (i, s) in slots.iter_mut().enumerate() {
+            if s.needs_chunk() {
+                obs.extend_from_slice(&s.history);
+                rngs.push(&mut s.policy_rng);
+                needy.push(i);
             }
         }
-        for s in slots {
-            outcomes.push(s.outcome(cfg.task));
-            recorded.extend(s.record);
+        if !needy.is_empty() {
+            policy.act(&obs, &mut rngs, &mut actions)?;
+            anyhow::ensure!(
+                actions.len() == needy.len() * exec,
+                "policy returned {} actions for {} environments × {exec} steps",
+                actions.len(),
+                needy.len()
+            );
+            for (row, &i) in needy.iter().enumerate() {
+                let s = &mut slots[i];
+                s.queue.clear();
+                s.queue.extend_from_slice(&actions[row * exec..(row + 1) * exec]);
+                s.next = 0;
+                s.chunks += 1;
+            }
+        }
+        slots.par_iter_mut().try_for_each(|s| s.step(cfg))?;
+        for i in (0..slots.len()).rev() {
+            if slots[i].stop.is_none() {
+                continue;
+            }
+            let done = if next_episode < cfg.episodes {
+                next_episode += 1;
+                std::mem::replace(&mut slots[i], Slot::new(cfg, next_episode - 1, to))
+            } else {
+                slots.swap_remove(i)
+            };
+            let outcome = done.outcome(cfg.task);
+            progress(&outcome);
+            outcomes.push(outcome);
+            recorded.extend(done.record);
         }
     }
+    outcomes.sort_by_key(|o| o.episode);
+    recorded.sort_by_key(|r| r.episode);
     Ok((outcomes, recorded))
 }

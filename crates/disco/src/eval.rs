@@ -1,0 +1,257 @@
+//! `disco eval`: rollouts of a trained policy in evaluation cells (task × early-stop rule ×
+//! seed), one JSON file per cell with every episode's outcome and the cell's summary.
+//!
+//! A cell is the unit of resumption: a directory of cells that already holds a cell's file
+//! with the same settings skips it, so an interrupted sweep continues where it stopped.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use disco_sim::{EarlyStop, Task};
+use serde::{Deserialize, Serialize};
+
+use crate::output::{git_revision, write_file_atomic};
+use crate::policy::{checkpoint, DiffusionPolicy};
+use crate::rollout::{run_rollouts, CellSummary, ChunkPolicy, DiffusionActor, EpisodeOutcome, RolloutConfig};
+
+/// Format tag of a cell file.
+pub const CELL_FORMAT: &str = "disco-eval-cell/1";
+
+/// One evaluated cell as written to disk.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalCell {
+    pub format: String,
+    /// What the report calls this policy (a column of its tables).
+    pub label: String,
+    /// The checkpoint sidecar that was evaluated.
+    pub policy: PathBuf,
+    /// Training updates behind the checkpoint.
+    pub policy_step: u64,
+    pub task: String,
+    pub early_stop: String,
+    pub seed: u64,
+    pub horizon: usize,
+    pub executed_steps: usize,
+    pub summary: CellSummary,
+    pub outcomes: Vec<EpisodeOutcome>,
+    pub wall_s: f64,
+    pub machine: String,
+    pub command: String,
+    pub git_revision: Option<String>,
+}
+
+impl EvalCell {
+    /// Reads a cell file, failing with its path on bad JSON or an unknown format.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let cell: EvalCell =
+            serde_json::from_str(&text).with_context(|| format!("{}: not an evaluation cell", path.display()))?;
+        if cell.format != CELL_FORMAT {
+            bail!("{}: format {:?}, expected {CELL_FORMAT:?}", path.display(), cell.format);
+        }
+        Ok(cell)
+    }
+
+    /// Whether this file answers `spec` for the same policy checkpoint and episode count.
+    fn matches(&self, spec: &CellSpec, policy: &Path, episodes: u64, horizon: usize) -> bool {
+        self.task == spec.task.name()
+            && self.early_stop == spec.early_stop.name()
+            && self.seed == spec.seed
+            && self.policy == policy
+            && self.outcomes.len() as u64 == episodes
+            && self.horizon == horizon
+    }
+}
+
+/// Which cell: task, early-stop rule, seed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CellSpec {
+    pub task: Task,
+    pub early_stop: EarlyStop,
+    pub seed: u64,
+}
+
+impl CellSpec {
+    /// The cell's file name inside an output directory.
+    pub fn file_name(&self) -> String {
+        format!("{}__{}__seed{}.json", self.task.name(), self.early_stop.name(), self.seed)
+    }
+}
+
+/// Arguments of `disco eval`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Policy run directory (its newest checkpoint) or a checkpoint sidecar `step-N.json`.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Task(s) to evaluate, comma-separated (e.g. drawer_open,door_left).
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub task: Vec<Task>,
+    /// Rollouts per cell.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u64,
+    /// Early-stop rule(s): first-motion (DynaGuide's protocol) or none (full episodes).
+    #[arg(long, value_delimiter = ',', default_value = "first-motion")]
+    pub early_stop: Vec<EarlyStop>,
+    /// Seed(s) of the resets and the policy noise; each seed is its own cell.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub seed: Vec<u64>,
+    /// Control steps per episode.
+    #[arg(long, default_value_t = 400)]
+    pub horizon: usize,
+    /// Environments stepped side by side (the policy's batch).
+    #[arg(long, default_value_t = 50)]
+    pub parallel_envs: usize,
+    /// Actions executed per chunk (default: the policy's n_action_steps).
+    #[arg(long)]
+    pub executed_steps: Option<usize>,
+    /// The policy's name in reports (default: the run directory's name).
+    #[arg(long)]
+    pub label: Option<String>,
+    /// A `.json` file for a single cell, or a directory that receives one file per cell;
+    /// cells already there with the same settings are skipped.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Recompute cells whose files already exist.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+impl EvalArgs {
+    fn cells(&self) -> Vec<CellSpec> {
+        let mut cells = Vec::new();
+        for &task in &self.task {
+            for &early_stop in &self.early_stop {
+                for &seed in &self.seed {
+                    cells.push(CellSpec { task, early_stop, seed });
+                }
+            }
+        }
+        cells
+    }
+
+    /// Where each cell goes: `--out` itself for one cell named `.json`, else inside `--out`.
+    fn cell_paths(&self, cells: &[CellSpec]) -> Result<Vec<PathBuf>> {
+        if self.out.extension().is_some_and(|e| e == "json") {
+            if cells.len() != 1 {
+                bail!(
+                    "--out {} is one file but {} cells were asked for: give a directory",
+                    self.out.display(),
+                    cells.len()
+                );
+            }
+            crate::output::check_writable_file(&self.out)?;
+            return Ok(vec![self.out.clone()]);
+        }
+        std::fs::create_dir_all(&self.out).with_context(|| format!("cannot create {}", self.out.display()))?;
+        Ok(cells.iter().map(|c| self.out.join(c.file_name())).collect())
+    }
+}
+
+/// The label of a policy path: its run directory's name.
+fn default_label(sidecar: &Path) -> String {
+    // .../RUN/checkpoints/step-N.json
+    sidecar
+        .parent()
+        .and_then(Path::parent)
+        .and_then(Path::file_name)
+        .map_or_else(|| "policy".to_string(), |n| n.to_string_lossy().into_owned())
+}
+
+/// Runs `disco eval`. Everything is checked (checkpoint, shapes, output paths) before the
+/// first rollout.
+pub fn run_eval(args: &EvalArgs) -> Result<()> {
+    if args.episodes == 0 || args.parallel_envs == 0 || args.horizon == 0 {
+        bail!("--episodes, --parallel-envs and --horizon must be at least 1");
+    }
+    let sidecar = checkpoint::resolve(&args.policy)?;
+    let policy = DiffusionPolicy::load(&sidecar)?;
+    let mut actor = DiffusionActor::new(policy).with_context(|| format!("{}", sidecar.display()))?;
+    if let Some(n) = args.executed_steps {
+        let c = actor.policy.config();
+        if n == 0 || c.now_slot() + n > c.horizon {
+            bail!(
+                "--executed-steps {n}: the chunk has {} steps from the now slot {}",
+                c.horizon - c.now_slot(),
+                c.now_slot()
+            );
+        }
+        actor.executed_steps = n;
+    }
+    let label = args.label.clone().unwrap_or_else(|| default_label(&sidecar));
+    let cells = args.cells();
+    let paths = args.cell_paths(&cells)?;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    for (spec, path) in cells.iter().zip(&paths) {
+        if path.exists() && !args.overwrite {
+            let existing = EvalCell::read(path)?;
+            if existing.matches(spec, &sidecar, args.episodes, args.horizon) {
+                println!("{}: done already (strict {:.3})", path.display(), existing.summary.strict_success);
+                continue;
+            }
+            bail!(
+                "{} holds a cell with other settings (policy, episodes or horizon): pass --overwrite or another --out",
+                path.display()
+            );
+        }
+        let mut cfg = RolloutConfig::new(spec.task, args.episodes, spec.seed);
+        cfg.horizon = args.horizon;
+        cfg.early_stop = spec.early_stop;
+        cfg.parallel_envs = args.parallel_envs;
+        let t0 = Instant::now();
+        let outcomes = evaluate(&mut actor, &cfg)?;
+        let cell = EvalCell {
+            format: CELL_FORMAT.to_string(),
+            label: label.clone(),
+            policy: sidecar.clone(),
+            policy_step: actor.policy.step(),
+            task: spec.task.name().to_string(),
+            early_stop: spec.early_stop.name().to_string(),
+            seed: spec.seed,
+            horizon: args.horizon,
+            executed_steps: actor.executed_steps,
+            summary: CellSummary::from_outcomes(&outcomes),
+            outcomes,
+            wall_s: t0.elapsed().as_secs_f64(),
+            machine: crate::bench::machine(),
+            command: command.clone(),
+            git_revision: git_revision(),
+        };
+        write_file_atomic(path, &serde_json::to_vec_pretty(&cell)?)?;
+        let s = &cell.summary;
+        println!(
+            "{}: {} {} seed {}: strict {:.3}, target-first {:.3} ({} episodes, {:.0} s)",
+            path.display(),
+            cell.task,
+            cell.early_stop,
+            cell.seed,
+            s.strict_success,
+            s.target_first_motion,
+            s.episodes,
+            cell.wall_s
+        );
+    }
+    Ok(())
+}
+
+/// The episodes of one cell, with a progress bar showing strict and target-first success so
+/// far.
+pub fn evaluate(policy: &mut dyn ChunkPolicy, cfg: &RolloutConfig) -> Result<Vec<EpisodeOutcome>> {
+    let pb = crate::progress::bar(cfg.episodes, "episodes");
+    pb.set_message(format!("{} {}", cfg.task.name(), cfg.early_stop.name()));
+    let (mut done, mut strict, mut first) = (0u64, 0u64, 0u64);
+    let (outcomes, _) = run_rollouts(policy, cfg, |o| {
+        done += 1;
+        strict += o.success as u64;
+        first += o.target_first as u64;
+        pb.set_position(done);
+        pb.set_message(format!(
+            "{} {}: strict {strict}/{done}, target-first {first}/{done}",
+            cfg.task.name(),
+            cfg.early_stop.name()
+        ));
+    })?;
+    pb.finish_and_clear();
+    Ok(outcomes)
+}
