@@ -13,7 +13,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::output::{git_revision, write_file_atomic};
 use crate::policy::{checkpoint, DiffusionPolicy};
-use crate::rollout::{run_rollouts, CellSummary, ChunkPolicy, DiffusionActor, EpisodeOutcome, RolloutConfig};
+use crate::rollout::{
+    run_rollouts, write_recorded, CellSummary, ChunkPolicy, DiffusionActor, EpisodeOutcome, RecordedEpisode,
+    RolloutConfig,
+};
 
 /// Format tag of a cell file.
 pub const CELL_FORMAT: &str = "disco-eval-cell/1";
@@ -116,6 +119,10 @@ pub struct EvalArgs {
     /// Recompute cells whose files already exist.
     #[arg(long)]
     pub overwrite: bool,
+    /// Also record every rollout: one dataset per cell under this directory, named as the
+    /// cell's file without `.json` (play-data layout plus the chunk each action came from).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 impl EvalArgs {
@@ -199,8 +206,14 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         cfg.horizon = args.horizon;
         cfg.early_stop = spec.early_stop;
         cfg.parallel_envs = args.parallel_envs;
+        cfg.record = args.record.is_some();
         let t0 = Instant::now();
-        let outcomes = evaluate(&mut actor, &cfg)?;
+        let (outcomes, recorded) = evaluate(&mut actor, &cfg)?;
+        if let Some(root) = &args.record {
+            let name = spec.file_name();
+            let dir = root.join(name.trim_end_matches(".json"));
+            write_recorded(&dir, spec.task, &recorded, &outcomes, args.overwrite)?;
+        }
         let cell = EvalCell {
             format: CELL_FORMAT.to_string(),
             label: label.clone(),
@@ -235,13 +248,13 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// The episodes of one cell, with a progress bar showing strict and target-first success so
-/// far.
-pub fn evaluate(policy: &mut dyn ChunkPolicy, cfg: &RolloutConfig) -> Result<Vec<EpisodeOutcome>> {
+/// The episodes of one cell (and their recordings, with `cfg.record`), with a progress bar
+/// showing strict and target-first success so far.
+pub fn evaluate(policy: &mut dyn ChunkPolicy, cfg: &RolloutConfig) -> Result<(Vec<EpisodeOutcome>, Vec<RecordedEpisode>)> {
     let pb = crate::progress::bar(cfg.episodes, "episodes");
     pb.set_message(format!("{} {}", cfg.task.name(), cfg.early_stop.name()));
     let (mut done, mut strict, mut first) = (0u64, 0u64, 0u64);
-    let (outcomes, _) = run_rollouts(policy, cfg, |o| {
+    let result = run_rollouts(policy, cfg, |o| {
         done += 1;
         strict += o.success as u64;
         first += o.target_first as u64;
@@ -253,5 +266,5 @@ pub fn evaluate(policy: &mut dyn ChunkPolicy, cfg: &RolloutConfig) -> Result<Vec
         ));
     })?;
     pb.finish_and_clear();
-    Ok(outcomes)
+    Ok(result)
 }

@@ -82,6 +82,7 @@ fn eval_writes_one_cell_per_task_rule_and_seed_and_skips_finished_cells() {
         label: None,
         out: out.clone(),
         overwrite: false,
+        record: Some(tmp.path().join("rollouts")),
     };
     run_eval(&args).unwrap();
     let file = out.join("drawer_open__none__seed3.json");
@@ -90,6 +91,10 @@ fn eval_writes_one_cell_per_task_rule_and_seed_and_skips_finished_cells() {
     assert_eq!(cell.label, "run-32");
     assert_eq!(cell.summary, CellSummary::from_outcomes(&cell.outcomes));
     assert!(out.join("button_on__none__seed3.json").is_file());
+    // The recorded rollouts are a dataset: 2 episodes of 12 steps, one chunk id per frame.
+    let rec = Dataset::open(tmp.path().join("rollouts/drawer_open__none__seed3")).unwrap();
+    assert_eq!((rec.num_episodes(), rec.num_frames()), (2, 24));
+    assert!(rec.spec().feature(disco::rollout::CHUNK_FEATURE).is_some());
 
     // A rerun skips finished cells: the file is not rewritten.
     let written = std::fs::metadata(&file).unwrap().modified().unwrap();
@@ -98,6 +103,7 @@ fn eval_writes_one_cell_per_task_rule_and_seed_and_skips_finished_cells() {
 
     // Other settings on the same files must be asked for explicitly.
     args.episodes = 3;
+    args.record = None;
     let err = run_eval(&args).unwrap_err().to_string();
     assert!(err.contains("--overwrite") && err.contains("drawer_open__none__seed3.json"), "{err}");
 

@@ -10,7 +10,9 @@
 mod actor;
 mod engine;
 mod outcome;
+mod record;
 
 pub use actor::DiffusionActor;
 pub use engine::{run_rollouts, ChunkPolicy, ObsFrame, RolloutConfig, OBS_DIM};
 pub use outcome::{CellSummary, EpisodeOutcome, RecordedEpisode, StopReason};
+pub use record::{write_recorded, CHUNK_FEATURE};
