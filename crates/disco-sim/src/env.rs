@@ -162,12 +162,19 @@ impl PlayTable {
     }
 
     /// Proprioception: tool pose, gripper width, last gripper action.
+    ///
+    /// Deliberate difference from CALVIN: the tool's roll is reported in [0, 2π), not
+    /// PyBullet's (−π, π]. The downward-pointing tool sits at roll ≈ π, so PyBullet's range
+    /// makes the observation jump between ≈ +π and ≈ −π at the slightest wobble; a policy
+    /// trained on play data (98 % of frames on the + side) then sees an unfamiliar input the
+    /// moment its roll drifts across π, and wanders off. [0, 2π) is continuous around π.
     pub fn proprio(&self) -> Proprio {
         let g = &self.scene.gripper;
         let pose = g.pose(&self.scene.world);
         let e = robot::euler_from_quat(pose.rotation);
+        let roll = e[0].rem_euclid(std::f32::consts::TAU);
         let t = pose.translation;
-        Proprio([t.x, t.y, t.z, e[0], e[1], e[2], g.width(&self.scene.world), self.gripper_action])
+        Proprio([t.x, t.y, t.z, roll, e[1], e[2], g.width(&self.scene.world), self.gripper_action])
     }
 
     /// Scene state, proprio and block contacts at this instant.

@@ -206,3 +206,21 @@ fn relative_actions_move_the_tool_by_calvins_scaling() {
     let dyaw = env.proprio().tcp_euler()[2] - yaw0;
     assert!((dyaw - 0.5).abs() < 0.02, "yawed {dyaw}");
 }
+
+#[test]
+fn tool_roll_is_continuous_across_pi() {
+    // Roll the tool from just below π to just above it: the observation must pass through π
+    // smoothly instead of jumping to −π (PyBullet's convention, deliberately not kept).
+    let mut reset = base_reset();
+    reset.tcp_euler = [3.0, NEUTRAL_EULER[1], NEUTRAL_EULER[2]];
+    let mut env = PlayTable::new(&reset);
+    let mut rolls = vec![env.proprio().0[3]];
+    for _ in 0..20 {
+        env.step(&[0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 1.0]).unwrap();
+        rolls.push(env.proprio().0[3]);
+    }
+    assert!(rolls[0] < std::f32::consts::PI && *rolls.last().unwrap() > std::f32::consts::PI + 0.1, "{rolls:?}");
+    for w in rolls.windows(2) {
+        assert!((w[1] - w[0]).abs() < 0.2, "roll jumped: {rolls:?}");
+    }
+}
