@@ -9,4 +9,5 @@ pub mod output;
 pub mod play_data;
 pub mod policy;
 pub mod progress;
+pub mod report;
 pub mod rollout;

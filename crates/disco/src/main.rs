@@ -50,6 +50,9 @@ enum Command {
     },
     /// Roll out a trained policy: one JSON per (task, early-stop rule, seed) cell.
     Eval(disco::eval::EvalArgs),
+    /// Turn evaluation cells (JSON files or directories of them) into a markdown report and
+    /// PNG bar charts, mean ± std over seeds.
+    Report(disco::report::ReportArgs),
     /// Time the policy and the rollouts (figures for results/).
     Bench {
         #[command(subcommand)]
@@ -122,6 +125,10 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Train { what: TrainCommand::Policy(args) } => disco::policy::cli::run_train_policy(args)?,
         Command::Eval(args) => disco::eval::run_eval(&args)?,
+        Command::Report(args) => {
+            let report = disco::report::run_report(&args)?;
+            println!("wrote {} ({} rows)", args.out.join(disco::report::MARKDOWN_FILE).display(), report.rows.len());
+        }
         Command::Bench { what: BenchCommand::Policy(args) } => disco::bench::run_policy_bench(&args)?,
         Command::Bench { what: BenchCommand::Rollouts(args) } => disco::bench::run_rollout_bench(&args)?,
         Command::Render { reset_seed, task, camera, size, out } => {
