@@ -95,6 +95,13 @@ impl LinearNormalizer {
         }
     }
 
+    /// The dimensions that were constant in the fitted data (range below the reference's
+    /// `range_eps`), with their value.
+    pub fn constant_dims(&self) -> impl Iterator<Item = (usize, f32)> + '_ {
+        let stats = &self.input_stats;
+        (0..self.dim()).filter(move |&j| stats.max[j] - stats.min[j] < RANGE_EPS).map(move |j| (j, stats.min[j]))
+    }
+
     /// The feature dimension.
     pub fn dim(&self) -> usize {
         self.scale.len()

@@ -27,6 +27,7 @@ fn limits_mode_maps_to_unit_range_and_constant_dims_to_zero() {
     assert!((norm.input_stats.std[0] - 4.0).abs() < 1e-6); // unbiased: sqrt((16+16+0)/2)
     norm.unnormalize_in_place(&mut rows);
     assert!(max_abs_diff(&rows, &data) < 1e-6);
+    assert_eq!(norm.constant_dims().collect::<Vec<_>>(), vec![(1, 3.0), (2, 1.0)]);
 
     // The tensor path agrees with the host path.
     let device = Device::flex();

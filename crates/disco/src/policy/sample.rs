@@ -241,12 +241,29 @@ impl DiffusionPolicy {
             .try_into_vec_as::<f32>()
             .expect("float actions");
         self.normalizers.action.unnormalize_in_place(&mut values);
+        self.pin_constant_actions(&mut values);
         ActionChunks {
             batch,
             horizon: c.horizon,
             action_dim: c.action_dim(),
             now_slot: c.now_slot(),
             values,
+        }
+    }
+
+    /// Sets every action dimension that was constant in the training data to that constant.
+    ///
+    /// Deliberate difference from the reference, which returns the network's output there
+    /// (`y + c` for a constant `c`): the network has to learn to reproduce pure noise in such a
+    /// dimension, and while it is imperfect the residue becomes real motion. Scripted play
+    /// never rolls or pitches the tool, and a base policy that emitted roll/pitch residue of
+    /// up to 0.7 tilted the tool out of the data within 50 steps.
+    fn pin_constant_actions(&self, values: &mut [f32]) {
+        let dim = self.config.action_dim();
+        for (j, value) in self.normalizers.action.constant_dims() {
+            for row in values.chunks_exact_mut(dim) {
+                row[j] = value;
+            }
         }
     }
 
