@@ -6,6 +6,8 @@
 //! - [`DdpmScheduler`], [`DdimScheduler`]: diffusers' samplers as the reference configures
 //!   them, on the [`NoiseSchedule`] (`squaredcos_cap_v2`).
 //! - [`LinearNormalizer`] ("limits" mode) and [`EmaModel`].
+//! - [`DynamicsModel`]: DynaGuide's latent dynamics transformer h(s, a) (state modality) on a
+//!   PyTorch-equivalent post-norm [`PostNormEncoder`].
 //!
 //! Shapes follow the reference: samples are `[batch, horizon, channels]`.
 
@@ -14,6 +16,7 @@ mod conv1d_block;
 mod mish;
 mod ddim;
 mod ddpm;
+mod dynamics;
 mod ema;
 mod error;
 pub mod keys;
@@ -21,13 +24,16 @@ mod noise_schedule;
 mod normalizer;
 mod resample;
 mod residual_block;
+mod seeded_init;
 mod step_embedding;
 mod tensor_map;
+mod transformer;
 mod unet;
 
 pub use conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
 pub use ddim::{DdimConfig, DdimScheduler};
 pub use ddpm::{DdpmConfig, DdpmScheduler};
+pub use dynamics::{DynamicsModel, DynamicsModelConfig, SceneEntity, TokenLayout};
 pub use ema::{EmaConfig, EmaModel};
 pub use error::{KeyProblem, WeightsError};
 pub use keys::{keyed_tensors, load_keyed, KeyNaming, KeyedModule};
@@ -37,6 +43,7 @@ pub use resample::{Downsample1d, Upsample1d};
 pub use residual_block::{ConditionalResidualBlock1D, ConditionalResidualBlock1DConfig};
 pub use step_embedding::{DiffusionStepEncoder, SinusoidalPosEmb};
 pub use tensor_map::{HostTensor, TensorMap};
+pub use transformer::{DropoutMasks, PostNormEncoder, PostNormEncoderLayer, PostNormEncoderShape};
 pub use unet::{ConditionalUnet1D, ConditionalUnet1DConfig};
 
 /// Re-exported so dependents build against the same burn (0.22: no backend type parameters;

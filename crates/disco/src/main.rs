@@ -80,6 +80,9 @@ enum Command {
 enum TrainCommand {
     /// The low-dim diffusion policy (proprio + scene state -> 16-step action chunks).
     Policy(disco::policy::cli::TrainPolicyArgs),
+    /// DynaGuide's latent dynamics model h(s, a): the end-of-segment scene state from the
+    /// current state and an action chunk.
+    Dynamics(disco::dynamics::TrainDynamicsArgs),
 }
 
 #[derive(Subcommand)]
@@ -124,6 +127,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Train { what: TrainCommand::Policy(args) } => disco::policy::cli::run_train_policy(args)?,
+        Command::Train { what: TrainCommand::Dynamics(args) } => disco::dynamics::run_train_dynamics(args)?,
         Command::Eval(args) => disco::eval::run_eval(&args)?,
         Command::Report(args) => {
             let report = disco::report::run_report(&args)?;

@@ -1,0 +1,327 @@
+//! Training samples for the dynamics model: one per frame of the chosen episodes, each the
+//! normalised current proprio and scene, the action chunk from that frame, and the normalised
+//! scene at the last frame of the frame's behaviour segment.
+//!
+//! **Chunk padding.** A chunk `a[t .. t+H]` that runs past the segment's end repeats the
+//! segment's last action (the reference's training script hardcodes zero padding "for delta
+//! control", but its released `…_padsame` checkpoint, and its guidance targets
+//! `z_i = h(s_T, last action × H)`, use repeat padding). Repeating keeps every chunk inside the
+//! action distribution the policy produces, and makes a segment's last training sample exactly
+//! the query the guidance targets are made of.
+
+use std::ops::Range;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use disco_data::{Dataset, ACTION, OBS_ENV_STATE, OBS_STATE};
+use disco_nn::{LinearNormalizer, TokenLayout};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::play_data::SPLIT_FILE;
+
+/// The proprio, scene and action features of a play dataset.
+pub const PROPRIO_FEATURE: &str = OBS_STATE;
+pub const SCENE_FEATURE: &str = OBS_ENV_STATE;
+pub const ACTION_FEATURE: &str = ACTION;
+
+/// The dynamics model's three "limits" normalizers, fitted on the training episodes' frames and
+/// stored in every checkpoint (never refitted at load).
+///
+/// `action` is fitted the same way as the diffusion policy's action normalizer, so on the same
+/// dataset and split the two coincide and the policy's normalised chunks are already in this
+/// model's action space; [`super::ActionMap`] converts when they differ.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DynamicsNormalizers {
+    pub proprio: LinearNormalizer,
+    pub scene: LinearNormalizer,
+    pub action: LinearNormalizer,
+}
+
+impl DynamicsNormalizers {
+    /// Fits all three on the frames of `episodes`.
+    pub fn fit(dataset: &Dataset, episodes: &[usize]) -> Result<Self> {
+        let fit = |name: &str| -> Result<LinearNormalizer> {
+            let view = dataset.require_f32(name)?;
+            let dim = view.dim();
+            let mut rows = Vec::new();
+            for &e in episodes {
+                let ep = episode(dataset, e)?;
+                rows.extend_from_slice(&view.values[ep.start * dim..ep.end * dim]);
+            }
+            if rows.is_empty() {
+                bail!(
+                    "{}: the training episodes have no frames",
+                    dataset.root().display()
+                );
+            }
+            Ok(LinearNormalizer::fit_limits(&rows, dim))
+        };
+        Ok(Self {
+            proprio: fit(PROPRIO_FEATURE)?,
+            scene: fit(SCENE_FEATURE)?,
+            action: fit(ACTION_FEATURE)?,
+        })
+    }
+}
+
+/// The `train` and `heldout` episodes of a play dataset's split file (written by `disco play`).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Split {
+    pub train: Vec<usize>,
+    pub heldout: Vec<usize>,
+}
+
+impl Split {
+    pub fn read(root: &Path) -> Result<Self> {
+        let path = root.join(SPLIT_FILE);
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "cannot read the episode split {} (written by `disco play`)",
+                path.display()
+            )
+        })?;
+        let split: Split = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "{}: not a split with \"train\" and \"heldout\"",
+                path.display()
+            )
+        })?;
+        if split.train.is_empty() {
+            bail!("{}: no training episodes", path.display());
+        }
+        Ok(split)
+    }
+}
+
+fn episode(dataset: &Dataset, e: usize) -> Result<Range<usize>> {
+    match dataset.episodes().get(e) {
+        Some(ep) => Ok(ep.frames()),
+        None => bail!(
+            "{}: episode {e} does not exist ({} episodes)",
+            dataset.root().display(),
+            dataset.num_episodes()
+        ),
+    }
+}
+
+/// One sample: a frame and the last frame of its segment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Sample {
+    frame: usize,
+    last: usize,
+}
+
+/// Host buffers of one batch, row-major: `proprio [B, P]`, `scene [B, S]`, `actions [B, H, A]`,
+/// `target [B, S]`, all normalised.
+#[derive(Clone, Debug, Default)]
+pub struct HostBatch {
+    pub proprio: Vec<f32>,
+    pub scene: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub target: Vec<f32>,
+}
+
+impl HostBatch {
+    fn clear(&mut self) {
+        self.proprio.clear();
+        self.scene.clear();
+        self.actions.clear();
+        self.target.clear();
+    }
+}
+
+/// The normalised frames of a dataset and the samples of some of its episodes.
+pub struct DynamicsData {
+    proprio: Vec<f32>,
+    scene: Vec<f32>,
+    actions: Vec<f32>,
+    samples: Vec<Sample>,
+    layout: TokenLayout,
+}
+
+impl DynamicsData {
+    /// Every frame of `episodes` as a sample, normalised with `normalizers`. The dataset's
+    /// features must have the layout's widths and every frame must lie in a behaviour segment.
+    pub fn new(
+        dataset: &Dataset,
+        episodes: &[usize],
+        normalizers: &DynamicsNormalizers,
+        layout: &TokenLayout,
+    ) -> Result<Self> {
+        let root = dataset.root().display();
+        let features = [
+            (
+                PROPRIO_FEATURE,
+                layout.proprio_dim,
+                normalizers.proprio.dim(),
+            ),
+            (SCENE_FEATURE, layout.scene_dim(), normalizers.scene.dim()),
+            (ACTION_FEATURE, layout.action_dim, normalizers.action.dim()),
+        ];
+        for (name, model_dim, norm_dim) in features {
+            let dim = dataset.require_f32(name)?.dim();
+            if dim != model_dim || dim != norm_dim {
+                bail!(
+                    "{root}: `{name}` is {dim}-D, but the dynamics model expects {model_dim} and its normalizer {norm_dim}"
+                );
+            }
+        }
+        let normalized = |name: &str, normalizer: &LinearNormalizer| -> Result<Vec<f32>> {
+            let mut values = dataset.require_f32(name)?.values.to_vec();
+            normalizer.normalize_in_place(&mut values);
+            Ok(values)
+        };
+        let mut samples = Vec::new();
+        for &e in episodes {
+            for frame in episode(dataset, e)? {
+                let Some(segment) = dataset.segment_at(frame) else {
+                    bail!(
+                        "{root}: frame {frame} (episode {e}) is in no behaviour segment; the dynamics model needs segment labels"
+                    );
+                };
+                samples.push(Sample {
+                    frame,
+                    last: segment.final_frame(),
+                });
+            }
+        }
+        if samples.is_empty() {
+            bail!("{root}: episodes {episodes:?} have no frames");
+        }
+        Ok(Self {
+            proprio: normalized(PROPRIO_FEATURE, &normalizers.proprio)?,
+            scene: normalized(SCENE_FEATURE, &normalizers.scene)?,
+            actions: normalized(ACTION_FEATURE, &normalizers.action)?,
+            samples,
+            layout: layout.clone(),
+        })
+    }
+
+    /// Number of samples (frames).
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    pub fn layout(&self) -> &TokenLayout {
+        &self.layout
+    }
+
+    /// Writes samples `ids` into `batch` (cleared first).
+    pub fn fill(&self, ids: &[usize], batch: &mut HostBatch) {
+        batch.clear();
+        let (p, s, a, h) = (
+            self.layout.proprio_dim,
+            self.layout.scene_dim(),
+            self.layout.action_dim,
+            self.layout.horizon,
+        );
+        for &id in ids {
+            let Sample { frame, last } = self.samples[id];
+            batch
+                .proprio
+                .extend_from_slice(&self.proprio[frame * p..(frame + 1) * p]);
+            batch
+                .scene
+                .extend_from_slice(&self.scene[frame * s..(frame + 1) * s]);
+            for k in 0..h {
+                let f = (frame + k).min(last);
+                batch
+                    .actions
+                    .extend_from_slice(&self.actions[f * a..(f + 1) * a]);
+            }
+            batch
+                .target
+                .extend_from_slice(&self.scene[last * s..(last + 1) * s]);
+        }
+    }
+}
+
+/// What a random stream of a dynamics run is for; each purpose has its own key.
+#[derive(Clone, Copy, Debug)]
+#[repr(u64)]
+pub(super) enum Purpose {
+    /// The sample permutation of one epoch.
+    Shuffle = 1,
+    /// Which samples of one update are noised, their timesteps and noise.
+    Noise = 2,
+    /// The dropout masks of one update.
+    Dropout = 3,
+}
+
+/// The random stream for `(seed, purpose, index)`: ChaCha8 keyed on the seed and the purpose,
+/// on stream `index`, so every epoch and update can be regenerated on its own.
+pub(super) fn stream(seed: u64, purpose: Purpose, index: u64) -> ChaCha8Rng {
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    key[8..16].copy_from_slice(&(purpose as u64).to_le_bytes());
+    key[16..24].copy_from_slice(b"dynamics");
+    let mut rng = ChaCha8Rng::from_seed(key);
+    rng.set_stream(index);
+    rng
+}
+
+/// The order samples are visited in: epoch `e` is a permutation keyed on `(seed, e)`, batches
+/// tile the epochs back to back, so update `s` always sees the same samples and a resumed run
+/// continues the sequence without saved generator state.
+pub(super) struct SampleOrder {
+    seed: u64,
+    len: usize,
+    epoch: Option<(u64, Vec<usize>)>,
+}
+
+impl SampleOrder {
+    pub(super) fn new(seed: u64, len: usize) -> Self {
+        assert!(len > 0, "SampleOrder: no samples");
+        Self {
+            seed,
+            len,
+            epoch: None,
+        }
+    }
+
+    /// The sample ids of update `step` with `batch_size` samples, into `out`.
+    pub(super) fn batch(&mut self, step: u64, batch_size: usize, out: &mut Vec<usize>) {
+        out.clear();
+        let start = step as u128 * batch_size as u128;
+        for pos in start..start + batch_size as u128 {
+            let epoch = (pos / self.len as u128) as u64;
+            let i = (pos % self.len as u128) as usize;
+            if self.epoch.as_ref().is_none_or(|(e, _)| *e != epoch) {
+                let mut perm: Vec<usize> = (0..self.len).collect();
+                perm.shuffle(&mut stream(self.seed, Purpose::Shuffle, epoch));
+                self.epoch = Some((epoch, perm));
+            }
+            out.push(self.epoch.as_ref().expect("just set").1[i]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sample_order_covers_each_epoch_once_and_is_reproducible() {
+        let mut order = SampleOrder::new(3, 10);
+        let (mut seen, mut batch) = (Vec::new(), Vec::new());
+        for step in 0..5 {
+            order.batch(step, 4, &mut batch);
+            seen.extend_from_slice(&batch);
+        }
+        for epoch in seen.chunks(10) {
+            let mut e = epoch.to_vec();
+            e.sort_unstable();
+            assert_eq!(e, (0..10).collect::<Vec<_>>());
+        }
+        let mut fresh = SampleOrder::new(3, 10);
+        fresh.batch(3, 4, &mut batch);
+        assert_eq!(batch, seen[12..16]);
+    }
+}
