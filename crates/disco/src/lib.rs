@@ -12,3 +12,4 @@ pub mod policy;
 pub mod progress;
 pub mod report;
 pub mod rollout;
+pub mod training;

@@ -2,6 +2,8 @@
 //! padding), learning (a falling loss), the held-out evaluation against the copy baseline,
 //! exact resume, divergence handling, loading for guidance and the CLI.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::checkpoint::DynamicsSidecar;
@@ -11,8 +13,9 @@ use disco::dynamics::{
     TrainDynamicsArgs, TrainedDynamics, HELDOUT_FILE,
 };
 use disco::play_data::{state_spec, write_play_dataset, PlayArgs};
-use disco::policy::checkpoint::{list, CHECKPOINT_DIR};
-use disco::policy::{Preset, ResumeOptions, TrainError, METRICS_FILE};
+use disco::policy::Preset;
+use disco::training::checkpoint::list;
+use disco::training::ResumeOptions;
 use disco_data::{Dataset, DatasetWriter};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::{DynamicsModelConfig, TensorMap, TokenLayout};
@@ -64,14 +67,6 @@ fn train(
         .unwrap()
         .run()
         .unwrap()
-}
-
-fn metrics(run: &Path) -> Vec<DynamicsMetricsLine> {
-    std::fs::read_to_string(run.join(METRICS_FILE))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 fn files_of(sidecar: &Path) -> (PathBuf, PathBuf) {
@@ -159,7 +154,7 @@ fn loss_falls_and_heldout_error_is_reported_against_the_copy_baseline() {
         tiny_training(300, 32).with_lr(1e-3).with_log_every(25),
     );
 
-    let log = metrics(&run);
+    let log = common::metrics::<DynamicsMetricsLine>(&run);
     assert_eq!(log.len(), 12);
     let (first, last) = (log[0].loss, log.last().unwrap().loss);
     assert!(last < 0.3 * first, "loss {first} → {last}");
@@ -179,7 +174,9 @@ fn loss_falls_and_heldout_error_is_reported_against_the_copy_baseline() {
         serde_json::from_slice(&serde_json::to_vec_pretty(&report).unwrap()).unwrap();
     assert_eq!(on_disk, as_read);
     assert_eq!(
-        DynamicsSidecar::read(&summary.checkpoint).unwrap().heldout,
+        DynamicsSidecar::read(&summary.run.checkpoint)
+            .unwrap()
+            .heldout,
         Some(as_read)
     );
     assert_eq!(report.episodes, split.heldout);
@@ -281,47 +278,25 @@ fn resume_repeats_the_uninterrupted_run_exactly() {
     let ckpts = list(&straight).unwrap();
     assert_eq!(ckpts.iter().map(|c| c.0).collect::<Vec<_>>(), vec![2, 4]);
     let (two, four) = (&ckpts[0].1, &ckpts[1].1);
-    std::fs::create_dir_all(resumed.join(CHECKPOINT_DIR)).unwrap();
     let (w2, o2) = files_of(two);
-    for f in [two, &w2, &o2] {
-        std::fs::copy(f, resumed.join(CHECKPOINT_DIR).join(f.file_name().unwrap())).unwrap();
-    }
-    let log = std::fs::read_to_string(straight.join(METRICS_FILE)).unwrap();
-    let lines: Vec<&str> = log.lines().collect();
-    std::fs::write(resumed.join(METRICS_FILE), lines[..3].join("\n") + "\n").unwrap();
+    common::interrupted_copy(&straight, &resumed, &[two, &w2, &o2], 3);
 
     let mut trainer = DynamicsTrainer::resume(&data, &resumed, ResumeOptions::default()).unwrap();
     assert_eq!(trainer.step(), 2);
     let summary = trainer.run().unwrap();
-    assert_eq!((summary.start_step, summary.steps), (2, 4));
+    assert_eq!((summary.run.start_step, summary.run.steps), (2, 4));
     let (w4, o4) = files_of(four);
-    let (rw4, ro4) = files_of(&summary.checkpoint);
-    assert_eq!(
-        TensorMap::read(&rw4).unwrap(),
-        TensorMap::read(&w4).unwrap(),
-        "weights"
-    );
-    assert_eq!(
-        TensorMap::read(&ro4).unwrap(),
-        TensorMap::read(&o4).unwrap(),
-        "Adam moments"
-    );
+    let (rw4, ro4) = files_of(&summary.run.checkpoint);
+    common::assert_same_tensors(&rw4, &w4, "weights");
+    common::assert_same_tensors(&ro4, &o4, "Adam moments");
     let (a, b) = (
         DynamicsSidecar::read(four).unwrap(),
-        DynamicsSidecar::read(&summary.checkpoint).unwrap(),
+        DynamicsSidecar::read(&summary.run.checkpoint).unwrap(),
     );
     assert_eq!((a.training, a.heldout), (b.training, b.heldout));
-    let deterministic = |run: &Path| -> Vec<(u64, f32, f64)> {
-        metrics(run)
-            .iter()
-            .map(|l| (l.step, l.loss, l.noise_prob))
-            .collect()
-    };
-    assert_eq!(
-        deterministic(&resumed),
-        deterministic(&straight),
-        "log continued, stale line dropped"
-    );
+    common::assert_same_log(&resumed, &straight, |l: &DynamicsMetricsLine| {
+        (l.step, l.loss, l.noise_prob)
+    });
 }
 
 #[test]
@@ -337,7 +312,7 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         tiny_training(2, 8).with_checkpoint_every(1),
     );
     let good = list(&run).unwrap();
-    // A NaN learning rate turns every weight into NaN at the first update after step 2.
+    // A NaN learning rate never reaches an update: resuming refuses it.
     let options = ResumeOptions {
         steps: Some(6),
         lr: Some(f64::NAN),
@@ -363,27 +338,7 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         .unwrap()
         .run()
         .unwrap_err();
-    let message = err.to_string();
-    match err.downcast::<TrainError>().unwrap() {
-        TrainError::NonFiniteLoss {
-            step,
-            loss,
-            last_checkpoint,
-        } => {
-            assert_eq!(step, 2);
-            assert!(loss.is_nan());
-            assert_eq!(last_checkpoint.as_ref(), Some(&good.last().unwrap().1));
-        }
-    }
-    assert!(
-        message.contains("loss is NaN at step 2") && message.contains("step-00000002.json"),
-        "{message}"
-    );
-    assert_eq!(
-        list(&run).unwrap(),
-        good,
-        "no checkpoint written after the NaN"
-    );
+    common::assert_nan_stop(err, &run, 2, &good);
 }
 
 #[test]

@@ -2,6 +2,8 @@
 //! learning (two modes, falling loss), checkpoints (bit-exact reload, named key errors),
 //! divergence handling, exact resume, the CLI and the guidance hook.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use disco::play_data::{state_spec, SPLIT_FILE};
@@ -9,7 +11,7 @@ use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{run_train_policy, TrainPolicyArgs};
 use disco::policy::{
     ActionChunks, DiffusionPolicy, Guidance, MetricsLine, PolicyConfig, Preset, ResumeOptions,
-    TrainConfig, TrainError, TrainSummary, Trainer, METRICS_FILE,
+    TrainConfig, TrainSummary, Trainer,
 };
 use disco_data::{Dataset, DatasetSpec, DatasetWriter, FeatureSpec};
 use disco_nn::burn::tensor::Tensor;
@@ -136,14 +138,6 @@ fn train(data: &Dataset, policy: PolicyConfig, run: &Path, train: TrainConfig) -
         .unwrap()
         .run()
         .unwrap()
-}
-
-fn metrics(run: &Path) -> Vec<MetricsLine> {
-    std::fs::read_to_string(run.join(METRICS_FILE))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 /// The files of the checkpoint whose sidecar is `sidecar_file`.
@@ -316,7 +310,7 @@ fn loss_falls_tenfold_on_a_tiny_dataset() {
         .with_log_every(30)
         .with_checkpoint_every(1000);
     let summary = train(&data, toy_policy(2), &run, config);
-    let log = metrics(&run);
+    let log = common::metrics::<MetricsLine>(&run);
     assert_eq!(log.last().unwrap().step, 300);
     let last = log.last().unwrap().loss;
     assert!(
@@ -348,27 +342,7 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         .unwrap()
         .run()
         .unwrap_err();
-    let message = err.to_string();
-    match err.downcast::<TrainError>().unwrap() {
-        TrainError::NonFiniteLoss {
-            step,
-            loss,
-            last_checkpoint,
-        } => {
-            assert_eq!(step, 3);
-            assert!(loss.is_nan());
-            assert_eq!(last_checkpoint.as_ref(), Some(&good.last().unwrap().1));
-        }
-    }
-    assert!(
-        message.contains("loss is NaN at step 3") && message.contains("step-00000002.json"),
-        "{message}"
-    );
-    assert_eq!(
-        checkpoint::list(&run).unwrap(),
-        good,
-        "no checkpoint written after the NaN"
-    );
+    common::assert_nan_stop(err, &run, 3, &good);
     let policy = DiffusionPolicy::load(&run).unwrap();
     assert_eq!(policy.step(), 2);
     let chunks = sample(&policy, &vec![0.0; 2 * OBS_DIM], &mut seeded_rngs(1, 0));
@@ -391,20 +365,8 @@ fn resume_repeats_the_uninterrupted_run_exactly() {
     let resumed = tmp.path().join("resumed");
     let ckpts = checkpoint::list(&straight).unwrap();
     let (two, four) = (&ckpts[0].1, &ckpts[1].1);
-    std::fs::create_dir_all(resumed.join(checkpoint::CHECKPOINT_DIR)).unwrap();
     let (p2, t2) = weight_files(two);
-    for f in [two, &p2, &t2] {
-        std::fs::copy(
-            f,
-            resumed
-                .join(checkpoint::CHECKPOINT_DIR)
-                .join(f.file_name().unwrap()),
-        )
-        .unwrap();
-    }
-    let log = std::fs::read_to_string(straight.join(METRICS_FILE)).unwrap();
-    let lines: Vec<&str> = log.lines().collect();
-    std::fs::write(resumed.join(METRICS_FILE), lines[..3].join("\n") + "\n").unwrap();
+    common::interrupted_copy(&straight, &resumed, &[two, &p2, &t2], 3);
 
     let mut trainer = Trainer::resume(&data, &resumed, ResumeOptions::default()).unwrap();
     assert_eq!(trainer.step(), 2);
@@ -413,32 +375,16 @@ fn resume_repeats_the_uninterrupted_run_exactly() {
 
     let (p4, t4) = weight_files(four);
     let (rp4, rt4) = weight_files(&summary.checkpoint);
-    assert_eq!(
-        TensorMap::read(&rp4).unwrap(),
-        TensorMap::read(&p4).unwrap(),
-        "EMA weights"
-    );
-    assert_eq!(
-        TensorMap::read(&rt4).unwrap(),
-        TensorMap::read(&t4).unwrap(),
-        "weights + AdamW"
-    );
+    common::assert_same_tensors(&rp4, &p4, "EMA weights");
+    common::assert_same_tensors(&rt4, &t4, "weights + AdamW");
     let (a, b) = (
         Sidecar::read(four).unwrap(),
         Sidecar::read(&summary.checkpoint).unwrap(),
     );
     assert_eq!(a.training, b.training);
-    let deterministic = |run: &Path| -> Vec<(u64, f32, f64, f64)> {
-        metrics(run)
-            .iter()
-            .map(|l| (l.step, l.loss, l.lr, l.ema_decay))
-            .collect()
-    };
-    assert_eq!(
-        deterministic(&resumed),
-        deterministic(&straight),
-        "log continued, stale line dropped"
-    );
+    common::assert_same_log(&resumed, &straight, |l: &MetricsLine| {
+        (l.step, l.loss, l.lr, l.ema_decay)
+    });
 }
 
 #[test]

@@ -1,27 +1,27 @@
 //! Dynamics checkpoints: safetensors weights under the model's keys plus a JSON sidecar.
 //!
-//! A run directory holds `checkpoints/step-NNNNNNNN.{json,safetensors,optim.safetensors}`
-//! (listed and resolved as the policy's, [`crate::policy::checkpoint::list`]):
+//! A run directory holds `checkpoints/step-NNNNNNNN.{json,safetensors,optim.safetensors}`:
 //!
 //! - `step-N.safetensors`: the model's weights (no EMA: the reference samples its dynamics model
 //!   with the trained weights), keys as [`disco_nn::DynamicsModel::to_tensors`] with no prefix;
 //! - `step-N.optim.safetensors`: the Adam moments under `optimizer.exp_avg.` /
 //!   `optimizer.exp_avg_sq.` + the same keys, for resuming;
-//! - `step-N.json`: the [`DynamicsSidecar`], written last, so a checkpoint exists exactly when
-//!   its sidecar does. Every file goes through a temporary name and a rename.
+//! - `step-N.json`: the [`DynamicsSidecar`].
+//!
+//! The file set is written, listed, resolved and pruned as the policy's
+//! ([`crate::training::checkpoint`]: atomic writes, sidecar last), so the same run-directory
+//! tools serve both.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use disco_nn::{DynamicsModelConfig, TensorMap};
+use disco_nn::DynamicsModelConfig;
 use serde::{Deserialize, Serialize};
 
 use super::config::DynamicsTrainConfig;
 use super::data::DynamicsNormalizers;
 use super::eval::HeldoutReport;
-use crate::output::write_atomic;
-use crate::policy::checkpoint::{list, CHECKPOINT_DIR};
+use crate::training::checkpoint::CheckpointSidecar;
 
 /// The sidecar's `format` value.
 pub const SIDECAR_FORMAT: &str = "disco-dynamics/1";
@@ -89,74 +89,24 @@ impl DynamicsSidecar {
     }
 }
 
-/// The sidecar path of the checkpoint of `step`.
-fn sidecar_path(run_dir: &Path, step: u64) -> PathBuf {
-    run_dir
-        .join(CHECKPOINT_DIR)
-        .join(format!("step-{step:08}.json"))
-}
+impl CheckpointSidecar for DynamicsSidecar {
+    const FORMAT: &'static str = SIDECAR_FORMAT;
+    const TENSOR_SUFFIXES: [&'static str; 2] = [".safetensors", ".optim.safetensors"];
 
-/// Writes a checkpoint (the sidecar's file names are set here). Refuses tensors with a NaN or
-/// infinite value, so a diverged model never becomes a checkpoint. Returns the sidecar path.
-pub(super) fn write(
-    run_dir: &Path,
-    mut sidecar: DynamicsSidecar,
-    weights: &TensorMap,
-    optimizer: &TensorMap,
-) -> Result<PathBuf> {
-    for map in [weights, optimizer] {
-        if let Some((key, _)) = map
-            .iter()
-            .find(|(_, t)| t.data.iter().any(|v| !v.is_finite()))
-        {
-            bail!(
-                "refusing to checkpoint step {}: tensor `{key}` is not finite",
-                sidecar.step
-            );
-        }
+    fn read_sidecar(path: &Path) -> Result<Self> {
+        DynamicsSidecar::read(path)
     }
-    let sidecar_file = sidecar_path(run_dir, sidecar.step);
-    let dir = sidecar_file.parent().expect("inside the run");
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let stem = format!("step-{:08}", sidecar.step);
-    sidecar.weights = format!("{stem}.safetensors");
-    sidecar.training.optimizer = format!("{stem}.optim.safetensors");
-    let metadata = HashMap::from([
-        ("format".to_string(), SIDECAR_FORMAT.to_string()),
-        ("step".to_string(), sidecar.step.to_string()),
-    ]);
-    for (name, map) in [
-        (&sidecar.weights, weights),
-        (&sidecar.training.optimizer, optimizer),
-    ] {
-        write_atomic(&dir.join(name), |tmp| {
-            Ok(map.write(tmp, Some(metadata.clone()))?)
-        })?;
-    }
-    let json = serde_json::to_vec_pretty(&sidecar)?;
-    write_atomic(&sidecar_file, |tmp| Ok(std::fs::write(tmp, &json)?))?;
-    Ok(sidecar_file)
-}
 
-/// Deletes all but the newest `keep` checkpoints of a run (sidecar first, so a checkpoint is
-/// never half there).
-pub(super) fn prune(run_dir: &Path, keep: usize) -> Result<()> {
-    let all = list(run_dir)?;
-    for (_, sidecar_file) in &all[..all.len().saturating_sub(keep)] {
-        let sidecar = DynamicsSidecar::read(sidecar_file)?;
-        std::fs::remove_file(sidecar_file)
-            .with_context(|| format!("removing {}", sidecar_file.display()))?;
-        for name in [&sidecar.weights, &sidecar.training.optimizer] {
-            let path = sidecar_file.with_file_name(name);
-            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
-        }
+    fn step(&self) -> u64 {
+        self.step
     }
-    Ok(())
-}
 
-/// A checkpoint's sidecar and model weights, as read back.
-pub(super) fn read_weights(sidecar_file: &Path) -> Result<(DynamicsSidecar, TensorMap)> {
-    let sidecar = DynamicsSidecar::read(sidecar_file)?;
-    let weights = TensorMap::read(sidecar_file.with_file_name(&sidecar.weights))?;
-    Ok((sidecar, weights))
+    fn tensor_files(&self) -> [&str; 2] {
+        [&self.weights, &self.training.optimizer]
+    }
+
+    fn set_tensor_files(&mut self, [weights, optimizer]: [String; 2]) {
+        self.weights = weights;
+        self.training.optimizer = optimizer;
+    }
 }

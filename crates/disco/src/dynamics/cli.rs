@@ -6,7 +6,8 @@ use anyhow::{Context, Result};
 use disco_data::Dataset;
 
 use super::{preset_model, preset_training, DynamicsTrainer, Split};
-use crate::policy::{Preset, ResumeOptions};
+use crate::policy::Preset;
+use crate::training::ResumeOptions;
 
 /// Arguments of `disco train dynamics`.
 #[derive(Clone, Debug, clap::Args)]
@@ -84,7 +85,8 @@ pub fn run_train_dynamics(args: TrainDynamicsArgs) -> Result<()> {
         trainer.train_config().batch_size,
         args.out.display()
     );
-    let s = trainer.run()?;
+    let summary = trainer.run()?;
+    let s = &summary.run;
     println!(
         "step {}: loss {:.5} (first {:.5}), {:.0} samples/s; checkpoint {}",
         s.steps,
@@ -93,7 +95,7 @@ pub fn run_train_dynamics(args: TrainDynamicsArgs) -> Result<()> {
         s.samples_per_s,
         s.checkpoint.display()
     );
-    match &s.heldout {
+    match &summary.heldout {
         Some(report) => println!(
             "held-out end-state MSE (normalised) over {} frames of episodes {:?}:\n{}",
             report.frames,

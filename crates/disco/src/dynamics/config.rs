@@ -5,6 +5,7 @@ use disco_nn::burn;
 use disco_nn::DynamicsModelConfig;
 
 use crate::policy::{AdamWConfig, Preset};
+use crate::training::Schedule;
 
 /// The reference's noise augmentation of the action chunk (`train_dynaguide.py --noised`): each
 /// sample of update `s` of `S`, with probability `min(max_prob, s/S)`, has its chunk replaced by
@@ -85,17 +86,20 @@ pub struct DynamicsTrainConfig {
 }
 
 impl DynamicsTrainConfig {
+    /// The part of these settings that the shared training loop follows.
+    pub fn schedule(&self) -> Schedule {
+        Schedule {
+            steps: self.steps,
+            batch_size: self.batch_size,
+            checkpoint_every: self.checkpoint_every,
+            keep_checkpoints: self.keep_checkpoints,
+            log_every: self.log_every,
+        }
+    }
+
     /// Checks the settings that would otherwise fail deep inside a run.
     pub fn validate(&self) -> Result<(), String> {
-        if self.steps == 0 || self.batch_size == 0 {
-            return Err("steps and batch_size must be positive".into());
-        }
-        if self.checkpoint_every == 0 || self.log_every == 0 {
-            return Err("checkpoint_every and log_every must be positive".into());
-        }
-        if self.keep_checkpoints == 0 {
-            return Err("keep_checkpoints must be at least 1".into());
-        }
+        self.schedule().validate()?;
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(format!("lr {} must be positive", self.lr));
         }

@@ -12,15 +12,12 @@
 use std::ops::Range;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use disco_data::{Dataset, ACTION, OBS_ENV_STATE, OBS_STATE};
 use disco_nn::{LinearNormalizer, TokenLayout};
-use rand::seq::SliceRandom;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::play_data::SPLIT_FILE;
+use crate::training::read_split;
 
 /// The proprio, scene and action features of a play dataset.
 pub const PROPRIO_FEATURE: &str = OBS_STATE;
@@ -76,23 +73,11 @@ pub struct Split {
 
 impl Split {
     pub fn read(root: &Path) -> Result<Self> {
-        let path = root.join(SPLIT_FILE);
-        let text = std::fs::read_to_string(&path).with_context(|| {
-            format!(
-                "cannot read the episode split {} (written by `disco play`)",
-                path.display()
-            )
-        })?;
-        let split: Split = serde_json::from_str(&text).with_context(|| {
-            format!(
-                "{}: not a split with \"train\" and \"heldout\"",
-                path.display()
-            )
-        })?;
-        if split.train.is_empty() {
-            bail!("{}: no training episodes", path.display());
-        }
-        Ok(split)
+        read_split(
+            root,
+            "a split with \"train\" and \"heldout\"",
+            |s: &Split| &s.train,
+        )
     }
 }
 
@@ -255,73 +240,13 @@ pub(super) enum Purpose {
     Dropout = 3,
 }
 
-/// The random stream for `(seed, purpose, index)`: ChaCha8 keyed on the seed and the purpose,
-/// on stream `index`, so every epoch and update can be regenerated on its own.
-pub(super) fn stream(seed: u64, purpose: Purpose, index: u64) -> ChaCha8Rng {
-    let mut key = [0u8; 32];
-    key[..8].copy_from_slice(&seed.to_le_bytes());
-    key[8..16].copy_from_slice(&(purpose as u64).to_le_bytes());
-    key[16..24].copy_from_slice(b"dynamics");
-    let mut rng = ChaCha8Rng::from_seed(key);
-    rng.set_stream(index);
-    rng
-}
+impl crate::training::Purpose for Purpose {
+    /// Its own, so a dynamics model and a policy trained with the same seed draw
+    /// independently.
+    const DOMAIN: [u8; 8] = *b"dynamics";
+    const SHUFFLE: Self = Purpose::Shuffle;
 
-/// The order samples are visited in: epoch `e` is a permutation keyed on `(seed, e)`, batches
-/// tile the epochs back to back, so update `s` always sees the same samples and a resumed run
-/// continues the sequence without saved generator state.
-pub(super) struct SampleOrder {
-    seed: u64,
-    len: usize,
-    epoch: Option<(u64, Vec<usize>)>,
-}
-
-impl SampleOrder {
-    pub(super) fn new(seed: u64, len: usize) -> Self {
-        assert!(len > 0, "SampleOrder: no samples");
-        Self {
-            seed,
-            len,
-            epoch: None,
-        }
-    }
-
-    /// The sample ids of update `step` with `batch_size` samples, into `out`.
-    pub(super) fn batch(&mut self, step: u64, batch_size: usize, out: &mut Vec<usize>) {
-        out.clear();
-        let start = step as u128 * batch_size as u128;
-        for pos in start..start + batch_size as u128 {
-            let epoch = (pos / self.len as u128) as u64;
-            let i = (pos % self.len as u128) as usize;
-            if self.epoch.as_ref().is_none_or(|(e, _)| *e != epoch) {
-                let mut perm: Vec<usize> = (0..self.len).collect();
-                perm.shuffle(&mut stream(self.seed, Purpose::Shuffle, epoch));
-                self.epoch = Some((epoch, perm));
-            }
-            out.push(self.epoch.as_ref().expect("just set").1[i]);
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn sample_order_covers_each_epoch_once_and_is_reproducible() {
-        let mut order = SampleOrder::new(3, 10);
-        let (mut seen, mut batch) = (Vec::new(), Vec::new());
-        for step in 0..5 {
-            order.batch(step, 4, &mut batch);
-            seen.extend_from_slice(&batch);
-        }
-        for epoch in seen.chunks(10) {
-            let mut e = epoch.to_vec();
-            e.sort_unstable();
-            assert_eq!(e, (0..10).collect::<Vec<_>>());
-        }
-        let mut fresh = SampleOrder::new(3, 10);
-        fresh.batch(3, 4, &mut batch);
-        assert_eq!(batch, seen[12..16]);
+    fn id(self) -> u64 {
+        self as u64
     }
 }

@@ -8,9 +8,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
 use disco_nn::{DynamicsModel, DynamicsModelConfig, LinearNormalizer};
 
-use super::checkpoint::{read_weights, MODEL_PREFIX};
+use super::checkpoint::{DynamicsSidecar, MODEL_PREFIX};
 use super::data::DynamicsNormalizers;
-use crate::policy::checkpoint::resolve;
+use crate::training::checkpoint::{read_weights, resolve};
 
 /// A dynamics checkpoint loaded for inference: the weights on the CPU (Flex) device without
 /// autodiff, and the normalizers stored with them.
@@ -32,7 +32,7 @@ impl TrainedDynamics {
     /// (`checkpoints/step-N.json`) `path` names.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let sidecar_file = resolve(path.as_ref())?;
-        let (sidecar, weights) = read_weights(&sidecar_file)?;
+        let (sidecar, weights) = read_weights::<DynamicsSidecar>(&sidecar_file)?;
         sidecar
             .model
             .validate()

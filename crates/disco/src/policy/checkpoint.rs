@@ -7,11 +7,11 @@
 //! - `step-N.train.safetensors`: what resuming needs besides: the live weights under `model.` and
 //!   the AdamW moments under `optimizer.exp_avg.` / `optimizer.exp_avg_sq.` (same keys);
 //! - `step-N.json`: the [`Sidecar`] — policy and training configs, the normalizers, step, seed,
-//!   counters, git revision. It is written last, so a checkpoint exists exactly when its
-//!   sidecar does; every file goes through a temporary name and a rename, so a crash mid-write
-//!   never leaves a half-written file under a checkpoint's name.
+//!   counters, git revision.
+//!
+//! The file set is written, listed, resolved and pruned as every pipeline's
+//! ([`crate::training::checkpoint`]: atomic writes, sidecar last).
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -20,10 +20,11 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{PolicyConfig, TrainConfig};
 use super::data::Normalizers;
-use crate::output::write_atomic;
+use crate::training::checkpoint::{read_weights, CheckpointSidecar};
 
-/// Subdirectory of a run that holds its checkpoints.
-pub const CHECKPOINT_DIR: &str = "checkpoints";
+// Listed and resolved as every pipeline's; `disco eval` names them from here.
+pub use crate::training::checkpoint::{list, resolve, CHECKPOINT_DIR};
+
 /// The sidecar's `format` value.
 pub const SIDECAR_FORMAT: &str = "disco-policy/1";
 /// Prefix of the U-Net weights in both weight files (the reference policy's attribute name).
@@ -90,108 +91,26 @@ impl Sidecar {
     }
 }
 
-/// The sidecar of the checkpoint at `path`: the newest one of a run directory, or `path`
-/// itself when it names a sidecar file.
-pub fn resolve(path: &Path) -> Result<PathBuf> {
-    if path.is_file() {
-        return Ok(path.to_path_buf());
-    }
-    match list(path)?.pop() {
-        Some((_, sidecar)) => Ok(sidecar),
-        None => bail!(
-            "{}: no checkpoint (expected {CHECKPOINT_DIR}/step-*.json)",
-            path.display()
-        ),
-    }
-}
+impl CheckpointSidecar for Sidecar {
+    const FORMAT: &'static str = SIDECAR_FORMAT;
+    const TENSOR_SUFFIXES: [&'static str; 2] = [".safetensors", ".train.safetensors"];
 
-/// The checkpoints of a run, oldest first (none when there is no checkpoint directory).
-pub fn list(run_dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
-    let dir = run_dir.join(CHECKPOINT_DIR);
-    if !dir.is_dir() {
-        return Ok(Vec::new());
+    fn read_sidecar(path: &Path) -> Result<Self> {
+        Sidecar::read(path)
     }
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(&dir).with_context(|| format!("listing {}", dir.display()))? {
-        let path = entry
-            .with_context(|| format!("listing {}", dir.display()))?
-            .path();
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        let step = name
-            .strip_prefix("step-")
-            .and_then(|n| n.strip_suffix(".json"))
-            .and_then(|n| n.parse::<u64>().ok());
-        if let Some(step) = step {
-            out.push((step, path));
-        }
-    }
-    out.sort();
-    Ok(out)
-}
 
-/// The sidecar path of the checkpoint of `step` (files are named so they sort by step).
-fn sidecar_path(run_dir: &Path, step: u64) -> PathBuf {
-    run_dir
-        .join(CHECKPOINT_DIR)
-        .join(format!("step-{step:08}.json"))
-}
+    fn step(&self) -> u64 {
+        self.step
+    }
 
-/// Writes a checkpoint; `sidecar`'s file names are set here. Refuses tensors with a NaN or
-/// infinite value, so a diverged model never becomes a checkpoint. Returns the sidecar path.
-pub(super) fn write(
-    run_dir: &Path,
-    mut sidecar: Sidecar,
-    policy_weights: &TensorMap,
-    train_weights: &TensorMap,
-) -> Result<PathBuf> {
-    for map in [policy_weights, train_weights] {
-        if let Some((key, _)) = map
-            .iter()
-            .find(|(_, t)| t.data.iter().any(|v| !v.is_finite()))
-        {
-            bail!(
-                "refusing to checkpoint step {}: tensor `{key}` is not finite",
-                sidecar.step
-            );
-        }
+    fn tensor_files(&self) -> [&str; 2] {
+        [&self.policy_weights, &self.training.weights]
     }
-    let sidecar_file = sidecar_path(run_dir, sidecar.step);
-    let dir = sidecar_file.parent().expect("inside the run");
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let stem = format!("step-{:08}", sidecar.step);
-    sidecar.policy_weights = format!("{stem}.safetensors");
-    sidecar.training.weights = format!("{stem}.train.safetensors");
-    let metadata = HashMap::from([
-        ("format".to_string(), SIDECAR_FORMAT.to_string()),
-        ("step".to_string(), sidecar.step.to_string()),
-    ]);
-    for (name, map) in [
-        (&sidecar.policy_weights, policy_weights),
-        (&sidecar.training.weights, train_weights),
-    ] {
-        write_atomic(&dir.join(name), |tmp| {
-            Ok(map.write(tmp, Some(metadata.clone()))?)
-        })?;
-    }
-    let json = serde_json::to_vec_pretty(&sidecar)?;
-    write_atomic(&sidecar_file, |tmp| Ok(std::fs::write(tmp, &json)?))?;
-    Ok(sidecar_file)
-}
 
-/// Deletes all but the newest `keep` checkpoints of a run (sidecar first, so a checkpoint is
-/// never half there).
-pub(super) fn prune(run_dir: &Path, keep: usize) -> Result<()> {
-    let all = list(run_dir)?;
-    for (_, sidecar_file) in &all[..all.len().saturating_sub(keep)] {
-        let sidecar = Sidecar::read(sidecar_file)?;
-        std::fs::remove_file(sidecar_file)
-            .with_context(|| format!("removing {}", sidecar_file.display()))?;
-        for name in [&sidecar.policy_weights, &sidecar.training.weights] {
-            let path = sidecar_file.with_file_name(name);
-            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
-        }
+    fn set_tensor_files(&mut self, [policy_weights, train_weights]: [String; 2]) {
+        self.policy_weights = policy_weights;
+        self.training.weights = train_weights;
     }
-    Ok(())
 }
 
 /// Weights and sidecar of one checkpoint, as read back.
@@ -202,8 +121,7 @@ pub(super) struct Loaded {
 
 /// Reads a checkpoint's sidecar and policy weights (not the training file).
 pub(super) fn read_policy(sidecar_file: &Path) -> Result<Loaded> {
-    let sidecar = Sidecar::read(sidecar_file)?;
-    let policy_weights = TensorMap::read(sidecar_file.with_file_name(&sidecar.policy_weights))?;
+    let (sidecar, policy_weights) = read_weights(sidecar_file)?;
     Ok(Loaded {
         sidecar,
         policy_weights,

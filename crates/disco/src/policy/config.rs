@@ -9,6 +9,7 @@ use disco_nn::{ConditionalUnet1DConfig, DdimConfig, EmaConfig};
 use serde::{Deserialize, Serialize};
 
 use super::optim::AdamWConfig;
+use crate::training::Schedule;
 
 /// The playtable's observation row: proprio (8) then scene state (24).
 pub const OBS_FEATURES: [&str; 2] = [OBS_STATE, OBS_ENV_STATE];
@@ -157,18 +158,20 @@ impl TrainConfig {
         self.lr * (0.5 * (1.0 + (std::f64::consts::PI * progress).cos())).max(0.0)
     }
 
+    /// The part of these settings that the shared training loop follows.
+    pub fn schedule(&self) -> Schedule {
+        Schedule {
+            steps: self.steps,
+            batch_size: self.batch_size,
+            checkpoint_every: self.checkpoint_every,
+            keep_checkpoints: self.keep_checkpoints,
+            log_every: self.log_every,
+        }
+    }
+
     /// Checks the settings that would otherwise fail deep inside a run.
     pub fn validate(&self) -> Result<(), String> {
-        if self.steps == 0 || self.batch_size == 0 {
-            return Err("steps and batch_size must be positive".into());
-        }
-        if self.checkpoint_every == 0 || self.log_every == 0 {
-            return Err("checkpoint_every and log_every must be positive".into());
-        }
-        if self.keep_checkpoints == 0 {
-            return Err("keep_checkpoints must be at least 1".into());
-        }
-        Ok(())
+        self.schedule().validate()
     }
 }
 

@@ -1,19 +1,17 @@
 //! Training data for the policy: observation rows built from the dataset's features, the two
 //! normalizers fitted on the training episodes, and batches of windows from disco-data's
-//! `SequenceSampler` (the reference's edge padding), in a seeded epoch order.
+//! `SequenceSampler` (the reference's edge padding), visited in a seeded epoch order
+//! ([`crate::training`]).
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use disco_data::{Dataset, SequenceSampler};
 use disco_nn::LinearNormalizer;
-use rand::seq::SliceRandom;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::config::PolicyConfig;
-use crate::play_data::SPLIT_FILE;
+use crate::training::read_split;
 
 /// The policy's two normalizers ("limits" mode), stored in every checkpoint and never refitted
 /// at load: `obs` for the concatenated observation row, `action` for the action.
@@ -23,24 +21,14 @@ pub struct Normalizers {
     pub action: LinearNormalizer,
 }
 
-/// The training episodes listed in the dataset's split file (written by `disco play`).
+/// The training episodes listed in the dataset's split file (written by `disco play`); the
+/// policy reads nothing else of it, so a split without held-out episodes will do.
 pub fn read_train_episodes(root: &Path) -> Result<Vec<usize>> {
     #[derive(Deserialize)]
     struct Split {
         train: Vec<usize>,
     }
-    let path = root.join(SPLIT_FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "cannot read the episode split {} (written by `disco play`)",
-            path.display()
-        )
-    })?;
-    let split: Split =
-        serde_json::from_str(&text).with_context(|| format!("{}: not a split", path.display()))?;
-    if split.train.is_empty() {
-        bail!("{}: no training episodes", path.display());
-    }
+    let split: Split = read_split(root, "a split", |s: &Split| &s.train)?;
     Ok(split.train)
 }
 
@@ -186,17 +174,7 @@ impl TrainingData {
     }
 }
 
-/// The order in which windows are visited: epoch `e` is a permutation of all windows shuffled
-/// by a generator keyed on `(seed, e)`, and the batches tile the epochs back to back (a batch
-/// may span two epochs). Update `s` always sees the same windows, so a resumed run continues
-/// the exact sequence without saving any generator state.
-pub struct WindowOrder {
-    seed: u64,
-    len: usize,
-    epoch: Option<(u64, Vec<usize>)>,
-}
-
-/// What a random stream of a training run is for; each purpose has its own key.
+/// What a random stream of a policy run is for; each purpose has its own key.
 #[derive(Clone, Copy, Debug)]
 #[repr(u64)]
 pub(super) enum Purpose {
@@ -206,75 +184,13 @@ pub(super) enum Purpose {
     Noise = 2,
 }
 
-/// The random stream for `(seed, purpose, index)`: ChaCha8 keyed on the seed and the purpose,
-/// on stream `index`, so no two epochs or updates share draws and each can be regenerated alone.
-pub(super) fn stream(seed: u64, purpose: Purpose, index: u64) -> ChaCha8Rng {
-    let mut key = [0u8; 32];
-    key[..8].copy_from_slice(&seed.to_le_bytes());
-    key[8..16].copy_from_slice(&(purpose as u64).to_le_bytes());
-    let mut rng = ChaCha8Rng::from_seed(key);
-    rng.set_stream(index);
-    rng
-}
+impl crate::training::Purpose for Purpose {
+    /// None: the policy's streams were keyed on the seed and the purpose alone before the
+    /// dynamics model had streams of its own, and its checkpoints resume on those keys.
+    const DOMAIN: [u8; 8] = [0; 8];
+    const SHUFFLE: Self = Purpose::Shuffle;
 
-impl WindowOrder {
-    pub fn new(seed: u64, len: usize) -> Self {
-        assert!(len > 0, "WindowOrder: no windows");
-        Self {
-            seed,
-            len,
-            epoch: None,
-        }
-    }
-
-    /// The window ids of update `step` with `batch_size` windows, into `out`.
-    pub fn batch(&mut self, step: u64, batch_size: usize, out: &mut Vec<usize>) {
-        out.clear();
-        let start = step as u128 * batch_size as u128;
-        for pos in start..start + batch_size as u128 {
-            let epoch = (pos / self.len as u128) as u64;
-            let i = (pos % self.len as u128) as usize;
-            out.push(self.permutation(epoch)[i]);
-        }
-    }
-
-    fn permutation(&mut self, epoch: u64) -> &[usize] {
-        if self.epoch.as_ref().is_none_or(|(e, _)| *e != epoch) {
-            let mut rng = stream(self.seed, Purpose::Shuffle, epoch);
-            let mut perm: Vec<usize> = (0..self.len).collect();
-            perm.shuffle(&mut rng);
-            self.epoch = Some((epoch, perm));
-        }
-        &self.epoch.as_ref().expect("just set").1
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn window_order_covers_each_epoch_once_and_is_reproducible() {
-        let mut order = WindowOrder::new(7, 10);
-        let mut seen = Vec::new();
-        let mut batch = Vec::new();
-        for step in 0..5 {
-            order.batch(step, 4, &mut batch);
-            seen.extend_from_slice(&batch);
-        }
-        // 20 positions = two epochs, each a permutation of 0..10.
-        for epoch in seen.chunks(10) {
-            let mut e = epoch.to_vec();
-            e.sort_unstable();
-            assert_eq!(e, (0..10).collect::<Vec<_>>());
-        }
-        assert_ne!(seen[..10], seen[10..], "epochs are shuffled differently");
-        let mut fresh = WindowOrder::new(7, 10);
-        fresh.batch(3, 4, &mut batch);
-        assert_eq!(
-            batch,
-            seen[12..16],
-            "update 3 sees the same windows from scratch"
-        );
+    fn id(self) -> u64 {
+        self as u64
     }
 }

@@ -7,7 +7,8 @@
 //! `horizon = 16` normalised actions.
 //!
 //! - [`Trainer`]: ε-MSE, AdamW, cosine schedule with warmup, EMA, seeded windowed batches over
-//!   the training episodes, metrics JSONL, atomic checkpoints and exact `resume`.
+//!   the training episodes, metrics JSONL, atomic checkpoints and exact `resume` (the run
+//!   directory's part is every pipeline's: [`crate::training`]).
 //! - [`DiffusionPolicy`]: loads a checkpoint (EMA weights, stored normalizers) and samples
 //!   chunks with DDIM (10 steps), batched and seeded, with an optional [`Guidance`] hook.
 //! - [`checkpoint`]: the on-disk format.
@@ -29,4 +30,7 @@ pub use config::{PolicyConfig, Preset, TrainConfig, ACTION_FEATURE, OBS_FEATURES
 pub use data::{feature_dim, read_train_episodes, Normalizers};
 pub use optim::{AdamW, AdamWConfig};
 pub use sample::{ActionChunks, DiffusionPolicy, Guidance};
-pub use train::{epsilon_mse, MetricsLine, ResumeOptions, TrainError, TrainSummary, Trainer, METRICS_FILE};
+pub use train::{epsilon_mse, MetricsLine, Trainer};
+
+// Every pipeline's, re-exported where the policy's users have always found them.
+pub use crate::training::{ResumeOptions, TrainError, TrainSummary, METRICS_FILE};
