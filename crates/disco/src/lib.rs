@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod dynamics;
 pub mod eval;
+pub mod guidance;
 pub mod output;
 pub mod play_data;
 pub mod policy;

@@ -48,7 +48,8 @@ enum Command {
         #[command(subcommand)]
         what: TrainCommand,
     },
-    /// Roll out a trained policy: one JSON per (task, early-stop rule, seed) cell.
+    /// Roll out a trained policy, optionally steered by DynaGuide (--guide): one JSON per
+    /// (task, early-stop rule, seed) cell.
     Eval(disco::eval::EvalArgs),
     /// Turn evaluation cells (JSON files or directories of them) into a markdown report and
     /// PNG bar charts, mean ± std over seeds.

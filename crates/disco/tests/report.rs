@@ -45,6 +45,7 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
         machine: "test-machine".to_string(),
         command: format!("disco eval --label {label}"),
         git_revision: Some("abc123".to_string()),
+        guidance: None,
     }
 }
 

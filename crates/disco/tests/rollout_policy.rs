@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use disco::eval::{run_eval, EvalArgs, EvalCell};
+use disco::eval::{run_eval, EvalArgs, EvalCell, GuideArgs};
 use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::{DiffusionPolicy, PolicyConfig, TrainConfig, Trainer};
 use disco::rollout::{run_rollouts, CellSummary, DiffusionActor, RolloutConfig};
@@ -83,6 +83,7 @@ fn eval_writes_one_cell_per_task_rule_and_seed_and_skips_finished_cells() {
         out: out.clone(),
         overwrite: false,
         record: Some(tmp.path().join("rollouts")),
+        guide: GuideArgs::default(),
     };
     run_eval(&args).unwrap();
     let file = out.join("drawer_open__none__seed3.json");

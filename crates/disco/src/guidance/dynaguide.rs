@@ -1,0 +1,159 @@
+//! The guidance hook: `scale · ∇_a G(h(s_t, a))` at the policy's noisy chunk.
+
+use anyhow::{bail, Result};
+use burn::tensor::{Device, Tensor};
+use disco_nn::{burn, LinearNormalizer};
+
+use super::config::DynaGuideConfig;
+use super::targets::GoalTargets;
+use crate::dynamics::{ActionMap, TrainedDynamics};
+use crate::policy::Guidance;
+
+/// DynaGuide's classifier guidance for a batch of environments.
+///
+/// Before each sampling call, [`set_states`](Self::set_states) gives it the batch's current
+/// states `s_t` (the newest observation frame of each history, as the reference's
+/// `obs[:, -1]`); they are normalised once per policy query, not per denoising step. Each
+/// [`gradient`](Guidance::gradient) call then runs the dynamics model forward on the whole
+/// batch's noisy chunks — mapped from the policy's normalised action space into the model's
+/// ([`ActionMap`], the identity when both were fitted on the same data) — and backward once
+/// from `Σ_b G_b`. The rows do not interact, so that sum's gradient is each row's own `∇G_b`.
+pub struct DynaGuide {
+    dynamics: TrainedDynamics,
+    map: ActionMap,
+    targets: GoalTargets,
+    config: DynaGuideConfig,
+    tape: Device,
+    /// Normalised proprio `[B, P]` and scene `[B, S]` on `tape`.
+    states: Option<(Tensor<2>, Tensor<2>)>,
+}
+
+impl DynaGuide {
+    /// A guide for a policy whose actions were normalised by `policy_action`. Fails when the
+    /// targets are not the model's prediction width, the action spaces differ in dimension, or
+    /// the configuration is invalid.
+    pub fn new(
+        dynamics: TrainedDynamics,
+        policy_action: &LinearNormalizer,
+        targets: GoalTargets,
+        config: DynaGuideConfig,
+    ) -> Result<Self> {
+        let map = dynamics.action_map(policy_action)?;
+        check(&dynamics, &targets, &config)?;
+        Ok(Self {
+            dynamics,
+            map,
+            targets,
+            config,
+            tape: Device::flex().autodiff(),
+            states: None,
+        })
+    }
+
+    /// New targets and settings (e.g. for the next task of a sweep), same model.
+    pub fn retarget(&mut self, targets: GoalTargets, config: DynaGuideConfig) -> Result<()> {
+        check(&self.dynamics, &targets, &config)?;
+        self.targets = targets;
+        self.config = config;
+        Ok(())
+    }
+
+    pub fn dynamics(&self) -> &TrainedDynamics {
+        &self.dynamics
+    }
+
+    pub fn targets(&self) -> &GoalTargets {
+        &self.targets
+    }
+
+    pub fn config(&self) -> &DynaGuideConfig {
+        &self.config
+    }
+
+    /// The map from the policy's normalised actions to the model's.
+    pub fn action_map(&self) -> &ActionMap {
+        &self.map
+    }
+
+    /// The current states of the next sampling call's batch, in dataset units: `proprio`
+    /// rows `[B, P]` and `scene` rows `[B, S]`.
+    pub fn set_states(&mut self, proprio: &[f32], scene: &[f32]) -> Result<()> {
+        self.states = Some(self.dynamics.state_tensors(proprio, scene, &self.tape)?);
+        Ok(())
+    }
+
+    /// The batch size [`set_states`](Self::set_states) was given, if any.
+    pub fn batch(&self) -> Option<usize> {
+        self.states.as_ref().map(|(p, _)| p.dims()[0])
+    }
+
+    /// `G` per row and the unscaled `∇_x G` (same shape and device as `sample`) at the noisy
+    /// chunks `sample` (`[B, horizon, A]`, the policy's normalised action space): one forward
+    /// and one backward pass of the dynamics model for the whole batch.
+    ///
+    /// # Panics
+    /// If no states were set or their batch differs from `sample`'s.
+    pub fn score_and_gradient(&self, sample: &Tensor<3>) -> (Vec<f32>, Tensor<3>) {
+        let (proprio, scene) = self
+            .states
+            .as_ref()
+            .expect("DynaGuide: set_states before sampling");
+        let [b, _, _] = sample.dims();
+        assert_eq!(
+            proprio.dims()[0],
+            b,
+            "DynaGuide: states for {} environments, chunks for {b}",
+            proprio.dims()[0]
+        );
+        let chunk = Tensor::<3>::from_data(sample.clone().into_data(), &self.tape).require_grad();
+        let z_hat = self.dynamics.model().forward(
+            scene.clone(),
+            proprio.clone(),
+            self.map.apply(chunk.clone()),
+        );
+        let g = self.targets.score_tensor(z_hat, self.config.alpha);
+        let values = g
+            .clone()
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("f32 scores");
+        let grads = g.sum().backward();
+        let grad = chunk
+            .grad(&grads)
+            .expect("the chunk is on the tape with require_grad");
+        (
+            values,
+            Tensor::from_data(grad.into_data(), &sample.device()),
+        )
+    }
+}
+
+/// The configuration is valid and the targets are as wide as the model's prediction.
+fn check(
+    dynamics: &TrainedDynamics,
+    targets: &GoalTargets,
+    config: &DynaGuideConfig,
+) -> Result<()> {
+    config.validate().map_err(anyhow::Error::msg)?;
+    let width = dynamics.normalizers().scene.dim();
+    if targets.dim() != width {
+        bail!(
+            "{}-wide targets for a dynamics model that predicts {width} values",
+            targets.dim()
+        );
+    }
+    Ok(())
+}
+
+impl Guidance for DynaGuide {
+    fn repeats(&self) -> usize {
+        self.config.repeats
+    }
+
+    /// `scale · ∇_x G`; the noise level `t` does not enter (the reference evaluates the
+    /// gradient at the noisy sample itself, not at a denoised estimate).
+    fn gradient(&mut self, sample: &Tensor<3>, _t: usize) -> Tensor<3> {
+        let (_, grad) = self.score_and_gradient(sample);
+        grad.mul_scalar(self.config.scale)
+    }
+}

@@ -1,0 +1,26 @@
+//! DynaGuide: steering a frozen diffusion policy towards goal outcomes at sampling time with
+//! the gradient of a latent-dynamics score (reference: `core/dynaguide.py`, see
+//! `shared/reference/dynaguide.md` §2).
+//!
+//! - [`GoalTargets`]: the guidance targets `z_i = h(s_T, a_pad)`, the dynamics model's own
+//!   prediction at the last frame of each success segment with that frame's action repeated
+//!   over the chunk (not the raw final state, as the reference: the score then compares the
+//!   model's predictions with its own predictions), and optional negatives.
+//! - [`score`]: `G(ẑ) = LSE_i(−‖z_i⁺ − ẑ‖/α) − LSE_j(−‖z_j⁻ − ẑ‖/α)`, un-squared Euclidean.
+//! - [`DynaGuide`]: the [`crate::policy::Guidance`] hook, `scale · ∇_a G` at the noisy chunk,
+//!   one dynamics forward and backward per call for the whole batch.
+//! - [`GuidedActor`]: a rollout actor that hands each call's current observations to the
+//!   guide and samples with it (14 executed actions per chunk by default, as the reference's
+//!   guided path).
+
+mod actor;
+mod config;
+mod dynaguide;
+mod score;
+mod targets;
+
+pub use actor::{GuidedActor, GUIDED_EXECUTED_STEPS};
+pub use config::DynaGuideConfig;
+pub use dynaguide::DynaGuide;
+pub use score::{score, MIN_SQUARED_DISTANCE};
+pub use targets::{load_goal_examples, GoalTargets, DEFAULT_MAX_EXAMPLES};

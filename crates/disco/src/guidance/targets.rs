@@ -1,0 +1,200 @@
+//! Guidance targets from goal examples.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use burn::tensor::{Device, Tensor, TensorData};
+use disco_data::{Dataset, GoalExamples, GoalSegment, GOAL_EXAMPLES_FILE};
+use disco_nn::burn;
+
+use super::score::score;
+use crate::dynamics::{TrainedDynamics, ACTION_FEATURE, PROPRIO_FEATURE, SCENE_FEATURE};
+
+/// Success segments used per behaviour, as the reference's `*_20.hdf5` example files.
+pub const DEFAULT_MAX_EXAMPLES: usize = 20;
+
+/// Loads a goal-example set and the dataset its frame indices refer to.
+///
+/// `path` is a play dataset directory (its `goal_examples.json`) or a `goal_examples.json`
+/// file; for a file the dataset is the one the set names, or else the file's directory (so a
+/// dataset that was moved together with its examples still works). The set is checked against
+/// the dataset, so stale frame indices fail here rather than produce wrong targets.
+pub fn load_goal_examples(path: &Path) -> Result<(GoalExamples, Dataset, PathBuf)> {
+    let (file, root) = if path.is_dir() {
+        (path.join(GOAL_EXAMPLES_FILE), Some(path.to_path_buf()))
+    } else {
+        (path.to_path_buf(), None)
+    };
+    let examples = GoalExamples::load(&file)?;
+    let root = root.unwrap_or_else(|| {
+        if examples.dataset.is_dir() {
+            examples.dataset.clone()
+        } else {
+            match file.parent() {
+                Some(dir) if !dir.as_os_str().is_empty() => dir.to_path_buf(),
+                _ => PathBuf::from("."),
+            }
+        }
+    });
+    let dataset = Dataset::open(&root).with_context(|| {
+        format!(
+            "opening the dataset of the goal examples {}",
+            file.display()
+        )
+    })?;
+    examples.check(&dataset)?;
+    Ok((examples, dataset, file))
+}
+
+/// The guidance targets of one objective: predictions `[N, S]` of positive goals and `[K, S]`
+/// of negative ones (possibly none), flattened, in the dynamics model's normalised output
+/// space.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GoalTargets {
+    dim: usize,
+    positives: Vec<f32>,
+    negatives: Vec<f32>,
+}
+
+impl GoalTargets {
+    /// Targets from explicit predictions (`dim` values per row; at least one positive).
+    pub fn new(dim: usize, positives: Vec<f32>, negatives: Vec<f32>) -> Result<Self> {
+        if dim == 0 || positives.is_empty() {
+            bail!("guidance needs at least one positive target of positive width");
+        }
+        if !positives.len().is_multiple_of(dim) || !negatives.len().is_multiple_of(dim) {
+            bail!(
+                "{} positive and {} negative values are not rows of {dim}",
+                positives.len(),
+                negatives.len()
+            );
+        }
+        Ok(Self {
+            dim,
+            positives,
+            negatives,
+        })
+    }
+
+    /// The targets of `label` (at most `max_examples` of its segments, in the set's order)
+    /// with the examples of `negatives` (at most `max_examples` each) as negative targets.
+    /// An unknown label is an error naming the set's labels.
+    pub fn from_examples(
+        dynamics: &TrainedDynamics,
+        dataset: &Dataset,
+        examples: &GoalExamples,
+        label: &str,
+        negatives: &[String],
+        max_examples: usize,
+    ) -> Result<Self> {
+        if max_examples == 0 {
+            bail!("at least one goal example per behaviour is needed");
+        }
+        let segments = |label: &str| -> Result<&[GoalSegment]> {
+            let s = examples.get(label).with_context(|| {
+                let known: Vec<&str> = examples.labels.iter().map(|l| l.label.as_str()).collect();
+                format!(
+                    "no goal examples for '{label}' (the set has: {})",
+                    known.join(", ")
+                )
+            })?;
+            Ok(&s[..s.len().min(max_examples)])
+        };
+        let positives = final_state_predictions(dynamics, dataset, segments(label)?)?;
+        let mut negative = Vec::new();
+        for n in negatives {
+            negative.extend(final_state_predictions(dynamics, dataset, segments(n)?)?);
+        }
+        Self::new(dynamics.normalizers().scene.dim(), positives, negative)
+    }
+
+    /// Width of one target (the flattened prediction).
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    pub fn num_positives(&self) -> usize {
+        self.positives.len() / self.dim
+    }
+
+    pub fn num_negatives(&self) -> usize {
+        self.negatives.len() / self.dim
+    }
+
+    /// Positive targets, `[N, dim]` row-major.
+    pub fn positives(&self) -> &[f32] {
+        &self.positives
+    }
+
+    /// Negative targets, `[K, dim]` row-major (empty: no negative term).
+    pub fn negatives(&self) -> &[f32] {
+        &self.negatives
+    }
+
+    /// [`score`] of `z_hat` (`[B, dim]`) against these targets, on `z_hat`'s device (so the
+    /// result is on the tape when `z_hat` is).
+    pub fn score_tensor(&self, z_hat: Tensor<2>, alpha: f32) -> Tensor<1> {
+        let device = z_hat.device();
+        let rows = |v: &[f32]| {
+            Tensor::<2>::from_data(
+                TensorData::new(v.to_vec(), [v.len() / self.dim, self.dim]),
+                &device,
+            )
+        };
+        let negatives = (!self.negatives.is_empty()).then(|| rows(&self.negatives));
+        score(z_hat, rows(&self.positives), negatives, alpha)
+    }
+
+    /// `G` of host predictions `z_hat` (`[B, dim]` row-major), one value per row.
+    ///
+    /// # Panics
+    /// If `z_hat` is not whole rows.
+    pub fn score(&self, z_hat: &[f32], alpha: f32) -> Vec<f32> {
+        assert!(
+            !z_hat.is_empty() && z_hat.len().is_multiple_of(self.dim),
+            "{} values are not rows of {}",
+            z_hat.len(),
+            self.dim
+        );
+        let z = Tensor::<2>::from_data(
+            TensorData::new(z_hat.to_vec(), [z_hat.len() / self.dim, self.dim]),
+            &Device::flex(),
+        );
+        self.score_tensor(z, alpha)
+            .into_data()
+            .try_into_vec_as()
+            .expect("f32 scores")
+    }
+}
+
+/// `h(s_T, a_T × horizon)` for each segment, `s_T` its last frame and `a_T` that frame's
+/// action (the reference's `pad_mode="repeat"` at `get_labeled_item(idx − 1)`): `[N, S]`.
+fn final_state_predictions(
+    dynamics: &TrainedDynamics,
+    dataset: &Dataset,
+    segments: &[GoalSegment],
+) -> Result<Vec<f32>> {
+    let proprio = dataset.require_f32(PROPRIO_FEATURE)?;
+    let scene = dataset.require_f32(SCENE_FEATURE)?;
+    let action = dataset.require_f32(ACTION_FEATURE)?;
+    let horizon = dynamics.config().tokens.horizon;
+    let (mut p, mut s, mut a) = (Vec::new(), Vec::new(), Vec::new());
+    for seg in segments {
+        let last = seg.final_frame();
+        if last >= dataset.num_frames() {
+            bail!(
+                "goal segment {} ends at frame {last}, past the dataset's {} frames",
+                seg.segment_index,
+                dataset.num_frames()
+            );
+        }
+        p.extend_from_slice(proprio.row(last));
+        s.extend_from_slice(scene.row(last));
+        for _ in 0..horizon {
+            a.extend_from_slice(action.row(last));
+        }
+    }
+    dynamics
+        .predict(&p, &s, &a)
+        .with_context(|| format!("predicting the goal states of {}", dataset.root().display()))
+}

@@ -1,0 +1,519 @@
+//! DynaGuide on tiny trained models: the score's preferences, the gradient against finite
+//! differences, batching, the scale-0 equivalence with the unguided sampler, and guided
+//! `disco eval` cells.
+
+use std::path::{Path, PathBuf};
+
+use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split, TrainedDynamics};
+use disco::eval::{
+    run_eval, EvalArgs, EvalCell, GuideArgs,
+};
+use disco::guidance::{
+    load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, GUIDED_EXECUTED_STEPS,
+};
+use disco::play_data::{write_play_dataset, PlayArgs};
+use disco::policy::{DiffusionPolicy, Guidance, PolicyConfig, TrainConfig, Trainer};
+use disco_data::Dataset;
+use disco_nn::burn::tensor::{Device, Tensor, TensorData};
+use disco_nn::{ConditionalUnet1DConfig, DynamicsModelConfig};
+use disco_sim::play::PlayConfig;
+use disco_sim::{EarlyStop, Task, PROPRIO_DIM, SCENE_DIM};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// A two-episode play dataset (episode 1 held out, its segments the goal examples), a
+/// two-update policy and a three-update dynamics model, both trained on episode 0 (so the
+/// action map between them is the identity).
+struct Fixture {
+    tmp: tempfile::TempDir,
+    data_dir: PathBuf,
+    data: Dataset,
+    policy_run: PathBuf,
+    dynamics_run: PathBuf,
+}
+
+fn fixture() -> Fixture {
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = tmp.path().join("play");
+    let config = PlayConfig {
+        skills_per_episode: 4,
+        ..PlayConfig::default()
+    };
+    let args = PlayArgs {
+        out: data_dir.clone(),
+        episodes: 2,
+        seed: 1,
+        heldout: 0.5,
+        goal_examples: 1,
+        overwrite: false,
+        config,
+    };
+    write_play_dataset(&args).unwrap();
+    let data = Dataset::open(&data_dir).unwrap();
+
+    let unet = ConditionalUnet1DConfig::new(7, 64)
+        .with_down_dims(vec![16, 32])
+        .with_diffusion_step_embed_dim(32)
+        .with_kernel_size(3)
+        .with_cond_predict_scale(true);
+    let policy_run = tmp.path().join("policy");
+    let train = TrainConfig::new()
+        .with_steps(2)
+        .with_batch_size(4)
+        .with_seed(1);
+    Trainer::new(&data, vec![0], PolicyConfig::new(unet), train, &policy_run)
+        .unwrap()
+        .run()
+        .unwrap();
+
+    let model = DynamicsModelConfig::cpu()
+        .with_width(32)
+        .with_layers(2)
+        .with_heads(2)
+        .with_feed_forward(64);
+    let training = DynamicsTrainConfig::new()
+        .with_steps(3)
+        .with_batch_size(4)
+        .with_seed(1)
+        .with_checkpoint_every(3)
+        .with_log_every(1);
+    let dynamics_run = tmp.path().join("dynamics");
+    let split = Split {
+        train: vec![0],
+        heldout: vec![1],
+    };
+    DynamicsTrainer::new(&data, split, model, training, &dynamics_run)
+        .unwrap()
+        .run()
+        .unwrap();
+    Fixture {
+        tmp,
+        data_dir,
+        data,
+        policy_run,
+        dynamics_run,
+    }
+}
+
+/// Frame rows of a feature, concatenated.
+fn rows(data: &Dataset, feature: &str, frames: &[usize]) -> Vec<f32> {
+    let view = data.f32_feature(feature).unwrap();
+    frames.iter().flat_map(|&f| view.row(f).to_vec()).collect()
+}
+
+/// Policy observation histories (frames `f − 1`, `f`) for each frame `f`.
+fn histories(data: &Dataset, frames: &[usize]) -> Vec<f32> {
+    let mut obs = Vec::new();
+    for &f in frames {
+        for g in [f - 1, f] {
+            obs.extend(rows(data, "observation.state", &[g]));
+            obs.extend(rows(data, "observation.environment_state", &[g]));
+        }
+    }
+    obs
+}
+
+fn random_chunks(batch: usize, seed: u64) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..batch * 16 * 7)
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect()
+}
+
+fn chunk_tensor(values: &[f32], batch: usize) -> Tensor<3> {
+    Tensor::from_data(
+        TensorData::new(values.to_vec(), [batch, 16, 7]),
+        &Device::flex(),
+    )
+}
+
+fn values(t: Tensor<3>) -> Vec<f32> {
+    t.into_data().try_into_vec_as().unwrap()
+}
+
+/// Targets that are the model's predictions at a few frames with random chunks: positives at
+/// frames 10, 20, 30, negatives at 40, 50.
+fn prediction_targets(dynamics: &TrainedDynamics, data: &Dataset) -> GoalTargets {
+    let predict = |frames: &[usize], seed: u64| {
+        let mut a = random_chunks(frames.len(), seed);
+        // Dataset units: scale the unit noise into the action range the normalizer saw.
+        dynamics.normalizers().action.unnormalize_in_place(&mut a);
+        dynamics
+            .predict(
+                &rows(data, "observation.state", frames),
+                &rows(data, "observation.environment_state", frames),
+                &a,
+            )
+            .unwrap()
+    };
+    GoalTargets::new(24, predict(&[10, 20, 30], 1), predict(&[40, 50], 2)).unwrap()
+}
+
+fn guide_for(f: &Fixture, config: DynaGuideConfig) -> (DiffusionPolicy, DynaGuide) {
+    let policy = DiffusionPolicy::load(&f.policy_run).unwrap();
+    let dynamics = TrainedDynamics::load(&f.dynamics_run).unwrap();
+    let targets = prediction_targets(&dynamics, &f.data);
+    let guide = DynaGuide::new(dynamics, &policy.normalizers().action, targets, config).unwrap();
+    assert!(
+        guide.action_map().is_identity(),
+        "same data, same split: the identity"
+    );
+    (policy, guide)
+}
+
+#[test]
+fn the_score_prefers_the_target_the_prediction_equals() {
+    let z1: Vec<f32> = (0..24).map(|i| 0.1 * i as f32).collect();
+    let z2: Vec<f32> = (0..24).map(|i| 1.0 - 0.05 * i as f32).collect();
+    let both: Vec<f32> = [z1.clone(), z2.clone()].concat();
+    for alpha in [1.0, 30.0] {
+        let only_z1 = GoalTargets::new(24, z1.clone(), Vec::new()).unwrap();
+        let g = only_z1.score(&both, alpha);
+        assert_eq!(g.len(), 2);
+        assert!(g[0] > g[1], "α {alpha}: {g:?}");
+        // ẑ = z_1 is at distance 0: G = log 1 = 0 exactly, and finite (the clamp).
+        assert!(g[0].abs() < 1e-5, "{g:?}");
+        // The un-squared Euclidean distance, divided by α.
+        let d: f32 = z1
+            .iter()
+            .zip(&z2)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f32>()
+            .sqrt();
+        assert!(
+            (g[1] + d / alpha).abs() < 1e-4 * (1.0 + d / alpha),
+            "{} vs {}",
+            g[1],
+            -d / alpha
+        );
+
+        // With z_2 as a negative, G changes sign between the two.
+        let contrast = GoalTargets::new(24, z1.clone(), z2.clone()).unwrap();
+        let g = contrast.score(&both, alpha);
+        assert!(g[0] > 0.0 && g[1] < 0.0, "{g:?}");
+        assert!((g[0] + g[1]).abs() < 1e-4, "antisymmetric: {g:?}");
+    }
+    // Two positives: LSE of both, so ẑ at either target scores above a point far from both.
+    let two = GoalTargets::new(24, both.clone(), Vec::new()).unwrap();
+    let far: Vec<f32> = vec![5.0; 24];
+    let g = two.score(&[z1.clone(), z2, far].concat(), 2.0);
+    assert!(g[0] > g[2] && g[1] > g[2], "{g:?}");
+    assert!(GoalTargets::new(24, Vec::new(), Vec::new()).is_err());
+    assert!(GoalTargets::new(24, vec![0.0; 23], Vec::new()).is_err());
+}
+
+#[test]
+fn presets_follow_the_reference_table() {
+    let d = DynaGuideConfig::default();
+    assert_eq!((d.scale, d.alpha, d.repeats), (1.5, 30.0, 4));
+    for (task, scale, alpha) in [
+        (Task::SwitchOn, 1.5, 30.0),
+        (Task::SwitchOff, 1.5, 30.0),
+        (Task::DrawerOpen, 1.0, 40.0),
+        (Task::DrawerClose, 1.0, 40.0),
+        (Task::ButtonOn, 1.0, 30.0),
+        (Task::ButtonOff, 1.0, 30.0),
+        (Task::DoorLeft, 1.5, 30.0),
+        (Task::DoorRight, 2.0, 15.0),
+        ("red_lift".parse().unwrap(), 2.0, 30.0),
+    ] {
+        let p = DynaGuideConfig::preset(task);
+        assert_eq!((p.scale, p.alpha, p.repeats), (scale, alpha, 4), "{task:?}");
+    }
+    assert!(DynaGuideConfig { repeats: 0, ..d }.validate().is_err());
+    assert!(DynaGuideConfig { alpha: 0.0, ..d }.validate().is_err());
+}
+
+/// ∇_a G against central differences of G itself, along the gradient and along random
+/// directions, the error measured relative to |∇G|.
+///
+/// f32 tolerance: the model computes in f32, so G carries rounding noise of roughly 1e-7 of
+/// its magnitude, and the difference quotient divides that noise by 2h. Measured on this model
+/// (α = 2, |∇G| ≈ 1.3e-2): the error is 3e-5 … 4e-4 for every h from 1e-2 to 1e-1, erratic
+/// rather than shrinking as h², i.e. rounding-dominated; at h = 3e-3 it reaches 2e-3. So
+/// h = 2e-2 and the 1e-3 bound, which an actual gradient bug (a wrong sign, scale or missing
+/// term) exceeds by orders of magnitude.
+#[test]
+fn gradient_matches_central_finite_differences() {
+    let f = fixture();
+    let config = DynaGuideConfig {
+        scale: 1.0,
+        alpha: 2.0,
+        repeats: 1,
+    };
+    let (_, mut guide) = guide_for(&f, config);
+    let frames = [15, 35];
+    guide
+        .set_states(
+            &rows(&f.data, "observation.state", &frames),
+            &rows(&f.data, "observation.environment_state", &frames),
+        )
+        .unwrap();
+    let x = random_chunks(2, 7);
+    let (g0, grad) = guide.score_and_gradient(&chunk_tensor(&x, 2));
+    let grad = values(grad);
+    assert!(grad.iter().all(|v| v.is_finite()) && grad.iter().any(|v| *v != 0.0));
+    let total = |v: &[f32]| -> f64 {
+        guide
+            .score_and_gradient(&chunk_tensor(v, 2))
+            .0
+            .iter()
+            .map(|&g| g as f64)
+            .sum()
+    };
+    assert!((total(&x) - g0.iter().map(|&g| g as f64).sum::<f64>()).abs() < 1e-6);
+
+    let norm = grad.iter().map(|g| (*g as f64).powi(2)).sum::<f64>().sqrt();
+    let mut directions: Vec<Vec<f32>> =
+        vec![grad.iter().map(|g| (*g as f64 / norm) as f32).collect()];
+    for seed in 0..3 {
+        let r = random_chunks(2, 100 + seed);
+        let n = r.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
+        directions.push(r.iter().map(|v| (*v as f64 / n) as f32).collect());
+    }
+    let h = 2e-2f32;
+    for (k, dir) in directions.iter().enumerate() {
+        let shifted = |s: f32| -> Vec<f32> { x.iter().zip(dir).map(|(a, d)| a + s * d).collect() };
+        let fd = (total(&shifted(h)) - total(&shifted(-h))) / (2.0 * h as f64);
+        let analytic: f64 = grad
+            .iter()
+            .zip(dir)
+            .map(|(g, d)| *g as f64 * *d as f64)
+            .sum();
+        // Relative to the gradient's norm, so a direction nearly orthogonal to it is not
+        // judged on a near-zero denominator.
+        let err = (fd - analytic).abs() / norm;
+        eprintln!("direction {k}: finite difference {fd:.6e}, analytic {analytic:.6e}, error {err:.2e} of |∇G| = {norm:.3e}");
+        assert!(err < 1e-3, "direction {k}: {fd} vs {analytic}");
+    }
+
+    // The guidance hook is the scaled gradient.
+    guide
+        .retarget(
+            guide.targets().clone(),
+            DynaGuideConfig {
+                scale: 1.5,
+                ..config
+            },
+        )
+        .unwrap();
+    let scaled = values(guide.gradient(&chunk_tensor(&x, 2), 50));
+    for (s, g) in scaled.iter().zip(&grad) {
+        assert!((s - 1.5 * g).abs() <= 1e-6 * (1.0 + g.abs()));
+    }
+}
+
+#[test]
+fn gradient_rows_do_not_depend_on_the_rest_of_the_batch() {
+    let f = fixture();
+    let (_, mut guide) = guide_for(&f, DynaGuideConfig::default());
+    let frames = [12, 25, 41];
+    let (p, s) = (
+        rows(&f.data, "observation.state", &frames),
+        rows(&f.data, "observation.environment_state", &frames),
+    );
+    let x = random_chunks(3, 11);
+    guide.set_states(&p, &s).unwrap();
+    assert_eq!(guide.batch(), Some(3));
+    let batched = values(guide.gradient(&chunk_tensor(&x, 3), 90));
+    assert_eq!(batched.len(), 3 * 16 * 7);
+    let n = 16 * 7;
+    for b in 0..3 {
+        guide
+            .set_states(
+                &p[b * PROPRIO_DIM..(b + 1) * PROPRIO_DIM],
+                &s[b * SCENE_DIM..(b + 1) * SCENE_DIM],
+            )
+            .unwrap();
+        let alone = values(guide.gradient(&chunk_tensor(&x[b * n..(b + 1) * n], 1), 90));
+        for (a, c) in alone.iter().zip(&batched[b * n..(b + 1) * n]) {
+            assert!(
+                (a - c).abs() <= 1e-5 * (1.0 + a.abs()),
+                "row {b}: {a} alone, {c} in the batch"
+            );
+        }
+    }
+    // Changing another row's chunk leaves row 0's gradient alone.
+    guide.set_states(&p, &s).unwrap();
+    let mut y = x.clone();
+    y[n..].iter_mut().for_each(|v| *v = -*v);
+    let other = values(guide.gradient(&chunk_tensor(&y, 3), 90));
+    for (a, c) in other[..n].iter().zip(&batched[..n]) {
+        assert!((a - c).abs() <= 1e-5 * (1.0 + a.abs()));
+    }
+    assert_ne!(other[n..], batched[n..]);
+}
+
+#[test]
+fn zero_scale_reproduces_the_unguided_sampler_bit_for_bit() {
+    let f = fixture();
+    let (policy, mut guide) = guide_for(
+        &f,
+        DynaGuideConfig {
+            scale: 0.0,
+            alpha: 30.0,
+            repeats: 1,
+        },
+    );
+    let frames = [9, 33];
+    let obs = histories(&f.data, &frames);
+    let sample = |guide: Option<&mut DynaGuide>| {
+        let mut r0 = ChaCha8Rng::seed_from_u64(5);
+        let mut r1 = ChaCha8Rng::seed_from_u64(6);
+        let mut rngs = [&mut r0, &mut r1];
+        match guide {
+            None => policy.sample_chunks(&obs, &mut rngs),
+            Some(g) => policy.sample_chunks_guided(&obs, &mut rngs, g),
+        }
+    };
+    guide
+        .set_states(
+            &rows(&f.data, "observation.state", &frames),
+            &rows(&f.data, "observation.environment_state", &frames),
+        )
+        .unwrap();
+    let plain = sample(None);
+    let guided = sample(Some(&mut guide));
+    assert!(plain
+        .values()
+        .iter()
+        .zip(guided.values())
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+
+    // A positive scale steers: the chunks differ.
+    let targets = guide.targets().clone();
+    guide
+        .retarget(
+            targets,
+            DynaGuideConfig {
+                scale: 50.0,
+                alpha: 1.0,
+                repeats: 1,
+            },
+        )
+        .unwrap();
+    assert_ne!(sample(Some(&mut guide)).values(), plain.values());
+}
+
+#[test]
+fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() {
+    let f = fixture();
+    // The set loads from the dataset directory or from the file itself.
+    let (examples, _, file) = load_goal_examples(&f.data_dir).unwrap();
+    let (again, _, file_again) = load_goal_examples(&file).unwrap();
+    assert_eq!((&again, &file_again), (&examples, &file));
+    assert!(load_goal_examples(Path::new("/nonexistent/goal_examples.json")).is_err());
+    let task: Task = examples
+        .labels
+        .iter()
+        .find_map(|l| l.label.parse().ok())
+        .expect("a goal label that is a task");
+
+    // The targets are the model's predictions at the examples' last frames, last action × 16.
+    let dynamics = TrainedDynamics::load(&f.dynamics_run).unwrap();
+    let targets =
+        GoalTargets::from_examples(&dynamics, &f.data, &examples, task.name(), &[], 20).unwrap();
+    let last = examples.get(task.name()).unwrap()[0].final_frame();
+    let expected = dynamics
+        .predict(
+            &rows(&f.data, "observation.state", &[last]),
+            &rows(&f.data, "observation.environment_state", &[last]),
+            &rows(&f.data, "action", &[last; 16]),
+        )
+        .unwrap();
+    assert_eq!((targets.num_positives(), targets.num_negatives()), (1, 0));
+    assert_eq!(targets.positives(), expected.as_slice());
+    assert!(
+        GoalTargets::from_examples(&dynamics, &f.data, &examples, "no_such", &[], 20)
+            .unwrap_err()
+            .to_string()
+            .contains("no goal examples for 'no_such'")
+    );
+
+    // The guided actor executes 14 actions per chunk by default.
+    let policy = DiffusionPolicy::load(&f.policy_run).unwrap();
+    let guide = DynaGuide::new(
+        dynamics,
+        &policy.normalizers().action,
+        targets,
+        DynaGuideConfig::default(),
+    )
+    .unwrap();
+    assert_eq!(
+        GuidedActor::new(policy, guide).unwrap().executed_steps,
+        GUIDED_EXECUTED_STEPS
+    );
+
+    let out = f.tmp.path().join("eval");
+    let eval = EvalArgs {
+        policy: f.policy_run.clone(),
+        task: vec![task],
+        episodes: 2,
+        early_stop: vec![EarlyStop::None],
+        seed: vec![3],
+        horizon: 16,
+        parallel_envs: 2,
+        executed_steps: None,
+        label: None,
+        out: out.clone(),
+        overwrite: false,
+        record: None,
+        guide: GuideArgs::default(),
+    };
+    let guided = EvalArgs {
+        guide: GuideArgs {
+            guide: Some(f.dynamics_run.clone()),
+            examples: Some(f.data_dir.join("goal_examples.json")),
+            repeats: Some(2),
+            ..GuideArgs::default()
+        },
+        ..eval.clone()
+    };
+    run_eval(&guided).unwrap();
+    let path = out.join(format!("{}__none__seed3.json", task.name()));
+    let file = EvalCell::read(&path).unwrap();
+    assert_eq!(file.label, "policy+dynaguide");
+    assert_eq!(file.executed_steps, 14);
+    assert_eq!(file.outcomes.len(), 2);
+    let g = file.guidance.clone().expect("a guided cell records its guidance");
+    let preset = DynaGuideConfig::preset(task);
+    assert_eq!(
+        (g.method.as_str(), g.target.as_str()),
+        ("dynaguide", task.name())
+    );
+    assert_eq!(
+        (g.scale, g.alpha, g.repeats, g.num_positives),
+        (preset.scale, preset.alpha, 2, 1)
+    );
+
+    // Rerunning skips the cell; an unguided run on the same file does not take it as its own.
+    let written = std::fs::metadata(&path).unwrap().modified().unwrap();
+    run_eval(&guided).unwrap();
+    assert_eq!(
+        std::fs::metadata(&path).unwrap().modified().unwrap(),
+        written
+    );
+    let err = run_eval(&eval).unwrap_err().to_string();
+    assert!(
+        err.contains("guidance") && err.contains("--overwrite"),
+        "{err}"
+    );
+
+    // An unguided cell has no guidance record and the run's own label.
+    let plain_out = f.tmp.path().join("plain.json");
+    run_eval(&EvalArgs {
+        out: plain_out.clone(),
+        ..eval
+    })
+    .unwrap();
+    let plain = EvalCell::read(&plain_out).unwrap();
+    assert!(plain.guidance.is_none());
+    assert_eq!(
+        (plain.label.as_str(), plain.executed_steps),
+        ("policy", 8)
+    );
+    assert!(!std::fs::read_to_string(&plain_out)
+        .unwrap()
+        .contains("\"guidance\":"));
+}
