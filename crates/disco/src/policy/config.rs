@@ -179,9 +179,10 @@ impl TrainConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
-    /// down_dims [64, 128, 256]: trains on a laptop CPU in hours; tests and the quick pipeline.
+    /// Small networks that train on a 2-core CPU: U-Net down_dims [64, 128, 256]; dynamics
+    /// transformer 3 layers × 128. Tests and the quick pipeline.
     Cpu,
-    /// The reference's lowdim network: down_dims [256, 512, 1024].
+    /// The reference's sizes: U-Net down_dims [256, 512, 1024]; dynamics 6 layers × 384.
     Paper,
 }
 
