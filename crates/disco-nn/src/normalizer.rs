@@ -45,6 +45,30 @@ impl LinearNormalizer {
     /// # Panics
     /// If `data` is empty or not a whole number of rows.
     pub fn fit_limits(data: &[f32], dim: usize) -> Self {
+        Self::fit(data, dim, None)
+    }
+
+    /// "Limits" mode over at least `min_range[j]` in dimension `j`: where the data's range is
+    /// narrower, `[min, max]` is widened symmetrically about its midpoint to `min_range[j]`, so
+    /// the data maps into a sub-interval of [−1, 1] instead of being stretched over it. A
+    /// zero entry is plain "limits" for that dimension.
+    ///
+    /// Not in the reference (its image latents need no such floor); used for the scene state,
+    /// whose near-constant dimensions (block tilt) would otherwise dominate every distance.
+    ///
+    /// # Panics
+    /// As [`fit_limits`](Self::fit_limits), or if `min_range` is not `dim` long.
+    pub fn fit_limits_with_min_range(data: &[f32], dim: usize, min_range: &[f32]) -> Self {
+        assert_eq!(
+            min_range.len(),
+            dim,
+            "fit_limits_with_min_range: {} minimum ranges for {dim} dimensions",
+            min_range.len()
+        );
+        Self::fit(data, dim, Some(min_range))
+    }
+
+    fn fit(data: &[f32], dim: usize, min_range: Option<&[f32]>) -> Self {
         assert!(
             dim > 0 && !data.is_empty() && data.len().is_multiple_of(dim),
             "fit_limits: {} values in rows of {dim}",
@@ -73,7 +97,13 @@ impl LinearNormalizer {
         let (scale, offset) = min
             .iter()
             .zip(&max)
-            .map(|(&lo, &hi)| {
+            .enumerate()
+            .map(|(j, (&lo, &hi))| {
+                let floor = min_range.map_or(0.0, |r| r[j]);
+                if hi - lo < floor {
+                    let scale = 2.0 / floor;
+                    return (scale, -scale * (lo + hi) / 2.0);
+                }
                 let range = hi - lo;
                 if range < RANGE_EPS {
                     (1.0, -lo)
@@ -99,7 +129,9 @@ impl LinearNormalizer {
     /// `range_eps`), with their value.
     pub fn constant_dims(&self) -> impl Iterator<Item = (usize, f32)> + '_ {
         let stats = &self.input_stats;
-        (0..self.dim()).filter(move |&j| stats.max[j] - stats.min[j] < RANGE_EPS).map(move |j| (j, stats.min[j]))
+        (0..self.dim())
+            .filter(move |&j| stats.max[j] - stats.min[j] < RANGE_EPS)
+            .map(move |j| (j, stats.min[j]))
     }
 
     /// The feature dimension.

@@ -27,7 +27,10 @@ fn limits_mode_maps_to_unit_range_and_constant_dims_to_zero() {
     assert!((norm.input_stats.std[0] - 4.0).abs() < 1e-6); // unbiased: sqrt((16+16+0)/2)
     norm.unnormalize_in_place(&mut rows);
     assert!(max_abs_diff(&rows, &data) < 1e-6);
-    assert_eq!(norm.constant_dims().collect::<Vec<_>>(), vec![(1, 3.0), (2, 1.0)]);
+    assert_eq!(
+        norm.constant_dims().collect::<Vec<_>>(),
+        vec![(1, 3.0), (2, 1.0)]
+    );
 
     // The tensor path agrees with the host path.
     let device = Device::flex();
@@ -37,6 +40,31 @@ fn limits_mode_maps_to_unit_range_and_constant_dims_to_zero() {
     let normalized = norm.normalize(t);
     assert_eq!(values(normalized.clone()), host);
     assert!(max_abs_diff(&values(norm.unnormalize(normalized)), &data) < 1e-6);
+}
+
+#[test]
+fn a_minimum_range_widens_only_the_narrow_dimensions_about_their_midpoint() {
+    // dim 0 spans [0, 4] (wider than its floor 1), dim 1 spans [0.9, 1.1] (floor 2), dim 2
+    // is constant 5 (floor 0: the reference's constant rule).
+    let data = [0.0, 0.9, 5.0, 4.0, 1.1, 5.0];
+    let floored = LinearNormalizer::fit_limits_with_min_range(&data, 3, &[1.0, 2.0, 0.0]);
+    let plain = LinearNormalizer::fit_limits(&data, 3);
+    assert_eq!(floored.scale[0], plain.scale[0]);
+    assert_eq!(floored.offset[0], plain.offset[0]);
+    assert_eq!((floored.scale[2], floored.offset[2]), (1.0, -5.0));
+    // Range 2 about the midpoint 1: [0, 2] -> [-1, 1], so the data lands on ±0.1.
+    let mut rows = data.to_vec();
+    floored.normalize_in_place(&mut rows);
+    assert!(
+        (rows[1] + 0.1).abs() < 1e-6 && (rows[4] - 0.1).abs() < 1e-6,
+        "{rows:?}"
+    );
+    assert!(
+        (plain.scale[1] - 10.0).abs() < 1e-4,
+        "plain limits stretch it tenfold"
+    );
+    floored.unnormalize_in_place(&mut rows);
+    assert!(max_abs_diff(&rows, &data) < 1e-6);
 }
 
 #[test]

@@ -52,11 +52,39 @@ pub const BUTTON_TRIGGER: f32 = 0.01;
 /// The switch turns the bulb on above the middle of its travel (level-triggered).
 pub const SWITCH_TRIGGER: f32 = 0.044;
 
+/// The smallest change in each `scene_obs` dimension that is a real change of the scene: a
+/// joint's full travel, a light's 0 → 1, a tenth of a metre of block motion, a half turn of
+/// block tilt and a full turn of block yaw. Learned models normalise the scene over at least
+/// these ranges, so a dimension that barely varies in the data (block roll and pitch wobble by
+/// a few hundredths of a radian) is not stretched to [−1, 1] and does not outweigh a drawer
+/// that opens.
+pub fn scene_natural_ranges() -> [f32; SCENE_DIM] {
+    let mut r = [0.0; SCENE_DIM];
+    r[DOOR] = DOOR_RANGE.1 - DOOR_RANGE.0;
+    r[DRAWER] = DRAWER_RANGE.1 - DRAWER_RANGE.0;
+    r[BUTTON] = BUTTON_RANGE.1 - BUTTON_RANGE.0;
+    r[SWITCH] = SWITCH_RANGE.1 - SWITCH_RANGE.0;
+    r[BULB] = 1.0;
+    r[LED] = 1.0;
+    for b in Block::ALL {
+        let o = b.obs_offset();
+        r[o..o + 3].fill(BLOCK_POSITION_SCALE);
+        r[o + 3..o + 5].fill(std::f32::consts::PI);
+        r[o + 5] = std::f32::consts::TAU;
+    }
+    r
+}
+
+/// Metres of block motion that [`scene_natural_ranges`] counts as one full range.
+pub const BLOCK_POSITION_SCALE: f32 = 0.1;
+
 /// Maximum gripper opening (sum of both fingers).
 pub const GRIPPER_MAX_WIDTH: f32 = 0.08;
 
 /// The three blocks of scene D, in `scene_obs` order.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Block {
     Red,

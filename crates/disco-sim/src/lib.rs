@@ -24,7 +24,7 @@ pub mod task;
 
 pub use env::{PlayTable, SimError};
 pub use events::{detect, early_stop, EarlyStop, Event, FirstEvent, FirstEventTracker};
-pub use layout::{Block, ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
+pub use layout::{scene_natural_ranges, Block, ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
 pub use reset::{rng_for, sample_reset};
 pub use state::{BlockPose, Contacts, Proprio, ResetState, SceneObs, Snapshot};
 pub use task::{Side, Task};

@@ -140,6 +140,35 @@ fn samples_target_the_segment_end_and_repeat_its_last_action() {
 }
 
 #[test]
+fn the_scene_normalizer_does_not_stretch_block_wobble_to_full_range() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dataset = play_dataset(&tmp.path().join("play"), 3);
+    let n = DynamicsNormalizers::fit(&dataset, &[0, 1, 2]).unwrap();
+    let stats = &n.scene.input_stats;
+    let natural = disco_sim::scene_natural_ranges();
+    for j in 0..24 {
+        let data_range = stats.max[j] - stats.min[j];
+        let expected = 2.0 / data_range.max(natural[j]);
+        assert!(
+            (n.scene.scale[j] - expected).abs() <= 1e-4 * expected,
+            "dim {j}: scale {} for data range {data_range} and floor {}",
+            n.scene.scale[j],
+            natural[j]
+        );
+    }
+    // Red block roll (dim 9) wobbles far less than a half turn: its scale is the floor's.
+    assert!(stats.max[9] - stats.min[9] < std::f32::consts::PI);
+    assert!((n.scene.scale[9] - 2.0 / std::f32::consts::PI).abs() < 1e-6);
+    // The proprio and action normalizers stay plain limits (the policy's fit).
+    let actions = dataset.require_f32("action").unwrap();
+    let plain = disco_nn::LinearNormalizer::fit_limits(
+        &actions.values[..dataset.episodes()[2].frames().end * 7],
+        7,
+    );
+    assert_eq!(n.action, plain);
+}
+
+#[test]
 fn loss_falls_and_heldout_error_is_reported_against_the_copy_baseline() {
     let tmp = tempfile::tempdir().unwrap();
     let data_dir = tmp.path().join("play");

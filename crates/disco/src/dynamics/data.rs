@@ -15,6 +15,7 @@ use std::path::Path;
 use anyhow::{bail, Result};
 use disco_data::{Dataset, ACTION, OBS_ENV_STATE, OBS_STATE};
 use disco_nn::{LinearNormalizer, TokenLayout};
+use disco_sim::scene_natural_ranges;
 use serde::{Deserialize, Serialize};
 
 use crate::training::read_split;
@@ -27,6 +28,12 @@ pub const ACTION_FEATURE: &str = ACTION;
 /// The dynamics model's three "limits" normalizers, fitted on the training episodes' frames and
 /// stored in every checkpoint (never refitted at load).
 ///
+/// **The scene normalizer has a floor** (a deliberate difference; the reference's latents are
+/// image features and need none): each dimension is normalised over at least its
+/// [`scene_natural_ranges`] range. Plain "limits" stretch block roll and pitch, which wobble
+/// by a few hundredths of a radian, ×35–60 into [−1, 1]; that noise then dominated both the
+/// training loss and the guidance distance, whose targets are this normalised space.
+///
 /// `action` is fitted the same way as the diffusion policy's action normalizer, so on the same
 /// dataset and split the two coincide and the policy's normalised chunks are already in this
 /// model's action space; [`super::ActionMap`] converts when they differ.
@@ -38,9 +45,9 @@ pub struct DynamicsNormalizers {
 }
 
 impl DynamicsNormalizers {
-    /// Fits all three on the frames of `episodes`.
+    /// Fits all three on the frames of `episodes`; the scene must be the playtable's.
     pub fn fit(dataset: &Dataset, episodes: &[usize]) -> Result<Self> {
-        let fit = |name: &str| -> Result<LinearNormalizer> {
+        let rows = |name: &str| -> Result<(Vec<f32>, usize)> {
             let view = dataset.require_f32(name)?;
             let dim = view.dim();
             let mut rows = Vec::new();
@@ -54,12 +61,25 @@ impl DynamicsNormalizers {
                     dataset.root().display()
                 );
             }
+            Ok((rows, dim))
+        };
+        let limits = |name: &str| -> Result<LinearNormalizer> {
+            let (rows, dim) = rows(name)?;
             Ok(LinearNormalizer::fit_limits(&rows, dim))
         };
+        let (scene, dim) = rows(SCENE_FEATURE)?;
+        let natural = scene_natural_ranges();
+        if dim != natural.len() {
+            bail!(
+                "{}: `{SCENE_FEATURE}` is {dim}-D, not the playtable's {}-D scene state",
+                dataset.root().display(),
+                natural.len()
+            );
+        }
         Ok(Self {
-            proprio: fit(PROPRIO_FEATURE)?,
-            scene: fit(SCENE_FEATURE)?,
-            action: fit(ACTION_FEATURE)?,
+            proprio: limits(PROPRIO_FEATURE)?,
+            scene: LinearNormalizer::fit_limits_with_min_range(&scene, dim, &natural),
+            action: limits(ACTION_FEATURE)?,
         })
     }
 }
