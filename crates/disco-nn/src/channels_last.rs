@@ -15,8 +15,8 @@
 //! checkpoints load unchanged. Tests compare against burn's own layers, forward and gradient.
 
 use burn::module::{Module, Param};
-use burn::nn::Initializer;
 use burn::nn::GroupNorm;
+use burn::nn::Initializer;
 use burn::tensor::{Device, Tensor};
 
 use crate::keys::{join_key, KeyMapper, KeyedModule, Layout};
@@ -45,9 +45,24 @@ pub struct ChannelsLastConv1d {
 impl ChannelsLastConv1d {
     /// `Conv1d(c_in, c_out, kernel, stride, padding)` with PyTorch's default initialisation
     /// (weight and bias uniform in ±1/√(c_in·kernel)).
-    pub fn new(c_in: usize, c_out: usize, kernel: usize, stride: usize, padding: usize, device: &Device) -> Self {
+    pub fn new(
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+        device: &Device,
+    ) -> Self {
         let (weight, bias) = init([kernel, c_in, c_out], c_in * kernel, device);
-        Self { weight, bias, stride, pad_left: padding, pad_right: padding, input_dilation: 1, transposed: false }
+        Self {
+            weight,
+            bias,
+            stride,
+            pad_left: padding,
+            pad_right: padding,
+            input_dilation: 1,
+            transposed: false,
+        }
     }
 
     /// `ConvTranspose1d(c_in, c_out, kernel, stride, padding)` (output padding 0) with
@@ -55,11 +70,29 @@ impl ChannelsLastConv1d {
     ///
     /// # Panics
     /// If `padding ≥ kernel`.
-    pub fn transposed(c_in: usize, c_out: usize, kernel: usize, stride: usize, padding: usize, device: &Device) -> Self {
-        assert!(padding < kernel, "ConvTranspose1d: padding {padding} ≥ kernel {kernel}");
+    pub fn transposed(
+        c_in: usize,
+        c_out: usize,
+        kernel: usize,
+        stride: usize,
+        padding: usize,
+        device: &Device,
+    ) -> Self {
+        assert!(
+            padding < kernel,
+            "ConvTranspose1d: padding {padding} ≥ kernel {kernel}"
+        );
         let (weight, bias) = init([kernel, c_in, c_out], c_out * kernel, device);
         let pad = kernel - 1 - padding;
-        Self { weight, bias, stride: 1, pad_left: pad, pad_right: pad, input_dilation: stride, transposed: true }
+        Self {
+            weight,
+            bias,
+            stride: 1,
+            pad_left: pad,
+            pad_right: pad,
+            input_dilation: stride,
+            transposed: true,
+        }
     }
 
     /// `[B, T, C_in]` → `[B, T_out, C_out]`: `T_out = (T + 2p − K)/s + 1`, or
@@ -68,9 +101,15 @@ impl ChannelsLastConv1d {
         let x = dilate_steps(x, self.input_dilation);
         let [batch, steps, c_in] = x.dims();
         let [k, c_w, c_out] = self.weight.dims();
-        assert_eq!(c_in, c_w, "ChannelsLastConv1d: input has {c_in} channels, the kernel {c_w}");
+        assert_eq!(
+            c_in, c_w,
+            "ChannelsLastConv1d: input has {c_in} channels, the kernel {c_w}"
+        );
         let (s, padded) = (self.stride, steps + self.pad_left + self.pad_right);
-        assert!(padded >= k, "ChannelsLastConv1d: {steps} steps are too short for kernel {k}");
+        assert!(
+            padded >= k,
+            "ChannelsLastConv1d: {steps} steps are too short for kernel {k}"
+        );
         let out_steps = (padded - k) / s + 1;
         // Each tap reads `s · out_steps` steps from its start (see `window`).
         let extra = (k - 1 + s * out_steps).saturating_sub(padded);
@@ -89,7 +128,11 @@ impl ChannelsLastConv1d {
 
 impl KeyedModule for ChannelsLastConv1d {
     fn map_keys<M: KeyMapper>(mut self, prefix: &str, mapper: &mut M) -> Self {
-        let layout = if self.transposed { Layout::FlippedKernelMajor } else { Layout::KernelMajor };
+        let layout = if self.transposed {
+            Layout::FlippedKernelMajor
+        } else {
+            Layout::KernelMajor
+        };
         self.weight = mapper.map(&join_key(prefix, "weight"), layout, self.weight);
         self.bias = mapper.map(&join_key(prefix, "bias"), Layout::Same, self.bias);
         self
@@ -99,8 +142,14 @@ impl KeyedModule for ChannelsLastConv1d {
 /// Weight `[K, C_in, C_out]` and bias `[C_out]`, uniform in ±1/√fan_in (PyTorch's default;
 /// the values are independent draws, so the layout does not change the distribution).
 fn init(shape: [usize; 3], fan_in: usize, device: &Device) -> (Param<Tensor<3>>, Param<Tensor<1>>) {
-    let init = Initializer::KaimingUniform { gain: 1.0 / 3f64.sqrt(), fan_out_only: false };
-    (init.init_with(shape, Some(fan_in), None, device), init.init_with([shape[2]], Some(fan_in), None, device))
+    let init = Initializer::KaimingUniform {
+        gain: 1.0 / 3f64.sqrt(),
+        fan_out_only: false,
+    };
+    (
+        init.init_with(shape, Some(fan_in), None, device),
+        init.init_with([shape[2]], Some(fan_in), None, device),
+    )
 }
 
 /// GroupNorm over `x` `[B, T, C]`: statistics per sample and group of `C / groups`
@@ -219,14 +268,21 @@ mod tests {
         assert_eq!(y_ours.dims(), y_ref.dims());
         assert_close("output", values(y_ours.clone()), values(y_ref.clone()));
         let (g_ours, g_ref) = (project(y_ours).backward(), project(y_ref).backward());
-        assert_close("input gradient", values(x.grad(&g_ours).unwrap()), values(x.grad(&g_ref).unwrap()));
+        assert_close(
+            "input gradient",
+            values(x.grad(&g_ours).unwrap()),
+            values(x.grad(&g_ref).unwrap()),
+        );
         (g_ours, g_ref)
     }
 
     /// Our layer loaded with a PyTorch-layout kernel and bias.
     fn load(layer: ChannelsLastConv1d, weight: Tensor<3>, bias: Tensor<1>) -> ChannelsLastConv1d {
         let mut tensors = TensorMap::new();
-        tensors.insert("weight", HostTensor::new(weight.dims().to_vec(), values(weight)));
+        tensors.insert(
+            "weight",
+            HostTensor::new(weight.dims().to_vec(), values(weight)),
+        );
         tensors.insert("bias", HostTensor::new(bias.dims().to_vec(), values(bias)));
         load_keyed(layer, &tensors, "", KeyNaming::Original).unwrap()
     }
@@ -241,18 +297,37 @@ mod tests {
     #[test]
     fn conv1d_matches_burn_forward_and_gradient() {
         let device = Device::flex().autodiff();
-        for (c_in, c_out, k, stride, pad, steps) in
-            [(7, 16, 5, 1, 2, 16), (16, 16, 3, 2, 1, 8), (16, 4, 1, 1, 0, 4), (3, 5, 3, 2, 1, 7)]
-        {
+        for (c_in, c_out, k, stride, pad, steps) in [
+            (7, 16, 5, 1, 2, 16),
+            (16, 16, 3, 2, 1, 8),
+            (16, 4, 1, 1, 0, 4),
+            (3, 5, 3, 2, 1, 7),
+        ] {
             let burn_conv = Conv1dConfig::new(c_in, c_out, k)
                 .with_stride(stride)
                 .with_padding(PaddingConfig1d::Explicit(pad, pad))
                 .init(&device);
             let bias = burn_conv.bias.as_ref().unwrap().val();
-            let ours = load(ChannelsLastConv1d::new(c_in, c_out, k, stride, pad, &device), burn_conv.weight.val(), bias.clone());
-            let (g_ours, g_ref) = compare([3, steps, c_in], |x| ours.forward(x), |x| burn_conv.forward(x));
-            assert_close("kernel gradient", torch_weight_grad(&ours, &g_ours), values(burn_conv.weight.val().grad(&g_ref).unwrap()));
-            assert_close("bias gradient", values(ours.bias.val().grad(&g_ours).unwrap()), values(bias.grad(&g_ref).unwrap()));
+            let ours = load(
+                ChannelsLastConv1d::new(c_in, c_out, k, stride, pad, &device),
+                burn_conv.weight.val(),
+                bias.clone(),
+            );
+            let (g_ours, g_ref) = compare(
+                [3, steps, c_in],
+                |x| ours.forward(x),
+                |x| burn_conv.forward(x),
+            );
+            assert_close(
+                "kernel gradient",
+                torch_weight_grad(&ours, &g_ours),
+                values(burn_conv.weight.val().grad(&g_ref).unwrap()),
+            );
+            assert_close(
+                "bias gradient",
+                values(ours.bias.val().grad(&g_ours).unwrap()),
+                values(bias.grad(&g_ref).unwrap()),
+            );
         }
     }
 
@@ -265,10 +340,23 @@ mod tests {
                 .with_padding(pad)
                 .init(&device);
             let bias = burn_conv.bias.as_ref().unwrap().val();
-            let ours = load(ChannelsLastConv1d::transposed(c, c + 1, k, stride, pad, &device), burn_conv.weight.val(), bias.clone());
-            let (g_ours, g_ref) = compare([2, steps, c], |x| ours.forward(x), |x| burn_conv.forward(x));
-            assert_close("kernel gradient", torch_weight_grad(&ours, &g_ours), values(burn_conv.weight.val().grad(&g_ref).unwrap()));
-            assert_close("bias gradient", values(ours.bias.val().grad(&g_ours).unwrap()), values(bias.grad(&g_ref).unwrap()));
+            let ours = load(
+                ChannelsLastConv1d::transposed(c, c + 1, k, stride, pad, &device),
+                burn_conv.weight.val(),
+                bias.clone(),
+            );
+            let (g_ours, g_ref) =
+                compare([2, steps, c], |x| ours.forward(x), |x| burn_conv.forward(x));
+            assert_close(
+                "kernel gradient",
+                torch_weight_grad(&ours, &g_ours),
+                values(burn_conv.weight.val().grad(&g_ref).unwrap()),
+            );
+            assert_close(
+                "bias gradient",
+                values(ours.bias.val().grad(&g_ours).unwrap()),
+                values(bias.grad(&g_ref).unwrap()),
+            );
         }
     }
 
@@ -278,7 +366,11 @@ mod tests {
         let norm = GroupNormConfig::new(4, 16).init(&device);
         let (g_ours, g_ref) = compare([3, 8, 16], |x| group_norm(x, &norm), |x| norm.forward(x));
         for p in [norm.gamma.as_ref().unwrap(), norm.beta.as_ref().unwrap()] {
-            assert_close("affine gradient", values(p.val().grad(&g_ours).unwrap()), values(p.val().grad(&g_ref).unwrap()));
+            assert_close(
+                "affine gradient",
+                values(p.val().grad(&g_ours).unwrap()),
+                values(p.val().grad(&g_ref).unwrap()),
+            );
         }
     }
 }

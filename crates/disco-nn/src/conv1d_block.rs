@@ -1,9 +1,9 @@
 //! `Conv1dBlock`: Conv1d → GroupNorm → Mish, the U-Net's basic unit.
 
+use crate::mish::mish;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig};
-use crate::mish::mish;
 use burn::tensor::{Device, Tensor};
 
 use crate::channels_last::{self, ChannelsLastConv1d};
@@ -37,7 +37,14 @@ impl Conv1dBlockConfig {
         );
         let pad = self.kernel_size / 2;
         Conv1dBlock {
-            conv: ChannelsLastConv1d::new(self.channels_in, self.channels_out, self.kernel_size, 1, pad, device),
+            conv: ChannelsLastConv1d::new(
+                self.channels_in,
+                self.channels_out,
+                self.kernel_size,
+                1,
+                pad,
+                device,
+            ),
             norm: GroupNormConfig::new(self.n_groups, self.channels_out).init(device),
         }
     }

@@ -48,7 +48,9 @@ impl Layout {
             Layout::Same => (0..dims.iter().product()).collect(),
             Layout::Transposed => {
                 let (rows, cols) = (dims[0], dims[1]);
-                (0..rows * cols).map(|i| (i % cols) * rows + i / cols).collect()
+                (0..rows * cols)
+                    .map(|i| (i % cols) * rows + i / cols)
+                    .collect()
             }
             Layout::KernelMajor | Layout::FlippedKernelMajor => {
                 let (k, c_in, c_out) = (dims[0], dims[1], dims[2]);
@@ -73,7 +75,11 @@ impl Layout {
     fn from_torch(self, torch: &[f32], dims: &[usize]) -> Vec<f32> {
         match self {
             Layout::Same => torch.to_vec(),
-            _ => self.torch_index(dims).into_iter().map(|t| torch[t]).collect(),
+            _ => self
+                .torch_index(dims)
+                .into_iter()
+                .map(|t| torch[t])
+                .collect(),
         }
     }
 

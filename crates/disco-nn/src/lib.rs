@@ -13,13 +13,13 @@
 
 pub mod channels_last;
 mod conv1d_block;
-mod mish;
 mod ddim;
 mod ddpm;
 mod dynamics;
 mod ema;
 mod error;
 pub mod keys;
+mod mish;
 mod noise_schedule;
 mod normalizer;
 mod resample;

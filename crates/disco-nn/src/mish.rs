@@ -28,15 +28,38 @@ mod tests {
         let x = Tensor::<1>::from_data(TensorData::new(xs, [n]), &device).require_grad();
         let ours = mish(x.clone());
         let reference = burn::tensor::activation::mish(x.clone());
-        let (a, b) = (ours.clone().into_data().try_into_vec_as::<f32>().unwrap(), reference.clone().into_data().try_into_vec_as::<f32>().unwrap());
+        let (a, b) = (
+            ours.clone().into_data().try_into_vec_as::<f32>().unwrap(),
+            reference
+                .clone()
+                .into_data()
+                .try_into_vec_as::<f32>()
+                .unwrap(),
+        );
         for (i, (p, q)) in a.iter().zip(&b).enumerate() {
-            assert!((p - q).abs() <= 2e-6 * (1.0 + q.abs()), "x #{i}: {p} vs {q}");
+            assert!(
+                (p - q).abs() <= 2e-6 * (1.0 + q.abs()),
+                "x #{i}: {p} vs {q}"
+            );
         }
         let (ga, gb) = (ours.sum().backward(), reference.sum().backward());
-        let ga = x.grad(&ga).unwrap().into_data().try_into_vec_as::<f32>().unwrap();
-        let gb = x.grad(&gb).unwrap().into_data().try_into_vec_as::<f32>().unwrap();
+        let ga = x
+            .grad(&ga)
+            .unwrap()
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .unwrap();
+        let gb = x
+            .grad(&gb)
+            .unwrap()
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .unwrap();
         for (i, (p, q)) in ga.iter().zip(&gb).enumerate() {
-            assert!((p - q).abs() <= 1e-5 * (1.0 + q.abs()), "gradient at x #{i}: {p} vs {q}");
+            assert!(
+                (p - q).abs() <= 1e-5 * (1.0 + q.abs()),
+                "gradient at x #{i}: {p} vs {q}"
+            );
         }
     }
 }

@@ -47,8 +47,9 @@ impl ConditionalResidualBlock1DConfig {
             block1: block(self.channels_in),
             block2: block(self.channels_out),
             cond_linear: LinearConfig::new(self.cond_dim, cond_channels).init(device),
-            residual_conv: (self.channels_in != self.channels_out)
-                .then(|| ChannelsLastConv1d::new(self.channels_in, self.channels_out, 1, 1, 0, device)),
+            residual_conv: (self.channels_in != self.channels_out).then(|| {
+                ChannelsLastConv1d::new(self.channels_in, self.channels_out, 1, 1, 0, device)
+            }),
             channels_out: self.channels_out,
             cond_predict_scale: self.cond_predict_scale,
         }

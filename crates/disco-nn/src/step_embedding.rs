@@ -1,8 +1,8 @@
 //! The diffusion-step encoder: a sinusoidal embedding of the timestep followed by an MLP.
 
+use crate::mish::mish;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use crate::mish::mish;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::keys::{join_key, KeyMapper, KeyedModule};

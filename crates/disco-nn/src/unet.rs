@@ -1,9 +1,9 @@
 //! `ConditionalUnet1D`: the diffusion policy's noise-prediction network, weight-compatible with
 //! the reference (`diffusion_policy/model/diffusion/conditional_unet1d.py`).
 
+use crate::mish::mish;
 use burn::config::Config;
 use burn::module::Module;
-use crate::mish::mish;
 use burn::tensor::{Device, Tensor};
 
 use crate::channels_last::ChannelsLastConv1d;

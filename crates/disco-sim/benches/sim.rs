@@ -14,12 +14,20 @@ use disco_sim::reset::{rng_for, sample_reset};
 fn cpu_name() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
         .unwrap_or_else(|| "unknown CPU".into())
 }
 
 fn main() {
-    println!("machine: {} ({} logical cores), single thread", cpu_name(), std::thread::available_parallelism().map_or(1, |n| n.get()));
+    println!(
+        "machine: {} ({} logical cores), single thread",
+        cpu_name(),
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
 
     let reset = sample_reset(None, &mut rng_for(0, 0));
     let mut env = PlayTable::new(&reset);
@@ -29,7 +37,10 @@ fn main() {
         env.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap();
     }
     let idle = n as f64 / t0.elapsed().as_secs_f64();
-    println!("idle gripper:    {idle:8.0} control steps/s ({:.0} physics steps/s)", idle * 8.0);
+    println!(
+        "idle gripper:    {idle:8.0} control steps/s ({:.0} physics steps/s)",
+        idle * 8.0
+    );
 
     let cfg = PlayConfig::default();
     let t0 = Instant::now();
@@ -54,6 +65,9 @@ fn main() {
             }
             renderer.render_into(&env, &cam, &mut img);
         }
-        println!("render {name}: {:6.2} ms/frame", t0.elapsed().as_secs_f64() * 1e3 / frames as f64);
+        println!(
+            "render {name}: {:6.2} ms/frame",
+            t0.elapsed().as_secs_f64() * 1e3 / frames as f64
+        );
     }
 }

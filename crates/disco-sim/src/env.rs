@@ -7,7 +7,10 @@
 use rapier3d::prelude::*;
 
 use crate::geometry;
-use crate::layout::{self, Block, ACTION_DIM, BUTTON_TRIGGER, MAX_REL_ORN, MAX_REL_POS, SCENE_DIM, SUBSTEPS, SWITCH_TRIGGER};
+use crate::layout::{
+    self, Block, ACTION_DIM, BUTTON_TRIGGER, MAX_REL_ORN, MAX_REL_POS, SCENE_DIM, SUBSTEPS,
+    SWITCH_TRIGGER,
+};
 use crate::robot::{self, GripperConfig};
 use crate::scene::Scene;
 use crate::state::{Proprio, ResetState, SceneObs, Snapshot};
@@ -91,8 +94,10 @@ impl PlayTable {
         let prev_pos = self.target_pos;
         let prev_rot = robot::quat_from_euler(self.target_euler);
         let delta = Vector::new(a[0], a[1], a[2]) * MAX_REL_POS;
-        self.target_pos = (self.target_pos + delta)
-            .clamp(Vector::from_array(WORKSPACE_MIN), Vector::from_array(WORKSPACE_MAX));
+        self.target_pos = (self.target_pos + delta).clamp(
+            Vector::from_array(WORKSPACE_MIN),
+            Vector::from_array(WORKSPACE_MAX),
+        );
         for i in 0..3 {
             self.target_euler[i] += a[3 + i] * MAX_REL_ORN;
         }
@@ -110,7 +115,8 @@ impl PlayTable {
         let angvel = rel.to_scaled_axis() / dt_control;
         for k in 1..=SUBSTEPS {
             let t = k as f32 / SUBSTEPS as f32;
-            let target = Pose::from_parts(prev_pos.lerp(self.target_pos, t), prev_rot.slerp(rot, t));
+            let target =
+                Pose::from_parts(prev_pos.lerp(self.target_pos, t), prev_rot.slerp(rot, t));
             g.drive(&mut self.scene.world, &self.cfg, &target, vel, angvel);
             self.scene.world.step();
         }
@@ -134,13 +140,16 @@ impl PlayTable {
         self.scene.joint_value(&self.scene.door, &geometry::DOOR)
     }
     pub fn drawer(&self) -> f32 {
-        self.scene.joint_value(&self.scene.drawer, &geometry::DRAWER)
+        self.scene
+            .joint_value(&self.scene.drawer, &geometry::DRAWER)
     }
     pub fn button(&self) -> f32 {
-        self.scene.joint_value(&self.scene.button, &geometry::BUTTON)
+        self.scene
+            .joint_value(&self.scene.button, &geometry::BUTTON)
     }
     pub fn switch(&self) -> f32 {
-        self.scene.joint_value(&self.scene.switch, &geometry::SWITCH)
+        self.scene
+            .joint_value(&self.scene.switch, &geometry::SWITCH)
     }
 
     /// CALVIN `scene_obs`.
@@ -174,7 +183,16 @@ impl PlayTable {
         let e = robot::euler_from_quat(pose.rotation);
         let roll = e[0].rem_euclid(std::f32::consts::TAU);
         let t = pose.translation;
-        Proprio([t.x, t.y, t.z, roll, e[1], e[2], g.width(&self.scene.world), self.gripper_action])
+        Proprio([
+            t.x,
+            t.y,
+            t.z,
+            roll,
+            e[1],
+            e[2],
+            g.width(&self.scene.world),
+            self.gripper_action,
+        ])
     }
 
     /// Scene state, proprio and block contacts at this instant.

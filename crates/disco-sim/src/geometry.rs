@@ -59,7 +59,10 @@ pub const PLANK: BoxSpec = bx([-0.42, 0.02, 0.42], [0.20, 0.16, DESK_TOP_Z]);
 pub const FLOOR: BoxSpec = bx([-3.0, -3.0, -0.1], [3.0, 3.0, 0.0]);
 
 /// LED (fixed, coloured by state) on the cabinet roof.
-pub const LED_BOX: BoxSpec = bx([-0.20, 0.152, CABINET_TOP_Z], [-0.04, 0.168, CABINET_TOP_Z + 0.04]);
+pub const LED_BOX: BoxSpec = bx(
+    [-0.20, 0.152, CABINET_TOP_Z],
+    [-0.04, 0.168, CABINET_TOP_Z + 0.04],
+);
 /// Lightbulb: cylinder radius and half height, centre.
 pub const BULB_RADIUS: f32 = 0.028;
 pub const BULB_HALF_HEIGHT: f32 = 0.025;

@@ -80,7 +80,11 @@ const CATEGORIES: [&[Task]; 6] = [
     &[Task::SwitchOn, Task::SwitchOff],
     &[Task::DrawerOpen, Task::DrawerClose],
     &[Task::DoorLeft, Task::DoorRight],
-    &[Task::Lift(crate::Block::Red), Task::Lift(crate::Block::Blue), Task::Lift(crate::Block::Pink)],
+    &[
+        Task::Lift(crate::Block::Red),
+        Task::Lift(crate::Block::Blue),
+        Task::Lift(crate::Block::Pink),
+    ],
     &[
         Task::Push(crate::Block::Red, crate::task::Side::Left),
         Task::Push(crate::Block::Red, crate::task::Side::Right),
@@ -108,7 +112,11 @@ impl Recorder {
                 Some(t) if t.success(&self.seg_snapshot, &now) => t.name(),
                 _ => OTHER,
             };
-            self.ep.segments.push(Segment { start: self.seg_start, end: self.ep.len(), label: label.to_string() });
+            self.ep.segments.push(Segment {
+                start: self.seg_start,
+                end: self.ep.len(),
+                label: label.to_string(),
+            });
         }
         self.seg_start = self.ep.len();
         self.seg_snapshot = now;
@@ -130,7 +138,9 @@ impl Recorder {
                 cut = true;
             }
             let proprio = env.proprio();
-            let Some(a) = script.act(env.target(), &proprio, rng) else { return Ok(()) };
+            let Some(a) = script.act(env.target(), &proprio, rng) else {
+                return Ok(());
+            };
             self.ep.proprio.push(proprio);
             self.ep.scene.push(env.scene_obs());
             self.ep.action.push(a);
@@ -150,7 +160,11 @@ pub fn play_episode(cfg: &PlayConfig, seed: u64, index: u64) -> Result<PlayEpiso
     let mut rng = rng_for(seed, index);
     let reset = sample_reset(None, &mut rng);
     let mut env = PlayTable::new(&reset);
-    let mut rec = Recorder { ep: PlayEpisode::default(), seg_start: 0, seg_snapshot: env.snapshot() };
+    let mut rec = Recorder {
+        ep: PlayEpisode::default(),
+        seg_start: 0,
+        seg_snapshot: env.snapshot(),
+    };
     let mut last_task = None;
     for _ in 0..cfg.skills_per_episode {
         if rng.random_bool(cfg.free_motion_prob) {
@@ -158,8 +172,11 @@ pub fn play_episode(cfg: &PlayConfig, seed: u64, index: u64) -> Result<PlayEpiso
         }
         let snap = env.snapshot();
         let category = CATEGORIES[rng.random_range(0..CATEGORIES.len())];
-        let feasible: Vec<Task> =
-            category.iter().copied().filter(|t| t.feasible(&snap.scene)).collect();
+        let feasible: Vec<Task> = category
+            .iter()
+            .copied()
+            .filter(|t| t.feasible(&snap.scene))
+            .collect();
         let r: f64 = rng.random();
         let extent = if r < cfg.abandon_fraction {
             Extent::Abandon

@@ -770,8 +770,8 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     use super::*;
-    use crate::state::{BlockPose, ResetState, NEUTRAL_EULER};
     use crate::geometry;
+    use crate::state::{BlockPose, ResetState, NEUTRAL_EULER};
 
     /// Blocks in clear view on the desk top, away from the static camera's centre ray; the tool
     /// high above the front of the desk.

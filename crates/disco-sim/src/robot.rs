@@ -139,13 +139,21 @@ pub fn build(
             .local_anchor2(Vector::ZERO)
             .limits([0.0, GRIPPER_MAX_WIDTH * 0.5])
             .motor_model(MotorModel::ForceBased)
-            .motor_position(GRIPPER_MAX_WIDTH * 0.5, cfg.finger_stiffness, cfg.finger_damping)
+            .motor_position(
+                GRIPPER_MAX_WIDTH * 0.5,
+                cfg.finger_stiffness,
+                cfg.finger_damping,
+            )
             .motor_max_force(cfg.open_force)
             .contacts_enabled(false);
         finger_joints[i] = world.impulse_joints.insert(hand, finger, joint, true);
         fingers[i] = finger;
     }
-    GripperBodies { hand, fingers, finger_joints }
+    GripperBodies {
+        hand,
+        fingers,
+        finger_joints,
+    }
 }
 
 impl GripperBodies {
@@ -239,7 +247,9 @@ mod tests {
         for i in 0..3 {
             assert!((back[i] - e[i]).abs() < 1e-5);
         }
-        let manual = Rotation::from_rotation_z(e[2]) * Rotation::from_rotation_y(e[1]) * Rotation::from_rotation_x(e[0]);
+        let manual = Rotation::from_rotation_z(e[2])
+            * Rotation::from_rotation_y(e[1])
+            * Rotation::from_rotation_x(e[0]);
         assert!(manual.dot(quat_from_euler(e)).abs() > 1.0 - 1e-6);
     }
 }

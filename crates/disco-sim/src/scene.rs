@@ -152,7 +152,10 @@ fn articulated(
 ) -> Articulated {
     let body = world.bodies.insert(
         RigidBodyBuilder::dynamic()
-            .pose(Pose::from_parts(v(geometry::joint_position(spec, q)), rotation))
+            .pose(Pose::from_parts(
+                v(geometry::joint_position(spec, q)),
+                rotation,
+            ))
             .gravity_scale(0.0),
     );
     let density_mass = spec.mass / colliders.len() as f32;
@@ -242,7 +245,11 @@ impl Scene {
         let drawer_parts: Vec<ColliderBuilder> = geometry::DRAWER_PARTS
             .iter()
             .map(|b| drawer_box(b, Part::Drawer))
-            .chain(geometry::DRAWER_HANDLE.iter().map(|b| drawer_box(b, Part::DrawerHandle)))
+            .chain(
+                geometry::DRAWER_HANDLE
+                    .iter()
+                    .map(|b| drawer_box(b, Part::DrawerHandle)),
+            )
             .collect();
         let drawer = articulated(
             &mut world,
@@ -259,9 +266,11 @@ impl Scene {
             &geometry::BUTTON,
             0.0,
             Rotation::IDENTITY,
-            &[ColliderBuilder::cylinder(geometry::BUTTON_HALF_HEIGHT, geometry::BUTTON_RADIUS)
-                .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
-                .user_data(Part::Button as u128)],
+            &[
+                ColliderBuilder::cylinder(geometry::BUTTON_HALF_HEIGHT, geometry::BUTTON_RADIUS)
+                    .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
+                    .user_data(Part::Button as u128),
+            ],
             true,
         );
         let s = geometry::SWITCH_HALF;
@@ -282,9 +291,16 @@ impl Scene {
             let size = b.size();
             let body = world.bodies.insert(
                 RigidBodyBuilder::dynamic()
-                    .pose(Pose::from_parts(v(pose.pos), Rotation::from_rotation_z(pose.yaw)))
+                    .pose(Pose::from_parts(
+                        v(pose.pos),
+                        Rotation::from_rotation_z(pose.yaw),
+                    ))
                     // CALVIN's block URDFs: 1 kg with inertia diag(1, 1, 1) (unrealistic, faithful).
-                    .additional_mass_properties(MassProperties::new(Vector::ZERO, 1.0, Vector::ONE)),
+                    .additional_mass_properties(MassProperties::new(
+                        Vector::ZERO,
+                        1.0,
+                        Vector::ONE,
+                    )),
             );
             block_colliders[b.index()] = world.colliders.insert_with_parent(
                 ColliderBuilder::cuboid(size[0] * 0.5, size[1] * 0.5, size[2] * 0.5)
@@ -300,16 +316,35 @@ impl Scene {
         }
 
         let tcp = Pose::from_parts(v(reset.tcp_pos), robot::quat_from_euler(reset.tcp_euler));
-        let width = if reset.gripper_open { crate::layout::GRIPPER_MAX_WIDTH } else { 0.0 };
-        let gripper =
-            robot::build(&mut world, gripper_cfg, tcp, width, groups(G_ROBOT), Part::Robot as u128);
+        let width = if reset.gripper_open {
+            crate::layout::GRIPPER_MAX_WIDTH
+        } else {
+            0.0
+        };
+        let gripper = robot::build(
+            &mut world,
+            gripper_cfg,
+            tcp,
+            width,
+            groups(G_ROBOT),
+            Part::Robot as u128,
+        );
         gripper.command_fingers(&mut world, gripper_cfg, reset.gripper_open);
 
         // One 1/240 s physics step computes the contacts of the initial condition, which task
         // predicates compare against. (`detect_collisions` alone leaves rapier 0.36's
         // freshly inserted bodies in a state the next `step` resolves violently.)
         world.step();
-        Scene { world, door, drawer, button, switch, blocks, block_colliders, gripper }
+        Scene {
+            world,
+            door,
+            drawer,
+            button,
+            switch,
+            blocks,
+            block_colliders,
+            gripper,
+        }
     }
 
     /// Joint value of an articulated part: its displacement from the q = 0 origin along the
@@ -332,7 +367,11 @@ impl Scene {
             if !touching {
                 continue;
             }
-            let other = if pair.collider1 == me { pair.collider2 } else { pair.collider1 };
+            let other = if pair.collider1 == me {
+                pair.collider2
+            } else {
+                pair.collider1
+            };
             if let Some(c) = self.world.colliders.get(other) {
                 flags |= Part::from_user_data(c.user_data).contact_flag();
             }

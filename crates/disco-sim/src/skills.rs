@@ -11,7 +11,9 @@ use rand::Rng;
 use rand_distr::{Distribution, Normal};
 
 use crate::geometry;
-use crate::layout::{Block, ACTION_DIM, DOOR_RANGE, DRAWER_RANGE, MAX_REL_ORN, MAX_REL_POS, SWITCH_RANGE};
+use crate::layout::{
+    Block, ACTION_DIM, DOOR_RANGE, DRAWER_RANGE, MAX_REL_ORN, MAX_REL_POS, SWITCH_RANGE,
+};
 use crate::state::{Proprio, Snapshot, NEUTRAL_EULER};
 use crate::task::{footprint_half_extents, Task};
 
@@ -75,7 +77,13 @@ pub const MAX_SCRIPT_STEPS: u32 = 400;
 
 impl Script {
     pub fn new(waypoints: Vec<Waypoint>, noise: f32) -> Self {
-        Script { waypoints, index: 0, held: 0, noise, steps: 0 }
+        Script {
+            waypoints,
+            index: 0,
+            held: 0,
+            noise,
+            steps: 0,
+        }
     }
 
     pub fn waypoints(&self) -> &[Waypoint] {
@@ -84,7 +92,9 @@ impl Script {
 
     /// True once the waypoint that ends the behaviour (if any) has been completed.
     pub fn behaviour_done(&self) -> bool {
-        self.waypoints[..self.index.min(self.waypoints.len())].iter().any(|w| w.ends_behaviour)
+        self.waypoints[..self.index.min(self.waypoints.len())]
+            .iter()
+            .any(|w| w.ends_behaviour)
     }
 
     pub fn is_done(&self) -> bool {
@@ -150,13 +160,23 @@ impl Style {
         Style {
             speed: rng.random_range(0.5..1.0),
             slow: rng.random_range(0.3..0.5),
-            jitter: [rng.random_range(-0.006..0.006), rng.random_range(-0.006..0.006)],
+            jitter: [
+                rng.random_range(-0.006..0.006),
+                rng.random_range(-0.006..0.006),
+            ],
         }
     }
 }
 
 fn wp(pos: [f32; 3], yaw: f32, open: bool, speed: f32, hold: u32) -> Waypoint {
-    Waypoint { pos, yaw, open, speed, hold, ends_behaviour: false }
+    Waypoint {
+        pos,
+        yaw,
+        open,
+        speed,
+        hold,
+        ends_behaviour: false,
+    }
 }
 
 /// Marks the last waypoint pushed so far as the end of the behaviour.
@@ -209,7 +229,13 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
             if task == Task::SwitchOn {
                 let face_y = c[1] - half[1];
                 let touch = [x, face_y - 0.010, c[2]];
-                w.push(wp([x, face_y - 0.05, c[2] + 0.02], yaw0, false, st.speed, 0));
+                w.push(wp(
+                    [x, face_y - 0.05, c[2] + 0.02],
+                    yaw0,
+                    false,
+                    st.speed,
+                    0,
+                ));
                 w.push(wp([x, face_y - 0.03, c[2]], yaw0, false, st.speed, 1));
                 if !abandon {
                     w.push(wp(touch, yaw0, false, st.slow, 1));
@@ -217,9 +243,21 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                     let pushed = [x, touch[1] + axis[1] * d + 0.004, touch[2] + axis[2] * d];
                     w.push(wp(pushed, yaw0, false, st.slow, 2));
                     end_behaviour(&mut w);
-                    w.push(wp([x, pushed[1] - 0.06, pushed[2] + 0.01], yaw0, false, st.speed, 0));
+                    w.push(wp(
+                        [x, pushed[1] - 0.06, pushed[2] + 0.01],
+                        yaw0,
+                        false,
+                        st.speed,
+                        0,
+                    ));
                 } else {
-                    w.push(wp([x, face_y - 0.08, c[2] + 0.03], yaw0, false, st.speed, 0));
+                    w.push(wp(
+                        [x, face_y - 0.08, c[2] + 0.03],
+                        yaw0,
+                        false,
+                        st.speed,
+                        0,
+                    ));
                 }
             } else {
                 let top = c[2] + half[2];
@@ -232,7 +270,13 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                     let pushed = [x, over[1] - axis[1] * d, over[2] - axis[2] * d - 0.004];
                     w.push(wp(pushed, yaw0, false, st.slow, 2));
                     end_behaviour(&mut w);
-                    w.push(wp([x, pushed[1] - 0.05, pushed[2] + 0.05], yaw0, false, st.speed, 0));
+                    w.push(wp(
+                        [x, pushed[1] - 0.05, pushed[2] + 0.05],
+                        yaw0,
+                        false,
+                        st.speed,
+                        0,
+                    ));
                 } else {
                     w.push(wp([x, c[1] - 0.08, top + 0.07], yaw0, false, st.speed, 0));
                 }
@@ -304,11 +348,29 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
             if !abandon {
                 w.push(wp([start, y, BLOCK_Z], yaw0, false, st.slow, 1));
                 let travel = frac(0.15) + 0.025;
-                w.push(wp([start + sign * travel, y, BLOCK_Z], yaw0, false, st.slow, 1));
+                w.push(wp(
+                    [start + sign * travel, y, BLOCK_Z],
+                    yaw0,
+                    false,
+                    st.slow,
+                    1,
+                ));
                 end_behaviour(&mut w);
-                w.push(wp([start + sign * (travel - 0.02), y, CRUISE_Z], yaw0, false, st.speed, 0));
+                w.push(wp(
+                    [start + sign * (travel - 0.02), y, CRUISE_Z],
+                    yaw0,
+                    false,
+                    st.speed,
+                    0,
+                ));
             } else {
-                w.push(wp([start - sign * 0.05, y, CRUISE_Z + 0.02], yaw0, false, st.speed, 0));
+                w.push(wp(
+                    [start - sign * 0.05, y, CRUISE_Z + 0.02],
+                    yaw0,
+                    false,
+                    st.speed,
+                    0,
+                ));
             }
         }
         Task::Lift(b) => {
@@ -330,7 +392,13 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
                 w.push(wp([px, py, BLOCK_Z + 0.004], yaw, true, st.slow, 6));
                 w.push(wp([px, py, CRUISE_Z], yaw, true, st.speed, 0));
             } else {
-                w.push(wp([px + 0.05, py - 0.05, CRUISE_Z + 0.02], yaw, true, st.speed, 0));
+                w.push(wp(
+                    [px + 0.05, py - 0.05, CRUISE_Z + 0.02],
+                    yaw,
+                    true,
+                    st.speed,
+                    0,
+                ));
             }
         }
     }
@@ -341,7 +409,11 @@ pub fn plan(task: Task, snap: &Snapshot, extent: Extent, rng: &mut impl Rng) -> 
 /// Fingers separate along (sin ψ, −cos ψ) and a block's local y is (−sin β, cos β), so ψ = β
 /// modulo π (modulo π/2 for the cube).
 fn grasp_yaw(b: Block, block_yaw: f32, current: f32) -> f32 {
-    let period = if b == Block::Blue { std::f32::consts::FRAC_PI_2 } else { std::f32::consts::PI };
+    let period = if b == Block::Blue {
+        std::f32::consts::FRAC_PI_2
+    } else {
+        std::f32::consts::PI
+    };
     let k = ((current - block_yaw) / period).round();
     block_yaw + k * period
 }
@@ -370,5 +442,8 @@ pub fn free_motion(rng: &mut impl Rng) -> Script {
     ];
     let yaw = NEUTRAL_EULER[2] + rng.random_range(-0.15..0.15);
     let open = rng.random_bool(0.7);
-    Script::new(vec![wp(pos, yaw, open, rng.random_range(0.4..1.0), 2)], ACTION_NOISE)
+    Script::new(
+        vec![wp(pos, yaw, open, rng.random_range(0.4..1.0), 2)],
+        ACTION_NOISE,
+    )
 }

@@ -16,9 +16,18 @@ fn base_reset() -> ResetState {
         switch: 0.0,
         led: false,
         blocks: [
-            BlockPose { pos: [0.05, -0.12, 0.46], yaw: 1.57 },
-            BlockPose { pos: [0.23, -0.12, 0.46], yaw: 0.0 },
-            BlockPose { pos: [-0.25, 0.10, 0.46], yaw: 1.57 },
+            BlockPose {
+                pos: [0.05, -0.12, 0.46],
+                yaw: 1.57,
+            },
+            BlockPose {
+                pos: [0.23, -0.12, 0.46],
+                yaw: 0.0,
+            },
+            BlockPose {
+                pos: [-0.25, 0.10, 0.46],
+                yaw: 1.57,
+            },
         ],
         tcp_pos: [0.1, -0.22, 0.56],
         tcp_euler: NEUTRAL_EULER,
@@ -62,7 +71,10 @@ fn same_seed_and_actions_give_bitwise_identical_states() {
         b.step(&act).unwrap();
         let (sa, sb) = (a.snapshot(), b.snapshot());
         assert_eq!(sa.scene.0.map(f32::to_bits), sb.scene.0.map(f32::to_bits));
-        assert_eq!(sa.proprio.0.map(f32::to_bits), sb.proprio.0.map(f32::to_bits));
+        assert_eq!(
+            sa.proprio.0.map(f32::to_bits),
+            sb.proprio.0.map(f32::to_bits)
+        );
         assert_eq!(sa.contacts, sb.contacts);
     }
     // A reset rebuilds the world: replaying on a reused env matches a fresh one.
@@ -72,7 +84,10 @@ fn same_seed_and_actions_give_bitwise_identical_states() {
         a.step(&[0.5, -0.3, 0.1, 0.0, 0.0, 0.2, -1.0]).unwrap();
         c.step(&[0.5, -0.3, 0.1, 0.0, 0.0, 0.2, -1.0]).unwrap();
     }
-    assert_eq!(a.scene_obs().0.map(f32::to_bits), c.scene_obs().0.map(f32::to_bits));
+    assert_eq!(
+        a.scene_obs().0.map(f32::to_bits),
+        c.scene_obs().0.map(f32::to_bits)
+    );
 }
 
 #[test]
@@ -87,8 +102,14 @@ fn pushing_past_a_joint_limit_does_not_exceed_it() {
         goto(&mut env, [-0.45, 0.03, 0.555], -1.0, 1, 0.8);
         max_door = max_door.max(env.door());
     }
-    assert!(max_door > DOOR_RANGE.1 - 0.01, "door never reached its limit: {max_door}");
-    assert!(max_door <= DOOR_RANGE.1 + TOL, "door exceeded its limit: {max_door}");
+    assert!(
+        max_door > DOOR_RANGE.1 - 0.01,
+        "door never reached its limit: {max_door}"
+    );
+    assert!(
+        max_door <= DOOR_RANGE.1 + TOL,
+        "door exceeded its limit: {max_door}"
+    );
 
     // Drawer: grasp the handle and pull well past full extension.
     let mut env = PlayTable::new(&base_reset());
@@ -100,8 +121,14 @@ fn pushing_past_a_joint_limit_does_not_exceed_it() {
         goto(&mut env, [0.18, -0.45, 0.375], -1.0, 1, 0.6);
         max_drawer = max_drawer.max(env.drawer());
     }
-    assert!(max_drawer > DRAWER_RANGE.1 - 0.01, "drawer never opened fully: {max_drawer}");
-    assert!(max_drawer <= DRAWER_RANGE.1 + TOL, "drawer exceeded its limit: {max_drawer}");
+    assert!(
+        max_drawer > DRAWER_RANGE.1 - 0.01,
+        "drawer never opened fully: {max_drawer}"
+    );
+    assert!(
+        max_drawer <= DRAWER_RANGE.1 + TOL,
+        "drawer exceeded its limit: {max_drawer}"
+    );
 
     // Button: press down hard; the cap stops at 2 cm.
     let mut env = PlayTable::new(&base_reset());
@@ -111,7 +138,10 @@ fn pushing_past_a_joint_limit_does_not_exceed_it() {
         goto(&mut env, [-0.12, -0.12, 0.40], -1.0, 1, 0.5);
         max_button = max_button.max(env.button());
     }
-    assert!(max_button <= 0.02 + TOL, "button exceeded its limit: {max_button}");
+    assert!(
+        max_button <= 0.02 + TOL,
+        "button exceeded its limit: {max_button}"
+    );
 
     // Switch: push up past the top of its rail.
     let mut env = PlayTable::new(&base_reset());
@@ -122,7 +152,10 @@ fn pushing_past_a_joint_limit_does_not_exceed_it() {
         goto(&mut env, [0.30, 0.12, 0.70], -1.0, 1, 0.4);
         max_switch = max_switch.max(env.switch());
     }
-    assert!(max_switch <= SWITCH_RANGE.1 + TOL, "switch exceeded its limit: {max_switch}");
+    assert!(
+        max_switch <= SWITCH_RANGE.1 + TOL,
+        "switch exceeded its limit: {max_switch}"
+    );
 }
 
 #[test]
@@ -135,7 +168,11 @@ fn led_toggles_once_per_press_and_bulb_follows_the_switch() {
     assert!(env.button() > 0.01);
     assert_eq!(env.scene_obs().led(), 1.0);
     goto(&mut env, [-0.12, -0.12, 0.54], -1.0, 30, 0.5);
-    assert!(env.button() < 0.005, "button springs back, at {}", env.button());
+    assert!(
+        env.button() < 0.005,
+        "button springs back, at {}",
+        env.button()
+    );
     assert_eq!(env.scene_obs().led(), 1.0);
     goto(&mut env, [-0.12, -0.12, 0.45], -1.0, 30, 0.5);
     assert_eq!(env.scene_obs().led(), 0.0, "second press turns the LED off");
@@ -144,24 +181,47 @@ fn led_toggles_once_per_press_and_bulb_follows_the_switch() {
     assert_eq!(env.scene_obs().bulb(), 0.0);
     run_task(&mut env, Task::SwitchOn, 2);
     let s = env.scene_obs();
-    assert!(s.switch() > 0.044 && s.bulb() == 1.0, "switch {} bulb {}", s.switch(), s.bulb());
+    assert!(
+        s.switch() > 0.044 && s.bulb() == 1.0,
+        "switch {} bulb {}",
+        s.switch(),
+        s.bulb()
+    );
     run_task(&mut env, Task::SwitchOff, 3);
     let s = env.scene_obs();
-    assert!(s.switch() < 0.044 && s.bulb() == 0.0, "switch {} bulb {}", s.switch(), s.bulb());
+    assert!(
+        s.switch() < 0.044 && s.bulb() == 0.0,
+        "switch {} bulb {}",
+        s.switch(),
+        s.bulb()
+    );
 }
 
 #[test]
 fn articulated_parts_stay_where_they_are_pushed() {
     let mut env = PlayTable::new(&base_reset());
     let mut rng = rng_for(5, 0);
-    let mut script = plan(Task::DoorLeft, &env.snapshot(), Extent::Partial(0.5), &mut rng).unwrap();
+    let mut script = plan(
+        Task::DoorLeft,
+        &env.snapshot(),
+        Extent::Partial(0.5),
+        &mut rng,
+    )
+    .unwrap();
     while let Some(a) = script.act(env.target(), &env.proprio(), &mut rng) {
         env.step(&a).unwrap();
     }
     let door = env.door();
-    assert!(door > 0.08 && door < 0.2, "half push moved the door to {door}");
+    assert!(
+        door > 0.08 && door < 0.2,
+        "half push moved the door to {door}"
+    );
     goto(&mut env, [0.2, -0.25, 0.58], 1.0, 60, 1.0);
-    assert!((env.door() - door).abs() < 1e-3, "door drifted from {door} to {}", env.door());
+    assert!(
+        (env.door() - door).abs() < 1e-3,
+        "door drifted from {door} to {}",
+        env.door()
+    );
 }
 
 #[test]
@@ -172,13 +232,25 @@ fn actions_are_clipped_and_non_finite_actions_rejected() {
         a.step(&[5.0, -3.0, 0.0, 0.0, 0.0, 9.0, 0.3]).unwrap();
         b.step(&[1.0, -1.0, 0.0, 0.0, 0.0, 1.0, 1.0]).unwrap();
     }
-    assert_eq!(a.scene_obs().0.map(f32::to_bits), b.scene_obs().0.map(f32::to_bits));
-    assert_eq!(a.proprio().0.map(f32::to_bits), b.proprio().0.map(f32::to_bits));
+    assert_eq!(
+        a.scene_obs().0.map(f32::to_bits),
+        b.scene_obs().0.map(f32::to_bits)
+    );
+    assert_eq!(
+        a.proprio().0.map(f32::to_bits),
+        b.proprio().0.map(f32::to_bits)
+    );
     let before = a.proprio();
-    let err = a.step(&[0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap_err();
+    let err = a
+        .step(&[0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0, 1.0])
+        .unwrap_err();
     assert!(matches!(err, SimError::NonFiniteAction { index: 1, .. }));
     assert!(err.to_string().contains("index 1"));
-    assert_eq!(a.proprio(), before, "a rejected action leaves the state untouched");
+    assert_eq!(
+        a.proprio(),
+        before,
+        "a rejected action leaves the state untouched"
+    );
 }
 
 #[test]
@@ -194,7 +266,11 @@ fn relative_actions_move_the_tool_by_calvins_scaling() {
         env.step(&[0.0; 7].map(|_| 0.0)).unwrap();
     }
     let p1 = env.proprio().tcp_pos();
-    assert!((p1[0] - p0[0] - 0.1).abs() < 0.005, "moved {}", p1[0] - p0[0]);
+    assert!(
+        (p1[0] - p0[0] - 0.1).abs() < 0.005,
+        "moved {}",
+        p1[0] - p0[0]
+    );
     // Yaw: 0.05 rad per unit.
     let yaw0 = env.proprio().tcp_euler()[2];
     for _ in 0..10 {
@@ -219,7 +295,10 @@ fn tool_roll_is_continuous_across_pi() {
         env.step(&[0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 1.0]).unwrap();
         rolls.push(env.proprio().0[3]);
     }
-    assert!(rolls[0] < std::f32::consts::PI && *rolls.last().unwrap() > std::f32::consts::PI + 0.1, "{rolls:?}");
+    assert!(
+        rolls[0] < std::f32::consts::PI && *rolls.last().unwrap() > std::f32::consts::PI + 0.1,
+        "{rolls:?}"
+    );
     for w in rolls.windows(2) {
         assert!((w[1] - w[0]).abs() < 0.2, "roll jumped: {rolls:?}");
     }

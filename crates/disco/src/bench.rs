@@ -42,7 +42,10 @@ pub fn machine() -> String {
         .and_then(|l| l.split_once(':'))
         .map_or("unknown CPU", |(_, m)| m.trim());
     let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{model}, {cpus} logical CPUs, {} rayon threads", rayon::current_num_threads())
+    format!(
+        "{model}, {cpus} logical CPUs, {} rayon threads",
+        rayon::current_num_threads()
+    )
 }
 
 /// Runs `disco bench policy`, printing one markdown row per cell as it is measured.
@@ -54,7 +57,14 @@ pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
         bail!("--batch sizes must be at least 1");
     }
     println!("machine: {}", machine());
-    println!("build: {}", if cfg!(debug_assertions) { "debug" } else { "release" });
+    println!(
+        "build: {}",
+        if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        }
+    );
     println!();
     println!("| preset | down_dims | what | batch | median | min | per sample |");
     println!("| --- | --- | --- | ---: | ---: | ---: | ---: |");
@@ -133,7 +143,10 @@ fn chunk_call(policy: &DiffusionPolicy, batch: usize) {
     let mut rngs: Vec<ChaCha8Rng> = (0..batch as u64).map(ChaCha8Rng::seed_from_u64).collect();
     let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
     let chunks = policy.sample_chunks(&obs, &mut refs);
-    assert!(chunks.values().iter().all(|v| v.is_finite()), "non-finite chunk");
+    assert!(
+        chunks.values().iter().all(|v| v.is_finite()),
+        "non-finite chunk"
+    );
 }
 
 /// One optimiser update of the training loop (ε-MSE forward, backward, AdamW, EMA) on random
@@ -171,11 +184,16 @@ impl TrainingUpdate {
     fn run(&mut self) {
         let n = self.shape.iter().product();
         let mut normal = |n: usize| -> Vec<f32> {
-            (0..n).map(|_| self.rng.sample::<f32, _>(StandardNormal)).collect()
+            (0..n)
+                .map(|_| self.rng.sample::<f32, _>(StandardNormal))
+                .collect()
         };
         let (actions, noise, cond) = (normal(n), normal(n), normal(self.batch * self.cond_dim));
         let timesteps: Vec<usize> = (0..self.batch)
-            .map(|_| self.rng.random_range(0..self.schedule.num_train_timesteps()))
+            .map(|_| {
+                self.rng
+                    .random_range(0..self.schedule.num_train_timesteps())
+            })
             .collect();
         let d = &self.device;
         let loss = epsilon_mse(
@@ -234,7 +252,12 @@ impl ChunkPolicy for Timed<'_> {
         self.inner.executed_steps()
     }
 
-    fn act(&mut self, obs: &[ObsFrame], rngs: &mut [&mut ChaCha8Rng], out: &mut Vec<[f32; ACTION_DIM]>) -> Result<()> {
+    fn act(
+        &mut self,
+        obs: &[ObsFrame],
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<[f32; ACTION_DIM]>,
+    ) -> Result<()> {
         let t0 = Instant::now();
         self.inner.act(obs, rngs, out)?;
         self.time += t0.elapsed();
@@ -254,7 +277,12 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
         Some(run) => DiffusionPolicy::load(run)?,
         None => random_policy(&args.preset.policy(crate::rollout::OBS_DIM, ACTION_DIM))?,
     };
-    let source = args.policy.as_ref().map_or(format!("random {:?} weights", args.preset), |p| p.display().to_string());
+    let source = args
+        .policy
+        .as_ref()
+        .map_or(format!("random {:?} weights", args.preset), |p| {
+            p.display().to_string()
+        });
     println!("machine: {}", machine());
     println!(
         "policy: {source}, down_dims {:?}, DDIM-{}; task {}, early stop {}, horizon {}",
@@ -274,7 +302,12 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
         cfg.horizon = args.horizon;
         cfg.early_stop = args.early_stop;
         cfg.parallel_envs = envs;
-        let mut timed = Timed { inner: &mut actor, time: Duration::ZERO, calls: 0, rows: 0 };
+        let mut timed = Timed {
+            inner: &mut actor,
+            time: Duration::ZERO,
+            calls: 0,
+            rows: 0,
+        };
         let t0 = Instant::now();
         let (outcomes, _) = run_rollouts(&mut timed, &cfg, |_| {})?;
         let wall = t0.elapsed().as_secs_f64();

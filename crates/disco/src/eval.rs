@@ -23,8 +23,8 @@ use crate::guidance::{
 use crate::output::{git_revision, write_file_atomic};
 use crate::policy::{checkpoint, DiffusionPolicy};
 use crate::rollout::{
-    run_rollouts, write_recorded, CellSummary, ChunkPolicy, DiffusionActor, EpisodeOutcome, RecordedEpisode,
-    RolloutConfig,
+    run_rollouts, write_recorded, CellSummary, ChunkPolicy, DiffusionActor, EpisodeOutcome,
+    RecordedEpisode, RolloutConfig,
 };
 
 /// Format tag of a cell file.
@@ -60,11 +60,16 @@ pub struct EvalCell {
 impl EvalCell {
     /// Reads a cell file, failing with its path on bad JSON or an unknown format.
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let cell: EvalCell =
-            serde_json::from_str(&text).with_context(|| format!("{}: not an evaluation cell", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let cell: EvalCell = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not an evaluation cell", path.display()))?;
         if cell.format != CELL_FORMAT {
-            bail!("{}: format {:?}, expected {CELL_FORMAT:?}", path.display(), cell.format);
+            bail!(
+                "{}: format {:?}, expected {CELL_FORMAT:?}",
+                path.display(),
+                cell.format
+            );
         }
         Ok(cell)
     }
@@ -115,7 +120,12 @@ pub struct CellSpec {
 impl CellSpec {
     /// The cell's file name inside an output directory.
     pub fn file_name(&self) -> String {
-        format!("{}__{}__seed{}.json", self.task.name(), self.early_stop.name(), self.seed)
+        format!(
+            "{}__{}__seed{}.json",
+            self.task.name(),
+            self.early_stop.name(),
+            self.seed
+        )
     }
 }
 
@@ -228,7 +238,11 @@ impl EvalArgs {
         for &task in &self.task {
             for &early_stop in &self.early_stop {
                 for &seed in &self.seed {
-                    cells.push(CellSpec { task, early_stop, seed });
+                    cells.push(CellSpec {
+                        task,
+                        early_stop,
+                        seed,
+                    });
                 }
             }
         }
@@ -248,7 +262,8 @@ impl EvalArgs {
             crate::output::check_writable_file(&self.out)?;
             return Ok(vec![self.out.clone()]);
         }
-        std::fs::create_dir_all(&self.out).with_context(|| format!("cannot create {}", self.out.display()))?;
+        std::fs::create_dir_all(&self.out)
+            .with_context(|| format!("cannot create {}", self.out.display()))?;
         Ok(cells.iter().map(|c| self.out.join(c.file_name())).collect())
     }
 }
@@ -260,7 +275,10 @@ fn default_label(sidecar: &Path) -> String {
         .parent()
         .and_then(Path::parent)
         .and_then(Path::file_name)
-        .map_or_else(|| "policy".to_string(), |n| n.to_string_lossy().into_owned())
+        .map_or_else(
+            || "policy".to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        )
 }
 
 /// The actor of a sweep.
@@ -303,17 +321,30 @@ struct PlannedTask {
 
 /// A guided sweep's targets and settings per task, all computed before the first rollout so
 /// a missing label fails early.
-fn guidance_plan(guide: &GuideArgs, tasks: &[Task], dynamics: &TrainedDynamics) -> Result<Vec<PlannedTask>> {
-    let examples_path = guide.examples.as_ref().context("--guide needs --examples")?;
+fn guidance_plan(
+    guide: &GuideArgs,
+    tasks: &[Task],
+    dynamics: &TrainedDynamics,
+) -> Result<Vec<PlannedTask>> {
+    let examples_path = guide
+        .examples
+        .as_ref()
+        .context("--guide needs --examples")?;
     let (examples, dataset, file) = load_goal_examples(examples_path)?;
     let mut plan: Vec<PlannedTask> = Vec::new();
     for &task in tasks {
         if plan.iter().any(|p| p.task == task) {
             continue;
         }
-        let targets =
-            GoalTargets::from_examples(dynamics, &dataset, &examples, task.name(), &guide.negatives, guide.max_examples)
-                .with_context(|| format!("goal targets for {}", task.name()))?;
+        let targets = GoalTargets::from_examples(
+            dynamics,
+            &dataset,
+            &examples,
+            task.name(),
+            &guide.negatives,
+            guide.max_examples,
+        )
+        .with_context(|| format!("goal targets for {}", task.name()))?;
         let config = guide.config(task);
         config.validate().map_err(anyhow::Error::msg)?;
         let record = GuidanceRecord {
@@ -329,7 +360,12 @@ fn guidance_plan(guide: &GuideArgs, tasks: &[Task], dynamics: &TrainedDynamics) 
             alpha: config.alpha,
             repeats: config.repeats,
         };
-        plan.push(PlannedTask { task, targets, config, record });
+        plan.push(PlannedTask {
+            task,
+            targets,
+            config,
+            record,
+        });
     }
     Ok(plan)
 }
@@ -344,15 +380,22 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     let policy = DiffusionPolicy::load(&sidecar)?;
     let (mut actor, plan) = match &args.guide.guide {
         None => {
-            let actor = DiffusionActor::new(policy).with_context(|| format!("{}", sidecar.display()))?;
+            let actor =
+                DiffusionActor::new(policy).with_context(|| format!("{}", sidecar.display()))?;
             (Actor::Plain(Box::new(actor)), None)
         }
         Some(run) => {
             let dynamics = TrainedDynamics::load(run)?;
             let plan = guidance_plan(&args.guide, &args.task, &dynamics)?;
             let first = plan[0].clone();
-            let guide = DynaGuide::new(dynamics, &policy.normalizers().action, first.targets, first.config)?;
-            let actor = GuidedActor::new(policy, guide).with_context(|| format!("{}", sidecar.display()))?;
+            let guide = DynaGuide::new(
+                dynamics,
+                &policy.normalizers().action,
+                first.targets,
+                first.config,
+            )?;
+            let actor = GuidedActor::new(policy, guide)
+                .with_context(|| format!("{}", sidecar.display()))?;
             (Actor::Guided(Box::new(actor)), Some(plan))
         }
     };
@@ -377,7 +420,11 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
     for (spec, path) in cells.iter().zip(&paths) {
         let guidance = match (&plan, &mut actor) {
             (Some(plan), Actor::Guided(a)) => {
-                let p = plan.iter().find(|p| p.task == spec.task).expect("a plan entry per task").clone();
+                let p = plan
+                    .iter()
+                    .find(|p| p.task == spec.task)
+                    .expect("a plan entry per task")
+                    .clone();
                 a.guide.retarget(p.targets, p.config)?;
                 Some(p.record)
             }
@@ -385,8 +432,14 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         };
         if path.exists() && !args.overwrite {
             let existing = EvalCell::read(path)?;
-            if existing.matches(spec, &sidecar, args.episodes, args.horizon) && existing.guidance == guidance {
-                println!("{}: done already (strict {:.3})", path.display(), existing.summary.strict_success);
+            if existing.matches(spec, &sidecar, args.episodes, args.horizon)
+                && existing.guidance == guidance
+            {
+                println!(
+                    "{}: done already (strict {:.3})",
+                    path.display(),
+                    existing.summary.strict_success
+                );
                 continue;
             }
             bail!(
@@ -443,7 +496,10 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
 
 /// The episodes of one cell (and their recordings, with `cfg.record`), with a progress bar
 /// showing strict and target-first success so far.
-pub fn evaluate(policy: &mut dyn ChunkPolicy, cfg: &RolloutConfig) -> Result<(Vec<EpisodeOutcome>, Vec<RecordedEpisode>)> {
+pub fn evaluate(
+    policy: &mut dyn ChunkPolicy,
+    cfg: &RolloutConfig,
+) -> Result<(Vec<EpisodeOutcome>, Vec<RecordedEpisode>)> {
     let pb = crate::progress::bar(cfg.episodes, "episodes");
     pb.set_message(format!("{} {}", cfg.task.name(), cfg.early_stop.name()));
     let (mut done, mut strict, mut first) = (0u64, 0u64, 0u64);

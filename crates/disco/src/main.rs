@@ -12,7 +12,11 @@ use disco_sim::reset::{rng_for, sample_reset};
 use disco_sim::task::Task;
 
 #[derive(Parser)]
-#[command(name = "disco", version, about = "DiSCo: steer diffusion policies with DynaGuide, then make the steering permanent")]
+#[command(
+    name = "disco",
+    version,
+    about = "DiSCo: steer diffusion policies with DynaGuide, then make the steering permanent"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -104,10 +108,29 @@ enum CameraKind {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Play { out, episodes, seed, heldout, goal_examples, skills_per_episode, overwrite } => {
-            let config = PlayConfig { skills_per_episode, ..PlayConfig::default() };
+        Command::Play {
+            out,
+            episodes,
+            seed,
+            heldout,
+            goal_examples,
+            skills_per_episode,
+            overwrite,
+        } => {
+            let config = PlayConfig {
+                skills_per_episode,
+                ..PlayConfig::default()
+            };
             let t0 = std::time::Instant::now();
-            let args = PlayArgs { out, episodes, seed, heldout, goal_examples, overwrite, config };
+            let args = PlayArgs {
+                out,
+                episodes,
+                seed,
+                heldout,
+                goal_examples,
+                overwrite,
+                config,
+            };
             let s = write_play_dataset(&args)?;
             let segments: usize = s.label_counts.iter().map(|(_, n)| n).sum();
             println!(
@@ -118,25 +141,58 @@ fn run(cli: Cli) -> Result<()> {
                 segments,
                 t0.elapsed().as_secs_f64()
             );
-            let counts: Vec<String> = s.label_counts.iter().map(|(l, n)| format!("{l} {n}")).collect();
+            let counts: Vec<String> = s
+                .label_counts
+                .iter()
+                .map(|(l, n)| format!("{l} {n}"))
+                .collect();
             println!("segments per behaviour: {}", counts.join(", "));
-            println!("goal examples ({} per behaviour, from {} held-out episodes): {}", goal_examples, s.heldout_episodes, s.goal_labels.join(", "));
+            println!(
+                "goal examples ({} per behaviour, from {} held-out episodes): {}",
+                goal_examples,
+                s.heldout_episodes,
+                s.goal_labels.join(", ")
+            );
             if !s.goal_labels_skipped.is_empty() {
-                let skipped: Vec<String> =
-                    s.goal_labels_skipped.iter().map(|(l, n)| format!("{l} ({n})")).collect();
-                println!("no goal examples for (too few held-out segments): {}", skipped.join(", "));
+                let skipped: Vec<String> = s
+                    .goal_labels_skipped
+                    .iter()
+                    .map(|(l, n)| format!("{l} ({n})"))
+                    .collect();
+                println!(
+                    "no goal examples for (too few held-out segments): {}",
+                    skipped.join(", ")
+                );
             }
         }
-        Command::Train { what: TrainCommand::Policy(args) } => disco::policy::cli::run_train_policy(args)?,
-        Command::Train { what: TrainCommand::Dynamics(args) } => disco::dynamics::run_train_dynamics(args)?,
+        Command::Train {
+            what: TrainCommand::Policy(args),
+        } => disco::policy::cli::run_train_policy(args)?,
+        Command::Train {
+            what: TrainCommand::Dynamics(args),
+        } => disco::dynamics::run_train_dynamics(args)?,
         Command::Eval(args) => disco::eval::run_eval(&args)?,
         Command::Report(args) => {
             let report = disco::report::run_report(&args)?;
-            println!("wrote {} ({} rows)", args.out.join(disco::report::MARKDOWN_FILE).display(), report.rows.len());
+            println!(
+                "wrote {} ({} rows)",
+                args.out.join(disco::report::MARKDOWN_FILE).display(),
+                report.rows.len()
+            );
         }
-        Command::Bench { what: BenchCommand::Policy(args) } => disco::bench::run_policy_bench(&args)?,
-        Command::Bench { what: BenchCommand::Rollouts(args) } => disco::bench::run_rollout_bench(&args)?,
-        Command::Render { reset_seed, task, camera, size, out } => {
+        Command::Bench {
+            what: BenchCommand::Policy(args),
+        } => disco::bench::run_policy_bench(&args)?,
+        Command::Bench {
+            what: BenchCommand::Rollouts(args),
+        } => disco::bench::run_rollout_bench(&args)?,
+        Command::Render {
+            reset_seed,
+            task,
+            camera,
+            size,
+            out,
+        } => {
             disco::output::check_writable_file(&out)?;
             let reset = sample_reset(task, &mut rng_for(reset_seed, 0));
             let env = disco_sim::env::PlayTable::new(&reset);
@@ -145,7 +201,8 @@ fn run(cli: Cli) -> Result<()> {
                 CameraKind::Gripper => Camera::gripper(&env, size, size),
             };
             let img = Renderer::new().render(&env, &cam);
-            img.save_png(&out).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
+            img.save_png(&out)
+                .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
             println!("wrote {} ({size}x{size})", out.display());
         }
     }

@@ -15,13 +15,23 @@ pub fn check_writable_file(path: &Path) -> Result<()> {
         _ => Path::new("."),
     };
     if !dir.is_dir() {
-        bail!("cannot write {}: directory {} does not exist", path.display(), dir.display());
+        bail!(
+            "cannot write {}: directory {} does not exist",
+            path.display(),
+            dir.display()
+        );
     }
     if path.is_dir() {
         bail!("cannot write {}: it is a directory", path.display());
     }
     let probe = dir.join(format!(".disco-write-probe-{}", std::process::id()));
-    std::fs::write(&probe, b"").with_context(|| format!("cannot write {}: directory {} is not writable", path.display(), dir.display()))?;
+    std::fs::write(&probe, b"").with_context(|| {
+        format!(
+            "cannot write {}: directory {} is not writable",
+            path.display(),
+            dir.display()
+        )
+    })?;
     std::fs::remove_file(&probe).ok();
     Ok(())
 }
@@ -61,11 +71,22 @@ mod tests {
 
     #[test]
     fn missing_directory_is_reported_with_the_path() {
-        let err = check_writable_file(Path::new("/nonexistent-dir-for-disco/frame.png")).unwrap_err();
-        assert!(err.to_string().contains("/nonexistent-dir-for-disco"), "{err}");
+        let err =
+            check_writable_file(Path::new("/nonexistent-dir-for-disco/frame.png")).unwrap_err();
+        assert!(
+            err.to_string().contains("/nonexistent-dir-for-disco"),
+            "{err}"
+        );
         let tmp = tempfile::tempdir().unwrap();
         check_writable_file(&tmp.path().join("ok.png")).unwrap();
-        assert!(check_writable_file(tmp.path()).is_err(), "a directory is not a file");
-        assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0, "probe removed");
+        assert!(
+            check_writable_file(tmp.path()).is_err(),
+            "a directory is not a file"
+        );
+        assert_eq!(
+            std::fs::read_dir(tmp.path()).unwrap().count(),
+            0,
+            "probe removed"
+        );
     }
 }

@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use disco_data::{
-    DatasetSpec, DatasetSummary, DatasetWriter, EpisodeSplit, FeatureSpec, GoalExamples, WriteOptions,
-    ACTION, OBS_ENV_STATE, OBS_STATE,
+    DatasetSpec, DatasetSummary, DatasetWriter, EpisodeSplit, FeatureSpec, GoalExamples,
+    WriteOptions, ACTION, OBS_ENV_STATE, OBS_STATE,
 };
 use disco_sim::play::{play_episode, PlayConfig, PlayEpisode, OTHER};
 use disco_sim::task::Task;
@@ -37,20 +37,32 @@ pub struct PlayArgs {
 }
 
 /// Names of the proprio dimensions (CALVIN `robot_obs` without the arm joints).
-pub const PROPRIO_NAMES: [&str; 8] =
-    ["tcp_x", "tcp_y", "tcp_z", "tcp_roll", "tcp_pitch", "tcp_yaw", "gripper_width", "gripper_action"];
+pub const PROPRIO_NAMES: [&str; 8] = [
+    "tcp_x",
+    "tcp_y",
+    "tcp_z",
+    "tcp_roll",
+    "tcp_pitch",
+    "tcp_yaw",
+    "gripper_width",
+    "gripper_action",
+];
 /// Names of the scene-state dimensions (CALVIN `scene_obs`).
 pub const SCENE_NAMES: [&str; 24] = [
-    "door", "drawer", "button", "switch", "bulb", "led", "red_x", "red_y", "red_z", "red_rx", "red_ry",
-    "red_rz", "blue_x", "blue_y", "blue_z", "blue_rx", "blue_ry", "blue_rz", "pink_x", "pink_y",
-    "pink_z", "pink_rx", "pink_ry", "pink_rz",
+    "door", "drawer", "button", "switch", "bulb", "led", "red_x", "red_y", "red_z", "red_rx",
+    "red_ry", "red_rz", "blue_x", "blue_y", "blue_z", "blue_rx", "blue_ry", "blue_rz", "pink_x",
+    "pink_y", "pink_z", "pink_rx", "pink_ry", "pink_rz",
 ];
 /// Names of the action dimensions.
 pub const ACTION_NAMES: [&str; 7] = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"];
 
 /// Every behaviour label a play segment can carry: each task's name, then "other".
 pub fn segment_labels() -> Vec<String> {
-    Task::ALL.iter().map(|t| t.name().to_string()).chain([OTHER.to_string()]).collect()
+    Task::ALL
+        .iter()
+        .map(|t| t.name().to_string())
+        .chain([OTHER.to_string()])
+        .collect()
 }
 
 /// The dataset spec of state-modality playtable data.
@@ -92,7 +104,9 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let options = WriteOptions { overwrite: args.overwrite };
+    let options = WriteOptions {
+        overwrite: args.overwrite,
+    };
     // Fails here, before any simulation, when the output is unwritable or already a dataset.
     let mut writer = DatasetWriter::create_with(&args.out, state_spec(), options)
         .with_context(|| format!("cannot write a dataset at {}", args.out.display()))?;
@@ -108,7 +122,10 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
             .collect::<Result<_, _>>()?;
         for ep in &episodes {
             for seg in &ep.segments {
-                counts[labels.iter().position(|l| *l == seg.label).expect("label in vocabulary")] += 1;
+                counts[labels
+                    .iter()
+                    .position(|l| *l == seg.label)
+                    .expect("label in vocabulary")] += 1;
             }
             push_episode(&mut writer, ep)?;
             pb.inc(1);
@@ -126,7 +143,10 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
         let available = data
             .segments()
             .iter()
-            .filter(|s| split.val.binary_search(&s.episode).is_ok() && data.segment_labels()[s.label] == *label)
+            .filter(|s| {
+                split.val.binary_search(&s.episode).is_ok()
+                    && data.segment_labels()[s.label] == *label
+            })
             .count();
         if available >= args.goal_examples {
             goal_labels.push(label.clone());
@@ -136,7 +156,8 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
     }
     if !goal_labels.is_empty() {
         let refs: Vec<&str> = goal_labels.iter().map(String::as_str).collect();
-        GoalExamples::select(&data, &split.val, &refs, args.goal_examples, args.seed)?.save_in(&args.out)?;
+        GoalExamples::select(&data, &split.val, &refs, args.goal_examples, args.seed)?
+            .save_in(&args.out)?;
     }
     Ok(PlaySummary {
         dataset,

@@ -60,11 +60,21 @@ impl MeanStd {
     pub fn of(values: &[f64]) -> MeanStd {
         let n = values.len();
         if n == 0 {
-            return MeanStd { mean: 0.0, std: 0.0 };
+            return MeanStd {
+                mean: 0.0,
+                std: 0.0,
+            };
         }
         let mean = values.iter().sum::<f64>() / n as f64;
-        let var = if n > 1 { values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
-        MeanStd { mean, std: var.sqrt() }
+        let var = if n > 1 {
+            values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64
+        } else {
+            0.0
+        };
+        MeanStd {
+            mean,
+            std: var.sqrt(),
+        }
     }
 }
 
@@ -93,7 +103,11 @@ impl ReportRow {
     pub fn shape(&self) -> String {
         let lo = self.episodes.iter().min().copied().unwrap_or(0);
         let hi = self.episodes.iter().max().copied().unwrap_or(0);
-        let episodes = if lo == hi { lo.to_string() } else { format!("{lo}–{hi}") };
+        let episodes = if lo == hi {
+            lo.to_string()
+        } else {
+            format!("{lo}–{hi}")
+        };
         let s = if self.seeds.len() == 1 { "" } else { "s" };
         format!("{} seed{s} × {episodes} episodes", self.seeds.len())
     }
@@ -122,20 +136,26 @@ pub fn run_report(args: &ReportArgs) -> Result<Report> {
     let cells = read_cells(&files)?;
     let rows = aggregate(&cells)?;
     ensure_font()?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
     let title = args.title.as_deref().unwrap_or(DEFAULT_TITLE);
     let mut charts = Vec::new();
     for rule in rules(&rows) {
         for metric in [Metric::Strict, Metric::TargetFirst] {
             let path = args.out.join(chart_file(metric, &rule));
-            let png = chart_png(title, &rows, &rule, metric).with_context(|| format!("drawing {}", path.display()))?;
+            let png = chart_png(title, &rows, &rule, metric)
+                .with_context(|| format!("drawing {}", path.display()))?;
             write_file_atomic(&path, &png)?;
             charts.push(path);
         }
     }
     let markdown = args.out.join(MARKDOWN_FILE);
     write_file_atomic(&markdown, render_markdown(title, &rows, &cells).as_bytes())?;
-    Ok(Report { rows, markdown, charts })
+    Ok(Report {
+        rows,
+        markdown,
+        charts,
+    })
 }
 
 // ---- inputs ----
@@ -168,7 +188,10 @@ fn cell_files(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
 fn read_cells(files: &[PathBuf]) -> Result<Vec<LoadedCell>> {
     let mut cells = Vec::with_capacity(files.len());
     for path in files {
-        cells.push(LoadedCell { path: path.clone(), cell: EvalCell::read(path)? });
+        cells.push(LoadedCell {
+            path: path.clone(),
+            cell: EvalCell::read(path)?,
+        });
     }
     Ok(cells)
 }
@@ -176,7 +199,10 @@ fn read_cells(files: &[PathBuf]) -> Result<Vec<LoadedCell>> {
 /// Appends the `*.json` files below `dir` in name order, depth first.
 fn json_files_under(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     let mut entries = std::fs::read_dir(dir)
-        .and_then(|rd| rd.map(|e| e.map(|e| e.path())).collect::<std::io::Result<Vec<_>>>())
+        .and_then(|rd| {
+            rd.map(|e| e.map(|e| e.path()))
+                .collect::<std::io::Result<Vec<_>>>()
+        })
         .with_context(|| format!("cannot list {}", dir.display()))?;
     entries.sort();
     for path in entries {
@@ -198,8 +224,14 @@ fn aggregate(cells: &[LoadedCell]) -> Result<Vec<ReportRow>> {
     let labels = labels_in_order(cells);
     let mut groups: BTreeMap<(String, usize, String), Vec<&LoadedCell>> = BTreeMap::new();
     for c in cells {
-        let label = labels.iter().position(|l| *l == c.cell.label).expect("label listed");
-        groups.entry((c.cell.early_stop.clone(), label, c.cell.task.clone())).or_default().push(c);
+        let label = labels
+            .iter()
+            .position(|l| *l == c.cell.label)
+            .expect("label listed");
+        groups
+            .entry((c.cell.early_stop.clone(), label, c.cell.task.clone()))
+            .or_default()
+            .push(c);
     }
     Ok(groups.into_values().map(row_of).collect())
 }
@@ -239,8 +271,14 @@ fn labels_in_order(cells: &[LoadedCell]) -> Vec<String> {
 /// One row from the cells of one (label, task, rule) group.
 fn row_of(mut group: Vec<&LoadedCell>) -> ReportRow {
     group.sort_by_key(|c| c.cell.seed);
-    let strict: Vec<f64> = group.iter().map(|c| c.cell.summary.strict_success).collect();
-    let first: Vec<f64> = group.iter().map(|c| c.cell.summary.target_first_motion).collect();
+    let strict: Vec<f64> = group
+        .iter()
+        .map(|c| c.cell.summary.strict_success)
+        .collect();
+    let first: Vec<f64> = group
+        .iter()
+        .map(|c| c.cell.summary.target_first_motion)
+        .collect();
     let mut first_events = BTreeMap::new();
     for c in &group {
         for (event, fraction) in &c.cell.summary.first_events {
@@ -265,7 +303,11 @@ fn row_of(mut group: Vec<&LoadedCell>) -> ReportRow {
 
 /// Early-stop rules present, by name.
 fn rules(rows: &[ReportRow]) -> Vec<String> {
-    rows.iter().map(|r| r.early_stop.clone()).collect::<BTreeSet<_>>().into_iter().collect()
+    rows.iter()
+        .map(|r| r.early_stop.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect()
 }
 
 /// Labels of `rule`'s rows in row order (first seen).
@@ -281,11 +323,17 @@ fn labels_of(rows: &[ReportRow], rule: &str) -> Vec<String> {
 
 /// Tasks of `rule`'s rows, by name.
 fn tasks_of(rows: &[ReportRow], rule: &str) -> Vec<String> {
-    rows.iter().filter(|r| r.early_stop == rule).map(|r| r.task.clone()).collect::<BTreeSet<_>>().into_iter().collect()
+    rows.iter()
+        .filter(|r| r.early_stop == rule)
+        .map(|r| r.task.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect()
 }
 
 fn find<'a>(rows: &'a [ReportRow], rule: &str, label: &str, task: &str) -> Option<&'a ReportRow> {
-    rows.iter().find(|r| r.early_stop == rule && r.label == label && r.task == task)
+    rows.iter()
+        .find(|r| r.early_stop == rule && r.label == label && r.task == task)
 }
 
 /// The two success rates a table or chart can show.
@@ -325,18 +373,32 @@ impl Metric {
 fn render_markdown(title: &str, rows: &[ReportRow], cells: &[LoadedCell]) -> String {
     let mut md = format!("# {title}\n\n");
     let seeds: usize = rows.iter().map(|r| r.seeds.len()).sum();
-    md += &format!("{seeds} evaluation cells, {} (label, task, early-stop) groups.\n\n", rows.len());
+    md += &format!(
+        "{seeds} evaluation cells, {} (label, task, early-stop) groups.\n\n",
+        rows.len()
+    );
     for rule in rules(rows) {
         md += &format!("## Early stop: {rule}\n\n");
         for metric in [Metric::Strict, Metric::TargetFirst] {
-            md += &format!("### {}\n\n{}\n", metric.title(), success_table(rows, &rule, metric));
+            md += &format!(
+                "### {}\n\n{}\n",
+                metric.title(),
+                success_table(rows, &rule, metric)
+            );
         }
         md += &footnote(rows, &rule);
         for metric in [Metric::Strict, Metric::TargetFirst] {
-            md += &format!("![{} ({rule})]({})\n\n", metric.title(), chart_file(metric, &rule));
+            md += &format!(
+                "![{} ({rule})]({})\n\n",
+                metric.title(),
+                chart_file(metric, &rule)
+            );
         }
         for label in labels_of(rows, &rule) {
-            md += &format!("### First events: {label} ({rule})\n\n{}\n", first_event_table(rows, &rule, &label));
+            md += &format!(
+                "### First events: {label} ({rule})\n\n{}\n",
+                first_event_table(rows, &rule, &label)
+            );
         }
     }
     md + &provenance(cells)
@@ -361,7 +423,11 @@ fn success_table(rows: &[ReportRow], rule: &str, metric: Metric) -> String {
 /// What each entry of `rule`'s tables averages: seeds × episodes, or every distinct shape
 /// when cells differ.
 fn footnote(rows: &[ReportRow], rule: &str) -> String {
-    let shapes: BTreeSet<String> = rows.iter().filter(|r| r.early_stop == rule).map(ReportRow::shape).collect();
+    let shapes: BTreeSet<String> = rows
+        .iter()
+        .filter(|r| r.early_stop == rule)
+        .map(ReportRow::shape)
+        .collect();
     let shapes: Vec<String> = shapes.into_iter().collect();
     let per_cell = if shapes.len() == 1 {
         format!("{} per cell", shapes[0])
@@ -373,13 +439,22 @@ fn footnote(rows: &[ReportRow], rule: &str) -> String {
 
 /// Rows tasks, columns the first events any task saw; entries mean fractions over seeds.
 fn first_event_table(rows: &[ReportRow], rule: &str, label: &str) -> String {
-    let mine: Vec<&ReportRow> = rows.iter().filter(|r| r.early_stop == rule && r.label == label).collect();
-    let mut events: Vec<String> =
-        mine.iter().flat_map(|r| r.first_events.keys().cloned()).collect::<BTreeSet<_>>().into_iter().collect();
+    let mine: Vec<&ReportRow> = rows
+        .iter()
+        .filter(|r| r.early_stop == rule && r.label == label)
+        .collect();
+    let mut events: Vec<String> = mine
+        .iter()
+        .flat_map(|r| r.first_events.keys().cloned())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
     events.sort_by_key(|e| event_rank(e));
     let mut t = table_header("task", &events);
     for r in mine {
-        let entries = events.iter().map(|e| format!("{:.3}", r.first_events.get(e).copied().unwrap_or(0.0)));
+        let entries = events
+            .iter()
+            .map(|e| format!("{:.3}", r.first_events.get(e).copied().unwrap_or(0.0)));
         t += &table_line(&r.task, entries);
     }
     t
@@ -391,7 +466,10 @@ fn event_rank(name: &str) -> (usize, String) {
         return (usize::MAX, String::new());
     }
     let known = disco_sim::Event::ALL.iter().position(|e| e.name() == name);
-    (known.unwrap_or(disco_sim::Event::ALL.len()), name.to_string())
+    (
+        known.unwrap_or(disco_sim::Event::ALL.len()),
+        name.to_string(),
+    )
 }
 
 fn table_header(first: &str, columns: &[String]) -> String {
@@ -417,13 +495,24 @@ fn md_escape(s: &str) -> String {
 fn provenance(cells: &[LoadedCell]) -> String {
     let commands = distinct(cells.iter().map(|c| c.cell.command.clone()));
     let machines = distinct(cells.iter().map(|c| c.cell.machine.clone()));
-    let revisions = distinct(cells.iter().map(|c| c.cell.git_revision.clone().unwrap_or_else(|| "unknown".into())));
+    let revisions = distinct(cells.iter().map(|c| {
+        c.cell
+            .git_revision
+            .clone()
+            .unwrap_or_else(|| "unknown".into())
+    }));
     let mut md = "## Provenance\n\nCommands:\n\n```text\n".to_string();
     md += &commands.join("\n");
     md += "\n```\n\nMachines:\n\n";
-    md += &machines.iter().map(|m| format!("- {m}\n")).collect::<String>();
+    md += &machines
+        .iter()
+        .map(|m| format!("- {m}\n"))
+        .collect::<String>();
     md += "\nGit revisions:\n\n";
-    md += &revisions.iter().map(|r| format!("- {r}\n")).collect::<String>();
+    md += &revisions
+        .iter()
+        .map(|r| format!("- {r}\n"))
+        .collect::<String>();
     md
 }
 
@@ -460,12 +549,23 @@ fn chart_file(metric: Metric, rule: &str) -> String {
 
 /// Pixel size of a chart with `tasks` task groups.
 pub fn chart_size(tasks: usize) -> (u32, u32) {
-    (CHART_MIN_WIDTH.max(PIXELS_PER_TASK * tasks as u32 + 120), CHART_HEIGHT)
+    (
+        CHART_MIN_WIDTH.max(PIXELS_PER_TASK * tasks as u32 + 120),
+        CHART_HEIGHT,
+    )
 }
 
 /// A chart file name part from a rule name (rules come from JSON, so they may hold anything).
 fn file_safe(name: &str) -> String {
-    name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+    name.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
 }
 
 /// One rule's chart of `metric` as PNG bytes: per task a group of bars (one per label), the
@@ -502,7 +602,12 @@ fn draw_chart(
     root.fill(&WHITE)?;
     // The legend gets its own strip below the chart: inside the plot it would hide bars.
     let (plot, legend) = root.split_vertically(size.1 - LEGEND_HEIGHT);
-    let name_at = |x: &f64| tasks.get(x.floor().max(0.0) as usize).cloned().unwrap_or_default();
+    let name_at = |x: &f64| {
+        tasks
+            .get(x.floor().max(0.0) as usize)
+            .cloned()
+            .unwrap_or_default()
+    };
     let mut chart = ChartBuilder::on(&plot)
         .caption(caption, ("sans-serif", 22))
         .margin(15)
@@ -528,7 +633,9 @@ fn draw_chart(
         let bars: Vec<(f64, &ReportRow)> = tasks
             .iter()
             .enumerate()
-            .filter_map(|(i, t)| find(rows, rule, label, t).map(|r| (i as f64 + 0.1 + j as f64 * width, r)))
+            .filter_map(|(i, t)| {
+                find(rows, rule, label, t).map(|r| (i as f64 + 0.1 + j as f64 * width, r))
+            })
             .collect();
         draw_bars(&mut chart, &bars, width, colour(j), metric)?;
     }
@@ -545,18 +652,29 @@ fn colour(label_index: usize) -> RGBColor {
 }
 
 /// One row of colour swatches and label names, centred.
-fn draw_legend(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>, labels: &[String]) -> DrawResult {
+fn draw_legend(
+    area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    labels: &[String],
+) -> DrawResult {
     let font: TextStyle = ("sans-serif", 15).into();
     let (swatch, gap) = (14i32, 28i32);
     let widths: Vec<i32> = labels
         .iter()
         .map(|l| area.estimate_text_size(l, &font).map(|(w, _)| w as i32))
         .collect::<std::result::Result<_, _>>()?;
-    let total: i32 = widths.iter().map(|w| swatch + 6 + w).sum::<i32>() + gap * (labels.len() as i32 - 1).max(0);
+    let total: i32 =
+        widths.iter().map(|w| swatch + 6 + w).sum::<i32>() + gap * (labels.len() as i32 - 1).max(0);
     let mut x = (area.dim_in_pixel().0 as i32 - total).max(0) / 2;
     for (j, (label, w)) in labels.iter().zip(widths).enumerate() {
-        area.draw(&Rectangle::new([(x, 6), (x + swatch, 6 + swatch)], colour(j).filled()))?;
-        area.draw(&Text::new(label.as_str(), (x + swatch + 6, 5), font.clone()))?;
+        area.draw(&Rectangle::new(
+            [(x, 6), (x + swatch, 6 + swatch)],
+            colour(j).filled(),
+        ))?;
+        area.draw(&Text::new(
+            label.as_str(),
+            (x + swatch + 6, 5),
+            font.clone(),
+        ))?;
         x += swatch + 6 + w + gap;
     }
     Ok(())
@@ -574,7 +692,10 @@ struct TaskAxis {
 
 impl TaskAxis {
     fn new(tasks: usize) -> Self {
-        TaskAxis { inner: (0.0..tasks as f64).into(), tasks }
+        TaskAxis {
+            inner: (0.0..tasks as f64).into(),
+            tasks,
+        }
     }
 }
 
@@ -604,7 +725,13 @@ fn draw_bars(
     metric: Metric,
 ) -> DrawResult {
     let rects = bars.iter().map(|&(x, r)| {
-        Rectangle::new([(x + 0.05 * width, 0.0), (x + 0.95 * width, metric.of(r).0.mean)], colour.filled())
+        Rectangle::new(
+            [
+                (x + 0.05 * width, 0.0),
+                (x + 0.95 * width, metric.of(r).0.mean),
+            ],
+            colour.filled(),
+        )
     });
     chart.draw_series(rects)?;
     for &(x, r) in bars {
@@ -617,12 +744,19 @@ fn draw_bars(
             vec![(mid - cap, lo), (mid + cap, lo)],
             vec![(mid - cap, hi), (mid + cap, hi)],
         ];
-        chart.draw_series(lines.into_iter().map(|l| PathElement::new(l, BLACK.stroke_width(2))))?;
+        chart.draw_series(
+            lines
+                .into_iter()
+                .map(|l| PathElement::new(l, BLACK.stroke_width(2))),
+        )?;
         let n = per_seed.len() as f64;
-        let dots = per_seed
-            .iter()
-            .enumerate()
-            .map(|(k, &v)| Circle::new((x + width * (k as f64 + 1.0) / (n + 1.0), v), 4, BLACK.filled()));
+        let dots = per_seed.iter().enumerate().map(|(k, &v)| {
+            Circle::new(
+                (x + width * (k as f64 + 1.0) / (n + 1.0), v),
+                4,
+                BLACK.filled(),
+            )
+        });
         chart.draw_series(dots)?;
     }
     Ok(())
@@ -661,11 +795,16 @@ fn ensure_font() -> Result<()> {
         return Ok(());
     }
     let path = first_existing(&font_candidates())?;
-    let bytes = std::fs::read(&path).with_context(|| format!("cannot read font {}", path.display()))?;
+    let bytes =
+        std::fs::read(&path).with_context(|| format!("cannot read font {}", path.display()))?;
     // Plotters wants 'static font data; one font per process, so leaking it is bounded.
     let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-    plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-        .map_err(|_| anyhow!("{}: not a usable TrueType font (set {FONT_ENV} to another .ttf)", path.display()))?;
+    plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| {
+        anyhow!(
+            "{}: not a usable TrueType font (set {FONT_ENV} to another .ttf)",
+            path.display()
+        )
+    })?;
     FONT.get_or_init(|| path);
     Ok(())
 }
@@ -673,7 +812,9 @@ fn ensure_font() -> Result<()> {
 /// `$DISCO_FONT` (when set), then the usual DejaVu Sans paths.
 fn font_candidates() -> Vec<PathBuf> {
     let env = std::env::var_os(FONT_ENV).map(PathBuf::from);
-    env.into_iter().chain(SYSTEM_FONTS.iter().map(PathBuf::from)).collect()
+    env.into_iter()
+        .chain(SYSTEM_FONTS.iter().map(PathBuf::from))
+        .collect()
 }
 
 /// The first candidate that exists, or an error listing every path tried.
@@ -682,7 +823,10 @@ fn first_existing(candidates: &[PathBuf]) -> Result<PathBuf> {
         return Ok(found.clone());
     }
     let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
-    bail!("no chart font found (tried {}); set {FONT_ENV} to a .ttf file", tried.join(", "))
+    bail!(
+        "no chart font found (tried {}); set {FONT_ENV} to a .ttf file",
+        tried.join(", ")
+    )
 }
 
 #[cfg(test)]
@@ -691,9 +835,15 @@ mod tests {
 
     #[test]
     fn missing_font_lists_the_paths_tried() {
-        let tried = [PathBuf::from("/nonexistent/a.ttf"), PathBuf::from("/nonexistent/b.ttf")];
+        let tried = [
+            PathBuf::from("/nonexistent/a.ttf"),
+            PathBuf::from("/nonexistent/b.ttf"),
+        ];
         let msg = first_existing(&tried).unwrap_err().to_string();
-        assert!(msg.contains("/nonexistent/a.ttf, /nonexistent/b.ttf") && msg.contains(FONT_ENV), "{msg}");
+        assert!(
+            msg.contains("/nonexistent/a.ttf, /nonexistent/b.ttf") && msg.contains(FONT_ENV),
+            "{msg}"
+        );
         assert_eq!(msg.lines().count(), 1);
     }
 
@@ -704,6 +854,9 @@ mod tests {
         assert_eq!(MeanStd::of(&[0.7]).std, 0.0);
         assert_eq!(file_safe("first-motion"), "first-motion");
         assert_eq!(file_safe("a/b c"), "a_b_c");
-        assert!(event_rank("door_left") < event_rank("pink_block") && event_rank("pink_block") < event_rank("none"));
+        assert!(
+            event_rank("door_left") < event_rank("pink_block")
+                && event_rank("pink_block") < event_rank("none")
+        );
     }
 }

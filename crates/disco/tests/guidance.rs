@@ -5,9 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split, TrainedDynamics};
-use disco::eval::{
-    run_eval, EvalArgs, EvalCell, GuideArgs,
-};
+use disco::eval::{run_eval, EvalArgs, EvalCell, GuideArgs};
 use disco::guidance::{
     load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, GUIDED_EXECUTED_STEPS,
 };
@@ -476,7 +474,10 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
     assert_eq!(file.label, "policy+dynaguide");
     assert_eq!(file.executed_steps, 14);
     assert_eq!(file.outcomes.len(), 2);
-    let g = file.guidance.clone().expect("a guided cell records its guidance");
+    let g = file
+        .guidance
+        .clone()
+        .expect("a guided cell records its guidance");
     let preset = DynaGuideConfig::preset(task);
     assert_eq!(
         (g.method.as_str(), g.target.as_str()),
@@ -509,10 +510,7 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
     .unwrap();
     let plain = EvalCell::read(&plain_out).unwrap();
     assert!(plain.guidance.is_none());
-    assert_eq!(
-        (plain.label.as_str(), plain.executed_steps),
-        ("policy", 8)
-    );
+    assert_eq!((plain.label.as_str(), plain.executed_steps), ("policy", 8));
     assert!(!std::fs::read_to_string(&plain_out)
         .unwrap()
         .contains("\"guidance\":"));

@@ -510,10 +510,32 @@ fn sampling_is_seeded_per_chunk_and_guidance_steers_every_step() {
 #[test]
 fn action_dimensions_constant_in_the_data_are_sampled_as_that_constant() {
     // 7-D actions whose dim 3 was always 0.25 in the data; random (untrained) weights.
-    let rows: Vec<f32> = (0..40).flat_map(|i| [i as f32 / 40.0, -0.5, 0.3, 0.25, 0.1 * i as f32, 1.0, -1.0 + 0.05 * i as f32]).collect();
+    let rows: Vec<f32> = (0..40)
+        .flat_map(|i| {
+            [
+                i as f32 / 40.0,
+                -0.5,
+                0.3,
+                0.25,
+                0.1 * i as f32,
+                1.0,
+                -1.0 + 0.05 * i as f32,
+            ]
+        })
+        .collect();
     let action = disco_nn::LinearNormalizer::fit_limits(&rows, 7);
-    let obs = disco_nn::LinearNormalizer::fit_limits(&[-1.0; 4].iter().chain(&[1.0; 4]).copied().collect::<Vec<_>>(), 4);
-    let unet = ConditionalUnet1DConfig::new(7, 8).with_down_dims(vec![16, 32]).with_diffusion_step_embed_dim(32).with_kernel_size(3);
+    let obs = disco_nn::LinearNormalizer::fit_limits(
+        &[-1.0; 4]
+            .iter()
+            .chain(&[1.0; 4])
+            .copied()
+            .collect::<Vec<_>>(),
+        4,
+    );
+    let unet = ConditionalUnet1DConfig::new(7, 8)
+        .with_down_dims(vec![16, 32])
+        .with_diffusion_step_embed_dim(32)
+        .with_kernel_size(3);
     let config = PolicyConfig::new(unet.clone()).with_obs_features(vec!["a".into(), "b".into()]);
     let policy = DiffusionPolicy::new(
         config,
@@ -526,10 +548,20 @@ fn action_dimensions_constant_in_the_data_are_sampled_as_that_constant() {
         Err(e) => panic!("{e}"),
     };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let chunks = policy.sample_chunks(&[0.0; 2 * 2 * 4], &mut [&mut rng, &mut rand_chacha::ChaCha8Rng::seed_from_u64(2)]);
+    let chunks = policy.sample_chunks(
+        &[0.0; 2 * 2 * 4],
+        &mut [&mut rng, &mut rand_chacha::ChaCha8Rng::seed_from_u64(2)],
+    );
     for step in chunks.values().chunks_exact(7) {
-        assert_eq!((step[1], step[3], step[5]), (-0.5, 0.25, 1.0), "constant dims pinned");
+        assert_eq!(
+            (step[1], step[3], step[5]),
+            (-0.5, 0.25, 1.0),
+            "constant dims pinned"
+        );
     }
     let free: Vec<f32> = chunks.values().chunks_exact(7).map(|s| s[0]).collect();
-    assert!(free.iter().any(|&v| (v - free[0]).abs() > 1e-3), "varying dims still vary");
+    assert!(
+        free.iter().any(|&v| (v - free[0]).abs() > 1e-3),
+        "varying dims still vary"
+    );
 }

@@ -14,10 +14,18 @@ const EPISODES: usize = 10;
 /// moved the task's own object first, the rest moved another object (nothing, for the last).
 fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> EvalCell {
     let t: Task = task.parse().unwrap();
-    let other = if t.event() == Event::DoorLeft { Event::DrawerOpen } else { Event::DoorLeft };
+    let other = if t.event() == Event::DoorLeft {
+        Event::DrawerOpen
+    } else {
+        Event::DoorLeft
+    };
     let outcomes: Vec<EpisodeOutcome> = (0..EPISODES)
         .map(|k| {
-            let event = if k < target { Some(t.event()) } else { (k + 1 < EPISODES).then_some(other) };
+            let event = if k < target {
+                Some(t.event())
+            } else {
+                (k + 1 < EPISODES).then_some(other)
+            };
             EpisodeOutcome {
                 episode: k as u64,
                 success: k < strict,
@@ -56,7 +64,11 @@ fn write(dir: &Path, name: &str, cell: &EvalCell) -> PathBuf {
 }
 
 fn args(inputs: Vec<PathBuf>, out: PathBuf) -> ReportArgs {
-    ReportArgs { inputs, out, title: Some("Test sweep".into()) }
+    ReportArgs {
+        inputs,
+        out,
+        title: Some("Test sweep".into()),
+    }
 }
 
 /// Two labels × two seeds on drawer_open, plus one seed of door_left for `base`.
@@ -65,16 +77,40 @@ fn sweep(dir: &Path) {
     let steered = dir.join("steered/nested");
     std::fs::create_dir_all(&base).unwrap();
     std::fs::create_dir_all(&steered).unwrap();
-    write(&base, "drawer_open__first-motion__seed0.json", &cell("base", "drawer_open", 0, 2, 3));
-    write(&base, "drawer_open__first-motion__seed1.json", &cell("base", "drawer_open", 1, 4, 5));
-    write(&base, "door_left__first-motion__seed0.json", &cell("base", "door_left", 0, 7, 7));
-    write(&steered, "drawer_open__first-motion__seed0.json", &cell("steered", "drawer_open", 0, 6, 8));
-    write(&steered, "drawer_open__first-motion__seed1.json", &cell("steered", "drawer_open", 1, 6, 6));
+    write(
+        &base,
+        "drawer_open__first-motion__seed0.json",
+        &cell("base", "drawer_open", 0, 2, 3),
+    );
+    write(
+        &base,
+        "drawer_open__first-motion__seed1.json",
+        &cell("base", "drawer_open", 1, 4, 5),
+    );
+    write(
+        &base,
+        "door_left__first-motion__seed0.json",
+        &cell("base", "door_left", 0, 7, 7),
+    );
+    write(
+        &steered,
+        "drawer_open__first-motion__seed0.json",
+        &cell("steered", "drawer_open", 0, 6, 8),
+    );
+    write(
+        &steered,
+        "drawer_open__first-motion__seed1.json",
+        &cell("steered", "drawer_open", 1, 6, 6),
+    );
     std::fs::write(dir.join("notes.txt"), "not json, ignored").unwrap();
 }
 
 fn report_of(dir: &Path) -> Report {
-    run_report(&args(vec![dir.join("base"), dir.join("steered")], dir.join("report"))).unwrap()
+    run_report(&args(
+        vec![dir.join("base"), dir.join("steered")],
+        dir.join("report"),
+    ))
+    .unwrap()
 }
 
 fn close(a: f64, b: f64) -> bool {
@@ -86,22 +122,41 @@ fn means_and_sample_stds_over_seeds() {
     let dir = tempfile::tempdir().unwrap();
     sweep(dir.path());
     let report = report_of(dir.path());
-    let keys: Vec<(&str, &str)> = report.rows.iter().map(|r| (r.label.as_str(), r.task.as_str())).collect();
-    assert_eq!(keys, [("base", "door_left"), ("base", "drawer_open"), ("steered", "drawer_open")]);
+    let keys: Vec<(&str, &str)> = report
+        .rows
+        .iter()
+        .map(|r| (r.label.as_str(), r.task.as_str()))
+        .collect();
+    assert_eq!(
+        keys,
+        [
+            ("base", "door_left"),
+            ("base", "drawer_open"),
+            ("steered", "drawer_open")
+        ]
+    );
 
     let base = &report.rows[1];
     assert_eq!(base.seeds, [0, 1]);
     assert_eq!(base.episodes, [EPISODES, EPISODES]);
     assert_eq!(base.strict_per_seed, [0.2, 0.4]);
-    assert!(close(base.strict.mean, 0.3) && close(base.strict.std, 0.02f64.sqrt()), "{:?}", base.strict);
+    assert!(
+        close(base.strict.mean, 0.3) && close(base.strict.std, 0.02f64.sqrt()),
+        "{:?}",
+        base.strict
+    );
     assert!(close(base.target_first.mean, 0.4) && close(base.target_first.std, 0.02f64.sqrt()));
     // First events: drawer_open 0.3/0.5, door_left 0.6/0.4, none 0.1 each.
-    assert!(close(base.first_events["drawer_open"], 0.4) && close(base.first_events["door_left"], 0.5));
+    assert!(
+        close(base.first_events["drawer_open"], 0.4) && close(base.first_events["door_left"], 0.5)
+    );
     assert!(close(base.first_events["none"], 0.1));
 
     let steered = &report.rows[2];
     assert!(close(steered.strict.mean, 0.6) && close(steered.strict.std, 0.0));
-    assert!(close(steered.target_first.mean, 0.7) && close(steered.target_first.std, 0.02f64.sqrt()));
+    assert!(
+        close(steered.target_first.mean, 0.7) && close(steered.target_first.std, 0.02f64.sqrt())
+    );
     assert_eq!(report.rows[0].seeds, [0], "one seed");
     assert_eq!(report.rows[0].strict.std, 0.0);
 }
@@ -115,16 +170,42 @@ fn markdown_has_the_tables_footnote_and_provenance() {
     assert!(md.starts_with("# Test sweep\n"), "{md}");
     assert!(md.contains("## Early stop: first-motion"), "{md}");
     assert!(md.contains("| task | base | steered |"), "{md}");
-    assert!(md.contains("| drawer_open | 0.300 ± 0.141 | 0.600 ± 0.000 |"), "{md}");
-    assert!(md.contains("| drawer_open | 0.400 ± 0.141 | 0.700 ± 0.141 |"), "target-first table: {md}");
+    assert!(
+        md.contains("| drawer_open | 0.300 ± 0.141 | 0.600 ± 0.000 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| drawer_open | 0.400 ± 0.141 | 0.700 ± 0.141 |"),
+        "target-first table: {md}"
+    );
     assert!(md.contains("| door_left | 0.700 ± 0.000 | — |"), "{md}");
-    assert!(md.contains("cells differ: 1 seed × 10 episodes; 2 seeds × 10 episodes; early stop: first-motion"), "{md}");
-    assert!(md.contains("![Strict success (first-motion)](strict_first-motion.png)"), "{md}");
+    assert!(
+        md.contains(
+            "cells differ: 1 seed × 10 episodes; 2 seeds × 10 episodes; early stop: first-motion"
+        ),
+        "{md}"
+    );
+    assert!(
+        md.contains("![Strict success (first-motion)](strict_first-motion.png)"),
+        "{md}"
+    );
     assert!(md.contains("### First events: base (first-motion)"), "{md}");
-    assert!(md.contains("| task | door_left | drawer_open | none |"), "{md}");
-    assert!(md.contains("| drawer_open | 0.500 | 0.400 | 0.100 |"), "{md}");
-    assert!(md.contains("disco eval --label base\ndisco eval --label steered\n"), "{md}");
-    assert!(md.contains("- test-machine\n") && md.contains("- abc123\n"), "{md}");
+    assert!(
+        md.contains("| task | door_left | drawer_open | none |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| drawer_open | 0.500 | 0.400 | 0.100 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("disco eval --label base\ndisco eval --label steered\n"),
+        "{md}"
+    );
+    assert!(
+        md.contains("- test-machine\n") && md.contains("- abc123\n"),
+        "{md}"
+    );
 }
 
 #[test]
@@ -133,12 +214,23 @@ fn charts_are_pngs_of_the_configured_size() {
     sweep(dir.path());
     let report = report_of(dir.path());
     let out = dir.path().join("report");
-    assert_eq!(report.charts, [out.join("strict_first-motion.png"), out.join("target_first_first-motion.png")]);
+    assert_eq!(
+        report.charts,
+        [
+            out.join("strict_first-motion.png"),
+            out.join("target_first_first-motion.png")
+        ]
+    );
     for chart in &report.charts {
         let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(chart).unwrap()));
         let mut reader = dec.read_info().unwrap();
         let info = reader.info();
-        assert_eq!((info.width, info.height), chart_size(2), "{}", chart.display());
+        assert_eq!(
+            (info.width, info.height),
+            chart_size(2),
+            "{}",
+            chart.display()
+        );
         let mut buf = vec![0; reader.output_buffer_size().unwrap()];
         reader.next_frame(&mut buf).unwrap();
         assert!(buf.iter().any(|&b| b < 128), "{} is blank", chart.display());
@@ -156,18 +248,32 @@ fn duplicate_seed_names_both_files() {
     let dir = tempfile::tempdir().unwrap();
     let a = write(dir.path(), "a.json", &cell("base", "drawer_open", 3, 1, 1));
     let b = write(dir.path(), "b.json", &cell("base", "drawer_open", 3, 2, 2));
-    let err = run_report(&args(vec![dir.path().to_path_buf()], dir.path().join("out"))).unwrap_err();
+    let err = run_report(&args(
+        vec![dir.path().to_path_buf()],
+        dir.path().join("out"),
+    ))
+    .unwrap_err();
     let msg = format!("{err:#}");
-    assert!(msg.contains(a.to_str().unwrap()) && msg.contains(b.to_str().unwrap()), "{msg}");
+    assert!(
+        msg.contains(a.to_str().unwrap()) && msg.contains(b.to_str().unwrap()),
+        "{msg}"
+    );
     assert!(msg.contains("seed 3") && msg.lines().count() == 1, "{msg}");
-    assert!(!dir.path().join("out").exists(), "nothing written on bad input");
+    assert!(
+        !dir.path().join("out").exists(),
+        "nothing written on bad input"
+    );
 }
 
 #[test]
 fn the_same_file_twice_is_not_a_duplicate() {
     let dir = tempfile::tempdir().unwrap();
     let a = write(dir.path(), "a.json", &cell("base", "drawer_open", 0, 1, 1));
-    let report = run_report(&args(vec![dir.path().to_path_buf(), a], dir.path().join("out"))).unwrap();
+    let report = run_report(&args(
+        vec![dir.path().to_path_buf(), a],
+        dir.path().join("out"),
+    ))
+    .unwrap();
     assert_eq!(report.rows.len(), 1);
     assert_eq!(report.rows[0].seeds, [0]);
 }
@@ -175,7 +281,11 @@ fn the_same_file_twice_is_not_a_duplicate() {
 #[test]
 fn bad_inputs_fail_in_one_line_naming_the_path() {
     let dir = tempfile::tempdir().unwrap();
-    write(dir.path(), "good.json", &cell("base", "drawer_open", 0, 1, 1));
+    write(
+        dir.path(),
+        "good.json",
+        &cell("base", "drawer_open", 0, 1, 1),
+    );
     let other = dir.path().join("sub/config.json");
     std::fs::create_dir_all(other.parent().unwrap()).unwrap();
     std::fs::write(&other, r#"{"format": "something-else", "lr": 0.001}"#).unwrap();
@@ -186,10 +296,19 @@ fn bad_inputs_fail_in_one_line_naming_the_path() {
     ];
     for (inputs, named) in cases {
         let msg = format!("{:#}", run_report(&args(inputs, out.clone())).unwrap_err());
-        assert!(msg.contains(named.to_str().unwrap()) && msg.lines().count() == 1, "{msg}");
+        assert!(
+            msg.contains(named.to_str().unwrap()) && msg.lines().count() == 1,
+            "{msg}"
+        );
     }
     let empty = dir.path().join("empty");
     std::fs::create_dir(&empty).unwrap();
-    let msg = format!("{:#}", run_report(&args(vec![empty.clone()], out.clone())).unwrap_err());
-    assert!(msg.contains("no evaluation cells") && msg.contains(empty.to_str().unwrap()), "{msg}");
+    let msg = format!(
+        "{:#}",
+        run_report(&args(vec![empty.clone()], out.clone())).unwrap_err()
+    );
+    assert!(
+        msg.contains("no evaluation cells") && msg.contains(empty.to_str().unwrap()),
+        "{msg}"
+    );
 }

@@ -20,7 +20,12 @@ impl ChunkPolicy for DoorPusher {
     fn executed_steps(&self) -> usize {
         4
     }
-    fn act(&mut self, obs: &[ObsFrame], rngs: &mut [&mut ChaCha8Rng], out: &mut Vec<[f32; ACTION_DIM]>) -> Result<()> {
+    fn act(
+        &mut self,
+        obs: &[ObsFrame],
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<[f32; ACTION_DIM]>,
+    ) -> Result<()> {
         self.calls += 1;
         self.batch_sizes.push(rngs.len());
         for row in obs.chunks(2) {
@@ -28,7 +33,9 @@ impl ChunkPolicy for DoorPusher {
             let (tcp, door) = ([now[0], now[1], now[2]], now[8]);
             let handle_x = 0.04 - door;
             let beside = [handle_x + 0.045, 0.03, 0.555];
-            let goal = if (tcp[0] - beside[0]).abs() < 0.01 && (tcp[1] - beside[1]).abs() < 0.01 || tcp[1] > 0.0 {
+            let goal = if (tcp[0] - beside[0]).abs() < 0.01 && (tcp[1] - beside[1]).abs() < 0.01
+                || tcp[1] > 0.0
+            {
                 [handle_x - 0.1, 0.03, 0.555]
             } else if tcp[1] < -0.05 {
                 [beside[0], -0.06, 0.565]
@@ -58,7 +65,12 @@ impl ChunkPolicy for Random {
     fn executed_steps(&self) -> usize {
         8
     }
-    fn act(&mut self, _obs: &[ObsFrame], rngs: &mut [&mut ChaCha8Rng], out: &mut Vec<[f32; ACTION_DIM]>) -> Result<()> {
+    fn act(
+        &mut self,
+        _obs: &[ObsFrame],
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<[f32; ACTION_DIM]>,
+    ) -> Result<()> {
         for rng in rngs.iter_mut() {
             for _ in 0..8 {
                 out.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
@@ -73,18 +85,36 @@ fn early_stop_cuts_strict_success_but_keeps_target_first() {
     let mut cfg = RolloutConfig::new(Task::DoorLeft, 4, 11);
     cfg.horizon = 150;
     cfg.parallel_envs = 4;
-    let mut policy = DoorPusher { calls: 0, batch_sizes: vec![] };
+    let mut policy = DoorPusher {
+        calls: 0,
+        batch_sizes: vec![],
+    };
     let (stopped, _) = run_rollouts(&mut policy, &cfg, |_| {}).unwrap();
     // One batched call per decision: all four environments in the first call.
     assert_eq!(policy.batch_sizes[0], 4);
     for o in &stopped {
-        assert_eq!(o.first_event.map(|f| f.event), Some(Event::DoorLeft), "{o:?}");
+        assert_eq!(
+            o.first_event.map(|f| f.event),
+            Some(Event::DoorLeft),
+            "{o:?}"
+        );
         assert!(o.target_first);
         assert_eq!(o.stop, StopReason::EarlyStop, "{o:?}");
-        assert!(!o.success, "the midpoint (0.14) comes before success (Δ 0.15): {o:?}");
+        assert!(
+            !o.success,
+            "the midpoint (0.14) comes before success (Δ 0.15): {o:?}"
+        );
     }
     cfg.early_stop = EarlyStop::None;
-    let (full, _) = run_rollouts(&mut DoorPusher { calls: 0, batch_sizes: vec![] }, &cfg, |_| {}).unwrap();
+    let (full, _) = run_rollouts(
+        &mut DoorPusher {
+            calls: 0,
+            batch_sizes: vec![],
+        },
+        &cfg,
+        |_| {},
+    )
+    .unwrap();
     for o in &full {
         assert!(o.success && o.stop == StopReason::Success, "{o:?}");
         assert_eq!(o.steps, o.steps_to_success.unwrap());
@@ -104,7 +134,9 @@ fn results_do_not_depend_on_how_many_environments_run_together() {
     cfg.parallel_envs = 4;
     let (four, _) = run_rollouts(&mut Random, &cfg, |_| {}).unwrap();
     assert_eq!(one, four);
-    assert!(one.iter().all(|o| o.steps == 40 && o.stop == StopReason::Horizon));
+    assert!(one
+        .iter()
+        .all(|o| o.steps == 40 && o.stop == StopReason::Horizon));
 }
 
 #[test]
@@ -114,13 +146,24 @@ fn recording_keeps_every_step_with_its_chunk() {
     cfg.early_stop = EarlyStop::None;
     cfg.record = true;
     let mut seen = 0;
-    let (outcomes, recorded) = run_rollouts(&mut DoorPusher { calls: 0, batch_sizes: vec![] }, &cfg, |_| seen += 1).unwrap();
+    let (outcomes, recorded) = run_rollouts(
+        &mut DoorPusher {
+            calls: 0,
+            batch_sizes: vec![],
+        },
+        &cfg,
+        |_| seen += 1,
+    )
+    .unwrap();
     assert_eq!(seen, 2, "progress called once per episode");
     for (o, r) in outcomes.iter().zip(&recorded) {
         assert_eq!(o.episode, r.episode);
         assert_eq!(r.action.len(), o.steps);
         assert_eq!(r.proprio.len(), o.steps);
         // Four actions per chunk, counted from 0.
-        assert_eq!(r.chunk, (0..o.steps as u32).map(|t| t / 4).collect::<Vec<_>>());
+        assert_eq!(
+            r.chunk,
+            (0..o.steps as u32).map(|t| t / 4).collect::<Vec<_>>()
+        );
     }
 }

@@ -17,17 +17,42 @@ use disco_sim::{EarlyStop, Task};
 fn tiny_policy(tmp: &Path, obs_dim: usize) -> PathBuf {
     let data_dir = tmp.join("play");
     if !data_dir.exists() {
-        let config = PlayConfig { skills_per_episode: 2, ..PlayConfig::default() };
-        let args = PlayArgs { out: data_dir.clone(), episodes: 2, seed: 1, heldout: 0.5, goal_examples: 1, overwrite: false, config };
+        let config = PlayConfig {
+            skills_per_episode: 2,
+            ..PlayConfig::default()
+        };
+        let args = PlayArgs {
+            out: data_dir.clone(),
+            episodes: 2,
+            seed: 1,
+            heldout: 0.5,
+            goal_examples: 1,
+            overwrite: false,
+            config,
+        };
         write_play_dataset(&args).unwrap();
     }
     let data = Dataset::open(&data_dir).unwrap();
-    let unet = ConditionalUnet1DConfig::new(7, 2 * obs_dim).with_down_dims(vec![16, 32]).with_diffusion_step_embed_dim(32).with_kernel_size(3).with_cond_predict_scale(true);
+    let unet = ConditionalUnet1DConfig::new(7, 2 * obs_dim)
+        .with_down_dims(vec![16, 32])
+        .with_diffusion_step_embed_dim(32)
+        .with_kernel_size(3)
+        .with_cond_predict_scale(true);
     let run = tmp.join(format!("run-{obs_dim}"));
-    let train = TrainConfig::new().with_steps(2).with_batch_size(4).with_seed(1);
+    let train = TrainConfig::new()
+        .with_steps(2)
+        .with_batch_size(4)
+        .with_seed(1);
     let policy = PolicyConfig::new(unet);
-    let policy = if obs_dim == 32 { policy } else { policy.with_obs_features(vec!["observation.state".to_string()]) };
-    Trainer::new(&data, vec![0, 1], policy, train, &run).unwrap().run().unwrap();
+    let policy = if obs_dim == 32 {
+        policy
+    } else {
+        policy.with_obs_features(vec!["observation.state".to_string()])
+    };
+    Trainer::new(&data, vec![0, 1], policy, train, &run)
+        .unwrap()
+        .run()
+        .unwrap();
     run
 }
 
@@ -48,7 +73,13 @@ fn a_trained_policy_rolls_out_reproducibly() {
         assert_eq!(r.action.len(), o.steps);
         assert!(r.action.iter().flatten().all(|v| v.is_finite()));
         // 8 actions per chunk from the "now" slot.
-        assert_eq!(r.chunk[..o.steps.min(9)].iter().filter(|&&c| c == 0).count(), o.steps.min(8));
+        assert_eq!(
+            r.chunk[..o.steps.min(9)]
+                .iter()
+                .filter(|&&c| c == 0)
+                .count(),
+            o.steps.min(8)
+        );
     }
     cfg.parallel_envs = 1;
     let (b, rec_b) = run_rollouts(&mut actor, &cfg, |_| {}).unwrap();
@@ -60,9 +91,14 @@ fn a_trained_policy_rolls_out_reproducibly() {
 fn a_policy_of_the_wrong_shape_fails_before_any_rollout_naming_both() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tiny_policy(tmp.path(), 8);
-    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap()).err().expect("8-D observations do not fit");
+    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap())
+        .err()
+        .expect("8-D observations do not fit");
     let msg = err.to_string();
-    assert!(msg.contains("8-D observations") && msg.contains("32-D observations"), "{msg}");
+    assert!(
+        msg.contains("8-D observations") && msg.contains("32-D observations"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -88,7 +124,10 @@ fn eval_writes_one_cell_per_task_rule_and_seed_and_skips_finished_cells() {
     run_eval(&args).unwrap();
     let file = out.join("drawer_open__none__seed3.json");
     let cell = EvalCell::read(&file).unwrap();
-    assert_eq!((cell.task.as_str(), cell.seed, cell.outcomes.len()), ("drawer_open", 3, 2));
+    assert_eq!(
+        (cell.task.as_str(), cell.seed, cell.outcomes.len()),
+        ("drawer_open", 3, 2)
+    );
     assert_eq!(cell.label, "run-32");
     assert_eq!(cell.summary, CellSummary::from_outcomes(&cell.outcomes));
     assert!(out.join("button_on__none__seed3.json").is_file());
@@ -100,13 +139,19 @@ fn eval_writes_one_cell_per_task_rule_and_seed_and_skips_finished_cells() {
     // A rerun skips finished cells: the file is not rewritten.
     let written = std::fs::metadata(&file).unwrap().modified().unwrap();
     run_eval(&args).unwrap();
-    assert_eq!(std::fs::metadata(&file).unwrap().modified().unwrap(), written);
+    assert_eq!(
+        std::fs::metadata(&file).unwrap().modified().unwrap(),
+        written
+    );
 
     // Other settings on the same files must be asked for explicitly.
     args.episodes = 3;
     args.record = None;
     let err = run_eval(&args).unwrap_err().to_string();
-    assert!(err.contains("--overwrite") && err.contains("drawer_open__none__seed3.json"), "{err}");
+    assert!(
+        err.contains("--overwrite") && err.contains("drawer_open__none__seed3.json"),
+        "{err}"
+    );
 
     // One .json file takes exactly one cell.
     args.out = tmp.path().join("one.json");

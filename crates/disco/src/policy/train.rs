@@ -240,7 +240,14 @@ impl Trainable for Trainer {
         let noise = Tensor::<3>::from_data(TensorData::new(batch.noise.clone(), [b, h, a]), d);
         let cond_dim = batch.cond.len() / b;
         let cond = Tensor::<2>::from_data(TensorData::new(batch.cond.clone(), [b, cond_dim]), d);
-        epsilon_mse(&self.model, &self.schedule, actions, noise, cond, &timesteps)
+        epsilon_mse(
+            &self.model,
+            &self.schedule,
+            actions,
+            noise,
+            cond,
+            &timesteps,
+        )
     }
 
     /// Writes the checkpoint of the current step (`loss`: these weights on this step's batch)
@@ -309,7 +316,9 @@ pub fn epsilon_mse(
     let t: Vec<f32> = timesteps.iter().map(|&t| t as f32).collect();
     let t = Tensor::<1>::from_data(TensorData::new(t, [timesteps.len()]), &cond.device());
     let noisy = schedule.add_noise(actions, noise.clone(), timesteps);
-    (model.forward(noisy, t, Some(cond)) - noise).square().mean()
+    (model.forward(noisy, t, Some(cond)) - noise)
+        .square()
+        .mean()
 }
 
 /// Host buffers of one batch, reused across updates.

@@ -28,7 +28,10 @@ impl DiffusionActor {
             );
         }
         let executed_steps = c.n_action_steps;
-        Ok(DiffusionActor { policy, executed_steps })
+        Ok(DiffusionActor {
+            policy,
+            executed_steps,
+        })
     }
 }
 
@@ -41,10 +44,18 @@ impl ChunkPolicy for DiffusionActor {
         self.executed_steps
     }
 
-    fn act(&mut self, obs: &[ObsFrame], rngs: &mut [&mut ChaCha8Rng], out: &mut Vec<[f32; ACTION_DIM]>) -> Result<()> {
+    fn act(
+        &mut self,
+        obs: &[ObsFrame],
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<[f32; ACTION_DIM]>,
+    ) -> Result<()> {
         let chunks = self.policy.sample_chunks(obs.as_flattened(), rngs);
         for b in 0..chunks.batch() {
-            for a in chunks.executed(b, self.executed_steps).chunks_exact(ACTION_DIM) {
+            for a in chunks
+                .executed(b, self.executed_steps)
+                .chunks_exact(ACTION_DIM)
+            {
                 out.push(a.try_into().expect("chunks_exact yields ACTION_DIM values"));
             }
         }

@@ -2,7 +2,9 @@
 
 use anyhow::Result;
 use disco_sim::events::FirstEventTracker;
-use disco_sim::{rng_for, sample_reset, EarlyStop, PlayTable, Snapshot, Task, ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
+use disco_sim::{
+    rng_for, sample_reset, EarlyStop, PlayTable, Snapshot, Task, ACTION_DIM, PROPRIO_DIM, SCENE_DIM,
+};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
@@ -23,7 +25,12 @@ pub trait ChunkPolicy {
     /// `obs` holds `rngs.len()` rows of `obs_horizon()` frames each (row-major, oldest frame
     /// first); `rngs[i]` is row i's own noise stream. Appends `executed_steps()` actions per
     /// row to `out`, row after row.
-    fn act(&mut self, obs: &[ObsFrame], rngs: &mut [&mut ChaCha8Rng], out: &mut Vec<[f32; ACTION_DIM]>) -> Result<()>;
+    fn act(
+        &mut self,
+        obs: &[ObsFrame],
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<[f32; ACTION_DIM]>,
+    ) -> Result<()>;
 }
 
 /// One evaluation cell's rollout settings.
@@ -108,7 +115,10 @@ impl Slot {
             success_step: None,
             steps: 0,
             stop: None,
-            record: cfg.record.then(|| RecordedEpisode { episode, ..Default::default() }),
+            record: cfg.record.then(|| RecordedEpisode {
+                episode,
+                ..Default::default()
+            }),
         }
     }
 
@@ -143,7 +153,10 @@ impl Slot {
         }
         self.history.rotate_left(1);
         *self.history.last_mut().expect("obs horizon >= 1") = frame(&now);
-        self.stop = if self.success_step.is_some_and(|s| self.steps >= s + cfg.steps_after_success) {
+        self.stop = if self
+            .success_step
+            .is_some_and(|s| self.steps >= s + cfg.steps_after_success)
+        {
             Some(StopReason::Success)
         } else if self.success_step.is_none() && cfg.early_stop.should_stop(&self.start, &now) {
             Some(StopReason::EarlyStop)
@@ -181,14 +194,20 @@ pub fn run_rollouts(
 ) -> Result<(Vec<EpisodeOutcome>, Vec<RecordedEpisode>)> {
     let to = policy.obs_horizon();
     let exec = policy.executed_steps();
-    anyhow::ensure!(to >= 1 && exec >= 1, "policy must observe >= 1 frame and execute >= 1 action");
+    anyhow::ensure!(
+        to >= 1 && exec >= 1,
+        "policy must observe >= 1 frame and execute >= 1 action"
+    );
     let mut outcomes = Vec::with_capacity(cfg.episodes as usize);
     let mut recorded = Vec::new();
     let mut obs: Vec<ObsFrame> = Vec::new();
     let mut actions: Vec<[f32; ACTION_DIM]> = Vec::new();
     let width = cfg.parallel_envs.max(1) as u64;
     let mut next_episode = width.min(cfg.episodes);
-    let mut slots: Vec<Slot> = (0..next_episode).into_par_iter().map(|e| Slot::new(cfg, e, to)).collect();
+    let mut slots: Vec<Slot> = (0..next_episode)
+        .into_par_iter()
+        .map(|e| Slot::new(cfg, e, to))
+        .collect();
     while !slots.is_empty() {
         obs.clear();
         actions.clear();
@@ -212,7 +231,8 @@ pub fn run_rollouts(
             for (row, &i) in needy.iter().enumerate() {
                 let s = &mut slots[i];
                 s.queue.clear();
-                s.queue.extend_from_slice(&actions[row * exec..(row + 1) * exec]);
+                s.queue
+                    .extend_from_slice(&actions[row * exec..(row + 1) * exec]);
                 s.next = 0;
                 s.chunks += 1;
             }

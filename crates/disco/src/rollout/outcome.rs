@@ -63,16 +63,23 @@ impl CellSummary {
         let n = outcomes.len().max(1) as f64;
         let mut first_events = BTreeMap::new();
         for o in outcomes {
-            let key = o.first_event.map_or("none".to_string(), |f| f.event.name().to_string());
+            let key = o
+                .first_event
+                .map_or("none".to_string(), |f| f.event.name().to_string());
             *first_events.entry(key).or_insert(0.0) += 1.0 / n;
         }
-        let steps: Vec<f64> = outcomes.iter().filter_map(|o| o.steps_to_success).map(|s| s as f64).collect();
+        let steps: Vec<f64> = outcomes
+            .iter()
+            .filter_map(|o| o.steps_to_success)
+            .map(|s| s as f64)
+            .collect();
         CellSummary {
             episodes: outcomes.len(),
             strict_success: outcomes.iter().filter(|o| o.success).count() as f64 / n,
             target_first_motion: outcomes.iter().filter(|o| o.target_first).count() as f64 / n,
             first_events,
-            mean_steps_to_success: (!steps.is_empty()).then(|| steps.iter().sum::<f64>() / steps.len() as f64),
+            mean_steps_to_success: (!steps.is_empty())
+                .then(|| steps.iter().sum::<f64>() / steps.len() as f64),
         }
     }
 }

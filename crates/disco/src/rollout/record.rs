@@ -38,7 +38,10 @@ pub fn write_recorded(
         buf.begin_segment(if outcome.success { task.name() } else { OTHER })?;
         for t in 0..ep.action.len() {
             let chunk = [i64::from(ep.chunk[t])];
-            buf.push_frame_with(&[&ep.proprio[t].0, &ep.scene[t].0, &ep.action[t]], &[&chunk])?;
+            buf.push_frame_with(
+                &[&ep.proprio[t].0, &ep.scene[t].0, &ep.action[t]],
+                &[&chunk],
+            )?;
         }
         writer.add_episode(&buf)?;
     }
