@@ -72,7 +72,7 @@ impl Layout {
     }
 
     /// PyTorch-ordered values → burn order.
-    fn from_torch(self, torch: &[f32], dims: &[usize]) -> Vec<f32> {
+    fn torch_to_ours(self, torch: &[f32], dims: &[usize]) -> Vec<f32> {
         match self {
             Layout::Same => torch.to_vec(),
             _ => self
@@ -201,7 +201,7 @@ impl KeyMapper for Loader<'_> {
             });
             return param;
         }
-        let data = layout.from_torch(&host.data, &dims);
+        let data = layout.torch_to_ours(&host.data, &dims);
         let device = param.lazy_device();
         let tensor = Tensor::from_data(TensorData::new(data, dims), &device);
         let id = param.id;

@@ -18,7 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::dynamics::TrainedDynamics;
 use crate::guidance::{
-    load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, DEFAULT_MAX_EXAMPLES,
+    load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidanceStats, GuidedActor,
+    DEFAULT_MAX_EXAMPLES,
 };
 use crate::output::{git_revision, write_file_atomic};
 use crate::policy::{checkpoint, DiffusionPolicy};
@@ -55,6 +56,10 @@ pub struct EvalCell {
     /// guidance existed, which therefore read as unguided).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guidance: Option<GuidanceRecord>,
+    /// How strong the guidance term was in this cell (guided cells only; measured, so not
+    /// part of the settings a rerun compares).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guidance_stats: Option<GuidanceStats>,
 }
 
 impl EvalCell {
@@ -454,6 +459,10 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
         cfg.record = args.record.is_some();
         let t0 = Instant::now();
         let (outcomes, recorded) = evaluate(actor.chunk_policy(), &cfg)?;
+        let guidance_stats = match &mut actor {
+            Actor::Guided(a) => Some(a.guide.take_stats()),
+            Actor::Plain(_) => None,
+        };
         if let Some(root) = &args.record {
             let name = spec.file_name();
             let dir = root.join(name.trim_end_matches(".json"));
@@ -476,11 +485,16 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
             command: command.clone(),
             git_revision: git_revision(),
             guidance,
+            guidance_stats,
         };
         write_file_atomic(path, &serde_json::to_vec_pretty(&cell)?)?;
         let s = &cell.summary;
+        let strength = cell
+            .guidance_stats
+            .map(|g| format!(", guidance RMS {:.4}", g.gradient_rms))
+            .unwrap_or_default();
         println!(
-            "{}: {} {} seed {}: strict {:.3}, target-first {:.3} ({} episodes, {:.0} s)",
+            "{}: {} {} seed {}: strict {:.3}, target-first {:.3} ({} episodes, {:.0} s{strength})",
             path.display(),
             cell.task,
             cell.early_stop,

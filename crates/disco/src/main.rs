@@ -55,6 +55,9 @@ enum Command {
     /// Roll out a trained policy, optionally steered by DynaGuide (--guide): one JSON per
     /// (task, early-stop rule, seed) cell.
     Eval(disco::eval::EvalArgs),
+    /// Check the guidance score without a policy: per behaviour and segment phase, the AUC
+    /// of G at held-out chunks of that behaviour against all others.
+    GuidanceAuc(disco::guidance::discrimination::GuidanceAucArgs),
     /// Turn evaluation cells (JSON files or directories of them) into a markdown report and
     /// PNG bar charts, mean ± std over seeds.
     Report(disco::report::ReportArgs),
@@ -172,6 +175,7 @@ fn run(cli: Cli) -> Result<()> {
             what: TrainCommand::Dynamics(args),
         } => disco::dynamics::run_train_dynamics(args)?,
         Command::Eval(args) => disco::eval::run_eval(&args)?,
+        Command::GuidanceAuc(args) => disco::guidance::discrimination::run_guidance_auc(&args)?,
         Command::Report(args) => {
             let report = disco::report::run_report(&args)?;
             println!(

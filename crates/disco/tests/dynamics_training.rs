@@ -146,14 +146,14 @@ fn the_scene_normalizer_does_not_stretch_block_wobble_to_full_range() {
     let n = DynamicsNormalizers::fit(&dataset, &[0, 1, 2]).unwrap();
     let stats = &n.scene.input_stats;
     let natural = disco_sim::scene_natural_ranges();
-    for j in 0..24 {
+    for (j, &floor) in natural.iter().enumerate() {
         let data_range = stats.max[j] - stats.min[j];
-        let expected = 2.0 / data_range.max(natural[j]);
+        let expected = 2.0 / data_range.max(floor);
         assert!(
             (n.scene.scale[j] - expected).abs() <= 1e-4 * expected,
             "dim {j}: scale {} for data range {data_range} and floor {}",
             n.scene.scale[j],
-            natural[j]
+            floor
         );
     }
     // Red block roll (dim 9) wobbles far less than a half turn: its scale is the floor's.

@@ -316,6 +316,17 @@ fn gradient_rows_do_not_depend_on_the_rest_of_the_batch() {
     assert_eq!(guide.batch(), Some(3));
     let batched = values(guide.gradient(&chunk_tensor(&x, 3), 90));
     assert_eq!(batched.len(), 3 * 16 * 7);
+    // The strength statistics are the RMS of exactly the terms handed out, then reset.
+    let rms =
+        (batched.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>() / batched.len() as f64).sqrt();
+    let stats = guide.take_stats();
+    assert_eq!(stats.calls, 1);
+    assert!(
+        (stats.gradient_rms - rms).abs() <= 1e-6 * rms,
+        "{} vs {rms}",
+        stats.gradient_rms
+    );
+    assert_eq!(guide.take_stats().calls, 0);
     let n = 16 * 7;
     for b in 0..3 {
         guide
@@ -514,4 +525,56 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
     assert!(!std::fs::read_to_string(&plain_out)
         .unwrap()
         .contains("\"guidance\":"));
+}
+
+#[test]
+fn discrimination_scores_every_heldout_segment_frame_once_per_phase() {
+    use disco::guidance::discrimination::{discrimination, table, AucSettings};
+    let f = fixture();
+    let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
+    let dynamics = TrainedDynamics::load(&f.dynamics_run).unwrap();
+    let tasks: Vec<Task> = examples
+        .labels
+        .iter()
+        .filter_map(|l| l.label.parse().ok())
+        .collect();
+    assert!(!tasks.is_empty());
+    let settings = AucSettings {
+        tasks: tasks.clone(),
+        phases: 2,
+        stride: 1,
+        max_examples: 20,
+    };
+    let results = discrimination(&dynamics, &f.data, &examples, &[1], &settings).unwrap();
+    let frames: usize = f
+        .data
+        .segments()
+        .iter()
+        .filter(|s| s.episode == 1)
+        .map(|s| s.len())
+        .sum();
+    for (r, task) in results.iter().zip(&tasks) {
+        assert_eq!(r.task, task.name());
+        assert_eq!(r.alpha, DynaGuideConfig::preset(*task).alpha);
+        assert_eq!(r.phases.len(), 2);
+        let scored: usize = r.phases.iter().map(|p| p.positives + p.negatives).sum();
+        assert_eq!(scored, frames, "every frame in exactly one phase");
+        let own: usize = f
+            .data
+            .segments()
+            .iter()
+            .filter(|s| s.episode == 1 && f.data.segment_labels()[s.label] == task.name())
+            .map(|s| s.len())
+            .sum();
+        assert_eq!(r.phases.iter().map(|p| p.positives).sum::<usize>(), own);
+        for p in &r.phases {
+            assert!(p.auc.is_nan() || (0.0..=1.0).contains(&p.auc));
+        }
+    }
+    assert_eq!(table(&results).lines().count(), 2 + tasks.len());
+    let bad = AucSettings {
+        phases: 0,
+        ..settings
+    };
+    assert!(discrimination(&dynamics, &f.data, &examples, &[1], &bad).is_err());
 }

@@ -54,6 +54,7 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
         command: format!("disco eval --label {label}"),
         git_revision: Some("abc123".to_string()),
         guidance: None,
+        guidance_stats: None,
     }
 }
 

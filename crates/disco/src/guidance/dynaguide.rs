@@ -3,6 +3,7 @@
 use anyhow::{bail, Result};
 use burn::tensor::{Device, Tensor};
 use disco_nn::{burn, LinearNormalizer};
+use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
 use super::targets::GoalTargets;
@@ -26,6 +27,34 @@ pub struct DynaGuide {
     tape: Device,
     /// Normalised proprio `[B, P]` and scene `[B, S]` on `tape`.
     states: Option<(Tensor<2>, Tensor<2>)>,
+    stats: GuidanceStats,
+}
+
+/// How strong the steering was: the root mean square of the guidance term `scale · ∇_a G`
+/// per action element, over every denoising call since the last [`DynaGuide::take_stats`].
+/// ε itself has unit RMS (the network predicts standard normal noise), so this is the
+/// guidance's size relative to the policy's own prediction, before the sampler's √(1 − ᾱ_t)
+/// factor (≤ 1). It is what tells whether a scale tuned for one latent space (the reference's
+/// DINOv2 patch tokens) carries over to another (our scene state).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct GuidanceStats {
+    /// Guided denoising calls (each covers the whole batch).
+    pub calls: u64,
+    /// RMS of `scale · ∇_a G` over all elements of all calls (0 when there were none).
+    pub gradient_rms: f64,
+    #[serde(skip)]
+    sum_squares: f64,
+    #[serde(skip)]
+    elements: u64,
+}
+
+impl GuidanceStats {
+    fn add(&mut self, sum_squares: f64, elements: usize) {
+        self.calls += 1;
+        self.sum_squares += sum_squares;
+        self.elements += elements as u64;
+        self.gradient_rms = (self.sum_squares / self.elements.max(1) as f64).sqrt();
+    }
 }
 
 impl DynaGuide {
@@ -47,6 +76,7 @@ impl DynaGuide {
             config,
             tape: Device::flex().autodiff(),
             states: None,
+            stats: GuidanceStats::default(),
         })
     }
 
@@ -68,6 +98,11 @@ impl DynaGuide {
 
     pub fn config(&self) -> &DynaGuideConfig {
         &self.config
+    }
+
+    /// The steering strength since the last call (or since construction), and a fresh start.
+    pub fn take_stats(&mut self) -> GuidanceStats {
+        std::mem::take(&mut self.stats)
     }
 
     /// The map from the policy's normalised actions to the model's.
@@ -154,6 +189,10 @@ impl Guidance for DynaGuide {
     /// gradient at the noisy sample itself, not at a denoised estimate).
     fn gradient(&mut self, sample: &Tensor<3>, _t: usize) -> Tensor<3> {
         let (_, grad) = self.score_and_gradient(sample);
-        grad.mul_scalar(self.config.scale)
+        let term = grad.mul_scalar(self.config.scale);
+        let sum_squares: f32 = term.clone().square().sum().into_scalar();
+        self.stats
+            .add(f64::from(sum_squares), term.shape().num_elements());
+        term
     }
 }

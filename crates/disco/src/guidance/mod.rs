@@ -9,18 +9,21 @@
 //! - [`score`]: `G(ẑ) = LSE_i(−‖z_i⁺ − ẑ‖/α) − LSE_j(−‖z_j⁻ − ẑ‖/α)`, un-squared Euclidean.
 //! - [`DynaGuide`]: the [`crate::policy::Guidance`] hook, `scale · ∇_a G` at the noisy chunk,
 //!   one dynamics forward and backward per call for the whole batch.
+//! - [`discrimination`]: how well the score ranks each behaviour's own chunks above the
+//!   others on held-out play data (`disco guidance-auc`), a policy-free check of the model.
 //! - [`GuidedActor`]: a rollout actor that hands each call's current observations to the
 //!   guide and samples with it (14 executed actions per chunk by default, as the reference's
 //!   guided path).
 
 mod actor;
 mod config;
+pub mod discrimination;
 mod dynaguide;
 mod score;
 mod targets;
 
 pub use actor::{GuidedActor, GUIDED_EXECUTED_STEPS};
 pub use config::DynaGuideConfig;
-pub use dynaguide::DynaGuide;
+pub use dynaguide::{DynaGuide, GuidanceStats};
 pub use score::{score, MIN_SQUARED_DISTANCE};
 pub use targets::{load_goal_examples, GoalTargets, DEFAULT_MAX_EXAMPLES};
