@@ -403,6 +403,7 @@ fn cli_trains_on_the_train_split_and_resumes() {
         lr: None,
         seed: Some(5),
         checkpoint_every: None,
+        n_obs_steps: 2,
         resume: false,
     };
     run_train_policy(args.clone()).unwrap();
@@ -411,7 +412,7 @@ fn cli_trains_on_the_train_split_and_resumes() {
     run_train_policy(TrainPolicyArgs {
         steps: Some(2),
         resume: true,
-        ..args
+        ..args.clone()
     })
     .unwrap();
     let sidecar = Sidecar::read(&checkpoint::resolve(&run).unwrap()).unwrap();
@@ -419,6 +420,28 @@ fn cli_trains_on_the_train_split_and_resumes() {
     assert_eq!(sidecar.training.train_episodes, vec![0, 2]);
     assert_eq!(sidecar.training.config.seed, 5);
     assert_eq!(sidecar.policy, Preset::Cpu.policy(OBS_DIM, ACTION_DIM));
+
+    // A longer history widens the condition; one that leaves no room for the executed
+    // actions in the chunk is refused before any training.
+    let long = tmp.path().join("long");
+    run_train_policy(TrainPolicyArgs {
+        out: long.clone(),
+        n_obs_steps: 4,
+        ..args.clone()
+    })
+    .unwrap();
+    let sidecar = Sidecar::read(&checkpoint::resolve(&long).unwrap()).unwrap();
+    assert_eq!(sidecar.policy.n_obs_steps, 4);
+    assert_eq!(sidecar.policy.unet.global_cond_dim, 4 * OBS_DIM);
+    let err = run_train_policy(TrainPolicyArgs {
+        out: tmp.path().join("too_long"),
+        n_obs_steps: 10,
+        ..args
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("--n-obs-steps 10"), "{err}");
+    assert!(!tmp.path().join("too_long").exists());
 }
 
 /// Pulls every action dimension 0 upward with a constant gradient, counting its calls.

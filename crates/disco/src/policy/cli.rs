@@ -36,6 +36,10 @@ pub struct TrainPolicyArgs {
     /// Checkpoint every N updates (default: the preset's).
     #[arg(long, conflicts_with = "resume")]
     pub checkpoint_every: Option<u64>,
+    /// Observation frames the policy is conditioned on (To; the reference's 2). The chunk
+    /// starts at the oldest, so To − 1 + 8 executed actions must fit its 16 slots.
+    #[arg(long, default_value_t = 2, conflicts_with = "resume")]
+    pub n_obs_steps: usize,
     /// Continue the run in --out from its newest checkpoint, with its settings.
     #[arg(long)]
     pub resume: bool,
@@ -55,7 +59,12 @@ pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
         let episodes = read_train_episodes(&args.data)?;
         let obs_dim = feature_dim(&dataset, &OBS_FEATURES)?;
         let action_dim = feature_dim(&dataset, &[ACTION_FEATURE])?;
-        let policy = args.preset.policy(obs_dim, action_dim);
+        let policy = args
+            .preset
+            .policy_with_history(obs_dim, action_dim, args.n_obs_steps);
+        policy
+            .validate()
+            .map_err(|e| anyhow::anyhow!("--n-obs-steps {}: {e}", args.n_obs_steps))?;
         let mut train = args.preset.training();
         if let Some(v) = args.steps {
             train.steps = v;

@@ -190,11 +190,21 @@ impl Preset {
     /// The policy for observation rows of `obs_dim` and actions of `action_dim` (kernel 5,
     /// FiLM, step embedding 256, GroupNorm 8 in both presets, as DynaGuide's base policy).
     pub fn policy(self, obs_dim: usize, action_dim: usize) -> PolicyConfig {
+        self.policy_with_history(obs_dim, action_dim, 2)
+    }
+
+    /// [`policy`](Self::policy) conditioned on the last `n_obs_steps` observations instead of
+    /// the reference's 2 (the condition grows with it).
+    pub fn policy_with_history(
+        self,
+        obs_dim: usize,
+        action_dim: usize,
+        n_obs_steps: usize,
+    ) -> PolicyConfig {
         let down_dims = match self {
             Preset::Cpu => vec![64, 128, 256],
             Preset::Paper => vec![256, 512, 1024],
         };
-        let n_obs_steps = 2;
         let unet = ConditionalUnet1DConfig::new(action_dim, n_obs_steps * obs_dim)
             .with_down_dims(down_dims)
             .with_kernel_size(5)
