@@ -43,12 +43,14 @@ fn main() -> Result<()> {
     frames.truncate(512);
     let mut obs = Vec::new();
     for &f in &frames {
-        let hist = if std::env::var("NOVEL").is_ok() {
-            [f, f]
-        } else {
-            [f - 1, f]
-        };
-        for g in hist {
+        let to = policy.config().n_obs_steps;
+        for j in 0..to {
+            // NOVEL: every history slot is the current frame (no motion to read).
+            let g = if std::env::var("NOVEL").is_ok() {
+                f
+            } else {
+                f + 1 + j - to
+            };
             obs.extend_from_slice(prop.row(g));
             obs.extend_from_slice(scene.row(g));
         }
