@@ -43,6 +43,29 @@ impl Default for PlayConfig {
     }
 }
 
+impl PlayConfig {
+    /// Checks the mix: each probability in [0, 1] and partial + abandoned attempts at most all
+    /// of them.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, p) in [
+            ("free-motion probability", self.free_motion_prob),
+            ("partial fraction", self.partial_fraction),
+            ("abandon fraction", self.abandon_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(format!("{name} {p} is not in [0, 1]"));
+            }
+        }
+        if self.partial_fraction + self.abandon_fraction > 1.0 {
+            return Err(format!(
+                "partial ({}) and abandoned ({}) attempts add up to more than all of them",
+                self.partial_fraction, self.abandon_fraction
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Label of a segment where no behaviour reached its threshold (DynaGuide's "other").
 pub const OTHER: &str = "other";
 

@@ -43,6 +43,15 @@ enum Command {
         /// Skill attempts per episode.
         #[arg(long, default_value_t = PlayConfig::default().skills_per_episode)]
         skills_per_episode: usize,
+        /// Probability of a free motion before each skill attempt.
+        #[arg(long, default_value_t = PlayConfig::default().free_motion_prob)]
+        free_motion_prob: f64,
+        /// Fraction of attempts that push or pull part way and stop.
+        #[arg(long, default_value_t = PlayConfig::default().partial_fraction)]
+        partial_fraction: f64,
+        /// Fraction of attempts abandoned before contact.
+        #[arg(long, default_value_t = PlayConfig::default().abandon_fraction)]
+        abandon_fraction: f64,
         /// Replace an existing dataset at --out.
         #[arg(long)]
         overwrite: bool,
@@ -118,12 +127,20 @@ fn run(cli: Cli) -> Result<()> {
             heldout,
             goal_examples,
             skills_per_episode,
+            free_motion_prob,
+            partial_fraction,
+            abandon_fraction,
             overwrite,
         } => {
             let config = PlayConfig {
                 skills_per_episode,
-                ..PlayConfig::default()
+                free_motion_prob,
+                partial_fraction,
+                abandon_fraction,
             };
+            config
+                .validate()
+                .map_err(|e| anyhow::anyhow!("disco play: {e}"))?;
             let t0 = std::time::Instant::now();
             let args = PlayArgs {
                 out,

@@ -97,3 +97,79 @@ fn play_writes_a_dataset_and_refuses_to_overwrite_it() {
     ]);
     assert!(ok, "{err}");
 }
+
+#[test]
+fn play_mix_is_configurable_and_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("direct");
+    let out = out.to_str().unwrap();
+    // Only completed skills, no free motion: nearly every one of the 2 × 7 attempts ends in a
+    // labelled segment (the rest: a failed skill, each episode's trailing retreat).
+    let (ok, _, err) = disco(&[
+        "play",
+        "--out",
+        out,
+        "--episodes",
+        "2",
+        "--heldout",
+        "0.5",
+        "--goal-examples",
+        "1",
+        "--free-motion-prob",
+        "0",
+        "--partial-fraction",
+        "0",
+        "--abandon-fraction",
+        "0",
+    ]);
+    assert!(ok, "{err}");
+    let ds = disco_data::Dataset::open(out).unwrap();
+    let labels = ds.segment_labels();
+    let done = ds
+        .segments()
+        .iter()
+        .filter(|s| labels[s.label] != "other")
+        .count();
+    assert!(done >= 10, "{done} of 14 attempts labelled");
+
+    // Every attempt abandoned: nothing is ever finished.
+    let idle = dir.path().join("idle");
+    let (ok, _, err) = disco(&[
+        "play",
+        "--out",
+        idle.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--heldout",
+        "0.5",
+        "--goal-examples",
+        "1",
+        "--abandon-fraction",
+        "1",
+        "--partial-fraction",
+        "0",
+    ]);
+    assert!(ok, "{err}");
+    let ds = disco_data::Dataset::open(&idle).unwrap();
+    let labels = ds.segment_labels();
+    assert!(ds.segments().iter().all(|s| labels[s.label] == "other"));
+
+    let bad = dir.path().join("bad");
+    let bad = bad.to_str().unwrap();
+    let (ok, _, err) = disco(&["play", "--out", bad, "--free-motion-prob", "1.5"]);
+    assert!(!ok && err.contains("free-motion probability 1.5"), "{err}");
+    let (ok, _, err) = disco(&[
+        "play",
+        "--out",
+        bad,
+        "--partial-fraction",
+        "0.6",
+        "--abandon-fraction",
+        "0.5",
+    ]);
+    assert!(!ok && err.contains("add up to more"), "{err}");
+    assert!(
+        !dir.path().join("bad").exists(),
+        "nothing written for a bad mix"
+    );
+}
