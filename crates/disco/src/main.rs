@@ -138,9 +138,6 @@ fn run(cli: Cli) -> Result<()> {
                 partial_fraction,
                 abandon_fraction,
             };
-            config
-                .validate()
-                .map_err(|e| anyhow::anyhow!("disco play: {e}"))?;
             let t0 = std::time::Instant::now();
             let args = PlayArgs {
                 out,

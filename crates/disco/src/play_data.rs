@@ -104,6 +104,16 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    if args.goal_examples == 0 {
+        bail!("--goal-examples must be at least 1");
+    }
+    if !(args.heldout > 0.0 && args.heldout < 1.0) {
+        bail!(
+            "--heldout {} must be in (0, 1): the goal examples come from the held-out episodes",
+            args.heldout
+        );
+    }
+    args.config.validate().map_err(anyhow::Error::msg)?;
     let options = WriteOptions {
         overwrite: args.overwrite,
     };

@@ -168,6 +168,16 @@ fn play_mix_is_configurable_and_checked() {
         "0.5",
     ]);
     assert!(!ok && err.contains("add up to more"), "{err}");
+    let (ok, _, err) = disco(&["play", "--out", bad, "--goal-examples", "0"]);
+    assert!(
+        !ok && err.contains("--goal-examples must be at least 1"),
+        "{err}"
+    );
+    let (ok, _, err) = disco(&["play", "--out", bad, "--heldout", "1"]);
+    assert!(
+        !ok && err.contains("--heldout 1 must be in (0, 1)"),
+        "{err}"
+    );
     assert!(
         !dir.path().join("bad").exists(),
         "nothing written for a bad mix"
