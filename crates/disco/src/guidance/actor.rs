@@ -6,7 +6,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::dynaguide::DynaGuide;
 use crate::policy::DiffusionPolicy;
-use crate::rollout::{ChunkPolicy, DiffusionActor, ObsFrame};
+use crate::rollout::{push_executed, ChunkPolicy, DiffusionActor, ObsFrame};
 
 /// Actions executed per guided chunk: the reference's guided path overrides the policy's
 /// action horizon with `Ta = 14` (slots 1..15 of the 16-step chunk, slot 0 being `t − 1`), and
@@ -84,14 +84,7 @@ impl ChunkPolicy for GuidedActor {
         let chunks = self
             .policy
             .sample_chunks_guided(obs.as_flattened(), rngs, &mut self.guide);
-        for b in 0..chunks.batch() {
-            for a in chunks
-                .executed(b, self.executed_steps)
-                .chunks_exact(ACTION_DIM)
-            {
-                out.push(a.try_into().expect("chunks_exact yields ACTION_DIM values"));
-            }
-        }
+        push_executed(&chunks, self.executed_steps, out);
         Ok(())
     }
 }

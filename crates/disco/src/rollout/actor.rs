@@ -5,7 +5,7 @@ use disco_sim::ACTION_DIM;
 use rand_chacha::ChaCha8Rng;
 
 use super::engine::{ChunkPolicy, ObsFrame, OBS_DIM};
-use crate::policy::DiffusionPolicy;
+use crate::policy::{ActionChunks, DiffusionPolicy};
 
 /// Samples one chunk per environment and executes `executed_steps` actions of it from the
 /// "now" slot: 8 by default (the reference low-dim policy), 14 on DynaGuide's path.
@@ -51,14 +51,17 @@ impl ChunkPolicy for DiffusionActor {
         out: &mut Vec<[f32; ACTION_DIM]>,
     ) -> Result<()> {
         let chunks = self.policy.sample_chunks(obs.as_flattened(), rngs);
-        for b in 0..chunks.batch() {
-            for a in chunks
-                .executed(b, self.executed_steps)
-                .chunks_exact(ACTION_DIM)
-            {
-                out.push(a.try_into().expect("chunks_exact yields ACTION_DIM values"));
-            }
-        }
+        push_executed(&chunks, self.executed_steps, out);
         Ok(())
+    }
+}
+
+/// Appends the first `steps` actions from the now slot of every chunk, batch row by batch
+/// row, as [`ChunkPolicy::act`] hands them to the engine. The chunks must be playtable-wide.
+pub(crate) fn push_executed(chunks: &ActionChunks, steps: usize, out: &mut Vec<[f32; ACTION_DIM]>) {
+    for b in 0..chunks.batch() {
+        for a in chunks.executed(b, steps).chunks_exact(ACTION_DIM) {
+            out.push(a.try_into().expect("chunks_exact yields ACTION_DIM values"));
+        }
     }
 }

@@ -12,6 +12,7 @@ mod engine;
 mod outcome;
 mod record;
 
+pub(crate) use actor::push_executed;
 pub use actor::DiffusionActor;
 pub use engine::{run_rollouts, ChunkPolicy, ObsFrame, RolloutConfig, OBS_DIM};
 pub use outcome::{CellSummary, EpisodeOutcome, RecordedEpisode, StopReason};
