@@ -57,12 +57,9 @@ fn unknown_task_lists_the_valid_ones() {
     }
 }
 
-#[test]
-fn play_writes_a_dataset_and_refuses_to_overwrite_it() {
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("play");
-    let out = out.to_str().unwrap();
-    let (ok, stdout, err) = disco(&[
+/// `disco play` of 2 episodes into `out` (half held out, 1 goal example each), then `extra`.
+fn small_play<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec![
         "play",
         "--out",
         out,
@@ -72,7 +69,17 @@ fn play_writes_a_dataset_and_refuses_to_overwrite_it() {
         "0.5",
         "--goal-examples",
         "1",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    args
+}
+
+#[test]
+fn play_writes_a_dataset_and_refuses_to_overwrite_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("play");
+    let out = out.to_str().unwrap();
+    let (ok, stdout, err) = disco(&small_play(out, &[]));
     assert!(ok, "{err}");
     assert!(stdout.contains("2 episodes"), "{stdout}");
     let ds = disco_data::Dataset::open(out).unwrap();
@@ -83,18 +90,7 @@ fn play_writes_a_dataset_and_refuses_to_overwrite_it() {
         !ok && err.contains(out),
         "a second run must not clobber the dataset: {err}"
     );
-    let (ok, _, err) = disco(&[
-        "play",
-        "--out",
-        out,
-        "--episodes",
-        "2",
-        "--heldout",
-        "0.5",
-        "--goal-examples",
-        "1",
-        "--overwrite",
-    ]);
+    let (ok, _, err) = disco(&small_play(out, &["--overwrite"]));
     assert!(ok, "{err}");
 }
 
@@ -105,23 +101,17 @@ fn play_mix_is_configurable_and_checked() {
     let out = out.to_str().unwrap();
     // Only completed skills, no free motion: nearly every one of the 2 × 7 attempts ends in a
     // labelled segment (the rest: a failed skill, each episode's trailing retreat).
-    let (ok, _, err) = disco(&[
-        "play",
-        "--out",
+    let (ok, _, err) = disco(&small_play(
         out,
-        "--episodes",
-        "2",
-        "--heldout",
-        "0.5",
-        "--goal-examples",
-        "1",
-        "--free-motion-prob",
-        "0",
-        "--partial-fraction",
-        "0",
-        "--abandon-fraction",
-        "0",
-    ]);
+        &[
+            "--free-motion-prob",
+            "0",
+            "--partial-fraction",
+            "0",
+            "--abandon-fraction",
+            "0",
+        ],
+    ));
     assert!(ok, "{err}");
     let ds = disco_data::Dataset::open(out).unwrap();
     let labels = ds.segment_labels();
@@ -134,21 +124,10 @@ fn play_mix_is_configurable_and_checked() {
 
     // Every attempt abandoned: nothing is ever finished.
     let idle = dir.path().join("idle");
-    let (ok, _, err) = disco(&[
-        "play",
-        "--out",
+    let (ok, _, err) = disco(&small_play(
         idle.to_str().unwrap(),
-        "--episodes",
-        "2",
-        "--heldout",
-        "0.5",
-        "--goal-examples",
-        "1",
-        "--abandon-fraction",
-        "1",
-        "--partial-fraction",
-        "0",
-    ]);
+        &["--abandon-fraction", "1", "--partial-fraction", "0"],
+    ));
     assert!(ok, "{err}");
     let ds = disco_data::Dataset::open(&idle).unwrap();
     let labels = ds.segment_labels();
