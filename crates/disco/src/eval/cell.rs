@@ -1,0 +1,142 @@
+//! The evaluation cell file: one (policy, task, early-stop rule, seed) with every episode's
+//! outcome, the summary, how the policy was steered and where it ran.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use disco_sim::{EarlyStop, Task};
+use serde::{Deserialize, Serialize};
+
+use crate::guidance::GuidanceStats;
+use crate::rollout::{CellSummary, EpisodeOutcome};
+
+/// Format tag of a cell file.
+pub const CELL_FORMAT: &str = "disco-eval-cell/1";
+
+/// One evaluated cell as written to disk.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalCell {
+    pub format: String,
+    /// What the report calls this policy (a column of its tables).
+    pub label: String,
+    /// The checkpoint sidecar that was evaluated.
+    pub policy: PathBuf,
+    /// Training updates behind the checkpoint.
+    pub policy_step: u64,
+    pub task: String,
+    pub early_stop: String,
+    pub seed: u64,
+    pub horizon: usize,
+    pub executed_steps: usize,
+    pub summary: CellSummary,
+    pub outcomes: Vec<EpisodeOutcome>,
+    pub wall_s: f64,
+    pub machine: String,
+    pub command: String,
+    pub git_revision: Option<String>,
+    /// How the policy was steered; absent for unguided cells (and cells from before
+    /// guidance existed, which therefore read as unguided).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guidance: Option<GuidanceRecord>,
+    /// How strong the guidance term was in this cell (guided cells only; measured, so not
+    /// part of the settings a rerun compares).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guidance_stats: Option<GuidanceStats>,
+}
+
+impl EvalCell {
+    /// Reads a cell file, failing with its path on bad JSON or an unknown format.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let cell: EvalCell = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not an evaluation cell", path.display()))?;
+        if cell.format != CELL_FORMAT {
+            bail!(
+                "{}: format {:?}, expected {CELL_FORMAT:?}",
+                path.display(),
+                cell.format
+            );
+        }
+        Ok(cell)
+    }
+
+    /// One line for the terminal: the cell's rates, size and cost.
+    pub fn describe(&self) -> String {
+        let s = &self.summary;
+        let strength = self
+            .guidance_stats
+            .map(|g| format!(", guidance RMS {:.4}", g.gradient_rms))
+            .unwrap_or_default();
+        format!(
+            "{} {} seed {}: strict {:.3}, target-first {:.3} ({} episodes, {:.0} s{strength})",
+            self.task,
+            self.early_stop,
+            self.seed,
+            s.strict_success,
+            s.target_first_motion,
+            s.episodes,
+            self.wall_s
+        )
+    }
+
+    /// Whether this file answers `spec` for the same policy checkpoint and episode count.
+    pub(super) fn matches(
+        &self,
+        spec: &CellSpec,
+        policy: &Path,
+        episodes: u64,
+        horizon: usize,
+    ) -> bool {
+        self.task == spec.task.name()
+            && self.early_stop == spec.early_stop.name()
+            && self.seed == spec.seed
+            && self.policy == policy
+            && self.outcomes.len() as u64 == episodes
+            && self.horizon == horizon
+    }
+}
+
+/// How a guided cell was steered ([`EvalCell::guidance`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GuidanceRecord {
+    /// The steering method (`"dynaguide"`).
+    pub method: String,
+    /// The dynamics checkpoint sidecar.
+    pub dynamics: PathBuf,
+    /// Training updates behind it.
+    pub dynamics_step: u64,
+    /// The goal-example file.
+    pub examples: PathBuf,
+    /// The behaviour steered towards (the cell's task).
+    pub target: String,
+    /// Behaviours steered away from.
+    #[serde(default)]
+    pub negatives: Vec<String>,
+    /// Positive and negative targets used.
+    pub num_positives: usize,
+    pub num_negatives: usize,
+    pub scale: f32,
+    pub alpha: f32,
+    pub repeats: usize,
+}
+
+/// Which cell: task, early-stop rule, seed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CellSpec {
+    pub task: Task,
+    pub early_stop: EarlyStop,
+    pub seed: u64,
+}
+
+impl CellSpec {
+    /// The cell's file name inside an output directory.
+    pub fn file_name(&self) -> String {
+        format!(
+            "{}__{}__seed{}.json",
+            self.task.name(),
+            self.early_stop.name(),
+            self.seed
+        )
+    }
+}

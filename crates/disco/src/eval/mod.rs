@@ -1,0 +1,213 @@
+//! `disco eval`: rollouts of a trained policy in evaluation cells (task × early-stop rule ×
+//! seed), one JSON file per cell with every episode's outcome and the cell's summary.
+//!
+//! A cell is the unit of resumption: a directory of cells that already holds a cell's file
+//! with the same settings skips it, so an interrupted sweep continues where it stopped.
+//!
+//! With `--guide DYNAMICS_RUN --examples DIR` the policy is steered by DynaGuide towards each
+//! cell's task (its goal examples are the targets, [`DynaGuideConfig::preset`](crate::guidance::DynaGuideConfig::preset) the default
+//! scale and α); the cell file then also records the guidance settings under `guidance`
+//! ([`GuidanceRecord`]), and a guided and an unguided cell never stand in for each other.
+
+mod cell;
+mod steering;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use disco_sim::{EarlyStop, Task};
+
+pub use cell::{CellSpec, EvalCell, GuidanceRecord, CELL_FORMAT};
+pub use steering::{GuideArgs, SweepActor};
+
+use crate::output::{git_revision, write_file_atomic};
+use crate::rollout::{
+    run_rollouts, write_recorded, CellSummary, ChunkPolicy, EpisodeOutcome, RecordedEpisode,
+    RolloutConfig,
+};
+
+/// Arguments of `disco eval`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Policy run directory (its newest checkpoint) or a checkpoint sidecar `step-N.json`.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Task(s) to evaluate, comma-separated (e.g. drawer_open,door_left).
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub task: Vec<Task>,
+    /// Rollouts per cell.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u64,
+    /// Early-stop rule(s): first-motion (DynaGuide's protocol) or none (full episodes).
+    #[arg(long, value_delimiter = ',', default_value = "first-motion")]
+    pub early_stop: Vec<EarlyStop>,
+    /// Seed(s) of the resets and the policy noise; each seed is its own cell.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub seed: Vec<u64>,
+    /// Control steps per episode.
+    #[arg(long, default_value_t = 400)]
+    pub horizon: usize,
+    /// Environments stepped side by side (the policy's batch).
+    #[arg(long, default_value_t = 50)]
+    pub parallel_envs: usize,
+    /// Actions executed per chunk (default: the policy's n_action_steps; with --guide 14, the
+    /// reference's guided path).
+    #[arg(long)]
+    pub executed_steps: Option<usize>,
+    /// The policy's name in reports (default: the run directory's name).
+    #[arg(long)]
+    pub label: Option<String>,
+    /// A `.json` file for a single cell, or a directory that receives one file per cell;
+    /// cells already there with the same settings are skipped.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Recompute cells whose files already exist.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Also record every rollout: one dataset per cell under this directory, named as the
+    /// cell's file without `.json` (play-data layout plus the chunk each action came from).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// DynaGuide steering (none by default).
+    #[command(flatten)]
+    pub guide: GuideArgs,
+}
+
+impl EvalArgs {
+    fn cells(&self) -> Vec<CellSpec> {
+        let mut cells = Vec::new();
+        for &task in &self.task {
+            for &early_stop in &self.early_stop {
+                for &seed in &self.seed {
+                    cells.push(CellSpec {
+                        task,
+                        early_stop,
+                        seed,
+                    });
+                }
+            }
+        }
+        cells
+    }
+
+    /// Where each cell goes: `--out` itself for one cell named `.json`, else inside `--out`.
+    fn cell_paths(&self, cells: &[CellSpec]) -> Result<Vec<PathBuf>> {
+        if self.out.extension().is_some_and(|e| e == "json") {
+            if cells.len() != 1 {
+                bail!(
+                    "--out {} is one file but {} cells were asked for: give a directory",
+                    self.out.display(),
+                    cells.len()
+                );
+            }
+            crate::output::check_writable_file(&self.out)?;
+            return Ok(vec![self.out.clone()]);
+        }
+        std::fs::create_dir_all(&self.out)
+            .with_context(|| format!("cannot create {}", self.out.display()))?;
+        Ok(cells.iter().map(|c| self.out.join(c.file_name())).collect())
+    }
+}
+
+/// Runs `disco eval`, guided when `--guide` is given. Everything is checked (checkpoints,
+/// shapes, goal examples, output paths) before the first rollout.
+pub fn run_eval(args: &EvalArgs) -> Result<()> {
+    if args.episodes == 0 || args.parallel_envs == 0 || args.horizon == 0 {
+        bail!("--episodes, --parallel-envs and --horizon must be at least 1");
+    }
+    let mut actor = SweepActor::load(&args.policy, &args.guide, &args.task, args.executed_steps)?;
+    let label = args.label.clone().unwrap_or_else(|| actor.default_label());
+    let cells = args.cells();
+    let paths = args.cell_paths(&cells)?;
+    for (spec, path) in cells.iter().zip(&paths) {
+        let guidance = actor.retarget(spec.task)?;
+        if path.exists() && !args.overwrite {
+            let existing = EvalCell::read(path)?;
+            if existing.matches(spec, actor.sidecar(), args.episodes, args.horizon)
+                && existing.guidance == guidance
+            {
+                println!(
+                    "{}: done already (strict {:.3})",
+                    path.display(),
+                    existing.summary.strict_success
+                );
+                continue;
+            }
+            bail!(
+                "{} holds a cell with other settings (policy, episodes, horizon or guidance): pass --overwrite or another --out",
+                path.display()
+            );
+        }
+        let mut cfg = RolloutConfig::new(spec.task, args.episodes, spec.seed);
+        cfg.horizon = args.horizon;
+        cfg.early_stop = spec.early_stop;
+        cfg.parallel_envs = args.parallel_envs;
+        cfg.record = args.record.is_some();
+        let (cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance)?;
+        if let Some(root) = &args.record {
+            let name = spec.file_name();
+            let dir = root.join(name.trim_end_matches(".json"));
+            write_recorded(&dir, spec.task, &recorded, &cell.outcomes, args.overwrite)?;
+        }
+        write_file_atomic(path, &serde_json::to_vec_pretty(&cell)?)?;
+        println!("{}: {}", path.display(), cell.describe());
+    }
+    Ok(())
+}
+
+/// Rolls out the cell `cfg` with `actor` (already pointed at `cfg.task`, steered as
+/// `guidance` records) and returns it as a cell labelled `label`, with the recordings when
+/// `cfg.record`.
+pub fn run_cell(
+    actor: &mut SweepActor,
+    cfg: &RolloutConfig,
+    label: &str,
+    guidance: Option<GuidanceRecord>,
+) -> Result<(EvalCell, Vec<RecordedEpisode>)> {
+    let t0 = Instant::now();
+    let (outcomes, recorded) = evaluate(actor.chunk_policy(), cfg)?;
+    let cell = EvalCell {
+        format: CELL_FORMAT.to_string(),
+        label: label.to_string(),
+        policy: actor.sidecar().to_path_buf(),
+        policy_step: actor.policy().step(),
+        task: cfg.task.name().to_string(),
+        early_stop: cfg.early_stop.name().to_string(),
+        seed: cfg.seed,
+        horizon: cfg.horizon,
+        executed_steps: actor.chunk_policy().executed_steps(),
+        summary: CellSummary::from_outcomes(&outcomes),
+        outcomes,
+        wall_s: t0.elapsed().as_secs_f64(),
+        machine: crate::bench::machine(),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        git_revision: git_revision(),
+        guidance,
+        guidance_stats: actor.take_stats(),
+    };
+    Ok((cell, recorded))
+}
+/// The episodes of one cell (and their recordings, with `cfg.record`), with a progress bar
+/// showing strict and target-first success so far.
+pub fn evaluate(
+    policy: &mut dyn ChunkPolicy,
+    cfg: &RolloutConfig,
+) -> Result<(Vec<EpisodeOutcome>, Vec<RecordedEpisode>)> {
+    let pb = crate::progress::bar(cfg.episodes, "episodes");
+    pb.set_message(format!("{} {}", cfg.task.name(), cfg.early_stop.name()));
+    let (mut done, mut strict, mut first) = (0u64, 0u64, 0u64);
+    let result = run_rollouts(policy, cfg, |o| {
+        done += 1;
+        strict += o.success as u64;
+        first += o.target_first as u64;
+        pb.set_position(done);
+        pb.set_message(format!(
+            "{} {}: strict {strict}/{done}, target-first {first}/{done}",
+            cfg.task.name(),
+            cfg.early_stop.name()
+        ));
+    })?;
+    pb.finish_and_clear();
+    Ok(result)
+}

@@ -1,0 +1,275 @@
+//! What a sweep rolls out: a trained policy, steered by DynaGuide towards each cell's task or
+//! not at all. Shared by `disco eval` and `disco collect`, so a teacher's rollouts are made
+//! exactly as a guided evaluation cell's.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use disco_sim::Task;
+
+use super::cell::GuidanceRecord;
+use crate::dynamics::TrainedDynamics;
+use crate::guidance::{
+    load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidanceStats, GuidedActor,
+    DEFAULT_MAX_EXAMPLES,
+};
+use crate::policy::{checkpoint, DiffusionPolicy};
+use crate::rollout::{ChunkPolicy, DiffusionActor};
+
+/// DynaGuide options of `disco eval`; the default is no guidance.
+#[derive(Clone, Debug, clap::Args)]
+pub struct GuideArgs {
+    /// Steer the policy with DynaGuide through this dynamics run (its newest checkpoint) or
+    /// checkpoint sidecar.
+    #[arg(long, requires = "examples")]
+    pub guide: Option<PathBuf>,
+    /// Goal examples: a play dataset directory (its goal_examples.json) or such a file. Each
+    /// cell steers towards its task's examples.
+    #[arg(long, requires = "guide")]
+    pub examples: Option<PathBuf>,
+    /// Guidance scale (default: the reference's per-task preset).
+    #[arg(long, requires = "guide")]
+    pub scale: Option<f32>,
+    /// Distance temperature α (default: the per-task preset).
+    #[arg(long, requires = "guide")]
+    pub alpha: Option<f32>,
+    /// DDIM updates per timestep M (default 4).
+    #[arg(long, requires = "guide")]
+    pub repeats: Option<usize>,
+    /// Behaviours to steer away from, comma-separated (their goal examples become negative
+    /// targets).
+    #[arg(long, value_delimiter = ',', requires = "guide")]
+    pub negatives: Vec<String>,
+    /// Goal examples used per behaviour.
+    #[arg(long, default_value_t = DEFAULT_MAX_EXAMPLES)]
+    pub max_examples: usize,
+}
+
+impl Default for GuideArgs {
+    /// No guidance; [`DEFAULT_MAX_EXAMPLES`] examples per behaviour once `guide` is set.
+    fn default() -> Self {
+        Self {
+            guide: None,
+            examples: None,
+            scale: None,
+            alpha: None,
+            repeats: None,
+            negatives: Vec::new(),
+            max_examples: DEFAULT_MAX_EXAMPLES,
+        }
+    }
+}
+
+impl GuideArgs {
+    /// The settings for `task`: its preset, overridden by the options given.
+    pub fn config(&self, task: Task) -> DynaGuideConfig {
+        let preset = DynaGuideConfig::preset(task);
+        DynaGuideConfig {
+            scale: self.scale.unwrap_or(preset.scale),
+            alpha: self.alpha.unwrap_or(preset.alpha),
+            repeats: self.repeats.unwrap_or(preset.repeats),
+        }
+    }
+}
+
+/// The label of a policy path: its run directory's name.
+fn run_name(sidecar: &Path) -> String {
+    // .../RUN/checkpoints/step-N.json
+    sidecar
+        .parent()
+        .and_then(Path::parent)
+        .and_then(Path::file_name)
+        .map_or_else(
+            || "policy".to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        )
+}
+
+/// The actor of a sweep.
+enum Actor {
+    Plain(Box<DiffusionActor>),
+    Guided(Box<GuidedActor>),
+}
+
+impl Actor {
+    fn policy(&self) -> &DiffusionPolicy {
+        match self {
+            Actor::Plain(a) => &a.policy,
+            Actor::Guided(a) => &a.policy,
+        }
+    }
+
+    fn executed_steps_mut(&mut self) -> &mut usize {
+        match self {
+            Actor::Plain(a) => &mut a.executed_steps,
+            Actor::Guided(a) => &mut a.executed_steps,
+        }
+    }
+}
+
+/// One task's guidance in a sweep.
+#[derive(Clone)]
+struct PlannedTask {
+    task: Task,
+    targets: GoalTargets,
+    config: DynaGuideConfig,
+    record: GuidanceRecord,
+}
+
+/// A loaded policy, steered or not, ready to roll out the cells of a sweep.
+pub struct SweepActor {
+    actor: Actor,
+    /// Per task, its targets and settings (guided sweeps only).
+    plan: Option<Vec<PlannedTask>>,
+    sidecar: PathBuf,
+}
+
+impl SweepActor {
+    /// Loads the policy at `policy` (a run directory or a checkpoint sidecar) and, with
+    /// `guide.guide`, the dynamics model and every task's goal targets, so a missing label or
+    /// a shape mismatch fails before the first rollout. `executed_steps` overrides the actions
+    /// executed per chunk.
+    pub fn load(
+        policy: &Path,
+        guide: &GuideArgs,
+        tasks: &[Task],
+        executed_steps: Option<usize>,
+    ) -> Result<Self> {
+        let sidecar = checkpoint::resolve(policy)?;
+        let policy = DiffusionPolicy::load(&sidecar)?;
+        let (mut actor, plan) = match &guide.guide {
+            None => {
+                let actor = DiffusionActor::new(policy)
+                    .with_context(|| format!("{}", sidecar.display()))?;
+                (Actor::Plain(Box::new(actor)), None)
+            }
+            Some(run) => {
+                let dynamics = TrainedDynamics::load(run)?;
+                let plan = guidance_plan(guide, tasks, &dynamics)?;
+                let first = plan[0].clone();
+                let steer = DynaGuide::new(
+                    dynamics,
+                    &policy.normalizers().action,
+                    first.targets,
+                    first.config,
+                )?;
+                let actor = GuidedActor::new(policy, steer)
+                    .with_context(|| format!("{}", sidecar.display()))?;
+                (Actor::Guided(Box::new(actor)), Some(plan))
+            }
+        };
+        if let Some(n) = executed_steps {
+            let c = actor.policy().config();
+            if n == 0 || c.now_slot() + n > c.horizon {
+                bail!(
+                    "--executed-steps {n}: the chunk has {} steps from the now slot {}",
+                    c.horizon - c.now_slot(),
+                    c.now_slot()
+                );
+            }
+            *actor.executed_steps_mut() = n;
+        }
+        Ok(Self {
+            actor,
+            plan,
+            sidecar,
+        })
+    }
+
+    /// The checkpoint sidecar being rolled out.
+    pub fn sidecar(&self) -> &Path {
+        &self.sidecar
+    }
+
+    /// What reports call this actor by default: the run's name, `+dynaguide` when steered.
+    pub fn default_label(&self) -> String {
+        match self.plan {
+            None => run_name(&self.sidecar),
+            Some(_) => format!("{}+dynaguide", run_name(&self.sidecar)),
+        }
+    }
+
+    pub fn policy(&self) -> &DiffusionPolicy {
+        self.actor.policy()
+    }
+
+    /// Steers towards `task` from now on; returns how (None when unguided).
+    pub fn retarget(&mut self, task: Task) -> Result<Option<GuidanceRecord>> {
+        let (Some(plan), Actor::Guided(a)) = (&self.plan, &mut self.actor) else {
+            return Ok(None);
+        };
+        let p = plan
+            .iter()
+            .find(|p| p.task == task)
+            .with_context(|| format!("{} was not planned for guidance", task.name()))?
+            .clone();
+        a.guide.retarget(p.targets, p.config)?;
+        Ok(Some(p.record))
+    }
+
+    /// The guidance strength since the last call (None when unguided).
+    pub fn take_stats(&mut self) -> Option<GuidanceStats> {
+        match &mut self.actor {
+            Actor::Guided(a) => Some(a.guide.take_stats()),
+            Actor::Plain(_) => None,
+        }
+    }
+
+    pub fn chunk_policy(&mut self) -> &mut dyn ChunkPolicy {
+        match &mut self.actor {
+            Actor::Plain(a) => a.as_mut(),
+            Actor::Guided(a) => a.as_mut(),
+        }
+    }
+}
+
+/// A guided sweep's targets and settings per task, all computed before the first rollout so
+/// a missing label fails early.
+fn guidance_plan(
+    guide: &GuideArgs,
+    tasks: &[Task],
+    dynamics: &TrainedDynamics,
+) -> Result<Vec<PlannedTask>> {
+    let examples_path = guide
+        .examples
+        .as_ref()
+        .context("--guide needs --examples")?;
+    let (examples, dataset, file) = load_goal_examples(examples_path)?;
+    let mut plan: Vec<PlannedTask> = Vec::new();
+    for &task in tasks {
+        if plan.iter().any(|p| p.task == task) {
+            continue;
+        }
+        let targets = GoalTargets::from_examples(
+            dynamics,
+            &dataset,
+            &examples,
+            task.name(),
+            &guide.negatives,
+            guide.max_examples,
+        )
+        .with_context(|| format!("goal targets for {}", task.name()))?;
+        let config = guide.config(task);
+        config.validate().map_err(anyhow::Error::msg)?;
+        let record = GuidanceRecord {
+            method: "dynaguide".into(),
+            dynamics: dynamics.checkpoint().to_path_buf(),
+            dynamics_step: dynamics.step(),
+            examples: file.clone(),
+            target: task.name().to_string(),
+            negatives: guide.negatives.clone(),
+            num_positives: targets.num_positives(),
+            num_negatives: targets.num_negatives(),
+            scale: config.scale,
+            alpha: config.alpha,
+            repeats: config.repeats,
+        };
+        plan.push(PlannedTask {
+            task,
+            targets,
+            config,
+            record,
+        });
+    }
+    Ok(plan)
+}
