@@ -23,6 +23,7 @@
 //! [`SequenceSampler`], split with [`EpisodeSplit`], pick goals with [`GoalExamples`].
 
 mod columns;
+mod concat;
 mod episode;
 mod error;
 mod goals;
@@ -35,6 +36,7 @@ mod stats;
 mod tasks;
 mod writer;
 
+pub use concat::{concat, describe_layout};
 pub use episode::EpisodeBuffer;
 pub use error::{DataError, Result};
 pub use goals::{GoalExamples, GoalSegment, LabelExamples, GOAL_EXAMPLES_FILE};

@@ -503,3 +503,41 @@ fn goal_examples_are_deterministic_and_round_trip() {
         .to_string();
     assert!(e.contains("missing.json: not found"), "{e}");
 }
+
+#[test]
+fn concat_appends_episodes_and_refuses_other_layouts() {
+    let root = tempfile::tempdir().unwrap();
+    let (a, b) = (root.path().join("a"), root.path().join("b"));
+    let eps_a = write(&a, &[12, 5]);
+    let eps_b = write(&b, &[9]);
+    let (da, db) = (Dataset::open(&a).unwrap(), Dataset::open(&b).unwrap());
+    let merged = root.path().join("merged");
+    let s = disco_data::concat(&[&da, &db], &merged, WriteOptions::default()).unwrap();
+    assert_eq!((s.total_episodes, s.total_frames), (3, 26));
+    let m = Dataset::open(&merged).unwrap();
+    assert_eq!(m.spec(), da.spec());
+    for (e, ep) in eps_a.iter().chain(&eps_b).enumerate() {
+        let got = m.episode_buffer(e).unwrap();
+        assert_eq!(
+            bits(got.f32_feature(OBS_STATE).unwrap()),
+            bits(ep.f32_feature(OBS_STATE).unwrap()),
+            "episode {e}"
+        );
+        assert_eq!(got.task(), ep.task());
+    }
+    // A dataset whose frames mean something else is refused, naming it and both layouts.
+    let other = root.path().join("other");
+    let spec = DatasetSpec::new(30).with_feature(FeatureSpec::float32(ACTION, 7));
+    let mut w = DatasetWriter::create(&other, spec.clone()).unwrap();
+    let mut ep = EpisodeBuffer::new(&spec, "t");
+    ep.push_frame(&[&[0.0; 7]]).unwrap();
+    w.add_episode(&ep).unwrap();
+    w.finish().unwrap();
+    let d_other = Dataset::open(&other).unwrap();
+    let err = disco_data::concat(&[&da, &d_other], &root.path().join("bad"), WriteOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("other") && err.contains("action float32×7]"), "{err}");
+    assert!(err.contains("observation.state float32×8"), "{err}");
+    assert!(!root.path().join("bad").exists());
+}
