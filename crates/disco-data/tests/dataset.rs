@@ -534,10 +534,17 @@ fn concat_appends_episodes_and_refuses_other_layouts() {
     w.add_episode(&ep).unwrap();
     w.finish().unwrap();
     let d_other = Dataset::open(&other).unwrap();
-    let err = disco_data::concat(&[&da, &d_other], &root.path().join("bad"), WriteOptions::default())
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("other") && err.contains("action float32×7]"), "{err}");
+    let err = disco_data::concat(
+        &[&da, &d_other],
+        &root.path().join("bad"),
+        WriteOptions::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("other") && err.contains("action float32×7]"),
+        "{err}"
+    );
     assert!(err.contains("observation.state float32×8"), "{err}");
     assert!(!root.path().join("bad").exists());
 }

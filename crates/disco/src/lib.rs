@@ -13,4 +13,5 @@ pub mod policy;
 pub mod progress;
 pub mod report;
 pub mod rollout;
+pub mod teacher;
 pub mod training;

@@ -64,6 +64,12 @@ enum Command {
     /// Roll out a trained policy, optionally steered by DynaGuide (--guide): one JSON per
     /// (task, early-stop rule, seed) cell.
     Eval(disco::eval::EvalArgs),
+    /// Train a student policy on teacher data (diffusion BC; several datasets are merged),
+    /// from the base policy (--init) or from scratch.
+    Distill(disco::policy::cli::DistillArgs),
+    /// DynaGuide as a teacher: full-episode guided rollouts of one task, the completion-quality
+    /// ones kept as a dataset for the student.
+    Collect(disco::teacher::CollectArgs),
     /// Check the guidance score without a policy: per behaviour and segment phase, the AUC
     /// of G at held-out chunks of that behaviour against all others.
     GuidanceAuc(disco::guidance::discrimination::GuidanceAucArgs),
@@ -189,6 +195,10 @@ fn run(cli: Cli) -> Result<()> {
             what: TrainCommand::Dynamics(args),
         } => disco::dynamics::run_train_dynamics(args)?,
         Command::Eval(args) => disco::eval::run_eval(&args)?,
+        Command::Distill(args) => disco::policy::cli::run_distill(args)?,
+        Command::Collect(args) => {
+            disco::teacher::run_collect(&args)?;
+        }
         Command::GuidanceAuc(args) => disco::guidance::discrimination::run_guidance_auc(&args)?,
         Command::Report(args) => {
             let report = disco::report::run_report(&args)?;

@@ -145,7 +145,7 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
     let dataset = writer.finish()?;
 
     let split = EpisodeSplit::new(args.episodes, args.heldout, args.seed)?;
-    write_split(&args.out, &split)?;
+    write_split(&args.out, &split.train, &split.val)?;
     let data = disco_data::Dataset::open(&args.out)?;
     let mut goal_labels = Vec::new();
     let mut skipped = Vec::new();
@@ -178,9 +178,9 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
     })
 }
 
-/// Writes the episode split as JSON (temp file + rename).
-fn write_split(root: &Path, split: &EpisodeSplit) -> Result<()> {
+/// Writes the episode split of the dataset at `root` as JSON (temp file + rename).
+pub(crate) fn write_split(root: &Path, train: &[usize], heldout: &[usize]) -> Result<()> {
     let path = root.join(SPLIT_FILE);
-    let json = serde_json::json!({ "train": split.train, "heldout": split.val });
+    let json = serde_json::json!({ "train": train, "heldout": heldout });
     crate::output::write_file_atomic(&path, &serde_json::to_vec_pretty(&json)?)
 }

@@ -578,3 +578,114 @@ fn discrimination_scores_every_heldout_segment_frame_once_per_phase() {
     };
     assert!(discrimination(&dynamics, &f.data, &examples, &[1], &bad).is_err());
 }
+
+#[test]
+fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on() {
+    use disco::policy::cli::{run_distill, DistillArgs, ScheduleArgs};
+    use disco::policy::{checkpoint, read_train_episodes, Preset};
+    use disco::teacher::{run_collect, CollectArgs, Selection, TeacherSummary};
+
+    let f = fixture();
+    let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
+    let task: Task = examples
+        .labels
+        .iter()
+        .find_map(|l| l.label.parse().ok())
+        .expect("a goal label that is a task");
+    let out = f.tmp.path().join("teacher");
+    let args = CollectArgs {
+        policy: f.policy_run.clone(),
+        task,
+        out: out.clone(),
+        episodes: 3,
+        seed: 2,
+        horizon: 20,
+        parallel_envs: 2,
+        executed_steps: None,
+        early_stop: EarlyStop::None,
+        selection: Selection::Progress,
+        top_k: Some(2),
+        // Enough frames for a 16-step training window after the (early) best frame.
+        after_success: 16,
+        overwrite: false,
+        guide: GuideArgs {
+            guide: Some(f.dynamics_run.clone()),
+            examples: Some(f.data_dir.clone()),
+            repeats: Some(1),
+            ..GuideArgs::default()
+        },
+    };
+    let summary = run_collect(&args).unwrap();
+    assert_eq!((summary.collected, summary.kept), (3, 2));
+    assert!(summary.rollouts.guidance.is_some());
+    assert!(summary.episodes[0].best_progress >= summary.episodes[1].best_progress);
+    let read = TeacherSummary::read(&out).unwrap().expect("a finished teacher");
+    assert_eq!(
+        (&read.settings, &read.episodes, &read.rollouts.outcomes),
+        (&summary.settings, &summary.episodes, &summary.rollouts.outcomes)
+    );
+    let data = Dataset::open(&out).unwrap();
+    let lengths: Vec<usize> = data.episodes().iter().map(|e| e.len()).collect();
+    let kept: Vec<usize> = summary.episodes.iter().map(|k| k.frames).collect();
+    assert_eq!(lengths, kept);
+    assert_eq!(summary.kept_frames, data.num_frames());
+    assert!(kept.iter().all(|&n| n <= 20));
+    assert_eq!(read_train_episodes(&out).unwrap(), vec![0, 1]);
+
+    // Same settings: kept as it is; other settings: refused without --overwrite.
+    let written = std::fs::metadata(out.join(disco::teacher::TEACHER_FILE))
+        .unwrap()
+        .modified()
+        .unwrap();
+    run_collect(&args).unwrap();
+    let again = std::fs::metadata(out.join(disco::teacher::TEACHER_FILE))
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert_eq!(again, written);
+    let other = CollectArgs {
+        top_k: Some(1),
+        ..args.clone()
+    };
+    let err = run_collect(&other).unwrap_err().to_string();
+    assert!(
+        err.contains("other settings") && err.contains("--overwrite"),
+        "{err}"
+    );
+
+    // A teacher that keeps nothing stops with its rates and writes nothing.
+    let none_out = f.tmp.path().join("none");
+    let err = run_collect(&CollectArgs {
+        out: none_out.clone(),
+        selection: Selection::Strict,
+        top_k: None,
+        ..args.clone()
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("kept none of its 3 rollouts") && err.contains("strict success 0.000"),
+        "{err}"
+    );
+    assert!(!none_out.exists());
+
+    // The student trains on it from the base policy.
+    let student = f.tmp.path().join("student");
+    run_distill(DistillArgs {
+        data: vec![out],
+        out: student.clone(),
+        init: Some(f.policy_run.clone()),
+        preset: Preset::Cpu,
+        n_obs_steps: 2,
+        resume: false,
+        schedule: ScheduleArgs {
+            steps: Some(1),
+            batch_size: Some(2),
+            ..Default::default()
+        },
+    })
+    .unwrap();
+    let student = DiffusionPolicy::load(checkpoint::resolve(&student).unwrap()).unwrap();
+    let base = DiffusionPolicy::load(&f.policy_run).unwrap();
+    assert_eq!(student.config(), base.config());
+}

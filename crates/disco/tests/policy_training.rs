@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 
 use disco::play_data::{state_spec, SPLIT_FILE};
 use disco::policy::checkpoint::{self, Sidecar};
-use disco::policy::cli::{run_train_policy, TrainPolicyArgs};
+use disco::policy::cli::{
+    run_distill, run_train_policy, DistillArgs, ScheduleArgs, TrainPolicyArgs,
+};
 use disco::policy::{
     ActionChunks, DiffusionPolicy, Guidance, MetricsLine, PolicyConfig, Preset, ResumeOptions,
     TrainConfig, TrainSummary, Trainer,
@@ -58,6 +60,16 @@ fn play_dataset(dir: &Path, lengths: &[usize]) -> Dataset {
     write_dataset(dir, state_spec(), lengths, |e, t| {
         let (p, s, a) = smooth_frame(e, t);
         vec![p.to_vec(), s.to_vec(), a.to_vec()]
+    })
+}
+
+/// [`play_dataset`] with every value multiplied by `k` (other normalizer limits).
+fn play_dataset_scaled(dir: &Path, lengths: &[usize], k: f32) -> Dataset {
+    write_dataset(dir, state_spec(), lengths, |e, t| {
+        let (p, s, a) = smooth_frame(e, t);
+        [&p[..], &s[..], &a[..]]
+            .map(|v| v.iter().map(|x| x * k).collect())
+            .to_vec()
     })
 }
 
@@ -398,20 +410,24 @@ fn cli_trains_on_the_train_split_and_resumes() {
         data: data_dir.clone(),
         out: run.clone(),
         preset: Preset::Cpu,
-        steps: Some(1),
-        batch_size: Some(2),
-        lr: None,
-        seed: Some(5),
-        checkpoint_every: None,
         n_obs_steps: 2,
         resume: false,
+        schedule: ScheduleArgs {
+            steps: Some(1),
+            batch_size: Some(2),
+            seed: Some(5),
+            ..Default::default()
+        },
     };
     run_train_policy(args.clone()).unwrap();
     let err = run_train_policy(args.clone()).unwrap_err().to_string();
     assert!(err.contains("already has checkpoints"), "{err}");
     run_train_policy(TrainPolicyArgs {
-        steps: Some(2),
         resume: true,
+        schedule: ScheduleArgs {
+            steps: Some(2),
+            ..Default::default()
+        },
         ..args.clone()
     })
     .unwrap();
@@ -442,6 +458,84 @@ fn cli_trains_on_the_train_split_and_resumes() {
     .to_string();
     assert!(err.contains("--n-obs-steps 10"), "{err}");
     assert!(!tmp.path().join("too_long").exists());
+}
+
+#[test]
+fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
+    let tmp = tempfile::tempdir().unwrap();
+    let play = tmp.path().join("play");
+    play_dataset(&play, &[20, 20]);
+    write_split(&play, &[0, 1], &[]);
+    let base = tmp.path().join("base");
+    run_train_policy(TrainPolicyArgs {
+        data: play.clone(),
+        out: base.clone(),
+        preset: Preset::Cpu,
+        n_obs_steps: 3,
+        resume: false,
+        schedule: ScheduleArgs {
+            steps: Some(2),
+            batch_size: Some(2),
+            ..Default::default()
+        },
+    })
+    .unwrap();
+    let base_sidecar = Sidecar::read(&checkpoint::resolve(&base).unwrap()).unwrap();
+    // Two "teacher" datasets of the play layout, with other statistics than the play data.
+    let (t1, t2) = (tmp.path().join("t1"), tmp.path().join("t2"));
+    play_dataset_scaled(&t1, &[18], 3.0);
+    write_split(&t1, &[0], &[]);
+    play_dataset_scaled(&t2, &[17, 19], 3.0);
+    write_split(&t2, &[0, 1], &[]);
+    let student = tmp.path().join("student");
+    let args = DistillArgs {
+        data: vec![t1.clone(), t2.clone()],
+        out: student.clone(),
+        init: Some(base.clone()),
+        preset: Preset::Cpu,
+        n_obs_steps: 2,
+        resume: false,
+        schedule: ScheduleArgs {
+            steps: Some(1),
+            batch_size: Some(2),
+            ..Default::default()
+        },
+    };
+    run_distill(args.clone()).unwrap();
+    let s = Sidecar::read(&checkpoint::resolve(&student).unwrap()).unwrap();
+    // The base's architecture (To = 3, not the flag's 2) and normalizers, not refitted.
+    assert_eq!(s.policy, base_sidecar.policy);
+    assert_eq!(s.normalizer, base_sidecar.normalizer);
+    assert_eq!(s.training.init, Some(checkpoint::resolve(&base).unwrap()));
+    assert_eq!(s.training.dataset, student.join("data"));
+    assert_eq!(s.training.dataset_frames, 18 + 17 + 19);
+    assert_eq!(s.training.train_episodes, vec![0, 1, 2]);
+    // It resumes on the merged data it wrote.
+    run_distill(DistillArgs {
+        init: None,
+        resume: true,
+        schedule: ScheduleArgs {
+            steps: Some(2),
+            ..Default::default()
+        },
+        ..args.clone()
+    })
+    .unwrap();
+    let s = Sidecar::read(&checkpoint::resolve(&student).unwrap()).unwrap();
+    assert_eq!((s.step, s.training.init.is_some()), (2, true));
+    // From scratch: its own normalizers and the preset's architecture.
+    let scratch = tmp.path().join("scratch");
+    run_distill(DistillArgs {
+        data: vec![t1.clone()],
+        out: scratch.clone(),
+        init: None,
+        ..args.clone()
+    })
+    .unwrap();
+    let s = Sidecar::read(&checkpoint::resolve(&scratch).unwrap()).unwrap();
+    assert_eq!(s.policy, Preset::Cpu.policy(OBS_DIM, ACTION_DIM));
+    assert_ne!(s.normalizer, base_sidecar.normalizer);
+    assert_eq!(s.training.init, None);
 }
 
 /// Pulls every action dimension 0 upward with a constant gradient, counting its calls.

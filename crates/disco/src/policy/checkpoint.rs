@@ -71,6 +71,10 @@ pub struct TrainingState {
     pub dataset: PathBuf,
     pub dataset_frames: usize,
     pub train_episodes: Vec<usize>,
+    /// The checkpoint the run started from (a student fine-tuned from the base policy);
+    /// absent for a run from random weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
 }
 
 impl Sidecar {

@@ -1,26 +1,18 @@
-//! `disco train policy`: the command-line face of [`Trainer`].
+//! `disco train policy` and `disco distill`: the command-line faces of [`Trainer`].
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use disco_data::Dataset;
 
 use super::{
-    feature_dim, read_train_episodes, Preset, ResumeOptions, Trainer, ACTION_FEATURE, OBS_FEATURES,
+    feature_dim, read_train_episodes, Preset, ResumeOptions, TrainConfig, Trainer, ACTION_FEATURE,
+    OBS_FEATURES,
 };
 
-/// Arguments of `disco train policy`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct TrainPolicyArgs {
-    /// Play dataset (from `disco play`); trains on the episodes its split marks "train".
-    #[arg(long)]
-    pub data: PathBuf,
-    /// Run directory: checkpoints/, metrics.jsonl.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Network size and default schedule.
-    #[arg(long, value_enum, default_value_t = Preset::Cpu, conflicts_with = "resume")]
-    pub preset: Preset,
+/// Schedule flags of a policy run; with --resume only --steps and --lr may change.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ScheduleArgs {
     /// Total optimiser updates (default: the preset's). With --resume: extends the run.
     #[arg(long)]
     pub steps: Option<u64>,
@@ -36,6 +28,50 @@ pub struct TrainPolicyArgs {
     /// Checkpoint every N updates (default: the preset's).
     #[arg(long, conflicts_with = "resume")]
     pub checkpoint_every: Option<u64>,
+}
+
+impl ScheduleArgs {
+    /// `train` with the flags given applied.
+    pub fn apply(&self, mut train: TrainConfig) -> TrainConfig {
+        if let Some(v) = self.steps {
+            train.steps = v;
+        }
+        if let Some(v) = self.batch_size {
+            train.batch_size = v;
+        }
+        if let Some(v) = self.lr {
+            train.lr = v;
+        }
+        if let Some(v) = self.seed {
+            train.seed = v;
+        }
+        if let Some(v) = self.checkpoint_every {
+            train.checkpoint_every = v;
+        }
+        train
+    }
+
+    /// What a resumed run may change.
+    pub fn resume_options(&self) -> ResumeOptions {
+        ResumeOptions {
+            steps: self.steps,
+            lr: self.lr,
+        }
+    }
+}
+
+/// Arguments of `disco train policy`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct TrainPolicyArgs {
+    /// Play dataset (from `disco play`); trains on the episodes its split marks "train".
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Run directory: checkpoints/, metrics.jsonl.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Network size and default schedule.
+    #[arg(long, value_enum, default_value_t = Preset::Cpu, conflicts_with = "resume")]
+    pub preset: Preset,
     /// Observation frames the policy is conditioned on (To; the reference's 2). The chunk
     /// starts at the oldest, so To − 1 + 8 executed actions must fit its 16 slots.
     #[arg(long, default_value_t = 2, conflicts_with = "resume")]
@@ -43,53 +79,124 @@ pub struct TrainPolicyArgs {
     /// Continue the run in --out from its newest checkpoint, with its settings.
     #[arg(long)]
     pub resume: bool,
+    #[command(flatten)]
+    pub schedule: ScheduleArgs,
+}
+
+/// A fresh policy of `preset` for `dataset`'s layout, conditioned on `n_obs_steps` frames.
+fn fresh_policy(
+    dataset: &Dataset,
+    preset: Preset,
+    n_obs_steps: usize,
+) -> Result<super::PolicyConfig> {
+    let obs_dim = feature_dim(dataset, &OBS_FEATURES)?;
+    let action_dim = feature_dim(dataset, &[ACTION_FEATURE])?;
+    let policy = preset.policy_with_history(obs_dim, action_dim, n_obs_steps);
+    policy
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--n-obs-steps {n_obs_steps}: {e}"))?;
+    Ok(policy)
+}
+
+fn open(path: &Path) -> Result<Dataset> {
+    Dataset::open(path).with_context(|| format!("cannot open the dataset {}", path.display()))
 }
 
 /// Runs `disco train policy`.
 pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
-    let dataset = Dataset::open(&args.data)
-        .with_context(|| format!("cannot open the dataset {}", args.data.display()))?;
-    let mut trainer = if args.resume {
-        let options = ResumeOptions {
-            steps: args.steps,
-            lr: args.lr,
-        };
-        Trainer::resume(&dataset, &args.out, options)?
+    let dataset = open(&args.data)?;
+    let trainer = if args.resume {
+        Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
     } else {
         let episodes = read_train_episodes(&args.data)?;
-        let obs_dim = feature_dim(&dataset, &OBS_FEATURES)?;
-        let action_dim = feature_dim(&dataset, &[ACTION_FEATURE])?;
-        let policy = args
-            .preset
-            .policy_with_history(obs_dim, action_dim, args.n_obs_steps);
-        policy
-            .validate()
-            .map_err(|e| anyhow::anyhow!("--n-obs-steps {}: {e}", args.n_obs_steps))?;
-        let mut train = args.preset.training();
-        if let Some(v) = args.steps {
-            train.steps = v;
-        }
-        if let Some(v) = args.batch_size {
-            train.batch_size = v;
-        }
-        if let Some(v) = args.lr {
-            train.lr = v;
-        }
-        if let Some(v) = args.seed {
-            train.seed = v;
-        }
-        if let Some(v) = args.checkpoint_every {
-            train.checkpoint_every = v;
-        }
+        let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps)?;
+        let train = args.schedule.apply(args.preset.training());
         Trainer::new(&dataset, episodes, policy, train, &args.out)?
     };
+    train(trainer, &args.data, &args.out)
+}
+
+/// Arguments of `disco distill`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct DistillArgs {
+    /// Teacher dataset(s) from `disco collect`, comma-separated; several are merged into
+    /// one (a multitask student) at RUN/data.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub data: Vec<PathBuf>,
+    /// The student's run directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Start from this policy (the base policy: its weights, configuration and normalizers);
+    /// without it the student starts from random weights of --preset.
+    #[arg(long, conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
+    /// Network size of a student from scratch.
+    #[arg(long, value_enum, default_value_t = Preset::Cpu, conflicts_with_all = ["resume", "init"])]
+    pub preset: Preset,
+    /// Observation frames of a student from scratch.
+    #[arg(long, default_value_t = 2, conflicts_with_all = ["resume", "init"])]
+    pub n_obs_steps: usize,
+    /// Continue the run in --out from its newest checkpoint, with its settings.
+    #[arg(long)]
+    pub resume: bool,
+    /// Schedule (default: [`TrainConfig::student`]: 2,000 updates of 64 windows).
+    #[command(flatten)]
+    pub schedule: ScheduleArgs,
+}
+
+/// The directory of the merged teacher data inside a multi-dataset student's run.
+pub const MERGED_DATA_DIR: &str = "data";
+
+/// Runs `disco distill`: ordinary diffusion BC of a student policy on teacher data.
+pub fn run_distill(args: DistillArgs) -> Result<()> {
+    let data = match args.data.as_slice() {
+        [one] => one.clone(),
+        many => merged_data(many, &args.out)?,
+    };
+    let dataset = open(&data)?;
+    let trainer = if args.resume {
+        Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
+    } else {
+        let episodes = read_train_episodes(&data)?;
+        let train = args.schedule.apply(TrainConfig::student());
+        match &args.init {
+            Some(init) => Trainer::from_init(&dataset, episodes, init, train, &args.out)?,
+            None => {
+                let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps)?;
+                Trainer::new(&dataset, episodes, policy, train, &args.out)?
+            }
+        }
+    };
+    train(trainer, &data, &args.out)
+}
+
+/// The union of the teacher datasets `sources` at `run/data`, written on the first call and
+/// reused after (a resumed run checks it is the same by its frame count).
+fn merged_data(sources: &[PathBuf], run: &Path) -> Result<PathBuf> {
+    let dir = run.join(MERGED_DATA_DIR);
+    if dir.join(disco_data::INFO_PATH).exists() {
+        return Ok(dir);
+    }
+    let datasets = sources
+        .iter()
+        .map(|p| open(p))
+        .collect::<Result<Vec<_>>>()?;
+    let refs: Vec<&Dataset> = datasets.iter().collect();
+    let summary = disco_data::concat(&refs, &dir, disco_data::WriteOptions { overwrite: true })?;
+    let all: Vec<usize> = (0..summary.total_episodes).collect();
+    crate::play_data::write_split(&dir, &all, &[])?;
+    Ok(dir)
+}
+
+/// Trains `trainer` to its last step, printing where it starts and how it ended.
+fn train(mut trainer: Trainer, data: &Path, out: &Path) -> Result<()> {
     let (start, total) = (trainer.step(), trainer.train_config().steps);
     println!(
         "training {:?} on {} for steps {start}..{total} (batch {}) into {}",
         trainer.policy_config().unet.down_dims,
-        args.data.display(),
+        data.display(),
         trainer.train_config().batch_size,
-        args.out.display()
+        out.display()
     );
     let s = trainer.run()?;
     println!(
@@ -110,25 +217,31 @@ mod tests {
     use super::*;
 
     #[derive(Parser)]
-    struct Cli {
+    struct TrainCli {
         #[command(flatten)]
         args: TrainPolicyArgs,
     }
 
+    #[derive(Parser)]
+    struct DistillCli {
+        #[command(flatten)]
+        args: DistillArgs,
+    }
+
     fn parse(extra: &[&str]) -> Result<TrainPolicyArgs, clap::Error> {
         let base = ["disco", "--data", "d", "--out", "r"];
-        Cli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
+        TrainCli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
     }
 
     #[test]
     fn resume_takes_only_the_schedule_flags() {
         let a = parse(&["--preset", "paper", "--steps", "50", "--batch-size", "4"]).unwrap();
         assert_eq!(
-            (a.preset, a.steps, a.batch_size),
+            (a.preset, a.schedule.steps, a.schedule.batch_size),
             (Preset::Paper, Some(50), Some(4))
         );
         let a = parse(&["--resume", "--steps", "80", "--lr", "1e-5"]).unwrap();
-        assert!(a.resume && a.steps == Some(80) && a.lr == Some(1e-5));
+        assert!(a.resume && a.schedule.steps == Some(80) && a.schedule.lr == Some(1e-5));
         for flag in [["--batch-size", "4"], ["--seed", "1"], ["--preset", "cpu"]] {
             let err = parse(&[&["--resume"], &flag[..]].concat()).unwrap_err();
             assert_eq!(
@@ -137,5 +250,29 @@ mod tests {
                 "{flag:?}"
             );
         }
+    }
+
+    #[test]
+    fn distill_merges_data_lists_and_an_init_fixes_the_architecture() {
+        let parse = |extra: &[&str]| {
+            let base = ["disco", "--out", "s"];
+            DistillCli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
+        };
+        let a = parse(&["--data", "t1,t2", "--init", "base", "--steps", "30"]).unwrap();
+        assert_eq!(a.data, vec![PathBuf::from("t1"), PathBuf::from("t2")]);
+        assert_eq!(a.schedule.apply(TrainConfig::student()).steps, 30);
+        for flags in [
+            &["--init", "b", "--preset", "paper"][..],
+            &["--init", "b", "--n-obs-steps", "8"],
+            &["--init", "b", "--resume"],
+        ] {
+            let err = parse(&[&["--data", "t"], flags].concat()).unwrap_err();
+            assert_eq!(
+                err.kind(),
+                clap::error::ErrorKind::ArgumentConflict,
+                "{flags:?}"
+            );
+        }
+        assert!(parse(&["--init", "b"]).is_err(), "--data is required");
     }
 }

@@ -146,6 +146,17 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
+    /// A student's fine-tuning on teacher data (`disco distill`): the reference's optimiser
+    /// and EMA, a shorter run on smaller batches (a teacher dataset holds thousands of frames,
+    /// not hundreds of thousands) with a short warmup.
+    pub fn student() -> Self {
+        TrainConfig::new()
+            .with_steps(2000)
+            .with_batch_size(64)
+            .with_warmup_steps(100)
+            .with_checkpoint_every(500)
+    }
+
     /// The learning rate of update `step` (0-based): diffusers' `cosine` schedule,
     /// `lr·s/w` for `s < w`, then `lr·max(0, ½(1 + cos(π·(s − w)/max(1, S − w))))`, stepped
     /// every update (so the very first update has rate 0 when there is a warmup).

@@ -11,7 +11,7 @@
 //! loss ([`TrainError::NonFiniteLoss`](crate::training::TrainError::NonFiniteLoss)) are every
 //! pipeline's: [`crate::training`].
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::{Mutex, PoisonError};
 
 use anyhow::{Context, Result};
@@ -68,6 +68,8 @@ impl MetricsEntry for MetricsLine {
 pub struct Trainer {
     run: RunState,
     train_episodes: Vec<usize>,
+    /// The checkpoint the weights started from, if not random.
+    init: Option<PathBuf>,
     policy: PolicyConfig,
     train: TrainConfig,
     normalizers: Normalizers,
@@ -99,7 +101,76 @@ impl Trainer {
         create_run_dir::<MetricsLine>(run_dir)?;
         let device = Device::flex().autodiff();
         let model = init_seeded(&policy.unet, &device, train.seed);
-        Ok(Self {
+        Ok(Self::fresh(
+            dataset,
+            episodes,
+            policy,
+            train,
+            run_dir,
+            (data, normalizers),
+            model,
+            None,
+        ))
+    }
+
+    /// A fresh run into `run_dir` that starts from the policy checkpoint `init` (a run
+    /// directory or sidecar): its EMA weights, its configuration and its normalizers, which are
+    /// not refitted (the weights were trained on inputs scaled by them). How a student is
+    /// fine-tuned from the base policy on teacher data; `train` sets the schedule and
+    /// optimiser, the optimiser and EMA start afresh.
+    pub fn from_init(
+        dataset: &Dataset,
+        episodes: Vec<usize>,
+        init: &Path,
+        train: TrainConfig,
+        run_dir: &Path,
+    ) -> Result<Self> {
+        train.validate().map_err(anyhow::Error::msg)?;
+        training::checkpoint::ensure_none(run_dir)?;
+        let init = checkpoint::resolve(init)?;
+        let Loaded {
+            sidecar,
+            policy_weights,
+        } = checkpoint::read_policy(&init)?;
+        let policy = sidecar.policy;
+        let (data, normalizers) =
+            TrainingData::new(dataset, &episodes, &policy, Some(sidecar.normalizer))
+                .with_context(|| format!("starting from {}", init.display()))?;
+        create_run_dir::<MetricsLine>(run_dir)?;
+        let device = Device::flex().autodiff();
+        let model = ConditionalUnet1D::from_tensors(
+            &policy.unet,
+            &policy_weights,
+            &sidecar.unet_prefix,
+            sidecar.key_naming,
+            &device,
+        )
+        .with_context(|| format!("starting from {}", init.display()))?;
+        Ok(Self::fresh(
+            dataset,
+            episodes,
+            policy,
+            train,
+            run_dir,
+            (data, normalizers),
+            model,
+            Some(init),
+        ))
+    }
+
+    /// The state of a run at step 0 with `model`'s weights: fresh EMA and optimiser.
+    #[allow(clippy::too_many_arguments)]
+    fn fresh(
+        dataset: &Dataset,
+        episodes: Vec<usize>,
+        policy: PolicyConfig,
+        train: TrainConfig,
+        run_dir: &Path,
+        (data, normalizers): (TrainingData, Normalizers),
+        model: ConditionalUnet1D,
+        init: Option<PathBuf>,
+    ) -> Self {
+        Self {
             order: EpochOrder::new(train.seed, data.num_windows()),
             schedule: NoiseSchedule::squaredcos_cap_v2(policy.ddim.num_train_timesteps),
             ema: train.ema.init(&model),
@@ -109,10 +180,11 @@ impl Trainer {
             train,
             normalizers,
             data,
-            device,
+            device: model.devices()[0].clone(),
             model,
+            init,
             run: RunState::fresh(run_dir, dataset),
-        })
+        }
     }
 
     /// Continues the run in `run_dir` from its newest checkpoint, on the same episodes of
@@ -171,6 +243,7 @@ impl Trainer {
             ema: EmaModel::resume(train.ema.clone(), &averaged, training.ema_updates),
             optim,
             train_episodes: training.train_episodes,
+            init: training.init,
             policy,
             train,
             normalizers,
@@ -270,6 +343,7 @@ impl Trainable for Trainer {
                 dataset: self.run.dataset.clone(),
                 dataset_frames: self.run.dataset_frames,
                 train_episodes: self.train_episodes.clone(),
+                init: self.init.clone(),
             },
             git_revision: self.run.git_revision.clone(),
             created_unix_s: unix_now(),

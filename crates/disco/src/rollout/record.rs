@@ -9,7 +9,7 @@ use disco_sim::play::OTHER;
 use disco_sim::Task;
 
 use super::outcome::{EpisodeOutcome, RecordedEpisode};
-use crate::play_data::state_spec;
+use crate::play_data::{state_spec, write_split};
 
 /// The int64 column holding, per frame, the index (within its episode) of the policy chunk
 /// the frame's action came from.
@@ -18,7 +18,9 @@ pub const CHUNK_FEATURE: &str = "rollout.chunk";
 /// Writes `episodes` (with their `outcomes`, matched by episode number) as a dataset at `dir`
 /// in the play data's layout plus [`CHUNK_FEATURE`]. Each episode is one segment labelled
 /// with the task's name when it succeeded and "other" when it did not, and its task string is
-/// the task's name. Fails before writing anything if `dir` exists (unless `overwrite`).
+/// the task's name; every episode is a training episode of the split file, so the dataset
+/// trains a policy as it is. Fails before writing anything if `dir` exists (unless
+/// `overwrite`).
 pub fn write_recorded(
     dir: &Path,
     task: Task,
@@ -45,5 +47,8 @@ pub fn write_recorded(
         }
         writer.add_episode(&buf)?;
     }
-    Ok(writer.finish()?)
+    let summary = writer.finish()?;
+    let all: Vec<usize> = (0..episodes.len()).collect();
+    write_split(dir, &all, &[])?;
+    Ok(summary)
 }

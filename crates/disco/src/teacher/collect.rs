@@ -1,0 +1,226 @@
+//! `disco collect`: DynaGuide as a teacher. Full-episode guided rollouts of one task (no early
+//! stop by default: what happens after first contact is what the student must learn), the
+//! completion-quality ones kept ([`Selection`]) and written as a dataset the student trains on
+//! as it is, with a summary of what was collected and kept.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use disco_sim::{EarlyStop, Task};
+use serde::{Deserialize, Serialize};
+
+use super::select::{cut, select, Kept, Selection};
+use crate::eval::{run_cell, EvalCell, GuidanceRecord, GuideArgs, SweepActor};
+use crate::output::write_file_atomic;
+use crate::rollout::{write_recorded, RolloutConfig};
+
+/// The teacher summary inside a teacher dataset; written last, so its presence marks a
+/// finished collection.
+pub const TEACHER_FILE: &str = "meta/disco_teacher.json";
+/// Format tag of [`TEACHER_FILE`].
+pub const TEACHER_FORMAT: &str = "disco-teacher/1";
+
+/// Arguments of `disco collect`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct CollectArgs {
+    /// Base policy run directory (its newest checkpoint) or checkpoint sidecar.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// The task the teacher is steered towards and judged on.
+    #[arg(long)]
+    pub task: Task,
+    /// Teacher dataset directory (written as a whole, or not at all).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Teacher rollouts.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: u64,
+    /// Seed of the resets and the policy noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Control steps per episode.
+    #[arg(long, default_value_t = 400)]
+    pub horizon: usize,
+    /// Environments stepped side by side (the policy's batch).
+    #[arg(long, default_value_t = 50)]
+    pub parallel_envs: usize,
+    /// Actions executed per chunk (default: 14 guided, the policy's own unguided).
+    #[arg(long)]
+    pub executed_steps: Option<usize>,
+    /// none: full episodes (DiSCo's teacher); first-motion: the prefix-only teacher that
+    /// stops at the first interaction (the research's failed variant).
+    #[arg(long, default_value = "none")]
+    pub early_stop: EarlyStop,
+    /// Which rollouts are kept.
+    #[arg(long = "select", value_enum, default_value_t = Selection::Strict)]
+    pub selection: Selection,
+    /// Keep at most this many (the best, for --select progress).
+    #[arg(long)]
+    pub top_k: Option<usize>,
+    /// Control steps kept after success (after the best frame, for --select progress).
+    #[arg(long, default_value_t = 8)]
+    pub after_success: usize,
+    /// Replace a teacher dataset at --out that was collected with other settings.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// The steering: --guide and --examples make it DynaGuide; without them the teacher is
+    /// the base policy itself (success-filtered self-imitation, a control).
+    #[command(flatten)]
+    pub guide: GuideArgs,
+}
+
+/// What a collection was asked to do; a rerun with equal settings is skipped.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TeacherSettings {
+    pub policy: PathBuf,
+    pub task: String,
+    pub episodes: u64,
+    pub seed: u64,
+    pub horizon: usize,
+    pub early_stop: String,
+    pub executed_steps: usize,
+    pub selection: Selection,
+    pub top_k: Option<usize>,
+    pub after_success: usize,
+    pub guidance: Option<GuidanceRecord>,
+}
+
+/// [`TEACHER_FILE`]: the settings, what was kept, and the rollouts as an evaluation cell.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TeacherSummary {
+    pub format: String,
+    pub settings: TeacherSettings,
+    pub collected: usize,
+    pub kept: usize,
+    pub kept_frames: usize,
+    /// Strict success of the teacher's rollouts.
+    pub success_rate: f64,
+    pub target_first_motion: f64,
+    pub episodes: Vec<Kept>,
+    pub rollouts: EvalCell,
+}
+
+impl TeacherSummary {
+    /// The summary of the teacher dataset at `dir`, if it has one; an unreadable one is an
+    /// error naming the file.
+    pub fn read(dir: &Path) -> Result<Option<Self>> {
+        let path = dir.join(TEACHER_FILE);
+        if !path.exists() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let summary: TeacherSummary = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a teacher summary", path.display()))?;
+        if summary.format != TEACHER_FORMAT {
+            bail!(
+                "{}: format {:?}, expected {TEACHER_FORMAT:?}",
+                path.display(),
+                summary.format
+            );
+        }
+        Ok(Some(summary))
+    }
+}
+
+/// Runs `disco collect` and returns the summary (also at `--out`/[`TEACHER_FILE`]). A teacher
+/// dataset already at `--out` with the same settings is kept as it is.
+pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
+    if args.episodes == 0 || args.parallel_envs == 0 || args.horizon == 0 {
+        bail!("--episodes, --parallel-envs and --horizon must be at least 1");
+    }
+    if args.top_k == Some(0) {
+        bail!("--top-k 0 keeps nothing: give at least 1");
+    }
+    let tasks = [args.task];
+    let mut actor = SweepActor::load(&args.policy, &args.guide, &tasks, args.executed_steps)?;
+    let guidance = actor.retarget(args.task)?;
+    let settings = TeacherSettings {
+        policy: actor.sidecar().to_path_buf(),
+        task: args.task.name().to_string(),
+        episodes: args.episodes,
+        seed: args.seed,
+        horizon: args.horizon,
+        early_stop: args.early_stop.name().to_string(),
+        executed_steps: actor.chunk_policy().executed_steps(),
+        selection: args.selection,
+        top_k: args.top_k,
+        after_success: args.after_success,
+        guidance: guidance.clone(),
+    };
+    let existing = TeacherSummary::read(&args.out)?;
+    match &existing {
+        Some(s) if s.settings == settings && !args.overwrite => {
+            println!(
+                "{}: collected already ({} of {} rollouts kept)",
+                args.out.display(),
+                s.kept,
+                s.collected
+            );
+            return Ok(s.clone());
+        }
+        Some(_) | None if args.out.exists() && !args.overwrite => bail!(
+            "{} already exists{}: pass --overwrite or another --out",
+            args.out.display(),
+            if existing.is_some() {
+                " with a teacher collected under other settings"
+            } else {
+                " and is not a finished teacher dataset"
+            }
+        ),
+        _ => {}
+    }
+
+    let mut cfg = RolloutConfig::new(args.task, args.episodes, args.seed);
+    cfg.horizon = args.horizon;
+    cfg.early_stop = args.early_stop;
+    cfg.parallel_envs = args.parallel_envs;
+    cfg.steps_after_success = args.after_success;
+    cfg.record = true;
+    let label = format!("{}-teacher", actor.default_label());
+    let (cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance)?;
+    let kept = select(
+        args.task,
+        args.selection,
+        args.top_k,
+        args.after_success,
+        &recorded,
+        &cell.outcomes,
+    );
+    if kept.is_empty() {
+        bail!(
+            "{}: the teacher kept none of its {} rollouts (--select {}; strict success {:.3}, target-first {:.3}); nothing to distill, nothing written. More --episodes, another --select or a stronger teacher may help",
+            args.task.name(),
+            cell.outcomes.len(),
+            args.selection.name(),
+            cell.summary.strict_success,
+            cell.summary.target_first_motion
+        );
+    }
+    let episodes = cut(&recorded, &kept);
+    write_recorded(&args.out, args.task, &episodes, &cell.outcomes, true)?;
+    let summary = TeacherSummary {
+        format: TEACHER_FORMAT.to_string(),
+        settings,
+        collected: cell.outcomes.len(),
+        kept: kept.len(),
+        kept_frames: kept.iter().map(|k| k.frames).sum(),
+        success_rate: cell.summary.strict_success,
+        target_first_motion: cell.summary.target_first_motion,
+        episodes: kept,
+        rollouts: cell,
+    };
+    write_file_atomic(
+        &args.out.join(TEACHER_FILE),
+        &serde_json::to_vec_pretty(&summary)?,
+    )?;
+    println!(
+        "{}: teacher {}; kept {} of {} rollouts ({} frames)",
+        args.out.display(),
+        summary.rollouts.describe(),
+        summary.kept,
+        summary.collected,
+        summary.kept_frames
+    );
+    Ok(summary)
+}
