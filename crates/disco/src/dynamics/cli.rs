@@ -7,7 +7,7 @@ use disco_data::Dataset;
 
 use super::{preset_model, preset_training, DynamicsTrainer, Split};
 use crate::policy::Preset;
-use crate::training::ResumeOptions;
+use crate::training::{ScheduleArgs, ScheduleFields};
 
 /// Arguments of `disco train dynamics`.
 #[derive(Clone, Debug, clap::Args)]
@@ -22,24 +22,11 @@ pub struct TrainDynamicsArgs {
     /// Model size and default schedule.
     #[arg(long, value_enum, default_value_t = Preset::Cpu, conflicts_with = "resume")]
     pub preset: Preset,
-    /// Total optimiser updates (default: the preset's). With --resume: extends the run.
-    #[arg(long)]
-    pub steps: Option<u64>,
-    /// Samples per update (default: the preset's).
-    #[arg(long, conflicts_with = "resume")]
-    pub batch_size: Option<usize>,
-    /// Learning rate (default 1e-4, constant).
-    #[arg(long)]
-    pub lr: Option<f64>,
-    /// Seed of the initial weights, sample order, noise augmentation and dropout.
-    #[arg(long, conflicts_with = "resume")]
-    pub seed: Option<u64>,
-    /// Checkpoint (and held-out evaluation) every N updates (default: the preset's).
-    #[arg(long, conflicts_with = "resume")]
-    pub checkpoint_every: Option<u64>,
     /// Continue the run in --out from its newest checkpoint, with its settings.
     #[arg(long)]
     pub resume: bool,
+    #[command(flatten)]
+    pub schedule: ScheduleArgs,
 }
 
 /// Runs `disco train dynamics`.
@@ -47,30 +34,18 @@ pub fn run_train_dynamics(args: TrainDynamicsArgs) -> Result<()> {
     let dataset = Dataset::open(&args.data)
         .with_context(|| format!("cannot open the dataset {}", args.data.display()))?;
     let mut trainer = if args.resume {
-        let options = ResumeOptions {
-            steps: args.steps,
-            lr: args.lr,
-        };
-        DynamicsTrainer::resume(&dataset, &args.out, options)?
+        DynamicsTrainer::resume(&dataset, &args.out, args.schedule.resume_options())?
     } else {
         let split = Split::read(&args.data)?;
         let model = preset_model(args.preset);
         let mut train = preset_training(args.preset);
-        if let Some(v) = args.steps {
-            train.steps = v;
-        }
-        if let Some(v) = args.batch_size {
-            train.batch_size = v;
-        }
-        if let Some(v) = args.lr {
-            train.lr = v;
-        }
-        if let Some(v) = args.seed {
-            train.seed = v;
-        }
-        if let Some(v) = args.checkpoint_every {
-            train.checkpoint_every = v;
-        }
+        args.schedule.apply(ScheduleFields {
+            steps: &mut train.steps,
+            batch_size: &mut train.batch_size,
+            lr: &mut train.lr,
+            seed: &mut train.seed,
+            checkpoint_every: &mut train.checkpoint_every,
+        });
         DynamicsTrainer::new(&dataset, split, model, train, &args.out)?
     };
     let (start, total) = (trainer.step(), trainer.train_config().steps);
@@ -128,11 +103,11 @@ mod tests {
     fn resume_takes_only_the_schedule_flags() {
         let a = parse(&["--preset", "paper", "--steps", "50", "--batch-size", "4"]).unwrap();
         assert_eq!(
-            (a.preset, a.steps, a.batch_size),
+            (a.preset, a.schedule.steps, a.schedule.batch_size),
             (Preset::Paper, Some(50), Some(4))
         );
         let a = parse(&["--resume", "--steps", "80", "--lr", "1e-5"]).unwrap();
-        assert!(a.resume && a.steps == Some(80) && a.lr == Some(1e-5));
+        assert!(a.resume && a.schedule.steps == Some(80) && a.schedule.lr == Some(1e-5));
         for flag in [
             ["--batch-size", "4"],
             ["--seed", "1"],

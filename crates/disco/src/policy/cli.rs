@@ -6,58 +6,21 @@ use anyhow::{Context, Result};
 use disco_data::Dataset;
 
 use super::{
-    feature_dim, read_train_episodes, Preset, ResumeOptions, TrainConfig, Trainer, ACTION_FEATURE,
-    OBS_FEATURES,
+    feature_dim, read_train_episodes, Preset, TrainConfig, Trainer, ACTION_FEATURE, OBS_FEATURES,
 };
+pub use crate::training::ScheduleArgs;
+use crate::training::ScheduleFields;
 
-/// Schedule flags of a policy run; with --resume only --steps and --lr may change.
-#[derive(Clone, Debug, Default, clap::Args)]
-pub struct ScheduleArgs {
-    /// Total optimiser updates (default: the preset's). With --resume: extends the run.
-    #[arg(long)]
-    pub steps: Option<u64>,
-    /// Windows per update.
-    #[arg(long, conflicts_with = "resume")]
-    pub batch_size: Option<usize>,
-    /// Peak learning rate (default 1e-4).
-    #[arg(long)]
-    pub lr: Option<f64>,
-    /// Seed of the initial weights, window order and noise.
-    #[arg(long, conflicts_with = "resume")]
-    pub seed: Option<u64>,
-    /// Checkpoint every N updates (default: the preset's).
-    #[arg(long, conflicts_with = "resume")]
-    pub checkpoint_every: Option<u64>,
-}
-
-impl ScheduleArgs {
-    /// `train` with the flags given applied.
-    pub fn apply(&self, mut train: TrainConfig) -> TrainConfig {
-        if let Some(v) = self.steps {
-            train.steps = v;
-        }
-        if let Some(v) = self.batch_size {
-            train.batch_size = v;
-        }
-        if let Some(v) = self.lr {
-            train.lr = v;
-        }
-        if let Some(v) = self.seed {
-            train.seed = v;
-        }
-        if let Some(v) = self.checkpoint_every {
-            train.checkpoint_every = v;
-        }
-        train
-    }
-
-    /// What a resumed run may change.
-    pub fn resume_options(&self) -> ResumeOptions {
-        ResumeOptions {
-            steps: self.steps,
-            lr: self.lr,
-        }
-    }
+/// `train` with the flags given applied.
+fn with_schedule(args: &ScheduleArgs, mut train: TrainConfig) -> TrainConfig {
+    args.apply(ScheduleFields {
+        steps: &mut train.steps,
+        batch_size: &mut train.batch_size,
+        lr: &mut train.lr,
+        seed: &mut train.seed,
+        checkpoint_every: &mut train.checkpoint_every,
+    });
+    train
 }
 
 /// Arguments of `disco train policy`.
@@ -110,7 +73,7 @@ pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
     } else {
         let episodes = read_train_episodes(&args.data)?;
         let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps)?;
-        let train = args.schedule.apply(args.preset.training());
+        let train = with_schedule(&args.schedule, args.preset.training());
         Trainer::new(&dataset, episodes, policy, train, &args.out)?
     };
     train(trainer, &args.data, &args.out)
@@ -158,7 +121,7 @@ pub fn run_distill(args: DistillArgs) -> Result<()> {
         Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
     } else {
         let episodes = read_train_episodes(&data)?;
-        let train = args.schedule.apply(TrainConfig::student());
+        let train = with_schedule(&args.schedule, TrainConfig::student());
         match &args.init {
             Some(init) => Trainer::from_init(&dataset, episodes, init, train, &args.out)?,
             None => {
@@ -260,7 +223,7 @@ mod tests {
         };
         let a = parse(&["--data", "t1,t2", "--init", "base", "--steps", "30"]).unwrap();
         assert_eq!(a.data, vec![PathBuf::from("t1"), PathBuf::from("t2")]);
-        assert_eq!(a.schedule.apply(TrainConfig::student()).steps, 30);
+        assert_eq!(with_schedule(&a.schedule, TrainConfig::student()).steps, 30);
         for flags in [
             &["--init", "b", "--preset", "paper"][..],
             &["--init", "b", "--n-obs-steps", "8"],

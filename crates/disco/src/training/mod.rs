@@ -17,6 +17,7 @@ pub mod checkpoint;
 mod metrics;
 mod rng;
 mod run;
+mod schedule_args;
 
 pub use metrics::METRICS_FILE;
 pub(crate) use metrics::{MetricsEntry, MetricsLog};
@@ -25,3 +26,4 @@ pub(crate) use run::{
     check_same_dataset, create_run_dir, read_split, run, unix_now, RunState, Trainable,
 };
 pub use run::{ResumeOptions, Schedule, TrainError, TrainSummary};
+pub use schedule_args::{ScheduleArgs, ScheduleFields};
