@@ -8,6 +8,7 @@ pub mod dynamics;
 pub mod eval;
 pub mod guidance;
 pub mod output;
+pub mod pipeline;
 pub mod play_data;
 pub mod policy;
 pub mod progress;

@@ -64,6 +64,9 @@ enum Command {
     /// Roll out a trained policy, optionally steered by DynaGuide (--guide): one JSON per
     /// (task, early-stop rule, seed) cell.
     Eval(disco::eval::EvalArgs),
+    /// Everything end to end: play data, base policy, dynamics model, teachers, students,
+    /// evaluation and the report (default: the built-in quick configuration).
+    Pipeline(disco::pipeline::PipelineArgs),
     /// Train a student policy on teacher data (diffusion BC; several datasets are merged),
     /// from the base policy (--init) or from scratch.
     Distill(disco::policy::cli::DistillArgs),
@@ -195,6 +198,9 @@ fn run(cli: Cli) -> Result<()> {
             what: TrainCommand::Dynamics(args),
         } => disco::dynamics::run_train_dynamics(args)?,
         Command::Eval(args) => disco::eval::run_eval(&args)?,
+        Command::Pipeline(args) => {
+            disco::pipeline::run_pipeline(&args)?;
+        }
         Command::Distill(args) => disco::policy::cli::run_distill(args)?,
         Command::Collect(args) => {
             disco::teacher::run_collect(&args)?;

@@ -1,0 +1,320 @@
+//! The pipeline's configuration: one TOML file, every stage a table, every field optional
+//! (missing ones take the built-in quick configuration's value).
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use disco_sim::{EarlyStop, Task};
+use serde::{Deserialize, Serialize};
+
+use crate::policy::Preset;
+use crate::teacher::Selection;
+
+/// Everything `disco pipeline` does, stage by stage.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Tasks that get a teacher, students and evaluations.
+    pub tasks: Vec<String>,
+    /// One teacher collection, one student and one evaluation cell per policy for each seed;
+    /// tables report mean ± std over them.
+    pub seeds: Vec<u64>,
+    pub play: PlayStage,
+    pub base: BaseStage,
+    pub dynamics: DynamicsStage,
+    pub teacher: TeacherStage,
+    pub student: StudentStage,
+    pub eval: EvalStage,
+}
+
+/// Scripted play data (`disco play`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlayStage {
+    pub episodes: usize,
+    pub seed: u64,
+    /// Fraction of episodes held out (the goal examples come from them).
+    pub heldout: f64,
+    pub goal_examples: usize,
+}
+
+/// The unconditioned base policy (`disco train policy`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BaseStage {
+    pub preset: Preset,
+    pub steps: u64,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub n_obs_steps: usize,
+    pub seed: u64,
+    pub checkpoint_every: u64,
+}
+
+/// DynaGuide's dynamics model (`disco train dynamics`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DynamicsStage {
+    pub preset: Preset,
+    pub steps: u64,
+    pub batch_size: usize,
+    pub seed: u64,
+    pub checkpoint_every: u64,
+}
+
+/// The teacher (`disco collect`), one collection per task and seed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TeacherStage {
+    pub episodes: u64,
+    /// `none` (DiSCo's full-episode teacher) or `first-motion` (the prefix-only one).
+    pub early_stop: String,
+    pub select: Selection,
+    pub top_k: Option<usize>,
+    pub after_success: usize,
+    /// DynaGuide settings; unset ones take the per-task preset.
+    pub scale: Option<f32>,
+    pub alpha: Option<f32>,
+    pub repeats: Option<usize>,
+}
+
+/// The student (`disco distill`), one per task and seed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StudentStage {
+    pub steps: u64,
+    pub batch_size: usize,
+    pub lr: f64,
+    /// Fine-tune the base policy (true) or train from random weights (false).
+    pub from_base: bool,
+    pub checkpoint_every: u64,
+}
+
+/// Evaluation of base, base + DynaGuide and students (`disco eval`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalStage {
+    pub episodes: u64,
+    pub horizon: usize,
+    pub parallel_envs: usize,
+    /// Early-stop rules evaluated (`first-motion`, `none`).
+    pub early_stop: Vec<String>,
+    /// Offset added to each pipeline seed for the evaluation resets, so students are never
+    /// judged on their teacher's own resets.
+    pub seed_offset: u64,
+}
+
+impl Default for PipelineConfig {
+    /// The built-in quick configuration: one task, `cpu` preset, one seed, sized for a
+    /// 2-core CPU.
+    fn default() -> Self {
+        PipelineConfig {
+            tasks: vec!["door_left".into()],
+            seeds: vec![0],
+            play: PlayStage::default(),
+            base: BaseStage::default(),
+            dynamics: DynamicsStage::default(),
+            teacher: TeacherStage::default(),
+            student: StudentStage::default(),
+            eval: EvalStage::default(),
+        }
+    }
+}
+
+impl Default for PlayStage {
+    fn default() -> Self {
+        PlayStage {
+            episodes: 200,
+            seed: 0,
+            heldout: 0.2,
+            goal_examples: 20,
+        }
+    }
+}
+
+impl Default for BaseStage {
+    fn default() -> Self {
+        BaseStage {
+            preset: Preset::Cpu,
+            steps: 2000,
+            batch_size: 64,
+            lr: 1e-3,
+            n_obs_steps: 8,
+            seed: 0,
+            checkpoint_every: 500,
+        }
+    }
+}
+
+impl Default for DynamicsStage {
+    fn default() -> Self {
+        DynamicsStage {
+            preset: Preset::Cpu,
+            steps: 2000,
+            batch_size: 64,
+            seed: 0,
+            checkpoint_every: 1000,
+        }
+    }
+}
+
+impl Default for TeacherStage {
+    fn default() -> Self {
+        TeacherStage {
+            episodes: 100,
+            early_stop: EarlyStop::None.name().into(),
+            select: Selection::Strict,
+            top_k: None,
+            after_success: 8,
+            scale: None,
+            alpha: None,
+            repeats: None,
+        }
+    }
+}
+
+impl Default for StudentStage {
+    fn default() -> Self {
+        StudentStage {
+            steps: 500,
+            batch_size: 64,
+            lr: 1e-4,
+            from_base: true,
+            checkpoint_every: 500,
+        }
+    }
+}
+
+impl Default for EvalStage {
+    fn default() -> Self {
+        EvalStage {
+            episodes: 50,
+            horizon: 400,
+            parallel_envs: 50,
+            early_stop: vec![
+                EarlyStop::FirstMotion.name().into(),
+                EarlyStop::None.name().into(),
+            ],
+            seed_offset: 1000,
+        }
+    }
+}
+
+/// A configuration with its names resolved.
+#[derive(Clone, Debug)]
+pub struct Resolved {
+    pub tasks: Vec<Task>,
+    pub teacher_early_stop: EarlyStop,
+    pub eval_early_stop: Vec<EarlyStop>,
+}
+
+impl PipelineConfig {
+    /// Reads a TOML configuration; unknown keys and bad values fail naming the file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let config: PipelineConfig = toml::from_str(&text)
+            .with_context(|| format!("{}: bad configuration", path.display()))?;
+        config
+            .resolve()
+            .with_context(|| format!("{}: bad configuration", path.display()))?;
+        Ok(config)
+    }
+
+    /// The configuration as TOML (what the pipeline writes beside its results).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a configuration serializes")
+    }
+
+    /// Parses the names and checks the sizes, so a bad value fails before any work.
+    pub fn resolve(&self) -> Result<Resolved> {
+        if self.tasks.is_empty() || self.seeds.is_empty() {
+            bail!("`tasks` and `seeds` must not be empty");
+        }
+        let tasks = self
+            .tasks
+            .iter()
+            .map(|t| t.parse::<Task>().map_err(anyhow::Error::msg))
+            .collect::<Result<Vec<_>>>()?;
+        let rule = |s: &str| s.parse::<EarlyStop>().map_err(anyhow::Error::msg);
+        let teacher_early_stop = rule(&self.teacher.early_stop)?;
+        let eval_early_stop = self
+            .eval
+            .early_stop
+            .iter()
+            .map(|s| rule(s))
+            .collect::<Result<Vec<_>>>()?;
+        let sizes = [
+            ("play.episodes", self.play.episodes as u64),
+            ("base.steps", self.base.steps),
+            ("dynamics.steps", self.dynamics.steps),
+            ("teacher.episodes", self.teacher.episodes),
+            ("student.steps", self.student.steps),
+            ("eval.episodes", self.eval.episodes),
+        ];
+        if let Some((name, _)) = sizes.iter().find(|(_, v)| *v == 0) {
+            bail!("`{name}` must be at least 1");
+        }
+        if eval_early_stop.is_empty() {
+            bail!("`eval.early_stop` must name at least one rule");
+        }
+        Ok(Resolved {
+            tasks,
+            teacher_early_stop,
+            eval_early_stop,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn configs_dir() -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs")
+    }
+
+    #[test]
+    fn the_quick_file_is_the_built_in_default_and_every_shipped_config_loads() {
+        let quick = PipelineConfig::load(&configs_dir().join("quick.toml")).unwrap();
+        assert_eq!(quick, PipelineConfig::default());
+        for entry in std::fs::read_dir(configs_dir()).unwrap() {
+            let path = entry.unwrap().path();
+            PipelineConfig::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+        }
+        // Written out and read back, a configuration is unchanged.
+        let again: PipelineConfig = toml::from_str(&quick.to_toml()).unwrap();
+        assert_eq!(again, quick);
+    }
+
+    #[test]
+    fn partial_files_take_the_defaults_and_bad_ones_name_the_file_and_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, text: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let c =
+            PipelineConfig::load(&write("a.toml", "seeds = [1, 2]\n[base]\nsteps = 7\n")).unwrap();
+        assert_eq!((c.seeds.clone(), c.base.steps), (vec![1, 2], 7));
+        assert_eq!(c.base.batch_size, BaseStage::default().batch_size);
+        assert_eq!(c.tasks, PipelineConfig::default().tasks);
+
+        for (text, needle) in [
+            ("[base]\nstep = 7\n", "unknown field `step`"),
+            ("tasks = [\"drawer_opn\"]\n", "drawer_opn"),
+            ("[teacher]\nearly_stop = \"sometimes\"\n", "sometimes"),
+            ("[teacher]\nselect = \"best\"\n", "best"),
+            ("[student]\nsteps = 0\n", "student.steps"),
+            ("seeds = []\n", "seeds"),
+        ] {
+            let p = write("bad.toml", text);
+            let err = format!("{:#}", PipelineConfig::load(&p).unwrap_err());
+            assert!(
+                err.contains("bad.toml") && err.contains(needle),
+                "{text:?}: {err}"
+            );
+        }
+    }
+}

@@ -1,0 +1,378 @@
+//! `disco pipeline`: play data → base policy → dynamics model → teacher collection → student
+//! → evaluation → report, for the configured tasks and seeds, in one directory.
+//!
+//! Every stage is the command a user would run by hand, called with the configuration's
+//! settings, and every stage skips what is already done: datasets and teacher sets that are
+//! complete, training runs at their last step (an interrupted one resumes from its newest
+//! checkpoint), evaluation cells already written. Rerunning an interrupted pipeline therefore
+//! continues it; the configuration is stored in the directory and a rerun with another one is
+//! refused rather than mixing results.
+//!
+//! Layout of `--out`:
+//!
+//! ```text
+//! pipeline.toml                 the configuration this directory was made with
+//! play/                         play dataset + goal examples
+//! base/  dynamics/              training runs
+//! teacher/TASK/seedS/           teacher datasets (meta/disco_teacher.json: what was kept)
+//! student/TASK/seedS/           student runs
+//! eval/base/ eval/dynaguide/ eval/student/TASK_seedS/   evaluation cells
+//! report/                       report.md + charts (mean ± std over seeds, a dot per seed)
+//! ```
+
+mod config;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use disco_sim::play::PlayConfig;
+use disco_sim::Task;
+
+pub use config::{
+    BaseStage, DynamicsStage, EvalStage, PipelineConfig, PlayStage, Resolved, StudentStage,
+    TeacherStage,
+};
+
+use crate::dynamics::TrainDynamicsArgs;
+use crate::eval::{run_eval, EvalArgs, GuideArgs};
+use crate::play_data::{write_play_dataset, PlayArgs};
+use crate::policy::cli::{run_distill, run_train_policy, DistillArgs, TrainPolicyArgs};
+use crate::report::{run_report, Report, ReportArgs};
+use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
+use crate::training::{checkpoint, ScheduleArgs};
+
+/// The configuration file a pipeline directory keeps.
+pub const CONFIG_FILE: &str = "pipeline.toml";
+
+/// Arguments of `disco pipeline`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct PipelineArgs {
+    /// TOML configuration (default: the built-in quick configuration; `configs/paper.toml`
+    /// is the research's).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Directory of the whole run (see the layout in `disco::pipeline`).
+    #[arg(long, default_value = "runs/pipeline")]
+    pub out: PathBuf,
+    /// Print the resolved configuration and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+/// Where each stage writes inside the pipeline directory.
+struct Layout {
+    root: PathBuf,
+}
+
+impl Layout {
+    fn play(&self) -> PathBuf {
+        self.root.join("play")
+    }
+    fn base(&self) -> PathBuf {
+        self.root.join("base")
+    }
+    fn dynamics(&self) -> PathBuf {
+        self.root.join("dynamics")
+    }
+    fn teacher(&self, task: Task, seed: u64) -> PathBuf {
+        self.root
+            .join("teacher")
+            .join(task.name())
+            .join(format!("seed{seed}"))
+    }
+    fn student(&self, task: Task, seed: u64) -> PathBuf {
+        self.root
+            .join("student")
+            .join(task.name())
+            .join(format!("seed{seed}"))
+    }
+    fn eval(&self, what: &str) -> PathBuf {
+        self.root.join("eval").join(what)
+    }
+}
+
+/// Runs `disco pipeline` and returns the report it ends with.
+pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
+    let config = match &args.config {
+        Some(path) => PipelineConfig::load(path)?,
+        None => PipelineConfig::default(),
+    };
+    if args.print_config {
+        print!("{}", config.to_toml());
+        return Ok(None);
+    }
+    let resolved = config.resolve()?;
+    adopt_directory(&args.out, &config)?;
+    let layout = Layout {
+        root: args.out.clone(),
+    };
+    stage("play data");
+    play(&config.play, &layout.play())?;
+    stage("base policy");
+    base(&config.base, &layout)?;
+    stage("dynamics model");
+    dynamics(&config.dynamics, &layout)?;
+    for &task in &resolved.tasks {
+        for &seed in &config.seeds {
+            stage(&format!("teacher and student: {} seed {seed}", task.name()));
+            teacher(&config, &resolved, &layout, task, seed)?;
+            student(&config.student, &layout, task, seed)?;
+        }
+    }
+    stage("evaluation");
+    evaluate(&config, &resolved, &layout)?;
+    stage("report");
+    let report = run_report(&ReportArgs {
+        inputs: vec![layout.root.join("eval")],
+        out: layout.root.join("report"),
+        title: Some("DiSCo pipeline".into()),
+    })?;
+    println!("report: {}", report.markdown.display());
+    Ok(Some(report))
+}
+
+fn stage(name: &str) {
+    println!("== {name}");
+}
+
+/// Makes `out` this configuration's directory: stores the configuration on the first run,
+/// refuses a directory made with another one.
+fn adopt_directory(out: &Path, config: &PipelineConfig) -> Result<()> {
+    let path = out.join(CONFIG_FILE);
+    let toml = config.to_toml();
+    if path.exists() {
+        let stored = PipelineConfig::load(&path)?;
+        if &stored != config {
+            bail!(
+                "{} was made with another configuration ({}): use another --out, or that configuration",
+                out.display(),
+                path.display()
+            );
+        }
+        return Ok(());
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    crate::output::write_file_atomic(&path, toml.as_bytes())
+}
+
+fn play(stage: &PlayStage, dir: &Path) -> Result<()> {
+    if dir.join(disco_data::INFO_PATH).exists() {
+        println!("{}: done already", dir.display());
+        return Ok(());
+    }
+    let summary = write_play_dataset(&PlayArgs {
+        out: dir.to_path_buf(),
+        episodes: stage.episodes,
+        seed: stage.seed,
+        heldout: stage.heldout,
+        goal_examples: stage.goal_examples,
+        overwrite: false,
+        config: PlayConfig::default(),
+    })?;
+    println!(
+        "{}: {} episodes, {} frames",
+        dir.display(),
+        summary.dataset.total_episodes,
+        summary.dataset.total_frames
+    );
+    Ok(())
+}
+
+/// Whether the run at `run` has reached `steps`: `Some(true)` done, `Some(false)` started
+/// (resume it), `None` not started.
+fn run_progress(run: &Path, steps: u64) -> Result<Option<bool>> {
+    let checkpoints = checkpoint::list(run).unwrap_or_default();
+    Ok(checkpoints.last().map(|(step, _)| *step >= steps))
+}
+
+fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
+    let run = layout.base();
+    let resume = match run_progress(&run, stage.steps)? {
+        Some(true) => {
+            println!("{}: done already", run.display());
+            return Ok(());
+        }
+        Some(false) => true,
+        None => false,
+    };
+    run_train_policy(TrainPolicyArgs {
+        data: layout.play(),
+        out: run,
+        preset: stage.preset,
+        n_obs_steps: stage.n_obs_steps,
+        resume,
+        schedule: schedule(
+            resume,
+            stage.steps,
+            stage.batch_size,
+            Some(stage.lr),
+            stage.seed,
+            stage.checkpoint_every,
+        ),
+    })
+}
+
+/// The schedule flags of a stage's run; a resumed run takes only its length.
+fn schedule(
+    resume: bool,
+    steps: u64,
+    batch_size: usize,
+    lr: Option<f64>,
+    seed: u64,
+    checkpoint_every: u64,
+) -> ScheduleArgs {
+    if resume {
+        return ScheduleArgs {
+            steps: Some(steps),
+            ..Default::default()
+        };
+    }
+    ScheduleArgs {
+        steps: Some(steps),
+        batch_size: Some(batch_size),
+        lr,
+        seed: Some(seed),
+        checkpoint_every: Some(checkpoint_every),
+    }
+}
+
+fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
+    let run = layout.dynamics();
+    let resume = match run_progress(&run, stage.steps)? {
+        Some(true) => {
+            println!("{}: done already", run.display());
+            return Ok(());
+        }
+        Some(false) => true,
+        None => false,
+    };
+    crate::dynamics::run_train_dynamics(TrainDynamicsArgs {
+        data: layout.play(),
+        out: run,
+        preset: stage.preset,
+        resume,
+        schedule: schedule(
+            resume,
+            stage.steps,
+            stage.batch_size,
+            None,
+            stage.seed,
+            stage.checkpoint_every,
+        ),
+    })
+}
+
+/// DynaGuide towards the task through the pipeline's dynamics model and goal examples.
+fn guide(config: &PipelineConfig, layout: &Layout) -> GuideArgs {
+    GuideArgs {
+        guide: Some(layout.dynamics()),
+        examples: Some(layout.play()),
+        scale: config.teacher.scale,
+        alpha: config.teacher.alpha,
+        repeats: config.teacher.repeats,
+        ..GuideArgs::default()
+    }
+}
+
+fn teacher(
+    config: &PipelineConfig,
+    resolved: &Resolved,
+    layout: &Layout,
+    task: Task,
+    seed: u64,
+) -> Result<TeacherSummary> {
+    let t = &config.teacher;
+    run_collect(&CollectArgs {
+        policy: layout.base(),
+        task,
+        out: layout.teacher(task, seed),
+        episodes: t.episodes,
+        seed,
+        horizon: config.eval.horizon,
+        parallel_envs: config.eval.parallel_envs,
+        executed_steps: None,
+        early_stop: resolved.teacher_early_stop,
+        selection: t.select,
+        top_k: t.top_k,
+        after_success: t.after_success,
+        overwrite: false,
+        guide: guide(config, layout),
+    })
+}
+
+fn student(stage: &StudentStage, layout: &Layout, task: Task, seed: u64) -> Result<()> {
+    let run = layout.student(task, seed);
+    let resume = match run_progress(&run, stage.steps)? {
+        Some(true) => {
+            println!("{}: done already", run.display());
+            return Ok(());
+        }
+        Some(false) => true,
+        None => false,
+    };
+    run_distill(DistillArgs {
+        data: vec![layout.teacher(task, seed)],
+        out: run,
+        init: (stage.from_base && !resume).then(|| layout.base()),
+        preset: crate::policy::Preset::Cpu,
+        n_obs_steps: 2,
+        resume,
+        schedule: schedule(
+            resume,
+            stage.steps,
+            stage.batch_size,
+            Some(stage.lr),
+            seed,
+            stage.checkpoint_every,
+        ),
+    })
+}
+
+/// Base and base + DynaGuide on every task, each student on its own task, over the seeds
+/// (offset from the teachers' so no policy is judged on the resets its teacher saw).
+fn evaluate(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Result<()> {
+    let e = &config.eval;
+    let seeds: Vec<u64> = config.seeds.iter().map(|s| s + e.seed_offset).collect();
+    let cells =
+        |policy: PathBuf, tasks: Vec<Task>, seeds: Vec<u64>, label: &str, out: PathBuf| EvalArgs {
+            policy,
+            task: tasks,
+            episodes: e.episodes,
+            early_stop: resolved.eval_early_stop.clone(),
+            seed: seeds,
+            horizon: e.horizon,
+            parallel_envs: e.parallel_envs,
+            executed_steps: None,
+            label: Some(label.into()),
+            out,
+            overwrite: false,
+            record: None,
+            guide: GuideArgs::default(),
+        };
+    let base = cells(
+        layout.base(),
+        resolved.tasks.clone(),
+        seeds.clone(),
+        "base",
+        layout.eval("base"),
+    );
+    run_eval(&base)?;
+    run_eval(&EvalArgs {
+        label: Some("base+dynaguide".into()),
+        out: layout.eval("dynaguide"),
+        guide: guide(config, layout),
+        ..base.clone()
+    })?;
+    for &task in &resolved.tasks {
+        for (&seed, &eval_seed) in config.seeds.iter().zip(&seeds) {
+            run_eval(&cells(
+                layout.student(task, seed),
+                vec![task],
+                vec![eval_seed],
+                "student",
+                layout.eval(&format!("student/{}_seed{seed}", task.name())),
+            ))?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,98 @@
+//! `disco pipeline` end to end on CI's tiny configuration: every stage writes what the layout
+//! promises, a rerun redoes nothing, and another configuration is refused in the same place.
+
+use std::path::{Path, PathBuf};
+use std::time::SystemTime;
+
+use disco::eval::EvalCell;
+use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
+use disco::teacher::TeacherSummary;
+
+fn ci_config() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ci.toml")
+}
+
+/// Every file under `dir` with its modification time.
+fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let t = std::fs::metadata(&p).unwrap().modified().unwrap();
+                out.push((p, t));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let args = PipelineArgs {
+        config: Some(ci_config()),
+        out: out.clone(),
+        print_config: false,
+    };
+    let report = run_pipeline(&args).unwrap().expect("a report");
+    assert!(out.join(CONFIG_FILE).exists());
+    let teacher = TeacherSummary::read(&out.join("teacher/drawer_open/seed0"))
+        .unwrap()
+        .expect("a finished teacher");
+    assert_eq!((teacher.collected, teacher.kept), (3, 2));
+    assert!(teacher.rollouts.guidance.is_some());
+    // Base, base + DynaGuide and the student, under both early-stop rules, one seed.
+    let labels: Vec<(String, String)> = report
+        .rows
+        .iter()
+        .map(|r| (r.label.clone(), r.early_stop.clone()))
+        .collect();
+    for label in ["base", "base+dynaguide", "student"] {
+        for rule in ["first-motion", "none"] {
+            assert!(
+                labels.contains(&(label.to_string(), rule.to_string())),
+                "{label} {rule}: {labels:?}"
+            );
+        }
+    }
+    let student = EvalCell::read(
+        &out.join("eval/student/drawer_open_seed0/drawer_open__none__seed1000.json"),
+    )
+    .unwrap();
+    assert!(student.guidance.is_none(), "the student runs unguided");
+    assert!(student
+        .policy
+        .starts_with(out.join("student/drawer_open/seed0")));
+    assert!(report.markdown.exists());
+
+    // A rerun finds everything done and writes nothing but the report.
+    let before = mtimes(&out);
+    run_pipeline(&args).unwrap();
+    let after = mtimes(&out);
+    let changed: Vec<_> = before
+        .iter()
+        .zip(&after)
+        .filter(|(a, b)| a != b && !a.0.starts_with(out.join("report")))
+        .map(|(a, _)| a.0.clone())
+        .collect();
+    assert_eq!(before.len(), after.len());
+    assert!(changed.is_empty(), "rewritten on rerun: {changed:?}");
+
+    // Another configuration in the same directory is refused.
+    let other = tmp.path().join("other.toml");
+    let text = std::fs::read_to_string(ci_config()).unwrap() + "\n";
+    std::fs::write(&other, text.replace("episodes = 3", "episodes = 4")).unwrap();
+    let err = run_pipeline(&PipelineArgs {
+        config: Some(other),
+        ..args
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("another configuration"), "{err}");
+}
