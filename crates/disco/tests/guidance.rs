@@ -619,10 +619,16 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
     assert_eq!((summary.collected, summary.kept), (3, 2));
     assert!(summary.rollouts.guidance.is_some());
     assert!(summary.episodes[0].best_progress >= summary.episodes[1].best_progress);
-    let read = TeacherSummary::read(&out).unwrap().expect("a finished teacher");
+    let read = TeacherSummary::read(&out)
+        .unwrap()
+        .expect("a finished teacher");
     assert_eq!(
         (&read.settings, &read.episodes, &read.rollouts.outcomes),
-        (&summary.settings, &summary.episodes, &summary.rollouts.outcomes)
+        (
+            &summary.settings,
+            &summary.episodes,
+            &summary.rollouts.outcomes
+        )
     );
     let data = Dataset::open(&out).unwrap();
     let lengths: Vec<usize> = data.episodes().iter().map(|e| e.len()).collect();
