@@ -14,7 +14,7 @@ use rand_distr::StandardNormal;
 use disco_sim::{EarlyStop, Task, ACTION_DIM};
 
 use crate::policy::{epsilon_mse, AdamW, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
-use crate::rollout::{run_rollouts, ChunkPolicy, DiffusionActor, ObsFrame, RolloutConfig};
+use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
 
 /// Arguments of `disco bench policy`.
 #[derive(Clone, Debug, clap::Args)]
@@ -235,38 +235,6 @@ pub struct RolloutBenchArgs {
     pub task: Task,
 }
 
-/// A policy that times its own calls.
-struct Timed<'a> {
-    inner: &'a mut dyn ChunkPolicy,
-    time: Duration,
-    calls: usize,
-    rows: usize,
-}
-
-impl ChunkPolicy for Timed<'_> {
-    fn obs_horizon(&self) -> usize {
-        self.inner.obs_horizon()
-    }
-
-    fn executed_steps(&self) -> usize {
-        self.inner.executed_steps()
-    }
-
-    fn act(
-        &mut self,
-        obs: &[ObsFrame],
-        rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
-    ) -> Result<()> {
-        let t0 = Instant::now();
-        self.inner.act(obs, rngs, out)?;
-        self.time += t0.elapsed();
-        self.calls += 1;
-        self.rows += rngs.len();
-        Ok(())
-    }
-}
-
 /// Runs `disco bench rollouts`: environment steps per second and the policy's share of the
 /// time, per parallel environment count.
 pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
@@ -302,23 +270,19 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
         cfg.horizon = args.horizon;
         cfg.early_stop = args.early_stop;
         cfg.parallel_envs = envs;
-        let mut timed = Timed {
-            inner: &mut actor,
-            time: Duration::ZERO,
-            calls: 0,
-            rows: 0,
-        };
+        let mut timed = TimedPolicy::new(&mut actor);
         let t0 = Instant::now();
         let (outcomes, _) = run_rollouts(&mut timed, &cfg, |_| {})?;
         let wall = t0.elapsed().as_secs_f64();
+        let timing = timed.timing();
         let steps: usize = outcomes.iter().map(|o| o.steps).sum();
-        let share = timed.time.as_secs_f64() / wall;
+        let share = timing.policy_s / wall;
         println!(
             "| {envs} | {episodes} | {steps} | {wall:.1} s | {:.0} | {:.1} | {} | {:.1} | {:.0} % | {:.0} % |",
             steps as f64 / wall,
             episodes as f64 * 60.0 / wall,
-            timed.calls,
-            timed.rows as f64 / timed.calls.max(1) as f64,
+            timing.calls,
+            timing.mean_batch(),
             100.0 * share,
             100.0 * (1.0 - share)
         );

@@ -17,6 +17,7 @@ use serde::Serialize;
 
 use crate::eval::EvalCell;
 use crate::output::write_file_atomic;
+use crate::rollout::PolicyTiming;
 
 /// Arguments of `disco report`.
 #[derive(Clone, Debug, clap::Args)]
@@ -401,7 +402,67 @@ fn render_markdown(title: &str, rows: &[ReportRow], cells: &[LoadedCell]) -> Str
             );
         }
     }
-    md + &provenance(cells)
+    md + &cost_table(cells) + &provenance(cells)
+}
+
+/// Deployment cost per label: policy time per action chunk inside the rollouts, summed over
+/// the label's cells, and its ratio to the cheapest label (the point of consolidation: a
+/// student costs what the base costs, a DynaGuide teacher several times more). Empty when no
+/// cell was timed.
+fn cost_table(cells: &[LoadedCell]) -> String {
+    let mut costs: Vec<(String, usize, PolicyTiming)> = Vec::new();
+    for label in labels_in_order(cells) {
+        let timed: Vec<PolicyTiming> = cells
+            .iter()
+            .filter(|c| c.cell.label == label)
+            .filter_map(|c| c.cell.policy_timing)
+            .collect();
+        if timed.is_empty() {
+            continue;
+        }
+        let total = timed
+            .iter()
+            .fold(PolicyTiming::default(), |a, t| PolicyTiming {
+                calls: a.calls + t.calls,
+                chunks: a.chunks + t.chunks,
+                policy_s: a.policy_s + t.policy_s,
+            });
+        costs.push((label, timed.len(), total));
+    }
+    let Some(cheapest) = costs
+        .iter()
+        .map(|(_, _, t)| t.ms_per_chunk())
+        .min_by(f64::total_cmp)
+    else {
+        return String::new();
+    };
+    let columns = [
+        "cells",
+        "chunks",
+        "mean batch",
+        "ms per call",
+        "ms per chunk",
+        "× cheapest",
+    ];
+    let mut t = table_header("policy", &columns.map(String::from));
+    for (label, n, total) in &costs {
+        t += &table_line(
+            label,
+            [
+                n.to_string(),
+                total.chunks.to_string(),
+                format!("{:.1}", total.mean_batch()),
+                format!("{:.1}", total.ms_per_call()),
+                format!("{:.2}", total.ms_per_chunk()),
+                format!("{:.2}", total.ms_per_chunk() / cheapest),
+            ]
+            .into_iter(),
+        );
+    }
+    format!(
+        "## Deployment cost\n\nPolicy time inside the rollouts (DDIM sampling, and guidance where \
+         steered), batched over the environments that needed a chunk.\n\n{t}\n"
+    )
 }
 
 /// Rows tasks, columns labels, entries "mean ± std" ("—" where a label lacks the task).

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use disco::eval::{EvalCell, CELL_FORMAT};
 use disco::report::{chart_size, run_report, Report, ReportArgs};
-use disco::rollout::{CellSummary, EpisodeOutcome, StopReason};
+use disco::rollout::{CellSummary, EpisodeOutcome, PolicyTiming, StopReason};
 use disco_sim::{Event, FirstEvent, Task};
 
 const EPISODES: usize = 10;
@@ -55,6 +55,12 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
         git_revision: Some("abc123".to_string()),
         guidance: None,
         guidance_stats: None,
+        // The steered policy costs 4× the base per chunk.
+        policy_timing: Some(PolicyTiming {
+            calls: 10,
+            chunks: 100,
+            policy_s: if label == "base" { 0.5 } else { 2.0 },
+        }),
     }
 }
 
@@ -198,6 +204,15 @@ fn markdown_has_the_tables_footnote_and_provenance() {
     assert!(
         md.contains("| drawer_open | 0.500 | 0.400 | 0.100 |"),
         "{md}"
+    );
+    assert!(md.contains("## Deployment cost"), "{md}");
+    assert!(
+        md.contains("| 10.0 | 50.0 | 5.00 | 1.00 |"),
+        "base cost: {md}"
+    );
+    assert!(
+        md.contains("| 10.0 | 200.0 | 20.00 | 4.00 |"),
+        "steered cost: {md}"
     );
     assert!(
         md.contains("disco eval --label base\ndisco eval --label steered\n"),

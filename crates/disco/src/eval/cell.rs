@@ -8,7 +8,7 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 use crate::guidance::GuidanceStats;
-use crate::rollout::{CellSummary, EpisodeOutcome};
+use crate::rollout::{CellSummary, EpisodeOutcome, PolicyTiming};
 
 /// Format tag of a cell file.
 pub const CELL_FORMAT: &str = "disco-eval-cell/1";
@@ -42,6 +42,10 @@ pub struct EvalCell {
     /// part of the settings a rerun compares).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guidance_stats: Option<GuidanceStats>,
+    /// Time inside the policy (the deployment cost per chunk, guided or not); absent in cells
+    /// from before it was measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_timing: Option<PolicyTiming>,
 }
 
 impl EvalCell {

@@ -24,7 +24,7 @@ pub use steering::{GuideArgs, SweepActor};
 use crate::output::{git_revision, write_file_atomic};
 use crate::rollout::{
     run_rollouts, write_recorded, CellSummary, ChunkPolicy, EpisodeOutcome, RecordedEpisode,
-    RolloutConfig,
+    RolloutConfig, TimedPolicy,
 };
 
 /// Arguments of `disco eval`.
@@ -166,7 +166,9 @@ pub fn run_cell(
     guidance: Option<GuidanceRecord>,
 ) -> Result<(EvalCell, Vec<RecordedEpisode>)> {
     let t0 = Instant::now();
-    let (outcomes, recorded) = evaluate(actor.chunk_policy(), cfg)?;
+    let mut timed = TimedPolicy::new(actor.chunk_policy());
+    let (outcomes, recorded) = evaluate(&mut timed, cfg)?;
+    let policy_timing = timed.timing();
     let cell = EvalCell {
         format: CELL_FORMAT.to_string(),
         label: label.to_string(),
@@ -185,6 +187,7 @@ pub fn run_cell(
         git_revision: git_revision(),
         guidance,
         guidance_stats: actor.take_stats(),
+        policy_timing: Some(policy_timing),
     };
     Ok((cell, recorded))
 }

@@ -1,0 +1,90 @@
+//! A policy wrapper that times its own calls: what deployment costs per action chunk, measured
+//! inside real rollouts (same batch, same machine as the outcomes it sits beside).
+
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use disco_sim::ACTION_DIM;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::engine::{ChunkPolicy, ObsFrame};
+
+/// Time spent in the policy over a batch of rollouts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PolicyTiming {
+    /// Batched policy calls (one per decision step with at least one environment asking).
+    pub calls: usize,
+    /// Action chunks sampled (the calls' batch rows summed).
+    pub chunks: usize,
+    /// Wall time inside the policy.
+    pub policy_s: f64,
+}
+
+impl PolicyTiming {
+    /// Mean environments per call.
+    pub fn mean_batch(&self) -> f64 {
+        self.chunks as f64 / self.calls.max(1) as f64
+    }
+
+    /// Milliseconds per batched call.
+    pub fn ms_per_call(&self) -> f64 {
+        1e3 * self.policy_s / self.calls.max(1) as f64
+    }
+
+    /// Milliseconds of policy time per action chunk (a call's time shared over its rows).
+    pub fn ms_per_chunk(&self) -> f64 {
+        1e3 * self.policy_s / self.chunks.max(1) as f64
+    }
+}
+
+/// `inner`, timed.
+pub struct TimedPolicy<'a> {
+    inner: &'a mut dyn ChunkPolicy,
+    calls: usize,
+    chunks: usize,
+    time: Duration,
+}
+
+impl<'a> TimedPolicy<'a> {
+    pub fn new(inner: &'a mut dyn ChunkPolicy) -> Self {
+        Self {
+            inner,
+            calls: 0,
+            chunks: 0,
+            time: Duration::ZERO,
+        }
+    }
+
+    pub fn timing(&self) -> PolicyTiming {
+        PolicyTiming {
+            calls: self.calls,
+            chunks: self.chunks,
+            policy_s: self.time.as_secs_f64(),
+        }
+    }
+}
+
+impl ChunkPolicy for TimedPolicy<'_> {
+    fn obs_horizon(&self) -> usize {
+        self.inner.obs_horizon()
+    }
+
+    fn executed_steps(&self) -> usize {
+        self.inner.executed_steps()
+    }
+
+    fn act(
+        &mut self,
+        obs: &[ObsFrame],
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<[f32; ACTION_DIM]>,
+    ) -> Result<()> {
+        let t0 = Instant::now();
+        self.inner.act(obs, rngs, out)?;
+        self.time += t0.elapsed();
+        self.calls += 1;
+        self.chunks += rngs.len();
+        Ok(())
+    }
+}
