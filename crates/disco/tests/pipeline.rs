@@ -66,6 +66,9 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     )
     .unwrap();
     assert!(student.guidance.is_none(), "the student runs unguided");
+    assert!(student.policy_timing.is_some_and(|t| t.chunks > 0));
+    let md = std::fs::read_to_string(&report.markdown).unwrap();
+    assert!(md.contains("## Deployment cost"), "{md}");
     assert!(student
         .policy
         .starts_with(out.join("student/drawer_open/seed0")));
@@ -95,4 +98,30 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("another configuration"), "{err}");
+}
+
+#[test]
+fn a_task_without_goal_examples_stops_the_pipeline_before_any_training() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = tmp.path().join("few.toml");
+    let text = std::fs::read_to_string(ci_config()).unwrap();
+    // Two held-out episodes cannot give 5 goal segments of one behaviour.
+    std::fs::write(
+        &config,
+        text.replace("goal_examples = 1", "goal_examples = 5"),
+    )
+    .unwrap();
+    let out = tmp.path().join("run");
+    let err = run_pipeline(&PipelineArgs {
+        config: Some(config),
+        out: out.clone(),
+        print_config: false,
+    })
+    .unwrap_err();
+    let err = format!("{err:#}");
+    assert!(
+        err.contains("no goal examples for drawer_open") && err.contains("play.goal_examples"),
+        "{err}"
+    );
+    assert!(out.join("play").exists() && !out.join("base").exists());
 }

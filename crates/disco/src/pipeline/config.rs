@@ -66,6 +66,9 @@ pub struct DynamicsStage {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TeacherStage {
+    /// DynaGuide steers the teacher (true, DiSCo) or the base rolls out alone (false: the
+    /// self-imitation control, which separates what guidance adds from what selection does).
+    pub guided: bool,
     pub episodes: u64,
     /// `none` (DiSCo's full-episode teacher) or `first-motion` (the prefix-only one).
     pub early_stop: String,
@@ -124,7 +127,9 @@ impl Default for PipelineConfig {
 impl Default for PlayStage {
     fn default() -> Self {
         PlayStage {
-            episodes: 200,
+            // 80 held-out episodes: enough segments of every behaviour for 20 goal examples
+            // (200 episodes left door_left without).
+            episodes: 400,
             seed: 0,
             heldout: 0.2,
             goal_examples: 20,
@@ -161,6 +166,7 @@ impl Default for DynamicsStage {
 impl Default for TeacherStage {
     fn default() -> Self {
         TeacherStage {
+            guided: true,
             episodes: 100,
             early_stop: EarlyStop::None.name().into(),
             select: Selection::Strict,

@@ -108,6 +108,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
     };
     stage("play data");
     play(&config.play, &layout.play())?;
+    check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
     stage("base policy");
     base(&config.base, &layout)?;
     stage("dynamics model");
@@ -116,7 +117,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
         for &seed in &config.seeds {
             stage(&format!("teacher and student: {} seed {seed}", task.name()));
             teacher(&config, &resolved, &layout, task, seed)?;
-            student(&config.student, &layout, task, seed)?;
+            student(&config, &layout, task, seed)?;
         }
     }
     stage("evaluation");
@@ -175,6 +176,33 @@ fn play(stage: &PlayStage, dir: &Path) -> Result<()> {
         summary.dataset.total_episodes,
         summary.dataset.total_frames
     );
+    Ok(())
+}
+
+/// DynaGuide (teacher and evaluation) needs goal examples of every configured task: fail
+/// before hours of training, not at the teacher stage. (`disco play` writes no example file
+/// when no behaviour has enough held-out segments.)
+fn check_goal_examples(play: &Path, stage: &PlayStage, tasks: &[Task]) -> Result<()> {
+    let file = play.join(disco_data::GOAL_EXAMPLES_FILE);
+    let examples = if file.exists() {
+        Some(crate::guidance::load_goal_examples(play)?.0)
+    } else {
+        None
+    };
+    let missing: Vec<&str> = tasks
+        .iter()
+        .map(|t| t.name())
+        .filter(|name| examples.as_ref().is_none_or(|e| e.get(name).is_none()))
+        .collect();
+    if !missing.is_empty() {
+        bail!(
+            "{}: no goal examples for {} (fewer than {} held-out segments): raise \
+             play.episodes or play.heldout, or lower play.goal_examples",
+            file.display(),
+            missing.join(", "),
+            stage.goal_examples
+        );
+    }
     Ok(())
 }
 
@@ -296,11 +324,16 @@ fn teacher(
         top_k: t.top_k,
         after_success: t.after_success,
         overwrite: false,
-        guide: guide(config, layout),
+        guide: if t.guided {
+            guide(config, layout)
+        } else {
+            GuideArgs::default()
+        },
     })
 }
 
-fn student(stage: &StudentStage, layout: &Layout, task: Task, seed: u64) -> Result<()> {
+fn student(config: &PipelineConfig, layout: &Layout, task: Task, seed: u64) -> Result<()> {
+    let stage = &config.student;
     let run = layout.student(task, seed);
     let resume = match run_progress(&run, stage.steps)? {
         Some(true) => {
@@ -314,8 +347,9 @@ fn student(stage: &StudentStage, layout: &Layout, task: Task, seed: u64) -> Resu
         data: vec![layout.teacher(task, seed)],
         out: run,
         init: (stage.from_base && !resume).then(|| layout.base()),
-        preset: crate::policy::Preset::Cpu,
-        n_obs_steps: 2,
+        // From scratch, the student gets the base's architecture (a fair comparison).
+        preset: config.base.preset,
+        n_obs_steps: config.base.n_obs_steps,
         resume,
         schedule: schedule(
             resume,
