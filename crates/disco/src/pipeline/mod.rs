@@ -206,22 +206,23 @@ fn check_goal_examples(play: &Path, stage: &PlayStage, tasks: &[Task]) -> Result
     Ok(())
 }
 
-/// Whether the run at `run` has reached `steps`: `Some(true)` done, `Some(false)` started
-/// (resume it), `None` not started.
-fn run_progress(run: &Path, steps: u64) -> Result<Option<bool>> {
-    let checkpoints = checkpoint::list(run).unwrap_or_default();
-    Ok(checkpoints.last().map(|(step, _)| *step >= steps))
+/// What a training stage has left to do at `run`: `None` when it has reached `steps`, else
+/// whether it resumes (`true`, a checkpoint exists) or starts.
+fn pending(run: &Path, steps: u64) -> Option<bool> {
+    match checkpoint::list(run).unwrap_or_default().last() {
+        Some((step, _)) if *step >= steps => {
+            println!("{}: done already", run.display());
+            None
+        }
+        Some(_) => Some(true),
+        None => Some(false),
+    }
 }
 
 fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
     let run = layout.base();
-    let resume = match run_progress(&run, stage.steps)? {
-        Some(true) => {
-            println!("{}: done already", run.display());
-            return Ok(());
-        }
-        Some(false) => true,
-        None => false,
+    let Some(resume) = pending(&run, stage.steps) else {
+        return Ok(());
     };
     run_train_policy(TrainPolicyArgs {
         data: layout.play(),
@@ -266,13 +267,8 @@ fn schedule(
 
 fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
     let run = layout.dynamics();
-    let resume = match run_progress(&run, stage.steps)? {
-        Some(true) => {
-            println!("{}: done already", run.display());
-            return Ok(());
-        }
-        Some(false) => true,
-        None => false,
+    let Some(resume) = pending(&run, stage.steps) else {
+        return Ok(());
     };
     crate::dynamics::run_train_dynamics(TrainDynamicsArgs {
         data: layout.play(),
@@ -335,13 +331,8 @@ fn teacher(
 fn student(config: &PipelineConfig, layout: &Layout, task: Task, seed: u64) -> Result<()> {
     let stage = &config.student;
     let run = layout.student(task, seed);
-    let resume = match run_progress(&run, stage.steps)? {
-        Some(true) => {
-            println!("{}: done already", run.display());
-            return Ok(());
-        }
-        Some(false) => true,
-        None => false,
+    let Some(resume) = pending(&run, stage.steps) else {
+        return Ok(());
     };
     run_distill(DistillArgs {
         data: vec![layout.teacher(task, seed)],
