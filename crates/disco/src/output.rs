@@ -54,15 +54,11 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     write_atomic(path, |tmp| Ok(std::fs::write(tmp, bytes)?))
 }
 
-/// `git describe --always --dirty` of the tree this binary was built from, if it is still there.
+/// `git describe --always --dirty` of the tree this binary was built from (embedded by
+/// `build.rs`; None when it was built outside a git checkout).
 pub fn git_revision() -> Option<String> {
-    let out = std::process::Command::new("git")
-        .args(["-C", env!("CARGO_MANIFEST_DIR")])
-        .args(["describe", "--always", "--dirty", "--abbrev=40"])
-        .output()
-        .ok()?;
-    let rev = String::from_utf8(out.stdout).ok()?.trim().to_string();
-    (out.status.success() && !rev.is_empty()).then_some(rev)
+    let rev = env!("DISCO_GIT_REVISION");
+    (!rev.is_empty()).then(|| rev.to_string())
 }
 
 #[cfg(test)]
