@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
 use disco::eval::EvalCell;
-use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
+use disco::pipeline::{run_pipeline, PipelineArgs, PipelineConfig, CONFIG_FILE};
 use disco::teacher::TeacherSummary;
 
 fn ci_config() -> PathBuf {
@@ -93,11 +93,36 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     std::fs::write(&other, text.replace("episodes = 3", "episodes = 4")).unwrap();
     let err = run_pipeline(&PipelineArgs {
         config: Some(other),
-        ..args
+        ..args.clone()
     })
     .unwrap_err()
     .to_string();
     assert!(err.contains("another configuration"), "{err}");
+
+    // Adding a seed extends the directory: seed 1 runs, seed 0's teacher is not redone.
+    let more = tmp.path().join("more.toml");
+    let text = std::fs::read_to_string(ci_config()).unwrap();
+    std::fs::write(&more, text.replace("seeds = [0]", "seeds = [0, 1]")).unwrap();
+    let teacher0 = out.join("teacher/drawer_open/seed0/meta/disco_teacher.json");
+    let before = std::fs::metadata(&teacher0).unwrap().modified().unwrap();
+    run_pipeline(&PipelineArgs {
+        config: Some(more),
+        ..args
+    })
+    .unwrap();
+    assert_eq!(
+        std::fs::metadata(&teacher0).unwrap().modified().unwrap(),
+        before
+    );
+    assert!(out
+        .join("eval/student/drawer_open_seed1/drawer_open__none__seed1001.json")
+        .exists());
+    let stored = PipelineConfig::load(&out.join(CONFIG_FILE)).unwrap();
+    assert_eq!(
+        stored.seeds,
+        [0, 1],
+        "the directory now holds the extended configuration"
+    );
 }
 
 #[test]

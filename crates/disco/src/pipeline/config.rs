@@ -75,7 +75,8 @@ pub struct TeacherStage {
     pub select: Selection,
     pub top_k: Option<usize>,
     pub after_success: usize,
-    /// DynaGuide settings; unset ones take the per-task preset.
+    /// DynaGuide settings; unset ones take the per-task preset (scale, α) and the
+    /// reference's M = 4.
     pub scale: Option<f32>,
     pub alpha: Option<f32>,
     pub repeats: Option<usize>,
@@ -167,14 +168,17 @@ impl Default for TeacherStage {
     fn default() -> Self {
         TeacherStage {
             guided: true,
-            episodes: 100,
+            episodes: 200,
             early_stop: EarlyStop::None.name().into(),
             select: Selection::Strict,
             top_k: None,
             after_success: 8,
             scale: None,
             alpha: None,
-            repeats: None,
+            // Deliberately not the reference's M = 4: repeating the same-timestep DDIM update
+            // leaves our base policy idle even with no guidance at all (scale 0, M 4: 50 of 50
+            // door_left rollouts move nothing, against 29 of 50 at M 1; results/disco.md).
+            repeats: Some(1),
         }
     }
 }
@@ -182,7 +186,9 @@ impl Default for TeacherStage {
 impl Default for StudentStage {
     fn default() -> Self {
         StudentStage {
-            steps: 500,
+            // 500 updates gave 0.24 strict on door_left, 1500 gave 0.52 (9 teacher
+            // trajectories; results/disco.md).
+            steps: 1500,
             batch_size: 64,
             lr: 1e-4,
             from_base: true,
@@ -230,6 +236,19 @@ impl PipelineConfig {
     /// The configuration as TOML (what the pipeline writes beside its results).
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("a configuration serializes")
+    }
+
+    /// Whether this configuration is `earlier` with tasks or seeds added: every stage's
+    /// settings equal, every earlier task and seed still there.
+    pub fn extends(&self, earlier: &PipelineConfig) -> bool {
+        let same_stages = PipelineConfig {
+            tasks: earlier.tasks.clone(),
+            seeds: earlier.seeds.clone(),
+            ..self.clone()
+        } == *earlier;
+        same_stages
+            && earlier.tasks.iter().all(|t| self.tasks.contains(t))
+            && earlier.seeds.iter().all(|s| self.seeds.contains(s))
     }
 
     /// Parses the names and checks the sizes, so a bad value fails before any work.
@@ -291,6 +310,22 @@ mod tests {
         // Written out and read back, a configuration is unchanged.
         let again: PipelineConfig = toml::from_str(&quick.to_toml()).unwrap();
         assert_eq!(again, quick);
+    }
+
+    #[test]
+    fn only_added_tasks_or_seeds_extend_a_configuration() {
+        let base = PipelineConfig::default();
+        let mut more = base.clone();
+        more.seeds.push(7);
+        more.tasks.push("button_on".into());
+        assert!(more.extends(&base));
+        assert!(
+            !base.extends(&more),
+            "dropping a seed or task does not extend"
+        );
+        let mut other = more.clone();
+        other.base.steps += 1;
+        assert!(!other.extends(&base), "another base is another pipeline");
     }
 
     #[test]

@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use disco_sim::play::PlayConfig;
-use disco_sim::Task;
+use disco_sim::{EarlyStop, Task};
 
 pub use config::{
     BaseStage, DynamicsStage, EvalStage, PipelineConfig, PlayStage, Resolved, StudentStage,
@@ -37,7 +37,7 @@ use crate::dynamics::TrainDynamicsArgs;
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::play_data::{write_play_dataset, PlayArgs};
 use crate::policy::cli::{run_distill, run_train_policy, DistillArgs, TrainPolicyArgs};
-use crate::report::{run_report, Report, ReportArgs};
+use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
 use crate::training::{checkpoint, ScheduleArgs};
 
@@ -127,9 +127,26 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
         inputs: vec![layout.root.join("eval")],
         out: layout.root.join("report"),
         title: Some("DiSCo pipeline".into()),
+        headline: headline(&resolved),
     })?;
     println!("report: {}", report.markdown.display());
     Ok(Some(report))
+}
+
+/// The research's Table 1 layout: base and base + DynaGuide as strict (full episodes) and
+/// target-first motion (first-motion stop), the student's strict success; columns for rules
+/// the configuration does not evaluate are left out.
+fn headline(resolved: &Resolved) -> Vec<HeadlineColumn> {
+    let (none, first) = (EarlyStop::None.name(), EarlyStop::FirstMotion.name());
+    let mut columns = Vec::new();
+    for label in ["base", "base+dynaguide"] {
+        columns.push(HeadlineColumn::new(label, none, Metric::Strict));
+        columns.push(HeadlineColumn::new(label, first, Metric::TargetFirst));
+    }
+    columns.push(HeadlineColumn::new("student", none, Metric::Strict));
+    let evaluated: Vec<&str> = resolved.eval_early_stop.iter().map(|r| r.name()).collect();
+    columns.retain(|c| evaluated.contains(&c.early_stop.as_str()));
+    columns
 }
 
 fn stage(name: &str) {
@@ -137,23 +154,27 @@ fn stage(name: &str) {
 }
 
 /// Makes `out` this configuration's directory: stores the configuration on the first run,
-/// refuses a directory made with another one.
+/// refuses a directory made with another one. A configuration that only adds tasks or seeds
+/// extends the directory (its play data, base and dynamics model are reused, finished seeds
+/// are skipped) and becomes the stored one.
 fn adopt_directory(out: &Path, config: &PipelineConfig) -> Result<()> {
     let path = out.join(CONFIG_FILE);
-    let toml = config.to_toml();
     if path.exists() {
         let stored = PipelineConfig::load(&path)?;
-        if &stored != config {
+        if &stored == config {
+            return Ok(());
+        }
+        if !config.extends(&stored) {
             bail!(
-                "{} was made with another configuration ({}): use another --out, or that configuration",
+                "{} was made with another configuration ({}): use another --out, or that \
+                 configuration (adding tasks or seeds is allowed)",
                 out.display(),
                 path.display()
             );
         }
-        return Ok(());
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    crate::output::write_file_atomic(&path, toml.as_bytes())
+    crate::output::write_file_atomic(&path, config.to_toml().as_bytes())
 }
 
 fn play(stage: &PlayStage, dir: &Path) -> Result<()> {
