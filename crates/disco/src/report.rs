@@ -31,6 +31,54 @@ pub struct ReportArgs {
     /// Heading of the report and caption prefix of the charts.
     #[arg(long)]
     pub title: Option<String>,
+    /// A summary table first, one column per LABEL:RULE:METRIC (METRIC strict or
+    /// target-first), e.g. `base:none:strict,student:none:strict`: the research's Table 1
+    /// layout for `disco pipeline`.
+    #[arg(long, value_delimiter = ',')]
+    pub headline: Vec<HeadlineColumn>,
+}
+
+/// One column of the headline table: one label's rate under one early-stop rule.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HeadlineColumn {
+    pub label: String,
+    pub early_stop: String,
+    pub metric: Metric,
+}
+
+impl HeadlineColumn {
+    pub fn new(label: &str, early_stop: &str, metric: Metric) -> Self {
+        Self {
+            label: label.into(),
+            early_stop: early_stop.into(),
+            metric,
+        }
+    }
+}
+
+impl std::str::FromStr for HeadlineColumn {
+    type Err = String;
+
+    /// `LABEL:RULE:METRIC`, split from the right (labels may hold `:`).
+    fn from_str(s: &str) -> Result<Self, String> {
+        let mut parts = s.rsplitn(3, ':');
+        let (Some(metric), Some(rule), Some(label)) = (parts.next(), parts.next(), parts.next())
+        else {
+            return Err(format!("{s:?}: expected LABEL:RULE:METRIC"));
+        };
+        let metric = match metric {
+            "strict" => Metric::Strict,
+            "target-first" => Metric::TargetFirst,
+            other => {
+                return Err(format!(
+                    "{s:?}: metric {other:?} is not strict or target-first"
+                ))
+            }
+        };
+        rule.parse::<disco_sim::EarlyStop>()
+            .map_err(|e| format!("{s:?}: {e}"))?;
+        Ok(Self::new(label, rule, metric))
+    }
 }
 
 /// The heading when `--title` is not given.
@@ -151,7 +199,8 @@ pub fn run_report(args: &ReportArgs) -> Result<Report> {
         }
     }
     let markdown = args.out.join(MARKDOWN_FILE);
-    write_file_atomic(&markdown, render_markdown(title, &rows, &cells).as_bytes())?;
+    let md = render_markdown(title, &rows, &cells, &args.headline);
+    write_file_atomic(&markdown, md.as_bytes())?;
     Ok(Report {
         rows,
         markdown,
@@ -338,8 +387,8 @@ fn find<'a>(rows: &'a [ReportRow], rule: &str, label: &str, task: &str) -> Optio
 }
 
 /// The two success rates a table or chart can show.
-#[derive(Clone, Copy, Debug)]
-enum Metric {
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Metric {
     Strict,
     TargetFirst,
 }
@@ -359,6 +408,13 @@ impl Metric {
         }
     }
 
+    fn short(self) -> &'static str {
+        match self {
+            Metric::Strict => "strict",
+            Metric::TargetFirst => "target-first",
+        }
+    }
+
     fn of(self, row: &ReportRow) -> (MeanStd, &[f64]) {
         match self {
             Metric::Strict => (row.strict, &row.strict_per_seed),
@@ -371,13 +427,21 @@ impl Metric {
 
 /// The whole `report.md`: per rule the two success tables, their footnote and the first-event
 /// tables; provenance last.
-fn render_markdown(title: &str, rows: &[ReportRow], cells: &[LoadedCell]) -> String {
+fn render_markdown(
+    title: &str,
+    rows: &[ReportRow],
+    cells: &[LoadedCell],
+    headline: &[HeadlineColumn],
+) -> String {
     let mut md = format!("# {title}\n\n");
     let seeds: usize = rows.iter().map(|r| r.seeds.len()).sum();
     md += &format!(
         "{seeds} evaluation cells, {} (label, task, early-stop) groups.\n\n",
         rows.len()
     );
+    if !headline.is_empty() {
+        md += &headline_table(rows, headline);
+    }
     for rule in rules(rows) {
         md += &format!("## Early stop: {rule}\n\n");
         for metric in [Metric::Strict, Metric::TargetFirst] {
@@ -462,6 +526,30 @@ fn cost_table(cells: &[LoadedCell]) -> String {
     format!(
         "## Deployment cost\n\nPolicy time inside the rollouts (DDIM sampling, and guidance where \
          steered), batched over the environments that needed a chunk.\n\n{t}\n"
+    )
+}
+
+/// Rows every task, columns the requested (label, rule, metric) rates as "mean ± std (n)"
+/// over seeds, "—" where a column lacks the task.
+fn headline_table(rows: &[ReportRow], columns: &[HeadlineColumn]) -> String {
+    let names: Vec<String> = columns
+        .iter()
+        .map(|c| format!("{} {} ({})", c.label, c.metric.short(), c.early_stop))
+        .collect();
+    let tasks: BTreeSet<&str> = rows.iter().map(|r| r.task.as_str()).collect();
+    let mut t = table_header("task", &names);
+    for task in tasks {
+        let entries = columns.iter().map(|c| {
+            find(rows, &c.early_stop, &c.label, task).map_or("—".to_string(), |r| {
+                let (m, _) = c.metric.of(r);
+                format!("{:.3} ± {:.3} ({})", m.mean, m.std, r.seeds.len())
+            })
+        });
+        t += &table_line(task, entries);
+    }
+    format!(
+        "## Summary\n\n{t}\nMean ± sample standard deviation over seeds (their number in \
+         parentheses).\n\n"
     )
 }
 
@@ -906,6 +994,20 @@ mod tests {
             "{msg}"
         );
         assert_eq!(msg.lines().count(), 1);
+    }
+
+    #[test]
+    fn headline_columns_parse_from_the_right_and_name_bad_parts() {
+        let c: HeadlineColumn = "a:b:none:target-first".parse().unwrap();
+        assert_eq!(c, HeadlineColumn::new("a:b", "none", Metric::TargetFirst));
+        for (bad, needle) in [
+            ("base:none", "LABEL:RULE:METRIC"),
+            ("base:none:mean", "\"mean\""),
+            ("base:sometimes:strict", "sometimes"),
+        ] {
+            let err = bad.parse::<HeadlineColumn>().unwrap_err();
+            assert!(err.contains(needle), "{bad}: {err}");
+        }
     }
 
     #[test]

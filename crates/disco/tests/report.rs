@@ -75,6 +75,10 @@ fn args(inputs: Vec<PathBuf>, out: PathBuf) -> ReportArgs {
         inputs,
         out,
         title: Some("Test sweep".into()),
+        headline: vec![
+            "base:first-motion:strict".parse().unwrap(),
+            "steered:first-motion:target-first".parse().unwrap(),
+        ],
     }
 }
 
@@ -176,6 +180,15 @@ fn markdown_has_the_tables_footnote_and_provenance() {
     let md = std::fs::read_to_string(&report.markdown).unwrap();
     assert!(md.starts_with("# Test sweep\n"), "{md}");
     assert!(md.contains("## Early stop: first-motion"), "{md}");
+    assert!(
+        md.contains(
+            "| task | base strict (first-motion) | steered target-first (first-motion) |\n|---|---|---|\n\
+             | door_left | 0.700 ± 0.000 (1) | — |\n\
+             | drawer_open | 0.300 ± 0.141 (2) | 0.700 ± 0.141 (2) |\n"
+        ),
+        "summary table: {md}"
+    );
+    assert!(md.find("## Summary") < md.find("## Early stop"), "{md}");
     assert!(md.contains("| task | base | steered |"), "{md}");
     assert!(
         md.contains("| drawer_open | 0.300 ± 0.141 | 0.600 ± 0.000 |"),
