@@ -96,12 +96,21 @@ impl TensorMap {
     ) -> Result<(), WeightsError> {
         let path = path.as_ref();
         let views = self.tensors.iter().map(|(k, t)| (k.as_str(), F32View(t)));
-        safetensors::tensor::serialize_to_file(views, metadata, path).map_err(|e| {
-            WeightsError::Format {
+        let bytes =
+            safetensors::tensor::serialize(views, metadata).map_err(|e| WeightsError::Format {
                 path: path.to_path_buf(),
                 message: e.to_string(),
-            }
-        })
+            })?;
+        let name = path
+            .file_name()
+            .map_or("weights".into(), |n| n.to_string_lossy());
+        let tmp = path.with_file_name(format!(".{name}.tmp"));
+        let io = |p: &Path| {
+            let p = p.to_path_buf();
+            move |source| WeightsError::Io { path: p, source }
+        };
+        std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
+        std::fs::rename(&tmp, path).map_err(io(path))
     }
 
     /// Adds or replaces a tensor.

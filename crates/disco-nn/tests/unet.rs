@@ -168,6 +168,9 @@ fn our_checkpoint_reloads_bit_for_bit() {
     let path = dir.path().join("unet.safetensors");
     let saved = model.to_tensors("model.");
     saved.write(&path, None).unwrap();
+    // Written through a temporary file that is renamed: nothing else is left beside it.
+    let files: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+    assert_eq!(files.len(), 1, "{files:?}");
     let read = TensorMap::read(&path).unwrap();
     assert_eq!(read, saved);
     let reloaded =
