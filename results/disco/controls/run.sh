@@ -14,3 +14,7 @@ disco eval --policy exp2/prefix-student $ev --label "prefix-teacher student" --o
 # (b) the student from scratch on the quick pipeline's seed-0 teacher (the base's architecture).
 disco distill --data runs/quick3/teacher/door_left/seed0 --out exp2/scratch-student --preset cpu --n-obs-steps 8 --steps 1500 --batch-size 64 --lr 1e-3 --checkpoint-every 500
 disco eval --policy exp2/scratch-student $ev --label "student from scratch" --out exp2/eval/scratch-student
+# Round 2: the seed-0 DiSCo student as the (unguided) teacher, a new student from the base.
+disco collect --policy runs/quick3/student/door_left/seed0 --task door_left --episodes 200 --seed 0 --out exp4/teacher
+disco distill --data exp4/teacher --init runs/quick3/base --out exp4/student --steps 1500 --batch-size 64 --lr 1e-4 --checkpoint-every 500
+disco eval --policy exp4/student $ev --label "round-2 student" --out exp4/eval
