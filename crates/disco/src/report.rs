@@ -66,15 +66,10 @@ impl std::str::FromStr for HeadlineColumn {
         else {
             return Err(format!("{s:?}: expected LABEL:RULE:METRIC"));
         };
-        let metric = match metric {
-            "strict" => Metric::Strict,
-            "target-first" => Metric::TargetFirst,
-            other => {
-                return Err(format!(
-                    "{s:?}: metric {other:?} is not strict or target-first"
-                ))
-            }
-        };
+        let metric = [Metric::Strict, Metric::TargetFirst]
+            .into_iter()
+            .find(|m| m.short() == metric)
+            .ok_or_else(|| format!("{s:?}: metric {metric:?} is not strict or target-first"))?;
         rule.parse::<disco_sim::EarlyStop>()
             .map_err(|e| format!("{s:?}: {e}"))?;
         Ok(Self::new(label, rule, metric))
@@ -484,13 +479,7 @@ fn cost_table(cells: &[LoadedCell]) -> String {
         if timed.is_empty() {
             continue;
         }
-        let total = timed
-            .iter()
-            .fold(PolicyTiming::default(), |a, t| PolicyTiming {
-                calls: a.calls + t.calls,
-                chunks: a.chunks + t.chunks,
-                policy_s: a.policy_s + t.policy_s,
-            });
+        let total: PolicyTiming = timed.iter().copied().sum();
         costs.push((label, timed.len(), total));
     }
     let Some(cheapest) = costs

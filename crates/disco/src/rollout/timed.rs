@@ -1,7 +1,7 @@
 //! A policy wrapper that times its own calls: what deployment costs per action chunk, measured
 //! inside real rollouts (same batch, same machine as the outcomes it sits beside).
 
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::Result;
 use disco_sim::ACTION_DIM;
@@ -38,30 +38,33 @@ impl PolicyTiming {
     }
 }
 
+impl std::iter::Sum for PolicyTiming {
+    /// The timing of several rollout batches together (a report's cells of one policy).
+    fn sum<I: Iterator<Item = Self>>(iter: I) -> Self {
+        iter.fold(Self::default(), |a, t| PolicyTiming {
+            calls: a.calls + t.calls,
+            chunks: a.chunks + t.chunks,
+            policy_s: a.policy_s + t.policy_s,
+        })
+    }
+}
+
 /// `inner`, timed.
 pub struct TimedPolicy<'a> {
     inner: &'a mut dyn ChunkPolicy,
-    calls: usize,
-    chunks: usize,
-    time: Duration,
+    timing: PolicyTiming,
 }
 
 impl<'a> TimedPolicy<'a> {
     pub fn new(inner: &'a mut dyn ChunkPolicy) -> Self {
         Self {
             inner,
-            calls: 0,
-            chunks: 0,
-            time: Duration::ZERO,
+            timing: PolicyTiming::default(),
         }
     }
 
     pub fn timing(&self) -> PolicyTiming {
-        PolicyTiming {
-            calls: self.calls,
-            chunks: self.chunks,
-            policy_s: self.time.as_secs_f64(),
-        }
+        self.timing
     }
 }
 
@@ -82,9 +85,9 @@ impl ChunkPolicy for TimedPolicy<'_> {
     ) -> Result<()> {
         let t0 = Instant::now();
         self.inner.act(obs, rngs, out)?;
-        self.time += t0.elapsed();
-        self.calls += 1;
-        self.chunks += rngs.len();
+        self.timing.policy_s += t0.elapsed().as_secs_f64();
+        self.timing.calls += 1;
+        self.timing.chunks += rngs.len();
         Ok(())
     }
 }
