@@ -19,6 +19,7 @@ use burn::nn::GroupNorm;
 use burn::nn::Initializer;
 use burn::tensor::{Device, Tensor};
 
+use crate::flex_conv::{self, ConvGeometry};
 use crate::keys::{join_key, KeyMapper, KeyedModule, Layout};
 
 /// A 1-D convolution (or transposed convolution) over `[B, T, C]`; groups and dilation 1.
@@ -31,8 +32,8 @@ use crate::keys::{join_key, KeyMapper, KeyedModule, Layout};
 #[derive(Module, Debug)]
 pub struct ChannelsLastConv1d {
     /// `[K, C_in, C_out]`.
-    weight: Param<Tensor<3>>,
-    bias: Param<Tensor<1>>,
+    pub(crate) weight: Param<Tensor<3>>,
+    pub(crate) bias: Param<Tensor<1>>,
     stride: usize,
     pad_left: usize,
     pad_right: usize,
@@ -97,7 +98,36 @@ impl ChannelsLastConv1d {
 
     /// `[B, T, C_in]` → `[B, T_out, C_out]`: `T_out = (T + 2p − K)/s + 1`, or
     /// `(T − 1)·s − 2p + K` for a transposed convolution.
+    ///
+    /// f32 on the Flex backend runs the fused kernel of [`crate::flex_conv`]; anything else
+    /// (the CUDA backend) the composition of burn ops in [`Self::forward_reference`].
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        if !flex_conv::supports(&x) {
+            return self.forward_reference(x);
+        }
+        let [k, c_w, _] = self.weight.dims();
+        let c_in = x.dims()[2];
+        assert_eq!(
+            c_in, c_w,
+            "ChannelsLastConv1d: input has {c_in} channels, the kernel {c_w}"
+        );
+        flex_conv::conv1d(x, self.weight.val(), self.bias.val(), self.geometry(k))
+    }
+
+    fn geometry(&self, kernel: usize) -> ConvGeometry {
+        ConvGeometry {
+            kernel,
+            stride: self.stride,
+            pad_left: self.pad_left,
+            pad_right: self.pad_right,
+            input_dilation: self.input_dilation,
+        }
+    }
+
+    /// [`Self::forward`] as plain burn tensor ops, which any backend and autodiff run: the
+    /// zero-extended input's K shifted windows stacked into `[B·T_out, K·C_in]`, times the
+    /// kernel viewed as `[K·C_in, C_out]`.
+    pub fn forward_reference(&self, x: Tensor<3>) -> Tensor<3> {
         let x = dilate_steps(x, self.input_dilation);
         let [batch, steps, c_in] = x.dims();
         let [k, c_w, c_out] = self.weight.dims();

@@ -18,6 +18,7 @@ mod ddpm;
 mod dynamics;
 mod ema;
 mod error;
+mod flex_conv;
 pub mod keys;
 mod mish;
 mod noise_schedule;

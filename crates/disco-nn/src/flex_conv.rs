@@ -1,0 +1,593 @@
+//! The channels-last convolution as one fused operation on burn's Flex CPU backend, with a
+//! hand-written backward pass.
+//!
+//! Why: built from burn tensor ops (the reference path in [`crate::channels_last`]), the im2col
+//! gather costs two copies forward (`stack` unsqueezes each narrowed window, which copies it,
+//! then concatenates) and, backward, a chain of slices, re-layout copies, zero-padded
+//! `slice_assign`s and adds, one per kernel tap. A profile of a cpu-preset training update put
+//! about a quarter of its time in those copies, memsets and adds (`results/policy.md`). Here a
+//! convolution is one gather into the im2col matrix and one `gemm` call forward; backward is two
+//! `gemm` calls on strided views (no transposed copies) plus one scatter-add.
+//!
+//! Only f32 tensors on the Flex backend take this path ([`supports`]); the CUDA backend and
+//! other dtypes keep the reference path. Tests prove both paths agree, forward and gradient.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{backend_extension, Autodiff, Backend, DispatchDevice, Flex};
+use burn::tensor::{DType, Tensor, TensorData};
+use burn_flex::FlexTensor;
+use rayon::prelude::*;
+
+/// Where the kernel taps read: a convolution of `kernel` taps and `stride` over the input with
+/// `input_dilation − 1` zero steps inserted between steps (a transposed convolution's
+/// equivalent) and `pad_left`/`pad_right` zero steps at the ends.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvGeometry {
+    pub kernel: usize,
+    pub stride: usize,
+    pub pad_left: usize,
+    pub pad_right: usize,
+    pub input_dilation: usize,
+}
+
+impl ConvGeometry {
+    /// Steps of the zero-extended input the taps slide over.
+    fn virtual_steps(&self, steps: usize) -> usize {
+        (steps - 1) * self.input_dilation + 1 + self.pad_left + self.pad_right
+    }
+
+    /// Output steps for an input of `steps` steps.
+    ///
+    /// # Panics
+    /// If the zero-extended input is shorter than the kernel.
+    pub fn out_steps(&self, steps: usize) -> usize {
+        let padded = self.virtual_steps(steps);
+        assert!(
+            padded >= self.kernel,
+            "convolution: {steps} steps are too short for kernel {}",
+            self.kernel
+        );
+        (padded - self.kernel) / self.stride + 1
+    }
+
+    /// The input step behind position `position` of the zero-extended input; `None` for a
+    /// padding or inserted zero.
+    fn source(&self, position: usize, steps: usize) -> Option<usize> {
+        let offset = position.checked_sub(self.pad_left)?;
+        let d = self.input_dilation;
+        (offset % d == 0 && offset / d < steps).then_some(offset / d)
+    }
+
+    /// A 1×1 convolution: the input itself is the im2col matrix.
+    fn is_pointwise(&self) -> bool {
+        self.kernel == 1
+            && self.stride == 1
+            && self.pad_left == 0
+            && self.pad_right == 0
+            && self.input_dilation == 1
+    }
+}
+
+/// Whether [`conv1d`] can run on `x`'s device and dtype (f32 on Flex, with or without
+/// autodiff).
+pub fn supports(x: &Tensor<3>) -> bool {
+    x.dtype() == DType::F32 && matches!(x.device().inner().as_dispatch(), DispatchDevice::Flex(_))
+}
+
+/// `x` `[B, T, C_in]` convolved with `weight` `[K, C_in, C_out]` plus `bias` `[C_out]`:
+/// `[B, T_out, C_out]`. The caller checks [`supports`] and the shapes.
+pub fn conv1d(
+    x: Tensor<3>,
+    weight: Tensor<3>,
+    bias: Tensor<1>,
+    geometry: ConvGeometry,
+) -> Tensor<3> {
+    Tensor::from_dispatch(
+        <burn::backend::Dispatch as FusedConvBackend>::channels_last_conv1d(
+            x.into_dispatch(),
+            weight.into_dispatch(),
+            bias.into_dispatch(),
+            geometry,
+        ),
+    )
+}
+
+/// The fused convolution as a backend operation, so autodiff can record it as one node.
+#[backend_extension(Flex, Autodiff)]
+pub trait FusedConvBackend: Backend {
+    fn channels_last_conv1d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        geometry: ConvGeometry,
+    ) -> FloatTensor<Self>;
+}
+
+impl FusedConvBackend for Flex {
+    fn channels_last_conv1d(
+        x: FlexTensor,
+        weight: FlexTensor,
+        bias: FlexTensor,
+        geometry: ConvGeometry,
+    ) -> FlexTensor {
+        forward(&x, &weight, &bias, geometry)
+    }
+}
+
+impl<C: CheckpointStrategy> FusedConvBackend for Autodiff<Flex, C> {
+    fn channels_last_conv1d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        geometry: ConvGeometry,
+    ) -> FloatTensor<Self> {
+        let prep = ConvBackward
+            .prepare::<C>([x.node(), weight.node(), bias.node()])
+            .compute_bound()
+            .stateful();
+        let y = forward(
+            x.primitive(),
+            weight.primitive(),
+            bias.primitive(),
+            geometry,
+        );
+        match prep {
+            OpsKind::Tracked(prep) => {
+                let state = ConvState {
+                    x: x.primitive().clone(),
+                    weight: weight.primitive().clone(),
+                    geometry,
+                };
+                prep.finish(state, y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(y),
+        }
+    }
+}
+
+/// What the backward pass needs: the input (to rebuild the im2col matrix instead of keeping
+/// it, K times the input's size) and the kernel.
+#[derive(Clone, Debug)]
+struct ConvState {
+    x: FlexTensor,
+    weight: FlexTensor,
+    geometry: ConvGeometry,
+}
+
+#[derive(Debug)]
+struct ConvBackward;
+
+impl Backward<Flex, 3> for ConvBackward {
+    type State = ConvState;
+
+    fn backward(self, ops: Ops<ConvState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [x_node, weight_node, bias_node] = ops.parents;
+        let dy = grads.consume::<Flex>(&ops.node);
+        let ConvState {
+            x,
+            weight,
+            geometry,
+        } = ops.state;
+        let problem = Problem::new(&x, &weight, geometry);
+        let dy = contiguous(&dy);
+        let dy = dy.as_slice::<f32>().expect("contiguous");
+        if let Some(node) = bias_node {
+            grads.register::<Flex>(node.id, problem.bias_grad(dy));
+        }
+        if let Some(node) = weight_node {
+            grads.register::<Flex>(node.id, problem.weight_grad(&x, dy));
+        }
+        if let Some(node) = x_node {
+            grads.register::<Flex>(node.id, problem.input_grad(&weight, dy));
+        }
+    }
+}
+
+/// The shapes of one convolution.
+struct Problem {
+    batch: usize,
+    steps: usize,
+    c_in: usize,
+    c_out: usize,
+    out_steps: usize,
+    geometry: ConvGeometry,
+}
+
+impl Problem {
+    fn new(x: &FlexTensor, weight: &FlexTensor, geometry: ConvGeometry) -> Self {
+        let (xs, ws) = (x.layout().shape(), weight.layout().shape());
+        assert_eq!(xs.num_dims(), 3, "convolution input must be [B, T, C]");
+        assert_eq!(
+            ws.num_dims(),
+            3,
+            "convolution kernel must be [K, C_in, C_out]"
+        );
+        assert_eq!(ws[0], geometry.kernel, "kernel taps");
+        assert_eq!(xs[2], ws[1], "input channels against the kernel's");
+        Self {
+            batch: xs[0],
+            steps: xs[1],
+            c_in: xs[2],
+            c_out: ws[2],
+            out_steps: geometry.out_steps(xs[1]),
+            geometry,
+        }
+    }
+
+    /// Rows of the im2col matrix (one per output step).
+    fn rows(&self) -> usize {
+        self.batch * self.out_steps
+    }
+
+    /// Columns of the im2col matrix: tap-major, `j · C_in + c` (the kernel's row order).
+    fn cols(&self) -> usize {
+        self.geometry.kernel * self.c_in
+    }
+
+    /// Calls `f(output step, tap, input step)` for every im2col block of one batch element
+    /// that reads the input (the others are padding or inserted zeros).
+    fn for_each_tap(&self, mut f: impl FnMut(usize, usize, usize)) {
+        let g = self.geometry;
+        for t in 0..self.out_steps {
+            for j in 0..g.kernel {
+                if let Some(q) = g.source(g.stride * t + j, self.steps) {
+                    f(t, j, q);
+                }
+            }
+        }
+    }
+
+    /// The im2col matrix `[rows, cols]` of `x` (zeros where taps read padding).
+    fn im2col(&self, x: &[f32]) -> Vec<f32> {
+        let (c_in, cols) = (self.c_in, self.cols());
+        let per_batch = self.out_steps * cols;
+        let mut out = vec![0.0f32; self.rows() * cols];
+        let gather = |(b, block): (usize, &mut [f32])| {
+            let x_b = &x[b * self.steps * c_in..(b + 1) * self.steps * c_in];
+            self.for_each_tap(|t, j, q| {
+                let dst = t * cols + j * c_in;
+                block[dst..dst + c_in].copy_from_slice(&x_b[q * c_in..(q + 1) * c_in]);
+            });
+        };
+        if out.len() >= PARALLEL_ELEMENTS {
+            out.par_chunks_mut(per_batch).enumerate().for_each(gather);
+        } else {
+            out.chunks_mut(per_batch).enumerate().for_each(gather);
+        }
+        out
+    }
+
+    /// The input gradient from the im2col matrix's: each block added back to the step it read.
+    fn col2im(&self, dcols: &[f32]) -> Vec<f32> {
+        let (c_in, cols) = (self.c_in, self.cols());
+        let mut dx = vec![0.0f32; self.batch * self.steps * c_in];
+        let scatter = |(b, dx_b): (usize, &mut [f32])| {
+            let block = &dcols[b * self.out_steps * cols..(b + 1) * self.out_steps * cols];
+            self.for_each_tap(|t, j, q| {
+                let src = &block[t * cols + j * c_in..t * cols + (j + 1) * c_in];
+                for (d, s) in dx_b[q * c_in..(q + 1) * c_in].iter_mut().zip(src) {
+                    *d += s;
+                }
+            });
+        };
+        if dcols.len() >= PARALLEL_ELEMENTS {
+            dx.par_chunks_mut(self.steps * c_in)
+                .enumerate()
+                .for_each(scatter);
+        } else {
+            dx.chunks_mut(self.steps * c_in)
+                .enumerate()
+                .for_each(scatter);
+        }
+        dx
+    }
+
+    /// `db = Σ_rows dy`.
+    fn bias_grad(&self, dy: &[f32]) -> FlexTensor {
+        let mut db = vec![0.0f32; self.c_out];
+        for row in dy.chunks_exact(self.c_out) {
+            for (d, g) in db.iter_mut().zip(row) {
+                *d += g;
+            }
+        }
+        tensor(db, &[self.c_out])
+    }
+
+    /// `dW = colsᵀ · dy`, shaped `[K, C_in, C_out]`.
+    fn weight_grad(&self, x: &FlexTensor, dy: &[f32]) -> FlexTensor {
+        let x = contiguous(x);
+        let xs = x.as_slice::<f32>().expect("contiguous");
+        let owned;
+        let cols: &[f32] = if self.geometry.is_pointwise() {
+            xs
+        } else {
+            owned = self.im2col(xs);
+            &owned
+        };
+        let (kc, c_out, rows) = (self.cols(), self.c_out, self.rows());
+        let mut dw = vec![0.0f32; kc * c_out];
+        // colsᵀ[i, r] = cols[r·kc + i]: row stride 1, column stride kc.
+        let lhs = Strided::new(cols, 1, kc as isize);
+        let rhs = Strided::new(dy, c_out as isize, 1);
+        matmul(&mut dw, kc, c_out, rows, lhs, rhs, false);
+        tensor(dw, &[self.geometry.kernel, self.c_in, c_out])
+    }
+
+    /// `dx = col2im(dy · Wᵀ)`, shaped like the input.
+    fn input_grad(&self, weight: &FlexTensor, dy: &[f32]) -> FlexTensor {
+        let weight = contiguous(weight);
+        let w = weight.as_slice::<f32>().expect("contiguous");
+        let (kc, c_out, rows) = (self.cols(), self.c_out, self.rows());
+        let mut dcols = vec![0.0f32; rows * kc];
+        // Wᵀ[r, i] = W[i·c_out + r]: row stride 1, column stride c_out.
+        let lhs = Strided::new(dy, c_out as isize, 1);
+        let rhs = Strided::new(w, 1, c_out as isize);
+        matmul(&mut dcols, rows, kc, c_out, lhs, rhs, false);
+        let dx = if self.geometry.is_pointwise() {
+            dcols
+        } else {
+            self.col2im(&dcols)
+        };
+        tensor(dx, &[self.batch, self.steps, self.c_in])
+    }
+}
+
+/// `y = im2col(x) · W + b`.
+fn forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: &FlexTensor,
+    geometry: ConvGeometry,
+) -> FlexTensor {
+    let problem = Problem::new(x, weight, geometry);
+    let (x, weight, bias) = (contiguous(x), contiguous(weight), contiguous(bias));
+    let xs = x.as_slice::<f32>().expect("contiguous");
+    let w = weight.as_slice::<f32>().expect("contiguous");
+    let b = bias.as_slice::<f32>().expect("contiguous");
+    let (kc, c_out, rows) = (problem.cols(), problem.c_out, problem.rows());
+    assert_eq!(b.len(), c_out, "bias length against output channels");
+    let owned;
+    let cols: &[f32] = if geometry.is_pointwise() {
+        xs
+    } else {
+        owned = problem.im2col(xs);
+        &owned
+    };
+    let mut y: Vec<f32> = Vec::with_capacity(rows * c_out);
+    for _ in 0..rows {
+        y.extend_from_slice(b);
+    }
+    let lhs = Strided::new(cols, kc as isize, 1);
+    let rhs = Strided::new(w, c_out as isize, 1);
+    matmul(&mut y, rows, c_out, kc, lhs, rhs, true);
+    tensor(y, &[problem.batch, problem.out_steps, c_out])
+}
+
+/// Below this many elements the gather and scatter stay on one thread (rayon's hand-off costs
+/// more than the copy; batch-1 sampling has 16-row matrices).
+const PARALLEL_ELEMENTS: usize = 1 << 16;
+
+/// burn Flex's threshold for a multi-threaded GEMM (m·n·k ≥ 192³), kept so both paths split
+/// work the same way.
+const PARALLEL_GEMM_OPS: usize = 192 * 192 * 192;
+
+/// A matrix operand: storage and the strides between rows and between columns.
+#[derive(Clone, Copy)]
+struct Strided<'a> {
+    data: &'a [f32],
+    row_stride: isize,
+    col_stride: isize,
+}
+
+impl<'a> Strided<'a> {
+    fn new(data: &'a [f32], row_stride: isize, col_stride: isize) -> Self {
+        Self {
+            data,
+            row_stride,
+            col_stride,
+        }
+    }
+
+    /// Whether an `rows × cols` matrix with these strides lies inside the storage.
+    fn fits(&self, rows: usize, cols: usize) -> bool {
+        let last = (rows - 1) as isize * self.row_stride + (cols - 1) as isize * self.col_stride;
+        self.row_stride >= 0 && self.col_stride >= 0 && (last as usize) < self.data.len()
+    }
+}
+
+/// `dst [m, n] (row-major) = lhs [m, k] · rhs [k, n]`, added to `dst`'s contents when
+/// `accumulate`.
+fn matmul(
+    dst: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs: Strided,
+    rhs: Strided,
+    accumulate: bool,
+) {
+    assert_eq!(dst.len(), m * n, "matmul destination size");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst.fill(0.0);
+        }
+        return;
+    }
+    assert!(
+        lhs.fits(m, k) && rhs.fits(k, n),
+        "matmul operand out of bounds"
+    );
+    let parallelism = if m.saturating_mul(n).saturating_mul(k) >= PARALLEL_GEMM_OPS {
+        gemm::Parallelism::Rayon(0)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: every index the product reads lies inside its slice (`fits`), `dst` holds m·n
+    // values written with row stride n, and no operand aliases `dst` (it is borrowed mutably).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.col_stride,
+            lhs.row_stride,
+            rhs.data.as_ptr(),
+            rhs.col_stride,
+            rhs.row_stride,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+}
+
+/// `t` itself when its f32 values are one contiguous run, a contiguous copy otherwise.
+fn contiguous(t: &FlexTensor) -> FlexTensor {
+    assert_eq!(
+        t.dtype(),
+        DType::F32,
+        "the fused convolution takes f32 tensors"
+    );
+    if t.as_slice::<f32>().is_some() {
+        t.clone()
+    } else {
+        t.to_contiguous()
+    }
+}
+
+fn tensor(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape.to_vec()))
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::{Device, Distribution, Tensor};
+
+    use super::supports;
+    use crate::channels_last::ChannelsLastConv1d;
+
+    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec_as::<f32>().unwrap()
+    }
+
+    fn assert_close(what: &str, fused: Vec<f32>, reference: Vec<f32>) {
+        assert_eq!(fused.len(), reference.len(), "{what}: sizes");
+        let worst = fused
+            .iter()
+            .zip(&reference)
+            .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "{what}: max relative difference {worst}");
+    }
+
+    /// Ordinary and transposed layers of every shape the U-Net uses, and odd ones.
+    fn layers(device: &Device) -> Vec<ChannelsLastConv1d> {
+        vec![
+            ChannelsLastConv1d::new(7, 16, 5, 1, 2, device),
+            ChannelsLastConv1d::new(16, 16, 3, 2, 1, device),
+            ChannelsLastConv1d::new(16, 4, 1, 1, 0, device),
+            ChannelsLastConv1d::new(3, 5, 3, 2, 1, device),
+            ChannelsLastConv1d::new(4, 6, 3, 1, 0, device),
+            ChannelsLastConv1d::transposed(8, 9, 4, 2, 1, device),
+            ChannelsLastConv1d::transposed(5, 6, 3, 1, 1, device),
+        ]
+    }
+
+    /// A `[B, T, C]` input that is a transposed view (not contiguous), as the fused kernel
+    /// must accept any layout.
+    fn input(batch: usize, steps: usize, channels: usize, device: &Device) -> Tensor<3> {
+        Tensor::<3>::random(
+            [batch, channels, steps],
+            Distribution::Normal(0.0, 1.0),
+            device,
+        )
+        .swap_dims(1, 2)
+    }
+
+    /// A fixed projection to a scalar, so every output element's gradient matters.
+    fn project(y: Tensor<3>) -> Tensor<1> {
+        let n = y.shape().num_elements();
+        let w: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) / 5.0).collect();
+        (y.clone() * Tensor::<1>::from_floats(w.as_slice(), &y.device()).reshape(y.dims())).sum()
+    }
+
+    #[test]
+    fn fused_equals_reference_forward_and_gradients() {
+        let device = Device::flex().autodiff();
+        for layer in layers(&device) {
+            for (batch, steps) in [(3, 8), (1, 5), (2, 16)] {
+                let c_in = layer.weight.dims()[1];
+                let x = input(batch, steps, c_in, &device).require_grad();
+                assert!(supports(&x));
+                let (fused, reference) =
+                    (layer.forward(x.clone()), layer.forward_reference(x.clone()));
+                assert_eq!(fused.dims(), reference.dims(), "{layer:?}");
+                assert_close("output", values(fused.clone()), values(reference.clone()));
+                let (g_fused, g_ref) = (project(fused).backward(), project(reference).backward());
+                let (kernel, bias) = (layer.weight.val(), layer.bias.val());
+                for (what, fused, reference) in [
+                    ("input", x.grad(&g_fused), x.grad(&g_ref)),
+                    (
+                        "bias",
+                        bias.grad(&g_fused).map(|g| g.unsqueeze::<3>()),
+                        bias.grad(&g_ref).map(|g| g.unsqueeze::<3>()),
+                    ),
+                    ("kernel", kernel.grad(&g_fused), kernel.grad(&g_ref)),
+                ] {
+                    assert_close(
+                        &format!("{what} gradient ({batch}×{steps})"),
+                        values(fused.expect("fused gradient")),
+                        values(reference.expect("reference gradient")),
+                    );
+                }
+            }
+        }
+    }
+
+    /// The first layer's input (the noisy action chunk) is not tracked during training: the
+    /// parameters still get their gradients, and no input gradient is made up.
+    #[test]
+    fn untracked_input_still_trains_the_kernel() {
+        let device = Device::flex().autodiff();
+        let layer = ChannelsLastConv1d::new(7, 16, 5, 1, 2, &device);
+        let x = input(4, 16, 7, &device);
+        let g_fused = project(layer.forward(x.clone())).backward();
+        let g_ref = project(layer.forward_reference(x.clone())).backward();
+        assert!(x.grad(&g_fused).is_none());
+        assert_close(
+            "kernel gradient",
+            values(layer.weight.val().grad(&g_fused).unwrap()),
+            values(layer.weight.val().grad(&g_ref).unwrap()),
+        );
+    }
+
+    /// Sampling runs on the tape-free Flex device, through the same kernel.
+    #[test]
+    fn tape_free_device_takes_the_fused_path() {
+        let device = Device::flex();
+        for layer in layers(&device) {
+            let x = input(2, 8, layer.weight.dims()[1], &device);
+            assert!(supports(&x));
+            assert_close(
+                "output",
+                values(layer.forward(x.clone())),
+                values(layer.forward_reference(x)),
+            );
+        }
+    }
+}
