@@ -19,8 +19,9 @@ use burn::nn::GroupNorm;
 use burn::nn::Initializer;
 use burn::tensor::{Device, Tensor};
 
-use crate::flex_conv::{self, ConvGeometry};
+use crate::fused::{self, ConvGeometry, NormSettings};
 use crate::keys::{join_key, KeyMapper, KeyedModule, Layout};
+use crate::mish::mish;
 
 /// A 1-D convolution (or transposed convolution) over `[B, T, C]`; groups and dilation 1.
 ///
@@ -99,10 +100,10 @@ impl ChannelsLastConv1d {
     /// `[B, T, C_in]` → `[B, T_out, C_out]`: `T_out = (T + 2p − K)/s + 1`, or
     /// `(T − 1)·s − 2p + K` for a transposed convolution.
     ///
-    /// f32 on the Flex backend runs the fused kernel of [`crate::flex_conv`]; anything else
+    /// f32 on the Flex backend runs the fused kernel of [`crate::fused`]; anything else
     /// (the CUDA backend) the composition of burn ops in [`Self::forward_reference`].
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        if !flex_conv::supports(&x) {
+        if !fused::supports(&x) {
             return self.forward_reference(x);
         }
         let [k, c_w, _] = self.weight.dims();
@@ -111,7 +112,7 @@ impl ChannelsLastConv1d {
             c_in, c_w,
             "ChannelsLastConv1d: input has {c_in} channels, the kernel {c_w}"
         );
-        flex_conv::conv1d(x, self.weight.val(), self.bias.val(), self.geometry(k))
+        fused::conv1d(x, self.weight.val(), self.bias.val(), self.geometry(k))
     }
 
     fn geometry(&self, kernel: usize) -> ConvGeometry {
@@ -205,6 +206,21 @@ pub fn group_norm(x: Tensor<3>, norm: &GroupNorm) -> Tensor<3> {
             y * gamma.val().reshape([1, 1, channels]) + beta.val().reshape([1, 1, channels])
         }
         _ => y,
+    }
+}
+
+/// `mish(group_norm(x, norm))`: the fused op of [`crate::fused`] for f32 on Flex with an affine
+/// norm, the two burn-op compositions otherwise.
+pub fn group_norm_mish(x: Tensor<3>, norm: &GroupNorm) -> Tensor<3> {
+    match (&norm.gamma, &norm.beta) {
+        (Some(gamma), Some(beta)) if norm.affine && fused::supports(&x) => {
+            let settings = NormSettings {
+                groups: norm.num_groups,
+                epsilon: norm.epsilon,
+            };
+            fused::group_norm_mish(x, gamma.val(), beta.val(), settings)
+        }
+        _ => mish(group_norm(x, norm)),
     }
 }
 

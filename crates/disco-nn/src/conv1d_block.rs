@@ -1,6 +1,5 @@
 //! `Conv1dBlock`: Conv1d → GroupNorm → Mish, the U-Net's basic unit.
 
-use crate::mish::mish;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig};
@@ -62,7 +61,7 @@ pub struct Conv1dBlock {
 impl Conv1dBlock {
     /// `[B, T, C_in]` → `[B, T, C_out]` (channels last: see [`crate::channels_last`]).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(channels_last::group_norm(self.conv.forward(x), &self.norm))
+        channels_last::group_norm_mish(self.conv.forward(x), &self.norm)
     }
 }
 

@@ -18,7 +18,7 @@ mod ddpm;
 mod dynamics;
 mod ema;
 mod error;
-mod flex_conv;
+mod fused;
 pub mod keys;
 mod mish;
 mod noise_schedule;

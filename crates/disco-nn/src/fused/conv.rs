@@ -1,26 +1,22 @@
-//! The channels-last convolution as one fused operation on burn's Flex CPU backend, with a
-//! hand-written backward pass.
+//! The channels-last convolution: one im2col gather and one GEMM forward; two strided GEMMs
+//! (no transposed copies) and one scatter-add backward.
 //!
-//! Why: built from burn tensor ops (the reference path in [`crate::channels_last`]), the im2col
-//! gather costs two copies forward (`stack` unsqueezes each narrowed window, which copies it,
-//! then concatenates) and, backward, a chain of slices, re-layout copies, zero-padded
-//! `slice_assign`s and adds, one per kernel tap. A profile of a cpu-preset training update put
-//! about a quarter of its time in those copies, memsets and adds (`results/policy.md`). Here a
-//! convolution is one gather into the im2col matrix and one `gemm` call forward; backward is two
-//! `gemm` calls on strided views (no transposed copies) plus one scatter-add.
-//!
-//! Only f32 tensors on the Flex backend take this path ([`supports`]); the CUDA backend and
-//! other dtypes keep the reference path. Tests prove both paths agree, forward and gradient.
+//! Built from burn ops ([`crate::channels_last::ChannelsLastConv1d::forward_reference`]) the
+//! gather cost two copies forward (`stack` unsqueezes each narrowed window, which copies it,
+//! then concatenates) and, backward, per-tap slices, re-layout copies, zero-padded
+//! `slice_assign`s and adds.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{backend_extension, Autodiff, Backend, DispatchDevice, Flex};
-use burn::tensor::{DType, Tensor, TensorData};
+use burn::backend::{Autodiff, Flex};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
+
+use super::gemm::{matmul, Strided};
+use super::{contiguous, tensor, PARALLEL_ELEMENTS};
 
 /// Where the kernel taps read: a convolution of `kernel` taps and `stride` over the input with
 /// `input_dilation − 1` zero steps inserted between steps (a transposed convolution's
@@ -72,80 +68,33 @@ impl ConvGeometry {
     }
 }
 
-/// Whether [`conv1d`] can run on `x`'s device and dtype (f32 on Flex, with or without
-/// autodiff).
-pub fn supports(x: &Tensor<3>) -> bool {
-    x.dtype() == DType::F32 && matches!(x.device().inner().as_dispatch(), DispatchDevice::Flex(_))
-}
-
-/// `x` `[B, T, C_in]` convolved with `weight` `[K, C_in, C_out]` plus `bias` `[C_out]`:
-/// `[B, T_out, C_out]`. The caller checks [`supports`] and the shapes.
-pub fn conv1d(
-    x: Tensor<3>,
-    weight: Tensor<3>,
-    bias: Tensor<1>,
+/// Records the convolution on the autodiff tape: one node with three parents.
+pub(super) fn record<C: CheckpointStrategy>(
+    x: FloatTensor<Autodiff<Flex, C>>,
+    weight: FloatTensor<Autodiff<Flex, C>>,
+    bias: FloatTensor<Autodiff<Flex, C>>,
     geometry: ConvGeometry,
-) -> Tensor<3> {
-    Tensor::from_dispatch(
-        <burn::backend::Dispatch as FusedConvBackend>::channels_last_conv1d(
-            x.into_dispatch(),
-            weight.into_dispatch(),
-            bias.into_dispatch(),
-            geometry,
-        ),
-    )
-}
-
-/// The fused convolution as a backend operation, so autodiff can record it as one node.
-#[backend_extension(Flex, Autodiff)]
-pub trait FusedConvBackend: Backend {
-    fn channels_last_conv1d(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        bias: FloatTensor<Self>,
-        geometry: ConvGeometry,
-    ) -> FloatTensor<Self>;
-}
-
-impl FusedConvBackend for Flex {
-    fn channels_last_conv1d(
-        x: FlexTensor,
-        weight: FlexTensor,
-        bias: FlexTensor,
-        geometry: ConvGeometry,
-    ) -> FlexTensor {
-        forward(&x, &weight, &bias, geometry)
-    }
-}
-
-impl<C: CheckpointStrategy> FusedConvBackend for Autodiff<Flex, C> {
-    fn channels_last_conv1d(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        bias: FloatTensor<Self>,
-        geometry: ConvGeometry,
-    ) -> FloatTensor<Self> {
-        let prep = ConvBackward
-            .prepare::<C>([x.node(), weight.node(), bias.node()])
-            .compute_bound()
-            .stateful();
-        let y = forward(
-            x.primitive(),
-            weight.primitive(),
-            bias.primitive(),
-            geometry,
-        );
-        match prep {
-            OpsKind::Tracked(prep) => {
-                let state = ConvState {
-                    x: x.primitive().clone(),
-                    weight: weight.primitive().clone(),
-                    geometry,
-                };
-                prep.finish(state, y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(y),
+) -> FloatTensor<Autodiff<Flex, C>> {
+    let prep = ConvBackward
+        .prepare::<C>([x.node(), weight.node(), bias.node()])
+        .compute_bound()
+        .stateful();
+    let y = forward(
+        x.primitive(),
+        weight.primitive(),
+        bias.primitive(),
+        geometry,
+    );
+    match prep {
+        OpsKind::Tracked(prep) => {
+            let state = ConvState {
+                x: x.into_primitive(),
+                weight: weight.into_primitive(),
+                geometry,
+            };
+            prep.finish(state, y)
         }
+        OpsKind::UnTracked(prep) => prep.finish(y),
     }
 }
 
@@ -337,7 +286,7 @@ impl Problem {
 }
 
 /// `y = im2col(x) · W + b`.
-fn forward(
+pub(super) fn forward(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: &FlexTensor,
@@ -367,119 +316,12 @@ fn forward(
     tensor(y, &[problem.batch, problem.out_steps, c_out])
 }
 
-/// Below this many elements the gather and scatter stay on one thread (rayon's hand-off costs
-/// more than the copy; batch-1 sampling has 16-row matrices).
-const PARALLEL_ELEMENTS: usize = 1 << 16;
-
-/// burn Flex's threshold for a multi-threaded GEMM (m·n·k ≥ 192³), kept so both paths split
-/// work the same way.
-const PARALLEL_GEMM_OPS: usize = 192 * 192 * 192;
-
-/// A matrix operand: storage and the strides between rows and between columns.
-#[derive(Clone, Copy)]
-struct Strided<'a> {
-    data: &'a [f32],
-    row_stride: isize,
-    col_stride: isize,
-}
-
-impl<'a> Strided<'a> {
-    fn new(data: &'a [f32], row_stride: isize, col_stride: isize) -> Self {
-        Self {
-            data,
-            row_stride,
-            col_stride,
-        }
-    }
-
-    /// Whether an `rows × cols` matrix with these strides lies inside the storage.
-    fn fits(&self, rows: usize, cols: usize) -> bool {
-        let last = (rows - 1) as isize * self.row_stride + (cols - 1) as isize * self.col_stride;
-        self.row_stride >= 0 && self.col_stride >= 0 && (last as usize) < self.data.len()
-    }
-}
-
-/// `dst [m, n] (row-major) = lhs [m, k] · rhs [k, n]`, added to `dst`'s contents when
-/// `accumulate`.
-fn matmul(
-    dst: &mut [f32],
-    m: usize,
-    n: usize,
-    k: usize,
-    lhs: Strided,
-    rhs: Strided,
-    accumulate: bool,
-) {
-    assert_eq!(dst.len(), m * n, "matmul destination size");
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            dst.fill(0.0);
-        }
-        return;
-    }
-    assert!(
-        lhs.fits(m, k) && rhs.fits(k, n),
-        "matmul operand out of bounds"
-    );
-    let parallelism = if m.saturating_mul(n).saturating_mul(k) >= PARALLEL_GEMM_OPS {
-        gemm::Parallelism::Rayon(0)
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: every index the product reads lies inside its slice (`fits`), `dst` holds m·n
-    // values written with row stride n, and no operand aliases `dst` (it is borrowed mutably).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.data.as_ptr(),
-            lhs.col_stride,
-            lhs.row_stride,
-            rhs.data.as_ptr(),
-            rhs.col_stride,
-            rhs.row_stride,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
-}
-
-/// `t` itself when its f32 values are one contiguous run, a contiguous copy otherwise.
-fn contiguous(t: &FlexTensor) -> FlexTensor {
-    assert_eq!(
-        t.dtype(),
-        DType::F32,
-        "the fused convolution takes f32 tensors"
-    );
-    if t.as_slice::<f32>().is_some() {
-        t.clone()
-    } else {
-        t.to_contiguous()
-    }
-}
-
-fn tensor(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, shape.to_vec()))
-}
-
 #[cfg(test)]
 mod tests {
     use burn::tensor::{Device, Distribution, Tensor};
 
-    use super::supports;
     use crate::channels_last::ChannelsLastConv1d;
+    use crate::fused::supports;
 
     fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().try_into_vec_as::<f32>().unwrap()

@@ -1,0 +1,401 @@
+//! GroupNorm (affine) followed by Mish, on channels-last `[B, T, C]`: one pass over the input
+//! for the statistics and one for the output forward, two backward.
+//!
+//! As burn ops ([`crate::channels_last::group_norm`] then [`crate::mish::mish`]) the pair is
+//! about a dozen element-wise passes forward and as many again backward, each allocating its
+//! result; in a cpu-preset training update Mish alone (forward and backward) was about a fifth
+//! of the time.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Flex};
+use burn_flex::FlexTensor;
+use rayon::prelude::*;
+
+use super::{contiguous, tensor, PARALLEL_ELEMENTS};
+
+/// Above this argument Mish is the identity to f32 precision; the exponential is clamped
+/// here so `n = eˣ(eˣ + 2)` stays finite (as in [`crate::mish::mish`]).
+const MISH_CLAMP: f32 = 20.0;
+
+/// GroupNorm's settings: `groups` groups of consecutive channels, `epsilon` added to the
+/// variance.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NormSettings {
+    pub groups: usize,
+    pub epsilon: f64,
+}
+
+/// Mish and its derivative at `z`, with one exponential: `tanh(softplus z) = n / (n + 2)`,
+/// `n = e(e + 2)`, `e = eᶻ`; the derivative is `n/(n+2) + 4z·e(e+1)/(n+2)²`.
+#[inline]
+fn mish_and_slope(z: f32) -> (f32, f32) {
+    let e = z.min(MISH_CLAMP).exp();
+    let n = e * (e + 2.0);
+    let tanh_softplus = n / (n + 2.0);
+    let slope = if z > MISH_CLAMP {
+        tanh_softplus
+    } else {
+        tanh_softplus + 4.0 * z * e * (e + 1.0) / ((n + 2.0) * (n + 2.0))
+    };
+    (z * tanh_softplus, slope)
+}
+
+/// The shapes of one normalisation.
+#[derive(Clone, Copy, Debug)]
+struct Shape {
+    batch: usize,
+    steps: usize,
+    channels: usize,
+    groups: usize,
+}
+
+impl Shape {
+    fn new(x: &FlexTensor, gamma: &FlexTensor, settings: NormSettings) -> Self {
+        let dims = x.layout().shape();
+        assert_eq!(
+            dims.num_dims(),
+            3,
+            "group_norm_mish input must be [B, T, C]"
+        );
+        let (channels, groups) = (dims[2], settings.groups);
+        assert_eq!(
+            gamma.layout().shape().num_elements(),
+            channels,
+            "GroupNorm γ against the input's channels"
+        );
+        assert!(
+            groups > 0 && channels.is_multiple_of(groups),
+            "GroupNorm: {channels} channels in {groups} groups"
+        );
+        Self {
+            batch: dims[0],
+            steps: dims[1],
+            channels,
+            groups,
+        }
+    }
+
+    fn per_batch(&self) -> usize {
+        self.steps * self.channels
+    }
+
+    fn group_width(&self) -> usize {
+        self.channels / self.groups
+    }
+
+    /// Values per group statistic.
+    fn group_size(&self) -> f32 {
+        (self.steps * self.group_width()) as f32
+    }
+}
+
+/// Mean and 1/√(var + ε) of each group of one batch element `x_b` `[T, C]` (two passes, as
+/// burn's mean-of-squared-deviations).
+fn group_stats(x_b: &[f32], shape: Shape, epsilon: f64) -> Vec<(f32, f32)> {
+    let (c, w) = (shape.channels, shape.group_width());
+    (0..shape.groups)
+        .map(|g| {
+            let group = || x_b.chunks_exact(c).flat_map(|row| &row[g * w..(g + 1) * w]);
+            let mean = group().sum::<f32>() / shape.group_size();
+            let var = group().map(|v| (v - mean) * (v - mean)).sum::<f32>() / shape.group_size();
+            (mean, 1.0 / (var + epsilon as f32).sqrt())
+        })
+        .collect()
+}
+
+/// Runs `f(b, chunk of a, chunk of b)` over the batch, on rayon when the work is large.
+fn for_each_batch<A: Send, B: Send>(
+    a: &mut [A],
+    a_chunk: usize,
+    b: &mut [B],
+    b_chunk: usize,
+    work: usize,
+    f: impl Fn(usize, &mut [A], &mut [B]) + Sync,
+) {
+    if work >= PARALLEL_ELEMENTS {
+        a.par_chunks_mut(a_chunk)
+            .zip(b.par_chunks_mut(b_chunk))
+            .enumerate()
+            .for_each(|(i, (a, b))| f(i, a, b));
+    } else {
+        a.chunks_mut(a_chunk)
+            .zip(b.chunks_mut(b_chunk))
+            .enumerate()
+            .for_each(|(i, (a, b))| f(i, a, b));
+    }
+}
+
+/// `mish(GroupNorm(x)·γ + β)`, and the per-(batch, group) statistics the backward reuses.
+fn forward_with_stats(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    beta: &FlexTensor,
+    settings: NormSettings,
+) -> (FlexTensor, Vec<(f32, f32)>) {
+    let shape = Shape::new(x, gamma, settings);
+    let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
+    let xs = x.as_slice::<f32>().expect("contiguous");
+    let (gamma, beta) = (
+        gamma.as_slice::<f32>().expect("contiguous"),
+        beta.as_slice::<f32>().expect("contiguous"),
+    );
+    let (c, w) = (shape.channels, shape.group_width());
+    let mut y = vec![0.0f32; xs.len()];
+    let mut stats = vec![(0.0f32, 0.0f32); shape.batch * shape.groups];
+    for_each_batch(
+        &mut y,
+        shape.per_batch(),
+        &mut stats,
+        shape.groups,
+        xs.len(),
+        |b, y_b, stats_b| {
+            let x_b = &xs[b * shape.per_batch()..(b + 1) * shape.per_batch()];
+            stats_b.copy_from_slice(&group_stats(x_b, shape, settings.epsilon));
+            for (row_x, row_y) in x_b.chunks_exact(c).zip(y_b.chunks_exact_mut(c)) {
+                for ch in 0..c {
+                    let (mean, rstd) = stats_b[ch / w];
+                    let z = (row_x[ch] - mean) * rstd * gamma[ch] + beta[ch];
+                    row_y[ch] = mish_and_slope(z).0;
+                }
+            }
+        },
+    );
+    let dims = [shape.batch, shape.steps, c];
+    (tensor(y, &dims), stats)
+}
+
+pub(super) fn forward(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    beta: &FlexTensor,
+    settings: NormSettings,
+) -> FlexTensor {
+    forward_with_stats(x, gamma, beta, settings).0
+}
+
+/// Records the op on the autodiff tape: one node with parents x, γ, β.
+pub(super) fn record<C: CheckpointStrategy>(
+    x: FloatTensor<Autodiff<Flex, C>>,
+    gamma: FloatTensor<Autodiff<Flex, C>>,
+    beta: FloatTensor<Autodiff<Flex, C>>,
+    settings: NormSettings,
+) -> FloatTensor<Autodiff<Flex, C>> {
+    let prep = NormMishBackward
+        .prepare::<C>([x.node(), gamma.node(), beta.node()])
+        .compute_bound()
+        .stateful();
+    let (y, stats) =
+        forward_with_stats(x.primitive(), gamma.primitive(), beta.primitive(), settings);
+    match prep {
+        OpsKind::Tracked(prep) => {
+            let state = NormMishState {
+                x: x.into_primitive(),
+                gamma: gamma.into_primitive(),
+                beta: beta.into_primitive(),
+                stats,
+                settings,
+            };
+            prep.finish(state, y)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(y),
+    }
+}
+
+#[derive(Clone, Debug)]
+struct NormMishState {
+    x: FlexTensor,
+    gamma: FlexTensor,
+    beta: FlexTensor,
+    /// (mean, 1/√(var + ε)) per batch element and group.
+    stats: Vec<(f32, f32)>,
+    settings: NormSettings,
+}
+
+#[derive(Debug)]
+struct NormMishBackward;
+
+impl Backward<Flex, 3> for NormMishBackward {
+    type State = NormMishState;
+
+    fn backward(self, ops: Ops<NormMishState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [x_node, gamma_node, beta_node] = ops.parents;
+        let dy = grads.consume::<Flex>(&ops.node);
+        let NormMishState {
+            x,
+            gamma,
+            beta,
+            stats,
+            settings,
+        } = ops.state;
+        let shape = Shape::new(&x, &gamma, settings);
+        let (x, gamma, beta, dy) = (
+            contiguous(&x),
+            contiguous(&gamma),
+            contiguous(&beta),
+            contiguous(&dy),
+        );
+        let xs = x.as_slice::<f32>().expect("contiguous");
+        let dy = dy.as_slice::<f32>().expect("contiguous");
+        let (gamma, beta) = (
+            gamma.as_slice::<f32>().expect("contiguous"),
+            beta.as_slice::<f32>().expect("contiguous"),
+        );
+        let (c, w, n) = (shape.channels, shape.group_width(), shape.group_size());
+        let mut dx = vec![0.0f32; xs.len()];
+        // Per batch element: dγ (first C values) and dβ (next C), summed afterwards.
+        let mut affine = vec![0.0f32; shape.batch * 2 * c];
+        for_each_batch(
+            &mut dx,
+            shape.per_batch(),
+            &mut affine,
+            2 * c,
+            xs.len(),
+            |b, dx_b, affine_b| {
+                let range = b * shape.per_batch()..(b + 1) * shape.per_batch();
+                let (x_b, dy_b) = (&xs[range.clone()], &dy[range]);
+                let stats_b = &stats[b * shape.groups..(b + 1) * shape.groups];
+                let (d_gamma, d_beta) = affine_b.split_at_mut(c);
+                // Σ dx̂ and Σ dx̂·x̂ per group.
+                let mut sums = vec![(0.0f32, 0.0f32); shape.groups];
+                for ((row_x, row_dy), row_dx) in x_b
+                    .chunks_exact(c)
+                    .zip(dy_b.chunks_exact(c))
+                    .zip(dx_b.chunks_exact_mut(c))
+                {
+                    for ch in 0..c {
+                        let (mean, rstd) = stats_b[ch / w];
+                        let x_hat = (row_x[ch] - mean) * rstd;
+                        let dz = row_dy[ch] * mish_and_slope(x_hat * gamma[ch] + beta[ch]).1;
+                        d_gamma[ch] += dz * x_hat;
+                        d_beta[ch] += dz;
+                        let dx_hat = dz * gamma[ch];
+                        row_dx[ch] = dx_hat;
+                        let s = &mut sums[ch / w];
+                        s.0 += dx_hat;
+                        s.1 += dx_hat * x_hat;
+                    }
+                }
+                for (row_x, row_dx) in x_b.chunks_exact(c).zip(dx_b.chunks_exact_mut(c)) {
+                    for ch in 0..c {
+                        let (mean, rstd) = stats_b[ch / w];
+                        let (s1, s2) = sums[ch / w];
+                        let x_hat = (row_x[ch] - mean) * rstd;
+                        row_dx[ch] = rstd * (row_dx[ch] - s1 / n - x_hat * s2 / n);
+                    }
+                }
+            },
+        );
+        let mut d_affine = vec![0.0f32; 2 * c];
+        for part in affine.chunks_exact(2 * c) {
+            for (d, p) in d_affine.iter_mut().zip(part) {
+                *d += p;
+            }
+        }
+        if let Some(node) = gamma_node {
+            grads.register::<Flex>(node.id, tensor(d_affine[..c].to_vec(), &[c]));
+        }
+        if let Some(node) = beta_node {
+            grads.register::<Flex>(node.id, tensor(d_affine[c..].to_vec(), &[c]));
+        }
+        if let Some(node) = x_node {
+            grads.register::<Flex>(node.id, tensor(dx, &[shape.batch, shape.steps, c]));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::nn::GroupNormConfig;
+    use burn::tensor::{Device, Distribution, Tensor};
+
+    use crate::channels_last::{group_norm, group_norm_mish};
+    use crate::fused::supports;
+    use crate::mish::mish;
+
+    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec_as::<f32>().unwrap()
+    }
+
+    fn assert_close(what: &str, fused: Vec<f32>, reference: Vec<f32>) {
+        assert_eq!(fused.len(), reference.len(), "{what}: sizes");
+        let worst = fused
+            .iter()
+            .zip(&reference)
+            .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
+            .fold(0.0f32, f32::max);
+        assert!(worst < 2e-5, "{what}: max relative difference {worst}");
+    }
+
+    /// γ and β away from (1, 0) (wide enough to pass Mish's clamp at 20), an input with an
+    /// offset, on a transposed (non-contiguous) view. The tolerance allows for f32 rounding
+    /// in the two implementations' different summation orders. Every group holds ≥ 6 values:
+    /// with 2, x̂ = ±1, the true input gradient is 0 and both sides return rounding amplified
+    /// by 1/σ.
+    #[test]
+    fn fused_equals_group_norm_then_mish_forward_and_gradients() {
+        let device = Device::flex().autodiff();
+        for (batch, steps, channels, groups) in
+            [(3, 8, 16, 8), (1, 16, 8, 4), (2, 4, 32, 8), (5, 3, 6, 3)]
+        {
+            let mut norm = GroupNormConfig::new(groups, channels).init(&device);
+            norm.gamma = norm.gamma.map(|g| {
+                g.map(|_| {
+                    Tensor::random([channels], Distribution::Normal(1.0, 8.0), &device)
+                        .require_grad()
+                })
+            });
+            norm.beta = norm.beta.map(|b| {
+                b.map(|_| {
+                    Tensor::random([channels], Distribution::Normal(0.0, 2.0), &device)
+                        .require_grad()
+                })
+            });
+            let x = (Tensor::<3>::random(
+                [batch, channels, steps],
+                Distribution::Normal(0.0, 4.0),
+                &device,
+            ) + 5.0)
+                .swap_dims(1, 2)
+                .require_grad();
+            assert!(supports(&x));
+            let fused = group_norm_mish(x.clone(), &norm);
+            let reference = mish(group_norm(x.clone(), &norm));
+            assert_close("output", values(fused.clone()), values(reference.clone()));
+            let weights =
+                Tensor::<3>::random(fused.dims(), Distribution::Normal(0.0, 1.0), &device);
+            let g_fused = (fused * weights.clone()).sum().backward();
+            let g_ref = (reference * weights).sum().backward();
+            assert_close(
+                "input gradient",
+                values(x.grad(&g_fused).unwrap()),
+                values(x.grad(&g_ref).unwrap()),
+            );
+            for (what, p) in [
+                ("γ", norm.gamma.as_ref().unwrap()),
+                ("β", norm.beta.as_ref().unwrap()),
+            ] {
+                assert_close(
+                    &format!("{what} gradient"),
+                    values(p.val().grad(&g_fused).unwrap()),
+                    values(p.val().grad(&g_ref).unwrap()),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn tape_free_device_matches_the_reference() {
+        let device = Device::flex();
+        let norm = GroupNormConfig::new(4, 16).init(&device);
+        let x = Tensor::<3>::random([2, 8, 16], Distribution::Normal(0.0, 30.0), &device);
+        assert_close(
+            "output",
+            values(group_norm_mish(x.clone(), &norm)),
+            values(mish(group_norm(x, &norm))),
+        );
+    }
+}

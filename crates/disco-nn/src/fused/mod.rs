@@ -1,0 +1,146 @@
+//! Fused operations on burn's Flex CPU backend, each with a hand-written backward pass.
+//!
+//! The U-Net built from burn tensor ops spends most of a training update outside its GEMMs:
+//! in re-layout copies, zero-filled allocations and one element-wise pass per op, forward and
+//! backward (`results/policy.md` has the profiles). Each op here is one autodiff node whose
+//! forward and backward work directly on the tensors' f32 storage.
+//!
+//! Only f32 tensors on the Flex backend (with or without autodiff) take these paths
+//! ([`supports`]); the CUDA backend and other dtypes keep the burn-op compositions, which are
+//! also the references the tests compare against, forward and gradient.
+//!
+//! The ops enter burn through its `backend_extension` mechanism: a backend trait implemented
+//! for `Flex` (forward) and for `Autodiff<Flex>` (forward + recorded backward), called on the
+//! dispatch backend.
+
+mod conv;
+mod gemm;
+mod group_norm_mish;
+
+pub use conv::ConvGeometry;
+pub use group_norm_mish::NormSettings;
+
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, DispatchDevice, Flex};
+use burn::tensor::{DType, Tensor, TensorData};
+use burn_flex::FlexTensor;
+
+/// Whether the fused ops can run on `x`'s device and dtype.
+pub fn supports<const D: usize>(x: &Tensor<D>) -> bool {
+    x.dtype() == DType::F32 && matches!(x.device().inner().as_dispatch(), DispatchDevice::Flex(_))
+}
+
+/// `x` `[B, T, C_in]` convolved with `weight` `[K, C_in, C_out]` plus `bias` `[C_out]`:
+/// `[B, T_out, C_out]`. The caller checks [`supports`].
+///
+/// # Panics
+/// If the shapes disagree with each other or with `geometry`.
+pub fn conv1d(
+    x: Tensor<3>,
+    weight: Tensor<3>,
+    bias: Tensor<1>,
+    geometry: ConvGeometry,
+) -> Tensor<3> {
+    Tensor::from_dispatch(<Dispatch as FusedBackend>::channels_last_conv1d(
+        x.into_dispatch(),
+        weight.into_dispatch(),
+        bias.into_dispatch(),
+        geometry,
+    ))
+}
+
+/// `mish(GroupNorm(x)·γ + β)` over `x` `[B, T, C]` with `gamma`, `beta` `[C]`. The caller
+/// checks [`supports`].
+///
+/// # Panics
+/// If the shapes disagree or `settings.groups` does not divide C.
+pub fn group_norm_mish(
+    x: Tensor<3>,
+    gamma: Tensor<1>,
+    beta: Tensor<1>,
+    settings: NormSettings,
+) -> Tensor<3> {
+    Tensor::from_dispatch(<Dispatch as FusedBackend>::group_norm_mish(
+        x.into_dispatch(),
+        gamma.into_dispatch(),
+        beta.into_dispatch(),
+        settings,
+    ))
+}
+
+/// The fused ops as backend operations, so autodiff records each as one node.
+#[backend_extension(Flex, Autodiff)]
+pub trait FusedBackend: Backend {
+    fn channels_last_conv1d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        geometry: ConvGeometry,
+    ) -> FloatTensor<Self>;
+
+    fn group_norm_mish(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        settings: NormSettings,
+    ) -> FloatTensor<Self>;
+}
+
+impl FusedBackend for Flex {
+    fn channels_last_conv1d(
+        x: FlexTensor,
+        weight: FlexTensor,
+        bias: FlexTensor,
+        geometry: ConvGeometry,
+    ) -> FlexTensor {
+        conv::forward(&x, &weight, &bias, geometry)
+    }
+
+    fn group_norm_mish(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        settings: NormSettings,
+    ) -> FlexTensor {
+        group_norm_mish::forward(&x, &gamma, &beta, settings)
+    }
+}
+
+impl<C: CheckpointStrategy> FusedBackend for Autodiff<Flex, C> {
+    fn channels_last_conv1d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        geometry: ConvGeometry,
+    ) -> FloatTensor<Self> {
+        conv::record::<C>(x, weight, bias, geometry)
+    }
+
+    fn group_norm_mish(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        settings: NormSettings,
+    ) -> FloatTensor<Self> {
+        group_norm_mish::record::<C>(x, gamma, beta, settings)
+    }
+}
+
+/// Below this many elements the fused ops' own loops stay on one thread (rayon's hand-off
+/// costs more than the work; batch-1 sampling has 16-row matrices).
+const PARALLEL_ELEMENTS: usize = 1 << 16;
+
+/// `t` itself when its f32 values are one contiguous run, a contiguous copy otherwise.
+fn contiguous(t: &FlexTensor) -> FlexTensor {
+    assert_eq!(t.dtype(), DType::F32, "the fused ops take f32 tensors");
+    if t.as_slice::<f32>().is_some() {
+        t.clone()
+    } else {
+        t.to_contiguous()
+    }
+}
+
+fn tensor(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape.to_vec()))
+}
