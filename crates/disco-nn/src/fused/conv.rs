@@ -14,8 +14,9 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Flex};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
-use super::gemm::{matmul, Strided};
+use super::gemm::{matmul, matmul_add, Strided};
 use super::{contiguous, tensor, PARALLEL_ELEMENTS};
 
 /// Where the kernel taps read: a convolution of `kernel` taps and `stride` over the input with
@@ -192,21 +193,39 @@ impl Problem {
 
     /// The im2col matrix `[rows, cols]` of `x` (zeros where taps read padding).
     fn im2col(&self, x: &[f32]) -> Vec<f32> {
-        let (c_in, cols) = (self.c_in, self.cols());
+        let (c_in, cols, g) = (self.c_in, self.cols(), self.geometry);
         let per_batch = self.out_steps * cols;
-        let mut out = vec![0.0f32; self.rows() * cols];
-        let gather = |(b, block): (usize, &mut [f32])| {
+        let len = self.rows() * cols;
+        // Every value is written below (a copy or a padding zero), so the buffer is not
+        // zero-filled first: that memset was 5 % of a training update.
+        let mut out: Vec<f32> = Vec::with_capacity(len);
+        let gather = |(b, block): (usize, &mut [MaybeUninit<f32>])| {
             let x_b = &x[b * self.steps * c_in..(b + 1) * self.steps * c_in];
-            self.for_each_tap(|t, j, q| {
-                let dst = t * cols + j * c_in;
-                block[dst..dst + c_in].copy_from_slice(&x_b[q * c_in..(q + 1) * c_in]);
-            });
+            for (t, row) in block.chunks_exact_mut(cols).enumerate() {
+                for (j, dst) in row.chunks_exact_mut(c_in).enumerate() {
+                    match g.source(g.stride * t + j, self.steps) {
+                        Some(q) => {
+                            let src = &x_b[q * c_in..(q + 1) * c_in];
+                            dst.iter_mut().zip(src).for_each(|(d, s)| {
+                                d.write(*s);
+                            });
+                        }
+                        None => dst.iter_mut().for_each(|d| {
+                            d.write(0.0);
+                        }),
+                    }
+                }
+            }
         };
-        if out.len() >= PARALLEL_ELEMENTS {
-            out.par_chunks_mut(per_batch).enumerate().for_each(gather);
+        let spare = &mut out.spare_capacity_mut()[..len];
+        if len >= PARALLEL_ELEMENTS {
+            spare.par_chunks_mut(per_batch).enumerate().for_each(gather);
         } else {
-            out.chunks_mut(per_batch).enumerate().for_each(gather);
+            spare.chunks_mut(per_batch).enumerate().for_each(gather);
         }
+        // SAFETY: `gather` wrote all `len` values: every batch element's block, every output
+        // step's row, every tap's `c_in` values.
+        unsafe { out.set_len(len) };
         out
     }
 
@@ -258,11 +277,10 @@ impl Problem {
             &owned
         };
         let (kc, c_out, rows) = (self.cols(), self.c_out, self.rows());
-        let mut dw = vec![0.0f32; kc * c_out];
         // colsᵀ[i, r] = cols[r·kc + i]: row stride 1, column stride kc.
         let lhs = Strided::new(cols, 1, kc as isize);
         let rhs = Strided::new(dy, c_out as isize, 1);
-        matmul(&mut dw, kc, c_out, rows, lhs, rhs, false);
+        let dw = matmul(kc, c_out, rows, lhs, rhs);
         tensor(dw, &[self.geometry.kernel, self.c_in, c_out])
     }
 
@@ -271,11 +289,10 @@ impl Problem {
         let weight = contiguous(weight);
         let w = weight.as_slice::<f32>().expect("contiguous");
         let (kc, c_out, rows) = (self.cols(), self.c_out, self.rows());
-        let mut dcols = vec![0.0f32; rows * kc];
         // Wᵀ[r, i] = W[i·c_out + r]: row stride 1, column stride c_out.
         let lhs = Strided::new(dy, c_out as isize, 1);
         let rhs = Strided::new(w, 1, c_out as isize);
-        matmul(&mut dcols, rows, kc, c_out, lhs, rhs, false);
+        let dcols = matmul(rows, kc, c_out, lhs, rhs);
         let dx = if self.geometry.is_pointwise() {
             dcols
         } else {
@@ -312,7 +329,7 @@ pub(super) fn forward(
     }
     let lhs = Strided::new(cols, kc as isize, 1);
     let rhs = Strided::new(w, c_out as isize, 1);
-    matmul(&mut y, rows, c_out, kc, lhs, rhs, true);
+    matmul_add(&mut y, rows, c_out, kc, lhs, rhs);
     tensor(y, &[problem.batch, problem.out_steps, c_out])
 }
 

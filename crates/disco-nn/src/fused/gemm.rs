@@ -29,25 +29,53 @@ impl<'a> Strided<'a> {
     }
 }
 
-/// `dst [m, n] (row-major) = lhs [m, k] · rhs [k, n]`, added to `dst`'s contents when
-/// `accumulate`.
-pub(super) fn matmul(
+/// `lhs [m, k] · rhs [k, n]` as a new row-major `[m, n]` buffer.
+pub(super) fn matmul(m: usize, n: usize, k: usize, lhs: Strided, rhs: Strided) -> Vec<f32> {
+    let len = m * n;
+    if k == 0 {
+        return vec![0.0; len];
+    }
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    // SAFETY: with `read_dst` false gemm writes all m·n destination values and reads none,
+    // so the buffer needs no zero-fill before `set_len`.
+    unsafe {
+        product(out.as_mut_ptr(), m, n, k, lhs, rhs, false);
+        out.set_len(len);
+    }
+    out
+}
+
+/// `dst [m, n] (row-major) += lhs [m, k] · rhs [k, n]`.
+pub(super) fn matmul_add(
     dst: &mut [f32],
     m: usize,
     n: usize,
     k: usize,
     lhs: Strided,
     rhs: Strided,
-    accumulate: bool,
 ) {
     assert_eq!(dst.len(), m * n, "matmul destination size");
-    if m == 0 || n == 0 {
+    if k == 0 {
         return;
     }
-    if k == 0 {
-        if !accumulate {
-            dst.fill(0.0);
-        }
+    // SAFETY: `dst` holds m·n initialised values and is borrowed mutably (no aliasing).
+    unsafe { product(dst.as_mut_ptr(), m, n, k, lhs, rhs, true) }
+}
+
+/// `dst := [dst +] lhs · rhs` on gemm, `dst` row-major with row stride n.
+///
+/// # Safety
+/// `dst` must be valid for m·n writes (and reads when `read_dst`) and alias neither operand.
+unsafe fn product(
+    dst: *mut f32,
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs: Strided,
+    rhs: Strided,
+    read_dst: bool,
+) {
+    if m == 0 || n == 0 {
         return;
     }
     assert!(
@@ -59,17 +87,17 @@ pub(super) fn matmul(
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: every index the product reads lies inside its slice (`fits`), `dst` holds m·n
-    // values written with row stride n, and no operand aliases `dst` (it is borrowed mutably).
+    // SAFETY: every index the product reads lies inside its operand's slice (`fits`); `dst`
+    // as the caller guarantees.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             n as isize,
-            accumulate,
+            read_dst,
             lhs.data.as_ptr(),
             lhs.col_stride,
             lhs.row_stride,
@@ -113,31 +141,18 @@ mod tests {
         let a: Vec<f32> = (0..m * k).map(|i| i as f32 * 0.5 - 3.0).collect();
         let b: Vec<f32> = (0..k * n).map(|i| 1.0 - i as f32 * 0.25).collect();
         // a stored transposed ([k, m] row-major), b row-major.
-        let mut dst = vec![1.0; m * n];
-        matmul(
-            &mut dst,
-            m,
-            n,
-            k,
+        let (lhs, rhs) = (
             Strided::new(&a, 1, m as isize),
             Strided::new(&b, n as isize, 1),
-            true,
         );
         let expected = naive(m, n, k, |i, l| a[l * m + i], |l, j| b[l * n + j]);
+        for (got, want) in matmul(m, n, k, lhs, rhs).iter().zip(&expected) {
+            assert!((got - want).abs() < 1e-4, "{got} vs {want}");
+        }
+        let mut dst = vec![1.0; m * n];
+        matmul_add(&mut dst, m, n, k, lhs, rhs);
         for (got, want) in dst.iter().zip(&expected) {
             assert!((got - (want + 1.0)).abs() < 1e-4, "{got} vs {want} + 1");
-        }
-        matmul(
-            &mut dst,
-            m,
-            n,
-            k,
-            Strided::new(&a, 1, m as isize),
-            Strided::new(&b, n as isize, 1),
-            false,
-        );
-        for (got, want) in dst.iter().zip(&expected) {
-            assert!((got - want).abs() < 1e-4, "{got} vs {want}");
         }
     }
 }

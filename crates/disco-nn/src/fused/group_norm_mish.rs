@@ -35,11 +35,12 @@ pub struct NormSettings {
 fn mish_and_slope(z: f32) -> (f32, f32) {
     let e = z.min(MISH_CLAMP).exp();
     let n = e * (e + 2.0);
-    let tanh_softplus = n / (n + 2.0);
+    let inv = 1.0 / (n + 2.0);
+    let tanh_softplus = n * inv;
     let slope = if z > MISH_CLAMP {
         tanh_softplus
     } else {
-        tanh_softplus + 4.0 * z * e * (e + 1.0) / ((n + 2.0) * (n + 2.0))
+        tanh_softplus + 4.0 * z * e * (e + 1.0) * inv * inv
     };
     (z * tanh_softplus, slope)
 }
@@ -156,10 +157,11 @@ fn forward_with_stats(
             let x_b = &xs[b * shape.per_batch()..(b + 1) * shape.per_batch()];
             stats_b.copy_from_slice(&group_stats(x_b, shape, settings.epsilon));
             for (row_x, row_y) in x_b.chunks_exact(c).zip(y_b.chunks_exact_mut(c)) {
-                for ch in 0..c {
-                    let (mean, rstd) = stats_b[ch / w];
-                    let z = (row_x[ch] - mean) * rstd * gamma[ch] + beta[ch];
-                    row_y[ch] = mish_and_slope(z).0;
+                for (g, &(mean, rstd)) in stats_b.iter().enumerate() {
+                    for ch in g * w..(g + 1) * w {
+                        let z = (row_x[ch] - mean) * rstd * gamma[ch] + beta[ch];
+                        row_y[ch] = mish_and_slope(z).0;
+                    }
                 }
             }
         },
@@ -266,25 +268,29 @@ impl Backward<Flex, 3> for NormMishBackward {
                     .zip(dy_b.chunks_exact(c))
                     .zip(dx_b.chunks_exact_mut(c))
                 {
-                    for ch in 0..c {
-                        let (mean, rstd) = stats_b[ch / w];
-                        let x_hat = (row_x[ch] - mean) * rstd;
-                        let dz = row_dy[ch] * mish_and_slope(x_hat * gamma[ch] + beta[ch]).1;
-                        d_gamma[ch] += dz * x_hat;
-                        d_beta[ch] += dz;
-                        let dx_hat = dz * gamma[ch];
-                        row_dx[ch] = dx_hat;
-                        let s = &mut sums[ch / w];
-                        s.0 += dx_hat;
-                        s.1 += dx_hat * x_hat;
+                    for (g, &(mean, rstd)) in stats_b.iter().enumerate() {
+                        let (mut s1, mut s2) = sums[g];
+                        for ch in g * w..(g + 1) * w {
+                            let x_hat = (row_x[ch] - mean) * rstd;
+                            let slope = mish_and_slope(x_hat * gamma[ch] + beta[ch]).1;
+                            let dz = row_dy[ch] * slope;
+                            d_gamma[ch] += dz * x_hat;
+                            d_beta[ch] += dz;
+                            let dx_hat = dz * gamma[ch];
+                            row_dx[ch] = dx_hat;
+                            s1 += dx_hat;
+                            s2 += dx_hat * x_hat;
+                        }
+                        sums[g] = (s1, s2);
                     }
                 }
                 for (row_x, row_dx) in x_b.chunks_exact(c).zip(dx_b.chunks_exact_mut(c)) {
-                    for ch in 0..c {
-                        let (mean, rstd) = stats_b[ch / w];
-                        let (s1, s2) = sums[ch / w];
-                        let x_hat = (row_x[ch] - mean) * rstd;
-                        row_dx[ch] = rstd * (row_dx[ch] - s1 / n - x_hat * s2 / n);
+                    for (g, (&(mean, rstd), &(s1, s2))) in stats_b.iter().zip(&sums).enumerate() {
+                        let (m1, m2) = (s1 / n, s2 / n);
+                        for ch in g * w..(g + 1) * w {
+                            let x_hat = (row_x[ch] - mean) * rstd;
+                            row_dx[ch] = rstd * (row_dx[ch] - m1 - x_hat * m2);
+                        }
                     }
                 }
             },
