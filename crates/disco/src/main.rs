@@ -248,7 +248,17 @@ fn main() -> ExitCode {
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
         .with_writer(std::io::stderr)
         .init();
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    // The whole command runs on a rayon worker: every GEMM and fused op of the network splits
+    // its work with rayon, and called from the main thread each of those hand-offs puts the
+    // caller to sleep and wakes it again (kernel scheduling was ~20 % of a batch-32 DDIM
+    // chunk; on a worker, nested parallelism is work-stealing instead). Batch 32 chunk:
+    // 312 → 158 ms on this 2-core machine (`results/policy.md`).
+    match rayon::ThreadPoolBuilder::new()
+        .build()
+        .expect("rayon pool")
+        .install(|| run(cli))
+    {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             eprintln!("error: {err:#}");
