@@ -76,6 +76,9 @@ enum Command {
     /// Check the guidance score without a policy: per behaviour and segment phase, the AUC
     /// of G at held-out chunks of that behaviour against all others.
     GuidanceAuc(disco::guidance::discrimination::GuidanceAucArgs),
+    /// Check the guidance score at fixed states: from sampled resets, does G against a
+    /// behaviour's goals prefer that behaviour's scripted chunk over the other feasible ones?
+    GuidanceChoice(disco::guidance::choice::GuidanceChoiceArgs),
     /// Turn evaluation cells (JSON files or directories of them) into a markdown report and
     /// PNG bar charts, mean ± std over seeds.
     Report(disco::report::ReportArgs),
@@ -206,6 +209,7 @@ fn run(cli: Cli) -> Result<()> {
             disco::teacher::run_collect(&args)?;
         }
         Command::GuidanceAuc(args) => disco::guidance::discrimination::run_guidance_auc(&args)?,
+        Command::GuidanceChoice(args) => disco::guidance::choice::run_guidance_choice(&args)?,
         Command::Report(args) => {
             let report = disco::report::run_report(&args)?;
             println!(

@@ -11,11 +11,15 @@
 //!   one dynamics forward and backward per call for the whole batch.
 //! - [`discrimination`]: how well the score ranks each behaviour's own chunks above the
 //!   others on held-out play data (`disco guidance-auc`), a policy-free check of the model.
+//! - [`choice`]: at one state, whether the score prefers the scripted chunk of the target
+//!   behaviour over the chunks of the other behaviours feasible there (`disco
+//!   guidance-choice`): the comparison DynaGuide actually makes.
 //! - [`GuidedActor`]: a rollout actor that hands each call's current observations to the
 //!   guide and samples with it (14 executed actions per chunk by default, as the reference's
 //!   guided path).
 
 mod actor;
+pub mod choice;
 mod config;
 pub mod discrimination;
 mod dynaguide;
