@@ -17,6 +17,7 @@ use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use super::gemm::{matmul, matmul_add, Strided};
+use super::panels::{self, MIN_PANEL_KERNEL, PANEL};
 use super::{contiguous, tensor, PARALLEL_ELEMENTS};
 
 /// Where the kernel taps read: a convolution of `kernel` taps and `stride` over the input with
@@ -85,6 +86,7 @@ pub(super) fn record<C: CheckpointStrategy>(
         weight.primitive(),
         bias.primitive(),
         geometry,
+        false,
     );
     match prep {
         OpsKind::Tracked(prep) => {
@@ -302,12 +304,14 @@ impl Problem {
     }
 }
 
-/// `y = im2col(x) · W + b`.
+/// `y = im2col(x) · W + b`; `use_panels` lets few-row products read a large kernel from its
+/// panel copy (sampling on the tape-free device only, see [`panels`]).
 pub(super) fn forward(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: &FlexTensor,
     geometry: ConvGeometry,
+    use_panels: bool,
 ) -> FlexTensor {
     let problem = Problem::new(x, weight, geometry);
     let (x, weight, bias) = (contiguous(x), contiguous(weight), contiguous(bias));
@@ -323,14 +327,59 @@ pub(super) fn forward(
         owned = problem.im2col(xs);
         &owned
     };
+    let dims = [problem.batch, problem.out_steps, c_out];
+    let lhs = Strided::new(cols, kc as isize, 1);
+    if use_panels && rows <= FEW_ROWS && kc * c_out >= MIN_PANEL_KERNEL {
+        let panels = panels::panels(&weight, kc, c_out);
+        return tensor(few_row_product(lhs, rows, kc, c_out, b, &panels), &dims);
+    }
     let mut y: Vec<f32> = Vec::with_capacity(rows * c_out);
     for _ in 0..rows {
         y.extend_from_slice(b);
     }
-    let lhs = Strided::new(cols, kc as isize, 1);
     let rhs = Strided::new(w, c_out as isize, 1);
     matmul_add(&mut y, rows, c_out, kc, lhs, rhs);
-    tensor(y, &[problem.batch, problem.out_steps, c_out])
+    tensor(y, &dims)
+}
+
+/// Products with at most this many rows (batch-1 sampling: 16, 8 or 4 steps) may read a large
+/// kernel from its panels ([`panels`]).
+const FEW_ROWS: usize = 16;
+
+/// `lhs [rows, kc] · W + bias` with `W` `[kc, c_out]` given as panels of [`PANEL`] columns:
+/// one gemm call per panel, the panels shared out over rayon's threads.
+fn few_row_product(
+    lhs: Strided,
+    rows: usize,
+    kc: usize,
+    c_out: usize,
+    bias: &[f32],
+    panels: &[f32],
+) -> Vec<f32> {
+    let starts: Vec<usize> = (0..c_out).step_by(PANEL).collect();
+    let blocks: Vec<Vec<f32>> = starts
+        .par_iter()
+        .map(|&start| {
+            let width = PANEL.min(c_out - start);
+            // Every panel before this one is full width: `start · kc` values.
+            let panel = &panels[start * kc..start * kc + kc * width];
+            let mut out = Vec::with_capacity(rows * width);
+            for _ in 0..rows {
+                out.extend_from_slice(&bias[start..start + width]);
+            }
+            let rhs = Strided::new(panel, width as isize, 1);
+            matmul_add(&mut out, rows, width, kc, lhs, rhs);
+            out
+        })
+        .collect();
+    let mut y = vec![0.0f32; rows * c_out];
+    for (&start, block) in starts.iter().zip(&blocks) {
+        let width = PANEL.min(c_out - start);
+        for (r, src) in block.chunks_exact(width).enumerate() {
+            y[r * c_out + start..r * c_out + start + width].copy_from_slice(src);
+        }
+    }
+    y
 }
 
 #[cfg(test)]
@@ -433,6 +482,26 @@ mod tests {
             values(layer.weight.val().grad(&g_fused).unwrap()),
             values(layer.weight.val().grad(&g_ref).unwrap()),
         );
+    }
+
+    /// Batch-1 sampling with a large kernel reads it from its panel copy (a partial last
+    /// panel too: 1000 = 15·64 + 40 columns); the result equals the reference path.
+    #[test]
+    fn few_row_products_read_large_kernels_from_panels() {
+        let device = Device::flex();
+        for c_out in [1024, 1000] {
+            let layer = ChannelsLastConv1d::new(256, c_out, 5, 1, 2, &device);
+            let x = input(1, 16, 256, &device);
+            assert!(5 * 256 * c_out >= super::MIN_PANEL_KERNEL);
+            for _ in 0..2 {
+                // The second call finds the panels made by the first.
+                assert_close(
+                    "output",
+                    values(layer.forward(x.clone())),
+                    values(layer.forward_reference(x.clone())),
+                );
+            }
+        }
     }
 
     /// Sampling runs on the tape-free Flex device, through the same kernel.

@@ -16,6 +16,7 @@
 mod conv;
 mod gemm;
 mod group_norm_mish;
+mod panels;
 
 pub use conv::ConvGeometry;
 pub use group_norm_mish::NormSettings;
@@ -94,7 +95,7 @@ impl FusedBackend for Flex {
         bias: FlexTensor,
         geometry: ConvGeometry,
     ) -> FlexTensor {
-        conv::forward(&x, &weight, &bias, geometry)
+        conv::forward(&x, &weight, &bias, geometry, true)
     }
 
     fn group_norm_mish(
