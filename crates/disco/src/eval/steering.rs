@@ -10,8 +10,8 @@ use disco_sim::Task;
 use super::cell::GuidanceRecord;
 use crate::dynamics::TrainedDynamics;
 use crate::guidance::{
-    load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidanceStats, GuidedActor,
-    DEFAULT_MAX_EXAMPLES,
+    load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidanceStats,
+    GuidedActor, DEFAULT_MAX_EXAMPLES,
 };
 use crate::policy::{checkpoint, DiffusionPolicy};
 use crate::rollout::{ChunkPolicy, DiffusionActor};
@@ -40,6 +40,10 @@ pub struct GuideArgs {
     /// targets).
     #[arg(long, value_delimiter = ',', requires = "guide")]
     pub negatives: Vec<String>,
+    /// Steer away from every other articulated behaviour that has goal examples (each
+    /// cell's task excluded); `disco guidance-choice --other-negatives` shows where it helps.
+    #[arg(long, requires = "guide", conflicts_with = "negatives")]
+    pub other_negatives: bool,
     /// Goal examples used per behaviour.
     #[arg(long, default_value_t = DEFAULT_MAX_EXAMPLES)]
     pub max_examples: usize,
@@ -55,6 +59,7 @@ impl Default for GuideArgs {
             alpha: None,
             repeats: None,
             negatives: Vec::new(),
+            other_negatives: false,
             max_examples: DEFAULT_MAX_EXAMPLES,
         }
     }
@@ -240,12 +245,17 @@ fn guidance_plan(
         if plan.iter().any(|p| p.task == task) {
             continue;
         }
+        let negatives = if guide.other_negatives {
+            other_behaviours(task, &examples)
+        } else {
+            guide.negatives.clone()
+        };
         let targets = GoalTargets::from_examples(
             dynamics,
             &dataset,
             &examples,
             task.name(),
-            &guide.negatives,
+            &negatives,
             guide.max_examples,
         )
         .with_context(|| format!("goal targets for {}", task.name()))?;
@@ -257,7 +267,7 @@ fn guidance_plan(
             dynamics_step: dynamics.step(),
             examples: file.clone(),
             target: task.name().to_string(),
-            negatives: guide.negatives.clone(),
+            negatives,
             num_positives: targets.num_positives(),
             num_negatives: targets.num_negatives(),
             scale: config.scale,

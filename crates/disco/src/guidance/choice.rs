@@ -20,7 +20,7 @@ use disco_sim::{rng_for, sample_reset, PlayTable, Task, ACTION_DIM};
 use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
-use super::targets::{load_goal_examples, GoalTargets, DEFAULT_MAX_EXAMPLES};
+use super::targets::{load_goal_examples, other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};
 use crate::dynamics::TrainedDynamics;
 use crate::output::{check_writable_file, write_file_atomic};
 
@@ -188,12 +188,8 @@ pub fn choice(
         if examples.get(name).is_none() {
             continue;
         }
-        let negatives: Vec<String> = if args.other_negatives {
-            Task::ARTICULATED
-                .iter()
-                .filter(|t| **t != task && examples.get(t.name()).is_some())
-                .map(|t| t.name().to_string())
-                .collect()
+        let negatives = if args.other_negatives {
+            other_behaviours(task, examples)
         } else {
             Vec::new()
         };

@@ -30,4 +30,4 @@ pub use actor::{GuidedActor, GUIDED_EXECUTED_STEPS};
 pub use config::DynaGuideConfig;
 pub use dynaguide::{DynaGuide, GuidanceStats};
 pub use score::{score, MIN_SQUARED_DISTANCE};
-pub use targets::{load_goal_examples, GoalTargets, DEFAULT_MAX_EXAMPLES};
+pub use targets::{load_goal_examples, other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};

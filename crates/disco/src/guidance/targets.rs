@@ -6,6 +6,7 @@ use anyhow::{bail, Context, Result};
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::{Dataset, GoalExamples, GoalSegment, GOAL_EXAMPLES_FILE};
 use disco_nn::burn;
+use disco_sim::Task;
 
 use super::score::score;
 use crate::dynamics::{TrainedDynamics, ACTION_FEATURE, PROPRIO_FEATURE, SCENE_FEATURE};
@@ -197,4 +198,14 @@ fn final_state_predictions(
     dynamics
         .predict(&p, &s, &a)
         .with_context(|| format!("predicting the goal states of {}", dataset.root().display()))
+}
+
+/// The articulated behaviours other than `task` that have goal examples in `examples`, by
+/// name: the negative targets of `--other-negatives`.
+pub fn other_behaviours(task: Task, examples: &GoalExamples) -> Vec<String> {
+    Task::ARTICULATED
+        .iter()
+        .filter(|t| **t != task && examples.get(t.name()).is_some())
+        .map(|t| t.name().to_string())
+        .collect()
 }

@@ -80,6 +80,9 @@ pub struct TeacherStage {
     pub scale: Option<f32>,
     pub alpha: Option<f32>,
     pub repeats: Option<usize>,
+    /// The other articulated behaviours' goal examples as negative targets (`disco eval
+    /// --other-negatives`).
+    pub other_negatives: bool,
 }
 
 /// The student (`disco distill`), one per task and seed.
@@ -156,7 +159,10 @@ impl Default for DynamicsStage {
     fn default() -> Self {
         DynamicsStage {
             preset: Preset::Cpu,
-            steps: 2000,
+            // 2,000 updates left the score blind to the door and drawer_close chunks at a
+            // fixed state (`disco guidance-choice`: 0.16 / 0.11 against 0.25 chance); 10,000
+            // pick them 0.89 / 0.57 (0.82 / 0.99 with negatives; results/dynamics.md).
+            steps: 10000,
             batch_size: 64,
             seed: 0,
             checkpoint_every: 1000,
@@ -173,12 +179,17 @@ impl Default for TeacherStage {
             select: Selection::Strict,
             top_k: None,
             after_success: 8,
-            scale: None,
             alpha: None,
             // Deliberately not the reference's M = 4: repeating the same-timestep DDIM update
             // leaves our base policy idle even with no guidance at all (scale 0, M 4: 50 of 50
             // door_left rollouts move nothing, against 29 of 50 at M 1; results/disco.md).
             repeats: Some(1),
+            // Deliberately not the reference's presets (scale 1.5, positives only): with our
+            // state-space latent the preset's guidance term is ~0.1 % of ε. door_left, quick
+            // base, 10,000-update dynamics model, seed 0: scale 300 with negatives gives
+            // strict 0.34 (full episodes) against 0.04 unguided (results/dynamics.md).
+            scale: Some(300.0),
+            other_negatives: true,
         }
     }
 }

@@ -315,6 +315,7 @@ fn guide(config: &PipelineConfig, layout: &Layout) -> GuideArgs {
         scale: config.teacher.scale,
         alpha: config.teacher.alpha,
         repeats: config.teacher.repeats,
+        other_negatives: config.teacher.other_negatives,
         ..GuideArgs::default()
     }
 }
