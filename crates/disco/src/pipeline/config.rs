@@ -160,9 +160,10 @@ impl Default for DynamicsStage {
         DynamicsStage {
             preset: Preset::Cpu,
             // 2,000 updates left the score blind to the door and drawer_close chunks at a
-            // fixed state (`disco guidance-choice`: 0.16 / 0.11 against 0.25 chance); 10,000
-            // pick them 0.89 / 0.57 (0.82 / 0.99 with negatives; results/dynamics.md).
-            steps: 10000,
+            // fixed state (`disco guidance-choice`: 0.16 / 0.11 against 0.25 chance); 6,000
+            // pick them 0.93 / 0.86 with negatives (10,000: 0.82 / 0.99; results/dynamics.md).
+            // 6,000 keep the quick pipeline within 20 minutes; configs/paper.toml trains 10,000.
+            steps: 6000,
             batch_size: 64,
             seed: 0,
             checkpoint_every: 1000,
@@ -186,8 +187,8 @@ impl Default for TeacherStage {
             repeats: Some(1),
             // Deliberately not the reference's presets (scale 1.5, positives only): with our
             // state-space latent the preset's guidance term is ~0.1 % of ε. door_left, quick
-            // base, 10,000-update dynamics model, seed 0: scale 300 with negatives gives
-            // strict 0.34 (full episodes) against 0.04 unguided (results/dynamics.md).
+            // base, 10,000-update dynamics model, 3 seeds: scale 300 with negatives gives
+            // strict 0.37 (full episodes) against 0.05 unguided (results/dynamics.md).
             scale: Some(300.0),
             other_negatives: true,
         }
