@@ -316,7 +316,10 @@ impl Backward<Flex, 3> for NormMishBackward {
 #[cfg(test)]
 mod tests {
     use burn::nn::GroupNormConfig;
-    use burn::tensor::{Device, Distribution, Tensor};
+    use burn::tensor::{Device, Distribution, Tensor, TensorData};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution as _, Normal};
 
     use crate::channels_last::{group_norm, group_norm_mish};
     use crate::fused::supports;
@@ -327,52 +330,60 @@ mod tests {
     }
 
     fn assert_close(what: &str, fused: Vec<f32>, reference: Vec<f32>) {
+        assert_close_to(what, fused, reference, 2e-5);
+    }
+
+    fn assert_close_to(what: &str, fused: Vec<f32>, reference: Vec<f32>, tolerance: f32) {
         assert_eq!(fused.len(), reference.len(), "{what}: sizes");
         let worst = fused
             .iter()
             .zip(&reference)
             .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
             .fold(0.0f32, f32::max);
-        assert!(worst < 2e-5, "{what}: max relative difference {worst}");
+        assert!(worst < tolerance, "{what}: max relative difference {worst}");
+    }
+
+    /// Seeded normal draws (the test must not depend on the backend's unseeded RNG).
+    fn normal<const D: usize>(
+        shape: [usize; D],
+        mean: f32,
+        std: f32,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Tensor<D> {
+        let n = shape.iter().product();
+        let dist = Normal::new(mean, std).unwrap();
+        let v: Vec<f32> = (0..n).map(|_| dist.sample(rng)).collect();
+        Tensor::from_data(TensorData::new(v, shape), device)
     }
 
     /// γ and β away from (1, 0) (wide enough to pass Mish's clamp at 20), an input with an
-    /// offset, on a transposed (non-contiguous) view. The tolerance allows for f32 rounding
-    /// in the two implementations' different summation orders. Every group holds ≥ 6 values:
-    /// with 2, x̂ = ±1, the true input gradient is 0 and both sides return rounding amplified
-    /// by 1/σ.
+    /// offset, on a transposed (non-contiguous) view, seeded. The tolerance allows for f32
+    /// rounding in the two implementations' different summation orders (5e-5 for γ and β,
+    /// whose gradients sum B·T products each). Every group holds ≥ 6 values: with 2, x̂ = ±1,
+    /// the true input gradient is 0 and both sides return rounding amplified by 1/σ.
     #[test]
     fn fused_equals_group_norm_then_mish_forward_and_gradients() {
         let device = Device::flex().autodiff();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
         for (batch, steps, channels, groups) in
             [(3, 8, 16, 8), (1, 16, 8, 4), (2, 4, 32, 8), (5, 3, 6, 3)]
         {
             let mut norm = GroupNormConfig::new(groups, channels).init(&device);
-            norm.gamma = norm.gamma.map(|g| {
-                g.map(|_| {
-                    Tensor::random([channels], Distribution::Normal(1.0, 8.0), &device)
-                        .require_grad()
-                })
-            });
-            norm.beta = norm.beta.map(|b| {
-                b.map(|_| {
-                    Tensor::random([channels], Distribution::Normal(0.0, 2.0), &device)
-                        .require_grad()
-                })
-            });
-            let x = (Tensor::<3>::random(
-                [batch, channels, steps],
-                Distribution::Normal(0.0, 4.0),
-                &device,
-            ) + 5.0)
+            norm.gamma = norm
+                .gamma
+                .map(|g| g.map(|_| normal([channels], 1.0, 8.0, &mut rng, &device).require_grad()));
+            norm.beta = norm
+                .beta
+                .map(|b| b.map(|_| normal([channels], 0.0, 2.0, &mut rng, &device).require_grad()));
+            let x = normal([batch, channels, steps], 5.0, 4.0, &mut rng, &device)
                 .swap_dims(1, 2)
                 .require_grad();
             assert!(supports(&x));
             let fused = group_norm_mish(x.clone(), &norm);
             let reference = mish(group_norm(x.clone(), &norm));
             assert_close("output", values(fused.clone()), values(reference.clone()));
-            let weights =
-                Tensor::<3>::random(fused.dims(), Distribution::Normal(0.0, 1.0), &device);
+            let weights = normal(fused.dims(), 0.0, 1.0, &mut rng, &device);
             let g_fused = (fused * weights.clone()).sum().backward();
             let g_ref = (reference * weights).sum().backward();
             assert_close(
@@ -384,10 +395,11 @@ mod tests {
                 ("γ", norm.gamma.as_ref().unwrap()),
                 ("β", norm.beta.as_ref().unwrap()),
             ] {
-                assert_close(
+                assert_close_to(
                     &format!("{what} gradient"),
                     values(p.val().grad(&g_fused).unwrap()),
                     values(p.val().grad(&g_ref).unwrap()),
+                    5e-5,
                 );
             }
         }
