@@ -20,6 +20,7 @@ use disco_sim::{rng_for, sample_reset, PlayTable, Task, ACTION_DIM};
 use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
+use super::discrimination::auc;
 use super::targets::{load_goal_examples, other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};
 use crate::dynamics::TrainedDynamics;
 use crate::output::{check_writable_file, write_file_atomic};
@@ -229,15 +230,8 @@ pub fn choice(
             if others.iter().all(|&o| here[own] > o) {
                 top1 += 1.0;
             }
-            let wins: f64 = others
-                .iter()
-                .map(|&o| match here[own].total_cmp(&o) {
-                    std::cmp::Ordering::Greater => 1.0,
-                    std::cmp::Ordering::Equal => 0.5,
-                    std::cmp::Ordering::Less => 0.0,
-                })
-                .sum();
-            pairwise += wins / others.len() as f64;
+            // P(own > another), ties ½: the Mann–Whitney AUC of one score against the others.
+            pairwise += auc(&[here[own]], &others);
         }
         if compared == 0 {
             continue;

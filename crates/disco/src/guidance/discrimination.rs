@@ -268,7 +268,7 @@ fn predictions(
 }
 
 /// The Mann–Whitney AUC of `own` over `other` (NaN when either is empty), by ranks.
-fn auc(own: &[f32], other: &[f32]) -> f64 {
+pub(super) fn auc(own: &[f32], other: &[f32]) -> f64 {
     if own.is_empty() || other.is_empty() {
         return f64::NAN;
     }
