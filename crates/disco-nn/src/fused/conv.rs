@@ -9,7 +9,7 @@
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Flex};
 use burn_flex::FlexTensor;
@@ -18,7 +18,7 @@ use std::mem::MaybeUninit;
 
 use super::gemm::{matmul, matmul_add, Strided};
 use super::panels::{self, MIN_PANEL_KERNEL, PANEL};
-use super::{contiguous, tensor, PARALLEL_ELEMENTS};
+use super::{contiguous, record_ternary, tensor, PARALLEL_ELEMENTS};
 
 /// Where the kernel taps read: a convolution of `kernel` taps and `stride` over the input with
 /// `input_dilation − 1` zero steps inserted between steps (a transposed convolution's
@@ -77,28 +77,16 @@ pub(super) fn record<C: CheckpointStrategy>(
     bias: FloatTensor<Autodiff<Flex, C>>,
     geometry: ConvGeometry,
 ) -> FloatTensor<Autodiff<Flex, C>> {
-    let prep = ConvBackward
-        .prepare::<C>([x.node(), weight.node(), bias.node()])
-        .compute_bound()
-        .stateful();
-    let y = forward(
-        x.primitive(),
-        weight.primitive(),
-        bias.primitive(),
-        geometry,
-        false,
-    );
-    match prep {
-        OpsKind::Tracked(prep) => {
-            let state = ConvState {
-                x: x.into_primitive(),
-                weight: weight.into_primitive(),
-                geometry,
-            };
-            prep.finish(state, y)
-        }
-        OpsKind::UnTracked(prep) => prep.finish(y),
-    }
+    record_ternary::<C, _, _>(
+        ConvBackward,
+        [x, weight, bias],
+        |x, weight, bias| (forward(x, weight, bias, geometry, false), ()),
+        |[x, weight, _], ()| ConvState {
+            x,
+            weight,
+            geometry,
+        },
+    )
 }
 
 /// What the backward pass needs: the input (to rebuild the im2col matrix instead of keeping

@@ -9,13 +9,13 @@
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Flex};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
-use super::{contiguous, tensor, PARALLEL_ELEMENTS};
+use super::{contiguous, record_ternary, tensor, PARALLEL_ELEMENTS};
 
 /// Above this argument Mish is the identity to f32 precision; the exponential is clamped
 /// here so `n = eˣ(eˣ + 2)` stays finite (as in [`crate::mish::mish`]).
@@ -186,25 +186,18 @@ pub(super) fn record<C: CheckpointStrategy>(
     beta: FloatTensor<Autodiff<Flex, C>>,
     settings: NormSettings,
 ) -> FloatTensor<Autodiff<Flex, C>> {
-    let prep = NormMishBackward
-        .prepare::<C>([x.node(), gamma.node(), beta.node()])
-        .compute_bound()
-        .stateful();
-    let (y, stats) =
-        forward_with_stats(x.primitive(), gamma.primitive(), beta.primitive(), settings);
-    match prep {
-        OpsKind::Tracked(prep) => {
-            let state = NormMishState {
-                x: x.into_primitive(),
-                gamma: gamma.into_primitive(),
-                beta: beta.into_primitive(),
-                stats,
-                settings,
-            };
-            prep.finish(state, y)
-        }
-        OpsKind::UnTracked(prep) => prep.finish(y),
-    }
+    record_ternary::<C, _, _>(
+        NormMishBackward,
+        [x, gamma, beta],
+        |x, gamma, beta| forward_with_stats(x, gamma, beta, settings),
+        |[x, gamma, beta], stats| NormMishState {
+            x,
+            gamma,
+            beta,
+            stats,
+            settings,
+        },
+    )
 }
 
 #[derive(Clone, Debug)]

@@ -22,6 +22,7 @@ pub use conv::ConvGeometry;
 pub use group_norm_mish::NormSettings;
 
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::ops::{Backward, OpsKind};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, DispatchDevice, Flex};
 use burn::tensor::{DType, Tensor, TensorData};
@@ -125,6 +126,33 @@ impl<C: CheckpointStrategy> FusedBackend for Autodiff<Flex, C> {
         settings: NormSettings,
     ) -> FloatTensor<Self> {
         group_norm_mish::record::<C>(x, gamma, beta, settings)
+    }
+}
+
+/// Records a fused op with three inputs as one autodiff node: `forward` runs on the inputs'
+/// primitives and returns the output and whatever else the backward reuses; `state` turns the
+/// inputs and that extra into `op`'s backward state, only when some input is tracked.
+fn record_ternary<C, Op, Extra>(
+    op: Op,
+    [a, b, c]: [FloatTensor<Autodiff<Flex, C>>; 3],
+    forward: impl FnOnce(&FlexTensor, &FlexTensor, &FlexTensor) -> (FlexTensor, Extra),
+    state: impl FnOnce([FlexTensor; 3], Extra) -> Op::State,
+) -> FloatTensor<Autodiff<Flex, C>>
+where
+    C: CheckpointStrategy,
+    Op: Backward<Flex, 3>,
+{
+    let prep = op
+        .prepare::<C>([a.node(), b.node(), c.node()])
+        .compute_bound()
+        .stateful();
+    let (y, extra) = forward(a.primitive(), b.primitive(), c.primitive());
+    match prep {
+        OpsKind::Tracked(prep) => {
+            let inputs = [a.into_primitive(), b.into_primitive(), c.into_primitive()];
+            prep.finish(state(inputs, extra), y)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(y),
     }
 }
 
