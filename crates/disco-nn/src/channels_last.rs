@@ -272,33 +272,12 @@ mod tests {
     use super::*;
     use burn::nn::conv::{Conv1dConfig, ConvTranspose1dConfig};
     use burn::nn::{GroupNormConfig, PaddingConfig1d};
+    use burn::tensor::Distribution;
     use burn::tensor::Gradients;
-    use burn::tensor::{Distribution, TensorData};
 
     use crate::keys::{keyed_tensors, load_keyed, KeyNaming};
     use crate::tensor_map::{HostTensor, TensorMap};
-
-    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec_as::<f32>().unwrap()
-    }
-
-    fn assert_close(what: &str, ours: Vec<f32>, reference: Vec<f32>) {
-        assert_eq!(ours.len(), reference.len(), "{what}: sizes");
-        let worst = ours
-            .iter()
-            .zip(&reference)
-            .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
-            .fold(0.0f32, f32::max);
-        assert!(worst < 1e-5, "{what}: max relative difference {worst}");
-    }
-
-    /// A fixed projection of `y` to a scalar, so every output element's gradient matters.
-    fn project(y: Tensor<3>) -> Tensor<1> {
-        let n = y.shape().num_elements();
-        let w: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) / 5.0).collect();
-        let w = Tensor::<3>::from_data(TensorData::new(w, y.dims()), &y.device());
-        (y * w).sum()
-    }
+    use crate::test_util::{assert_close, project, values};
 
     /// Runs `ours` on `[B, T, C]` and `reference` on `[B, C, T]` for the same input; asserts
     /// equal outputs and input gradients; returns both gradient sets.

@@ -28,6 +28,8 @@ mod residual_block;
 mod seeded_init;
 mod step_embedding;
 mod tensor_map;
+#[cfg(test)]
+mod test_util;
 mod transformer;
 mod unet;
 

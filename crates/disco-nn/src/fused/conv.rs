@@ -376,20 +376,7 @@ mod tests {
 
     use crate::channels_last::ChannelsLastConv1d;
     use crate::fused::supports;
-
-    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec_as::<f32>().unwrap()
-    }
-
-    fn assert_close(what: &str, fused: Vec<f32>, reference: Vec<f32>) {
-        assert_eq!(fused.len(), reference.len(), "{what}: sizes");
-        let worst = fused
-            .iter()
-            .zip(&reference)
-            .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
-            .fold(0.0f32, f32::max);
-        assert!(worst < 1e-5, "{what}: max relative difference {worst}");
-    }
+    use crate::test_util::{assert_close, project, values};
 
     /// Ordinary and transposed layers of every shape the U-Net uses, and odd ones.
     fn layers(device: &Device) -> Vec<ChannelsLastConv1d> {
@@ -413,13 +400,6 @@ mod tests {
             device,
         )
         .swap_dims(1, 2)
-    }
-
-    /// A fixed projection to a scalar, so every output element's gradient matters.
-    fn project(y: Tensor<3>) -> Tensor<1> {
-        let n = y.shape().num_elements();
-        let w: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) / 5.0).collect();
-        (y.clone() * Tensor::<1>::from_floats(w.as_slice(), &y.device()).reshape(y.dims())).sum()
     }
 
     #[test]

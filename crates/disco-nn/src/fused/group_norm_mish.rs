@@ -317,23 +317,11 @@ mod tests {
     use crate::channels_last::{group_norm, group_norm_mish};
     use crate::fused::supports;
     use crate::mish::mish;
+    use crate::test_util::{assert_close_to, values};
 
-    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec_as::<f32>().unwrap()
-    }
-
+    /// The bound of this op's comparisons (two implementations summing in different orders).
     fn assert_close(what: &str, fused: Vec<f32>, reference: Vec<f32>) {
         assert_close_to(what, fused, reference, 2e-5);
-    }
-
-    fn assert_close_to(what: &str, fused: Vec<f32>, reference: Vec<f32>, tolerance: f32) {
-        assert_eq!(fused.len(), reference.len(), "{what}: sizes");
-        let worst = fused
-            .iter()
-            .zip(&reference)
-            .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
-            .fold(0.0f32, f32::max);
-        assert!(worst < tolerance, "{what}: max relative difference {worst}");
     }
 
     /// Seeded normal draws (the test must not depend on the backend's unseeded RNG).

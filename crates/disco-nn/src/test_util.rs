@@ -1,0 +1,31 @@
+//! Comparisons shared by the unit tests of the channels-last layers and the fused ops.
+
+use burn::tensor::{Tensor, TensorData};
+
+pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec_as::<f32>().unwrap()
+}
+
+/// Every element within `tolerance` of the reference, relative to `1 + |reference|`.
+pub fn assert_close_to(what: &str, ours: Vec<f32>, reference: Vec<f32>, tolerance: f32) {
+    assert_eq!(ours.len(), reference.len(), "{what}: sizes");
+    let worst = ours
+        .iter()
+        .zip(&reference)
+        .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
+        .fold(0.0f32, f32::max);
+    assert!(worst < tolerance, "{what}: max relative difference {worst}");
+}
+
+/// [`assert_close_to`] at 1e-5, the fused and channels-last layers' bound.
+pub fn assert_close(what: &str, ours: Vec<f32>, reference: Vec<f32>) {
+    assert_close_to(what, ours, reference, 1e-5);
+}
+
+/// A fixed projection of `y` to a scalar, so every output element's gradient matters.
+pub fn project(y: Tensor<3>) -> Tensor<1> {
+    let n = y.shape().num_elements();
+    let w: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) / 5.0).collect();
+    let w = Tensor::<3>::from_data(TensorData::new(w, y.dims()), &y.device());
+    (y * w).sum()
+}
