@@ -8,9 +8,13 @@
 
 use burn::tensor::Tensor;
 
+/// Above this argument Mish is the identity to f32 precision; the exponential is clamped here
+/// so `n = eˣ(eˣ + 2)` stays finite.
+pub(crate) const MISH_CLAMP: f32 = 20.0;
+
 /// Mish of every element (differentiable: plain tensor ops).
 pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let e = x.clone().clamp_max(20.0).exp();
+    let e = x.clone().clamp_max(MISH_CLAMP).exp();
     let n = e.clone() * e.add_scalar(2.0);
     x * n.clone() / n.add_scalar(2.0)
 }

@@ -16,10 +16,7 @@ use burn_flex::FlexTensor;
 use rayon::prelude::*;
 
 use super::{contiguous, record_ternary, tensor, PARALLEL_ELEMENTS};
-
-/// Above this argument Mish is the identity to f32 precision; the exponential is clamped
-/// here so `n = eˣ(eˣ + 2)` stays finite (as in [`crate::mish::mish`]).
-const MISH_CLAMP: f32 = 20.0;
+use crate::mish::MISH_CLAMP;
 
 /// GroupNorm's settings: `groups` groups of consecutive channels, `epsilon` added to the
 /// variance.
