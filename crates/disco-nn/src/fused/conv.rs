@@ -14,6 +14,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Flex};
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
+use std::borrow::Cow;
 use std::mem::MaybeUninit;
 
 use super::gemm::{matmul, matmul_add, Strided};
@@ -181,6 +182,15 @@ impl Problem {
         }
     }
 
+    /// The im2col matrix `[rows, cols]` of `x`: `x` itself for a 1×1 convolution.
+    fn matrix<'a>(&self, x: &'a [f32]) -> Cow<'a, [f32]> {
+        if self.geometry.is_pointwise() {
+            Cow::Borrowed(x)
+        } else {
+            Cow::Owned(self.im2col(x))
+        }
+    }
+
     /// The im2col matrix `[rows, cols]` of `x` (zeros where taps read padding).
     fn im2col(&self, x: &[f32]) -> Vec<f32> {
         let (c_in, cols, g) = (self.c_in, self.cols(), self.geometry);
@@ -259,16 +269,10 @@ impl Problem {
     fn weight_grad(&self, x: &FlexTensor, dy: &[f32]) -> FlexTensor {
         let x = contiguous(x);
         let xs = x.as_slice::<f32>().expect("contiguous");
-        let owned;
-        let cols: &[f32] = if self.geometry.is_pointwise() {
-            xs
-        } else {
-            owned = self.im2col(xs);
-            &owned
-        };
+        let cols = self.matrix(xs);
         let (kc, c_out, rows) = (self.cols(), self.c_out, self.rows());
         // colsᵀ[i, r] = cols[r·kc + i]: row stride 1, column stride kc.
-        let lhs = Strided::new(cols, 1, kc as isize);
+        let lhs = Strided::new(&cols, 1, kc as isize);
         let rhs = Strided::new(dy, c_out as isize, 1);
         let dw = matmul(kc, c_out, rows, lhs, rhs);
         tensor(dw, &[self.geometry.kernel, self.c_in, c_out])
@@ -308,15 +312,9 @@ pub(super) fn forward(
     let b = bias.as_slice::<f32>().expect("contiguous");
     let (kc, c_out, rows) = (problem.cols(), problem.c_out, problem.rows());
     assert_eq!(b.len(), c_out, "bias length against output channels");
-    let owned;
-    let cols: &[f32] = if geometry.is_pointwise() {
-        xs
-    } else {
-        owned = problem.im2col(xs);
-        &owned
-    };
+    let cols = problem.matrix(xs);
     let dims = [problem.batch, problem.out_steps, c_out];
-    let lhs = Strided::new(cols, kc as isize, 1);
+    let lhs = Strided::new(&cols, kc as isize, 1);
     if use_panels && rows <= FEW_ROWS && kc * c_out >= MIN_PANEL_KERNEL {
         let panels = panels::panels(&weight, kc, c_out);
         return tensor(few_row_product(lhs, rows, kc, c_out, b, &panels), &dims);
