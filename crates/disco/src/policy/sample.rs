@@ -196,7 +196,7 @@ impl DiffusionPolicy {
     /// # Panics
     /// If `obs` is not `rngs.len()` histories (or `rngs` is empty).
     pub fn sample_chunks<R: Rng + ?Sized>(&self, obs: &[f32], rngs: &mut [&mut R]) -> ActionChunks {
-        self.sample(obs, rngs, None)
+        self.sample(obs, rngs, Denoising::default())
     }
 
     /// [`sample_chunks`](Self::sample_chunks) with `guidance` steering every denoising step.
@@ -206,14 +206,57 @@ impl DiffusionPolicy {
         rngs: &mut [&mut R],
         guidance: &mut dyn Guidance,
     ) -> ActionChunks {
-        self.sample(obs, rngs, Some(guidance))
+        let steps = Denoising {
+            guidance: Some(guidance),
+            visit: None,
+        };
+        self.sample(obs, rngs, steps)
+    }
+
+    /// [`sample_chunks`](Self::sample_chunks), calling `visit(x, t, cond)` before every
+    /// denoising step with the noisy chunks `x` (`[B, horizon, A]`, normalised action space),
+    /// the train timestep `t` and the normalised observation histories `cond` (`[B,
+    /// n_obs_steps · obs_dim]`): the states a student's own sampler visits, where on-policy
+    /// noise matching asks the teacher for its ε.
+    pub fn sample_chunks_visited<R: Rng + ?Sized>(
+        &self,
+        obs: &[f32],
+        rngs: &mut [&mut R],
+        visit: &mut dyn FnMut(&Tensor<3>, usize, &Tensor<2>),
+    ) -> ActionChunks {
+        let steps = Denoising {
+            guidance: None,
+            visit: Some(visit),
+        };
+        self.sample(obs, rngs, steps)
+    }
+
+    /// The ε the sampler steps with at noisy chunks `x` for train timestep `t` and normalised
+    /// histories `cond`: the U-Net's prediction, less `√(1 − ᾱ_t) · guidance.gradient(x, t)`
+    /// when guided (DynaGuide's ε').
+    pub fn epsilon<G: Guidance + ?Sized>(
+        &self,
+        x: &Tensor<3>,
+        t: usize,
+        cond: &Tensor<2>,
+        guidance: Option<&mut G>,
+    ) -> Tensor<3> {
+        let timestep = Tensor::<1>::from_data(TensorData::new(vec![t as f32], [1]), &self.device);
+        let eps = self.unet.forward(x.clone(), timestep, Some(cond.clone()));
+        match guidance {
+            None => eps,
+            Some(g) => {
+                let scale = (1.0 - self.scheduler.schedule().alphas_cumprod()[t]).sqrt();
+                eps - g.gradient(x, t).mul_scalar(scale)
+            }
+        }
     }
 
     fn sample<R: Rng + ?Sized>(
         &self,
         obs: &[f32],
         rngs: &mut [&mut R],
-        guidance: Option<&mut dyn Guidance>,
+        steps: Denoising<'_>,
     ) -> ActionChunks {
         let c = &self.config;
         let row = c.n_obs_steps * c.obs_dim();
@@ -235,7 +278,7 @@ impl DiffusionPolicy {
             noise.extend((0..per_chunk).map(|_| rng.sample::<f32, _>(StandardNormal)));
         }
         let x = Tensor::<3>::from_data(TensorData::new(noise, shape), &self.device);
-        let x = self.denoise(x, cond, guidance);
+        let x = self.denoise(x, cond, steps);
         let mut values = x
             .into_data()
             .try_into_vec_as::<f32>()
@@ -268,29 +311,30 @@ impl DiffusionPolicy {
     }
 
     /// The DDIM loop from noise `x` (see [`Guidance`] for the guided update).
-    fn denoise(
-        &self,
-        mut x: Tensor<3>,
-        cond: Tensor<2>,
-        mut guidance: Option<&mut dyn Guidance>,
-    ) -> Tensor<3> {
-        let alphas_cumprod = self.scheduler.schedule().alphas_cumprod();
+    fn denoise(&self, mut x: Tensor<3>, cond: Tensor<2>, steps: Denoising<'_>) -> Tensor<3> {
+        let Denoising {
+            mut guidance,
+            mut visit,
+        } = steps;
         let repeats = guidance.as_ref().map_or(1, |g| g.repeats());
         assert!(repeats >= 1, "Guidance::repeats must be at least 1");
         for &t in self.scheduler.timesteps() {
-            let timestep =
-                Tensor::<1>::from_data(TensorData::new(vec![t as f32], [1]), &self.device);
             for _ in 0..repeats {
-                let mut eps = self
-                    .unet
-                    .forward(x.clone(), timestep.clone(), Some(cond.clone()));
-                if let Some(g) = guidance.as_deref_mut() {
-                    let scale = (1.0 - alphas_cumprod[t]).sqrt();
-                    eps = eps - g.gradient(&x, t).mul_scalar(scale);
+                if let Some(v) = visit.as_deref_mut() {
+                    v(&x, t, &cond);
                 }
+                let eps = self.epsilon(&x, t, &cond, guidance.as_deref_mut());
                 x = self.scheduler.step(eps, t, x);
             }
         }
         x
     }
+}
+
+/// What happens around the U-Net in one sampling call: an optional steering term and an
+/// optional observer of the visited noisy chunks.
+#[derive(Default)]
+struct Denoising<'a> {
+    guidance: Option<&'a mut dyn Guidance>,
+    visit: Option<&'a mut dyn FnMut(&Tensor<3>, usize, &Tensor<2>)>,
 }
