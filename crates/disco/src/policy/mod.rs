@@ -30,6 +30,7 @@ pub use config::{PolicyConfig, Preset, TrainConfig, ACTION_FEATURE, OBS_FEATURES
 pub use data::{feature_dim, read_train_episodes, Normalizers};
 pub use optim::{AdamW, AdamWConfig};
 pub use sample::{ActionChunks, DiffusionPolicy, Guidance};
+pub(crate) use train::Learner;
 pub use train::{epsilon_mse, MetricsLine, Trainer};
 
 // Every pipeline's, re-exported where the policy's users have always found them.

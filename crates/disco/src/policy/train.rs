@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, PoisonError};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::Dataset;
@@ -76,10 +76,147 @@ pub struct Trainer {
     data: TrainingData,
     order: EpochOrder<Purpose>,
     schedule: NoiseSchedule,
-    device: Device,
-    model: ConditionalUnet1D,
-    ema: EmaModel<ConditionalUnet1D>,
-    optim: AdamW<ConditionalUnet1D>,
+    learner: Learner,
+}
+
+/// The weights being trained and what updates them: the live U-Net on the autodiff device,
+/// its EMA and AdamW. Behaviour cloning ([`Trainer`]) and on-policy noise matching
+/// ([`crate::noise_matching`]) differ in their loss only; both checkpoint this the same way,
+/// so either run's checkpoints load as a policy and resume.
+pub(crate) struct Learner {
+    pub(crate) model: ConditionalUnet1D,
+    pub(crate) ema: EmaModel<ConditionalUnet1D>,
+    pub(crate) optim: AdamW<ConditionalUnet1D>,
+    pub(crate) device: Device,
+}
+
+impl Learner {
+    /// `model` (on the autodiff device) with a fresh EMA and optimiser.
+    pub(crate) fn fresh(model: ConditionalUnet1D, train: &TrainConfig) -> Self {
+        Self {
+            ema: train.ema.init(&model),
+            optim: AdamW::new(train.optimizer.clone(), &model),
+            device: model.devices()[0].clone(),
+            model,
+        }
+    }
+
+    /// The EMA weights of the policy checkpoint `init` as live weights on the autodiff device,
+    /// with its sidecar: where a student fine-tuned from the base policy starts.
+    pub(crate) fn init_from(init: &Path, train: &TrainConfig) -> Result<(Self, Sidecar)> {
+        let Loaded {
+            sidecar,
+            policy_weights,
+        } = checkpoint::read_policy(init)?;
+        let model = ConditionalUnet1D::from_tensors(
+            &sidecar.policy.unet,
+            &policy_weights,
+            &sidecar.unet_prefix,
+            sidecar.key_naming,
+            &Device::flex().autodiff(),
+        )
+        .with_context(|| format!("starting from {}", init.display()))?;
+        Ok((Self::fresh(model, train), sidecar))
+    }
+
+    /// The live weights, EMA and optimiser moments of the checkpoint at `sidecar_file`, whose
+    /// sidecar and EMA weights are given; `train` is the resumed run's configuration.
+    pub(crate) fn resume(
+        sidecar_file: &Path,
+        sidecar: &Sidecar,
+        policy_weights: &TensorMap,
+        train: &TrainConfig,
+    ) -> Result<Self> {
+        let train_file = sidecar_file.with_file_name(&sidecar.training.weights);
+        let train_weights = TensorMap::read(&train_file)?;
+        let context = || format!("resuming from {}", sidecar_file.display());
+        let device = Device::flex().autodiff();
+        let unet = &sidecar.policy.unet;
+        let model = ConditionalUnet1D::from_tensors(
+            unet,
+            &train_weights,
+            UNET_PREFIX,
+            KeyNaming::Original,
+            &device,
+        )
+        .with_context(context)?;
+        let averaged = ConditionalUnet1D::from_tensors(
+            unet,
+            policy_weights,
+            &sidecar.unet_prefix,
+            sidecar.key_naming,
+            &device.clone().inner(),
+        )
+        .with_context(context)?;
+        let optim = AdamW::from_tensors(
+            train.optimizer.clone(),
+            &averaged,
+            &train_weights,
+            OPTIMIZER_PREFIX,
+            sidecar.training.optimizer_steps,
+        )
+        .with_context(context)?;
+        Ok(Self {
+            ema: EmaModel::resume(train.ema.clone(), &averaged, sidecar.training.ema_updates),
+            optim,
+            device,
+            model,
+        })
+    }
+
+    /// AdamW at rate `lr` with the gradients of `loss`, then the EMA.
+    pub(crate) fn update(&mut self, loss: Tensor<1>, lr: f64) {
+        let grads = loss.backward();
+        self.model = self.optim.step(self.model.clone(), &grads, lr);
+        self.ema.step(&self.model);
+    }
+
+    /// Writes the checkpoint of `run`'s current step: the EMA U-Net, the live one with the
+    /// AdamW moments, and the sidecar (`loss`: these weights on this step's batch; the
+    /// dataset and `train_episodes` as provenance, `init` where the weights started), keeping
+    /// the newest `train.keep_checkpoints`.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn save(
+        &self,
+        run: &mut RunState,
+        policy: &PolicyConfig,
+        normalizers: &Normalizers,
+        train: &TrainConfig,
+        loss: f32,
+        train_episodes: &[usize],
+        init: Option<&Path>,
+    ) -> Result<()> {
+        let sidecar = Sidecar {
+            format: checkpoint::SIDECAR_FORMAT.to_string(),
+            step: run.step,
+            policy_weights: String::new(),
+            unet_prefix: UNET_PREFIX.to_string(),
+            key_naming: KeyNaming::Original,
+            policy: policy.clone(),
+            normalizer: normalizers.clone(),
+            training: TrainingState {
+                weights: String::new(),
+                config: train.clone(),
+                loss,
+                ema_updates: self.ema.optimization_step(),
+                optimizer_steps: self.optim.steps(),
+                dataset: run.dataset.clone(),
+                dataset_frames: run.dataset_frames,
+                train_episodes: train_episodes.to_vec(),
+                init: init.map(Path::to_path_buf),
+            },
+            git_revision: run.git_revision.clone(),
+            created_unix_s: unix_now(),
+        };
+        let policy_weights = self.ema.model().to_tensors(UNET_PREFIX);
+        let mut train_weights = self.model.to_tensors(UNET_PREFIX);
+        train_weights.extend(self.optim.to_tensors(OPTIMIZER_PREFIX));
+        run.save(
+            sidecar,
+            [&policy_weights, &train_weights],
+            train.keep_checkpoints,
+        )
+    }
 }
 
 impl Trainer {
@@ -101,6 +238,7 @@ impl Trainer {
         create_run_dir::<MetricsLine>(run_dir)?;
         let device = Device::flex().autodiff();
         let model = init_seeded(&policy.unet, &device, train.seed);
+        let learner = Learner::fresh(model, &train);
         Ok(Self::fresh(
             dataset,
             episodes,
@@ -108,7 +246,7 @@ impl Trainer {
             train,
             run_dir,
             (data, normalizers),
-            model,
+            learner,
             None,
         ))
     }
@@ -128,24 +266,12 @@ impl Trainer {
         train.validate().map_err(anyhow::Error::msg)?;
         training::checkpoint::ensure_none(run_dir)?;
         let init = checkpoint::resolve(init)?;
-        let Loaded {
-            sidecar,
-            policy_weights,
-        } = checkpoint::read_policy(&init)?;
+        let (learner, sidecar) = Learner::init_from(&init, &train)?;
         let policy = sidecar.policy;
         let (data, normalizers) =
             TrainingData::new(dataset, &episodes, &policy, Some(sidecar.normalizer))
                 .with_context(|| format!("starting from {}", init.display()))?;
         create_run_dir::<MetricsLine>(run_dir)?;
-        let device = Device::flex().autodiff();
-        let model = ConditionalUnet1D::from_tensors(
-            &policy.unet,
-            &policy_weights,
-            &sidecar.unet_prefix,
-            sidecar.key_naming,
-            &device,
-        )
-        .with_context(|| format!("starting from {}", init.display()))?;
         Ok(Self::fresh(
             dataset,
             episodes,
@@ -153,12 +279,12 @@ impl Trainer {
             train,
             run_dir,
             (data, normalizers),
-            model,
+            learner,
             Some(init),
         ))
     }
 
-    /// The state of a run at step 0 with `model`'s weights: fresh EMA and optimiser.
+    /// The state of a run at step 0 with `learner`'s weights.
     #[allow(clippy::too_many_arguments)]
     fn fresh(
         dataset: &Dataset,
@@ -167,21 +293,18 @@ impl Trainer {
         train: TrainConfig,
         run_dir: &Path,
         (data, normalizers): (TrainingData, Normalizers),
-        model: ConditionalUnet1D,
+        learner: Learner,
         init: Option<PathBuf>,
     ) -> Self {
         Self {
             order: EpochOrder::new(train.seed, data.num_windows()),
             schedule: NoiseSchedule::squaredcos_cap_v2(policy.ddim.num_train_timesteps),
-            ema: train.ema.init(&model),
-            optim: AdamW::new(train.optimizer.clone(), &model),
             train_episodes: episodes,
             policy,
             train,
             normalizers,
             data,
-            device: model.devices()[0].clone(),
-            model,
+            learner,
             init,
             run: RunState::fresh(run_dir, dataset),
         }
@@ -192,64 +315,43 @@ impl Trainer {
     /// settings and normalizers, except what `options` changes. Metrics logged after that
     /// checkpoint are dropped from the log.
     pub fn resume(dataset: &Dataset, run_dir: &Path, options: ResumeOptions) -> Result<Self> {
+        if crate::noise_matching::is_noise_matching_run(run_dir) {
+            bail!(
+                "{} is a noise-matching run: resume it with `disco match-noise --out {0} --resume`",
+                run_dir.display()
+            );
+        }
         let sidecar_file = checkpoint::resolve(run_dir)?;
         let Loaded {
             sidecar,
             policy_weights,
         } = checkpoint::read_policy(&sidecar_file)?;
+        let mut train = sidecar.training.config.clone();
+        options.apply(&mut train.steps, &mut train.lr);
+        train.validate().map_err(anyhow::Error::msg)?;
+        let training = &sidecar.training;
+        check_same_dataset(dataset, &training.dataset, training.dataset_frames)?;
+        let learner = Learner::resume(&sidecar_file, &sidecar, &policy_weights, &train)?;
         let Sidecar {
             step,
-            unet_prefix,
-            key_naming,
             policy,
             normalizer,
             training,
             ..
         } = sidecar;
-        let mut train = training.config;
-        options.apply(&mut train.steps, &mut train.lr);
-        train.validate().map_err(anyhow::Error::msg)?;
-        check_same_dataset(dataset, &training.dataset, training.dataset_frames)?;
         let (data, normalizers) =
             TrainingData::new(dataset, &training.train_episodes, &policy, Some(normalizer))?;
-        let train_file = sidecar_file.with_file_name(&training.weights);
-        let train_weights = TensorMap::read(&train_file)?;
-        let context = || format!("resuming from {}", sidecar_file.display());
-        let device = Device::flex().autodiff();
-        let load = |map: &TensorMap, prefix: &str, naming: KeyNaming, device: &Device| {
-            ConditionalUnet1D::from_tensors(&policy.unet, map, prefix, naming, device)
-        };
-        let model = load(&train_weights, UNET_PREFIX, KeyNaming::Original, &device)
-            .with_context(context)?;
-        let averaged = load(
-            &policy_weights,
-            &unet_prefix,
-            key_naming,
-            &device.clone().inner(),
-        )
-        .with_context(context)?;
-        let optim = AdamW::from_tensors(
-            train.optimizer.clone(),
-            &averaged,
-            &train_weights,
-            OPTIMIZER_PREFIX,
-            training.optimizer_steps,
-        )
-        .with_context(context)?;
         MetricsLog::<MetricsLine>::truncate(run_dir, step)?;
         Ok(Self {
             order: EpochOrder::new(train.seed, data.num_windows()),
             schedule: NoiseSchedule::squaredcos_cap_v2(policy.ddim.num_train_timesteps),
-            ema: EmaModel::resume(train.ema.clone(), &averaged, training.ema_updates),
-            optim,
             train_episodes: training.train_episodes,
             init: training.init,
             policy,
             train,
             normalizers,
             data,
-            device,
-            model,
+            learner,
             run: RunState::resumed(run_dir, dataset, step, sidecar_file),
         })
     }
@@ -308,13 +410,13 @@ impl Trainable for Trainer {
             .noise
             .extend((0..b * h * a).map(|_| rng.sample::<f32, _>(StandardNormal)));
 
-        let d = &self.device;
+        let d = &self.learner.device;
         let actions = Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), [b, h, a]), d);
         let noise = Tensor::<3>::from_data(TensorData::new(batch.noise.clone(), [b, h, a]), d);
         let cond_dim = batch.cond.len() / b;
         let cond = Tensor::<2>::from_data(TensorData::new(batch.cond.clone(), [b, cond_dim]), d);
         epsilon_mse(
-            &self.model,
+            &self.learner.model,
             &self.schedule,
             actions,
             noise,
@@ -326,42 +428,20 @@ impl Trainable for Trainer {
     /// Writes the checkpoint of the current step (`loss`: these weights on this step's batch)
     /// and prunes old ones.
     fn checkpoint(&mut self, loss: f32) -> Result<()> {
-        let sidecar = Sidecar {
-            format: checkpoint::SIDECAR_FORMAT.to_string(),
-            step: self.run.step,
-            policy_weights: String::new(),
-            unet_prefix: UNET_PREFIX.to_string(),
-            key_naming: KeyNaming::Original,
-            policy: self.policy.clone(),
-            normalizer: self.normalizers.clone(),
-            training: TrainingState {
-                weights: String::new(),
-                config: self.train.clone(),
-                loss,
-                ema_updates: self.ema.optimization_step(),
-                optimizer_steps: self.optim.steps(),
-                dataset: self.run.dataset.clone(),
-                dataset_frames: self.run.dataset_frames,
-                train_episodes: self.train_episodes.clone(),
-                init: self.init.clone(),
-            },
-            git_revision: self.run.git_revision.clone(),
-            created_unix_s: unix_now(),
-        };
-        let policy_weights = self.ema.model().to_tensors(UNET_PREFIX);
-        let mut train_weights = self.model.to_tensors(UNET_PREFIX);
-        train_weights.extend(self.optim.to_tensors(OPTIMIZER_PREFIX));
-        let keep = self.train.keep_checkpoints;
-        self.run
-            .save(sidecar, [&policy_weights, &train_weights], keep)
+        self.learner.save(
+            &mut self.run,
+            &self.policy,
+            &self.normalizers,
+            &self.train,
+            loss,
+            &self.train_episodes,
+            self.init.as_deref(),
+        )
     }
 
     /// AdamW at the cosine schedule's rate for update `s`, then the EMA.
     fn update(&mut self, s: u64, loss: Tensor<1>) {
-        let lr = self.train.lr_at(s);
-        let grads = loss.backward();
-        self.model = self.optim.step(self.model.clone(), &grads, lr);
-        self.ema.step(&self.model);
+        self.learner.update(loss, self.train.lr_at(s));
         self.run.step = s + 1;
     }
 
@@ -371,7 +451,7 @@ impl Trainable for Trainer {
             loss,
             lr: self.train.lr_at(s),
             samples_per_s,
-            ema_decay: self.ema.decay(),
+            ema_decay: self.learner.ema.decay(),
         }
     }
 }
