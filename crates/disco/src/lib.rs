@@ -7,6 +7,7 @@ pub mod bench;
 pub mod dynamics;
 pub mod eval;
 pub mod guidance;
+pub mod noise_matching;
 pub mod output;
 pub mod pipeline;
 pub mod play_data;

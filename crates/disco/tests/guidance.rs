@@ -695,3 +695,118 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
     let base = DiffusionPolicy::load(&f.policy_run).unwrap();
     assert_eq!(student.config(), base.config());
 }
+
+#[test]
+fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resumes_exactly() {
+    use disco::noise_matching::{run_match_noise, MatchNoiseArgs, SPEC_FILE};
+    use disco::policy::cli::{run_distill, DistillArgs, ScheduleArgs};
+    use disco::policy::Preset;
+
+    let f = fixture();
+    let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
+    let task: Task = examples
+        .labels
+        .iter()
+        .find_map(|l| l.label.parse().ok())
+        .expect("a goal label that is a task");
+    let args = |out: &str, rounds: u64, scale: f32| MatchNoiseArgs {
+        policy: Some(f.policy_run.clone()),
+        task: Some(task),
+        out: f.tmp.path().join(out),
+        rounds: Some(rounds),
+        episodes_per_round: 2,
+        updates_per_round: 2,
+        horizon: 16,
+        parallel_envs: 2,
+        batch_size: 4,
+        lr: 1e-3,
+        seed: 3,
+        resume: false,
+        guide: GuideArgs {
+            guide: Some(f.dynamics_run.clone()),
+            examples: Some(f.data_dir.clone()),
+            scale: Some(scale),
+            ..GuideArgs::default()
+        },
+    };
+    let lines = |out: &str| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(f.tmp.path().join(out).join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+
+    // With no guidance the teacher's ε' is the base's own ε, and the student starts as the
+    // base: round 0 (whose first update has learning rate 0 in the warmup) matches it exactly
+    // up to rounding. With guidance the targets differ by √(1 − ᾱ_t)·scale·∇G.
+    run_match_noise(&args("unguided", 1, 0.0)).unwrap();
+    let unguided = lines("unguided");
+    assert_eq!(unguided.len(), 1);
+    assert!(unguided[0]["loss"].as_f64().unwrap() < 1e-9, "{unguided:?}");
+    // Two environments, two 8-action chunks each in 16 steps, ten DDIM steps per chunk.
+    assert_eq!(unguided[0]["round_visits"].as_u64(), Some(40));
+
+    run_match_noise(&args("whole", 2, 50.0)).unwrap();
+    let whole = lines("whole");
+    assert_eq!(whole.len(), 2);
+    assert!(whole[0]["loss"].as_f64().unwrap() > 1e-6, "{whole:?}");
+    assert!(whole[0]["round_guidance_rms"].as_f64().unwrap() > 0.0);
+    assert_eq!(
+        whole
+            .iter()
+            .map(|l| l["round"].as_u64().unwrap())
+            .collect::<Vec<_>>(),
+        [0, 1]
+    );
+
+    // One round, then resumed to two: the same weights as the uninterrupted run.
+    run_match_noise(&args("resumed", 1, 50.0)).unwrap();
+    let err = run_match_noise(&args("resumed", 1, 50.0))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("already has checkpoints") || err.contains("resume"),
+        "{err}"
+    );
+    run_match_noise(&MatchNoiseArgs {
+        policy: None,
+        task: None,
+        resume: true,
+        guide: GuideArgs::default(),
+        ..args("resumed", 2, 50.0)
+    })
+    .unwrap();
+    let final_weights = |out: &str| {
+        let dir = f.tmp.path().join(out).join("checkpoints");
+        disco_nn::TensorMap::read(dir.join("step-00000004.safetensors")).unwrap()
+    };
+    assert!(final_weights("whole") == final_weights("resumed"));
+    let learned = |lines: Vec<serde_json::Value>| -> Vec<(u64, f64, u64)> {
+        lines
+            .iter()
+            .map(|l| {
+                let u = |k: &str| l[k].as_u64().unwrap();
+                (u("step"), l["loss"].as_f64().unwrap(), u("round_visits"))
+            })
+            .collect()
+    };
+    assert_eq!(learned(lines("resumed")), learned(whole));
+    assert!(f.tmp.path().join("resumed").join(SPEC_FILE).exists());
+
+    // It is a policy run for evaluation, but BC does not resume it.
+    let student = DiffusionPolicy::load(f.tmp.path().join("whole")).unwrap();
+    assert_eq!(student.step(), 4);
+    let err = run_distill(DistillArgs {
+        data: vec![f.data_dir.clone()],
+        out: f.tmp.path().join("whole"),
+        init: None,
+        preset: Preset::Cpu,
+        n_obs_steps: 2,
+        resume: true,
+        schedule: ScheduleArgs::default(),
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("noise-matching run"), "{err}");
+}

@@ -220,6 +220,15 @@ impl SweepActor {
         }
     }
 
+    /// The guided actor itself (None when unguided), for callers that drive the policy and
+    /// its guide directly rather than through rollouts of the steered policy.
+    pub fn into_guided(self) -> Option<GuidedActor> {
+        match self.actor {
+            Actor::Guided(a) => Some(*a),
+            Actor::Plain(_) => None,
+        }
+    }
+
     pub fn chunk_policy(&mut self) -> &mut dyn ChunkPolicy {
         match &mut self.actor {
             Actor::Plain(a) => a.as_mut(),

@@ -73,18 +73,28 @@ impl ChunkPolicy for GuidedActor {
         rngs: &mut [&mut ChaCha8Rng],
         out: &mut Vec<[f32; ACTION_DIM]>,
     ) -> Result<()> {
-        let h = self.obs_horizon();
-        let (mut proprio, mut scene) = (Vec::new(), Vec::new());
-        for history in obs.chunks_exact(h) {
-            let now = &history[h - 1];
-            proprio.extend_from_slice(&now[..PROPRIO_DIM]);
-            scene.extend_from_slice(&now[PROPRIO_DIM..]);
-        }
-        self.guide.set_states(&proprio, &scene)?;
+        let horizon = self.obs_horizon();
+        set_newest_states(&mut self.guide, obs, horizon)?;
         let chunks = self
             .policy
             .sample_chunks_guided(obs.as_flattened(), rngs, &mut self.guide);
         push_executed(&chunks, self.executed_steps, out);
         Ok(())
     }
+}
+
+/// Hands `guide` the newest frame of each of the batch's `horizon`-frame histories `obs`:
+/// the states `s_t` the dynamics model predicts from.
+pub(crate) fn set_newest_states(
+    guide: &mut DynaGuide,
+    obs: &[ObsFrame],
+    horizon: usize,
+) -> Result<()> {
+    let (mut proprio, mut scene) = (Vec::new(), Vec::new());
+    for history in obs.chunks_exact(horizon) {
+        let now = &history[horizon - 1];
+        proprio.extend_from_slice(&now[..PROPRIO_DIM]);
+        scene.extend_from_slice(&now[PROPRIO_DIM..]);
+    }
+    guide.set_states(&proprio, &scene)
 }

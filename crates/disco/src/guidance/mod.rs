@@ -26,6 +26,7 @@ mod dynaguide;
 mod score;
 mod targets;
 
+pub(crate) use actor::set_newest_states;
 pub use actor::{GuidedActor, GUIDED_EXECUTED_STEPS};
 pub use config::DynaGuideConfig;
 pub use dynaguide::{DynaGuide, GuidanceStats};
