@@ -47,13 +47,13 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
         .expect("a finished teacher");
     assert_eq!((teacher.collected, teacher.kept), (3, 2));
     assert!(teacher.rollouts.guidance.is_some());
-    // Base, base + DynaGuide and the student, under both early-stop rules, one seed.
+    // Base, base + DynaGuide and both students, under both early-stop rules, one seed.
     let labels: Vec<(String, String)> = report
         .rows
         .iter()
         .map(|r| (r.label.clone(), r.early_stop.clone()))
         .collect();
-    for label in ["base", "base+dynaguide", "student"] {
+    for label in ["base", "base+dynaguide", "student", "student-nm"] {
         for rule in ["first-motion", "none"] {
             assert!(
                 labels.contains(&(label.to_string(), rule.to_string())),
@@ -72,6 +72,11 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     assert!(student
         .policy
         .starts_with(out.join("student/drawer_open/seed0")));
+    let matched = EvalCell::read(
+        &out.join("eval/student-nm/drawer_open_seed0/drawer_open__none__seed1000.json"),
+    )
+    .unwrap();
+    assert!(matched.guidance.is_none() && matched.policy_step == 2);
     assert!(report.markdown.exists());
 
     // A rerun finds everything done and writes nothing but the report.

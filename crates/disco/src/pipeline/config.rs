@@ -24,6 +24,9 @@ pub struct PipelineConfig {
     pub dynamics: DynamicsStage,
     pub teacher: TeacherStage,
     pub student: StudentStage,
+    /// On-policy noise-matching students beside the BC ones (absent: none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise_matching: Option<NoiseMatchingStage>,
     pub eval: EvalStage,
 }
 
@@ -97,6 +100,32 @@ pub struct StudentStage {
     pub checkpoint_every: u64,
 }
 
+/// The research's Phase 1.1 (`disco match-noise`), one student per task and seed, from the
+/// base, labelled by the teacher's DynaGuide settings (with M = 1: one ε' per visited state).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NoiseMatchingStage {
+    pub rounds: u64,
+    pub episodes_per_round: u64,
+    pub updates_per_round: u64,
+    pub batch_size: usize,
+    pub lr: f64,
+}
+
+impl Default for NoiseMatchingStage {
+    /// As many updates of the same size as the BC student's 1,500, over 6 rounds of 50
+    /// student rollouts.
+    fn default() -> Self {
+        NoiseMatchingStage {
+            rounds: 6,
+            episodes_per_round: 50,
+            updates_per_round: 250,
+            batch_size: 64,
+            lr: 1e-4,
+        }
+    }
+}
+
 /// Evaluation of base, base + DynaGuide and students (`disco eval`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -123,6 +152,7 @@ impl Default for PipelineConfig {
             dynamics: DynamicsStage::default(),
             teacher: TeacherStage::default(),
             student: StudentStage::default(),
+            noise_matching: None,
             eval: EvalStage::default(),
         }
     }
@@ -250,12 +280,19 @@ impl PipelineConfig {
         toml::to_string_pretty(self).expect("a configuration serializes")
     }
 
-    /// Whether this configuration is `earlier` with tasks or seeds added: every stage's
-    /// settings equal, every earlier task and seed still there.
+    /// Whether this configuration is `earlier` with tasks, seeds or the noise-matching
+    /// students added: every other stage's settings equal, every earlier task and seed still
+    /// there.
     pub fn extends(&self, earlier: &PipelineConfig) -> bool {
+        let added_noise_matching = earlier.noise_matching.is_none();
         let same_stages = PipelineConfig {
             tasks: earlier.tasks.clone(),
             seeds: earlier.seeds.clone(),
+            noise_matching: if added_noise_matching {
+                None
+            } else {
+                self.noise_matching.clone()
+            },
             ..self.clone()
         } == *earlier;
         same_stages
@@ -289,6 +326,16 @@ impl PipelineConfig {
             ("student.steps", self.student.steps),
             ("eval.episodes", self.eval.episodes),
         ];
+        let nm = self.noise_matching.as_ref();
+        let sizes = sizes.into_iter().chain(nm.into_iter().flat_map(|n| {
+            [
+                ("noise_matching.rounds", n.rounds),
+                ("noise_matching.episodes_per_round", n.episodes_per_round),
+                ("noise_matching.updates_per_round", n.updates_per_round),
+                ("noise_matching.batch_size", n.batch_size as u64),
+            ]
+        }));
+        let sizes: Vec<(&str, u64)> = sizes.collect();
         if let Some((name, _)) = sizes.iter().find(|(_, v)| *v == 0) {
             bail!("`{name}` must be at least 1");
         }
@@ -338,6 +385,16 @@ mod tests {
         let mut other = more.clone();
         other.base.steps += 1;
         assert!(!other.extends(&base), "another base is another pipeline");
+        let mut matched = more.clone();
+        matched.noise_matching = Some(NoiseMatchingStage::default());
+        assert!(
+            matched.extends(&base),
+            "noise-matching students may be added"
+        );
+        let mut changed = matched.clone();
+        changed.noise_matching.as_mut().unwrap().rounds += 1;
+        assert!(!changed.extends(&matched), "but not changed once there");
+        assert!(!more.extends(&matched), "nor dropped");
     }
 
     #[test]
@@ -360,6 +417,7 @@ mod tests {
             ("[teacher]\nearly_stop = \"sometimes\"\n", "sometimes"),
             ("[teacher]\nselect = \"best\"\n", "best"),
             ("[student]\nsteps = 0\n", "student.steps"),
+            ("[noise_matching]\nrounds = 0\n", "noise_matching.rounds"),
             ("seeds = []\n", "seeds"),
         ] {
             let p = write("bad.toml", text);

@@ -16,7 +16,8 @@
 //! base/  dynamics/              training runs
 //! teacher/TASK/seedS/           teacher datasets (meta/disco_teacher.json: what was kept)
 //! student/TASK/seedS/           student runs
-//! eval/base/ eval/dynaguide/ eval/student/TASK_seedS/   evaluation cells
+//! student-nm/TASK/seedS/        noise-matching student runs ([noise_matching] only)
+//! eval/base/ eval/dynaguide/ eval/student/TASK_seedS/ eval/student-nm/TASK_seedS/   cells
 //! report/                       report.md + charts (mean ± std over seeds, a dot per seed)
 //! ```
 
@@ -29,17 +30,21 @@ use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task};
 
 pub use config::{
-    BaseStage, DynamicsStage, EvalStage, PipelineConfig, PlayStage, Resolved, StudentStage,
-    TeacherStage,
+    BaseStage, DynamicsStage, EvalStage, NoiseMatchingStage, PipelineConfig, PlayStage, Resolved,
+    StudentStage, TeacherStage,
 };
 
 use crate::dynamics::TrainDynamicsArgs;
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
+use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
 use crate::play_data::{write_play_dataset, PlayArgs};
 use crate::policy::cli::{run_distill, run_train_policy, DistillArgs, TrainPolicyArgs};
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
 use crate::training::{checkpoint, ScheduleArgs};
+
+/// What reports and the layout call the noise-matching students.
+pub const NOISE_MATCHING_LABEL: &str = "student-nm";
 
 /// The configuration file a pipeline directory keeps.
 pub const CONFIG_FILE: &str = "pipeline.toml";
@@ -86,6 +91,12 @@ impl Layout {
             .join(task.name())
             .join(format!("seed{seed}"))
     }
+    fn noise_matching(&self, task: Task, seed: u64) -> PathBuf {
+        self.root
+            .join(NOISE_MATCHING_LABEL)
+            .join(task.name())
+            .join(format!("seed{seed}"))
+    }
     fn eval(&self, what: &str) -> PathBuf {
         self.root.join("eval").join(what)
     }
@@ -118,6 +129,9 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
             stage(&format!("teacher and student: {} seed {seed}", task.name()));
             teacher(&config, &resolved, &layout, task, seed)?;
             student(&config, &layout, task, seed)?;
+            if let Some(stage) = &config.noise_matching {
+                noise_matching(stage, &config, &layout, task, seed)?;
+            }
         }
     }
     stage("evaluation");
@@ -127,7 +141,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
         inputs: vec![layout.root.join("eval")],
         out: layout.root.join("report"),
         title: Some("DiSCo pipeline".into()),
-        headline: headline(&resolved),
+        headline: headline(&config, &resolved),
     })?;
     println!("report: {}", report.markdown.display());
     Ok(Some(report))
@@ -136,7 +150,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
 /// The research's Table 1 layout: base and base + DynaGuide as strict (full episodes) and
 /// target-first motion (first-motion stop), the student's strict success; columns for rules
 /// the configuration does not evaluate are left out.
-fn headline(resolved: &Resolved) -> Vec<HeadlineColumn> {
+fn headline(config: &PipelineConfig, resolved: &Resolved) -> Vec<HeadlineColumn> {
     let (none, first) = (EarlyStop::None.name(), EarlyStop::FirstMotion.name());
     let mut columns = Vec::new();
     for label in ["base", "base+dynaguide"] {
@@ -144,6 +158,13 @@ fn headline(resolved: &Resolved) -> Vec<HeadlineColumn> {
         columns.push(HeadlineColumn::new(label, first, Metric::TargetFirst));
     }
     columns.push(HeadlineColumn::new("student", none, Metric::Strict));
+    if config.noise_matching.is_some() {
+        columns.push(HeadlineColumn::new(
+            NOISE_MATCHING_LABEL,
+            none,
+            Metric::Strict,
+        ));
+    }
     let evaluated: Vec<&str> = resolved.eval_early_stop.iter().map(|r| r.name()).collect();
     columns.retain(|c| evaluated.contains(&c.early_stop.as_str()));
     columns
@@ -375,6 +396,44 @@ fn student(config: &PipelineConfig, layout: &Layout, task: Task, seed: u64) -> R
     })
 }
 
+/// The noise-matching student of `task` and `seed`: the base as student, labelled by the
+/// teacher's DynaGuide (its scale, α and negatives; M = 1, one ε' per visited state).
+fn noise_matching(
+    stage: &NoiseMatchingStage,
+    config: &PipelineConfig,
+    layout: &Layout,
+    task: Task,
+    seed: u64,
+) -> Result<()> {
+    let run = layout.noise_matching(task, seed);
+    let Some(resume) = pending(&run, stage.rounds * stage.updates_per_round) else {
+        return Ok(());
+    };
+    run_match_noise(&MatchNoiseArgs {
+        policy: (!resume).then(|| layout.base()),
+        task: Some(task),
+        out: run,
+        rounds: Some(stage.rounds),
+        episodes_per_round: stage.episodes_per_round,
+        updates_per_round: stage.updates_per_round,
+        horizon: config.eval.horizon,
+        parallel_envs: config.eval.parallel_envs,
+        batch_size: stage.batch_size,
+        lr: stage.lr,
+        seed,
+        resume,
+        guide: if resume {
+            GuideArgs::default()
+        } else {
+            GuideArgs {
+                repeats: Some(1),
+                ..guide(config, layout)
+            }
+        },
+    })?;
+    Ok(())
+}
+
 /// Base and base + DynaGuide on every task, each student on its own task, over the seeds
 /// (offset from the teachers' so no policy is judged on the resets its teacher saw).
 fn evaluate(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Result<()> {
@@ -419,6 +478,18 @@ fn evaluate(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Re
                 "student",
                 layout.eval(&format!("student/{}_seed{seed}", task.name())),
             ))?;
+            if config.noise_matching.is_some() {
+                run_eval(&cells(
+                    layout.noise_matching(task, seed),
+                    vec![task],
+                    vec![eval_seed],
+                    NOISE_MATCHING_LABEL,
+                    layout.eval(&format!(
+                        "{NOISE_MATCHING_LABEL}/{}_seed{seed}",
+                        task.name()
+                    )),
+                ))?;
+            }
         }
     }
     Ok(())
