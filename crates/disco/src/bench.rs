@@ -11,8 +11,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use disco_sim::{EarlyStop, Task, ACTION_DIM};
+use disco_sim::{rng_for, sample_reset, EarlyStop, PlayTable, Task, ACTION_DIM};
 
+use crate::dynamics::TrainedDynamics;
+use crate::eval::GuideArgs;
+use crate::guidance::{
+    load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor,
+};
 use crate::policy::{epsilon_mse, AdamW, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
 
@@ -288,4 +293,390 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Arguments of `disco bench guidance`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct GuidanceBenchArgs {
+    /// Policy run directory (its newest checkpoint) or checkpoint sidecar.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Dynamics run directory (its newest checkpoint) or checkpoint sidecar.
+    #[arg(long)]
+    pub guide: PathBuf,
+    /// Goal examples: a play dataset directory (its goal_examples.json) or such a file.
+    #[arg(long)]
+    pub examples: PathBuf,
+    /// The task steered towards (its goal examples, the reference's preset scale and α).
+    #[arg(long, default_value = "door_left")]
+    pub task: Task,
+    /// Batch sizes (environments per policy call).
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 50])]
+    pub batch: Vec<usize>,
+    /// DDIM updates per timestep M of the guided chunks.
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 4])]
+    pub repeats: Vec<usize>,
+    /// The other articulated behaviours' goals as negative targets (as the quick pipeline's
+    /// teacher).
+    #[arg(long)]
+    pub other_negatives: bool,
+    /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
+    #[arg(long, default_value_t = 5)]
+    pub timing_repeats: usize,
+    /// Seed of the reset states the batch starts from.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl GuidanceBenchArgs {
+    /// Rejects empty or zero batch sizes and repeat counts before anything is loaded.
+    pub fn validate(&self) -> Result<()> {
+        if self.batch.is_empty() || self.batch.contains(&0) {
+            bail!("--batch sizes must be at least 1");
+        }
+        if self.repeats.is_empty() || self.repeats.contains(&0) {
+            bail!("--repeats (M) must be at least 1");
+        }
+        if self.timing_repeats == 0 {
+            bail!("--timing-repeats must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// One batch size's timings (median, min) of `disco bench guidance`.
+struct GuidanceTimes {
+    batch: usize,
+    unguided: (Duration, Duration),
+    /// Per M: the guided chunk.
+    guided: Vec<(usize, (Duration, Duration))>,
+    unet: (Duration, Duration),
+    dyn_forward: (Duration, Duration),
+    dyn_forward_backward: (Duration, Duration),
+}
+
+/// Runs `disco bench guidance`: DynaGuide's latency per action chunk against the unguided
+/// sampler, and the guided chunk's parts (U-Net, dynamics forward, backward), each timed on
+/// its own at the same batch.
+pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
+    args.validate()?;
+    let policy = DiffusionPolicy::load(&args.policy)?;
+    let dynamics = TrainedDynamics::load(&args.guide)?;
+    let (examples, dataset, _) = load_goal_examples(&args.examples)?;
+    let guide_args = GuideArgs {
+        guide: Some(args.guide.clone()),
+        examples: Some(args.examples.clone()),
+        other_negatives: args.other_negatives,
+        ..GuideArgs::default()
+    };
+    let negatives = if args.other_negatives {
+        other_behaviours(args.task, &examples)
+    } else {
+        Vec::new()
+    };
+    let targets = GoalTargets::from_examples(
+        &dynamics,
+        &dataset,
+        &examples,
+        args.task.name(),
+        &negatives,
+        guide_args.max_examples,
+    )?;
+    let config = guide_args.config(args.task);
+    let dyn_step = dynamics.step();
+    let dyn_cfg = dynamics.config().clone();
+    let guide = DynaGuide::new(dynamics, &policy.normalizers().action, targets, config)?;
+    let mut actor = GuidedActor::new(policy, guide)?;
+
+    let c = actor.policy.config().clone();
+    println!("machine: {}", machine());
+    println!(
+        "policy: {} (step {}), down_dims {:?}, {} obs frames, DDIM-{}",
+        args.policy.display(),
+        actor.policy.step(),
+        c.unet.down_dims,
+        c.n_obs_steps,
+        c.num_inference_steps
+    );
+    println!(
+        "guide: {} (step {dyn_step}), width {}, {} layers, {} heads, feed-forward {}; task {}, {} positive and {} negative targets, scale {}, α {}",
+        args.guide.display(),
+        dyn_cfg.width,
+        dyn_cfg.layers,
+        dyn_cfg.heads,
+        dyn_cfg.feed_forward,
+        args.task,
+        actor.guide.targets().num_positives(),
+        actor.guide.targets().num_negatives(),
+        config.scale,
+        config.alpha
+    );
+    println!(
+        "median (min) of {} timed calls after one warm-up; states: {} resets (seed {})",
+        args.timing_repeats, args.task, args.seed
+    );
+
+    let mut all = Vec::new();
+    for &batch in &args.batch {
+        all.push(time_guidance(&mut actor, args, batch)?);
+    }
+    let steps = c.num_inference_steps;
+    print!("{}", guidance_tables(&all, steps));
+    Ok(())
+}
+
+/// `batch` observation histories and current states from seeded resets of `task`: the
+/// rollout engine's first call of an episode (the history is the reset frame repeated).
+fn reset_batch(task: Task, seed: u64, batch: usize, n_obs_steps: usize) -> States {
+    let mut states = States::default();
+    for i in 0..batch as u64 {
+        let env = PlayTable::new(&sample_reset(Some(task), &mut rng_for(seed, i)));
+        let (proprio, scene) = (env.proprio().0, env.scene_obs().0);
+        for _ in 0..n_obs_steps {
+            states.obs.extend_from_slice(&proprio);
+            states.obs.extend_from_slice(&scene);
+        }
+        states.proprio.extend_from_slice(&proprio);
+        states.scene.extend_from_slice(&scene);
+    }
+    states
+}
+
+#[derive(Default)]
+struct States {
+    /// `[B, n_obs_steps, obs_dim]`.
+    obs: Vec<f32>,
+    proprio: Vec<f32>,
+    scene: Vec<f32>,
+}
+
+/// Fresh per-row noise generators, the same for every timed call.
+fn batch_rngs(batch: usize) -> Vec<ChaCha8Rng> {
+    (0..batch as u64).map(ChaCha8Rng::seed_from_u64).collect()
+}
+
+fn time_guidance(
+    actor: &mut GuidedActor,
+    args: &GuidanceBenchArgs,
+    batch: usize,
+) -> Result<GuidanceTimes> {
+    let n = args.timing_repeats;
+    let c = actor.policy.config().clone();
+    let states = reset_batch(args.task, args.seed, batch, c.n_obs_steps);
+    actor.guide.set_states(&states.proprio, &states.scene)?;
+
+    let policy = &actor.policy;
+    let unguided = time_median(n, || {
+        let mut rngs = batch_rngs(batch);
+        let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+        let chunks = policy.sample_chunks(&states.obs, &mut refs);
+        assert!(chunks.values().iter().all(|v| v.is_finite()));
+    });
+
+    let targets = actor.guide.targets().clone();
+    let preset = *actor.guide.config();
+    let mut guided = Vec::new();
+    for &m in &args.repeats {
+        let config = DynaGuideConfig {
+            repeats: m,
+            ..preset
+        };
+        actor.guide.retarget(targets.clone(), config)?;
+        let (policy, guide) = (&actor.policy, &mut actor.guide);
+        let t = time_median(n, || {
+            let mut rngs = batch_rngs(batch);
+            let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+            let chunks = policy.sample_chunks_guided(&states.obs, &mut refs, guide);
+            assert!(chunks.values().iter().all(|v| v.is_finite()));
+        });
+        guided.push((m, t));
+    }
+    actor.guide.retarget(targets, preset)?;
+
+    // The parts of one guided denoising call, at a standard normal chunk (the first DDIM
+    // step's input) and the middle train timestep (the cost depends on neither).
+    let (policy, guide) = (&actor.policy, &actor.guide);
+    let device = policy.device();
+    let shape = [batch, c.horizon, c.action_dim()];
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+    let noise: Vec<f32> = (0..shape.iter().product::<usize>())
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect();
+    let x = Tensor::<3>::from_data(TensorData::new(noise, shape), device);
+    let mut cond = states.obs.clone();
+    policy.normalizers().obs.normalize_in_place(&mut cond);
+    let row = c.n_obs_steps * c.obs_dim();
+    let cond = Tensor::<2>::from_data(TensorData::new(cond, [batch, row]), device);
+    let t = c.ddim.num_train_timesteps / 2;
+    let timestep = Tensor::<1>::from_data(TensorData::new(vec![t as f32], [1]), device);
+    let unet = time_median(n, || {
+        let eps = policy
+            .unet()
+            .forward(x.clone(), timestep.clone(), Some(cond.clone()));
+        std::hint::black_box(eps.into_data());
+    });
+
+    // The forward half of `DynaGuide::score_and_gradient`: the chunk on the tape, through the
+    // action map and the model, then the score.
+    let tape = Device::flex().autodiff();
+    let dynamics = guide.dynamics();
+    let (proprio, scene) = dynamics.state_tensors(&states.proprio, &states.scene, &tape)?;
+    let alpha = guide.config().alpha;
+    let dyn_forward = time_median(n, || {
+        let chunk = Tensor::<3>::from_data(x.clone().into_data(), &tape).require_grad();
+        let z_hat = dynamics.model().forward(
+            scene.clone(),
+            proprio.clone(),
+            guide.action_map().apply(chunk),
+        );
+        let g = guide.targets().score_tensor(z_hat, alpha);
+        std::hint::black_box(g.into_data());
+    });
+    let dyn_forward_backward = time_median(n, || {
+        let (scores, grad) = guide.score_and_gradient(&x);
+        std::hint::black_box((scores, grad.into_data()));
+    });
+    Ok(GuidanceTimes {
+        batch,
+        unguided,
+        guided,
+        unet,
+        dyn_forward,
+        dyn_forward_backward,
+    })
+}
+
+/// The three markdown tables of `disco bench guidance`: latency per chunk, the parts per
+/// call, and the guided chunk's time split into those parts (`steps` DDIM steps).
+fn guidance_tables(all: &[GuidanceTimes], steps: usize) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "\nLatency per action chunk\n");
+    let _ = writeln!(
+        s,
+        "| batch | sampler | U-Net calls | dynamics fwd+bwd | median | min | per sample | × unguided |"
+    );
+    let _ = writeln!(
+        s,
+        "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"
+    );
+    for r in all {
+        let base = ms(r.unguided.0);
+        let mut row = |what: String, calls: usize, dyn_calls: usize, t: (Duration, Duration)| {
+            let _ = writeln!(
+                s,
+                "| {} | {what} | {calls} | {dyn_calls} | {:.1} ms | {:.1} ms | {:.2} ms | {:.2}× |",
+                r.batch,
+                ms(t.0),
+                ms(t.1),
+                ms(t.0) / r.batch as f64,
+                ms(t.0) / base
+            );
+        };
+        row(format!("unguided DDIM-{steps}"), steps, 0, r.unguided);
+        for &(m, t) in &r.guided {
+            row(format!("DynaGuide M = {m}"), steps * m, steps * m, t);
+        }
+    }
+    let _ = writeln!(s, "\nOne guided denoising call's parts, per call\n");
+    let _ = writeln!(s, "| batch | part | median | min |");
+    let _ = writeln!(s, "| ---: | --- | ---: | ---: |");
+    for r in all {
+        let backward = ms(r.dyn_forward_backward.0) - ms(r.dyn_forward.0);
+        let _ = writeln!(
+            s,
+            "| {} | U-Net ε forward (no tape) | {:.2} ms | {:.2} ms |",
+            r.batch,
+            ms(r.unet.0),
+            ms(r.unet.1)
+        );
+        let _ = writeln!(
+            s,
+            "| {} | dynamics forward + score (tape) | {:.2} ms | {:.2} ms |",
+            r.batch,
+            ms(r.dyn_forward.0),
+            ms(r.dyn_forward.1)
+        );
+        let _ = writeln!(
+            s,
+            "| {} | dynamics forward + backward | {:.2} ms | {:.2} ms |",
+            r.batch,
+            ms(r.dyn_forward_backward.0),
+            ms(r.dyn_forward_backward.1)
+        );
+        let _ = writeln!(
+            s,
+            "| {} | backward (difference of medians) | {backward:.2} ms | |",
+            r.batch
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nWhere a chunk's time goes: calls × median per call, and the share of the chunk's median (other = the rest: DDIM updates, noise, guidance scaling, copies)\n"
+    );
+    let _ = writeln!(
+        s,
+        "| batch | sampler | chunk | U-Net | dynamics forward | dynamics backward | other |"
+    );
+    let _ = writeln!(s, "| ---: | --- | ---: | ---: | ---: | ---: | ---: |");
+    for r in all {
+        let (u, f) = (ms(r.unet.0), ms(r.dyn_forward.0));
+        let b = ms(r.dyn_forward_backward.0) - f;
+        let mut row = |what: String, chunk: f64, calls: usize, guided: bool| {
+            let k = calls as f64;
+            let (fk, bk) = if guided { (f * k, b * k) } else { (0.0, 0.0) };
+            let other = chunk - u * k - fk - bk;
+            let cell = |v: f64| format!("{v:.1} ms ({:.0} %)", 100.0 * v / chunk);
+            let _ = writeln!(
+                s,
+                "| {} | {what} | {chunk:.1} ms | {} | {} | {} | {} |",
+                r.batch,
+                cell(u * k),
+                cell(fk),
+                cell(bk),
+                cell(other)
+            );
+        };
+        row(
+            format!("unguided DDIM-{steps}"),
+            ms(r.unguided.0),
+            steps,
+            false,
+        );
+        for &(m, t) in &r.guided {
+            row(format!("DynaGuide M = {m}"), ms(t.0), steps * m, true);
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: GuidanceBenchArgs,
+    }
+
+    fn parse(extra: &[&str]) -> GuidanceBenchArgs {
+        let base = ["bench", "--policy", "p", "--guide", "g", "--examples", "e"];
+        Cli::try_parse_from(base.iter().chain(extra)).unwrap().args
+    }
+
+    #[test]
+    fn guidance_bench_arguments_parse_and_reject_zero_batches() {
+        let a = parse(&[]);
+        assert_eq!((&a.batch[..], &a.repeats[..]), (&[1, 50][..], &[1, 4][..]));
+        assert_eq!((a.task, a.timing_repeats), (Task::DoorLeft, 5));
+        let a = parse(&["--batch", "2,8", "--repeats", "4", "--task", "drawer_open"]);
+        assert_eq!((&a.batch[..], &a.repeats[..]), (&[2, 8][..], &[4][..]));
+        assert!(a.validate().is_ok());
+        let err = parse(&["--batch", "1,0"]).validate().unwrap_err();
+        assert!(err.to_string().contains("--batch"), "{err}");
+        let err = parse(&["--repeats", "0"]).validate().unwrap_err();
+        assert!(err.to_string().contains("--repeats"), "{err}");
+    }
 }

@@ -120,6 +120,9 @@ enum BenchCommand {
     Policy(disco::bench::PolicyBenchArgs),
     /// Rollout throughput for 1, 8, 50 parallel environments; policy vs physics time.
     Rollouts(disco::bench::RolloutBenchArgs),
+    /// DynaGuide's latency per action chunk (M = 1, 4) against the unguided sampler, and the
+    /// guided chunk's parts: U-Net, dynamics forward, backward.
+    Guidance(disco::bench::GuidanceBenchArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -224,6 +227,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench {
             what: BenchCommand::Rollouts(args),
         } => disco::bench::run_rollout_bench(&args)?,
+        Command::Bench {
+            what: BenchCommand::Guidance(args),
+        } => disco::bench::run_guidance_bench(&args)?,
         Command::Render {
             reset_seed,
             task,
