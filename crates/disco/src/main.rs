@@ -70,6 +70,9 @@ enum Command {
     /// Train a student policy on teacher data (diffusion BC; several datasets are merged),
     /// from the base policy (--init) or from scratch.
     Distill(disco::policy::cli::DistillArgs),
+    /// On-policy noise matching (Phase 1.1): the student (from the base) acts, and the
+    /// DynaGuide teacher's ε' at every noisy chunk its sampler visits is its regression target.
+    MatchNoise(disco::noise_matching::MatchNoiseArgs),
     /// DynaGuide as a teacher: full-episode guided rollouts of one task, the completion-quality
     /// ones kept as a dataset for the student.
     Collect(disco::teacher::CollectArgs),
@@ -208,6 +211,10 @@ fn run(cli: Cli) -> Result<()> {
             disco::pipeline::run_pipeline(&args)?;
         }
         Command::Distill(args) => disco::policy::cli::run_distill(args)?,
+        Command::MatchNoise(args) => {
+            let checkpoint = disco::noise_matching::run_match_noise(&args)?;
+            println!("student: {}", checkpoint.display());
+        }
         Command::Collect(args) => {
             disco::teacher::run_collect(&args)?;
         }

@@ -222,7 +222,7 @@ impl DiffusionPolicy {
         &self,
         obs: &[f32],
         rngs: &mut [&mut R],
-        visit: &mut dyn FnMut(&Tensor<3>, usize, &Tensor<2>),
+        visit: &mut DenoisingVisitor<'_>,
     ) -> ActionChunks {
         let steps = Denoising {
             guidance: None,
@@ -336,5 +336,8 @@ impl DiffusionPolicy {
 #[derive(Default)]
 struct Denoising<'a> {
     guidance: Option<&'a mut dyn Guidance>,
-    visit: Option<&'a mut dyn FnMut(&Tensor<3>, usize, &Tensor<2>)>,
+    visit: Option<&'a mut DenoisingVisitor<'a>>,
 }
+
+/// Called with `(x, t, cond)` before each denoising step ([`DiffusionPolicy::sample_chunks_visited`]).
+pub type DenoisingVisitor<'a> = dyn FnMut(&Tensor<3>, usize, &Tensor<2>) + 'a;
