@@ -583,27 +583,19 @@ fn guidance_tables(all: &[GuidanceTimes], steps: usize) -> String {
     let _ = writeln!(s, "| ---: | --- | ---: | ---: |");
     for r in all {
         let backward = ms(r.dyn_forward_backward.0) - ms(r.dyn_forward.0);
-        let _ = writeln!(
-            s,
-            "| {} | U-Net ε forward (no tape) | {:.2} ms | {:.2} ms |",
-            r.batch,
-            ms(r.unet.0),
-            ms(r.unet.1)
-        );
-        let _ = writeln!(
-            s,
-            "| {} | dynamics forward + score (tape) | {:.2} ms | {:.2} ms |",
-            r.batch,
-            ms(r.dyn_forward.0),
-            ms(r.dyn_forward.1)
-        );
-        let _ = writeln!(
-            s,
-            "| {} | dynamics forward + backward | {:.2} ms | {:.2} ms |",
-            r.batch,
-            ms(r.dyn_forward_backward.0),
-            ms(r.dyn_forward_backward.1)
-        );
+        for (part, (median, min)) in [
+            ("U-Net ε forward (no tape)", r.unet),
+            ("dynamics forward + score (tape)", r.dyn_forward),
+            ("dynamics forward + backward", r.dyn_forward_backward),
+        ] {
+            let _ = writeln!(
+                s,
+                "| {} | {part} | {:.2} ms | {:.2} ms |",
+                r.batch,
+                ms(median),
+                ms(min)
+            );
+        }
         let _ = writeln!(
             s,
             "| {} | backward (difference of medians) | {backward:.2} ms | |",

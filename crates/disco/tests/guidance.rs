@@ -112,6 +112,16 @@ fn histories(data: &Dataset, frames: &[usize]) -> Vec<f32> {
     obs
 }
 
+/// A task the fixture's play data has goal examples of.
+fn example_task(f: &Fixture) -> Task {
+    let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
+    examples
+        .labels
+        .iter()
+        .find_map(|l| l.label.parse().ok())
+        .expect("a goal label that is a task")
+}
+
 fn random_chunks(batch: usize, seed: u64) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..batch * 16 * 7)
@@ -586,12 +596,7 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
     use disco::teacher::{run_collect, CollectArgs, Selection, TeacherSummary};
 
     let f = fixture();
-    let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
-    let task: Task = examples
-        .labels
-        .iter()
-        .find_map(|l| l.label.parse().ok())
-        .expect("a goal label that is a task");
+    let task = example_task(&f);
     let out = f.tmp.path().join("teacher");
     let args = CollectArgs {
         policy: f.policy_run.clone(),
@@ -703,12 +708,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
     use disco::policy::Preset;
 
     let f = fixture();
-    let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
-    let task: Task = examples
-        .labels
-        .iter()
-        .find_map(|l| l.label.parse().ok())
-        .expect("a goal label that is a task");
+    let task = example_task(&f);
     let args = |out: &str, rounds: u64, scale: f32| MatchNoiseArgs {
         policy: Some(f.policy_run.clone()),
         task: Some(task),

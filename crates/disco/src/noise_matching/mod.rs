@@ -45,7 +45,9 @@ use self::visits::Visits;
 use crate::eval::{GuidanceRecord, GuideArgs, SweepActor};
 use crate::guidance::{load_goal_examples, GuidedActor};
 use crate::output::write_file_atomic;
-use crate::policy::{checkpoint, DiffusionPolicy, Learner, Normalizers, PolicyConfig, TrainConfig};
+use crate::policy::{
+    checkpoint, DiffusionPolicy, Learner, MetricsLine, Normalizers, PolicyConfig, TrainConfig,
+};
 use crate::rollout::{run_rollouts, CellSummary, RolloutConfig};
 use crate::training::{
     self, create_run_dir, stream, EpochOrder, MetricsEntry, MetricsLog, RunState, Schedule,
@@ -275,18 +277,14 @@ impl NoiseMatcher {
             &args.out.join(SPEC_FILE),
             &serde_json::to_vec_pretty(&spec)?,
         )?;
-        Ok(Self {
-            run: RunState::fresh(&args.out, &examples),
+        Ok(Self::assemble(
+            RunState::fresh(&args.out, &examples),
             spec,
-            policy: sidecar.policy,
-            normalizers: sidecar.normalizer,
+            (sidecar.policy, sidecar.normalizer),
             train,
             learner,
             teacher,
-            visits: Visits::default(),
-            round: None,
-            order: None,
-        })
+        ))
     }
 
     fn resume(run_dir: &Path, rounds: Option<u64>) -> Result<Self> {
@@ -309,18 +307,37 @@ impl NoiseMatcher {
         }
         let examples = examples_dataset(&spec)?;
         MetricsLog::<Line>::truncate(run_dir, sidecar.step)?;
-        Ok(Self {
-            run: RunState::resumed(run_dir, &examples, sidecar.step, sidecar_file),
+        Ok(Self::assemble(
+            RunState::resumed(run_dir, &examples, sidecar.step, sidecar_file),
             spec,
-            policy: sidecar.policy,
-            normalizers: sidecar.normalizer,
+            (sidecar.policy, sidecar.normalizer),
+            train,
+            learner,
+            teacher,
+        ))
+    }
+
+    /// A run at `run`'s step with nothing collected for its round yet.
+    fn assemble(
+        run: RunState,
+        spec: NoiseMatchingSpec,
+        (policy, normalizers): (PolicyConfig, Normalizers),
+        train: TrainConfig,
+        learner: Learner,
+        teacher: GuidedActor,
+    ) -> Self {
+        Self {
+            run,
+            spec,
+            policy,
+            normalizers,
             train,
             learner,
             teacher,
             visits: Visits::default(),
             round: None,
             order: None,
-        })
+        }
     }
 
     /// Round after round to the last update; returns the final checkpoint.
@@ -411,15 +428,12 @@ fn examples_dataset(spec: &NoiseMatchingSpec) -> Result<Dataset> {
     Ok(dataset)
 }
 
-/// One line of the run's metrics log.
+/// One line of the run's metrics log: BC's fields (the loss being the ε-MSE to the
+/// teacher's targets) and the round's.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Line {
-    pub step: u64,
-    /// Mean ε-MSE to the teacher's targets over the updates since the previous line.
-    pub loss: f32,
-    pub lr: f64,
-    pub samples_per_s: f64,
-    pub ema_decay: f64,
+    #[serde(flatten)]
+    pub training: MetricsLine,
     /// The round and its student rollouts (before its updates).
     pub round: u64,
     pub round_strict_success: f64,
@@ -430,13 +444,15 @@ pub struct Line {
 
 impl MetricsEntry for Line {
     fn step(&self) -> u64 {
-        self.step
+        self.training.step
     }
 
     fn progress(&self) -> String {
         format!(
-            "round {}  loss {:.4}  lr {:.2e}  student strict {:.2}",
-            self.round, self.loss, self.lr, self.round_strict_success
+            "round {}  student strict {:.2}  {}",
+            self.round,
+            self.round_strict_success,
+            self.training.progress()
         )
     }
 }
@@ -491,11 +507,13 @@ impl Trainable for NoiseMatcher {
     fn metrics_line(&self, s: u64, loss: f32, samples_per_s: f64) -> Line {
         let r = self.round.expect("collect before training a round");
         Line {
-            step: s + 1,
-            loss,
-            lr: self.train.lr_at(s),
-            samples_per_s,
-            ema_decay: self.learner.ema.decay(),
+            training: MetricsLine {
+                step: s + 1,
+                loss,
+                lr: self.train.lr_at(s),
+                samples_per_s,
+                ema_decay: self.learner.ema.decay(),
+            },
             round: r.round,
             round_strict_success: r.strict_success,
             round_target_first_motion: r.target_first_motion,
