@@ -4,6 +4,7 @@
 //! networks (`disco-nn`) meet. The `disco` binary is a thin command-line layer over it.
 
 pub mod bench;
+pub mod continual;
 pub mod dynamics;
 pub mod eval;
 pub mod guidance;

@@ -73,6 +73,10 @@ enum Command {
     /// On-policy noise matching (Phase 1.1): the student (from the base) acts, and the
     /// DynaGuide teacher's ε' at every noisy chunk its sampler visits is its regression target.
     MatchNoise(disco::noise_matching::MatchNoiseArgs),
+    /// Continual consolidation on a finished pipeline: every ordering of its tasks fine-tuned
+    /// one after another (sequential, or with balanced replay), the final checkpoints
+    /// evaluated on every task, unguided and with DynaGuide reapplied.
+    Continual(disco::continual::ContinualArgs),
     /// DynaGuide as a teacher: full-episode guided rollouts of one task, the completion-quality
     /// ones kept as a dataset for the student.
     Collect(disco::teacher::CollectArgs),
@@ -211,6 +215,9 @@ fn run(cli: Cli) -> Result<()> {
             disco::pipeline::run_pipeline(&args)?;
         }
         Command::Distill(args) => disco::policy::cli::run_distill(args)?,
+        Command::Continual(args) => {
+            disco::continual::run_continual(&args)?;
+        }
         Command::MatchNoise(args) => {
             let checkpoint = disco::noise_matching::run_match_noise(&args)?;
             println!("student: {}", checkpoint.display());

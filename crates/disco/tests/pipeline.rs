@@ -155,3 +155,86 @@ fn a_task_without_goal_examples_stops_the_pipeline_before_any_training() {
     );
     assert!(out.join("play").exists() && !out.join("base").exists());
 }
+
+#[test]
+fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_checkpoints() {
+    use disco::continual::{run_continual, ContinualArgs, Method};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let config = tmp.path().join("two.toml");
+    let text = std::fs::read_to_string(ci_config()).unwrap();
+    let text = text.replace(
+        r#"tasks = ["drawer_open"]"#,
+        r#"tasks = ["drawer_open", "button_on"]"#,
+    );
+    let without_nm = text.split("[noise_matching]").next().unwrap().to_string()
+        + "[eval]"
+        + text.split("[eval]").nth(1).unwrap();
+    std::fs::write(&config, without_nm).unwrap();
+    let pipeline = tmp.path().join("run");
+    run_pipeline(&PipelineArgs {
+        config: Some(config),
+        out: pipeline.clone(),
+        print_config: false,
+    })
+    .unwrap();
+    let args = ContinualArgs {
+        pipeline: pipeline.clone(),
+        seed: 0,
+        tasks: Vec::new(),
+        method: vec![Method::Sequential, Method::Replay],
+        orderings: None,
+        shard: None,
+        episodes: 2,
+        unguided_only: false,
+        out: None,
+    };
+    let report = run_continual(&args).unwrap();
+    let out = pipeline.join("continual/seed0");
+    for method in ["sequential", "replay"] {
+        for run in [
+            "drawer_open",
+            "drawer_open+button_on",
+            "button_on",
+            "button_on+drawer_open",
+        ] {
+            let ckpt = out.join(method).join("runs").join(run).join("checkpoints");
+            assert!(ckpt.join("step-00000002.json").exists(), "{method} {run}");
+        }
+    }
+    // Replay's second stage merges its own teacher with the first task's.
+    let replayed = out.join("replay/runs/drawer_open+button_on/data");
+    let one = disco_data::Dataset::open(pipeline.join("teacher/button_on/seed0")).unwrap();
+    let merged = disco_data::Dataset::open(&replayed).unwrap();
+    assert!(merged.num_frames() > one.num_frames());
+    assert!(!out
+        .join("sequential/runs/drawer_open+button_on/data")
+        .exists());
+    // Ordering 1 (button_on first) at seed 2001, on both tasks, unguided and guided.
+    let cell =
+        EvalCell::read(&out.join(
+            "sequential/eval/button_on+drawer_open/dynaguide/drawer_open__none__seed2001.json",
+        ))
+        .unwrap();
+    assert!(cell.guidance.is_some() && cell.label == "sequential+dynaguide");
+    assert!(cell
+        .policy
+        .starts_with(out.join("sequential/runs/button_on+drawer_open")));
+    let md = std::fs::read_to_string(&report).unwrap();
+    assert!(md.contains("replay+dynaguide"), "{md}");
+
+    // A rerun trains and evaluates nothing again; a shard takes only its first task's orderings.
+    let before = mtimes(&out.join("sequential"));
+    run_continual(&ContinualArgs {
+        shard: Some("1/2".parse().unwrap()),
+        ..args.clone()
+    })
+    .unwrap();
+    assert_eq!(mtimes(&out.join("sequential")), before);
+    let err = run_continual(&ContinualArgs {
+        shard: Some("0/3".parse().unwrap()),
+        ..args
+    })
+    .unwrap_err();
+    assert!(err.to_string().contains("at most 2 shards"), "{err}");
+}

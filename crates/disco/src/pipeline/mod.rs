@@ -64,22 +64,23 @@ pub struct PipelineArgs {
     pub print_config: bool,
 }
 
-/// Where each stage writes inside the pipeline directory.
-struct Layout {
-    root: PathBuf,
+/// Where each stage writes inside the pipeline directory (also what later experiments built
+/// on a pipeline, such as `disco continual`, read from it).
+pub struct Layout {
+    pub root: PathBuf,
 }
 
 impl Layout {
-    fn play(&self) -> PathBuf {
+    pub fn play(&self) -> PathBuf {
         self.root.join("play")
     }
-    fn base(&self) -> PathBuf {
+    pub fn base(&self) -> PathBuf {
         self.root.join("base")
     }
-    fn dynamics(&self) -> PathBuf {
+    pub fn dynamics(&self) -> PathBuf {
         self.root.join("dynamics")
     }
-    fn teacher(&self, task: Task, seed: u64) -> PathBuf {
+    pub fn teacher(&self, task: Task, seed: u64) -> PathBuf {
         self.root
             .join("teacher")
             .join(task.name())
@@ -250,7 +251,7 @@ fn check_goal_examples(play: &Path, stage: &PlayStage, tasks: &[Task]) -> Result
 
 /// What a training stage has left to do at `run`: `None` when it has reached `steps`, else
 /// whether it resumes (`true`, a checkpoint exists) or starts.
-fn pending(run: &Path, steps: u64) -> Option<bool> {
+pub(crate) fn pending(run: &Path, steps: u64) -> Option<bool> {
     match checkpoint::list(run).unwrap_or_default().last() {
         Some((step, _)) if *step >= steps => {
             println!("{}: done already", run.display());
@@ -284,7 +285,7 @@ fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
 }
 
 /// The schedule flags of a stage's run; a resumed run takes only its length.
-fn schedule(
+pub(crate) fn schedule(
     resume: bool,
     steps: u64,
     batch_size: usize,
@@ -328,8 +329,9 @@ fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
     })
 }
 
-/// DynaGuide towards the task through the pipeline's dynamics model and goal examples.
-fn guide(config: &PipelineConfig, layout: &Layout) -> GuideArgs {
+/// DynaGuide towards the task through the pipeline's dynamics model and goal examples, with
+/// the teacher's settings.
+pub fn guide(config: &PipelineConfig, layout: &Layout) -> GuideArgs {
     GuideArgs {
         guide: Some(layout.dynamics()),
         examples: Some(layout.play()),

@@ -1,0 +1,339 @@
+//! `disco continual`: consolidating tasks one after another, and what forgets.
+//!
+//! Built on a finished `disco pipeline` directory (its base policy, its teacher datasets of one
+//! seed, its dynamics model and goal examples, its student schedule). For every ordering of the
+//! tasks (all 24 of four by default), the student is fine-tuned on one task's teacher data
+//! after the other, each stage starting from the previous stage's weights with the pipeline's
+//! student schedule, and the final checkpoint is evaluated on every task — unguided, and with
+//! DynaGuide reapplied (the pipeline's teacher settings) — in full episodes, whose cells give
+//! both strict success and target-first motion.
+//!
+//! Methods, under matched teacher data and updates per stage:
+//! - `sequential`: each stage trains on its task's teacher data alone (the research's
+//!   continual run, which forgets);
+//! - `replay`: each stage trains on its task's teacher data plus every earlier task's, each
+//!   earlier set repeated so that every task seen so far has about as many frames as the
+//!   current one (balanced replay).
+//!
+//! Orderings that share a prefix share its stage runs (64 fine-tunes for 24 orderings of four
+//! tasks, not 96). Everything is resumable: finished stages and cells are skipped, an
+//! interrupted stage resumes from its checkpoint. `--shard i/n` takes the orderings whose first
+//! task is the i-th, (i+n)-th, … of the list, so shards never share a stage run and can run
+//! side by side (a cluster's job array); their cells land in the same tree and one `disco
+//! report` over it merges them.
+//!
+//! Layout of `--out` (default `PIPELINE/continual/seedS`):
+//!
+//! ```text
+//! METHOD/runs/T1+T2+…/               the student after training on that prefix
+//! METHOD/eval/T1+T2+T3+T4/           the final checkpoint's cells, unguided and guided
+//! report/                            every method's cells: mean ± std over orderings
+//! ```
+//!
+//! Evaluation seeds: ordering `k` (its index among all orderings of the task list) is
+//! evaluated at seed `2000 + 100·S + k` for pipeline seed `S`, so every ordering sees its own
+//! resets, each method sees the same ones, and none are a teacher's (seeds `S`) or the
+//! pipeline's evaluation's (`1000 + S`).
+
+mod orderings;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use disco_data::Dataset;
+use disco_sim::{EarlyStop, Task};
+
+pub use orderings::{orderings, Shard};
+
+use crate::eval::{run_eval, EvalArgs, GuideArgs};
+use crate::pipeline::{guide, pending, schedule, Layout, PipelineConfig, CONFIG_FILE};
+use crate::policy::cli::{run_distill, DistillArgs};
+use crate::report::{run_report, ReportArgs};
+
+/// How a stage's training data is made.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Method {
+    /// The stage's task alone.
+    Sequential,
+    /// The stage's task plus every earlier one's, balanced by frames.
+    Replay,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Sequential => "sequential",
+            Method::Replay => "replay",
+        }
+    }
+}
+
+/// Arguments of `disco continual`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ContinualArgs {
+    /// A finished `disco pipeline` directory (base, dynamics model, teachers of --seed).
+    #[arg(long)]
+    pub pipeline: PathBuf,
+    /// Whose teacher datasets (teacher/TASK/seedS) the stages train on.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Tasks to order, comma-separated (default: the pipeline's).
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Vec<Task>,
+    /// Anti-forgetting methods, comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "sequential")]
+    pub method: Vec<Method>,
+    /// Only the first N orderings (lexicographic in the task list's order).
+    #[arg(long)]
+    pub orderings: Option<usize>,
+    /// This shard's orderings only: `i/n` takes those whose first task is the i-th, (i+n)-th,
+    /// … of the list (0-based; n at most the number of tasks).
+    #[arg(long)]
+    pub shard: Option<Shard>,
+    /// Rollouts per evaluation cell (full episodes).
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u64,
+    /// Skip the evaluation with DynaGuide reapplied.
+    #[arg(long)]
+    pub unguided_only: bool,
+    /// Output directory (default: PIPELINE/continual/seedS).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// First evaluation seed of the orderings (see the module documentation).
+pub const EVAL_SEED_BASE: u64 = 2000;
+
+/// Runs `disco continual`; returns the report's markdown file.
+pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
+    let config_file = args.pipeline.join(CONFIG_FILE);
+    let config = PipelineConfig::load(&config_file)
+        .with_context(|| format!("{} is not a pipeline directory", args.pipeline.display()))?;
+    let layout = Layout {
+        root: args.pipeline.clone(),
+    };
+    let tasks = if args.tasks.is_empty() {
+        config.resolve()?.tasks
+    } else {
+        args.tasks.clone()
+    };
+    if tasks.len() < 2 {
+        bail!("--tasks: give at least two tasks to order");
+    }
+    if args.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let teachers = tasks
+        .iter()
+        .map(|&t| teacher_dataset(&layout, t, args.seed))
+        .collect::<Result<Vec<_>>>()?;
+    let out = args.out.clone().unwrap_or_else(|| {
+        args.pipeline
+            .join("continual")
+            .join(format!("seed{}", args.seed))
+    });
+    if let Some(s) = args.shard {
+        s.check(tasks.len())?;
+    }
+    let mut all = orderings(tasks.len());
+    all.truncate(args.orderings.unwrap_or(all.len()));
+    let chosen: Vec<(usize, Vec<usize>)> = all
+        .into_iter()
+        .enumerate()
+        .filter(|(_, o)| args.shard.is_none_or(|s| s.takes(o[0])))
+        .collect();
+    let plan = Plan {
+        config: &config,
+        layout: &layout,
+        tasks: &tasks,
+        teachers: &teachers,
+        seed: args.seed,
+        out: &out,
+    };
+    for &method in &args.method {
+        for (index, ordering) in &chosen {
+            println!(
+                "== {} ordering {index}: {}",
+                method.name(),
+                names(&tasks, ordering)
+            );
+            let run = plan.train(method, ordering)?;
+            plan.evaluate(method, *index, ordering, &run, args)?;
+        }
+    }
+    let report = run_report(&ReportArgs {
+        inputs: args
+            .method
+            .iter()
+            .map(|m| out.join(m.name()).join("eval"))
+            .filter(|d| d.exists())
+            .collect(),
+        out: out.join("report"),
+        title: Some(format!(
+            "Continual consolidation (pipeline {}, teacher seed {}): final checkpoints, mean ± std over orderings",
+            args.pipeline.display(),
+            args.seed
+        )),
+        headline: Vec::new(),
+    })?;
+    println!("report: {}", report.markdown.display());
+    Ok(report.markdown)
+}
+
+/// The teacher dataset of `task` in the pipeline, which must be finished.
+fn teacher_dataset(layout: &Layout, task: Task, seed: u64) -> Result<PathBuf> {
+    let dir = layout.teacher(task, seed);
+    if crate::teacher::TeacherSummary::read(&dir)?.is_none() {
+        bail!(
+            "{}: no finished teacher for {} seed {seed}: run the pipeline with this task and seed first",
+            dir.display(),
+            task.name()
+        );
+    }
+    Ok(dir)
+}
+
+/// `+`-joined task names of an ordering (or a prefix).
+fn names(tasks: &[Task], ordering: &[usize]) -> String {
+    ordering
+        .iter()
+        .map(|&i| tasks[i].name())
+        .collect::<Vec<_>>()
+        .join("+")
+}
+
+/// What every stage and cell of a run reads.
+struct Plan<'a> {
+    config: &'a PipelineConfig,
+    layout: &'a Layout,
+    tasks: &'a [Task],
+    teachers: &'a [PathBuf],
+    seed: u64,
+    out: &'a Path,
+}
+
+impl Plan<'_> {
+    /// Trains (or finds) every stage of `ordering`; returns the final stage's run.
+    fn train(&self, method: Method, ordering: &[usize]) -> Result<PathBuf> {
+        let stage = &self.config.student;
+        let mut previous = self.layout.base();
+        for k in 1..=ordering.len() {
+            let prefix = &ordering[..k];
+            let run = self
+                .out
+                .join(method.name())
+                .join("runs")
+                .join(names(self.tasks, prefix));
+            if let Some(resume) = pending(&run, stage.steps) {
+                run_distill(DistillArgs {
+                    data: self.stage_data(method, prefix)?,
+                    out: run.clone(),
+                    init: (!resume).then(|| previous.clone()),
+                    preset: self.config.base.preset,
+                    n_obs_steps: self.config.base.n_obs_steps,
+                    resume,
+                    schedule: schedule(
+                        resume,
+                        stage.steps,
+                        stage.batch_size,
+                        Some(stage.lr),
+                        self.seed,
+                        stage.checkpoint_every,
+                    ),
+                })
+                .with_context(|| format!("stage {}", run.display()))?;
+            }
+            previous = run;
+        }
+        Ok(previous)
+    }
+
+    /// The teacher datasets a stage trains on (repeated ones are merged repeatedly).
+    fn stage_data(&self, method: Method, prefix: &[usize]) -> Result<Vec<PathBuf>> {
+        let current = *prefix.last().expect("a non-empty prefix");
+        match method {
+            Method::Sequential => Ok(vec![self.teachers[current].clone()]),
+            Method::Replay => {
+                let frames = |i: usize| -> Result<usize> {
+                    let dir = &self.teachers[i];
+                    Ok(Dataset::open(dir)
+                        .with_context(|| format!("cannot open {}", dir.display()))?
+                        .num_frames())
+                };
+                let target = frames(current)?;
+                let mut data = vec![self.teachers[current].clone()];
+                for &earlier in &prefix[..prefix.len() - 1] {
+                    let repeats = replay_repeats(target, frames(earlier)?);
+                    data.extend(std::iter::repeat_n(self.teachers[earlier].clone(), repeats));
+                }
+                Ok(data)
+            }
+        }
+    }
+
+    /// The final checkpoint of ordering `index` on every task, unguided and (unless
+    /// `--unguided-only`) with DynaGuide reapplied.
+    fn evaluate(
+        &self,
+        method: Method,
+        index: usize,
+        ordering: &[usize],
+        run: &Path,
+        args: &ContinualArgs,
+    ) -> Result<()> {
+        let e = &self.config.eval;
+        let dir = self
+            .out
+            .join(method.name())
+            .join("eval")
+            .join(names(self.tasks, ordering));
+        let unguided = EvalArgs {
+            policy: run.to_path_buf(),
+            task: self.tasks.to_vec(),
+            episodes: args.episodes,
+            early_stop: vec![EarlyStop::None],
+            seed: vec![EVAL_SEED_BASE + 100 * self.seed + index as u64],
+            horizon: e.horizon,
+            parallel_envs: e.parallel_envs,
+            executed_steps: None,
+            label: Some(method.name().to_string()),
+            out: dir.join("unguided"),
+            overwrite: false,
+            record: None,
+            guide: GuideArgs::default(),
+        };
+        run_eval(&unguided)?;
+        if !args.unguided_only {
+            run_eval(&EvalArgs {
+                label: Some(format!("{}+dynaguide", method.name())),
+                out: dir.join("dynaguide"),
+                guide: guide(self.config, self.layout),
+                ..unguided
+            })?;
+        }
+        Ok(())
+    }
+}
+
+/// How many times an earlier task's teacher set of `frames` frames is replayed beside the
+/// current task's `target` frames: the nearest whole number of copies, at least one.
+fn replay_repeats(target: usize, frames: usize) -> usize {
+    ((target as f64 / frames.max(1) as f64).round() as usize).max(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn replay_balances_earlier_sets_by_whole_copies() {
+        assert_eq!(replay_repeats(3000, 1000), 3);
+        assert_eq!(replay_repeats(3000, 1400), 2);
+        assert_eq!(
+            replay_repeats(1000, 5000),
+            1,
+            "a larger earlier set is kept whole"
+        );
+        assert_eq!(replay_repeats(10, 0), 10);
+    }
+}
