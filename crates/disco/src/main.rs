@@ -77,6 +77,9 @@ enum Command {
     /// one after another (sequential, or with balanced replay), the final checkpoints
     /// evaluated on every task, unguided and with DynaGuide reapplied.
     Continual(disco::continual::ContinualArgs),
+    /// Merged consolidation on a finished pipeline: a student per set of tasks (every pair,
+    /// all) on their merged teachers, and the transfer matrix of every student on every task.
+    Multitask(disco::continual::MultitaskArgs),
     /// DynaGuide as a teacher: full-episode guided rollouts of one task, the completion-quality
     /// ones kept as a dataset for the student.
     Collect(disco::teacher::CollectArgs),
@@ -217,6 +220,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Distill(args) => disco::policy::cli::run_distill(args)?,
         Command::Continual(args) => {
             disco::continual::run_continual(&args)?;
+        }
+        Command::Multitask(args) => {
+            disco::continual::run_multitask(&args)?;
         }
         Command::MatchNoise(args) => {
             let checkpoint = disco::noise_matching::run_match_noise(&args)?;

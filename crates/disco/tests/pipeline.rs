@@ -237,4 +237,28 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     })
     .unwrap_err();
     assert!(err.to_string().contains("at most 2 shards"), "{err}");
+
+    // The merged student of both tasks, for twice the student's updates, and the transfer
+    // matrix: it and each single-task student on both tasks.
+    let md = disco::continual::run_multitask(&disco::continual::MultitaskArgs {
+        pipeline: pipeline.clone(),
+        seed: vec![0],
+        tasks: Vec::new(),
+        episodes: 2,
+        out: None,
+    })
+    .unwrap();
+    let mt = pipeline.join("multitask/seed0");
+    assert!(mt
+        .join("runs/drawer_open+button_on/checkpoints/step-00000004.json")
+        .exists());
+    for set in ["drawer_open", "button_on", "drawer_open+button_on"] {
+        for task in ["drawer_open", "button_on"] {
+            let cell = mt.join(format!("eval/{set}/{task}__none__seed1000.json"));
+            assert_eq!(EvalCell::read(&cell).unwrap().label, set);
+        }
+    }
+    assert!(std::fs::read_to_string(md)
+        .unwrap()
+        .contains("drawer_open+button_on"));
 }

@@ -1,4 +1,5 @@
-//! `disco continual`: consolidating tasks one after another, and what forgets.
+//! `disco continual`: consolidating tasks one after another, and what forgets; and
+//! `disco multitask` ([`run_multitask`]): consolidating them at once.
 //!
 //! Built on a finished `disco pipeline` directory (its base policy, its teacher datasets of one
 //! seed, its dynamics model and goal examples, its student schedule). For every ordering of the
@@ -35,6 +36,7 @@
 //! resets, each method sees the same ones, and none are a teacher's (seeds `S`) or the
 //! pipeline's evaluation's (`1000 + S`).
 
+mod multitask;
 mod orderings;
 
 use std::path::{Path, PathBuf};
@@ -43,6 +45,7 @@ use anyhow::{bail, Context, Result};
 use disco_data::Dataset;
 use disco_sim::{EarlyStop, Task};
 
+pub use multitask::{run_multitask, task_sets, MultitaskArgs};
 pub use orderings::{orderings, Shard};
 
 use crate::eval::{run_eval, EvalArgs, GuideArgs};

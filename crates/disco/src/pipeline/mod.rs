@@ -86,7 +86,7 @@ impl Layout {
             .join(task.name())
             .join(format!("seed{seed}"))
     }
-    fn student(&self, task: Task, seed: u64) -> PathBuf {
+    pub fn student(&self, task: Task, seed: u64) -> PathBuf {
         self.root
             .join("student")
             .join(task.name())

@@ -1,0 +1,174 @@
+//! `disco multitask`: merged consolidation — one student trained on the union of several
+//! tasks' teacher data — and the transfer matrix of every such student on every task.
+//!
+//! For each pipeline seed and each set of two or more of the tasks (every pair and the whole
+//! set), a student is fine-tuned from the base (or trained from scratch, as the pipeline's
+//! student stage says) on the merged teacher datasets, for the pipeline's student updates
+//! times the set's size (the same updates per task as a single-task student). The pipeline's
+//! single-task students are evaluated on the other tasks too, so the matrix has a row per
+//! training set: strict success and target-first motion on every task, full episodes, at the
+//! pipeline's evaluation seed (1000 + S), mean ± std over seeds.
+//!
+//! Layout of `--out` (default `PIPELINE/multitask`):
+//!
+//! ```text
+//! seedS/runs/T1+T2/        merged students (their merged data in RUN/data)
+//! seedS/eval/SET/          cells of the policy trained on SET (a single task: the pipeline's student)
+//! report/                  the transfer matrix: a row per training set, a column per task
+//! ```
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use disco_sim::{EarlyStop, Task};
+
+use super::{names, teacher_dataset};
+use crate::eval::{run_eval, EvalArgs, GuideArgs};
+use crate::pipeline::{pending, schedule, Layout, PipelineConfig, CONFIG_FILE};
+use crate::policy::cli::{run_distill, DistillArgs};
+use crate::report::{run_report, ReportArgs};
+
+/// Arguments of `disco multitask`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct MultitaskArgs {
+    /// A finished `disco pipeline` directory (base, students and teachers of --seed).
+    #[arg(long)]
+    pub pipeline: PathBuf,
+    /// Pipeline seeds whose teachers are merged, comma-separated; each is its own cell.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub seed: Vec<u64>,
+    /// Tasks, comma-separated (default: the pipeline's).
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Vec<Task>,
+    /// Rollouts per evaluation cell (full episodes).
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u64,
+    /// Output directory (default: PIPELINE/multitask).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Every set of two or more of `n` tasks (as sorted indices): the pairs first, the whole set
+/// last.
+pub fn task_sets(n: usize) -> Vec<Vec<usize>> {
+    let mut sets: Vec<Vec<usize>> = (1u32..(1 << n))
+        .map(|mask| (0..n).filter(|&i| mask & (1 << i) != 0).collect::<Vec<_>>())
+        .filter(|s| s.len() >= 2)
+        .collect();
+    sets.sort_by(|a, b| a.len().cmp(&b.len()).then(a.cmp(b)));
+    sets
+}
+
+/// Runs `disco multitask`; returns the report's markdown file.
+pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
+    let config = PipelineConfig::load(&args.pipeline.join(CONFIG_FILE))
+        .with_context(|| format!("{} is not a pipeline directory", args.pipeline.display()))?;
+    let layout = Layout {
+        root: args.pipeline.clone(),
+    };
+    let tasks = if args.tasks.is_empty() {
+        config.resolve()?.tasks
+    } else {
+        args.tasks.clone()
+    };
+    if tasks.len() < 2 {
+        bail!("--tasks: give at least two tasks to merge");
+    }
+    if args.episodes == 0 || args.seed.is_empty() {
+        bail!("--episodes must be at least 1 and --seed must name a seed");
+    }
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| args.pipeline.join("multitask"));
+    let stage = &config.student;
+    let e = &config.eval;
+    for &seed in &args.seed {
+        let teachers = tasks
+            .iter()
+            .map(|&t| teacher_dataset(&layout, t, seed))
+            .collect::<Result<Vec<_>>>()?;
+        let dir = out.join(format!("seed{seed}"));
+        let singles = (0..tasks.len()).map(|i| (vec![i], layout.student(tasks[i], seed)));
+        let merged = task_sets(tasks.len()).into_iter().map(|set| {
+            let run = dir.join("runs").join(names(&tasks, &set));
+            (set, run)
+        });
+        for (set, run) in singles.chain(merged) {
+            let name = names(&tasks, &set);
+            if set.len() > 1 {
+                println!("== merged student {name} (seed {seed})");
+                let steps = stage.steps * set.len() as u64;
+                if let Some(resume) = pending(&run, steps) {
+                    run_distill(DistillArgs {
+                        data: set.iter().map(|&i| teachers[i].clone()).collect(),
+                        out: run.clone(),
+                        init: (stage.from_base && !resume).then(|| layout.base()),
+                        preset: config.base.preset,
+                        n_obs_steps: config.base.n_obs_steps,
+                        resume,
+                        schedule: schedule(
+                            resume,
+                            steps,
+                            stage.batch_size,
+                            Some(stage.lr),
+                            seed,
+                            stage.checkpoint_every,
+                        ),
+                    })
+                    .with_context(|| format!("merged student {}", run.display()))?;
+                }
+            } else if crate::policy::checkpoint::list(&run)?.is_empty() {
+                bail!(
+                    "{}: the pipeline's {name} student of seed {seed} is not trained yet",
+                    run.display()
+                );
+            }
+            run_eval(&EvalArgs {
+                policy: run,
+                task: tasks.clone(),
+                episodes: args.episodes,
+                early_stop: vec![EarlyStop::None],
+                seed: vec![seed + e.seed_offset],
+                horizon: e.horizon,
+                parallel_envs: e.parallel_envs,
+                executed_steps: None,
+                label: Some(name.clone()),
+                out: dir.join("eval").join(&name),
+                overwrite: false,
+                record: None,
+                guide: GuideArgs::default(),
+            })?;
+        }
+    }
+    let report = run_report(&ReportArgs {
+        inputs: args
+            .seed
+            .iter()
+            .map(|s| out.join(format!("seed{s}")).join("eval"))
+            .collect(),
+        out: out.join("report"),
+        title: Some(format!(
+            "Multitask consolidation (pipeline {}): a column per training set, a row per evaluated task",
+            args.pipeline.display()
+        )),
+        headline: Vec::new(),
+    })?;
+    println!("report: {}", report.markdown.display());
+    Ok(report.markdown)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn three_tasks_give_three_pairs_then_the_whole_set() {
+        assert_eq!(
+            task_sets(3),
+            vec![vec![0, 1], vec![0, 2], vec![1, 2], vec![0, 1, 2]]
+        );
+        assert_eq!(task_sets(4).len(), 11);
+        assert_eq!(task_sets(2), vec![vec![0, 1]]);
+    }
+}
