@@ -688,6 +688,7 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
         init: Some(f.policy_run.clone()),
         preset: Preset::Cpu,
         n_obs_steps: 2,
+        condition: disco::policy::cli::ConditionArgs::default(),
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),
@@ -803,10 +804,141 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
         init: None,
         preset: Preset::Cpu,
         n_obs_steps: 2,
+        condition: disco::policy::cli::ConditionArgs::default(),
         resume: true,
         schedule: ScheduleArgs::default(),
     })
     .unwrap_err()
     .to_string();
     assert!(err.contains("noise-matching run"), "{err}");
+}
+
+#[test]
+fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
+    use disco::policy::cli::{run_distill, ConditionArgs, DistillArgs, ScheduleArgs};
+    use disco::policy::{Preset, TaskConditionKind};
+    use disco::teacher::{run_collect, CollectArgs, Selection};
+
+    let f = fixture();
+    let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
+    let tasks: Vec<Task> = examples
+        .labels
+        .iter()
+        .filter_map(|l| l.label.parse().ok())
+        .take(2)
+        .collect();
+    assert_eq!(tasks.len(), 2, "the fixture has goal examples of two tasks");
+    let teachers: Vec<PathBuf> = tasks
+        .iter()
+        .map(|&task| {
+            let out = f.tmp.path().join(format!("teacher-{}", task.name()));
+            run_collect(&CollectArgs {
+                policy: f.policy_run.clone(),
+                task,
+                out: out.clone(),
+                episodes: 2,
+                seed: 2,
+                horizon: 20,
+                parallel_envs: 2,
+                executed_steps: None,
+                early_stop: EarlyStop::None,
+                selection: Selection::Progress,
+                top_k: Some(1),
+                after_success: 16,
+                overwrite: false,
+                guide: GuideArgs::default(),
+            })
+            .unwrap();
+            out
+        })
+        .collect();
+    let distill = |name: &str, kind: TaskConditionKind| {
+        let out = f.tmp.path().join(name);
+        run_distill(DistillArgs {
+            data: teachers.clone(),
+            out: out.clone(),
+            init: Some(f.policy_run.clone()),
+            preset: Preset::Cpu,
+            n_obs_steps: 2,
+            condition: ConditionArgs {
+                task_condition: Some(kind),
+                examples: Some(f.data_dir.clone()),
+                ..ConditionArgs::default()
+            },
+            resume: false,
+            // One update at the warmup's rate 0: the weights stay the base's.
+            schedule: ScheduleArgs {
+                steps: Some(1),
+                batch_size: Some(2),
+                ..Default::default()
+            },
+        })
+        .unwrap();
+        DiffusionPolicy::load(&out).unwrap()
+    };
+    let base = DiffusionPolicy::load(&f.policy_run).unwrap();
+    let obs = histories(&f.data, &[5, 9]);
+    let sample = |p: &DiffusionPolicy| {
+        let mut rngs: Vec<ChaCha8Rng> = (0..2).map(ChaCha8Rng::seed_from_u64).collect();
+        let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+        p.sample_chunks(&obs, &mut refs).values().to_vec()
+    };
+    let reference = sample(&base);
+    for (name, kind, width) in [
+        ("task-id", TaskConditionKind::TaskId, 2),
+        (
+            "goal-demo",
+            TaskConditionKind::GoalDemo,
+            PROPRIO_DIM + SCENE_DIM,
+        ),
+    ] {
+        let mut student = distill(name, kind);
+        let c = student
+            .config()
+            .task_condition
+            .clone()
+            .expect("conditioned");
+        let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
+        assert_eq!(
+            (c.kind, c.tasks.clone(), c.width()),
+            (kind, names.iter().map(|s| s.to_string()).collect(), width)
+        );
+        assert_eq!(
+            student.config().unet.global_cond_dim,
+            base.config().unet.global_cond_dim + width
+        );
+        assert_eq!(student.config().obs_dim(), base.config().obs_dim());
+        // The new conditioning inputs have zero weights: each task samples as the base.
+        for task in &names {
+            student.set_task(task).unwrap();
+            let chunks = sample(&student);
+            let worst = chunks
+                .iter()
+                .zip(&reference)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "{name} {task}: {worst}");
+        }
+        let err = student.set_task("door_right_sideways").unwrap_err();
+        assert!(err.to_string().contains(names[0]), "{err}");
+    }
+    // Evaluation tells the policy its cell's task.
+    let cell_dir = f.tmp.path().join("eval");
+    run_eval(&EvalArgs {
+        policy: f.tmp.path().join("task-id"),
+        task: tasks.clone(),
+        episodes: 2,
+        early_stop: vec![EarlyStop::None],
+        seed: vec![0],
+        horizon: 16,
+        parallel_envs: 2,
+        executed_steps: None,
+        label: None,
+        out: cell_dir.clone(),
+        overwrite: false,
+        record: None,
+        guide: GuideArgs::default(),
+    })
+    .unwrap();
+    assert_eq!(std::fs::read_dir(&cell_dir).unwrap().count(), 2);
 }

@@ -234,6 +234,7 @@ impl Plan<'_> {
                     init: (!resume).then(|| previous.clone()),
                     preset: self.config.base.preset,
                     n_obs_steps: self.config.base.n_obs_steps,
+                    condition: crate::policy::cli::ConditionArgs::default(),
                     resume,
                     schedule: schedule(
                         resume,

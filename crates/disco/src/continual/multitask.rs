@@ -106,6 +106,7 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
                         init: (stage.from_base && !resume).then(|| layout.base()),
                         preset: config.base.preset,
                         n_obs_steps: config.base.n_obs_steps,
+                        condition: crate::policy::cli::ConditionArgs::default(),
                         resume,
                         schedule: schedule(
                             resume,

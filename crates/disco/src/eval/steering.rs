@@ -104,6 +104,13 @@ impl Actor {
         }
     }
 
+    fn policy_mut(&mut self) -> &mut DiffusionPolicy {
+        match self {
+            Actor::Plain(a) => &mut a.policy,
+            Actor::Guided(a) => &mut a.policy,
+        }
+    }
+
     fn executed_steps_mut(&mut self) -> &mut usize {
         match self {
             Actor::Plain(a) => &mut a.executed_steps,
@@ -198,8 +205,13 @@ impl SweepActor {
         self.actor.policy()
     }
 
-    /// Steers towards `task` from now on; returns how (None when unguided).
+    /// Rolls out `task` from now on: a task-conditioned policy is told it, a guided one steered
+    /// towards it; returns how it is steered (None when unguided).
     pub fn retarget(&mut self, task: Task) -> Result<Option<GuidanceRecord>> {
+        self.actor
+            .policy_mut()
+            .set_task(task.name())
+            .with_context(|| format!("{}", self.sidecar.display()))?;
         let (Some(plan), Actor::Guided(a)) = (&self.plan, &mut self.actor) else {
             return Ok(None);
         };

@@ -270,7 +270,7 @@ impl NoiseMatcher {
             .with_checkpoint_every(args.updates_per_round);
         train.validate().map_err(anyhow::Error::msg)?;
         training::checkpoint::ensure_none(&args.out)?;
-        let (learner, sidecar) = Learner::init_from(&base, &train)?;
+        let (learner, sidecar) = Learner::init_from(&base, &train, None)?;
         let examples = examples_dataset(&spec)?;
         create_run_dir::<Line>(&args.out)?;
         write_file_atomic(

@@ -386,6 +386,7 @@ fn student(config: &PipelineConfig, layout: &Layout, task: Task, seed: u64) -> R
         // From scratch, the student gets the base's architecture (a fair comparison).
         preset: config.base.preset,
         n_obs_steps: config.base.n_obs_steps,
+        condition: crate::policy::cli::ConditionArgs::default(),
         resume,
         schedule: schedule(
             resume,

@@ -2,11 +2,13 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use disco_data::Dataset;
 
+use super::data::feature_rows;
 use super::{
-    feature_dim, read_train_episodes, Preset, TrainConfig, Trainer, ACTION_FEATURE, OBS_FEATURES,
+    checkpoint, feature_dim, read_train_episodes, Preset, TaskCondition, TaskConditionKind,
+    TrainConfig, Trainer, ACTION_FEATURE, OBS_FEATURES,
 };
 pub use crate::training::ScheduleArgs;
 use crate::training::ScheduleFields;
@@ -102,9 +104,31 @@ pub struct DistillArgs {
     /// Continue the run in --out from its newest checkpoint, with its settings.
     #[arg(long)]
     pub resume: bool,
+    /// Task conditioning (none by default).
+    #[command(flatten)]
+    pub condition: ConditionArgs,
     /// Schedule (default: [`TrainConfig::student`]: 2,000 updates of 64 windows).
     #[command(flatten)]
     pub schedule: ScheduleArgs,
+}
+
+/// How `disco distill` conditions the student on its task (issue 8's controls).
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ConditionArgs {
+    /// Condition the student on its task: a one-hot task ID, or an embedding of the task's
+    /// goal examples (goal-demo: needs --init and --examples).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    pub task_condition: Option<TaskConditionKind>,
+    /// The tasks the condition knows, comma-separated (default: the data's).
+    #[arg(long, value_delimiter = ',', requires = "task_condition")]
+    pub condition_tasks: Vec<String>,
+    /// The shuffled-condition control: every episode trains with a random task's vector.
+    #[arg(long, requires = "task_condition")]
+    pub shuffled_condition: bool,
+    /// Goal examples for --task-condition goal-demo: a play dataset directory or its
+    /// goal_examples.json.
+    #[arg(long, requires = "task_condition")]
+    pub examples: Option<PathBuf>,
 }
 
 /// The directory of the merged teacher data inside a multi-dataset student's run.
@@ -122,15 +146,72 @@ pub fn run_distill(args: DistillArgs) -> Result<()> {
     } else {
         let episodes = read_train_episodes(&data)?;
         let train = with_schedule(&args.schedule, TrainConfig::student());
+        let condition = match args.condition.task_condition {
+            None => None,
+            Some(kind) => Some(task_condition(&args, &dataset, kind)?),
+        };
         match &args.init {
-            Some(init) => Trainer::from_init(&dataset, episodes, init, train, &args.out)?,
+            Some(init) => {
+                Trainer::from_init(&dataset, episodes, init, condition, train, &args.out)?
+            }
             None => {
-                let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps)?;
+                let mut policy = fresh_policy(&dataset, args.preset, args.n_obs_steps)?;
+                if let Some(c) = condition {
+                    policy = policy.conditioned_on(c);
+                }
                 Trainer::new(&dataset, episodes, policy, train, &args.out)?
             }
         }
     };
     train(trainer, &data, &args.out)
+}
+
+/// The condition `disco distill --task-condition` asks for: over `--condition-tasks` or the
+/// data's tasks, one-hot IDs or goal-example embeddings (the mean normalised observation at
+/// the final frames of each task's goal segments, in the --init policy's units).
+fn task_condition(
+    args: &DistillArgs,
+    data: &Dataset,
+    kind: TaskConditionKind,
+) -> Result<TaskCondition> {
+    let c = &args.condition;
+    let tasks = if c.condition_tasks.is_empty() {
+        data.tasks().to_vec()
+    } else {
+        c.condition_tasks.clone()
+    };
+    let shuffled = c.shuffled_condition;
+    match kind {
+        TaskConditionKind::TaskId => Ok(TaskCondition::task_id(tasks, shuffled)),
+        TaskConditionKind::GoalDemo => {
+            let (Some(init), Some(examples)) = (&args.init, &c.examples) else {
+                bail!("--task-condition goal-demo needs --init (whose normalizers embed the goals) and --examples");
+            };
+            let sidecar = checkpoint::Sidecar::read(&checkpoint::resolve(init)?)?;
+            let (goals, play, _) = crate::guidance::load_goal_examples(examples)?;
+            let (rows, dim) = feature_rows(&play, &sidecar.policy.obs_features)?;
+            let mut vectors = Vec::new();
+            for task in &tasks {
+                let frames = goals.final_frames(task).with_context(|| {
+                    format!("{}: no goal examples of {task}", examples.display())
+                })?;
+                let mut mean = vec![0.0f32; dim];
+                for &f in &frames {
+                    let mut row = rows[f * dim..(f + 1) * dim].to_vec();
+                    sidecar.normalizer.obs.normalize_in_place(&mut row);
+                    mean.iter_mut().zip(&row).for_each(|(m, v)| *m += v);
+                }
+                mean.iter_mut().for_each(|m| *m /= frames.len() as f32);
+                vectors.push(mean);
+            }
+            Ok(TaskCondition {
+                kind,
+                tasks,
+                vectors,
+                shuffled,
+            })
+        }
+    }
 }
 
 /// The union of the teacher datasets `sources` at `run/data`, written on the first call and

@@ -52,12 +52,97 @@ pub struct PolicyConfig {
     /// The noise schedule and DDIM settings (shared by training's forward process).
     #[config(default = "DdimConfig::new()")]
     pub ddim: DdimConfig,
+    /// Extra global conditioning on the task (issue 8's conditioning controls): appended to
+    /// the normalised observation history, inside `unet.global_cond_dim`. None for the base
+    /// and for ordinary students.
+    #[config(default = "None")]
+    pub task_condition: Option<TaskCondition>,
+}
+
+/// What a task-conditioned student is told about its task: one vector per task, appended to
+/// the observation history in training (each episode its task's, or for the shuffled control
+/// a random task's) and in sampling (the task being evaluated).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TaskCondition {
+    pub kind: TaskConditionKind,
+    /// The tasks and their vectors, all equally wide.
+    pub tasks: Vec<String>,
+    pub vectors: Vec<Vec<f32>>,
+    /// Training paired every episode with a task drawn at random for that episode (fixed per
+    /// episode, independent of its task): the control that shows what the condition carries.
+    pub shuffled: bool,
+}
+
+/// Where a [`TaskCondition`]'s vectors come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum TaskConditionKind {
+    /// A one-hot task ID.
+    TaskId,
+    /// An embedding of the task's goal examples (the guidance demos): the mean final scene
+    /// state of its goal segments, in the policy's normalised units.
+    GoalDemo,
+}
+
+impl TaskCondition {
+    /// One-hot vectors for `tasks`.
+    pub fn task_id(tasks: Vec<String>, shuffled: bool) -> Self {
+        let n = tasks.len();
+        let vectors = (0..n)
+            .map(|i| (0..n).map(|j| f32::from(u8::from(i == j))).collect())
+            .collect();
+        TaskCondition {
+            kind: TaskConditionKind::TaskId,
+            tasks,
+            vectors,
+            shuffled,
+        }
+    }
+
+    /// Width of every vector (0 without tasks).
+    pub fn width(&self) -> usize {
+        self.vectors.first().map_or(0, Vec::len)
+    }
+
+    /// The vector of `task`, if it is one of the condition's tasks.
+    pub fn vector(&self, task: &str) -> Option<&[f32]> {
+        let i = self.tasks.iter().position(|t| t == task)?;
+        Some(&self.vectors[i])
+    }
+
+    /// The index of `task` in [`tasks`](Self::tasks).
+    pub fn index(&self, task: &str) -> Option<usize> {
+        self.tasks.iter().position(|t| t == task)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        let w = self.width();
+        if self.tasks.is_empty() || self.tasks.len() != self.vectors.len() || w == 0 {
+            return Err("task_condition needs one non-empty vector per task".into());
+        }
+        if self.vectors.iter().any(|v| v.len() != w) {
+            return Err("task_condition's vectors differ in width".into());
+        }
+        Ok(())
+    }
 }
 
 impl PolicyConfig {
     /// Width of one observation row.
     pub fn obs_dim(&self) -> usize {
-        self.unet.global_cond_dim / self.n_obs_steps.max(1)
+        (self.unet.global_cond_dim - self.condition_dim()) / self.n_obs_steps.max(1)
+    }
+
+    /// Width of the task condition appended to the observation history (0 without one).
+    pub fn condition_dim(&self) -> usize {
+        self.task_condition.as_ref().map_or(0, TaskCondition::width)
+    }
+
+    /// This policy with `condition` appended to its global conditioning.
+    pub fn conditioned_on(mut self, condition: TaskCondition) -> Self {
+        self.unet.global_cond_dim += condition.width() - self.condition_dim();
+        self.task_condition = Some(condition);
+        self
     }
 
     /// Width of one action.
@@ -94,10 +179,16 @@ impl PolicyConfig {
                 self.horizon
             ));
         }
-        if !self.unet.global_cond_dim.is_multiple_of(self.n_obs_steps) {
+        if let Some(c) = &self.task_condition {
+            c.validate()?;
+        }
+        let history = self.unet.global_cond_dim.checked_sub(self.condition_dim());
+        if !history.is_some_and(|h| h > 0 && h.is_multiple_of(self.n_obs_steps)) {
             return Err(format!(
-                "unet.global_cond_dim {} is not n_obs_steps ({}) × an observation width",
-                self.unet.global_cond_dim, self.n_obs_steps
+                "unet.global_cond_dim {} is not n_obs_steps ({}) × an observation width + the task condition's {}",
+                self.unet.global_cond_dim,
+                self.n_obs_steps,
+                self.condition_dim()
             ));
         }
         let n_train = self.ddim.num_train_timesteps;

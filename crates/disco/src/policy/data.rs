@@ -5,12 +5,15 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use disco_data::{Dataset, SequenceSampler};
 use disco_nn::LinearNormalizer;
 use serde::{Deserialize, Serialize};
 
-use super::config::PolicyConfig;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::config::{PolicyConfig, TaskCondition};
 use crate::training::read_split;
 
 /// The policy's two normalizers ("limits" mode), stored in every checkpoint and never refitted
@@ -33,7 +36,10 @@ pub fn read_train_episodes(root: &Path) -> Result<Vec<usize>> {
 }
 
 /// One row per frame of the features named in `names`, concatenated in that order.
-fn feature_rows<S: AsRef<str>>(dataset: &Dataset, names: &[S]) -> Result<(Vec<f32>, usize)> {
+pub(super) fn feature_rows<S: AsRef<str>>(
+    dataset: &Dataset,
+    names: &[S],
+) -> Result<(Vec<f32>, usize)> {
     let views = names
         .iter()
         .map(|n| dataset.require_f32(n.as_ref()))
@@ -64,6 +70,9 @@ pub struct TrainingData {
     action_dim: usize,
     n_obs_steps: usize,
     sampler: SequenceSampler,
+    /// For a task-conditioned policy: its vectors and, per frame, which one a window ending
+    /// its history there is paired with.
+    condition: Option<(Vec<Vec<f32>>, Vec<usize>)>,
 }
 
 impl TrainingData {
@@ -130,6 +139,10 @@ impl TrainingData {
         }
         normalizers.obs.normalize_in_place(&mut obs);
         normalizers.action.normalize_in_place(&mut actions);
+        let condition = match &config.task_condition {
+            None => None,
+            Some(c) => Some((c.vectors.clone(), frame_conditions(dataset, episodes, c)?)),
+        };
         let data = Self {
             obs,
             actions,
@@ -137,6 +150,7 @@ impl TrainingData {
             action_dim,
             n_obs_steps: config.n_obs_steps,
             sampler,
+            condition,
         };
         Ok((data, normalizers))
     }
@@ -167,11 +181,44 @@ impl TrainingData {
             for &f in &window[..self.n_obs_steps] {
                 cond.extend_from_slice(&self.obs[f * od..(f + 1) * od]);
             }
+            if let Some((vectors, per_frame)) = &self.condition {
+                cond.extend_from_slice(&vectors[per_frame[window[self.n_obs_steps - 1]]]);
+            }
             for &f in window {
                 actions.extend_from_slice(&self.actions[f * ad..(f + 1) * ad]);
             }
         }
     }
+}
+
+/// Per frame of `dataset`, the index of the condition vector its episode trains with: its
+/// task's, or for the shuffled control one drawn for the episode from a generator seeded by
+/// the episode's index (fixed across runs, independent of the task). Frames outside
+/// `episodes` get 0 and are never in a window.
+fn frame_conditions(
+    dataset: &Dataset,
+    episodes: &[usize],
+    condition: &TaskCondition,
+) -> Result<Vec<usize>> {
+    let mut per_frame = vec![0; dataset.num_frames()];
+    for &e in episodes {
+        let ep = &dataset.episodes()[e];
+        let task = &dataset.tasks()[dataset.task_index()[ep.start] as usize];
+        let own = condition.index(task).with_context(|| {
+            format!(
+                "{}: episode {e}'s task {task:?} is not among the condition's tasks {:?}",
+                dataset.root().display(),
+                condition.tasks
+            )
+        })?;
+        let index = if condition.shuffled {
+            ChaCha8Rng::seed_from_u64(e as u64).random_range(0..condition.tasks.len())
+        } else {
+            own
+        };
+        per_frame[ep.start..ep.end].fill(index);
+    }
+    Ok(per_frame)
 }
 
 /// What a random stream of a policy run is for; each purpose has its own key.
@@ -192,5 +239,53 @@ impl crate::training::Purpose for Purpose {
 
     fn id(self) -> u64 {
         self as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use disco_data::{DatasetSpec, DatasetWriter, FeatureSpec};
+
+    use super::*;
+
+    /// Episodes of 3 frames, episode `e` with task `tasks[e]`.
+    fn dataset(dir: &Path, tasks: &[&str]) -> Dataset {
+        let spec = DatasetSpec::new(10).with_feature(FeatureSpec::float32("x", 1));
+        let mut writer = DatasetWriter::create(dir, spec).unwrap();
+        for &task in tasks {
+            let mut buf = writer.new_episode(task);
+            for t in 0..3 {
+                buf.push_frame(&[&[t as f32]]).unwrap();
+            }
+            writer.add_episode(&buf).unwrap();
+        }
+        writer.finish().unwrap();
+        Dataset::open(dir).unwrap()
+    }
+
+    #[test]
+    fn episodes_train_with_their_tasks_vector_or_a_random_one_when_shuffled() {
+        let tmp = tempfile::tempdir().unwrap();
+        let names = ["b", "a", "b", "a", "a", "b", "a", "b"];
+        let data = dataset(tmp.path(), &names);
+        let episodes: Vec<usize> = (0..names.len()).collect();
+        let mut c = TaskCondition::task_id(vec!["a".into(), "b".into()], false);
+        let own = frame_conditions(&data, &episodes, &c).unwrap();
+        let truth: Vec<usize> = names
+            .iter()
+            .flat_map(|n| [usize::from(*n == "b"); 3])
+            .collect();
+        assert_eq!(own, truth);
+        c.shuffled = true;
+        let shuffled = frame_conditions(&data, &episodes, &c).unwrap();
+        assert_eq!(shuffled, frame_conditions(&data, &episodes, &c).unwrap());
+        assert!(shuffled.chunks(3).all(|e| e.iter().all(|&i| i == e[0])));
+        assert_ne!(
+            shuffled, truth,
+            "8 episodes: some draw another task's vector"
+        );
+        let unknown = TaskCondition::task_id(vec!["a".into()], false);
+        let err = frame_conditions(&data, &episodes, &unknown).unwrap_err();
+        assert!(err.to_string().contains("task \"b\""), "{err}");
     }
 }

@@ -26,7 +26,10 @@ mod optim;
 mod sample;
 mod train;
 
-pub use config::{PolicyConfig, Preset, TrainConfig, ACTION_FEATURE, OBS_FEATURES};
+pub use config::{
+    PolicyConfig, Preset, TaskCondition, TaskConditionKind, TrainConfig, ACTION_FEATURE,
+    OBS_FEATURES,
+};
 pub use data::{feature_dim, read_train_episodes, Normalizers};
 pub use optim::{AdamW, AdamWConfig};
 pub use sample::{ActionChunks, DiffusionPolicy, Guidance};

@@ -104,6 +104,8 @@ pub struct DiffusionPolicy {
     scheduler: DdimScheduler,
     device: Device,
     step: u64,
+    /// The current task's condition vector, for a task-conditioned policy ([`Self::set_task`]).
+    task: Option<Vec<f32>>,
 }
 
 impl DiffusionPolicy {
@@ -160,7 +162,24 @@ impl DiffusionPolicy {
             unet,
             device: Device::flex(),
             step,
+            task: None,
         })
+    }
+
+    /// Conditions every following sampling call on `task` — a no-op for a policy without a
+    /// task condition; for one with, fails naming its tasks when `task` is not among them.
+    pub fn set_task(&mut self, task: &str) -> Result<()> {
+        let Some(c) = &self.config.task_condition else {
+            return Ok(());
+        };
+        let v = c.vector(task).with_context(|| {
+            format!(
+                "the policy is conditioned on the tasks {:?}, not on {task}",
+                c.tasks
+            )
+        })?;
+        self.task = Some(v.to_vec());
+        Ok(())
     }
 
     pub fn config(&self) -> &PolicyConfig {
@@ -270,7 +289,21 @@ impl DiffusionPolicy {
         );
         let mut cond = obs.to_vec();
         self.normalizers.obs.normalize_in_place(&mut cond);
-        let cond = Tensor::<2>::from_data(TensorData::new(cond, [batch, row]), &self.device);
+        let cond = match &c.task_condition {
+            None => Tensor::<2>::from_data(TensorData::new(cond, [batch, row]), &self.device),
+            Some(_) => {
+                let v = self
+                    .task
+                    .as_ref()
+                    .expect("a task-conditioned policy samples after set_task");
+                let rows: Vec<f32> = cond
+                    .chunks_exact(row)
+                    .flat_map(|history| history.iter().chain(v))
+                    .copied()
+                    .collect();
+                Tensor::<2>::from_data(TensorData::new(rows, [batch, row + v.len()]), &self.device)
+            }
+        };
         let shape = [batch, c.horizon, c.action_dim()];
         let per_chunk = c.horizon * c.action_dim();
         let mut noise = Vec::with_capacity(batch * per_chunk);

@@ -20,14 +20,15 @@ use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::Dataset;
 use disco_nn::burn;
 use disco_nn::{
-    ConditionalUnet1D, ConditionalUnet1DConfig, EmaModel, KeyNaming, NoiseSchedule, TensorMap,
+    ConditionalUnet1D, ConditionalUnet1DConfig, EmaModel, HostTensor, KeyNaming, NoiseSchedule,
+    TensorMap,
 };
 use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{self, Loaded, Sidecar, TrainingState, OPTIMIZER_PREFIX, UNET_PREFIX};
-use super::config::{PolicyConfig, TrainConfig};
+use super::config::{PolicyConfig, TaskCondition, TrainConfig};
 use super::data::{Normalizers, Purpose, TrainingData};
 use super::optim::AdamW;
 use crate::training::{
@@ -102,12 +103,25 @@ impl Learner {
     }
 
     /// The EMA weights of the policy checkpoint `init` as live weights on the autodiff device,
-    /// with its sidecar: where a student fine-tuned from the base policy starts.
-    pub(crate) fn init_from(init: &Path, train: &TrainConfig) -> Result<(Self, Sidecar)> {
+    /// with its sidecar: where a student fine-tuned from the base policy starts. With a
+    /// `condition` the sidecar's policy becomes conditioned on it and the network takes the
+    /// wider conditioning with zero weights on the new inputs, so it starts as `init` computes.
+    pub(crate) fn init_from(
+        init: &Path,
+        train: &TrainConfig,
+        condition: Option<TaskCondition>,
+    ) -> Result<(Self, Sidecar)> {
         let Loaded {
-            sidecar,
-            policy_weights,
+            mut sidecar,
+            mut policy_weights,
         } = checkpoint::read_policy(init)?;
+        if let Some(c) = condition {
+            if sidecar.policy.task_condition.is_some() {
+                bail!("{} is task-conditioned already", init.display());
+            }
+            widen_conditioning(&mut policy_weights, c.width());
+            sidecar.policy = sidecar.policy.conditioned_on(c);
+        }
         let model = ConditionalUnet1D::from_tensors(
             &sidecar.policy.unet,
             &policy_weights,
@@ -260,13 +274,14 @@ impl Trainer {
         dataset: &Dataset,
         episodes: Vec<usize>,
         init: &Path,
+        condition: Option<TaskCondition>,
         train: TrainConfig,
         run_dir: &Path,
     ) -> Result<Self> {
         train.validate().map_err(anyhow::Error::msg)?;
         training::checkpoint::ensure_none(run_dir)?;
         let init = checkpoint::resolve(init)?;
-        let (learner, sidecar) = Learner::init_from(&init, &train)?;
+        let (learner, sidecar) = Learner::init_from(&init, &train, condition)?;
         let policy = sidecar.policy;
         let (data, normalizers) =
             TrainingData::new(dataset, &episodes, &policy, Some(sidecar.normalizer))
@@ -483,6 +498,29 @@ pub(crate) struct Batch {
     cond: Vec<f32>,
     actions: Vec<f32>,
     noise: Vec<f32>,
+}
+
+/// Appends `extra` zero input columns to every FiLM conditioning layer of a U-Net's weights
+/// (`…cond_encoder.1.weight`, `[out, in]`; its input is `Mish([t_emb, global_cond])` and the
+/// new inputs come last): the network's output is unchanged whatever the new inputs hold.
+fn widen_conditioning(weights: &mut TensorMap, extra: usize) {
+    let keys: Vec<String> = weights
+        .keys()
+        .filter(|k| k.ends_with("cond_encoder.1.weight"))
+        .map(str::to_string)
+        .collect();
+    for key in keys {
+        let t = weights.get(&key).expect("listed").clone();
+        let [out, inputs] = t.shape[..] else {
+            continue;
+        };
+        let data = t
+            .data
+            .chunks_exact(inputs)
+            .flat_map(|row| row.iter().copied().chain(std::iter::repeat_n(0.0, extra)))
+            .collect();
+        weights.insert(key, HostTensor::new(vec![out, inputs + extra], data));
+    }
 }
 
 /// A freshly initialised U-Net whose weights depend only on `seed`.
