@@ -245,14 +245,28 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         seed: vec![0],
         tasks: Vec::new(),
         episodes: 2,
+        task_condition: vec![disco::policy::TaskConditionKind::TaskId],
         out: None,
     })
     .unwrap();
     let mt = pipeline.join("multitask/seed0");
+    for run in [
+        "drawer_open+button_on@task-id",
+        "drawer_open+button_on@task-id-shuffled",
+    ] {
+        let policy = disco::policy::DiffusionPolicy::load(mt.join("runs").join(run)).unwrap();
+        let c = policy.config().task_condition.clone().expect(run);
+        assert_eq!((c.tasks.len(), c.shuffled), (2, run.ends_with("shuffled")));
+    }
     assert!(mt
         .join("runs/drawer_open+button_on/checkpoints/step-00000004.json")
         .exists());
-    for set in ["drawer_open", "button_on", "drawer_open+button_on"] {
+    for set in [
+        "drawer_open",
+        "button_on",
+        "drawer_open+button_on",
+        "drawer_open+button_on@task-id",
+    ] {
         for task in ["drawer_open", "button_on"] {
             let cell = mt.join(format!("eval/{set}/{task}__none__seed1000.json"));
             assert_eq!(EvalCell::read(&cell).unwrap().label, set);

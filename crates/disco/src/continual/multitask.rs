@@ -9,6 +9,11 @@
 //! training set: strict success and target-first motion on every task, full episodes, at the
 //! pipeline's evaluation seed (1000 + S), mean ± std over seeds.
 //!
+//! With `--task-condition task-id,goal-demo` every merged student also comes conditioned on
+//! its task (`disco distill --task-condition`), over all the tasks so it can be told one it
+//! was not trained on, each beside its shuffled-condition control: the research's
+//! conditioning controls.
+//!
 //! Layout of `--out` (default `PIPELINE/multitask`):
 //!
 //! ```text
@@ -25,7 +30,8 @@ use disco_sim::{EarlyStop, Task};
 use super::{names, teacher_dataset};
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::pipeline::{pending, schedule, Layout, PipelineConfig, CONFIG_FILE};
-use crate::policy::cli::{run_distill, DistillArgs};
+use crate::policy::cli::{run_distill, ConditionArgs, DistillArgs};
+use crate::policy::TaskConditionKind;
 use crate::report::{run_report, ReportArgs};
 
 /// Arguments of `disco multitask`.
@@ -43,9 +49,28 @@ pub struct MultitaskArgs {
     /// Rollouts per evaluation cell (full episodes).
     #[arg(long, default_value_t = 50)]
     pub episodes: u64,
+    /// Also train every merged student conditioned on its task (issue 8's controls), each
+    /// beside its shuffled-condition control (`SET@KIND`, `SET@KIND-shuffled`), comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub task_condition: Vec<TaskConditionKind>,
     /// Output directory (default: PIPELINE/multitask).
     #[arg(long)]
     pub out: Option<PathBuf>,
+}
+
+/// One row of the matrix: a policy and the tasks it was trained on.
+struct Student {
+    name: String,
+    set: Vec<usize>,
+    run: PathBuf,
+    condition: Option<ConditionArgs>,
+}
+
+fn kind_name(kind: TaskConditionKind) -> &'static str {
+    match kind {
+        TaskConditionKind::TaskId => "task-id",
+        TaskConditionKind::GoalDemo => "goal-demo",
+    }
 }
 
 /// Every set of two or more of `n` tasks (as sorted indices): the pairs first, the whole set
@@ -89,13 +114,50 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
             .map(|&t| teacher_dataset(&layout, t, seed))
             .collect::<Result<Vec<_>>>()?;
         let dir = out.join(format!("seed{seed}"));
-        let singles = (0..tasks.len()).map(|i| (vec![i], layout.student(tasks[i], seed)));
-        let merged = task_sets(tasks.len()).into_iter().map(|set| {
-            let run = dir.join("runs").join(names(&tasks, &set));
-            (set, run)
-        });
-        for (set, run) in singles.chain(merged) {
+        let mut students: Vec<Student> = (0..tasks.len())
+            .map(|i| Student {
+                name: names(&tasks, &[i]),
+                set: vec![i],
+                run: layout.student(tasks[i], seed),
+                condition: None,
+            })
+            .collect();
+        for set in task_sets(tasks.len()) {
             let name = names(&tasks, &set);
+            let mut variants = vec![(name.clone(), None)];
+            for &kind in &args.task_condition {
+                for shuffled in [false, true] {
+                    let tag = format!(
+                        "{name}@{}{}",
+                        kind_name(kind),
+                        if shuffled { "-shuffled" } else { "" }
+                    );
+                    let condition = ConditionArgs {
+                        task_condition: Some(kind),
+                        // Every task, so each student can be told a task it was not trained on.
+                        condition_tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
+                        shuffled_condition: shuffled,
+                        examples: Some(layout.play()),
+                    };
+                    variants.push((tag, Some(condition)));
+                }
+            }
+            for (name, condition) in variants {
+                students.push(Student {
+                    run: dir.join("runs").join(&name),
+                    name,
+                    set: set.clone(),
+                    condition,
+                });
+            }
+        }
+        for Student {
+            name,
+            set,
+            run,
+            condition,
+        } in students
+        {
             if set.len() > 1 {
                 println!("== merged student {name} (seed {seed})");
                 let steps = stage.steps * set.len() as u64;
@@ -106,7 +168,11 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
                         init: (stage.from_base && !resume).then(|| layout.base()),
                         preset: config.base.preset,
                         n_obs_steps: config.base.n_obs_steps,
-                        condition: crate::policy::cli::ConditionArgs::default(),
+                        condition: if resume {
+                            ConditionArgs::default()
+                        } else {
+                            condition.unwrap_or_default()
+                        },
                         resume,
                         schedule: schedule(
                             resume,
