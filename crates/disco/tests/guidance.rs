@@ -689,6 +689,7 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
         preset: Preset::Cpu,
         n_obs_steps: 2,
         condition: disco::policy::cli::ConditionArgs::default(),
+        train_only: Vec::new(),
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),
@@ -805,6 +806,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
         preset: Preset::Cpu,
         n_obs_steps: 2,
         condition: disco::policy::cli::ConditionArgs::default(),
+        train_only: Vec::new(),
         resume: true,
         schedule: ScheduleArgs::default(),
     })
@@ -865,6 +867,7 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
                 examples: Some(f.data_dir.clone()),
                 ..ConditionArgs::default()
             },
+            train_only: Vec::new(),
             resume: false,
             // One update at the warmup's rate 0: the weights stay the base's.
             schedule: ScheduleArgs {
@@ -941,4 +944,48 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     })
     .unwrap();
     assert_eq!(std::fs::read_dir(&cell_dir).unwrap().count(), 2);
+
+    // A frozen-backbone head: only the final block and convolution move.
+    let head = f.tmp.path().join("head");
+    run_distill(DistillArgs {
+        data: teachers.clone(),
+        out: head.clone(),
+        init: Some(f.policy_run.clone()),
+        preset: Preset::Cpu,
+        n_obs_steps: 2,
+        condition: ConditionArgs::default(),
+        train_only: vec!["final_block".into(), "final_conv".into()],
+        resume: false,
+        schedule: ScheduleArgs {
+            steps: Some(3),
+            batch_size: Some(2),
+            lr: Some(10.0),
+            ..Default::default()
+        },
+    })
+    .unwrap();
+    let weights = |p: &DiffusionPolicy| p.unet().to_tensors("");
+    let (before, after) = (
+        weights(&base),
+        weights(&DiffusionPolicy::load(&head).unwrap()),
+    );
+    // (The EMA of a frozen weight w is d·w + (1 − d)·w: w up to rounding.)
+    let mut moved = Vec::new();
+    for (key, t) in after.iter() {
+        let b = before.get(key).unwrap();
+        let change = t
+            .data
+            .iter()
+            .zip(&b.data)
+            .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
+            .fold(0.0f32, f32::max);
+        if change > 1e-5 {
+            moved.push(format!("{key} {change:.2e}"));
+        }
+    }
+    assert!(!moved.is_empty());
+    assert!(
+        moved.iter().all(|k| k.starts_with("final_conv.")),
+        "{moved:?}"
+    );
 }

@@ -182,7 +182,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         pipeline: pipeline.clone(),
         seed: 0,
         tasks: Vec::new(),
-        method: vec![Method::Sequential, Method::Replay],
+        method: vec![Method::Sequential, Method::Replay, Method::Heads],
         orderings: None,
         shard: None,
         episodes: 2,
@@ -201,6 +201,23 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
             let ckpt = out.join(method).join("runs").join(run).join("checkpoints");
             assert!(ckpt.join("step-00000002.json").exists(), "{method} {run}");
         }
+    }
+    // Heads: one per task, only the final block and convolution trained, each playing its task.
+    for task in ["drawer_open", "button_on"] {
+        let head = out.join("heads/runs").join(task);
+        let s = disco::policy::checkpoint::Sidecar::read(
+            &disco::policy::checkpoint::resolve(&head).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            s.training.config.trainable,
+            Some(vec!["final_block".to_string(), "final_conv".to_string()])
+        );
+        let cell = EvalCell::read(&out.join(format!(
+            "heads/eval/button_on+drawer_open/unguided/{task}__none__seed2001.json"
+        )))
+        .unwrap();
+        assert!(cell.policy.starts_with(&head));
     }
     // Replay's second stage merges its own teacher with the first task's.
     let replayed = out.join("replay/runs/drawer_open+button_on/data");

@@ -495,6 +495,7 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
         preset: Preset::Cpu,
         n_obs_steps: 2,
         condition: disco::policy::cli::ConditionArgs::default(),
+        train_only: Vec::new(),
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),

@@ -14,7 +14,10 @@
 //!   continual run, which forgets);
 //! - `replay`: each stage trains on its task's teacher data plus every earlier task's, each
 //!   earlier set repeated so that every task seen so far has about as many frames as the
-//!   current one (balanced replay).
+//!   current one (balanced replay);
+//! - `heads`: frozen-backbone task heads — per task, the base frozen but for its final block
+//!   and convolution, trained on that task alone and used for it at test time (one head per
+//!   task, the same for every ordering).
 //!
 //! Orderings that share a prefix share its stage runs (64 fine-tunes for 24 orderings of four
 //! tasks, not 96). Everything is resumable: finished stages and cells are skipped, an
@@ -60,13 +63,23 @@ pub enum Method {
     Sequential,
     /// The stage's task plus every earlier one's, balanced by frames.
     Replay,
+    /// A frozen-backbone task head per task: the base's weights frozen but for the final
+    /// block and convolution ([`HEAD_PARTS`]), trained on the task alone; each task is
+    /// evaluated with its own head (the task is known at test time). Nothing is shared
+    /// between tasks, so nothing is forgotten and the ordering does not matter: what it
+    /// measures is what a head alone can learn.
+    Heads,
 }
+
+/// The parts a [`Method::Heads`] student trains (`disco distill --train-only`).
+pub const HEAD_PARTS: [&str; 2] = ["final_block", "final_conv"];
 
 impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Sequential => "sequential",
             Method::Replay => "replay",
+            Method::Heads => "heads",
         }
     }
 }
@@ -160,8 +173,11 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
                 method.name(),
                 names(&tasks, ordering)
             );
-            let run = plan.train(method, ordering)?;
-            plan.evaluate(method, *index, ordering, &run, args)?;
+            let policies = match method {
+                Method::Heads => plan.heads(ordering)?,
+                _ => vec![plan.train(method, ordering)?; tasks.len()],
+            };
+            plan.evaluate(method, *index, ordering, &policies, args)?;
         }
     }
     let report = run_report(&ReportArgs {
@@ -235,6 +251,7 @@ impl Plan<'_> {
                     preset: self.config.base.preset,
                     n_obs_steps: self.config.base.n_obs_steps,
                     condition: crate::policy::cli::ConditionArgs::default(),
+                    train_only: Vec::new(),
                     resume,
                     schedule: schedule(
                         resume,
@@ -252,11 +269,53 @@ impl Plan<'_> {
         Ok(previous)
     }
 
+    /// The head of every task (indexed as the task list), trained when missing: the base
+    /// with only [`HEAD_PARTS`] trained on the task's teacher data.
+    fn heads(&self, ordering: &[usize]) -> Result<Vec<PathBuf>> {
+        let stage = &self.config.student;
+        let mut runs = vec![PathBuf::new(); self.tasks.len()];
+        for &t in ordering {
+            let run = self
+                .out
+                .join("heads")
+                .join("runs")
+                .join(self.tasks[t].name());
+            if let Some(resume) = pending(&run, stage.steps) {
+                run_distill(DistillArgs {
+                    data: vec![self.teachers[t].clone()],
+                    out: run.clone(),
+                    init: (!resume).then(|| self.layout.base()),
+                    preset: self.config.base.preset,
+                    n_obs_steps: self.config.base.n_obs_steps,
+                    condition: crate::policy::cli::ConditionArgs::default(),
+                    train_only: if resume {
+                        Vec::new()
+                    } else {
+                        HEAD_PARTS.map(String::from).to_vec()
+                    },
+                    resume,
+                    schedule: schedule(
+                        resume,
+                        stage.steps,
+                        stage.batch_size,
+                        Some(stage.lr),
+                        self.seed,
+                        stage.checkpoint_every,
+                    ),
+                })
+                .with_context(|| format!("head {}", run.display()))?;
+            }
+            runs[t] = run;
+        }
+        Ok(runs)
+    }
+
     /// The teacher datasets a stage trains on (repeated ones are merged repeatedly).
     fn stage_data(&self, method: Method, prefix: &[usize]) -> Result<Vec<PathBuf>> {
         let current = *prefix.last().expect("a non-empty prefix");
         match method {
             Method::Sequential => Ok(vec![self.teachers[current].clone()]),
+            Method::Heads => unreachable!("heads train per task (Plan::heads), not in stages"),
             Method::Replay => {
                 let frames = |i: usize| -> Result<usize> {
                     let dir = &self.teachers[i];
@@ -277,12 +336,15 @@ impl Plan<'_> {
 
     /// The final checkpoint of ordering `index` on every task, unguided and (unless
     /// `--unguided-only`) with DynaGuide reapplied.
+    /// Ordering `index`'s final policies on every task (`policies[t]` plays task `t`: the
+    /// last stage's run for every task, or each task's head), unguided and (unless
+    /// `--unguided-only`) with DynaGuide reapplied.
     fn evaluate(
         &self,
         method: Method,
         index: usize,
         ordering: &[usize],
-        run: &Path,
+        policies: &[PathBuf],
         args: &ContinualArgs,
     ) -> Result<()> {
         let e = &self.config.eval;
@@ -291,29 +353,31 @@ impl Plan<'_> {
             .join(method.name())
             .join("eval")
             .join(names(self.tasks, ordering));
-        let unguided = EvalArgs {
-            policy: run.to_path_buf(),
-            task: self.tasks.to_vec(),
-            episodes: args.episodes,
-            early_stop: vec![EarlyStop::None],
-            seed: vec![EVAL_SEED_BASE + 100 * self.seed + index as u64],
-            horizon: e.horizon,
-            parallel_envs: e.parallel_envs,
-            executed_steps: None,
-            label: Some(method.name().to_string()),
-            out: dir.join("unguided"),
-            overwrite: false,
-            record: None,
-            guide: GuideArgs::default(),
-        };
-        run_eval(&unguided)?;
-        if !args.unguided_only {
-            run_eval(&EvalArgs {
-                label: Some(format!("{}+dynaguide", method.name())),
-                out: dir.join("dynaguide"),
-                guide: guide(self.config, self.layout),
-                ..unguided
-            })?;
+        for (&task, policy) in self.tasks.iter().zip(policies) {
+            let unguided = EvalArgs {
+                policy: policy.clone(),
+                task: vec![task],
+                episodes: args.episodes,
+                early_stop: vec![EarlyStop::None],
+                seed: vec![EVAL_SEED_BASE + 100 * self.seed + index as u64],
+                horizon: e.horizon,
+                parallel_envs: e.parallel_envs,
+                executed_steps: None,
+                label: Some(method.name().to_string()),
+                out: dir.join("unguided"),
+                overwrite: false,
+                record: None,
+                guide: GuideArgs::default(),
+            };
+            run_eval(&unguided)?;
+            if !args.unguided_only {
+                run_eval(&EvalArgs {
+                    label: Some(format!("{}+dynaguide", method.name())),
+                    out: dir.join("dynaguide"),
+                    guide: guide(self.config, self.layout),
+                    ..unguided
+                })?;
+            }
         }
         Ok(())
     }

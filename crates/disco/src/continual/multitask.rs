@@ -173,6 +173,7 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
                         } else {
                             condition.unwrap_or_default()
                         },
+                        train_only: Vec::new(),
                         resume,
                         schedule: schedule(
                             resume,

@@ -387,6 +387,7 @@ fn student(config: &PipelineConfig, layout: &Layout, task: Task, seed: u64) -> R
         preset: config.base.preset,
         n_obs_steps: config.base.n_obs_steps,
         condition: crate::policy::cli::ConditionArgs::default(),
+        train_only: Vec::new(),
         resume,
         schedule: schedule(
             resume,

@@ -107,6 +107,10 @@ pub struct DistillArgs {
     /// Task conditioning (none by default).
     #[command(flatten)]
     pub condition: ConditionArgs,
+    /// Train only these top-level parts of the network, the rest frozen at --init's weights
+    /// (a frozen-backbone task head: final_block,final_conv); comma-separated.
+    #[arg(long, value_delimiter = ',', requires = "init")]
+    pub train_only: Vec<String>,
     /// Schedule (default: [`TrainConfig::student`]: 2,000 updates of 64 windows).
     #[command(flatten)]
     pub schedule: ScheduleArgs,
@@ -145,7 +149,10 @@ pub fn run_distill(args: DistillArgs) -> Result<()> {
         Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
     } else {
         let episodes = read_train_episodes(&data)?;
-        let train = with_schedule(&args.schedule, TrainConfig::student());
+        let mut train = with_schedule(&args.schedule, TrainConfig::student());
+        if !args.train_only.is_empty() {
+            train.trainable = Some(args.train_only.clone());
+        }
         let condition = match args.condition.task_condition {
             None => None,
             Some(kind) => Some(task_condition(&args, &dataset, kind)?),

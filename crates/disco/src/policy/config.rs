@@ -234,6 +234,11 @@ pub struct TrainConfig {
     /// A metrics line every this many updates.
     #[config(default = 50)]
     pub log_every: u64,
+    /// The network's top-level parts that train (`step_encoder`, `down`, `mid`, `up`,
+    /// `final_block`, `final_conv`); the others stay frozen at their initial weights (a
+    /// frozen-backbone head: `final_block,final_conv`). None: every part trains.
+    #[config(default = "None")]
+    pub trainable: Option<Vec<String>>,
 }
 
 impl TrainConfig {
@@ -273,6 +278,15 @@ impl TrainConfig {
 
     /// Checks the settings that would otherwise fail deep inside a run.
     pub fn validate(&self) -> Result<(), String> {
+        if let Some(parts) = &self.trainable {
+            let known = super::train::UNET_PARTS;
+            if parts.is_empty() {
+                return Err("trainable names no part: leave it out to train every part".into());
+            }
+            if let Some(p) = parts.iter().find(|p| !known.contains(&p.as_str())) {
+                return Err(format!("trainable part {p:?} is none of {known:?}"));
+            }
+        }
         self.schedule().validate()
     }
 }

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Mutex, PoisonError};
 
 use anyhow::{bail, Context, Result};
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::Dataset;
 use disco_nn::burn;
@@ -92,8 +92,10 @@ pub(crate) struct Learner {
 }
 
 impl Learner {
-    /// `model` (on the autodiff device) with a fresh EMA and optimiser.
+    /// `model` (on the autodiff device) with a fresh EMA and optimiser, and the parts
+    /// `train.trainable` leaves out frozen.
     pub(crate) fn fresh(model: ConditionalUnet1D, train: &TrainConfig) -> Self {
+        let model = freeze_except(model, train.trainable.as_deref());
         Self {
             ema: train.ema.init(&model),
             optim: AdamW::new(train.optimizer.clone(), &model),
@@ -247,6 +249,9 @@ impl Trainer {
     ) -> Result<Self> {
         policy.validate().map_err(anyhow::Error::msg)?;
         train.validate().map_err(anyhow::Error::msg)?;
+        if train.trainable.is_some() {
+            bail!("a network from random weights trains every part: freezing needs --init");
+        }
         training::checkpoint::ensure_none(run_dir)?;
         let (data, normalizers) = TrainingData::new(dataset, &episodes, &policy, None)?;
         create_run_dir::<MetricsLine>(run_dir)?;
@@ -498,6 +503,48 @@ pub(crate) struct Batch {
     cond: Vec<f32>,
     actions: Vec<f32>,
     noise: Vec<f32>,
+}
+
+/// The U-Net's top-level parts, as [`TrainConfig::trainable`] names them.
+pub const UNET_PARTS: [&str; 6] = [
+    "step_encoder",
+    "down",
+    "mid",
+    "up",
+    "final_block",
+    "final_conv",
+];
+
+/// Stops the gradient of every parameter outside the top-level `parts` of `model` (all train
+/// when `parts` is None), so AdamW leaves them, and the EMA of them, at their initial values.
+fn freeze_except(model: ConditionalUnet1D, parts: Option<&[String]>) -> ConditionalUnet1D {
+    struct Freeze<'a> {
+        parts: &'a [String],
+        path: Vec<String>,
+    }
+    impl ModuleMapper for Freeze<'_> {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let top = self.path.first().map_or("", String::as_str);
+            if self.parts.iter().any(|p| p == top) {
+                param
+            } else {
+                param.set_require_grad(false)
+            }
+        }
+    }
+    match parts {
+        None => model,
+        Some(parts) => model.map(&mut Freeze {
+            parts,
+            path: Vec::new(),
+        }),
+    }
 }
 
 /// Appends `extra` zero input columns to every FiLM conditioning layer of a U-Net's weights
