@@ -11,12 +11,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use disco_sim::{rng_for, sample_reset, EarlyStop, PlayTable, Task, ACTION_DIM};
+use disco_sim::{EarlyStop, Task, ACTION_DIM};
 
 use crate::dynamics::TrainedDynamics;
 use crate::eval::GuideArgs;
 use crate::guidance::{
     load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor,
+    ResetStates,
 };
 use crate::policy::{epsilon_mse, AdamW, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
@@ -425,31 +426,6 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// `batch` observation histories and current states from seeded resets of `task`: the
-/// rollout engine's first call of an episode (the history is the reset frame repeated).
-fn reset_batch(task: Task, seed: u64, batch: usize, n_obs_steps: usize) -> States {
-    let mut states = States::default();
-    for i in 0..batch as u64 {
-        let env = PlayTable::new(&sample_reset(Some(task), &mut rng_for(seed, i)));
-        let (proprio, scene) = (env.proprio().0, env.scene_obs().0);
-        for _ in 0..n_obs_steps {
-            states.obs.extend_from_slice(&proprio);
-            states.obs.extend_from_slice(&scene);
-        }
-        states.proprio.extend_from_slice(&proprio);
-        states.scene.extend_from_slice(&scene);
-    }
-    states
-}
-
-#[derive(Default)]
-struct States {
-    /// `[B, n_obs_steps, obs_dim]`.
-    obs: Vec<f32>,
-    proprio: Vec<f32>,
-    scene: Vec<f32>,
-}
-
 /// Fresh per-row noise generators, the same for every timed call.
 fn batch_rngs(batch: usize) -> Vec<ChaCha8Rng> {
     (0..batch as u64).map(ChaCha8Rng::seed_from_u64).collect()
@@ -462,7 +438,7 @@ fn time_guidance(
 ) -> Result<GuidanceTimes> {
     let n = args.timing_repeats;
     let c = actor.policy.config().clone();
-    let states = reset_batch(args.task, args.seed, batch, c.n_obs_steps);
+    let states = ResetStates::sample(args.task, args.seed, batch, c.n_obs_steps);
     actor.guide.set_states(&states.proprio, &states.scene)?;
 
     let policy = &actor.policy;

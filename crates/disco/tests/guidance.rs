@@ -989,3 +989,70 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
         "{moved:?}"
     );
 }
+
+#[test]
+fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
+    use disco::guidance::{calibrated_scale, ResetStates, CALIBRATION_STATES};
+
+    let f = fixture();
+    let task = example_task(&f);
+    let (policy, mut guide) = guide_for(
+        &f,
+        DynaGuideConfig {
+            scale: 1.0,
+            alpha: 30.0,
+            repeats: 1,
+        },
+    );
+    let rms_at = |guide: &mut DynaGuide, scale: f32| {
+        guide.set_scale(scale);
+        let states = ResetStates::sample(task, 0, CALIBRATION_STATES, policy.config().n_obs_steps);
+        guide.set_states(&states.proprio, &states.scene).unwrap();
+        guide.take_stats();
+        let mut rngs: Vec<ChaCha8Rng> = (0..CALIBRATION_STATES as u64)
+            .map(ChaCha8Rng::seed_from_u64)
+            .collect();
+        let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+        policy.sample_chunks_guided(&states.obs, &mut refs, guide);
+        guide.take_stats().gradient_rms as f32
+    };
+    for target in [0.01f32, 0.1] {
+        let scale = calibrated_scale(&policy, &mut guide, task, target).unwrap();
+        assert_eq!(guide.config().scale, scale);
+        let rms = rms_at(&mut guide, scale);
+        assert!(
+            (rms / target - 1.0).abs() < 0.05,
+            "target {target}: RMS {rms} at {scale}"
+        );
+    }
+    let err = calibrated_scale(&policy, &mut guide, task, 0.0).unwrap_err();
+    assert!(err.to_string().contains("must be positive"), "{err}");
+
+    // Through an evaluation: the cell records the calibrated scale and its target.
+    let out = f.tmp.path().join("calibrated.json");
+    run_eval(&EvalArgs {
+        policy: f.policy_run.clone(),
+        task: vec![task],
+        episodes: 2,
+        early_stop: vec![EarlyStop::None],
+        seed: vec![0],
+        horizon: 16,
+        parallel_envs: 2,
+        executed_steps: None,
+        label: None,
+        out: out.clone(),
+        overwrite: false,
+        record: None,
+        guide: GuideArgs {
+            guide: Some(f.dynamics_run.clone()),
+            examples: Some(f.data_dir.clone()),
+            target_rms: Some(0.05),
+            repeats: Some(1),
+            ..GuideArgs::default()
+        },
+    })
+    .unwrap();
+    let g = EvalCell::read(&out).unwrap().guidance.unwrap();
+    assert_eq!(g.target_rms, Some(0.05));
+    assert!(g.scale > 0.0 && g.scale != DynaGuideConfig::preset(task).scale);
+}

@@ -121,6 +121,9 @@ pub struct GuidanceRecord {
     pub num_positives: usize,
     pub num_negatives: usize,
     pub scale: f32,
+    /// The guidance-term RMS the scale was calibrated to, when it was (`--target-rms`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_rms: Option<f32>,
     pub alpha: f32,
     pub repeats: usize,
 }

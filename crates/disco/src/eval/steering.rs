@@ -10,8 +10,8 @@ use disco_sim::Task;
 use super::cell::GuidanceRecord;
 use crate::dynamics::TrainedDynamics;
 use crate::guidance::{
-    load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidanceStats,
-    GuidedActor, DEFAULT_MAX_EXAMPLES,
+    calibrated_scale, load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig,
+    GoalTargets, GuidanceStats, GuidedActor, CALIBRATION_STATES, DEFAULT_MAX_EXAMPLES,
 };
 use crate::policy::{checkpoint, DiffusionPolicy};
 use crate::rollout::{ChunkPolicy, DiffusionActor};
@@ -28,8 +28,12 @@ pub struct GuideArgs {
     #[arg(long, requires = "guide")]
     pub examples: Option<PathBuf>,
     /// Guidance scale (default: the reference's per-task preset).
-    #[arg(long, requires = "guide")]
+    #[arg(long, requires = "guide", conflicts_with = "target_rms")]
     pub scale: Option<f32>,
+    /// Instead of a scale, the RMS the guidance term scale·∇G should have (ε has unit RMS):
+    /// each task's scale is calibrated to it at 32 seeded resets of the task before its cells.
+    #[arg(long, requires = "guide")]
+    pub target_rms: Option<f32>,
     /// Distance temperature α (default: the per-task preset).
     #[arg(long, requires = "guide")]
     pub alpha: Option<f32>,
@@ -56,6 +60,7 @@ impl Default for GuideArgs {
             guide: None,
             examples: None,
             scale: None,
+            target_rms: None,
             alpha: None,
             repeats: None,
             negatives: Vec::new(),
@@ -157,7 +162,7 @@ impl SweepActor {
             }
             Some(run) => {
                 let dynamics = TrainedDynamics::load(run)?;
-                let plan = guidance_plan(guide, tasks, &dynamics)?;
+                let mut plan = guidance_plan(guide, tasks, &dynamics)?;
                 let first = plan[0].clone();
                 let steer = DynaGuide::new(
                     dynamics,
@@ -165,8 +170,11 @@ impl SweepActor {
                     first.targets,
                     first.config,
                 )?;
-                let actor = GuidedActor::new(policy, steer)
+                let mut actor = GuidedActor::new(policy, steer)
                     .with_context(|| format!("{}", sidecar.display()))?;
+                if let Some(target) = guide.target_rms {
+                    calibrate(&mut actor, &mut plan, target)?;
+                }
                 (Actor::Guided(Box::new(actor)), Some(plan))
             }
         };
@@ -249,6 +257,25 @@ impl SweepActor {
     }
 }
 
+/// Sets every planned task's scale to the one that gives the guidance term RMS `target` at
+/// the task's reset states ([`calibrated_scale`]), printing it.
+fn calibrate(actor: &mut GuidedActor, plan: &mut [PlannedTask], target: f32) -> Result<()> {
+    for p in plan.iter_mut() {
+        actor.guide.retarget(p.targets.clone(), p.config)?;
+        let scale = calibrated_scale(&actor.policy, &mut actor.guide, p.task, target)?;
+        println!(
+            "{}: guidance scale {scale:.1} gives RMS {target} (calibrated at {CALIBRATION_STATES} resets)",
+            p.task.name()
+        );
+        p.config.scale = scale;
+        p.record.scale = scale;
+        p.record.target_rms = Some(target);
+    }
+    actor
+        .guide
+        .retarget(plan[0].targets.clone(), plan[0].config)
+}
+
 /// A guided sweep's targets and settings per task, all computed before the first rollout so
 /// a missing label fails early.
 fn guidance_plan(
@@ -292,6 +319,7 @@ fn guidance_plan(
             num_positives: targets.num_positives(),
             num_negatives: targets.num_negatives(),
             scale: config.scale,
+            target_rms: None,
             alpha: config.alpha,
             repeats: config.repeats,
         };

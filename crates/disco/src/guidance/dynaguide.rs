@@ -88,6 +88,11 @@ impl DynaGuide {
         Ok(())
     }
 
+    /// Changes the guidance scale alone (what a calibration searches over).
+    pub fn set_scale(&mut self, scale: f32) {
+        self.config.scale = scale;
+    }
+
     pub fn dynamics(&self) -> &TrainedDynamics {
         &self.dynamics
     }

@@ -14,11 +14,14 @@
 //! - [`choice`]: at one state, whether the score prefers the scripted chunk of the target
 //!   behaviour over the chunks of the other behaviours feasible there (`disco
 //!   guidance-choice`): the comparison DynaGuide actually makes.
+//! - [`calibrated_scale`]: the scale that gives a target RMS of the guidance term at a
+//!   task's reset states (`--target-rms`), so steering strength carries across tasks.
 //! - [`GuidedActor`]: a rollout actor that hands each call's current observations to the
 //!   guide and samples with it (14 executed actions per chunk by default, as the reference's
 //!   guided path).
 
 mod actor;
+mod calibrate;
 pub mod choice;
 mod config;
 pub mod discrimination;
@@ -28,6 +31,7 @@ mod targets;
 
 pub(crate) use actor::set_newest_states;
 pub use actor::{GuidedActor, GUIDED_EXECUTED_STEPS};
+pub use calibrate::{calibrated_scale, ResetStates, CALIBRATION_STATES};
 pub use config::DynaGuideConfig;
 pub use dynaguide::{DynaGuide, GuidanceStats};
 pub use score::{score, MIN_SQUARED_DISTANCE};

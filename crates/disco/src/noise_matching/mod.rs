@@ -112,7 +112,9 @@ impl NoiseMatchingSpec {
         GuideArgs {
             guide: Some(g.dynamics.clone()),
             examples: Some(g.examples.clone()),
+            // The scale as recorded (a calibrated one included, which is not redone).
             scale: Some(g.scale),
+            target_rms: None,
             alpha: Some(g.alpha),
             repeats: Some(g.repeats),
             negatives: g.negatives.clone(),
@@ -298,7 +300,8 @@ impl NoiseMatcher {
         }
         train.validate().map_err(anyhow::Error::msg)?;
         let learner = Learner::resume(&sidecar_file, &sidecar, &policy_weights, &train)?;
-        let (teacher, guidance) = teacher(&spec.base, &spec.guide_args(), spec.task()?)?;
+        let (teacher, mut guidance) = teacher(&spec.base, &spec.guide_args(), spec.task()?)?;
+        guidance.target_rms = spec.guidance.target_rms;
         if guidance != spec.guidance {
             bail!(
                 "{}: the teacher's dynamics model or goal examples changed since the run started",

@@ -81,6 +81,10 @@ pub struct TeacherStage {
     /// DynaGuide settings; unset ones take the per-task preset (scale, α) and the
     /// reference's M = 4.
     pub scale: Option<f32>,
+    /// Instead of `scale`: the RMS of the guidance term each task's scale is calibrated to
+    /// (`disco eval --target-rms`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_rms: Option<f32>,
     pub alpha: Option<f32>,
     pub repeats: Option<usize>,
     /// The other articulated behaviours' goal examples as negative targets (`disco eval
@@ -211,6 +215,7 @@ impl Default for TeacherStage {
             top_k: None,
             after_success: 8,
             alpha: None,
+            target_rms: None,
             // Deliberately not the reference's M = 4: repeating the same-timestep DDIM update
             // leaves our base policy idle even with no guidance at all (scale 0, M 4: 50 of 50
             // door_left rollouts move nothing, against 29 of 50 at M 1; results/disco.md).
@@ -338,6 +343,9 @@ impl PipelineConfig {
         let sizes: Vec<(&str, u64)> = sizes.collect();
         if let Some((name, _)) = sizes.iter().find(|(_, v)| *v == 0) {
             bail!("`{name}` must be at least 1");
+        }
+        if self.teacher.scale.is_some() && self.teacher.target_rms.is_some() {
+            bail!("`teacher.scale` and `teacher.target_rms` exclude each other: give one");
         }
         if eval_early_stop.is_empty() {
             bail!("`eval.early_stop` must name at least one rule");

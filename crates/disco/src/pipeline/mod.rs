@@ -336,6 +336,7 @@ pub fn guide(config: &PipelineConfig, layout: &Layout) -> GuideArgs {
         guide: Some(layout.dynamics()),
         examples: Some(layout.play()),
         scale: config.teacher.scale,
+        target_rms: config.teacher.target_rms,
         alpha: config.teacher.alpha,
         repeats: config.teacher.repeats,
         other_negatives: config.teacher.other_negatives,

@@ -1,0 +1,88 @@
+//! Choosing the guidance scale by the strength it gives, not by a number from another latent.
+//!
+//! The size of `∇ₐG` depends on the dynamics model, the latent (our 24-D scene state, the
+//! reference's 98,304-D DINOv2 patches), α and the task: at one scale the quick pipeline's
+//! guidance term has RMS 0.13 on door_left and 0.02 on drawer_close. A target RMS of the term
+//! `scale · ∇ₐG` (ε has unit RMS) makes "how hard DynaGuide pushes" comparable across tasks and
+//! models; [`calibrated_scale`] finds the scale that gives it at the task's reset states.
+
+use anyhow::{bail, Result};
+use disco_sim::{rng_for, sample_reset, PlayTable, Task};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::dynaguide::DynaGuide;
+use crate::policy::DiffusionPolicy;
+
+/// Observation histories and current states of seeded resets of a task: what the rollout
+/// engine's first call of each episode sees (the history is the reset frame repeated).
+#[derive(Debug, Default)]
+pub struct ResetStates {
+    /// `[B, n_obs_steps, obs_dim]`.
+    pub obs: Vec<f32>,
+    /// `[B, proprio]` and `[B, scene]`: the newest frame of each history.
+    pub proprio: Vec<f32>,
+    pub scene: Vec<f32>,
+}
+
+impl ResetStates {
+    /// `batch` resets of `task` from the streams `(seed, 0..batch)`.
+    pub fn sample(task: Task, seed: u64, batch: usize, n_obs_steps: usize) -> Self {
+        let mut states = Self::default();
+        for i in 0..batch as u64 {
+            let env = PlayTable::new(&sample_reset(Some(task), &mut rng_for(seed, i)));
+            let (proprio, scene) = (env.proprio().0, env.scene_obs().0);
+            for _ in 0..n_obs_steps {
+                states.obs.extend_from_slice(&proprio);
+                states.obs.extend_from_slice(&scene);
+            }
+            states.proprio.extend_from_slice(&proprio);
+            states.scene.extend_from_slice(&scene);
+        }
+        states
+    }
+}
+
+/// Resets the calibration samples (the same for every task and run).
+pub const CALIBRATION_STATES: usize = 32;
+
+/// The scale at which `guide`'s term `scale · ∇ₐG` has RMS `target` over one guided chunk
+/// of each of [`CALIBRATION_STATES`] seeded resets of `task`, sampled by `policy`.
+///
+/// The term is linear in the scale at a fixed sample, but the samples move with the scale, so
+/// the estimate is refined twice: measure at scale s, take s·target/RMS. Leaves `guide` at
+/// the calibrated scale. Fails when the gradient vanishes (a model that cannot tell chunks
+/// apart at these states).
+pub fn calibrated_scale(
+    policy: &DiffusionPolicy,
+    guide: &mut DynaGuide,
+    task: Task,
+    target: f32,
+) -> Result<f32> {
+    if !(target.is_finite() && target > 0.0) {
+        bail!("the target guidance RMS must be positive, got {target}");
+    }
+    let n_obs = policy.config().n_obs_steps;
+    let states = ResetStates::sample(task, 0, CALIBRATION_STATES, n_obs);
+    guide.set_states(&states.proprio, &states.scene)?;
+    let mut scale = 1.0f32;
+    for _ in 0..3 {
+        guide.set_scale(scale);
+        guide.take_stats();
+        let mut rngs: Vec<ChaCha8Rng> = (0..CALIBRATION_STATES as u64)
+            .map(ChaCha8Rng::seed_from_u64)
+            .collect();
+        let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+        policy.sample_chunks_guided(&states.obs, &mut refs, guide);
+        let rms = guide.take_stats().gradient_rms as f32;
+        if !(rms.is_finite() && rms > 0.0) {
+            bail!(
+                "{}: the guidance gradient vanishes at the task's reset states (RMS {rms} at scale {scale}): the dynamics model does not tell the chunks apart there",
+                task.name()
+            );
+        }
+        scale *= target / rms;
+    }
+    guide.set_scale(scale);
+    Ok(scale)
+}
