@@ -8,6 +8,8 @@
 //! - [`LinearNormalizer`] ("limits" mode) and [`EmaModel`].
 //! - [`DynamicsModel`]: DynaGuide's latent dynamics transformer h(s, a) (state modality) on a
 //!   PyTorch-equivalent post-norm [`PostNormEncoder`].
+//! - [`Dinov2`]: DINOv2 ViT-S/14 as DynaGuide's frozen image encoder (patch tokens), loaded
+//!   from torch-hub or Hugging Face safetensors.
 //!
 //! Shapes follow the reference: samples are `[batch, horizon, channels]`.
 
@@ -15,6 +17,7 @@ pub mod channels_last;
 mod conv1d_block;
 mod ddim;
 mod ddpm;
+mod dinov2;
 mod dynamics;
 mod ema;
 mod error;
@@ -36,6 +39,11 @@ mod unet;
 pub use conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
 pub use ddim::{DdimConfig, DdimScheduler};
 pub use ddpm::{DdpmConfig, DdpmScheduler};
+pub use dinov2::{
+    interpolate_pos_embed, preprocess as dinov2_preprocess, resize_bilinear, Dinov2, Dinov2Config,
+    Dinov2LoadError, Dinov2Naming, IMAGENET_MEAN_255, IMAGENET_STD_255, INTERPOLATE_OFFSET,
+    LAYER_NORM_EPS,
+};
 pub use dynamics::{DynamicsModel, DynamicsModelConfig, SceneEntity, TokenLayout};
 pub use ema::{EmaConfig, EmaModel};
 pub use error::{KeyProblem, WeightsError};
