@@ -52,8 +52,8 @@ pub use multitask::{run_multitask, task_sets, MultitaskArgs};
 pub use orderings::{orderings, Shard};
 
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
-use crate::pipeline::{guide, pending, schedule, Layout, PipelineConfig, CONFIG_FILE};
-use crate::policy::cli::{run_distill, DistillArgs};
+use crate::pipeline::{guide, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE};
+use crate::policy::cli::ConditionArgs;
 use crate::report::{run_report, ReportArgs};
 
 /// How a stage's training data is made.
@@ -122,20 +122,7 @@ pub const EVAL_SEED_BASE: u64 = 2000;
 
 /// Runs `disco continual`; returns the report's markdown file.
 pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
-    let config_file = args.pipeline.join(CONFIG_FILE);
-    let config = PipelineConfig::load(&config_file)
-        .with_context(|| format!("{} is not a pipeline directory", args.pipeline.display()))?;
-    let layout = Layout {
-        root: args.pipeline.clone(),
-    };
-    let tasks = if args.tasks.is_empty() {
-        config.resolve()?.tasks
-    } else {
-        args.tasks.clone()
-    };
-    if tasks.len() < 2 {
-        bail!("--tasks: give at least two tasks to order");
-    }
+    let (config, layout, tasks) = open_pipeline(&args.pipeline, &args.tasks, "order")?;
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -199,6 +186,29 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
     Ok(report.markdown)
 }
 
+/// The pipeline at `dir`: its configuration, its layout and the tasks to use (`tasks`, or
+/// the pipeline's when empty; at least two, to `what`).
+fn open_pipeline(
+    dir: &Path,
+    tasks: &[Task],
+    what: &str,
+) -> Result<(PipelineConfig, Layout, Vec<Task>)> {
+    let config = PipelineConfig::load(&dir.join(CONFIG_FILE))
+        .with_context(|| format!("{} is not a pipeline directory", dir.display()))?;
+    let tasks = if tasks.is_empty() {
+        config.resolve()?.tasks
+    } else {
+        tasks.to_vec()
+    };
+    if tasks.len() < 2 {
+        bail!("--tasks: give at least two tasks to {what}");
+    }
+    let layout = Layout {
+        root: dir.to_path_buf(),
+    };
+    Ok((config, layout, tasks))
+}
+
 /// The teacher dataset of `task` in the pipeline, which must be finished.
 fn teacher_dataset(layout: &Layout, task: Task, seed: u64) -> Result<PathBuf> {
     let dir = layout.teacher(task, seed);
@@ -243,27 +253,18 @@ impl Plan<'_> {
                 .join(method.name())
                 .join("runs")
                 .join(names(self.tasks, prefix));
-            if let Some(resume) = pending(&run, stage.steps) {
-                run_distill(DistillArgs {
+            train_student(
+                StudentRun {
                     data: self.stage_data(method, prefix)?,
-                    out: run.clone(),
-                    init: (!resume).then(|| previous.clone()),
-                    preset: self.config.base.preset,
-                    n_obs_steps: self.config.base.n_obs_steps,
-                    condition: crate::policy::cli::ConditionArgs::default(),
+                    run: run.clone(),
+                    init: Some(previous.clone()),
+                    steps: stage.steps,
+                    seed: self.seed,
+                    condition: ConditionArgs::default(),
                     train_only: Vec::new(),
-                    resume,
-                    schedule: schedule(
-                        resume,
-                        stage.steps,
-                        stage.batch_size,
-                        Some(stage.lr),
-                        self.seed,
-                        stage.checkpoint_every,
-                    ),
-                })
-                .with_context(|| format!("stage {}", run.display()))?;
-            }
+                },
+                self.config,
+            )?;
             previous = run;
         }
         Ok(previous)
@@ -280,31 +281,18 @@ impl Plan<'_> {
                 .join("heads")
                 .join("runs")
                 .join(self.tasks[t].name());
-            if let Some(resume) = pending(&run, stage.steps) {
-                run_distill(DistillArgs {
+            train_student(
+                StudentRun {
                     data: vec![self.teachers[t].clone()],
-                    out: run.clone(),
-                    init: (!resume).then(|| self.layout.base()),
-                    preset: self.config.base.preset,
-                    n_obs_steps: self.config.base.n_obs_steps,
-                    condition: crate::policy::cli::ConditionArgs::default(),
-                    train_only: if resume {
-                        Vec::new()
-                    } else {
-                        HEAD_PARTS.map(String::from).to_vec()
-                    },
-                    resume,
-                    schedule: schedule(
-                        resume,
-                        stage.steps,
-                        stage.batch_size,
-                        Some(stage.lr),
-                        self.seed,
-                        stage.checkpoint_every,
-                    ),
-                })
-                .with_context(|| format!("head {}", run.display()))?;
-            }
+                    run: run.clone(),
+                    init: Some(self.layout.base()),
+                    steps: stage.steps,
+                    seed: self.seed,
+                    condition: ConditionArgs::default(),
+                    train_only: HEAD_PARTS.map(String::from).to_vec(),
+                },
+                self.config,
+            )?;
             runs[t] = run;
         }
         Ok(runs)

@@ -24,13 +24,13 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use disco_sim::{EarlyStop, Task};
 
-use super::{names, teacher_dataset};
+use super::{names, open_pipeline, teacher_dataset};
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
-use crate::pipeline::{pending, schedule, Layout, PipelineConfig, CONFIG_FILE};
-use crate::policy::cli::{run_distill, ConditionArgs, DistillArgs};
+use crate::pipeline::{train_student, StudentRun};
+use crate::policy::cli::ConditionArgs;
 use crate::policy::TaskConditionKind;
 use crate::report::{run_report, ReportArgs};
 
@@ -86,19 +86,7 @@ pub fn task_sets(n: usize) -> Vec<Vec<usize>> {
 
 /// Runs `disco multitask`; returns the report's markdown file.
 pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
-    let config = PipelineConfig::load(&args.pipeline.join(CONFIG_FILE))
-        .with_context(|| format!("{} is not a pipeline directory", args.pipeline.display()))?;
-    let layout = Layout {
-        root: args.pipeline.clone(),
-    };
-    let tasks = if args.tasks.is_empty() {
-        config.resolve()?.tasks
-    } else {
-        args.tasks.clone()
-    };
-    if tasks.len() < 2 {
-        bail!("--tasks: give at least two tasks to merge");
-    }
+    let (config, layout, tasks) = open_pipeline(&args.pipeline, &args.tasks, "merge")?;
     if args.episodes == 0 || args.seed.is_empty() {
         bail!("--episodes must be at least 1 and --seed must name a seed");
     }
@@ -160,32 +148,18 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
         {
             if set.len() > 1 {
                 println!("== merged student {name} (seed {seed})");
-                let steps = stage.steps * set.len() as u64;
-                if let Some(resume) = pending(&run, steps) {
-                    run_distill(DistillArgs {
+                train_student(
+                    StudentRun {
                         data: set.iter().map(|&i| teachers[i].clone()).collect(),
-                        out: run.clone(),
-                        init: (stage.from_base && !resume).then(|| layout.base()),
-                        preset: config.base.preset,
-                        n_obs_steps: config.base.n_obs_steps,
-                        condition: if resume {
-                            ConditionArgs::default()
-                        } else {
-                            condition.unwrap_or_default()
-                        },
+                        run: run.clone(),
+                        init: stage.from_base.then(|| layout.base()),
+                        steps: stage.steps * set.len() as u64,
+                        seed,
+                        condition: condition.unwrap_or_default(),
                         train_only: Vec::new(),
-                        resume,
-                        schedule: schedule(
-                            resume,
-                            steps,
-                            stage.batch_size,
-                            Some(stage.lr),
-                            seed,
-                            stage.checkpoint_every,
-                        ),
-                    })
-                    .with_context(|| format!("merged student {}", run.display()))?;
-                }
+                    },
+                    &config,
+                )?;
             } else if crate::policy::checkpoint::list(&run)?.is_empty() {
                 bail!(
                     "{}: the pipeline's {name} student of seed {seed} is not trained yet",

@@ -38,7 +38,9 @@ use crate::dynamics::TrainDynamicsArgs;
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
 use crate::play_data::{write_play_dataset, PlayArgs};
-use crate::policy::cli::{run_distill, run_train_policy, DistillArgs, TrainPolicyArgs};
+use crate::policy::cli::{
+    run_distill, run_train_policy, ConditionArgs, DistillArgs, TrainPolicyArgs,
+};
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
 use crate::training::{checkpoint, ScheduleArgs};
@@ -375,30 +377,71 @@ fn teacher(
 }
 
 fn student(config: &PipelineConfig, layout: &Layout, task: Task, seed: u64) -> Result<()> {
+    train_student(
+        StudentRun {
+            data: vec![layout.teacher(task, seed)],
+            run: layout.student(task, seed),
+            init: config.student.from_base.then(|| layout.base()),
+            steps: config.student.steps,
+            seed,
+            condition: ConditionArgs::default(),
+            train_only: Vec::new(),
+        },
+        config,
+    )
+}
+
+/// A student trained with the pipeline's student schedule (its batch size, rate and
+/// checkpoint cadence), as `disco pipeline`, `disco continual` and `disco multitask` train
+/// theirs.
+pub(crate) struct StudentRun {
+    /// Teacher datasets (several are merged).
+    pub data: Vec<PathBuf>,
+    pub run: PathBuf,
+    /// Where the weights start (None: from scratch, with the base's architecture).
+    pub init: Option<PathBuf>,
+    pub steps: u64,
+    pub seed: u64,
+    pub condition: ConditionArgs,
+    pub train_only: Vec<String>,
+}
+
+/// Trains `student` unless its run is at its last step already; an interrupted run resumes
+/// (with its stored settings: `init`, `condition` and `train_only` only start a run).
+pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Result<()> {
     let stage = &config.student;
-    let run = layout.student(task, seed);
-    let Some(resume) = pending(&run, stage.steps) else {
+    let Some(resume) = pending(&student.run, student.steps) else {
         return Ok(());
     };
+    let fresh = !resume;
     run_distill(DistillArgs {
-        data: vec![layout.teacher(task, seed)],
-        out: run,
-        init: (stage.from_base && !resume).then(|| layout.base()),
+        data: student.data,
+        out: student.run.clone(),
+        init: student.init.filter(|_| fresh),
         // From scratch, the student gets the base's architecture (a fair comparison).
         preset: config.base.preset,
         n_obs_steps: config.base.n_obs_steps,
-        condition: crate::policy::cli::ConditionArgs::default(),
-        train_only: Vec::new(),
+        condition: if fresh {
+            student.condition
+        } else {
+            ConditionArgs::default()
+        },
+        train_only: if fresh {
+            student.train_only
+        } else {
+            Vec::new()
+        },
         resume,
         schedule: schedule(
             resume,
-            stage.steps,
+            student.steps,
             stage.batch_size,
             Some(stage.lr),
-            seed,
+            student.seed,
             stage.checkpoint_every,
         ),
     })
+    .with_context(|| format!("student {}", student.run.display()))
 }
 
 /// The noise-matching student of `task` and `seed`: the base as student, labelled by the
