@@ -253,7 +253,7 @@ fn check_goal_examples(play: &Path, stage: &PlayStage, tasks: &[Task]) -> Result
 
 /// What a training stage has left to do at `run`: `None` when it has reached `steps`, else
 /// whether it resumes (`true`, a checkpoint exists) or starts.
-pub(crate) fn pending(run: &Path, steps: u64) -> Option<bool> {
+fn pending(run: &Path, steps: u64) -> Option<bool> {
     match checkpoint::list(run).unwrap_or_default().last() {
         Some((step, _)) if *step >= steps => {
             println!("{}: done already", run.display());
@@ -287,7 +287,7 @@ fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
 }
 
 /// The schedule flags of a stage's run; a resumed run takes only its length.
-pub(crate) fn schedule(
+fn schedule(
     resume: bool,
     steps: u64,
     batch_size: usize,
