@@ -15,6 +15,10 @@ use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use serde::Serialize;
 
+mod matrix;
+
+pub use matrix::write_matrix;
+
 use crate::eval::EvalCell;
 use crate::output::write_file_atomic;
 use crate::rollout::PolicyTiming;
@@ -356,7 +360,7 @@ fn rules(rows: &[ReportRow]) -> Vec<String> {
 }
 
 /// Labels of `rule`'s rows in row order (first seen).
-fn labels_of(rows: &[ReportRow], rule: &str) -> Vec<String> {
+pub(crate) fn labels_of(rows: &[ReportRow], rule: &str) -> Vec<String> {
     let mut labels: Vec<String> = Vec::new();
     for r in rows.iter().filter(|r| r.early_stop == rule) {
         if !labels.contains(&r.label) {
@@ -367,7 +371,7 @@ fn labels_of(rows: &[ReportRow], rule: &str) -> Vec<String> {
 }
 
 /// Tasks of `rule`'s rows, by name.
-fn tasks_of(rows: &[ReportRow], rule: &str) -> Vec<String> {
+pub(crate) fn tasks_of(rows: &[ReportRow], rule: &str) -> Vec<String> {
     rows.iter()
         .filter(|r| r.early_stop == rule)
         .map(|r| r.task.clone())
@@ -376,7 +380,12 @@ fn tasks_of(rows: &[ReportRow], rule: &str) -> Vec<String> {
         .collect()
 }
 
-fn find<'a>(rows: &'a [ReportRow], rule: &str, label: &str, task: &str) -> Option<&'a ReportRow> {
+pub(crate) fn find<'a>(
+    rows: &'a [ReportRow],
+    rule: &str,
+    label: &str,
+    task: &str,
+) -> Option<&'a ReportRow> {
     rows.iter()
         .find(|r| r.early_stop == rule && r.label == label && r.task == task)
 }
@@ -389,14 +398,14 @@ pub enum Metric {
 }
 
 impl Metric {
-    fn file_stem(self) -> &'static str {
+    pub(crate) fn file_stem(self) -> &'static str {
         match self {
             Metric::Strict => "strict",
             Metric::TargetFirst => "target_first",
         }
     }
 
-    fn title(self) -> &'static str {
+    pub(crate) fn title(self) -> &'static str {
         match self {
             Metric::Strict => "Strict success",
             Metric::TargetFirst => "Target-first motion",
@@ -410,7 +419,7 @@ impl Metric {
         }
     }
 
-    fn of(self, row: &ReportRow) -> (MeanStd, &[f64]) {
+    pub(crate) fn of(self, row: &ReportRow) -> (MeanStd, &[f64]) {
         match self {
             Metric::Strict => (row.strict, &row.strict_per_seed),
             Metric::TargetFirst => (row.target_first, &row.target_first_per_seed),
@@ -725,7 +734,7 @@ fn chart_png(title: &str, rows: &[ReportRow], rule: &str, metric: Metric) -> Res
     encode_png(&rgb, w, h)
 }
 
-type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
+pub(crate) type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
 
 fn draw_chart(
     rgb: &mut [u8],
@@ -901,7 +910,7 @@ fn draw_bars(
 }
 
 /// 8-bit RGB pixels to PNG bytes.
-fn encode_png(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {
+pub(crate) fn encode_png(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {
     let mut bytes = Vec::new();
     let mut enc = png::Encoder::new(&mut bytes, w, h);
     enc.set_color(png::ColorType::Rgb);
@@ -928,7 +937,7 @@ static FONT: OnceLock<PathBuf> = OnceLock::new();
 /// Registers the charts' "sans-serif" font once per process. Plotters is built without
 /// fontconfig/freetype (nothing to install on a fresh machine), so the font is a TTF file
 /// read at run time.
-fn ensure_font() -> Result<()> {
+pub(crate) fn ensure_font() -> Result<()> {
     if FONT.get().is_some() {
         return Ok(());
     }

@@ -289,7 +289,9 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
             assert_eq!(EvalCell::read(&cell).unwrap().label, set);
         }
     }
-    assert!(std::fs::read_to_string(md)
+    assert!(std::fs::read_to_string(&md)
         .unwrap()
         .contains("drawer_open+button_on"));
+    let matrix = md.with_file_name("matrix_strict_none.png");
+    assert!(std::fs::read(&matrix).unwrap().starts_with(b"\x89PNG"));
 }

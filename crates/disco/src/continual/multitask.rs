@@ -32,7 +32,7 @@ use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::pipeline::{train_student, StudentRun};
 use crate::policy::cli::ConditionArgs;
 use crate::policy::TaskConditionKind;
-use crate::report::{run_report, ReportArgs};
+use crate::report::{run_report, write_matrix, Metric, ReportArgs};
 
 /// Arguments of `disco multitask`.
 #[derive(Clone, Debug, clap::Args)]
@@ -196,6 +196,17 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
         )),
         headline: Vec::new(),
     })?;
+    let none = EarlyStop::None.name();
+    for metric in [Metric::Strict, Metric::TargetFirst] {
+        let png = write_matrix(
+            &out.join("report"),
+            "Transfer matrix",
+            &report.rows,
+            none,
+            metric,
+        )?;
+        println!("transfer matrix: {}", png.display());
+    }
     println!("report: {}", report.markdown.display());
     Ok(report.markdown)
 }

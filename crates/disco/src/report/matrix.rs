@@ -1,0 +1,102 @@
+//! A report's rows as a matrix figure: a row per policy label, a column per task, each cell
+//! coloured and labelled by one success rate (the transfer matrix of `disco multitask`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Result};
+use plotters::prelude::*;
+
+use super::{encode_png, ensure_font, find, labels_of, tasks_of, DrawResult, Metric, ReportRow};
+use crate::output::write_file_atomic;
+
+/// Pixels per matrix cell and for the row labels' column.
+const CELL: (u32, u32) = (150, 44);
+const LABEL_WIDTH: u32 = 320;
+const HEADER: u32 = 90;
+
+/// Writes `dir/matrix_{metric}_{rule}.png`: `metric`'s mean over seeds for every (label,
+/// task) of `rule`'s rows, "–" where a label was not evaluated on a task.
+pub fn write_matrix(
+    dir: &Path,
+    title: &str,
+    rows: &[ReportRow],
+    rule: &str,
+    metric: Metric,
+) -> Result<PathBuf> {
+    let (labels, tasks) = (labels_of(rows, rule), tasks_of(rows, rule));
+    if labels.is_empty() {
+        bail!("no rows for early stop {rule}: nothing to draw");
+    }
+    ensure_font()?;
+    let w = LABEL_WIDTH + CELL.0 * tasks.len() as u32 + 20;
+    let h = HEADER + CELL.1 * labels.len() as u32 + 20;
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    let caption = format!("{title}: {} (early stop {rule})", metric.title());
+    draw(
+        &mut rgb,
+        (w, h),
+        &caption,
+        rows,
+        rule,
+        metric,
+        &labels,
+        &tasks,
+    )
+    .map_err(|e| anyhow!("{e}"))?;
+    let path = dir.join(format!("matrix_{}_{rule}.png", metric.file_stem()));
+    write_file_atomic(&path, &encode_png(&rgb, w, h)?)?;
+    Ok(path)
+}
+
+/// White at 0, a saturated blue at 1.
+fn shade(value: f64) -> RGBColor {
+    let v = value.clamp(0.0, 1.0);
+    let mix = |full: f64| (255.0 - (255.0 - full) * v).round() as u8;
+    RGBColor(mix(33.0), mix(102.0), mix(172.0))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn draw(
+    rgb: &mut [u8],
+    size: (u32, u32),
+    caption: &str,
+    rows: &[ReportRow],
+    rule: &str,
+    metric: Metric,
+    labels: &[String],
+    tasks: &[String],
+) -> DrawResult {
+    let root = BitMapBackend::with_buffer(rgb, size).into_drawing_area();
+    root.fill(&WHITE)?;
+    let font = |px: u32| ("sans-serif", px).into_font();
+    root.draw_text(caption, &font(20).into_text_style(&root), (12, 12))?;
+    let (cw, ch) = (CELL.0 as i32, CELL.1 as i32);
+    let (x0, y0) = (LABEL_WIDTH as i32, HEADER as i32);
+    for (j, task) in tasks.iter().enumerate() {
+        let style = font(15).into_text_style(&root);
+        root.draw_text(task, &style, (x0 + j as i32 * cw + 8, y0 - 24))?;
+    }
+    for (i, label) in labels.iter().enumerate() {
+        let y = y0 + i as i32 * ch;
+        root.draw_text(label, &font(15).into_text_style(&root), (12, y + ch / 3))?;
+        for (j, task) in tasks.iter().enumerate() {
+            let x = x0 + j as i32 * cw;
+            let (fill, text) = match find(rows, rule, label, task) {
+                Some(r) => {
+                    let (m, _) = metric.of(r);
+                    (shade(m.mean), format!("{:.2} ± {:.2}", m.mean, m.std))
+                }
+                None => (RGBColor(235, 235, 235), "–".to_string()),
+            };
+            root.draw(&Rectangle::new(
+                [(x, y), (x + cw - 2, y + ch - 2)],
+                fill.filled(),
+            ))?;
+            let ink = if fill.0 < 120 { WHITE } else { BLACK };
+            let style = font(15).into_text_style(&root).color(&ink);
+            root.draw_text(&text, &style, (x + 10, y + ch / 3))?;
+        }
+    }
+    root.present()?;
+    Ok(())
+}
