@@ -705,7 +705,7 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
 
 #[test]
 fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resumes_exactly() {
-    use disco::noise_matching::{run_match_noise, MatchNoiseArgs, SPEC_FILE};
+    use disco::noise_matching::{run_match_noise, MatchNoiseArgs, VisitSelection, SPEC_FILE};
     use disco::policy::cli::{run_distill, DistillArgs, ScheduleArgs};
     use disco::policy::Preset;
 
@@ -722,6 +722,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
         parallel_envs: 2,
         batch_size: 4,
         lr: 1e-3,
+        visits: VisitSelection::All,
         seed: 3,
         resume: false,
         guide: GuideArgs {
@@ -748,6 +749,16 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
     assert!(unguided[0]["loss"].as_f64().unwrap() < 1e-9, "{unguided:?}");
     // Two environments, two 8-action chunks each in 16 steps, ten DDIM steps per chunk.
     assert_eq!(unguided[0]["round_visits"].as_u64(), Some(40));
+    // Completion-aware: only successful rollouts' states, or, when none succeeded (the tiny
+    // policy never does), all of them.
+    run_match_noise(&MatchNoiseArgs {
+        visits: VisitSelection::Successful,
+        ..args("successful", 1, 0.0)
+    })
+    .unwrap();
+    let successful = lines("successful");
+    assert_eq!(successful[0]["round_strict_success"].as_f64(), Some(0.0));
+    assert_eq!(successful[0]["round_visits"].as_u64(), Some(40));
 
     run_match_noise(&args("whole", 2, 50.0)).unwrap();
     let whole = lines("whole");

@@ -17,6 +17,8 @@ pub(crate) struct MatchingActor<'a> {
     student: &'a DiffusionPolicy,
     teacher: &'a mut GuidedActor,
     visits: &'a mut Visits,
+    /// The episode of each row of the coming call.
+    episodes: Vec<u64>,
 }
 
 impl<'a> MatchingActor<'a> {
@@ -36,6 +38,7 @@ impl<'a> MatchingActor<'a> {
             student,
             teacher,
             visits,
+            episodes: Vec::new(),
         })
     }
 }
@@ -57,14 +60,19 @@ impl ChunkPolicy for MatchingActor<'_> {
     ) -> Result<()> {
         let GuidedActor { policy, guide, .. } = &mut *self.teacher;
         set_newest_states(guide, obs, self.student.config().n_obs_steps)?;
-        let visits = &mut *self.visits;
+        let (visits, episodes) = (&mut *self.visits, &self.episodes);
         let chunks =
             self.student
                 .sample_chunks_visited(obs.as_flattened(), rngs, &mut |x, t, cond| {
                     let target = policy.epsilon(x, t, cond, Some(&mut *guide));
-                    visits.push(x, t, cond, target);
+                    visits.push(x, t, cond, target, episodes);
                 });
         push_executed(&chunks, self.executed_steps(), out);
         Ok(())
+    }
+
+    fn rows_are_episodes(&mut self, episodes: &[u64]) {
+        self.episodes.clear();
+        self.episodes.extend_from_slice(episodes);
     }
 }

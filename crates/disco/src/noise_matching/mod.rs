@@ -79,6 +79,22 @@ pub struct NoiseMatchingSpec {
     pub horizon: usize,
     /// Environments stepped side by side.
     pub parallel_envs: usize,
+    /// Which rollouts' visited states a round learns from.
+    #[serde(default)]
+    pub visits: VisitSelection,
+}
+
+/// Which of a round's student rollouts label its training states.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum VisitSelection {
+    /// Every rollout's (plain on-policy noise matching).
+    #[default]
+    All,
+    /// Only the rollouts that succeeded strictly: completion-aware noise matching, the
+    /// teacher's ε' on the states of the student's own successes. A round with no success
+    /// falls back to every rollout's states (and says so).
+    Successful,
 }
 
 impl NoiseMatchingSpec {
@@ -163,6 +179,9 @@ pub struct MatchNoiseArgs {
     /// Peak learning rate (cosine schedule over the whole run, the student's warmup).
     #[arg(long, default_value_t = 1e-4, conflicts_with = "resume")]
     pub lr: f64,
+    /// Which rollouts' states a round learns from.
+    #[arg(long, value_enum, default_value_t = VisitSelection::All, conflicts_with = "resume")]
+    pub visits: VisitSelection,
     /// Seed of the rounds' rollouts and of the update order.
     #[arg(long, default_value_t = 0, conflicts_with = "resume")]
     pub seed: u64,
@@ -262,6 +281,7 @@ impl NoiseMatcher {
             updates_per_round: args.updates_per_round,
             horizon: args.horizon,
             parallel_envs: args.parallel_envs,
+            visits: args.visits,
         };
         let rounds = args.rounds.unwrap_or(DEFAULT_ROUNDS);
         let train = TrainConfig::student()
@@ -402,6 +422,21 @@ impl NoiseMatcher {
         let mut actor = MatchingActor::new(&student, &mut self.teacher, &mut self.visits)?;
         let (outcomes, _) = run_rollouts(&mut actor, &cfg, |_| {})?;
         let summary = CellSummary::from_outcomes(&outcomes);
+        if self.spec.visits == VisitSelection::Successful {
+            let won: Vec<u64> = outcomes
+                .iter()
+                .filter(|o| o.success)
+                .map(|o| o.episode)
+                .collect();
+            if won.is_empty() {
+                println!(
+                    "round {round}: no student rollout succeeded; learning from all {} visited states",
+                    self.visits.len()
+                );
+            } else {
+                self.visits.retain_episodes(|e| won.contains(&e));
+            }
+        }
         let stats = RoundStats {
             round,
             strict_success: summary.strict_success,

@@ -7,6 +7,7 @@ use anyhow::{bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
+use crate::noise_matching::VisitSelection;
 use crate::policy::Preset;
 use crate::teacher::Selection;
 
@@ -114,6 +115,8 @@ pub struct NoiseMatchingStage {
     pub updates_per_round: u64,
     pub batch_size: usize,
     pub lr: f64,
+    /// `all` rollouts' visited states, or only the `successful` ones' (completion-aware).
+    pub visits: VisitSelection,
 }
 
 impl Default for NoiseMatchingStage {
@@ -126,6 +129,7 @@ impl Default for NoiseMatchingStage {
             updates_per_round: 250,
             batch_size: 64,
             lr: 1e-4,
+            visits: VisitSelection::All,
         }
     }
 }

@@ -468,6 +468,7 @@ fn noise_matching(
         parallel_envs: config.eval.parallel_envs,
         batch_size: stage.batch_size,
         lr: stage.lr,
+        visits: stage.visits,
         seed,
         resume,
         guide: if resume {

@@ -31,6 +31,10 @@ pub trait ChunkPolicy {
         rngs: &mut [&mut ChaCha8Rng],
         out: &mut Vec<[f32; ACTION_DIM]>,
     ) -> Result<()>;
+
+    /// Called before each [`act`](Self::act) with the episode index of each of its rows, for
+    /// policies that keep per-episode records (noise matching's visits); ignored by default.
+    fn rows_are_episodes(&mut self, _episodes: &[u64]) {}
 }
 
 /// One evaluation cell's rollout settings.
@@ -213,14 +217,17 @@ pub fn run_rollouts(
         actions.clear();
         let mut rngs: Vec<&mut ChaCha8Rng> = Vec::new();
         let mut needy: Vec<usize> = Vec::new();
+        let mut episodes: Vec<u64> = Vec::new();
         for (i, s) in slots.iter_mut().enumerate() {
             if s.needs_chunk() {
                 obs.extend_from_slice(&s.history);
                 rngs.push(&mut s.policy_rng);
                 needy.push(i);
+                episodes.push(s.episode);
             }
         }
         if !needy.is_empty() {
+            policy.rows_are_episodes(&episodes);
             policy.act(&obs, &mut rngs, &mut actions)?;
             anyhow::ensure!(
                 actions.len() == needy.len() * exec,

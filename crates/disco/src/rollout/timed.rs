@@ -90,4 +90,8 @@ impl ChunkPolicy for TimedPolicy<'_> {
         self.timing.chunks += rngs.len();
         Ok(())
     }
+
+    fn rows_are_episodes(&mut self, episodes: &[u64]) {
+        self.inner.rows_are_episodes(episodes);
+    }
 }
