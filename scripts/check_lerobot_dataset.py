@@ -10,6 +10,12 @@ tasks stored as the pandas index of meta/tasks.parquet (LeRobot reads `tasks.ilo
 stats.json dimensions, and segment labels within the vocabulary in
 features.segment_label.info.labels.
 
+Image features (dtype "image", shape [H, W, 3], names [height, width, channels]) must be a
+struct<bytes: binary, path: string> column (HF datasets' Image type) whose every row holds PNG
+bytes; the first frame of each file is decoded with the standard library only (PNG signature,
+IHDR size against info.json, chunk CRCs, the inflated IDAT size), and their stats must be
+per-channel arrays of shape [3, 1, 1] within [0, 1].
+
 If lerobot is importable (`--lerobot auto`, the default) it also opens the directory with
 `LeRobotDataset(repo_id="local", root=DIR)` offline and reads a few frames, including a
 windowed query through delta_timestamps. `--lerobot require` fails when lerobot is missing.
@@ -22,7 +28,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import struct
 import sys
+import zlib
 from pathlib import Path
 
 DEFAULTS = {
@@ -50,6 +58,81 @@ def ok(msg: str) -> None:
 def need(cond: bool, msg: str) -> None:
     if not cond:
         raise CheckError(msg)
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# Channels per PNG colour type (gray, RGB, palette, gray+alpha, RGBA).
+PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+
+
+def png_header(data: bytes, where: str) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from a PNG's IHDR chunk."""
+    need(data[:8] == PNG_SIGNATURE, f"{where}: not a PNG (signature {data[:8]!r})")
+    need(len(data) >= 33 and data[12:16] == b"IHDR", f"{where}: PNG without an IHDR chunk first")
+    width, height, depth, color = struct.unpack(">IIBB", data[16:26])
+    return width, height, depth, color
+
+
+def decode_png_size(data: bytes, where: str) -> tuple[int, int]:
+    """Walks every chunk of a PNG (CRCs checked), inflates its IDAT stream and checks it holds
+    exactly the filtered scanlines IHDR promises (non-interlaced). Returns (width, height)."""
+    width, height, depth, color = png_header(data, where)
+    need(color in PNG_CHANNELS, f"{where}: PNG colour type {color}")
+    pos, idat, seen_end = 8, [], False
+    while pos + 12 <= len(data):
+        (length,) = struct.unpack(">I", data[pos:pos + 4])
+        kind = data[pos + 4:pos + 8]
+        body = data[pos + 8:pos + 8 + length]
+        (crc,) = struct.unpack(">I", data[pos + 8 + length:pos + 12 + length] or b"\0\0\0\0")
+        need(len(body) == length and zlib.crc32(kind + body) == crc, f"{where}: PNG chunk {kind!r} is corrupt")
+        if kind == b"IHDR":
+            need(body[12] == 0, f"{where}: interlaced PNG")
+        if kind == b"IDAT":
+            idat.append(body)
+        pos += 12 + length
+        if kind == b"IEND":
+            seen_end = True
+            break
+    need(seen_end, f"{where}: PNG has no IEND chunk")
+    try:
+        raw = zlib.decompress(b"".join(idat))
+    except zlib.error as e:
+        raise CheckError(f"{where}: PNG image data does not inflate ({e})")
+    row = (width * PNG_CHANNELS[color] * depth + 7) // 8
+    need(len(raw) == height * (1 + row), f"{where}: PNG data is {len(raw)} bytes, IHDR needs {height * (1 + row)}")
+    need(all(raw[y * (1 + row)] <= 4 for y in range(height)), f"{where}: PNG has an unknown row filter")
+    return width, height
+
+
+def check_image_column(path: Path, name: str, ft: dict, rows: int) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    shape = ft["shape"]
+    need(len(shape) == 3 and shape[2] == 3 and shape[0] > 0 and shape[1] > 0,
+         f"info.json: image {name} has shape {shape}, expected [height, width, 3]")
+    need(ft.get("names") == ["height", "width", "channels"],
+         f"info.json: image {name} names {ft.get('names')!r}, expected ['height', 'width', 'channels']")
+    col = pq.read_table(path, columns=[name]).column(name)
+    typ = col.type
+    need(pa.types.is_struct(typ), f"{path}: image column {name} is {typ}, expected struct<bytes, path>")
+    fields = {typ.field(i).name: typ.field(i).type for i in range(typ.num_fields)}
+    need(set(fields) == {"bytes", "path"}, f"{path}: image column {name} has fields {sorted(fields)}")
+    need(pa.types.is_binary(fields["bytes"]) or pa.types.is_large_binary(fields["bytes"]),
+         f"{path}: {name}.bytes is {fields['bytes']}")
+    need(pa.types.is_string(fields["path"]) or pa.types.is_large_string(fields["path"]),
+         f"{path}: {name}.path is {fields['path']}")
+    need(len(col) == rows, f"{path}: image column {name} has {len(col)} rows")
+    data = col.combine_chunks().field("bytes")
+    need(data.null_count == 0, f"{path}: {data.null_count} rows of {name} have no image bytes")
+    for i, v in enumerate(data):
+        b = v.as_py()
+        need(b[:8] == PNG_SIGNATURE, f"{path}: {name} row {i} is not a PNG")
+        if i in (0, len(data) - 1):
+            w, h, _, _ = png_header(b, f"{path}: {name} row {i}")
+            need((h, w) == (shape[0], shape[1]), f"{path}: {name} row {i} is {w}x{h} (WxH), info.json says {shape}")
+    w, h = decode_png_size(data[0].as_py(), f"{path}: {name} row 0")
+    need((h, w) == (shape[0], shape[1]), f"{path}: {name} row 0 decodes to {w}x{h}")
 
 
 def check_with_pandas(root: Path) -> dict:
@@ -97,6 +180,7 @@ def check_with_pandas(root: Path) -> dict:
         if rel not in data_files:
             data_files.append(rel)
     frames = []
+    images = [name for name, ft in feats.items() if ft["dtype"] == "image"]
     for rel in data_files:
         path = root / rel
         need(path.exists(), f"{path}: not found")
@@ -105,7 +189,11 @@ def check_with_pandas(root: Path) -> dict:
             if ft["dtype"] in ("video",):
                 continue
             need(name in schema.names, f"{path}: missing column {name!r}")
-        frames.append(pd.read_parquet(path))
+        # Images are checked column by column (they are most of the bytes), the rest in pandas.
+        frame = pd.read_parquet(path, columns=[c for c in schema.names if c not in images])
+        for name in images:
+            check_image_column(path, name, feats[name], len(frame))
+        frames.append(frame)
     data = pd.concat(frames, ignore_index=True)
     need(len(data) == info["total_frames"], f"data has {len(data)} rows, total_frames {info['total_frames']}")
     need((data["index"].to_numpy() == np.arange(len(data))).all(), "data: index is not 0..n")
@@ -129,6 +217,9 @@ def check_with_pandas(root: Path) -> dict:
             need(arr.shape == (len(data), dim), f"{name}: values have shape {arr.shape[1:]}, info says {ft['shape']}")
             need(str(arr.dtype) == ft["dtype"], f"{name}: dtype {arr.dtype}, info says {ft['dtype']}")
     ok(f"data: {len(data_files)} file(s), {len(data)} frames, columns and shapes match info.json")
+    if images:
+        sizes = ", ".join(f"{n} {feats[n]['shape'][1]}x{feats[n]['shape'][0]}" for n in images)
+        ok(f"images: {sizes}: PNG in struct<bytes, path> columns, first frames decode to the declared size")
 
     stats = json.loads((root / "meta/stats.json").read_text())
     for name, ft in feats.items():
@@ -143,7 +234,17 @@ def check_with_pandas(root: Path) -> dict:
             need(np.allclose(arr.mean(0), stats[name]["mean"], atol=1e-9), f"stats.json: {name} mean disagrees")
             need(np.allclose(arr.std(0), stats[name]["std"], atol=1e-9), f"stats.json: {name} std disagrees")
             need(np.array_equal(arr.min(0), stats[name]["min"]), f"stats.json: {name} min disagrees")
-    ok("stats.json: every numeric feature, recomputed mean/std/min agree")
+    for name in images:
+        need(name in stats, f"stats.json: no stats for image {name}")
+        st = {k: np.asarray(stats[name][k], dtype=np.float64) for k in ("min", "max", "mean", "std")}
+        for k, v in st.items():
+            need(v.shape == (3, 1, 1), f"stats.json: image {name} {k} has shape {v.shape}, expected (3, 1, 1)")
+        need(((0 <= st["min"]) & (st["min"] <= st["mean"]) & (st["mean"] <= st["max"]) & (st["max"] <= 1)).all(),
+             f"stats.json: image {name} stats are not ordered within [0, 1]")
+        need((st["std"] >= 0).all() and (st["std"] <= 0.5).all(), f"stats.json: image {name} std out of range")
+        need(stats[name]["count"] == [info["total_frames"]], f"stats.json: image {name} count {stats[name]['count']}")
+    ok("stats.json: every numeric feature, recomputed mean/std/min agree"
+       + (f"; {len(images)} image feature(s) with [3, 1, 1] stats in [0, 1]" if images else ""))
 
     if "segment_label" in feats:
         labels = (feats["segment_label"].get("info") or {}).get("labels")
@@ -176,6 +277,9 @@ def check_with_lerobot(root: Path, info: dict) -> str:
         need(name in item, f"LeRobotDataset item lacks {name}")
         if ft["dtype"] == "float32" and ft["shape"][0] > 1:
             need(tuple(item[name].shape) == tuple(ft["shape"]), f"LeRobotDataset {name} shape {tuple(item[name].shape)}")
+        if ft["dtype"] == "image":
+            h, w, c = ft["shape"]
+            need(tuple(item[name].shape) == (c, h, w), f"LeRobotDataset {name} shape {tuple(item[name].shape)}")
     need(isinstance(item["task"], str), f"LeRobotDataset task is {item['task']!r}, not a string")
     last = ds[len(ds) - 1]
     fps = info["fps"]

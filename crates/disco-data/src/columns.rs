@@ -5,33 +5,55 @@
 //! `Value(dtype)` and `Sequence(length=n)`, whose Arrow types these are exactly, so LeRobot
 //! loads the files without casting. The reader also accepts variable-length lists whose rows
 //! all have the right length, which is what some other writers produce.
+//!
+//! An image feature is HF `datasets.Image()`'s Arrow type, `struct<bytes: binary, path:
+//! string>`, one PNG file per row with `path` null. The reader also accepts `large_binary`
+//! bytes and ignores `path` when bytes are present.
 
 use std::fs::File;
+use std::ops::Range;
 use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, FixedSizeListArray, Float32Array, GenericListArray, Int64Array,
-    LargeListArray, LargeStringArray, ListArray, ListBuilder, OffsetSizeTrait, PrimitiveArray,
-    StringArray, StringBuilder,
+    Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, GenericListArray,
+    Int64Array, LargeBinaryArray, LargeListArray, LargeStringArray, ListArray, ListBuilder,
+    OffsetSizeTrait, PrimitiveArray, StringArray, StringBuilder, StructArray,
 };
-use arrow::datatypes::{ArrowPrimitiveType, DataType, Field, FieldRef, Float32Type, Int64Type};
+use arrow::buffer::{Buffer, NullBuffer, OffsetBuffer};
+use arrow::datatypes::{
+    ArrowPrimitiveType, DataType, Field, FieldRef, Fields, Float32Type, Int64Type,
+};
 use arrow::record_batch::RecordBatch;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection, RowSelector};
+use parquet::arrow::ProjectionMask;
 
 use crate::error::{DataError, Result};
 use crate::spec::Dtype;
+
+use crate::episode::ImageColumn;
 
 fn primitive(dtype: Dtype) -> DataType {
     match dtype {
         Dtype::Float32 => DataType::Float32,
         Dtype::Int64 => DataType::Int64,
+        Dtype::Image => unreachable!("image columns are structs"),
     }
 }
 
-/// The Arrow field of a `dim`-long feature.
+/// The sub-fields of an image column: HF `datasets.Image()`'s `{bytes, path}`.
+fn image_fields() -> Fields {
+    Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ])
+}
+
+/// The Arrow field of a `dim`-long feature (or of an image feature).
 pub(crate) fn field(name: &str, dtype: Dtype, dim: usize) -> Field {
-    if dim == 1 {
+    if dtype == Dtype::Image {
+        Field::new(name, DataType::Struct(image_fields()), true)
+    } else if dim == 1 {
         Field::new(name, primitive(dtype), true)
     } else {
         Field::new(
@@ -57,6 +79,104 @@ pub(crate) fn f32_column(values: Vec<f32>, dim: usize) -> ArrayRef {
 
 pub(crate) fn i64_column(values: Vec<i64>, dim: usize) -> ArrayRef {
     wrap(Arc::new(Int64Array::from(values)), Dtype::Int64, dim)
+}
+
+/// An image column: one `{bytes: PNG, path: null}` struct per frame.
+pub(crate) fn image_column(col: &ImageColumn) -> ArrayRef {
+    let n = col.ends.len();
+    let offsets = std::iter::once(0i32)
+        .chain(col.ends.iter().map(|&e| e as i32))
+        .collect::<Vec<i32>>();
+    let bytes = BinaryArray::new(
+        OffsetBuffer::new(offsets.into()),
+        Buffer::from_slice_ref(&col.bytes),
+        None,
+    );
+    let paths = StringArray::new_null(n);
+    Arc::new(StructArray::new(
+        image_fields(),
+        vec![Arc::new(bytes), Arc::new(paths)],
+        None,
+    ))
+}
+
+/// Checks that `dt` can be an image column (a struct with `bytes` of binary type).
+pub(crate) fn check_image_type(dt: &DataType, name: &str, path: &Path) -> Result<()> {
+    let ok = match dt {
+        DataType::Struct(fields) => fields.iter().any(|f| {
+            f.name() == "bytes" && matches!(f.data_type(), DataType::Binary | DataType::LargeBinary)
+        }),
+        _ => false,
+    };
+    if ok {
+        Ok(())
+    } else {
+        Err(DataError::invalid(
+            path,
+            format!(
+                "column '{name}' holds {dt}, info.json declares an image (struct<bytes: binary, path: string>)"
+            ),
+        ))
+    }
+}
+
+/// Calls `f(row, png)` for every row of an image column, in order.
+pub(crate) fn for_each_png(
+    a: &ArrayRef,
+    name: &str,
+    path: &Path,
+    mut f: impl FnMut(usize, &[u8]) -> Result<()>,
+) -> Result<()> {
+    check_image_type(a.data_type(), name, path)?;
+    let s = a
+        .as_any()
+        .downcast_ref::<StructArray>()
+        .expect("type checked");
+    let bytes = s.column_by_name("bytes").expect("type checked");
+    let nulls: Option<NullBuffer> = NullBuffer::union(s.nulls(), bytes.nulls());
+    let missing = |row: usize| {
+        DataError::invalid(
+            path,
+            format!("column '{name}' row {row} has no image bytes (only embedded images are read)"),
+        )
+    };
+    let is_null = |row: usize| nulls.as_ref().is_some_and(|n| n.is_null(row));
+    if let Some(b) = bytes.as_any().downcast_ref::<BinaryArray>() {
+        for row in 0..b.len() {
+            if is_null(row) {
+                return Err(missing(row));
+            }
+            f(row, b.value(row))?;
+        }
+    } else if let Some(b) = bytes.as_any().downcast_ref::<LargeBinaryArray>() {
+        for row in 0..b.len() {
+            if is_null(row) {
+                return Err(missing(row));
+            }
+            f(row, b.value(row))?;
+        }
+    }
+    Ok(())
+}
+
+/// A column of per-row stats nested to `shape` (`list<double>` for `[n]`,
+/// `list<list<list<double>>>` for an image's `[3, 1, 1]`), as LeRobot writes numpy arrays of
+/// that shape into its per-episode stats columns. Every row holds `shape.product()` values.
+pub(crate) fn f64_nested_list_column(rows: &[&[f64]], shape: &[usize]) -> ArrayRef {
+    let values: Vec<f64> = rows.iter().flat_map(|r| r.iter().copied()).collect();
+    let mut array: ArrayRef = Arc::new(Float64Array::from(values));
+    for &len in shape.iter().rev() {
+        let lists = array.len() / len.max(1);
+        let offsets: Vec<i32> = (0..=lists).map(|i| (i * len) as i32).collect();
+        let item = Arc::new(Field::new_list_field(array.data_type().clone(), true));
+        array = Arc::new(ListArray::new(
+            item,
+            OffsetBuffer::new(offsets.into()),
+            array,
+            None,
+        ));
+    }
+    array
 }
 
 /// A `list<double>` column with one list per row (LeRobot's per-episode stats columns).
@@ -91,15 +211,104 @@ pub(crate) fn string_list_column(rows: &[Vec<String>]) -> ArrayRef {
 
 /// Reads every row of a parquet file into record batches.
 pub(crate) fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
+    read_parquet_without(path, &[])
+}
+
+/// Reads every row of a parquet file into record batches, leaving out the image columns
+/// `images` (after checking that they exist and have an image type): images are read on
+/// request, not held in memory.
+pub(crate) fn read_parquet_without(path: &Path, images: &[&str]) -> Result<Vec<RecordBatch>> {
     let file = File::open(path).map_err(|e| DataError::io(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| DataError::parquet(path, e))?
+    let mut builder =
+        ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| DataError::parquet(path, e))?;
+    if !images.is_empty() {
+        let schema = builder.schema().clone();
+        for name in images {
+            let f = schema
+                .field_with_name(name)
+                .map_err(|_| DataError::invalid(path, format!("missing column '{name}'")))?;
+            check_image_type(f.data_type(), name, path)?;
+        }
+        let keep = (0..schema.fields().len())
+            .filter(|&i| !images.contains(&schema.field(i).name().as_str()));
+        let mask = ProjectionMask::roots(builder.parquet_schema(), keep);
+        builder = builder.with_projection(mask);
+    }
+    let reader = builder
         .with_batch_size(64 * 1024)
         .build()
         .map_err(|e| DataError::parquet(path, e))?;
     reader
         .collect::<std::result::Result<Vec<_>, _>>()
         .map_err(|e| DataError::arrow(path, e))
+}
+
+/// Calls `f(row, png)` for rows `rows` (file-local) of the image column `name` of a data file,
+/// reading only the row groups that hold them.
+pub(crate) fn read_png_rows(
+    path: &Path,
+    name: &str,
+    rows: Range<usize>,
+    mut f: impl FnMut(usize, &[u8]) -> Result<()>,
+) -> Result<()> {
+    let file = File::open(path).map_err(|e| DataError::io(path, e))?;
+    let builder =
+        ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| DataError::parquet(path, e))?;
+    let index = builder
+        .schema()
+        .index_of(name)
+        .map_err(|_| DataError::invalid(path, format!("missing column '{name}'")))?;
+    let (mut groups, mut first, mut last, mut at) = (Vec::new(), None, 0, 0);
+    for (g, rg) in builder.metadata().row_groups().iter().enumerate() {
+        let n = rg.num_rows().max(0) as usize;
+        if at < rows.end && at + n > rows.start {
+            groups.push(g);
+            first.get_or_insert(at);
+            last = at + n;
+        }
+        at += n;
+    }
+    let Some(first) = first else {
+        return Err(DataError::invalid(
+            path,
+            format!("has {at} rows, rows {rows:?} were asked for"),
+        ));
+    };
+    if rows.end > last {
+        return Err(DataError::invalid(
+            path,
+            format!("has {at} rows, rows {rows:?} were asked for"),
+        ));
+    }
+    let selection = RowSelection::from(vec![
+        RowSelector::skip(rows.start - first),
+        RowSelector::select(rows.len()),
+        RowSelector::skip(last - rows.end),
+    ]);
+    let mask = ProjectionMask::roots(builder.parquet_schema(), [index]);
+    let reader = builder
+        .with_row_groups(groups)
+        .with_projection(mask)
+        .with_row_selection(selection)
+        .with_batch_size(1024)
+        .build()
+        .map_err(|e| DataError::parquet(path, e))?;
+    let mut row = rows.start;
+    for batch in reader {
+        let batch = batch.map_err(|e| DataError::arrow(path, e))?;
+        for_each_png(batch.column(0), name, path, |i, png| f(row + i, png))?;
+        row += batch.num_rows();
+    }
+    if row != rows.end {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "column '{name}': read rows {}..{row}, expected {rows:?}",
+                rows.start
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// The column `name` of `batch`, or an error naming the file and the column.

@@ -14,7 +14,10 @@ pub fn describe_layout(spec: &DatasetSpec) -> String {
     let features: Vec<String> = spec
         .features
         .iter()
-        .map(|f| format!("{} {}×{}", f.name, f.dtype.as_str(), f.dim))
+        .map(|f| match f.image {
+            Some(size) => format!("{} image {size}", f.name),
+            None => format!("{} {}×{}", f.name, f.dtype.as_str(), f.dim),
+        })
         .collect();
     let labels = spec
         .segment_labels

@@ -4,11 +4,45 @@
 //! a frame allocates nothing beyond amortised `Vec` growth; [`EpisodeBuffer::reset`] keeps the
 //! capacity for the next episode. Everything is validated on push, so a buffer that exists is
 //! always writable and a rejected frame leaves the buffer as it was.
+//!
+//! Images are PNG-encoded on push (in the caller's thread, so episodes recorded in parallel
+//! encode in parallel) and kept encoded, with the exact pixel sums their statistics need.
 
 use std::ops::Range;
 
 use crate::error::{DataError, Result};
+use crate::image::{decode_png, encode_png, ImageRgb, ImageSize, ImageView, PixelSums};
 use crate::spec::{DatasetSpec, Dtype};
+
+/// The frames of one image feature: PNG files back to back, and their pixel sums.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct ImageColumn {
+    pub bytes: Vec<u8>,
+    /// `bytes[ends[i - 1]..ends[i]]` is frame `i` (`ends[-1]` = 0).
+    pub ends: Vec<usize>,
+    pub sums: PixelSums,
+}
+
+impl ImageColumn {
+    pub fn png(&self, frame: usize) -> Option<&[u8]> {
+        let end = *self.ends.get(frame)?;
+        let start = if frame == 0 { 0 } else { self.ends[frame - 1] };
+        Some(&self.bytes[start..end])
+    }
+
+    /// Appends an already encoded frame whose decoded pixels are `rgb`.
+    pub fn push_png(&mut self, png: &[u8], rgb: &[u8]) {
+        self.bytes.extend_from_slice(png);
+        self.ends.push(self.bytes.len());
+        self.sums.add(rgb);
+    }
+
+    fn clear(&mut self) {
+        self.bytes.clear();
+        self.ends.clear();
+        self.sums = PixelSums::default();
+    }
+}
 
 /// A contiguous run of frames with one behaviour label, local to its episode.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -25,8 +59,10 @@ pub struct EpisodeBuffer {
     pub(crate) len: usize,
     pub(crate) f32_cols: Vec<Vec<f32>>,
     pub(crate) i64_cols: Vec<Vec<i64>>,
+    pub(crate) images: Vec<ImageColumn>,
     f32_dims: Vec<usize>,
     i64_dims: Vec<usize>,
+    image_sizes: Vec<ImageSize>,
     pub(crate) segments: Vec<SegmentRun>,
 }
 
@@ -40,6 +76,10 @@ impl EpisodeBuffer {
     pub fn with_capacity(spec: &DatasetSpec, task: impl Into<String>, frames: usize) -> Self {
         let f32_dims: Vec<usize> = spec.features_of(Dtype::Float32).map(|f| f.dim).collect();
         let i64_dims: Vec<usize> = spec.features_of(Dtype::Int64).map(|f| f.dim).collect();
+        let image_sizes: Vec<ImageSize> = spec
+            .features_of(Dtype::Image)
+            .filter_map(|f| f.image)
+            .collect();
         EpisodeBuffer {
             spec: spec.clone(),
             task: task.into(),
@@ -52,8 +92,16 @@ impl EpisodeBuffer {
                 .iter()
                 .map(|d| Vec::with_capacity(d * frames))
                 .collect(),
+            images: image_sizes
+                .iter()
+                .map(|_| ImageColumn {
+                    ends: Vec::with_capacity(frames),
+                    ..ImageColumn::default()
+                })
+                .collect(),
             f32_dims,
             i64_dims,
+            image_sizes,
             segments: Vec::new(),
         }
     }
@@ -64,6 +112,7 @@ impl EpisodeBuffer {
         self.len = 0;
         self.f32_cols.iter_mut().for_each(Vec::clear);
         self.i64_cols.iter_mut().for_each(Vec::clear);
+        self.images.iter_mut().for_each(ImageColumn::clear);
         self.segments.clear();
     }
 
@@ -96,7 +145,7 @@ impl EpisodeBuffer {
     /// Appends a frame to a spec with only `float32` features: one slice per feature, in
     /// declaration order.
     pub fn push_frame(&mut self, values: &[&[f32]]) -> Result<()> {
-        self.push_frame_with(values, &[])
+        self.push_frame_with_images(values, &[], &[])
     }
 
     /// Appends a frame: `floats` has one slice per `float32` feature and `ints` one per `int64`
@@ -105,14 +154,41 @@ impl EpisodeBuffer {
     /// Non-finite floats are rejected: one NaN would poison every statistic and normaliser
     /// computed from the dataset.
     pub fn push_frame_with(&mut self, floats: &[&[f32]], ints: &[&[i64]]) -> Result<()> {
+        self.push_frame_with_images(floats, ints, &[])
+    }
+
+    /// Appends a frame with images: as [`EpisodeBuffer::push_frame_with`], plus one image per
+    /// image feature in declaration order, of exactly the declared size. The images are
+    /// PNG-encoded here.
+    pub fn push_frame_with_images(
+        &mut self,
+        floats: &[&[f32]],
+        ints: &[&[i64]],
+        images: &[ImageView<'_>],
+    ) -> Result<()> {
         let frame = self.len;
-        if floats.len() != self.f32_dims.len() || ints.len() != self.i64_dims.len() {
+        if floats.len() != self.f32_dims.len()
+            || ints.len() != self.i64_dims.len()
+            || images.len() != self.image_sizes.len()
+        {
+            let image_names: Vec<&str> = self
+                .spec
+                .features_of(Dtype::Image)
+                .map(|f| f.name.as_str())
+                .collect();
             return Err(DataError::Episode(format!(
-                "frame {frame}: got {} float32 and {} int64 features, the spec declares {} and {}",
+                "frame {frame}: got {} float32, {} int64 and {} image features, the spec declares {}, {} and {}{}",
                 floats.len(),
                 ints.len(),
+                images.len(),
                 self.f32_dims.len(),
-                self.i64_dims.len()
+                self.i64_dims.len(),
+                self.image_sizes.len(),
+                if image_names.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({}; push them with push_frame_with_images)", image_names.join(", "))
+                }
             )));
         }
         let name = |dtype: Dtype, slot: usize| {
@@ -146,10 +222,50 @@ impl EpisodeBuffer {
                 )));
             }
         }
+        for (slot, (img, size)) in images.iter().zip(&self.image_sizes).enumerate() {
+            let name = name(Dtype::Image, slot);
+            if (img.width, img.height) != (size.width, size.height) {
+                return Err(DataError::Episode(format!(
+                    "frame {frame}: image feature '{name}' is {}×{} (width×height), the spec declares {size}",
+                    img.width, img.height
+                )));
+            }
+            if img.rgb.len() != img.width * img.height * 3 {
+                return Err(DataError::Episode(format!(
+                    "frame {frame}: image feature '{name}' has {} bytes, {}×{} RGB needs {}",
+                    img.rgb.len(),
+                    img.width,
+                    img.height,
+                    img.width * img.height * 3
+                )));
+            }
+        }
         if self.spec.segment_labels.is_some() && self.segments.is_empty() {
             return Err(DataError::Episode(format!(
                 "frame {frame}: no segment begun (call begin_segment before the first frame)"
             )));
+        }
+        // Encode every image first; a failure truncates them back to the last whole frame.
+        let failed =
+            self.images
+                .iter_mut()
+                .zip(images)
+                .enumerate()
+                .find_map(|(slot, (col, img))| {
+                    encode_png(*img, &mut col.bytes).err().map(|e| (slot, e))
+                });
+        if let Some((slot, e)) = failed {
+            for col in &mut self.images {
+                col.bytes.truncate(col.ends.last().copied().unwrap_or(0));
+            }
+            let name = name(Dtype::Image, slot);
+            return Err(DataError::Episode(format!(
+                "frame {frame}: image feature '{name}': PNG encoding failed: {e}"
+            )));
+        }
+        for (col, img) in self.images.iter_mut().zip(images) {
+            col.ends.push(col.bytes.len());
+            col.sums.add(img.rgb);
         }
         for (col, v) in self.f32_cols.iter_mut().zip(floats) {
             col.extend_from_slice(v);
@@ -192,6 +308,24 @@ impl EpisodeBuffer {
         self.spec
             .slot(name, Dtype::Int64)
             .map(|s| self.i64_cols[s].as_slice())
+    }
+
+    /// The PNG file of frame `frame` of an image feature.
+    pub fn image_png(&self, name: &str, frame: usize) -> Option<&[u8]> {
+        let slot = self.spec.slot(name, Dtype::Image)?;
+        self.images[slot].png(frame)
+    }
+
+    /// Frame `frame` of an image feature, decoded.
+    pub fn image(&self, name: &str, frame: usize) -> Result<ImageRgb> {
+        let png = self.image_png(name, frame).ok_or_else(|| {
+            DataError::Argument(format!(
+                "no image feature '{name}' or no frame {frame} (the episode has {})",
+                self.len
+            ))
+        })?;
+        decode_png(png)
+            .map_err(|e| DataError::Episode(format!("frame {frame}: image feature '{name}': {e}")))
     }
 
     /// Behaviour segments as `(label index, frame range)`, local to the episode, in order.

@@ -131,15 +131,19 @@ impl Info {
     pub fn from_spec(spec: &DatasetSpec, episodes: usize, frames: usize, tasks: usize) -> Info {
         let mut features = Vec::new();
         for f in &spec.features {
-            let names = match &f.names {
-                Some(n) => Value::from(n.clone()),
-                None => Value::Null,
+            let (shape, names) = match (f.image, &f.names) {
+                (Some(size), _) => (
+                    vec![size.height, size.width, 3],
+                    serde_json::json!(["height", "width", "channels"]),
+                ),
+                (None, Some(n)) => (vec![f.dim], Value::from(n.clone())),
+                (None, None) => (vec![f.dim], Value::Null),
             };
             features.push((
                 f.name.clone(),
                 FeatureJson {
                     dtype: f.dtype.as_str().into(),
-                    shape: vec![f.dim],
+                    shape,
                     names,
                     info: None,
                 },
@@ -233,6 +237,19 @@ impl Info {
                     f.dtype
                 ))
             })?;
+            if dtype == Dtype::Image {
+                match f.shape.as_slice() {
+                    [h, w, 3] if *h > 0 && *w > 0 => {
+                        spec.features.push(FeatureSpec::image(name.clone(), *h, *w));
+                        continue;
+                    }
+                    other => {
+                        return Err(bad(format!(
+                        "image feature '{name}' has shape {other:?}; expected [height, width, 3]"
+                    )))
+                    }
+                }
+            }
             let dim = match f.shape.as_slice() {
                 [n] if *n > 0 => *n,
                 other => {
@@ -257,6 +274,7 @@ impl Info {
                 dtype,
                 dim,
                 names,
+                image: None,
             });
         }
         match (
@@ -353,14 +371,31 @@ mod tests {
             .with_feature(FeatureSpec::float32("b", 3).with_names(["x", "y", "z"]))
             .with_feature(FeatureSpec::float32("a", 1))
             .with_feature(FeatureSpec::int64("chunk", 1))
+            .with_feature(FeatureSpec::image("observation.images.static", 20, 30))
             .with_segment_labels(["open", "close"]);
         let info = Info::from_spec(&spec, 4, 100, 2);
+        let cam = info.features.get("observation.images.static").unwrap();
+        assert_eq!(
+            serde_json::to_value(cam).unwrap(),
+            serde_json::json!({"dtype": "image", "shape": [20, 30, 3],
+                               "names": ["height", "width", "channels"]})
+        );
         let text = serde_json::to_string(&info).unwrap();
         let back: Info = serde_json::from_str(&text).unwrap();
         assert_eq!(back, info);
         assert_eq!(back.to_spec(Path::new("info.json")).unwrap(), spec);
         // Declared features come first, in declaration order, as in the file.
         let order: Vec<&str> = back.features.0.iter().map(|(k, _)| k.as_str()).collect();
-        assert_eq!(&order[..4], &["b", "a", "chunk", "timestamp"]);
+        assert_eq!(
+            &order[..5],
+            &["b", "a", "chunk", "observation.images.static", "timestamp"]
+        );
+        let mut odd = info.clone();
+        odd.features.0[3].1.shape = vec![20, 30, 4];
+        let err = odd.to_spec(Path::new("info.json")).unwrap_err().to_string();
+        assert!(
+            err.contains("'observation.images.static' has shape [20, 30, 4]"),
+            "{err}"
+        );
     }
 }

@@ -14,12 +14,15 @@
 //! ```
 //!
 //! Per-frame columns: the declared features (`float32`/`int64` vectors, e.g.
-//! `observation.state`, `observation.environment_state`, `action`), then `timestamp`,
+//! `observation.state`, `observation.environment_state`, `action`; RGB camera images, e.g.
+//! `observation.images.static`, as PNG files in LeRobot's `image` struct column), then `timestamp`,
 //! `frame_index`, `episode_index`, `index`, `task_index`, and, when the spec has segment labels,
 //! `segment_index` (dataset-global segment id) and `segment_label` (index into the vocabulary in
 //! `info.json` at `features.segment_label.info.labels`).
 //!
-//! Write with [`DatasetWriter`] + [`EpisodeBuffer`], read with [`Dataset::open`], sample with
+//! Write with [`DatasetWriter`] + [`EpisodeBuffer`] (images through
+//! [`EpisodeBuffer::push_frame_with_images`]), read with [`Dataset::open`] (images on request
+//! with [`Dataset::image`] / [`Dataset::images`]), sample with
 //! [`SequenceSampler`], split with [`EpisodeSplit`], pick goals with [`GoalExamples`].
 
 mod columns;
@@ -27,6 +30,7 @@ mod concat;
 mod episode;
 mod error;
 mod goals;
+mod image;
 mod info;
 mod reader;
 mod sampler;
@@ -40,6 +44,7 @@ pub use concat::{concat, describe_layout};
 pub use episode::EpisodeBuffer;
 pub use error::{DataError, Result};
 pub use goals::{GoalExamples, GoalSegment, LabelExamples, GOAL_EXAMPLES_FILE};
+pub use image::{ImageRgb, ImageSize, ImageView};
 pub use info::{CODEBASE_VERSION, DEFAULT_DATA_PATH, INFO_PATH, STATS_PATH, TASKS_PATH};
 pub use reader::{Dataset, EpisodeInfo, FeatureView, Segment};
 pub use sampler::{SequenceSampler, Window};

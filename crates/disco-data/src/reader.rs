@@ -5,14 +5,22 @@
 //! Everything `meta/info.json` promises is checked against the files (counts, shapes,
 //! contiguous `index`, `episode_index`/`frame_index` consistent with the episodes table), and
 //! every failure names the offending file.
+//!
+//! Image features are the exception to "into memory": `open` checks that their columns exist
+//! with an image type but does not load them (a camera dataset is mostly PNG bytes, and most
+//! consumers train on the vectors). [`Dataset::image`] and [`Dataset::images`] read and
+//! decode frames on request, touching only the row groups that hold them.
 
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use crate::columns::{
-    column, extend_f32, extend_i64, i64_values, read_parquet, string_list_values,
+    column, extend_f32, extend_i64, i64_values, read_parquet, read_parquet_without, read_png_rows,
+    string_list_values,
 };
-use crate::episode::{EpisodeBuffer, SegmentRun};
+use crate::episode::{EpisodeBuffer, ImageColumn, SegmentRun};
 use crate::error::{DataError, Result};
+use crate::image::{decode_png, ImageRgb};
 use crate::info::{format_path, Info, EPISODES_DIR, INFO_PATH, STATS_PATH, TASKS_PATH};
 use crate::spec::{
     DatasetSpec, Dtype, FeatureSpec, EPISODE_INDEX, FRAME_INDEX, INDEX, SEGMENT_INDEX,
@@ -90,10 +98,19 @@ impl<'a, T> FeatureView<'a, T> {
     }
 }
 
-/// A dataset loaded into memory.
+/// The frames `start..end` (dataset-global) live in the data file `path`.
+#[derive(Clone, Debug)]
+struct DataFileSpan {
+    path: PathBuf,
+    start: usize,
+    end: usize,
+}
+
+/// A dataset loaded into memory (image features excepted: they are read on request).
 #[derive(Clone, Debug)]
 pub struct Dataset {
     root: PathBuf,
+    data_files: Vec<DataFileSpan>,
     spec: DatasetSpec,
     tasks: Vec<String>,
     episodes: Vec<EpisodeInfo>,
@@ -251,6 +268,7 @@ impl Dataset {
         let n = info.total_frames;
         let mut ds = Dataset {
             root: root.clone(),
+            data_files: Vec::new(),
             f32_cols: spec
                 .features_of(Dtype::Float32)
                 .map(|f| Vec::with_capacity(n * f.dim))
@@ -291,6 +309,12 @@ impl Dataset {
             pos: 0,
             ep: 0,
         };
+        let image_names: Vec<String> = ds
+            .spec
+            .features_of(Dtype::Image)
+            .map(|f| f.name.clone())
+            .collect();
+        let image_names: Vec<&str> = image_names.iter().map(String::as_str).collect();
         for (chunk, file) in files {
             let rel = format_path(
                 &info.data_path,
@@ -304,7 +328,7 @@ impl Dataset {
                 .map(|r| r.info.len())
                 .sum();
             let first = checker.pos;
-            for batch in read_parquet(&path)? {
+            for batch in read_parquet_without(&path, &image_names)? {
                 ds.append_batch(&batch, &path, &mut seg_index, &mut seg_label)?;
                 let idx = i64_values(column(&batch, INDEX, &path)?, INDEX, &path)?;
                 let ep = i64_values(column(&batch, EPISODE_INDEX, &path)?, EPISODE_INDEX, &path)?;
@@ -320,6 +344,11 @@ impl Dataset {
                     ),
                 ));
             }
+            ds.data_files.push(DataFileSpan {
+                path,
+                start: first,
+                end: checker.pos,
+            });
         }
         if let Some(&bad) = ds
             .task_index
@@ -349,7 +378,7 @@ impl Dataset {
             let stats = DatasetStats::read(&stats_path)?;
             for f in &ds.spec.features {
                 match stats.get(&f.name) {
-                    Some(s) if s.dim() == f.dim => {}
+                    Some(s) if s.dim() == f.stats_dim() => {}
                     Some(s) => {
                         return Err(DataError::invalid(
                             &stats_path,
@@ -357,7 +386,7 @@ impl Dataset {
                                 "stats of '{}' have {} dims, the feature has {}",
                                 f.name,
                                 s.dim(),
-                                f.dim
+                                f.stats_dim()
                             ),
                         ))
                     }
@@ -385,16 +414,19 @@ impl Dataset {
     ) -> Result<()> {
         let (mut fi, mut ii) = (0, 0);
         for f in &self.spec.features {
-            let col = column(batch, &f.name, path)?;
             match f.dtype {
                 Dtype::Float32 => {
+                    let col = column(batch, &f.name, path)?;
                     extend_f32(&mut self.f32_cols[fi], col, f.dim, &f.name, path)?;
                     fi += 1;
                 }
                 Dtype::Int64 => {
+                    let col = column(batch, &f.name, path)?;
                     extend_i64(&mut self.i64_cols[ii], col, f.dim, &f.name, path)?;
                     ii += 1;
                 }
+                // Checked and left out by `read_parquet_without`; read on request.
+                Dtype::Image => {}
             }
         }
         extend_f32(
@@ -509,12 +541,106 @@ impl Dataset {
         })
     }
 
+    /// Calls `f(frame, png, file)` for every frame in `frames` of the image feature `name`,
+    /// in order, reading only the row groups that hold them.
+    fn for_each_png(
+        &self,
+        name: &str,
+        frames: Range<usize>,
+        mut f: impl FnMut(usize, &[u8], &Path) -> Result<()>,
+    ) -> Result<()> {
+        if self.spec.slot(name, Dtype::Image).is_none() {
+            return Err(DataError::invalid(
+                self.root.join(INFO_PATH),
+                format!("no image feature '{name}'"),
+            ));
+        }
+        if frames.start > frames.end || frames.end > self.num_frames() {
+            return Err(DataError::Argument(format!(
+                "frames {frames:?} of '{name}' out of range (the dataset has {})",
+                self.num_frames()
+            )));
+        }
+        for file in &self.data_files {
+            let (a, b) = (frames.start.max(file.start), frames.end.min(file.end));
+            if a >= b {
+                continue;
+            }
+            read_png_rows(
+                &file.path,
+                name,
+                a - file.start..b - file.start,
+                |row, png| f(file.start + row, png, &file.path),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The PNG files of frames `frames` of the image feature `name`, as stored.
+    pub fn image_pngs(&self, name: &str, frames: Range<usize>) -> Result<Vec<Vec<u8>>> {
+        let mut out = Vec::with_capacity(frames.len());
+        self.for_each_png(name, frames, |_, png, _| {
+            out.push(png.to_vec());
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// Frames `frames` (dataset-global) of the image feature `name`, decoded to RGB. A frame
+    /// that is not a PNG of the declared size is an error naming the file, feature and frame.
+    pub fn images(&self, name: &str, frames: Range<usize>) -> Result<Vec<ImageRgb>> {
+        let mut out = Vec::with_capacity(frames.len());
+        self.for_each_png(name, frames, |frame, png, path| {
+            out.push(self.decode_checked(name, frame, png, path)?);
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// Frame `frame` (dataset-global) of the image feature `name`, decoded to RGB.
+    pub fn image(&self, name: &str, frame: usize) -> Result<ImageRgb> {
+        let mut v = self.images(name, frame..frame + 1)?;
+        v.pop()
+            .ok_or_else(|| DataError::Argument(format!("frame {frame} of '{name}' not found")))
+    }
+
+    fn decode_checked(
+        &self,
+        name: &str,
+        frame: usize,
+        png: &[u8],
+        path: &Path,
+    ) -> Result<ImageRgb> {
+        let img = decode_png(png).map_err(|e| {
+            DataError::invalid(
+                path,
+                format!("image feature '{name}', frame {frame}: not a readable PNG ({e})"),
+            )
+        })?;
+        let size = self
+            .spec
+            .feature(name)
+            .and_then(|f| f.image)
+            .expect("an image feature");
+        if (img.width, img.height) != (size.width, size.height) {
+            return Err(DataError::invalid(
+                path,
+                format!(
+                    "image feature '{name}', frame {frame}: the PNG is {}×{}, info.json declares {size} (width×height)",
+                    img.width, img.height
+                ),
+            ));
+        }
+        Ok(img)
+    }
+
     /// Stats from `meta/stats.json` (computed from the data when the file is absent).
     pub fn stats(&self) -> &DatasetStats {
         &self.stats
     }
 
-    /// Recomputes stats of every feature and the timestamp from the loaded frames.
+    /// Recomputes stats of every vector feature and the timestamp from the loaded frames
+    /// (image features, which are not held in memory, are left out).
     pub fn compute_stats(&self) -> DatasetStats {
         let mut out = DatasetStats::default();
         let (mut fi, mut ii) = (0, 0);
@@ -528,6 +654,7 @@ impl Dataset {
                     ii += 1;
                     FeatureStats::from_i64(&self.i64_cols[ii - 1], f.dim)
                 }
+                Dtype::Image => continue,
             };
             out.features.insert(f.name.clone(), s);
         }
@@ -539,6 +666,9 @@ impl Dataset {
     }
 
     /// A copy of episode `index` as a buffer, e.g. to write a filtered or merged dataset.
+    ///
+    /// Images are read from disk and decoded (each is checked, and their statistics are
+    /// recomputed from the pixels); the buffer keeps the stored PNG files unchanged.
     pub fn episode_buffer(&self, index: usize) -> Result<EpisodeBuffer> {
         let ep = self.episodes.get(index).ok_or_else(|| {
             DataError::Argument(format!(
@@ -555,6 +685,7 @@ impl Dataset {
         let mut buf = EpisodeBuffer::with_capacity(&self.spec, task, ep.len());
         let mut fi = 0;
         let mut ii = 0;
+        let mut gi = 0;
         for f in &self.spec.features {
             let range = ep.start * f.dim..ep.end * f.dim;
             match f.dtype {
@@ -565,6 +696,16 @@ impl Dataset {
                 Dtype::Int64 => {
                     buf.i64_cols[ii].extend_from_slice(&self.i64_cols[ii][range]);
                     ii += 1;
+                }
+                Dtype::Image => {
+                    let mut col = ImageColumn::default();
+                    self.for_each_png(&f.name, ep.frames(), |frame, png, path| {
+                        let img = self.decode_checked(&f.name, frame, png, path)?;
+                        col.push_png(png, &img.rgb);
+                        Ok(())
+                    })?;
+                    buf.images[gi] = col;
+                    gi += 1;
                 }
             }
         }

@@ -6,6 +6,7 @@
 //! A spec round-trips through `meta/info.json`, so a dataset on disk describes itself.
 
 use crate::error::{DataError, Result};
+use crate::image::ImageSize;
 
 /// LeRobot's columns that every frame carries, in the order LeRobot lists them.
 pub const TIMESTAMP: &str = "timestamp";
@@ -40,7 +41,7 @@ pub const RESERVED_NAMES: [&str; 7] = [
     SEGMENT_LABEL,
 ];
 
-/// Element type of a declared feature. Only fixed-length 1-D vectors are supported so far.
+/// Element type of a declared feature: fixed-length 1-D vectors, or RGB images.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[non_exhaustive]
 pub enum Dtype {
@@ -48,6 +49,8 @@ pub enum Dtype {
     Float32,
     /// `int64` vectors: indices such as the action chunk a step came from.
     Int64,
+    /// 8-bit RGB camera images, PNG-encoded in the data files (LeRobot's `image` dtype).
+    Image,
 }
 
 impl Dtype {
@@ -56,6 +59,7 @@ impl Dtype {
         match self {
             Dtype::Float32 => "float32",
             Dtype::Int64 => "int64",
+            Dtype::Image => "image",
         }
     }
 
@@ -63,24 +67,30 @@ impl Dtype {
         match s {
             "float32" => Some(Dtype::Float32),
             "int64" => Some(Dtype::Int64),
+            "image" => Some(Dtype::Image),
             _ => None,
         }
     }
 }
 
-/// One per-frame feature: a named, fixed-length vector.
+/// One per-frame feature: a named, fixed-length vector, or an RGB image.
 ///
-/// On disk a feature of length 1 is a plain scalar column and a longer one a
+/// On disk a vector feature of length 1 is a plain scalar column and a longer one a
 /// `FixedSizeList<dtype>` column: that is how LeRobot (via HF `datasets`) maps shapes `[1]` and
-/// `[n]`, so the files load there without a cast.
+/// `[n]`, so the files load there without a cast. An image feature is LeRobot's
+/// `{"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channels"]}`, stored as
+/// a `struct<bytes: binary, path: string>` column of PNG files (HF `datasets.Image()`).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct FeatureSpec {
     pub name: String,
     pub dtype: Dtype,
-    /// Number of values per frame (`shape = [dim]` in `info.json`).
+    /// Number of values per frame (`shape = [dim]` in `info.json`; `H·W·3` for an image).
     pub dim: usize,
-    /// Optional per-dimension names (`names` in `info.json`); length must equal `dim`.
+    /// Optional per-dimension names (`names` in `info.json`); length must equal `dim`. Images
+    /// take none (their `names` are LeRobot's axis names, written by the crate).
     pub names: Option<Vec<String>>,
+    /// The image size, for (and only for) [`Dtype::Image`] features.
+    pub image: Option<ImageSize>,
 }
 
 impl FeatureSpec {
@@ -91,6 +101,7 @@ impl FeatureSpec {
             dtype: Dtype::Float32,
             dim,
             names: None,
+            image: None,
         }
     }
 
@@ -101,6 +112,32 @@ impl FeatureSpec {
             dtype: Dtype::Int64,
             dim,
             names: None,
+            image: None,
+        }
+    }
+
+    /// An RGB image feature of `height` × `width` pixels (e.g. `observation.images.static`).
+    pub fn image(name: impl Into<String>, height: usize, width: usize) -> Self {
+        FeatureSpec {
+            name: name.into(),
+            dtype: Dtype::Image,
+            dim: height * width * 3,
+            names: None,
+            image: Some(ImageSize { height, width }),
+        }
+    }
+
+    /// The image size of an image feature.
+    pub fn image_size(&self) -> Option<ImageSize> {
+        self.image
+    }
+
+    /// Number of entries of each statistic: 3 channels for images, `dim` otherwise.
+    pub(crate) fn stats_dim(&self) -> usize {
+        if self.dtype == Dtype::Image {
+            3
+        } else {
+            self.dim
         }
     }
 
@@ -205,6 +242,38 @@ impl DatasetSpec {
             if f.dim == 0 {
                 return Err(DataError::Spec(format!("feature '{}' has dim 0", f.name)));
             }
+            match (f.dtype, f.image) {
+                (Dtype::Image, Some(size)) => {
+                    if size.height * size.width * 3 != f.dim {
+                        return Err(DataError::Spec(format!(
+                            "image feature '{}' is {size} but has dim {} (expected {})",
+                            f.name,
+                            f.dim,
+                            size.height * size.width * 3
+                        )));
+                    }
+                    if f.names.is_some() {
+                        return Err(DataError::Spec(format!(
+                            "image feature '{}' takes no per-dimension names",
+                            f.name
+                        )));
+                    }
+                }
+                (Dtype::Image, None) => {
+                    return Err(DataError::Spec(format!(
+                        "image feature '{}' has no image size",
+                        f.name
+                    )))
+                }
+                (_, Some(_)) => {
+                    return Err(DataError::Spec(format!(
+                        "{} feature '{}' has an image size",
+                        f.dtype.as_str(),
+                        f.name
+                    )))
+                }
+                (_, None) => {}
+            }
             if let Some(names) = &f.names {
                 if names.len() != f.dim {
                     return Err(DataError::Spec(format!(
@@ -240,7 +309,7 @@ impl DatasetSpec {
     }
 
     /// Position of `name` among the declared features of dtype `dtype` (the order in which
-    /// [`crate::EpisodeBuffer::push_frame`] takes their values).
+    /// [`crate::EpisodeBuffer::push_frame_with_images`] takes their values).
     pub fn slot(&self, name: &str, dtype: Dtype) -> Option<usize> {
         self.features
             .iter()
@@ -278,6 +347,21 @@ mod tests {
                 .with_feature(FeatureSpec::float32("x", 2).with_names(["a"])),
             ok.clone().with_segment_labels(["a", "a"]),
             ok.clone().with_segment_labels(Vec::<String>::new()),
+            ok.clone().with_feature(FeatureSpec::image("cam", 0, 4)),
+            ok.clone()
+                .with_feature(FeatureSpec::image("cam", 2, 2).with_names(["h", "w", "c"])),
+            ok.clone().with_feature(FeatureSpec {
+                dim: 5,
+                ..FeatureSpec::image("cam", 2, 2)
+            }),
+            ok.clone().with_feature(FeatureSpec {
+                image: None,
+                ..FeatureSpec::image("cam", 2, 2)
+            }),
+            ok.clone().with_feature(FeatureSpec {
+                image: FeatureSpec::image("cam", 2, 2).image,
+                ..FeatureSpec::float32("x", 12)
+            }),
             DatasetSpec::new(0),
         ];
         for spec in cases {
@@ -297,5 +381,9 @@ mod tests {
         assert_eq!(spec.slot("b", Dtype::Float32), Some(1));
         assert_eq!(spec.slot("chunk", Dtype::Int64), Some(0));
         assert_eq!(spec.slot("chunk", Dtype::Float32), None);
+        let spec = spec.with_feature(FeatureSpec::image("cam", 4, 6));
+        assert_eq!(spec.slot("cam", Dtype::Image), Some(0));
+        assert_eq!(spec.slot("b", Dtype::Float32), Some(1));
+        assert_eq!(spec.feature("cam").unwrap().dim, 72);
     }
 }

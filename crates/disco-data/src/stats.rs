@@ -7,24 +7,32 @@
 //! `std` is the population standard deviation (ddof = 0), as in LeRobot's `stats.json`.
 //! (The original diffusion-policy normaliser uses torch's unbiased std; its default "limits"
 //! mode only needs min/max.)
+//!
+//! Vector features have stats of shape `[dim]`; image features per-channel stats of shape
+//! `[3, 1, 1]` (see [`crate::ImageRgb`]), written as nested lists the way LeRobot writes its
+//! numpy arrays. Reading accepts any nesting and keeps the shape.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use serde::{Deserialize, Serialize};
+use serde::ser::SerializeMap;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use serde_json::Value;
 
 use crate::error::{DataError, Result};
 
 /// Statistics of one feature, one entry per dimension.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct FeatureStats {
     pub min: Vec<f64>,
     pub max: Vec<f64>,
     pub mean: Vec<f64>,
     pub std: Vec<f64>,
     /// Number of frames; a one-element list on disk, as LeRobot writes it.
-    #[serde(with = "count_as_list")]
     pub count: u64,
+    /// Shape of each stat on disk: `[dim]` for vectors, `[3, 1, 1]` for images (the product
+    /// is the number of entries).
+    pub shape: Vec<usize>,
 }
 
 impl FeatureStats {
@@ -36,6 +44,7 @@ impl FeatureStats {
             mean: vec![0.0; dim],
             std: vec![0.0; dim],
             count: rows as u64,
+            shape: vec![dim],
         };
         if rows == 0 {
             s.min.fill(f64::NAN);
@@ -82,11 +91,15 @@ impl FeatureStats {
 
     /// Combines stats of disjoint sets of frames into the stats of their union.
     ///
-    /// Returns `None` for an empty list or parts of different dimension.
+    /// Returns `None` for an empty list or parts of different shape.
     pub fn merge<'a>(parts: impl IntoIterator<Item = &'a FeatureStats>) -> Option<FeatureStats> {
         let parts: Vec<&FeatureStats> = parts.into_iter().filter(|p| p.count > 0).collect();
-        let dim = parts.first()?.dim();
-        if parts.iter().any(|p| p.dim() != dim) {
+        let first = parts.first()?;
+        let dim = first.dim();
+        if parts
+            .iter()
+            .any(|p| p.dim() != dim || p.shape != first.shape)
+        {
             return None;
         }
         let total: u64 = parts.iter().map(|p| p.count).sum();
@@ -97,6 +110,7 @@ impl FeatureStats {
             mean: vec![0.0; dim],
             std: vec![0.0; dim],
             count: total,
+            shape: first.shape.clone(),
         };
         for d in 0..dim {
             let mean = parts
@@ -137,6 +151,98 @@ impl FeatureStats {
     }
 }
 
+/// One stat's values nested to `shape` (a flat list for 1-D shapes).
+struct Nested<'a>(&'a [f64], &'a [usize]);
+
+impl Serialize for Nested<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self.1 {
+            [outer, inner @ ..] if !inner.is_empty() && *outer > 0 => {
+                let step = self.0.len() / outer;
+                s.collect_seq(self.0.chunks(step.max(1)).map(|c| Nested(c, inner)))
+            }
+            _ => s.collect_seq(self.0),
+        }
+    }
+}
+
+impl Serialize for FeatureStats {
+    fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(Some(5))?;
+        m.serialize_entry("min", &Nested(&self.min, &self.shape))?;
+        m.serialize_entry("max", &Nested(&self.max, &self.shape))?;
+        m.serialize_entry("mean", &Nested(&self.mean, &self.shape))?;
+        m.serialize_entry("std", &Nested(&self.std, &self.shape))?;
+        m.serialize_entry("count", &[self.count])?;
+        m.end()
+    }
+}
+
+/// Flattens a number or a regularly nested list of numbers, returning the values and shape.
+fn flatten(v: &Value) -> std::result::Result<(Vec<f64>, Vec<usize>), String> {
+    match v {
+        Value::Number(n) => Ok((vec![n.as_f64().unwrap_or(f64::NAN)], vec![])),
+        Value::Array(items) => {
+            let mut values = Vec::new();
+            let mut inner: Option<Vec<usize>> = None;
+            for item in items {
+                let (vals, shape) = flatten(item)?;
+                match &inner {
+                    Some(s) if *s != shape => return Err("a ragged nested list".into()),
+                    Some(_) => {}
+                    None => inner = Some(shape),
+                }
+                values.extend(vals);
+            }
+            let mut shape = vec![items.len()];
+            shape.extend(inner.unwrap_or_default());
+            Ok((values, shape))
+        }
+        other => Err(format!("{other} where numbers were expected")),
+    }
+}
+
+impl<'de> Deserialize<'de> for FeatureStats {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        struct Raw {
+            min: Value,
+            max: Value,
+            mean: Value,
+            std: Value,
+            #[serde(with = "count_as_list")]
+            count: u64,
+        }
+        let raw = Raw::deserialize(d)?;
+        let get = |key: &str, v: &Value| {
+            flatten(v).map_err(|m| serde::de::Error::custom(format!("{key}: {m}")))
+        };
+        let (mean, shape) = get("mean", &raw.mean)?;
+        let mut others = Vec::new();
+        for (key, v) in [("min", &raw.min), ("max", &raw.max), ("std", &raw.std)] {
+            let (values, s) = get(key, v)?;
+            if s != shape {
+                return Err(serde::de::Error::custom(format!(
+                    "{key} has shape {s:?}, mean has {shape:?}"
+                )));
+            }
+            others.push(values);
+        }
+        let std = others.pop().expect("three");
+        let max = others.pop().expect("three");
+        let min = others.pop().expect("three");
+        Ok(FeatureStats {
+            min,
+            max,
+            mean,
+            std,
+            count: raw.count,
+            // A bare number is one value.
+            shape: if shape.is_empty() { vec![1] } else { shape },
+        })
+    }
+}
+
 /// Stats of every numeric column, by column name (the content of `meta/stats.json`).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct DatasetStats {
@@ -168,13 +274,10 @@ impl DatasetStats {
     }
 }
 
-/// `count` is `[n]` on disk (LeRobot's shape (1,) array) and a plain number in memory.
+/// `count` is `[n]` on disk (LeRobot's shape (1,) array) and a plain number in memory; it is
+/// written as `[n]` by `FeatureStats`'s `Serialize`.
 mod count_as_list {
-    use serde::{Deserialize, Deserializer, Serializer};
-
-    pub fn serialize<S: Serializer>(count: &u64, s: S) -> Result<S::Ok, S::Error> {
-        s.collect_seq(std::iter::once(count))
-    }
+    use serde::{Deserialize, Deserializer};
 
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
         #[derive(Deserialize)]
@@ -241,5 +344,29 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
         assert_eq!(json["x"]["count"], serde_json::json!([3]));
         assert_eq!(DatasetStats::read(&p).unwrap(), st);
+    }
+
+    #[test]
+    fn image_stats_are_nested_to_their_shape() {
+        let mut s = FeatureStats::from_f32(&[0.25, 0.5, 1.0], 3);
+        s.shape = vec![3, 1, 1];
+        let json = serde_json::to_value(&s).unwrap();
+        assert_eq!(
+            json["mean"],
+            serde_json::json!([[[0.25]], [[0.5]], [[1.0]]])
+        );
+        assert_eq!(json["count"], serde_json::json!([1]));
+        let back: FeatureStats = serde_json::from_value(json).unwrap();
+        assert_eq!(back, s);
+        // LeRobot's extra stats (quantiles) are ignored; ragged or mismatched shapes are not.
+        let ok = r#"{"min":[[[0]]],"max":[[[1]]],"mean":[[[0.5]]],"std":[[[0.1]]],"count":[4],"q01":[[[0]]]}"#;
+        let back: FeatureStats = serde_json::from_str(ok).unwrap();
+        assert_eq!((&back.shape[..], back.dim()), (&[1, 1, 1][..], 1));
+        for bad in [
+            r#"{"min":[[0],[0,1]],"max":[[1],[1]],"mean":[[0],[0]],"std":[[0],[0]],"count":[1]}"#,
+            r#"{"min":[0,0],"max":[[1],[1]],"mean":[[0],[0]],"std":[[0],[0]],"count":[1]}"#,
+        ] {
+            assert!(serde_json::from_str::<FeatureStats>(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -10,6 +10,10 @@
 //! grow past `data_files_size_in_mb` (estimated from the bytes written so far plus the next
 //! episode's in-memory size; the parquet footer is not counted, so files can exceed it slightly). The metadata (`meta/episodes/...`, `meta/tasks.parquet`,
 //! `meta/stats.json`, `meta/info.json`) is written at `finish`.
+//!
+//! Image columns hold PNG files, which are already compressed: their `bytes` leaf is written
+//! without parquet compression, dictionary or statistics (min/max of PNG blobs would only bloat
+//! the footer).
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -22,10 +26,12 @@ use arrow::datatypes::{Field, Schema, SchemaRef};
 use arrow::record_batch::RecordBatch;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::ColumnPath;
 
 use crate::columns::{
-    f32_column, f64_list_column, field, i64_column, i64_list_column, string_list_column,
+    f32_column, f64_list_column, f64_nested_list_column, field, i64_column, i64_list_column,
+    image_column, string_list_column,
 };
 use crate::episode::EpisodeBuffer;
 use crate::error::{DataError, Result};
@@ -314,7 +320,7 @@ impl DatasetWriter {
         let from = self.total_frames;
         let mut arrays: Vec<ArrayRef> = Vec::with_capacity(self.columns.len());
         let mut stats = Vec::with_capacity(self.columns.len());
-        let (mut fi, mut ii) = (0, 0);
+        let (mut fi, mut ii, mut gi) = (0, 0, 0);
         for f in &self.spec.features {
             match f.dtype {
                 Dtype::Float32 => {
@@ -328,6 +334,19 @@ impl DatasetWriter {
                     ii += 1;
                     stats.push(FeatureStats::from_i64(v, f.dim));
                     arrays.push(i64_column(v.clone(), f.dim));
+                }
+                Dtype::Image => {
+                    let col = &ep.images[gi];
+                    gi += 1;
+                    if col.bytes.len() > i32::MAX as usize {
+                        return Err(DataError::Episode(format!(
+                            "image feature '{}' holds {} bytes in one episode (at most 2 GiB)",
+                            f.name,
+                            col.bytes.len()
+                        )));
+                    }
+                    stats.push(col.sums.to_stats());
+                    arrays.push(image_column(col));
                 }
             }
         }
@@ -375,10 +394,15 @@ impl DatasetWriter {
             std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
         }
         let f = File::create(&path).map_err(|e| DataError::io(&path, e))?;
-        let props = WriterProperties::builder()
-            .set_compression(Compression::SNAPPY)
-            .build();
-        let writer = ArrowWriter::try_new(f, self.schema.clone(), Some(props))
+        let mut props = WriterProperties::builder().set_compression(Compression::SNAPPY);
+        for image in self.spec.features_of(Dtype::Image) {
+            let bytes = ColumnPath::new(vec![image.name.clone(), "bytes".into()]);
+            props = props
+                .set_column_compression(bytes.clone(), Compression::UNCOMPRESSED)
+                .set_column_dictionary_enabled(bytes.clone(), false)
+                .set_column_statistics_enabled(bytes, EnabledStatistics::None);
+        }
+        let writer = ArrowWriter::try_new(f, self.schema.clone(), Some(props.build()))
             .map_err(|e| DataError::parquet(&path, e))?;
         self.current = Some(DataFile {
             writer,
@@ -471,7 +495,13 @@ impl DatasetWriter {
             ];
             for (stat, pick) in picks {
                 let rows: Vec<&[f64]> = eps.iter().map(|e| pick(&e.stats[c])).collect();
-                push(format!("stats/{name}/{stat}"), f64_list_column(&rows));
+                let shape = &eps[0].stats[c].shape;
+                let column = if shape.len() > 1 {
+                    f64_nested_list_column(&rows, shape)
+                } else {
+                    f64_list_column(&rows)
+                };
+                push(format!("stats/{name}/{stat}"), column);
             }
             let counts: Vec<[i64; 1]> = eps.iter().map(|e| [e.stats[c].count as i64]).collect();
             let rows: Vec<&[i64]> = counts.iter().map(|c| c.as_slice()).collect();

@@ -55,6 +55,15 @@ enum Command {
         /// Replace an existing dataset at --out.
         #[arg(long)]
         overwrite: bool,
+        /// Cameras rendered at every frame, stored as `observation.images.<camera>` (PNG image
+        /// features): `static`, `gripper` or `static,gripper`; `CAMERA:N` renders that one at
+        /// N×N. Default: none (state-only data).
+        #[arg(long, value_delimiter = ',', value_parser = disco::play_data::parse_camera_request)]
+        camera: Vec<disco::play_data::CameraRequest>,
+        /// Side N (N×N pixels) of every --camera without its own `:N` [default: static 200,
+        /// gripper 84, as CALVIN].
+        #[arg(long, value_parser = disco::play_data::parse_image_size)]
+        image_size: Option<usize>,
     },
     /// Train a model.
     Train {
@@ -156,7 +165,10 @@ fn run(cli: Cli) -> Result<()> {
             partial_fraction,
             abandon_fraction,
             overwrite,
+            camera,
+            image_size,
         } => {
+            let cameras = disco::play_data::resolve_cameras(&camera, image_size)?;
             let config = PlayConfig {
                 skills_per_episode,
                 free_motion_prob,
@@ -173,7 +185,11 @@ fn run(cli: Cli) -> Result<()> {
                 overwrite,
                 config,
             };
-            let s = write_play_dataset(&args)?;
+            let s = if cameras.is_empty() {
+                write_play_dataset(&args)?
+            } else {
+                disco::play_data::write_play_dataset_with_cameras(&args, &cameras)?
+            };
             let segments: usize = s.label_counts.iter().map(|(_, n)| n).sum();
             println!(
                 "wrote {}: {} episodes, {} frames, {} segments in {:.1}s",
@@ -183,6 +199,13 @@ fn run(cli: Cli) -> Result<()> {
                 segments,
                 t0.elapsed().as_secs_f64()
             );
+            if !cameras.is_empty() {
+                let cams: Vec<String> = cameras
+                    .iter()
+                    .map(|c| format!("{} {}×{}", c.kind.feature(), c.size, c.size))
+                    .collect();
+                println!("camera images: {}", cams.join(", "));
+            }
             let counts: Vec<String> = s
                 .label_counts
                 .iter()

@@ -5,16 +5,26 @@
 //! the same whatever the thread count. A seeded split holds out a fraction of the episodes:
 //! goal examples (the final frames of success segments, DynaGuide's guidance targets) are drawn
 //! only from it, and later stages train only on the rest. The split is saved beside the data.
+//!
+//! With cameras (`disco play --camera static,gripper`), each episode is rendered on the worker
+//! that generated it: its recorded actions are replayed from the same reset in a fresh
+//! playtable (simulation costs ~0.1 ms a frame, rendering 1–6 ms, so replaying is cheap next to
+//! it), every replayed state is checked to equal the recorded one bit for bit, and each camera
+//! renders the frame before its action is applied, as the state columns are observed. The
+//! PNG encoding runs on the worker too. The state, action and segment columns are those of the
+//! same run without cameras: rendering reads the simulation and never feeds back into it.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use disco_data::{
-    DatasetSpec, DatasetSummary, DatasetWriter, EpisodeSplit, FeatureSpec, GoalExamples,
-    WriteOptions, ACTION, OBS_ENV_STATE, OBS_STATE,
+    DatasetSpec, DatasetSummary, DatasetWriter, EpisodeBuffer, EpisodeSplit, FeatureSpec,
+    GoalExamples, ImageView, WriteOptions, ACTION, OBS_ENV_STATE, OBS_STATE,
 };
 use disco_sim::play::{play_episode, PlayConfig, PlayEpisode, OTHER};
+use disco_sim::render::{Camera, Image, Renderer};
 use disco_sim::task::Task;
+use disco_sim::{rng_for, sample_reset, PlayTable};
 use rayon::prelude::*;
 
 /// The task string of every play episode (play is undirected).
@@ -75,6 +85,123 @@ pub fn state_spec() -> DatasetSpec {
         .with_segment_labels(segment_labels())
 }
 
+/// A camera `disco play --camera` can render at every frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CameraKind {
+    /// CALVIN's static camera ([`Camera::static_calvin`]).
+    Static,
+    /// CALVIN's gripper camera ([`Camera::gripper`]), moving with the hand.
+    Gripper,
+}
+
+impl CameraKind {
+    pub const ALL: [CameraKind; 2] = [CameraKind::Static, CameraKind::Gripper];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            CameraKind::Static => "static",
+            CameraKind::Gripper => "gripper",
+        }
+    }
+
+    /// The dataset feature its frames are stored as (LeRobot's `observation.images.*`).
+    pub fn feature(self) -> &'static str {
+        match self {
+            CameraKind::Static => "observation.images.static",
+            CameraKind::Gripper => "observation.images.gripper",
+        }
+    }
+
+    /// CALVIN's resolution: static 200 × 200, gripper 84 × 84.
+    pub fn default_size(self) -> usize {
+        match self {
+            CameraKind::Static => 200,
+            CameraKind::Gripper => 84,
+        }
+    }
+
+    fn camera(self, env: &PlayTable, size: usize) -> Camera {
+        match self {
+            CameraKind::Static => Camera::static_calvin(size, size),
+            CameraKind::Gripper => Camera::gripper(env, size, size),
+        }
+    }
+}
+
+/// Largest image side `--camera`/`--image-size` accept.
+pub const MAX_IMAGE_SIZE: usize = 1024;
+
+/// One entry of `--camera`: a camera name, optionally with `:N` for an N × N image.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CameraRequest {
+    pub kind: CameraKind,
+    pub size: Option<usize>,
+}
+
+fn parse_size(s: &str, what: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if (1..=MAX_IMAGE_SIZE).contains(&n) => Ok(n),
+        _ => Err(format!(
+            "{what} '{s}' must be a whole number of pixels from 1 to {MAX_IMAGE_SIZE}"
+        )),
+    }
+}
+
+/// Parses one `--camera` entry: `static`, `gripper`, `static:128`, ...
+pub fn parse_camera_request(s: &str) -> std::result::Result<CameraRequest, String> {
+    let (name, size) = match s.split_once(':') {
+        Some((n, size)) => (n, Some(parse_size(size, "image size")?)),
+        None => (s, None),
+    };
+    let kind = CameraKind::ALL
+        .into_iter()
+        .find(|k| k.name() == name)
+        .ok_or_else(|| format!("unknown camera '{name}' (known: static, gripper)"))?;
+    Ok(CameraRequest { kind, size })
+}
+
+/// Parses `--image-size`.
+pub fn parse_image_size(s: &str) -> std::result::Result<usize, String> {
+    parse_size(s, "image size")
+}
+
+/// A camera to render, with its square image size in pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PlayCamera {
+    pub kind: CameraKind,
+    pub size: usize,
+}
+
+/// The cameras of `--camera` entries: each at its own `:N`, else at `image_size`, else at
+/// CALVIN's size. A camera listed twice, or `image_size` without cameras, is an error.
+pub fn resolve_cameras(
+    requests: &[CameraRequest],
+    image_size: Option<usize>,
+) -> Result<Vec<PlayCamera>> {
+    if requests.is_empty() && image_size.is_some() {
+        bail!("--image-size needs --camera (static, gripper or both)");
+    }
+    let mut out: Vec<PlayCamera> = Vec::new();
+    for r in requests {
+        if out.iter().any(|c| c.kind == r.kind) {
+            bail!("--camera lists '{}' twice", r.kind.name());
+        }
+        out.push(PlayCamera {
+            kind: r.kind,
+            size: r.size.or(image_size).unwrap_or(r.kind.default_size()),
+        });
+    }
+    Ok(out)
+}
+
+/// The dataset spec of play data with these cameras: [`state_spec`] plus one image feature
+/// per camera, in the order given.
+pub fn play_spec(cameras: &[PlayCamera]) -> DatasetSpec {
+    cameras.iter().fold(state_spec(), |spec, c| {
+        spec.with_feature(FeatureSpec::image(c.kind.feature(), c.size, c.size))
+    })
+}
+
 /// What `disco play` wrote.
 #[derive(Debug)]
 pub struct PlaySummary {
@@ -87,20 +214,81 @@ pub struct PlaySummary {
     pub label_counts: Vec<(String, usize)>,
 }
 
-fn push_episode(writer: &mut DatasetWriter, ep: &PlayEpisode) -> Result<()> {
-    let mut buf = writer.new_episode(PLAY_TASK);
+/// Episode `index` of `ep` as a dataset buffer, with its camera frames rendered by replaying
+/// its actions (see the module docs).
+fn episode_buffer(
+    spec: &DatasetSpec,
+    ep: &PlayEpisode,
+    cameras: &[PlayCamera],
+    seed: u64,
+    index: usize,
+) -> Result<EpisodeBuffer> {
+    let mut buf = EpisodeBuffer::with_capacity(spec, PLAY_TASK, ep.len());
+    if cameras.is_empty() {
+        for seg in &ep.segments {
+            buf.begin_segment(&seg.label)?;
+            for t in seg.start..seg.end {
+                buf.push_frame(&[&ep.proprio[t].0, &ep.scene[t].0, &ep.action[t]])?;
+            }
+        }
+        return Ok(buf);
+    }
+    // The reset `play_episode` starts from (the first draw of the episode's RNG stream).
+    let mut env = PlayTable::new(&sample_reset(None, &mut rng_for(seed, index as u64)));
+    let mut renderer = Renderer::new();
+    let mut frames: Vec<Image> = cameras.iter().map(|c| Image::new(c.size, c.size)).collect();
     for seg in &ep.segments {
         buf.begin_segment(&seg.label)?;
         for t in seg.start..seg.end {
-            buf.push_frame(&[&ep.proprio[t].0, &ep.scene[t].0, &ep.action[t]])?;
+            if t != buf.len() {
+                bail!(
+                    "play episode {index}: segment at frame {t} does not follow frame {}",
+                    buf.len()
+                );
+            }
+            if env.proprio().0 != ep.proprio[t].0 || env.scene_obs().0 != ep.scene[t].0 {
+                bail!(
+                    "play episode {index}: replaying its actions for the cameras left the recorded \
+                     states at frame {t} (the simulation is not deterministic, or play episodes \
+                     no longer start from rng_for(seed, index)'s first reset)"
+                );
+            }
+            for (c, frame) in cameras.iter().zip(&mut frames) {
+                renderer.render_into(&env, &c.kind.camera(&env, c.size), frame);
+            }
+            let views: Vec<ImageView> = frames
+                .iter()
+                .map(|f| ImageView::new(f.width, f.height, &f.rgb))
+                .collect();
+            buf.push_frame_with_images(
+                &[&ep.proprio[t].0, &ep.scene[t].0, &ep.action[t]],
+                &[],
+                &views,
+            )?;
+            env.step(&ep.action[t])?;
         }
     }
-    writer.add_episode(&buf)?;
-    Ok(())
+    if buf.len() != ep.len() {
+        bail!(
+            "play episode {index}: its segments cover {} of {} frames",
+            buf.len(),
+            ep.len()
+        );
+    }
+    Ok(buf)
 }
 
 /// Generates and writes the play dataset, then the split and the goal examples.
 pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
+    write_play_dataset_with_cameras(args, &[])
+}
+
+/// [`write_play_dataset`], with every frame also rendered by `cameras` and stored as their
+/// image features (see [`play_spec`]); no cameras is exactly [`write_play_dataset`].
+pub fn write_play_dataset_with_cameras(
+    args: &PlayArgs,
+    cameras: &[PlayCamera],
+) -> Result<PlaySummary> {
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -117,28 +305,36 @@ pub fn write_play_dataset(args: &PlayArgs) -> Result<PlaySummary> {
     let options = WriteOptions {
         overwrite: args.overwrite,
     };
+    let spec = play_spec(cameras);
     // Fails here, before any simulation, when the output is unwritable or already a dataset.
-    let mut writer = DatasetWriter::create_with(&args.out, state_spec(), options)
+    let mut writer = DatasetWriter::create_with(&args.out, spec.clone(), options)
         .with_context(|| format!("cannot write a dataset at {}", args.out.display()))?;
     let pb = crate::progress::bar(args.episodes as u64, "episodes");
     let labels = segment_labels();
     let mut counts = vec![0usize; labels.len()];
-    let chunk = rayon::current_num_threads().max(1) * 4;
+    // Episodes are generated (and rendered) a chunk at a time and written in order; with
+    // cameras a chunk holds its PNG frames in memory, so it is smaller.
+    let per_thread = if cameras.is_empty() { 4 } else { 2 };
+    let chunk = rayon::current_num_threads().max(1) * per_thread;
     for start in (0..args.episodes).step_by(chunk) {
         let end = (start + chunk).min(args.episodes);
-        let episodes: Vec<PlayEpisode> = (start..end)
+        let episodes: Vec<(Vec<String>, EpisodeBuffer)> = (start..end)
             .into_par_iter()
-            .map(|i| play_episode(&args.config, args.seed, i as u64))
-            .collect::<Result<_, _>>()?;
-        for ep in &episodes {
-            for seg in &ep.segments {
+            .map(|i| -> Result<_> {
+                let ep = play_episode(&args.config, args.seed, i as u64)?;
+                let buf = episode_buffer(&spec, &ep, cameras, args.seed, i)?;
+                pb.inc(1);
+                Ok((ep.segments.into_iter().map(|s| s.label).collect(), buf))
+            })
+            .collect::<Result<_>>()?;
+        for (segment_labels, buf) in &episodes {
+            for label in segment_labels {
                 counts[labels
                     .iter()
-                    .position(|l| *l == seg.label)
+                    .position(|l| l == label)
                     .expect("label in vocabulary")] += 1;
             }
-            push_episode(&mut writer, ep)?;
-            pb.inc(1);
+            writer.add_episode(buf)?;
         }
     }
     pb.finish_and_clear();
@@ -183,4 +379,53 @@ pub(crate) fn write_split(root: &Path, train: &[usize], heldout: &[usize]) -> Re
     let path = root.join(SPLIT_FILE);
     let json = serde_json::json!({ "train": train, "heldout": heldout });
     crate::output::write_file_atomic(&path, &serde_json::to_vec_pretty(&json)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn camera_arguments_resolve_to_sizes() {
+        let req = |s: &str| parse_camera_request(s).unwrap();
+        let cams = resolve_cameras(&[req("static"), req("gripper")], None).unwrap();
+        assert_eq!(
+            cams,
+            [
+                PlayCamera {
+                    kind: CameraKind::Static,
+                    size: 200
+                },
+                PlayCamera {
+                    kind: CameraKind::Gripper,
+                    size: 84
+                }
+            ]
+        );
+        let cams = resolve_cameras(&[req("gripper"), req("static:128")], Some(64)).unwrap();
+        assert_eq!(
+            cams.iter().map(|c| (c.kind, c.size)).collect::<Vec<_>>(),
+            [(CameraKind::Gripper, 64), (CameraKind::Static, 128)]
+        );
+        assert!(resolve_cameras(&[], None).unwrap().is_empty());
+        assert!(resolve_cameras(&[], Some(32)).is_err());
+        assert!(resolve_cameras(&[req("static"), req("static:8")], None).is_err());
+        for bad in [
+            "",
+            "wrist",
+            "static:",
+            "static:-1",
+            "static:1025",
+            "static:x",
+        ] {
+            assert!(parse_camera_request(bad).is_err(), "{bad}");
+        }
+        let spec = play_spec(&cams);
+        assert_eq!(spec.features.len(), 5);
+        assert_eq!(
+            spec.feature("observation.images.static").unwrap().dim,
+            128 * 128 * 3
+        );
+        assert_eq!(play_spec(&[]), state_spec());
+    }
 }

@@ -95,6 +95,114 @@ fn play_writes_a_dataset_and_refuses_to_overwrite_it() {
 }
 
 #[test]
+fn play_cameras_render_every_frame_without_changing_the_episodes() {
+    use disco_data::{Dataset, ImageSize, ACTION, OBS_ENV_STATE, OBS_STATE};
+    const STATIC: &str = "observation.images.static";
+    let dir = tempfile::tempdir().unwrap();
+    let (cam, plain) = (dir.path().join("cam"), dir.path().join("plain"));
+    let (cam, plain) = (cam.to_str().unwrap(), plain.to_str().unwrap());
+    let (ok, stdout, err) = disco(&small_play(
+        cam,
+        &["--seed", "3", "--camera", "static", "--image-size", "32"],
+    ));
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("camera images: observation.images.static 32×32"),
+        "{stdout}"
+    );
+    let (ok, _, err) = disco(&small_play(plain, &["--seed", "3"]));
+    assert!(ok, "{err}");
+    let (c, p) = (Dataset::open(cam).unwrap(), Dataset::open(plain).unwrap());
+
+    // The camera does not change the episodes: every other column is the same.
+    assert!(p.spec().feature(STATIC).is_none());
+    assert_eq!(c.episodes(), p.episodes());
+    assert_eq!(c.segments(), p.segments());
+    for name in [OBS_STATE, OBS_ENV_STATE, ACTION] {
+        let (x, y) = (c.require_f32(name).unwrap(), p.require_f32(name).unwrap());
+        assert!(x.values == y.values, "{name} differs with the camera on");
+    }
+    let f = c.spec().feature(STATIC).unwrap();
+    assert_eq!(
+        f.image_size(),
+        Some(ImageSize {
+            height: 32,
+            width: 32
+        })
+    );
+
+    // Every frame decodes; the robot moves, so a later frame differs from the first.
+    for ep in c.episodes() {
+        let frames = c.images(STATIC, ep.frames()).unwrap();
+        assert_eq!(frames.len(), ep.len());
+        let first = &frames[0];
+        assert_eq!((first.width, first.height), (32, 32));
+        let mut colours: Vec<[u8; 3]> = (0..32 * 32).map(|i| first.pixel(i % 32, i / 32)).collect();
+        colours.sort();
+        colours.dedup();
+        assert!(colours.len() > 20, "a rendered scene, not a blank frame");
+        let changed = frames.iter().filter(|f| *f != first).count();
+        assert!(
+            changed > ep.len() / 2,
+            "episode {}: {changed} of {} frames differ from the first",
+            ep.index,
+            ep.len()
+        );
+        let tcp = c.require_f32(OBS_STATE).unwrap();
+        assert_ne!(tcp.row(ep.start)[..3], tcp.row(ep.end - 1)[..3]);
+    }
+    let st = c.stats().get(STATIC).unwrap();
+    assert_eq!(
+        (st.shape.as_slice(), st.count),
+        (&[3, 1, 1][..], c.num_frames() as u64)
+    );
+
+    // The layout check CI runs, when python3 with pyarrow and pandas is here.
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../scripts/check_lerobot_dataset.py"
+    );
+    let has_python = Command::new("python3")
+        .args(["-c", "import pyarrow, pandas"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if has_python {
+        let out = Command::new("python3")
+            .args([script, cam, "--lerobot", "skip"])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{text}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            text.contains("ok    images: observation.images.static 32x32"),
+            "{text}"
+        );
+    } else {
+        eprintln!("skipped the python dataset check: no python3 with pyarrow and pandas");
+    }
+
+    // Bad camera arguments fail before anything is written.
+    let bad = dir.path().join("bad");
+    let bad = bad.to_str().unwrap();
+    for (args, msg) in [
+        (&["--camera", "static,static"][..], "lists 'static' twice"),
+        (&["--image-size", "64"][..], "--image-size needs --camera"),
+        (&["--camera", "wrist"][..], "unknown camera 'wrist'"),
+        (&["--camera", "gripper:0"][..], "from 1 to 1024"),
+    ] {
+        let mut a = vec!["play", "--out", bad];
+        a.extend_from_slice(args);
+        let (ok, _, err) = disco(&a);
+        assert!(!ok && err.contains(msg), "{args:?}: {err}");
+    }
+    assert!(!dir.path().join("bad").exists());
+}
+
+#[test]
 fn play_mix_is_configurable_and_checked() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("direct");
