@@ -122,6 +122,25 @@ fn example_task(f: &Fixture) -> Task {
         .expect("a goal label that is a task")
 }
 
+/// Two full 16-step episodes per cell on two environments: the evaluation the tests run.
+fn small_eval(policy: PathBuf, task: Vec<Task>, seed: u64, out: PathBuf) -> EvalArgs {
+    EvalArgs {
+        policy,
+        task,
+        episodes: 2,
+        early_stop: vec![EarlyStop::None],
+        seed: vec![seed],
+        horizon: 16,
+        parallel_envs: 2,
+        executed_steps: None,
+        label: None,
+        out,
+        overwrite: false,
+        record: None,
+        guide: GuideArgs::default(),
+    }
+}
+
 fn random_chunks(batch: usize, seed: u64) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..batch * 16 * 7)
@@ -465,21 +484,7 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
     );
 
     let out = f.tmp.path().join("eval");
-    let eval = EvalArgs {
-        policy: f.policy_run.clone(),
-        task: vec![task],
-        episodes: 2,
-        early_stop: vec![EarlyStop::None],
-        seed: vec![3],
-        horizon: 16,
-        parallel_envs: 2,
-        executed_steps: None,
-        label: None,
-        out: out.clone(),
-        overwrite: false,
-        record: None,
-        guide: GuideArgs::default(),
-    };
+    let eval = small_eval(f.policy_run.clone(), vec![task], 3, out.clone());
     let guided = EvalArgs {
         guide: GuideArgs {
             guide: Some(f.dynamics_run.clone()),
@@ -938,21 +943,12 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     }
     // Evaluation tells the policy its cell's task.
     let cell_dir = f.tmp.path().join("eval");
-    run_eval(&EvalArgs {
-        policy: f.tmp.path().join("task-id"),
-        task: tasks.clone(),
-        episodes: 2,
-        early_stop: vec![EarlyStop::None],
-        seed: vec![0],
-        horizon: 16,
-        parallel_envs: 2,
-        executed_steps: None,
-        label: None,
-        out: cell_dir.clone(),
-        overwrite: false,
-        record: None,
-        guide: GuideArgs::default(),
-    })
+    run_eval(&small_eval(
+        f.tmp.path().join("task-id"),
+        tasks.clone(),
+        0,
+        cell_dir.clone(),
+    ))
     .unwrap();
     assert_eq!(std::fs::read_dir(&cell_dir).unwrap().count(), 2);
 
@@ -1042,18 +1038,6 @@ fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
     // Through an evaluation: the cell records the calibrated scale and its target.
     let out = f.tmp.path().join("calibrated.json");
     run_eval(&EvalArgs {
-        policy: f.policy_run.clone(),
-        task: vec![task],
-        episodes: 2,
-        early_stop: vec![EarlyStop::None],
-        seed: vec![0],
-        horizon: 16,
-        parallel_envs: 2,
-        executed_steps: None,
-        label: None,
-        out: out.clone(),
-        overwrite: false,
-        record: None,
         guide: GuideArgs {
             guide: Some(f.dynamics_run.clone()),
             examples: Some(f.data_dir.clone()),
@@ -1061,6 +1045,7 @@ fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
             repeats: Some(1),
             ..GuideArgs::default()
         },
+        ..small_eval(f.policy_run.clone(), vec![task], 0, out.clone())
     })
     .unwrap();
     let g = EvalCell::read(&out).unwrap().guidance.unwrap();
