@@ -8,6 +8,7 @@
 use std::collections::HashSet;
 
 use burn::module::Param;
+use burn::nn::conv::Conv2d;
 use burn::nn::{GroupNorm, Linear};
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -305,6 +306,15 @@ impl KeyedModule for GroupNorm {
             .gamma
             .map(|g| mapper.map(&join_key(prefix, "weight"), Layout::Same, g));
         self.beta = map_bias(self.beta, prefix, mapper);
+        self
+    }
+}
+
+impl KeyedModule for Conv2d {
+    /// burn keeps PyTorch's `Conv2d` layout `[C_out, C_in / groups, K_h, K_w]`.
+    fn map_keys<M: KeyMapper>(mut self, prefix: &str, mapper: &mut M) -> Self {
+        self.weight = mapper.map(&join_key(prefix, "weight"), Layout::Same, self.weight);
+        self.bias = map_bias(self.bias, prefix, mapper);
         self
     }
 }
