@@ -30,6 +30,7 @@ mod resample;
 mod residual_block;
 mod resnet;
 mod seeded_init;
+mod spatial_softmax;
 mod step_embedding;
 mod tensor_map;
 #[cfg(test)]
@@ -54,6 +55,7 @@ pub use normalizer::{InputStats, LinearNormalizer};
 pub use resample::{Downsample1d, Upsample1d};
 pub use residual_block::{ConditionalResidualBlock1D, ConditionalResidualBlock1DConfig};
 pub use resnet::{BasicBlock, BasicBlockConfig, ResNet18, ResNet18Config, RESNET18_STAGE_CHANNELS};
+pub use spatial_softmax::{SpatialSoftmax, SpatialSoftmaxConfig};
 pub use step_embedding::{DiffusionStepEncoder, SinusoidalPosEmb};
 pub use tensor_map::{HostTensor, TensorMap};
 pub use transformer::{DropoutMasks, PostNormEncoder, PostNormEncoderLayer, PostNormEncoderShape};
