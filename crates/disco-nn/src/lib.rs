@@ -22,6 +22,7 @@ mod dynamics;
 mod ema;
 mod error;
 mod fused;
+mod image_encoder;
 pub mod keys;
 mod mish;
 mod noise_schedule;
@@ -49,6 +50,7 @@ pub use dinov2::{
 pub use dynamics::{DynamicsModel, DynamicsModelConfig, SceneEntity, TokenLayout};
 pub use ema::{EmaConfig, EmaModel};
 pub use error::{KeyProblem, WeightsError};
+pub use image_encoder::{rgb_to_unit, ImageEncoder, ImageEncoderConfig};
 pub use keys::{keyed_tensors, load_keyed, KeyNaming, KeyedModule};
 pub use noise_schedule::NoiseSchedule;
 pub use normalizer::{InputStats, LinearNormalizer};
