@@ -21,6 +21,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::fused::{self, ConvGeometry, NormSettings};
 use crate::keys::{join_key, KeyMapper, KeyedModule, Layout};
+use crate::lora::{adapted_kernel, LoraDelta};
 use crate::mish::mish;
 
 /// A 1-D convolution (or transposed convolution) over `[B, T, C]`; groups and dilation 1.
@@ -42,6 +43,8 @@ pub struct ChannelsLastConv1d {
     input_dilation: usize,
     /// Keyed as PyTorch's `ConvTranspose1d` (flipped, channel axes swapped).
     transposed: bool,
+    /// A low-rank correction to `weight` ([`crate::lora`]); None for a plain layer.
+    pub(crate) adapter: Option<LoraDelta>,
 }
 
 impl ChannelsLastConv1d {
@@ -64,6 +67,7 @@ impl ChannelsLastConv1d {
             pad_right: padding,
             input_dilation: 1,
             transposed: false,
+            adapter: None,
         }
     }
 
@@ -94,6 +98,7 @@ impl ChannelsLastConv1d {
             pad_right: pad,
             input_dilation: stride,
             transposed: true,
+            adapter: None,
         }
     }
 
@@ -112,7 +117,13 @@ impl ChannelsLastConv1d {
             c_in, c_w,
             "ChannelsLastConv1d: input has {c_in} channels, the kernel {c_w}"
         );
-        fused::conv1d(x, self.weight.val(), self.bias.val(), self.geometry(k))
+        fused::conv1d(x, self.kernel(), self.bias.val(), self.geometry(k))
+    }
+
+    /// The kernel the layer computes with: `weight`, plus its adapter's correction if it has
+    /// one (a computed tensor then, through which the gradient reaches the adapter).
+    fn kernel(&self) -> Tensor<3> {
+        adapted_kernel(self.weight.val(), self.adapter.as_ref())
     }
 
     fn geometry(&self, kernel: usize) -> ConvGeometry {
@@ -152,13 +163,23 @@ impl ChannelsLastConv1d {
             // [B, T_out, K, C_in]: column j·C_in + c, the kernel's row order.
             Tensor::stack::<4>(taps, 2).reshape([batch * out_steps, k * c_in])
         };
-        let y = cols.matmul(self.weight.val().reshape([k * c_in, c_out]));
+        let y = cols.matmul(self.kernel().reshape([k * c_in, c_out]));
         (y + self.bias.val().reshape([1, c_out])).reshape([batch, out_steps, c_out])
     }
 }
 
 impl KeyedModule for ChannelsLastConv1d {
-    fn map_keys<M: KeyMapper>(mut self, prefix: &str, mapper: &mut M) -> Self {
+    /// Through [`KeyMapper::map_conv`], which maps [`Self::map_params`] unless the mapper
+    /// works on the layer itself (the adapters of [`crate::lora`]).
+    fn map_keys<M: KeyMapper>(self, prefix: &str, mapper: &mut M) -> Self {
+        mapper.map_conv(prefix, self)
+    }
+}
+
+impl ChannelsLastConv1d {
+    /// Passes `weight` and `bias` (and an adapter's `lora_a`, `lora_b`) to `mapper` under
+    /// `prefix`.
+    pub(crate) fn map_params<M: KeyMapper>(mut self, prefix: &str, mapper: &mut M) -> Self {
         let layout = if self.transposed {
             Layout::FlippedKernelMajor
         } else {
@@ -166,6 +187,7 @@ impl KeyedModule for ChannelsLastConv1d {
         };
         self.weight = mapper.map(&join_key(prefix, "weight"), layout, self.weight);
         self.bias = mapper.map(&join_key(prefix, "bias"), Layout::Same, self.bias);
+        self.adapter = self.adapter.map(|a| a.map_keys(prefix, mapper));
         self
     }
 }

@@ -13,6 +13,7 @@ use burn::nn::{GroupNorm, Linear};
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use crate::channels_last::ChannelsLastConv1d;
 use crate::error::{KeyProblem, WeightsError};
 use crate::tensor_map::{HostTensor, TensorMap};
 
@@ -107,6 +108,17 @@ pub trait KeyMapper {
         layout: Layout,
         param: Param<Tensor<D>>,
     ) -> Param<Tensor<D>>;
+
+    /// Maps one convolution under `key`: by default each of its parameters through
+    /// [`map`](Self::map). The mappers of [`crate::lora`] override it to attach, collect,
+    /// replace or fold in the low-rank adapters on the layers themselves, in this same walk,
+    /// so an adapter's key is always its convolution's.
+    fn map_conv(&mut self, key: &str, conv: ChannelsLastConv1d) -> ChannelsLastConv1d
+    where
+        Self: Sized,
+    {
+        conv.map_params(key, self)
+    }
 }
 
 /// A module whose parameters have reference PyTorch keys.

@@ -24,6 +24,7 @@ mod error;
 mod fused;
 mod image_encoder;
 pub mod keys;
+pub mod lora;
 mod mish;
 mod noise_schedule;
 mod normalizer;
