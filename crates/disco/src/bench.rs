@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{LinearNormalizer, NoiseSchedule};
+use disco_nn::{rgb_to_unit, ImageEncoderConfig, LinearNormalizer, NoiseSchedule};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -214,6 +214,91 @@ impl TrainingUpdate {
         self.model = self.optim.step(self.model.clone(), &grads, 1e-4);
         self.ema.step(&self.model);
     }
+}
+
+/// Arguments of `disco bench image-encoder`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ImageEncoderBenchArgs {
+    /// Square image sides in pixels (84: CALVIN's gripper camera; 200: its static camera).
+    #[arg(long, value_delimiter = ',', default_values_t = [84, 200])]
+    pub size: Vec<usize>,
+    /// Batch sizes of the forward (inference) timing.
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 50])]
+    pub batch: Vec<usize>,
+    /// Batch size of the forward + backward timing, the encoder's share of a training update
+    /// (16: the reference's training batch; 0 skips it).
+    #[arg(long, default_value_t = 16)]
+    pub train_batch: usize,
+    /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+}
+
+/// Runs `disco bench image-encoder`: milliseconds per image of the policy's ResNet18 +
+/// SpatialSoftmax encoder (freshly initialised: the cost does not depend on the weights), per
+/// image size and batch, printing one markdown row per cell as it is measured.
+pub fn run_image_encoder_bench(args: &ImageEncoderBenchArgs) -> Result<()> {
+    if args.repeats == 0 {
+        bail!("--repeats must be at least 1");
+    }
+    if args.batch.contains(&0) || args.size.contains(&0) {
+        bail!("--batch and --size must be at least 1");
+    }
+    println!("machine: {}", machine());
+    println!(
+        "build: {}",
+        if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        }
+    );
+    println!();
+    println!("| image | keypoint grid | what | batch | median | min | per image |");
+    println!("| --- | --- | --- | ---: | ---: | ---: | ---: |");
+    for &side in &args.size {
+        let config = ImageEncoderConfig::new(side, side);
+        let [gh, gw] = config.feature_map_size();
+        let row = |what: &str, batch: usize, t: (Duration, Duration)| {
+            println!(
+                "| {side}×{side} | {gh}×{gw} | {what} | {batch} | {:.1} ms | {:.1} ms | {:.2} ms |",
+                ms(t.0),
+                ms(t.1),
+                ms(t.0) / batch as f64
+            );
+        };
+        let device = Device::flex();
+        let encoder = config.init(&device);
+        for &batch in &args.batch {
+            let images = random_images(batch, side, &device);
+            let t = time_median(args.repeats, || {
+                let features = encoder.forward(images.clone());
+                assert_eq!(features.dims(), [batch, config.feature_dim]);
+                let _ = features.into_data();
+            });
+            row("forward", batch, t);
+        }
+        if args.train_batch > 0 {
+            let device = Device::flex().autodiff();
+            let encoder = config.init(&device);
+            let images = random_images(args.train_batch, side, &device);
+            let t = time_median(args.repeats, || {
+                let _ = encoder.forward(images.clone()).sum().backward();
+            });
+            row("forward + backward", args.train_batch, t);
+        }
+    }
+    Ok(())
+}
+
+/// `batch` seeded random RGB images `side × side`, as the encoder's [0, 1] input.
+fn random_images(batch: usize, side: usize, device: &Device) -> Tensor<4> {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let images: Vec<Vec<u8>> = (0..batch)
+        .map(|_| (0..side * side * 3).map(|_| rng.random()).collect())
+        .collect();
+    let refs: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
+    rgb_to_unit(&refs, side, side, device)
 }
 
 /// Arguments of `disco bench rollouts`.

@@ -142,6 +142,9 @@ enum BenchCommand {
     /// DynaGuide's latency per action chunk (M = 1, 4) against the unguided sampler, and the
     /// guided chunk's parts: U-Net, dynamics forward, backward.
     Guidance(disco::bench::GuidanceBenchArgs),
+    /// The policy's image encoder (ResNet18 + SpatialSoftmax): ms per image for 84 and 200 px
+    /// at batch 1 and 50, and forward + backward at the training batch.
+    ImageEncoder(disco::bench::ImageEncoderBenchArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -273,6 +276,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench {
             what: BenchCommand::Guidance(args),
         } => disco::bench::run_guidance_bench(&args)?,
+        Command::Bench {
+            what: BenchCommand::ImageEncoder(args),
+        } => disco::bench::run_image_encoder_bench(&args)?,
         Command::Render {
             reset_seed,
             task,
