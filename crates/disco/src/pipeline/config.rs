@@ -219,16 +219,18 @@ impl Default for TeacherStage {
             top_k: None,
             after_success: 8,
             alpha: None,
-            target_rms: None,
+            // One guidance strength for every task, not one scale: at scale 300 the term's
+            // RMS ranged 0.02–0.30 of ε's over the tasks, and first-motion steering peaked
+            // where it was 0.1–0.2 on every task (the paper base, seed 9; RMS 0.12 matched or
+            // beat the best of scales 100/300/1000 on all 8: results/dynaguide.md). Not the
+            // reference's presets (scale 1.5, positives only): with our state-space latent the
+            // preset's guidance term is ~0.1 % of ε.
+            target_rms: Some(0.12),
             // Deliberately not the reference's M = 4: repeating the same-timestep DDIM update
             // leaves our base policy idle even with no guidance at all (scale 0, M 4: 50 of 50
             // door_left rollouts move nothing, against 29 of 50 at M 1; results/disco.md).
             repeats: Some(1),
-            // Deliberately not the reference's presets (scale 1.5, positives only): with our
-            // state-space latent the preset's guidance term is ~0.1 % of ε. door_left, quick
-            // base, 10,000-update dynamics model, 3 seeds: scale 300 with negatives gives
-            // strict 0.37 (full episodes) against 0.05 unguided (results/dynamics.md).
-            scale: Some(300.0),
+            scale: None,
             other_negatives: true,
         }
     }
@@ -276,11 +278,25 @@ impl PipelineConfig {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        let config: PipelineConfig = toml::from_str(&text)
-            .with_context(|| format!("{}: bad configuration", path.display()))?;
+        let config =
+            Self::parse(&text).with_context(|| format!("{}: bad configuration", path.display()))?;
         config
             .resolve()
             .with_context(|| format!("{}: bad configuration", path.display()))?;
+        Ok(config)
+    }
+
+    /// A configuration from TOML. A `teacher.scale` given without `teacher.target_rms`
+    /// replaces the default strength instead of clashing with it, so files that fix a scale
+    /// (run directories made before `target_rms` became the default among them) keep meaning
+    /// what they said.
+    fn parse(text: &str) -> Result<Self> {
+        let mut config: PipelineConfig = toml::from_str(text)?;
+        let table: toml::Table = toml::from_str(text)?;
+        let teacher = table.get("teacher").and_then(toml::Value::as_table);
+        if teacher.is_some_and(|t| t.contains_key("scale") && !t.contains_key("target_rms")) {
+            config.teacher.target_rms = None;
+        }
         Ok(config)
     }
 
@@ -379,8 +395,23 @@ mod tests {
             PipelineConfig::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
         }
         // Written out and read back, a configuration is unchanged.
-        let again: PipelineConfig = toml::from_str(&quick.to_toml()).unwrap();
+        let again = PipelineConfig::parse(&quick.to_toml()).unwrap();
         assert_eq!(again, quick);
+    }
+
+    #[test]
+    fn a_given_scale_replaces_the_default_guidance_strength() {
+        let default = PipelineConfig::default().teacher;
+        assert_eq!((default.scale, default.target_rms), (None, Some(0.12)));
+        let fixed = PipelineConfig::parse("[teacher]\nscale = 300.0\n").unwrap();
+        assert_eq!(
+            (fixed.teacher.scale, fixed.teacher.target_rms),
+            (Some(300.0), None)
+        );
+        fixed.resolve().unwrap();
+        let both = PipelineConfig::parse("[teacher]\nscale = 300.0\ntarget_rms = 0.2\n").unwrap();
+        let err = both.resolve().unwrap_err().to_string();
+        assert!(err.contains("exclude each other"), "{err}");
     }
 
     #[test]
