@@ -220,9 +220,10 @@ impl Default for TeacherStage {
             after_success: 8,
             alpha: None,
             // One guidance strength for every task, not one scale: at scale 300 the term's
-            // RMS ranged 0.02–0.30 of ε's over the tasks, and first-motion steering peaked
-            // where it was 0.1–0.2 on every task (the paper base, seed 9; RMS 0.12 matched or
-            // beat the best of scales 100/300/1000 on all 8: results/dynaguide.md). Not the
+            // RMS ranged 0.06–0.30 of ε's over the tasks, and first-motion steering peaked
+            // where it was 0.1–0.2 on most (the paper base, seed 9: RMS 0.12 beat the best of
+            // scales 100/300/1000 on five tasks and came within 0.08 of it on the other three,
+            // results/dynaguide.md). Not the
             // reference's presets (scale 1.5, positives only): with our state-space latent the
             // preset's guidance term is ~0.1 % of ε.
             target_rms: Some(0.12),
