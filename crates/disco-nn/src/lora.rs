@@ -598,7 +598,7 @@ mod tests {
             .map(|(_, t)| t.data.len())
             .sum();
         let unit = 1.0 / (n as f32).sqrt();
-        let direction = |i: usize| if (i * 7919) % 3 == 0 { -unit } else { unit };
+        let direction = |i: usize| if i.is_multiple_of(3) { -unit } else { unit };
         let along = |by: f32| {
             let mut t = tensors.clone();
             for (n, key) in tensors.keys().filter(|k| is_adapter(k)).enumerate() {
