@@ -695,6 +695,7 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
         n_obs_steps: 2,
         condition: disco::policy::cli::ConditionArgs::default(),
         train_only: Vec::new(),
+        adapters: disco::policy::cli::AdapterArgs::default(),
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),
@@ -823,6 +824,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
         n_obs_steps: 2,
         condition: disco::policy::cli::ConditionArgs::default(),
         train_only: Vec::new(),
+        adapters: disco::policy::cli::AdapterArgs::default(),
         resume: true,
         schedule: ScheduleArgs::default(),
     })
@@ -884,6 +886,7 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
                 ..ConditionArgs::default()
             },
             train_only: Vec::new(),
+            adapters: disco::policy::cli::AdapterArgs::default(),
             resume: false,
             // One update at the warmup's rate 0: the weights stay the base's.
             schedule: ScheduleArgs {
@@ -962,6 +965,7 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
         n_obs_steps: 2,
         condition: ConditionArgs::default(),
         train_only: vec!["final_block".into(), "final_conv".into()],
+        adapters: disco::policy::cli::AdapterArgs::default(),
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(3),

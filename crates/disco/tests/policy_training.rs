@@ -496,6 +496,7 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
         n_obs_steps: 2,
         condition: disco::policy::cli::ConditionArgs::default(),
         train_only: Vec::new(),
+        adapters: disco::policy::cli::AdapterArgs::default(),
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),
@@ -538,6 +539,152 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
     assert_eq!(s.policy, Preset::Cpu.policy(OBS_DIM, ACTION_DIM));
     assert_ne!(s.normalizer, base_sidecar.normalizer);
     assert_eq!(s.training.init, None);
+}
+
+/// Whether `key` names an adapter tensor (`….lora_a`, `….lora_b`).
+fn is_adapter(key: &str) -> bool {
+    key.ends_with(".lora_a") || key.ends_with(".lora_b")
+}
+
+#[test]
+fn adapters_train_alone_on_the_frozen_base_resume_exactly_and_load_as_a_policy() {
+    use disco_nn::lora::{with_adapters, LoraConfig};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let data = play_dataset(&tmp.path().join("data"), &[30, 20, 26]);
+    let base = tmp.path().join("base");
+    train(&data, play_policy(), &base, tiny_training(2, 4));
+    let base_file = checkpoint::resolve(&base).unwrap();
+    let base_weights = TensorMap::read(weight_files(&base_file).0).unwrap();
+
+    // Four updates with a checkpoint at 2 and 4; a rate that moves rank-4 adapters visibly.
+    let lora = LoraConfig::new(4).with_alpha(8.0);
+    let config = tiny_training(4, 4)
+        .with_lr(1e-2)
+        .with_warmup_steps(1)
+        .with_checkpoint_every(2)
+        .with_keep_checkpoints(5)
+        .with_adapters(Some(lora.clone()));
+    let straight = tmp.path().join("straight");
+    Trainer::from_init(&data, all_episodes(&data), &base, None, config, &straight)
+        .unwrap()
+        .run()
+        .unwrap();
+    let ckpts = checkpoint::list(&straight).unwrap();
+    let (two, four) = (&ckpts[0].1, &ckpts[1].1);
+    let s = Sidecar::read(four).unwrap();
+    assert_eq!(s.policy.adapters, Some(lora.clone()));
+    assert_eq!(s.training.config.adapters, Some(lora.clone()));
+    assert_eq!(
+        s.policy.unet,
+        Sidecar::read(&base_file).unwrap().policy.unet
+    );
+
+    // The trunk is the base's, bit for bit, in both files (nothing averages or decays it); the
+    // adapters moved; AdamW's moments are the adapters' alone.
+    let (p4, t4) = weight_files(four);
+    let (policy_weights, train_weights) =
+        (TensorMap::read(&p4).unwrap(), TensorMap::read(&t4).unwrap());
+    let adapter_keys: Vec<&str> = policy_weights.keys().filter(|k| is_adapter(k)).collect();
+    assert!(!adapter_keys.is_empty());
+    assert_eq!(
+        policy_weights.len(),
+        base_weights.len() + adapter_keys.len()
+    );
+    for (key, t) in base_weights.iter() {
+        assert_eq!(policy_weights.get(key), Some(t), "EMA file: {key}");
+        assert_eq!(train_weights.get(key), Some(t), "training file: {key}");
+    }
+    assert!(policy_weights
+        .iter()
+        .any(|(k, t)| k.ends_with(".lora_b") && t.data.iter().any(|&v| v != 0.0)));
+    let moments: Vec<&str> = train_weights
+        .keys()
+        .filter(|k| k.starts_with("optimizer."))
+        .collect();
+    assert_eq!(moments.len(), 2 * adapter_keys.len());
+    assert!(moments.iter().all(|k| is_adapter(k)), "{moments:?}");
+
+    // Resumed from step 2, it repeats steps 3 and 4 exactly.
+    let resumed = tmp.path().join("resumed");
+    let (p2, t2) = weight_files(two);
+    common::interrupted_copy(&straight, &resumed, &[two, &p2, &t2], 2);
+    let summary = Trainer::resume(&data, &resumed, ResumeOptions::default())
+        .unwrap()
+        .run()
+        .unwrap();
+    assert_eq!((summary.start_step, summary.steps), (2, 4));
+    let (rp4, rt4) = weight_files(&summary.checkpoint);
+    common::assert_same_tensors(&rp4, &p4, "EMA weights");
+    common::assert_same_tensors(&rt4, &t4, "weights + AdamW");
+
+    // A policy loads it with the adapters folded in: the adapted network's outputs, plain keys.
+    let policy = DiffusionPolicy::load(&straight).unwrap();
+    let merged = policy.unet().to_tensors("model.");
+    assert!(merged.keys().all(|k| !is_adapter(k)));
+    assert_ne!(merged, base_weights, "the adapters change the function");
+    let device = disco_nn::burn::tensor::Device::flex();
+    let adapted = with_adapters(s.policy.unet.init(&device), &lora, 0);
+    let adapted = disco_nn::load_keyed(
+        adapted,
+        &policy_weights,
+        "model.",
+        disco_nn::KeyNaming::Original,
+    )
+    .unwrap();
+    let [b, h, a, g] = [
+        2,
+        s.policy.horizon,
+        ACTION_DIM,
+        s.policy.unet.global_cond_dim,
+    ];
+    let input = |n: usize, shape: Vec<usize>| {
+        let v: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin()).collect();
+        disco_nn::burn::tensor::TensorData::new(v, shape)
+    };
+    let run = |unet: &disco_nn::ConditionalUnet1D| {
+        let out = unet.forward(
+            Tensor::from_data(input(b * h * a, vec![b, h, a]), &device),
+            Tensor::from_data(input(b, vec![b]), &device),
+            Some(Tensor::from_data(input(b * g, vec![b, g]), &device)),
+        );
+        out.into_data().try_into_vec_as::<f32>().unwrap()
+    };
+    assert_eq!(run(policy.unet()), run(&adapted));
+
+    // Fine-tuning an adapted policy without adapters starts from that function as a plain
+    // network, every weight trainable.
+    let plain = tmp.path().join("plain");
+    Trainer::from_init(
+        &data,
+        all_episodes(&data),
+        &straight,
+        None,
+        tiny_training(2, 4).with_lr(1e-2).with_warmup_steps(1),
+        &plain,
+    )
+    .unwrap()
+    .run()
+    .unwrap();
+    let s = Sidecar::read(&checkpoint::resolve(&plain).unwrap()).unwrap();
+    assert_eq!(s.policy.adapters, None);
+    let tuned = DiffusionPolicy::load(&plain)
+        .unwrap()
+        .unet()
+        .to_tensors("model.");
+    assert_eq!(
+        tuned.keys().collect::<Vec<_>>(),
+        merged.keys().collect::<Vec<_>>()
+    );
+    let moved = merged
+        .iter()
+        .filter(|(k, t)| tuned.get(k) != Some(t))
+        .count();
+    assert!(
+        moved > merged.len() / 2,
+        "{moved} of {} tensors moved",
+        merged.len()
+    );
 }
 
 /// Pulls every action dimension 0 upward with a constant gradient, counting its calls.

@@ -404,7 +404,7 @@ impl NoiseMatcher {
         let student = DiffusionPolicy::new(
             self.policy.clone(),
             self.normalizers.clone(),
-            self.learner.ema.model().clone(),
+            self.learner.ema_model(),
             self.run.step,
         )?;
         let mut seeds = stream(self.train.seed, Purpose::Round, round);
@@ -550,7 +550,7 @@ impl Trainable for NoiseMatcher {
                 loss,
                 lr: self.train.lr_at(s),
                 samples_per_s,
-                ema_decay: self.learner.ema.decay(),
+                ema_decay: self.learner.ema_decay(),
             },
             round: r.round,
             round_strict_success: r.strict_success,

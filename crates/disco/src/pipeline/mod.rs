@@ -39,7 +39,7 @@ use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
 use crate::play_data::{write_play_dataset, PlayArgs};
 use crate::policy::cli::{
-    run_distill, run_train_policy, ConditionArgs, DistillArgs, TrainPolicyArgs,
+    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, TrainPolicyArgs,
 };
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
@@ -431,6 +431,7 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
         } else {
             Vec::new()
         },
+        adapters: AdapterArgs::default(),
         resume,
         schedule: schedule(
             resume,

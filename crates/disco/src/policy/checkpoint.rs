@@ -15,7 +15,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use disco_nn::{KeyNaming, TensorMap};
+use disco_nn::burn::tensor::Device;
+use disco_nn::lora::with_adapters;
+use disco_nn::{load_keyed, ConditionalUnet1D, KeyNaming, TensorMap, WeightsError};
 use serde::{Deserialize, Serialize};
 
 use super::config::{PolicyConfig, TrainConfig};
@@ -130,4 +132,23 @@ pub(super) fn read_policy(sidecar_file: &Path) -> Result<Loaded> {
         sidecar,
         policy_weights,
     })
+}
+
+/// `policy`'s network with the weights in `tensors` (each under `prefix` + its key in
+/// `naming`), on `device`: with adapters attached first when the policy has them, so their
+/// keys load too, as strictly as every other (an adapted network's trunk comes back frozen).
+pub(crate) fn network(
+    policy: &PolicyConfig,
+    tensors: &TensorMap,
+    prefix: &str,
+    naming: KeyNaming,
+    device: &Device,
+) -> Result<ConditionalUnet1D, WeightsError> {
+    let unet = policy.unet.init(device);
+    let unet = match &policy.adapters {
+        // The seed draws nothing: every adapter value comes from `tensors`.
+        Some(adapters) => with_adapters(unet, adapters, 0),
+        None => unet,
+    };
+    load_keyed(unet, tensors, prefix, naming)
 }

@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use disco_data::Dataset;
+use disco_nn::lora::LoraConfig;
 
 use super::data::feature_rows;
 use super::{
@@ -111,6 +112,9 @@ pub struct DistillArgs {
     /// (a frozen-backbone task head: final_block,final_conv); comma-separated.
     #[arg(long, value_delimiter = ',', requires = "init")]
     pub train_only: Vec<String>,
+    /// Low-rank adapters on --init's frozen network instead (none by default).
+    #[command(flatten)]
+    pub adapters: AdapterArgs,
     /// Schedule (default: [`TrainConfig::student`]: 2,000 updates of 64 windows).
     #[command(flatten)]
     pub schedule: ScheduleArgs,
@@ -135,6 +139,42 @@ pub struct ConditionArgs {
     pub examples: Option<PathBuf>,
 }
 
+/// How `disco distill` trains per-task low-rank adapters on a frozen network (issue 8).
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct AdapterArgs {
+    /// Train rank-RANK adapters ΔW = (α/r)·B·A on every convolution of --init's network, all
+    /// of its own weights frozen; the checkpoint carries them and loads as an adapted policy.
+    #[arg(
+        long = "adapters",
+        value_name = "RANK",
+        requires = "init",
+        conflicts_with_all = ["train_only", "resume"]
+    )]
+    pub rank: Option<usize>,
+    /// The adapters' α (default: the rank, a scale α/r of 1).
+    #[arg(long = "adapter-alpha", value_name = "ALPHA", requires = "rank")]
+    pub alpha: Option<f64>,
+}
+
+impl AdapterArgs {
+    /// Rank-`config.rank` adapters with its α, as the flags give them.
+    pub fn of(config: &LoraConfig) -> Self {
+        Self {
+            rank: Some(config.rank),
+            alpha: Some(config.alpha),
+        }
+    }
+
+    /// The adapters asked for, if any.
+    pub fn config(&self) -> Option<LoraConfig> {
+        let config = LoraConfig::new(self.rank?);
+        Some(match self.alpha {
+            Some(alpha) => config.with_alpha(alpha),
+            None => config,
+        })
+    }
+}
+
 /// The directory of the merged teacher data inside a multi-dataset student's run.
 pub const MERGED_DATA_DIR: &str = "data";
 
@@ -153,6 +193,7 @@ pub fn run_distill(args: DistillArgs) -> Result<()> {
         if !args.train_only.is_empty() {
             train.trainable = Some(args.train_only.clone());
         }
+        train.adapters = args.adapters.config();
         let condition = match args.condition.task_condition {
             None => None,
             Some(kind) => Some(task_condition(&args, &dataset, kind)?),
@@ -325,5 +366,58 @@ mod tests {
             );
         }
         assert!(parse(&["--init", "b"]).is_err(), "--data is required");
+    }
+
+    #[test]
+    fn adapters_need_an_init_and_exclude_train_only_and_resume() {
+        let parse = |extra: &[&str]| {
+            let base = ["disco", "--out", "s", "--data", "t"];
+            DistillCli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
+        };
+        let a = parse(&["--init", "b", "--adapters", "8"]).unwrap();
+        assert_eq!(a.adapters.config(), Some(LoraConfig::new(8)));
+        assert_eq!(a.adapters.config().unwrap().alpha, 8.0);
+        let a = parse(&["--init", "b", "--adapters", "4", "--adapter-alpha", "16"]).unwrap();
+        assert_eq!(a.adapters.config().unwrap().scale(), 4.0);
+        assert_eq!(
+            AdapterArgs::of(&LoraConfig::new(4).with_alpha(16.0)).config(),
+            a.adapters.config()
+        );
+        assert_eq!(parse(&["--init", "b"]).unwrap().adapters.config(), None);
+        for (flags, kind) in [
+            (
+                &["--adapters", "8"][..],
+                clap::error::ErrorKind::MissingRequiredArgument,
+            ),
+            (
+                &["--init", "b", "--adapter-alpha", "2"],
+                clap::error::ErrorKind::MissingRequiredArgument,
+            ),
+            (
+                &[
+                    "--init",
+                    "b",
+                    "--adapters",
+                    "8",
+                    "--train-only",
+                    "final_conv",
+                ],
+                clap::error::ErrorKind::ArgumentConflict,
+            ),
+            (
+                &["--adapters", "8", "--resume"],
+                clap::error::ErrorKind::ArgumentConflict,
+            ),
+        ] {
+            assert_eq!(parse(flags).unwrap_err().kind(), kind, "{flags:?}");
+        }
+        // A rank of 0 parses but does not validate.
+        let train = TrainConfig::student().with_adapters(
+            parse(&["--init", "b", "--adapters", "0"])
+                .unwrap()
+                .adapters
+                .config(),
+        );
+        assert!(train.validate().unwrap_err().contains("rank"));
     }
 }

@@ -5,6 +5,7 @@
 use burn::config::Config;
 use disco_data::{ACTION, OBS_ENV_STATE, OBS_STATE};
 use disco_nn::burn;
+use disco_nn::lora::LoraConfig;
 use disco_nn::{ConditionalUnet1DConfig, DdimConfig, EmaConfig};
 use serde::{Deserialize, Serialize};
 
@@ -57,6 +58,12 @@ pub struct PolicyConfig {
     /// and for ordinary students.
     #[config(default = "None")]
     pub task_condition: Option<TaskCondition>,
+    /// Low-rank adapters on every convolution of `unet` ([`disco_nn::lora`]), trained on a
+    /// frozen trunk (`disco distill --adapters`): the checkpoint holds them beside the trunk's
+    /// weights (`….lora_a`, `….lora_b`) and a loaded policy samples with them folded in. None
+    /// for a plain network.
+    #[config(default = "None")]
+    pub adapters: Option<LoraConfig>,
 }
 
 /// What a task-conditioned student is told about its task: one vector per task, appended to
@@ -182,6 +189,9 @@ impl PolicyConfig {
         if let Some(c) = &self.task_condition {
             c.validate()?;
         }
+        if let Some(a) = &self.adapters {
+            a.validate()?;
+        }
         let history = self.unet.global_cond_dim.checked_sub(self.condition_dim());
         if !history.is_some_and(|h| h > 0 && h.is_multiple_of(self.n_obs_steps)) {
             return Err(format!(
@@ -239,6 +249,11 @@ pub struct TrainConfig {
     /// frozen-backbone head: `final_block,final_conv`). None: every part trains.
     #[config(default = "None")]
     pub trainable: Option<Vec<String>>,
+    /// Train low-rank adapters of this shape on every convolution instead of the network's
+    /// own weights, which stay frozen at the init's: AdamW and the EMA hold the adapters
+    /// alone, and the policy ([`PolicyConfig::adapters`]) carries them. None: no adapters.
+    #[config(default = "None")]
+    pub adapters: Option<LoraConfig>,
 }
 
 impl TrainConfig {
@@ -286,6 +301,12 @@ impl TrainConfig {
             if let Some(p) = parts.iter().find(|p| !known.contains(&p.as_str())) {
                 return Err(format!("trainable part {p:?} is none of {known:?}"));
             }
+        }
+        if let Some(a) = &self.adapters {
+            if self.trainable.is_some() {
+                return Err("adapters train on a frozen network: trainable does not apply".into());
+            }
+            a.validate()?;
         }
         self.schedule().validate()
     }

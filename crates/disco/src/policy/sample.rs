@@ -6,6 +6,7 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
+use disco_nn::lora::{adapters, merge_adapters};
 use disco_nn::{ConditionalUnet1D, DdimScheduler};
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -120,8 +121,8 @@ impl DiffusionPolicy {
         let invalid = |e: String| anyhow::anyhow!("{}: {e}", sidecar_file.display());
         sidecar.policy.validate().map_err(invalid)?;
         let device = Device::flex();
-        let unet = ConditionalUnet1D::from_tensors(
-            &sidecar.policy.unet,
+        let unet = checkpoint::network(
+            &sidecar.policy,
             &policy_weights,
             &sidecar.unet_prefix,
             sidecar.key_naming,
@@ -133,8 +134,10 @@ impl DiffusionPolicy {
     }
 
     /// A policy from its parts (`step`: training updates behind `unet`'s weights), checked
-    /// for agreement: the configuration must validate and the normalizers must fit its
-    /// observation and action dimensions. The network computes on the CPU (Flex) device.
+    /// for agreement: the configuration must validate, the network must have adapters exactly
+    /// when the configuration says so, and the normalizers must fit its observation and action
+    /// dimensions. The network computes on the CPU (Flex) device, with any adapters folded
+    /// into its kernels (the same outputs, at a plain network's cost).
     pub fn new(
         config: PolicyConfig,
         normalizers: Normalizers,
@@ -145,6 +148,13 @@ impl DiffusionPolicy {
         if unet.config() != &config.unet {
             bail!("the network's configuration differs from the policy's");
         }
+        if adapters(&unet).is_empty() != config.adapters.is_none() {
+            bail!(
+                "the policy's adapters are {:?}, the network's differ",
+                config.adapters
+            );
+        }
+        let unet = merge_adapters(unet);
         let n = &normalizers;
         if (n.obs.dim(), n.action.dim()) != (config.obs_dim(), config.action_dim()) {
             bail!(
@@ -190,7 +200,7 @@ impl DiffusionPolicy {
         &self.normalizers
     }
 
-    /// The denoising network (EMA weights).
+    /// The denoising network (EMA weights, adapters folded in).
     pub fn unet(&self) -> &ConditionalUnet1D {
         &self.unet
     }

@@ -19,6 +19,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::Dataset;
 use disco_nn::burn;
+use disco_nn::lora::{adapters, merge_adapters, set_adapters, with_adapters, Adapters};
 use disco_nn::{
     ConditionalUnet1D, ConditionalUnet1DConfig, EmaModel, HostTensor, KeyNaming, NoiseSchedule,
     TensorMap,
@@ -81,33 +82,72 @@ pub struct Trainer {
 }
 
 /// The weights being trained and what updates them: the live U-Net on the autodiff device,
-/// its EMA and AdamW. Behaviour cloning ([`Trainer`]) and on-policy noise matching
-/// ([`crate::noise_matching`]) differ in their loss only; both checkpoint this the same way,
-/// so either run's checkpoints load as a policy and resume.
+/// and AdamW and the EMA of what trains ([`Optimised`]). Behaviour cloning ([`Trainer`]) and
+/// on-policy noise matching ([`crate::noise_matching`]) differ in their loss only; both
+/// checkpoint this the same way, so either run's checkpoints load as a policy and resume.
 pub(crate) struct Learner {
     pub(crate) model: ConditionalUnet1D,
-    pub(crate) ema: EmaModel<ConditionalUnet1D>,
-    pub(crate) optim: AdamW<ConditionalUnet1D>,
+    optimised: Optimised,
     pub(crate) device: Device,
 }
 
+/// What AdamW and the EMA hold: the whole network (parts `TrainConfig::trainable` leaves out
+/// just get no gradient), or, when adapters train on a frozen trunk, the adapters alone — the
+/// trunk's average would be the trunk and its moments zero, so holding them would only cost
+/// memory, time and checkpoint size.
+// One per training run, so the variants' size difference (three U-Nets against three
+// adapter sets) costs nothing worth a box.
+#[allow(clippy::large_enum_variant)]
+enum Optimised {
+    Network {
+        ema: EmaModel<ConditionalUnet1D>,
+        optim: AdamW<ConditionalUnet1D>,
+    },
+    Adapters {
+        ema: EmaModel<Adapters>,
+        optim: AdamW<Adapters>,
+    },
+}
+
 impl Learner {
-    /// `model` (on the autodiff device) with a fresh EMA and optimiser, and the parts
+    /// `model` (on the autodiff device) with a fresh EMA and optimiser: with fresh adapters
+    /// of `train.adapters` on its frozen weights (drawn from `train.seed`), or with the parts
     /// `train.trainable` leaves out frozen.
     pub(crate) fn fresh(model: ConditionalUnet1D, train: &TrainConfig) -> Self {
-        let model = freeze_except(model, train.trainable.as_deref());
+        let device = model.devices()[0].clone();
+        let (model, optimised) = match &train.adapters {
+            Some(config) => {
+                let model = with_adapters(model, config, train.seed);
+                let trained = adapters(&model);
+                let optimised = Optimised::Adapters {
+                    ema: train.ema.init(&trained),
+                    optim: AdamW::new(train.optimizer.clone(), &trained),
+                };
+                (model, optimised)
+            }
+            None => {
+                let model = freeze_except(model, train.trainable.as_deref());
+                let optimised = Optimised::Network {
+                    ema: train.ema.init(&model),
+                    optim: AdamW::new(train.optimizer.clone(), &model),
+                };
+                (model, optimised)
+            }
+        };
         Self {
-            ema: train.ema.init(&model),
-            optim: AdamW::new(train.optimizer.clone(), &model),
-            device: model.devices()[0].clone(),
             model,
+            optimised,
+            device,
         }
     }
 
     /// The EMA weights of the policy checkpoint `init` as live weights on the autodiff device,
-    /// with its sidecar: where a student fine-tuned from the base policy starts. With a
-    /// `condition` the sidecar's policy becomes conditioned on it and the network takes the
-    /// wider conditioning with zero weights on the new inputs, so it starts as `init` computes.
+    /// with its sidecar, whose policy becomes the new run's: where a student fine-tuned from
+    /// the base policy starts. With a `condition` the policy becomes conditioned on it and the
+    /// network takes the wider conditioning with zero weights on the new inputs, so it starts
+    /// as `init` computes. An adapted `init` starts with its adapters folded in (the function
+    /// it computes, as a plain network); with `train.adapters` the run's own adapters go on
+    /// top.
     pub(crate) fn init_from(
         init: &Path,
         train: &TrainConfig,
@@ -124,14 +164,19 @@ impl Learner {
             widen_conditioning(&mut policy_weights, c.width());
             sidecar.policy = sidecar.policy.conditioned_on(c);
         }
-        let model = ConditionalUnet1D::from_tensors(
-            &sidecar.policy.unet,
+        let model = checkpoint::network(
+            &sidecar.policy,
             &policy_weights,
             &sidecar.unet_prefix,
             sidecar.key_naming,
             &Device::flex().autodiff(),
         )
         .with_context(|| format!("starting from {}", init.display()))?;
+        let model = match sidecar.policy.adapters.take() {
+            Some(_) => thaw(merge_adapters(model)),
+            None => model,
+        };
+        sidecar.policy.adapters = train.adapters.clone();
         Ok((Self::fresh(model, train), sidecar))
     }
 
@@ -146,35 +191,65 @@ impl Learner {
         let train_file = sidecar_file.with_file_name(&sidecar.training.weights);
         let train_weights = TensorMap::read(&train_file)?;
         let context = || format!("resuming from {}", sidecar_file.display());
+        if train.adapters != sidecar.policy.adapters {
+            bail!(
+                "{}: the run trains adapters {:?}, its policy has {:?}",
+                sidecar_file.display(),
+                train.adapters,
+                sidecar.policy.adapters
+            );
+        }
         let device = Device::flex().autodiff();
-        let unet = &sidecar.policy.unet;
-        let model = ConditionalUnet1D::from_tensors(
-            unet,
+        let policy = &sidecar.policy;
+        let model = checkpoint::network(
+            policy,
             &train_weights,
             UNET_PREFIX,
             KeyNaming::Original,
             &device,
         )
         .with_context(context)?;
-        let averaged = ConditionalUnet1D::from_tensors(
-            unet,
+        let averaged = checkpoint::network(
+            policy,
             policy_weights,
             &sidecar.unet_prefix,
             sidecar.key_naming,
             &device.clone().inner(),
         )
         .with_context(context)?;
-        let optim = AdamW::from_tensors(
-            train.optimizer.clone(),
-            &averaged,
-            &train_weights,
-            OPTIMIZER_PREFIX,
+        let (ema_updates, optimizer_steps) = (
+            sidecar.training.ema_updates,
             sidecar.training.optimizer_steps,
-        )
-        .with_context(context)?;
+        );
+        let optimised = match &train.adapters {
+            Some(_) => {
+                let averaged = adapters(&averaged);
+                Optimised::Adapters {
+                    optim: AdamW::from_tensors(
+                        train.optimizer.clone(),
+                        &averaged,
+                        &train_weights,
+                        OPTIMIZER_PREFIX,
+                        optimizer_steps,
+                    )
+                    .with_context(context)?,
+                    ema: EmaModel::resume(train.ema.clone(), &averaged, ema_updates),
+                }
+            }
+            None => Optimised::Network {
+                optim: AdamW::from_tensors(
+                    train.optimizer.clone(),
+                    &averaged,
+                    &train_weights,
+                    OPTIMIZER_PREFIX,
+                    optimizer_steps,
+                )
+                .with_context(context)?,
+                ema: EmaModel::resume(train.ema.clone(), &averaged, ema_updates),
+            },
+        };
         Ok(Self {
-            ema: EmaModel::resume(train.ema.clone(), &averaged, sidecar.training.ema_updates),
-            optim,
+            optimised,
             device,
             model,
         })
@@ -183,8 +258,36 @@ impl Learner {
     /// AdamW at rate `lr` with the gradients of `loss`, then the EMA.
     pub(crate) fn update(&mut self, loss: Tensor<1>, lr: f64) {
         let grads = loss.backward();
-        self.model = self.optim.step(self.model.clone(), &grads, lr);
-        self.ema.step(&self.model);
+        match &mut self.optimised {
+            Optimised::Network { ema, optim } => {
+                self.model = optim.step(self.model.clone(), &grads, lr);
+                ema.step(&self.model);
+            }
+            Optimised::Adapters { ema, optim } => {
+                let trained = optim.step(adapters(&self.model), &grads, lr);
+                ema.step(&trained);
+                self.model = set_adapters(self.model.clone(), trained);
+            }
+        }
+    }
+
+    /// The averaged network, the one a policy samples with (for adapters: the frozen trunk
+    /// with the averaged adapters).
+    pub(crate) fn ema_model(&self) -> ConditionalUnet1D {
+        match &self.optimised {
+            Optimised::Network { ema, .. } => ema.model().clone(),
+            Optimised::Adapters { ema, .. } => {
+                set_adapters(self.model.valid(), ema.model().clone())
+            }
+        }
+    }
+
+    /// The EMA decay the next update will use.
+    pub(crate) fn ema_decay(&self) -> f64 {
+        match &self.optimised {
+            Optimised::Network { ema, .. } => ema.decay(),
+            Optimised::Adapters { ema, .. } => ema.decay(),
+        }
     }
 
     /// Writes the checkpoint of `run`'s current step: the EMA U-Net, the live one with the
@@ -202,6 +305,18 @@ impl Learner {
         train_episodes: &[usize],
         init: Option<&Path>,
     ) -> Result<()> {
+        let (ema_updates, optimizer_steps, moments) = match &self.optimised {
+            Optimised::Network { ema, optim } => (
+                ema.optimization_step(),
+                optim.steps(),
+                optim.to_tensors(OPTIMIZER_PREFIX),
+            ),
+            Optimised::Adapters { ema, optim } => (
+                ema.optimization_step(),
+                optim.steps(),
+                optim.to_tensors(OPTIMIZER_PREFIX),
+            ),
+        };
         let sidecar = Sidecar {
             format: checkpoint::SIDECAR_FORMAT.to_string(),
             step: run.step,
@@ -214,8 +329,8 @@ impl Learner {
                 weights: String::new(),
                 config: train.clone(),
                 loss,
-                ema_updates: self.ema.optimization_step(),
-                optimizer_steps: self.optim.steps(),
+                ema_updates,
+                optimizer_steps,
                 dataset: run.dataset.clone(),
                 dataset_frames: run.dataset_frames,
                 train_episodes: train_episodes.to_vec(),
@@ -224,9 +339,9 @@ impl Learner {
             git_revision: run.git_revision.clone(),
             created_unix_s: unix_now(),
         };
-        let policy_weights = self.ema.model().to_tensors(UNET_PREFIX);
+        let policy_weights = self.ema_model().to_tensors(UNET_PREFIX);
         let mut train_weights = self.model.to_tensors(UNET_PREFIX);
-        train_weights.extend(self.optim.to_tensors(OPTIMIZER_PREFIX));
+        train_weights.extend(moments);
         run.save(
             sidecar,
             [&policy_weights, &train_weights],
@@ -249,7 +364,7 @@ impl Trainer {
     ) -> Result<Self> {
         policy.validate().map_err(anyhow::Error::msg)?;
         train.validate().map_err(anyhow::Error::msg)?;
-        if train.trainable.is_some() {
+        if train.trainable.is_some() || train.adapters.is_some() {
             bail!("a network from random weights trains every part: freezing needs --init");
         }
         training::checkpoint::ensure_none(run_dir)?;
@@ -471,7 +586,7 @@ impl Trainable for Trainer {
             loss,
             lr: self.train.lr_at(s),
             samples_per_s,
-            ema_decay: self.learner.ema.decay(),
+            ema_decay: self.learner.ema_decay(),
         }
     }
 }
@@ -545,6 +660,18 @@ fn freeze_except(model: ConditionalUnet1D, parts: Option<&[String]>) -> Conditio
             path: Vec::new(),
         }),
     }
+}
+
+/// `model` with every parameter trainable again (an adapted network's trunk, once its
+/// adapters are folded in, is a plain network to fine-tune).
+fn thaw(model: ConditionalUnet1D) -> ConditionalUnet1D {
+    struct Thaw;
+    impl ModuleMapper for Thaw {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            param.set_require_grad(true)
+        }
+    }
+    model.map(&mut Thaw)
 }
 
 /// Appends `extra` zero input columns to every FiLM conditioning layer of a U-Net's weights
