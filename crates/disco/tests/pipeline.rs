@@ -182,7 +182,12 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         pipeline: pipeline.clone(),
         seed: 0,
         tasks: Vec::new(),
-        method: vec![Method::Sequential, Method::Replay, Method::Heads],
+        method: vec![
+            Method::Sequential,
+            Method::Replay,
+            Method::Heads,
+            Method::Adapters,
+        ],
         orderings: None,
         shard: None,
         episodes: 2,
@@ -219,6 +224,38 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         .unwrap();
         assert!(cell.policy.starts_with(&head));
     }
+    // Adapters: one rank-8 set per task on the frozen base (its weights unchanged beside
+    // them), each playing its task.
+    let base = disco::policy::checkpoint::resolve(&pipeline.join("base")).unwrap();
+    let trunk = disco_nn::TensorMap::read(
+        base.with_file_name(
+            disco::policy::checkpoint::Sidecar::read(&base)
+                .unwrap()
+                .policy_weights,
+        ),
+    )
+    .unwrap();
+    for task in ["drawer_open", "button_on"] {
+        let run = out.join("adapters/runs").join(task);
+        let file = disco::policy::checkpoint::resolve(&run).unwrap();
+        let s = disco::policy::checkpoint::Sidecar::read(&file).unwrap();
+        let lora = Some(disco_nn::lora::LoraConfig::new(8));
+        assert_eq!(
+            (&s.policy.adapters, &s.training.config.adapters),
+            (&lora, &lora)
+        );
+        assert_eq!(s.training.init.as_ref(), Some(&base));
+        let weights = disco_nn::TensorMap::read(file.with_file_name(&s.policy_weights)).unwrap();
+        for (key, t) in trunk.iter() {
+            assert_eq!(weights.get(key), Some(t), "{task}: {key}");
+        }
+        assert!(weights.keys().any(|k| k.ends_with(".lora_b")));
+        let cell = EvalCell::read(&out.join(format!(
+            "adapters/eval/button_on+drawer_open/unguided/{task}__none__seed2001.json"
+        )))
+        .unwrap();
+        assert!(cell.policy.starts_with(&run));
+    }
     // Replay's second stage merges its own teacher with the first task's.
     let replayed = out.join("replay/runs/drawer_open+button_on/data");
     let one = disco_data::Dataset::open(pipeline.join("teacher/button_on/seed0")).unwrap();
@@ -239,6 +276,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         .starts_with(out.join("sequential/runs/button_on+drawer_open")));
     let md = std::fs::read_to_string(&report).unwrap();
     assert!(md.contains("replay+dynaguide"), "{md}");
+    assert!(md.contains("adapters+dynaguide"), "{md}");
 
     // A rerun trains and evaluates nothing again; a shard takes only its first task's orderings.
     let before = mtimes(&out.join("sequential"));

@@ -17,7 +17,14 @@
 //!   current one (balanced replay);
 //! - `heads`: frozen-backbone task heads — per task, the base frozen but for its final block
 //!   and convolution, trained on that task alone and used for it at test time (one head per
-//!   task, the same for every ordering).
+//!   task, the same for every ordering);
+//! - `adapters`: per-task low-rank adapters on a frozen trunk — per task, rank-8 adapters
+//!   (α = 8) on every convolution of the frozen base ([`disco_nn::lora`]), trained on that task
+//!   alone and used for it at test time (one adapter set per task, the same for every
+//!   ordering).
+//!
+//! Heads and adapters train each task's run from the base on the task's teacher data with the
+//! pipeline's student schedule, the same data and updates as a sequential stage of that task.
 //!
 //! Orderings that share a prefix share its stage runs (64 fine-tunes for 24 orderings of four
 //! tasks, not 96). Everything is resumable: finished stages and cells are skipped, an
@@ -30,6 +37,7 @@
 //!
 //! ```text
 //! METHOD/runs/T1+T2+…/               the student after training on that prefix
+//! METHOD/runs/T/                     heads, adapters: task T's own run
 //! METHOD/eval/T1+T2+T3+T4/           the final checkpoint's cells, unguided and guided
 //! report/                            every method's cells: mean ± std over orderings
 //! ```
@@ -46,6 +54,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use disco_data::Dataset;
+use disco_nn::lora::LoraConfig;
 use disco_sim::{EarlyStop, Task};
 
 pub use multitask::{run_multitask, task_sets, MultitaskArgs};
@@ -53,7 +62,7 @@ pub use orderings::{orderings, Shard};
 
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::pipeline::{guide, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE};
-use crate::policy::cli::ConditionArgs;
+use crate::policy::cli::{AdapterArgs, ConditionArgs};
 use crate::report::{run_report, ReportArgs};
 
 /// How a stage's training data is made.
@@ -69,10 +78,18 @@ pub enum Method {
     /// between tasks, so nothing is forgotten and the ordering does not matter: what it
     /// measures is what a head alone can learn.
     Heads,
+    /// Low-rank adapters per task on the frozen base: rank [`ADAPTER_RANK`] adapters
+    /// (α = rank) on every convolution, trained on the task alone; each task is evaluated
+    /// with its own adapters. Like heads, nothing is shared and the ordering does not matter;
+    /// the adapters reach every layer where a head reaches the last two.
+    Adapters,
 }
 
 /// The parts a [`Method::Heads`] student trains (`disco distill --train-only`).
 pub const HEAD_PARTS: [&str; 2] = ["final_block", "final_conv"];
+
+/// The rank of a [`Method::Adapters`] student's adapters (`disco distill --adapters`).
+pub const ADAPTER_RANK: usize = 8;
 
 impl Method {
     pub fn name(self) -> &'static str {
@@ -80,6 +97,7 @@ impl Method {
             Method::Sequential => "sequential",
             Method::Replay => "replay",
             Method::Heads => "heads",
+            Method::Adapters => "adapters",
         }
     }
 }
@@ -161,8 +179,10 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
                 names(&tasks, ordering)
             );
             let policies = match method {
-                Method::Heads => plan.heads(ordering)?,
-                _ => vec![plan.train(method, ordering)?; tasks.len()],
+                Method::Heads | Method::Adapters => plan.per_task(method, ordering)?,
+                Method::Sequential | Method::Replay => {
+                    vec![plan.train(method, ordering)?; tasks.len()]
+                }
             };
             plan.evaluate(method, *index, ordering, &policies, args)?;
         }
@@ -262,6 +282,7 @@ impl Plan<'_> {
                     seed: self.seed,
                     condition: ConditionArgs::default(),
                     train_only: Vec::new(),
+                    adapters: AdapterArgs::default(),
                 },
                 self.config,
             )?;
@@ -270,15 +291,27 @@ impl Plan<'_> {
         Ok(previous)
     }
 
-    /// The head of every task (indexed as the task list), trained when missing: the base
-    /// with only [`HEAD_PARTS`] trained on the task's teacher data.
-    fn heads(&self, ordering: &[usize]) -> Result<Vec<PathBuf>> {
+    /// The run of every task (indexed as the task list) for a method that gives each task
+    /// its own, trained when missing: the base with only [`HEAD_PARTS`] trained (heads) or
+    /// with adapters of rank [`ADAPTER_RANK`] on its frozen weights (adapters), on the task's
+    /// teacher data.
+    fn per_task(&self, method: Method, ordering: &[usize]) -> Result<Vec<PathBuf>> {
         let stage = &self.config.student;
+        let (train_only, adapters) = match method {
+            Method::Heads => (
+                HEAD_PARTS.map(String::from).to_vec(),
+                AdapterArgs::default(),
+            ),
+            Method::Adapters => (Vec::new(), AdapterArgs::of(&LoraConfig::new(ADAPTER_RANK))),
+            Method::Sequential | Method::Replay => {
+                unreachable!("{} trains in stages (Plan::train)", method.name())
+            }
+        };
         let mut runs = vec![PathBuf::new(); self.tasks.len()];
         for &t in ordering {
             let run = self
                 .out
-                .join("heads")
+                .join(method.name())
                 .join("runs")
                 .join(self.tasks[t].name());
             train_student(
@@ -289,7 +322,8 @@ impl Plan<'_> {
                     steps: stage.steps,
                     seed: self.seed,
                     condition: ConditionArgs::default(),
-                    train_only: HEAD_PARTS.map(String::from).to_vec(),
+                    train_only: train_only.clone(),
+                    adapters: adapters.clone(),
                 },
                 self.config,
             )?;
@@ -303,7 +337,9 @@ impl Plan<'_> {
         let current = *prefix.last().expect("a non-empty prefix");
         match method {
             Method::Sequential => Ok(vec![self.teachers[current].clone()]),
-            Method::Heads => unreachable!("heads train per task (Plan::heads), not in stages"),
+            Method::Heads | Method::Adapters => {
+                unreachable!("{} train per task (Plan::per_task)", method.name())
+            }
             Method::Replay => {
                 let frames = |i: usize| -> Result<usize> {
                     let dir = &self.teachers[i];

@@ -30,7 +30,7 @@ use disco_sim::{EarlyStop, Task};
 use super::{names, open_pipeline, teacher_dataset};
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::pipeline::{train_student, StudentRun};
-use crate::policy::cli::ConditionArgs;
+use crate::policy::cli::{AdapterArgs, ConditionArgs};
 use crate::policy::TaskConditionKind;
 use crate::report::{run_report, write_matrix, Metric, ReportArgs};
 
@@ -157,6 +157,7 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
                         seed,
                         condition: condition.unwrap_or_default(),
                         train_only: Vec::new(),
+                        adapters: AdapterArgs::default(),
                     },
                     &config,
                 )?;

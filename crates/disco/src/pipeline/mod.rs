@@ -386,6 +386,7 @@ fn student(config: &PipelineConfig, layout: &Layout, task: Task, seed: u64) -> R
             seed,
             condition: ConditionArgs::default(),
             train_only: Vec::new(),
+            adapters: AdapterArgs::default(),
         },
         config,
     )
@@ -404,10 +405,12 @@ pub(crate) struct StudentRun {
     pub seed: u64,
     pub condition: ConditionArgs,
     pub train_only: Vec<String>,
+    pub adapters: AdapterArgs,
 }
 
 /// Trains `student` unless its run is at its last step already; an interrupted run resumes
-/// (with its stored settings: `init`, `condition` and `train_only` only start a run).
+/// (with its stored settings: `init`, `condition`, `train_only` and `adapters` only start a
+/// run).
 pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Result<()> {
     let stage = &config.student;
     let Some(resume) = pending(&student.run, student.steps) else {
@@ -431,7 +434,11 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
         } else {
             Vec::new()
         },
-        adapters: AdapterArgs::default(),
+        adapters: if fresh {
+            student.adapters
+        } else {
+            AdapterArgs::default()
+        },
         resume,
         schedule: schedule(
             resume,
