@@ -541,6 +541,38 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
     assert_eq!(s.training.init, None);
 }
 
+#[test]
+fn a_resumed_head_run_keeps_its_backbone_frozen() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = play_dataset(&tmp.path().join("data"), &[30, 20]);
+    let base = tmp.path().join("base");
+    train(&data, play_policy(), &base, tiny_training(2, 4));
+    let config = tiny_training(2, 4)
+        .with_lr(1e-2)
+        .with_warmup_steps(0)
+        .with_checkpoint_every(1)
+        .with_keep_checkpoints(5)
+        .with_trainable(Some(vec!["final_block".into(), "final_conv".into()]));
+    let straight = tmp.path().join("straight");
+    Trainer::from_init(&data, all_episodes(&data), &base, None, config, &straight)
+        .unwrap()
+        .run()
+        .unwrap();
+    let ckpts = checkpoint::list(&straight).unwrap();
+    let (one, two) = (&ckpts[0].1, &ckpts[1].1);
+    let resumed = tmp.path().join("resumed");
+    let (p1, t1) = weight_files(one);
+    common::interrupted_copy(&straight, &resumed, &[one, &p1, &t1], 1);
+    let summary = Trainer::resume(&data, &resumed, ResumeOptions::default())
+        .unwrap()
+        .run()
+        .unwrap();
+    let (p2, t2) = weight_files(two);
+    let (rp2, rt2) = weight_files(&summary.checkpoint);
+    common::assert_same_tensors(&rp2, &p2, "EMA weights");
+    common::assert_same_tensors(&rt2, &t2, "weights + AdamW");
+}
+
 /// Whether `key` names an adapter tensor (`….lora_a`, `….lora_b`).
 fn is_adapter(key: &str) -> bool {
     key.ends_with(".lora_a") || key.ends_with(".lora_b")

@@ -209,6 +209,8 @@ impl Learner {
             &device,
         )
         .with_context(context)?;
+        // Frozen as the run started (an adapted network's trunk comes back frozen already).
+        let model = freeze_except(model, train.trainable.as_deref());
         let averaged = checkpoint::network(
             policy,
             policy_weights,
