@@ -1,35 +1,41 @@
-//! DynaGuide's latent dynamics model h(s, a) for the state modality: from the current scene and
-//! proprio state and an action chunk, predict the scene state at the end of the current behaviour
-//! segment.
+//! DynaGuide's latent dynamics model h(s, a): from the current observation and proprio state and
+//! an action chunk, predict the observation at the end of the current behaviour segment.
 //!
 //! The architecture is the reference's `FinalStatePredictionDino` (DynaGuide
-//! `core/dynamics_models.py`) with the DINO patch tokens replaced by one token per scene entity:
+//! `core/dynamics_models.py`). One model type serves two observation modalities, chosen by
+//! [`TokenLayout::modality`]:
 //!
 //! ```text
-//! tokens = [entity_1 … entity_E, proprio, action] + pos_embedding        [B, E + 2, W]
-//!   entity_i = Linear(dim_i → W)(normalised state slice of entity i)
+//! tokens = [obs_1 … obs_N, proprio, action] + pos_embedding               [B, N + 2, W]
+//!   state: obs_i = Linear(dim_i → W)(normalised state slice of entity i)    N = entities
+//!   image: obs_i = patch token i of the frozen encoder (DINOv2 ViT-S/14:   N = 256, width 384),
+//!                  as it is when W equals its width (the reference), else Linear(384 → W)
 //!   proprio  = Linear(proprio_dim → W)(normalised proprio)
 //!   action   = Conv1d(action_dim → W/H, kernel 1) over the H-step chunk, flattened
 //!              channel-major (index c·H + t) into one W-vector
-//! out    = post-norm TransformerEncoder(tokens)                          [B, E + 2, W]
-//! ŝ_end  = concat_i Linear(W → dim_i)(out[:, i])                         [B, scene_dim]
+//! out    = post-norm TransformerEncoder(tokens)                          [B, N + 2, W]
+//! state: ŝ_end = concat_i Linear(W → dim_i)(out[:, i])                   [B, scene_dim]
+//! image: ẑ_end = out[:, :N] (or Linear(W → 384) of it)                   [B, 256, 384]
 //! ```
 //!
-//! Everything is in the normalised spaces of the training data (limits normalizers, fitted
-//! and stored by the trainer). The prediction is differentiable in the action chunk, which is
-//! what DynaGuide's guidance needs (∇ w.r.t. the noisy chunk).
+//! The state modality works in the normalised spaces of the training data (limits normalizers,
+//! fitted and stored by the trainer); the image modality predicts the encoder's raw patch tokens,
+//! as the reference (whose guidance distance is over the flattened 256 × 384 prediction). The
+//! prediction is differentiable in the action chunk, which is what DynaGuide's guidance needs
+//! (∇ w.r.t. the noisy chunk).
 //!
-//! **Observation tokens.** [`DynamicsModel::encode`] is the modality-independent core: any
-//! `[B, N, W]` observation tokens, then the proprio and action tokens, through the encoder, and
-//! back the outputs at the observation positions. The state modality feeds it the entity tokens
-//! of [`DynamicsModel::scene_tokens`] and decodes with the per-entity heads; the image modality
-//! (the reference's 256 DINOv2 patch tokens of width 384, predicted patches flattened) will feed
-//! it patch tokens with a positional embedding of `256 + 2` rows.
+//! **Observation tokens.** [`DynamicsModel::observation_tokens`] embeds an observation (scene or
+//! patches) into its `[B, N, W]` tokens, [`DynamicsModel::encode`] runs any observation tokens
+//! with the proprio and action tokens through the encoder, and [`DynamicsModel::decode`] reads
+//! the flattened prediction back. The split is what lets guidance embed an observation once per
+//! policy query and reuse it for every denoising step: only the action token changes.
 //!
 //! Weight keys follow the reference where the parts are shared (`action_embedder.patch_embed`,
-//! `proprio_embedder`, `pos_embedding` `[1, N, W]`, `state_decoder_transformer.layers.{i}` in
-//! `nn.TransformerEncoderLayer` naming); the entity parts are `entity_embedders.{name}` and
-//! `entity_heads.{name}`. The reference's unused `action_embedder.out_project` is not kept.
+//! `proprio_embedder`, `pos_embedding` `[1, N + 2, W]`, `state_decoder_transformer.layers.{i}`
+//! in `nn.TransformerEncoderLayer` naming), so an image model of the paper's width has exactly
+//! the reference's tensors (less its unused `action_embedder.out_project` and the visualisation
+//! decoder). The state modality's parts are `entity_embedders.{name}` and `entity_heads.{name}`;
+//! an image model narrower than its patches adds `patch_embedder` and `patch_head`.
 
 use std::ops::Range;
 
@@ -37,7 +43,6 @@ use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::Linear;
 use burn::tensor::{Device, Tensor};
-use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::error::WeightsError;
@@ -64,11 +69,33 @@ impl SceneEntity {
     }
 }
 
-/// What the tokens are made of: the scene entities (in scene-vector order, tiling it), the
-/// proprio width, and the action chunk's shape.
+/// What a [`DynamicsModel`]'s observation tokens are, and so what it predicts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Modality {
+    /// One token per scene entity ([`TokenLayout::entities`]); predicts the normalised scene.
+    #[default]
+    State,
+    /// The patch tokens of a frozen image encoder (the reference's DINOv2 ViT-S/14 at 224 px:
+    /// 256 patches of width 384); predicts the patch tokens at the segment's end.
+    Image {
+        /// Patch tokens per image.
+        patches: usize,
+        /// Their width (the encoder's).
+        patch_width: usize,
+    },
+}
+
+/// What the tokens are made of: the observation modality (for the state modality, the scene
+/// entities in scene-vector order, tiling it), the proprio width, and the action chunk's shape.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TokenLayout {
-    /// The scene vector is these entities' values back to back, in this order.
+    /// State or image observation tokens. Checkpoints from before the image modality have no
+    /// such key and are state models.
+    #[serde(default)]
+    pub modality: Modality,
+    /// The scene vector is these entities' values back to back, in this order (state modality;
+    /// none for the image modality, which does not read the scene).
     pub entities: Vec<SceneEntity>,
     pub proprio_dim: usize,
     pub action_dim: usize,
@@ -89,6 +116,7 @@ impl TokenLayout {
             .chain(blocks.iter().map(|n| SceneEntity::new(*n, 6)))
             .collect();
         Self {
+            modality: Modality::State,
             entities,
             proprio_dim: 8,
             action_dim: 7,
@@ -96,7 +124,21 @@ impl TokenLayout {
         }
     }
 
-    /// Width of the scene vector (the sum of the entity widths).
+    /// The playtable's image layout: `patches` tokens of width `patch_width` from the static
+    /// camera (256 × 384 for DINOv2 ViT-S/14 at 224 px), DiSCo's 8-D proprio (the reference's
+    /// is CALVIN's 15-D `robot_obs`), 7-D actions in chunks of 16.
+    pub fn playtable_image(patches: usize, patch_width: usize) -> Self {
+        Self {
+            modality: Modality::Image {
+                patches,
+                patch_width,
+            },
+            entities: Vec::new(),
+            ..Self::playtable()
+        }
+    }
+
+    /// Width of the scene vector (the sum of the entity widths; 0 for the image modality).
     pub fn scene_dim(&self) -> usize {
         self.entities.iter().map(|e| e.dim).sum()
     }
@@ -113,9 +155,29 @@ impl TokenLayout {
             .collect()
     }
 
-    /// Tokens per sample: one per entity, proprio, action.
+    /// Observation tokens per sample: one per entity, or one per patch.
+    pub fn num_observation_tokens(&self) -> usize {
+        match self.modality {
+            Modality::State => self.entities.len(),
+            Modality::Image { patches, .. } => patches,
+        }
+    }
+
+    /// Tokens per sample: the observation's, proprio, action.
     pub fn num_tokens(&self) -> usize {
-        self.entities.len() + 2
+        self.num_observation_tokens() + 2
+    }
+
+    /// Values of one flattened prediction (and of one flattened observation, which has the
+    /// same form): the scene's, or `patches × patch_width` (98,304 for ViT-S/14).
+    pub fn prediction_dim(&self) -> usize {
+        match self.modality {
+            Modality::State => self.scene_dim(),
+            Modality::Image {
+                patches,
+                patch_width,
+            } => patches * patch_width,
+        }
     }
 }
 
@@ -179,10 +241,30 @@ impl DynamicsModelConfig {
                 t.horizon, self.width
             ));
         }
-        if t.entities.is_empty() || t.entities.iter().any(|e| e.dim == 0) {
-            return Err(
-                "every scene entity needs at least one value, and there must be one".into(),
-            );
+        match t.modality {
+            Modality::State => {
+                if t.entities.is_empty() || t.entities.iter().any(|e| e.dim == 0) {
+                    return Err(
+                        "every scene entity needs at least one value, and there must be one".into(),
+                    );
+                }
+            }
+            Modality::Image {
+                patches,
+                patch_width,
+            } => {
+                if patches == 0 || patch_width == 0 {
+                    return Err(format!(
+                        "{patches} patches of width {patch_width}: both must be positive"
+                    ));
+                }
+                if !t.entities.is_empty() {
+                    return Err(format!(
+                        "an image-modality layout has no scene entities, this one has {}",
+                        t.entities.len()
+                    ));
+                }
+            }
         }
         if t.proprio_dim == 0 || t.action_dim == 0 {
             return Err("proprio_dim and action_dim must be positive".into());
@@ -205,7 +287,9 @@ impl DynamicsModelConfig {
         }
         let mut init = SeededInit::new(seed, device);
         let (w, t) = (self.width, &self.tokens);
+        // In the state modality's order: the observation embedders first, the heads last.
         let entity_embedders = t.entities.iter().map(|e| init.linear(e.dim, w)).collect();
+        let patch_embedder = self.projected_patch_width().map(|p| init.linear(p, w));
         let proprio_embedder = init.linear(t.proprio_dim, w);
         let channels = w / t.horizon;
         // nn.Conv1d's default: weight and bias U(±1/√(C_in·kernel)).
@@ -224,16 +308,37 @@ impl DynamicsModelConfig {
         }
         .init_with(&mut init, device);
         let entity_heads = t.entities.iter().map(|e| init.linear(w, e.dim)).collect();
+        let patch_head = self.projected_patch_width().map(|p| init.linear(w, p));
         DynamicsModel {
             entity_embedders,
+            patch_embedder,
             proprio_embedder,
             action_embedder,
             pos_embedding,
             transformer,
             entity_heads,
+            patch_head,
             config: self.clone(),
         }
     }
+
+    /// The patch width of an image model whose patches must be projected to and from the model
+    /// width (none when they are equal, as in the reference, or for the state modality).
+    fn projected_patch_width(&self) -> Option<usize> {
+        match self.tokens.modality {
+            Modality::Image { patch_width, .. } if patch_width != self.width => Some(patch_width),
+            _ => None,
+        }
+    }
+}
+
+/// The observation a [`DynamicsModel`] predicts from, in its modality's form.
+#[derive(Clone, Debug)]
+pub enum DynamicsObservation {
+    /// `[B, scene_dim]` normalised scene states (state modality).
+    Scene(Tensor<2>),
+    /// `[B, patches, patch_width]` patch tokens of the frozen encoder (image modality).
+    Patches(Tensor<3>),
 }
 
 /// The reference's `ActionEmbedding`: `Conv1d(action_dim → C, kernel 1)` applied to every step
@@ -273,26 +378,21 @@ impl KeyedModule for ActionEmbedding {
     }
 }
 
-/// DynaGuide's dynamics model h(s, a), state modality: predicts the normalised scene at the
-/// end of the current behaviour segment from the current scene and proprio and an action chunk.
+/// DynaGuide's dynamics model h(s, a): predicts the observation at the end of the current
+/// behaviour segment from the current observation and proprio and an action chunk. See the
+/// [module docs](self) for the two modalities.
 ///
-/// ```text
-/// tokens = [entity_1 … entity_E, proprio, action] + pos_embedding        [B, E + 2, W]
-///   entity_i = Linear(dim_i → W)(normalised state slice of entity i)
-///   proprio  = Linear(proprio_dim → W)(normalised proprio)
-///   action   = Conv1d(action_dim → W/H, kernel 1) over the H-step chunk, flattened
-///              channel-major (index c·H + t) into one W-vector
-/// out    = post-norm TransformerEncoder(tokens)                          [B, E + 2, W]
-/// ŝ_end  = concat_i Linear(W → dim_i)(out[:, i])                         [B, scene_dim]
-/// ```
-///
-/// [`encode`](Self::encode) is the modality-independent core (any observation tokens), ready
-/// for DINOv2 patch tokens. Weight keys: `entity_embedders.{name}`, `proprio_embedder`,
-/// `action_embedder.patch_embed`, `pos_embedding`, `state_decoder_transformer.layers.{i}`
-/// (PyTorch `nn.TransformerEncoderLayer` names), `entity_heads.{name}`.
+/// [`observation_tokens`](Self::observation_tokens), [`encode`](Self::encode) and
+/// [`decode`](Self::decode) are the parts; [`predict`](Self::predict) chains them. Weight keys:
+/// `entity_embedders.{name}` (state), `patch_embedder` (image narrower than its patches),
+/// `proprio_embedder`, `action_embedder.patch_embed`, `pos_embedding`,
+/// `state_decoder_transformer.layers.{i}` (PyTorch `nn.TransformerEncoderLayer` names),
+/// `entity_heads.{name}` (state), `patch_head` (image narrower than its patches).
 #[derive(Module, Debug)]
 pub struct DynamicsModel {
     entity_embedders: Vec<Linear>,
+    /// `Linear(patch_width → width)` of an image model narrower than its patches.
+    patch_embedder: Option<Linear>,
     proprio_embedder: Linear,
     /// Conv1d(action_dim → width/horizon, kernel 1): the reference's `ActionEmbedding.patch_embed`.
     action_embedder: ActionEmbedding,
@@ -300,6 +400,8 @@ pub struct DynamicsModel {
     pos_embedding: Param<Tensor<3>>,
     transformer: PostNormEncoder,
     entity_heads: Vec<Linear>,
+    /// `Linear(width → patch_width)` of an image model narrower than its patches.
+    patch_head: Option<Linear>,
     #[module(skip)]
     config: DynamicsModelConfig,
 }
@@ -326,8 +428,8 @@ impl DynamicsModel {
         &self.config
     }
 
-    /// The predicted normalised scene state at the end of the segment, `[B, scene_dim]`, with
-    /// no dropout (evaluation, inference, guidance).
+    /// State modality: the predicted normalised scene state at the end of the segment,
+    /// `[B, scene_dim]`, with no dropout (evaluation, inference, guidance).
     ///
     /// - `scene`: `[B, scene_dim]` normalised current scene state;
     /// - `proprio`: `[B, proprio_dim]` normalised current proprio;
@@ -337,38 +439,82 @@ impl DynamicsModel {
     /// ∇ w.r.t. the chunk.
     ///
     /// # Panics
-    /// On shapes that contradict the configuration.
+    /// On shapes that contradict the configuration, or for an image model.
     pub fn forward(&self, scene: Tensor<2>, proprio: Tensor<2>, actions: Tensor<3>) -> Tensor<2> {
-        self.forward_with(scene, proprio, actions, &mut DropoutMasks::none())
+        let observation = DynamicsObservation::Scene(scene);
+        self.predict(observation, proprio, actions, &mut DropoutMasks::none())
     }
 
-    /// [`forward`](Self::forward) in training mode: dropout at every encoder site, its masks
-    /// drawn from `rng`.
-    pub fn forward_train(
+    /// Image modality: the predicted patch tokens at the end of the segment,
+    /// `[B, patches, patch_width]`, from the current ones `patches` (same shape), with no
+    /// dropout. Otherwise as [`forward`](Self::forward).
+    ///
+    /// # Panics
+    /// On shapes that contradict the configuration, or for a state model.
+    pub fn forward_image(
         &self,
-        scene: Tensor<2>,
+        patches: Tensor<3>,
         proprio: Tensor<2>,
         actions: Tensor<3>,
-        rng: &mut dyn RngCore,
-    ) -> Tensor<2> {
-        self.forward_with(scene, proprio, actions, &mut DropoutMasks::sampled(rng))
+    ) -> Tensor<3> {
+        let dims = patches.dims();
+        let observation = DynamicsObservation::Patches(patches);
+        self.predict(observation, proprio, actions, &mut DropoutMasks::none())
+            .reshape(dims)
     }
 
-    /// [`forward`](Self::forward) with explicit dropout.
-    pub fn forward_with(
+    /// The flattened prediction `[B, prediction_dim]` (the scene, or the patch tokens row-major)
+    /// from `observation`, with `dropout` (none for inference; sampled for training).
+    pub fn predict(
         &self,
-        scene: Tensor<2>,
+        observation: DynamicsObservation,
         proprio: Tensor<2>,
         actions: Tensor<3>,
         dropout: &mut DropoutMasks,
     ) -> Tensor<2> {
-        let tokens = self.scene_tokens(scene);
-        let out = self.encode(tokens, proprio, actions, dropout);
-        self.decode_scene(out)
+        let tokens = self.observation_tokens(observation);
+        self.decode(self.encode(tokens, proprio, actions, dropout))
+    }
+
+    /// The observation tokens `[B, N, width]`: each entity's embedding, or the patch tokens
+    /// (projected to the width when it differs from theirs). They do not depend on the action
+    /// chunk, so guidance computes them once per policy query.
+    ///
+    /// # Panics
+    /// If the observation is not of the model's modality or shape.
+    pub fn observation_tokens(&self, observation: DynamicsObservation) -> Tensor<3> {
+        match (observation, self.config.tokens.modality) {
+            (DynamicsObservation::Scene(scene), Modality::State) => self.scene_tokens(scene),
+            (
+                DynamicsObservation::Patches(patches),
+                Modality::Image {
+                    patches: n,
+                    patch_width,
+                },
+            ) => {
+                let [_, got_n, got_w] = patches.dims();
+                assert_eq!(
+                    (got_n, got_w),
+                    (n, patch_width),
+                    "DynamicsModel: {got_n} patch tokens of width {got_w} for a model of {n} × {patch_width}"
+                );
+                match &self.patch_embedder {
+                    Some(embed) => embed.forward(patches),
+                    None => patches,
+                }
+            }
+            (observation, modality) => panic!(
+                "DynamicsModel: a {} observation for a {modality:?} model",
+                match observation {
+                    DynamicsObservation::Scene(_) => "scene",
+                    DynamicsObservation::Patches(_) => "patch-token",
+                }
+            ),
+        }
     }
 
     /// The entity tokens `[B, entities, width]` of a normalised scene `[B, scene_dim]`.
-    pub fn scene_tokens(&self, scene: Tensor<2>) -> Tensor<3> {
+    fn scene_tokens(&self, scene: Tensor<2>) -> Tensor<3> {
         let layout = &self.config.tokens;
         let [batch, dim] = scene.dims();
         assert_eq!(
@@ -438,8 +584,25 @@ impl DynamicsModel {
             .slice([0..batch, 0..n_obs, 0..width])
     }
 
+    /// The flattened prediction `[B, prediction_dim]` read from the observation positions'
+    /// outputs `[B, N, width]`: the scene from the entity heads, or the patch tokens row-major
+    /// (through the patch head when the model is narrower than its patches).
+    pub fn decode(&self, outputs: Tensor<3>) -> Tensor<2> {
+        match self.config.tokens.modality {
+            Modality::State => self.decode_scene(outputs),
+            Modality::Image { .. } => {
+                let patches = match &self.patch_head {
+                    Some(head) => head.forward(outputs),
+                    None => outputs,
+                };
+                let [batch, n, width] = patches.dims();
+                patches.reshape([batch, n * width])
+            }
+        }
+    }
+
     /// The scene `[B, scene_dim]` read from the entity positions' outputs `[B, entities, width]`.
-    pub fn decode_scene(&self, outputs: Tensor<3>) -> Tensor<2> {
+    fn decode_scene(&self, outputs: Tensor<3>) -> Tensor<2> {
         let [batch, n, width] = outputs.dims();
         assert_eq!(
             n,
@@ -480,6 +643,9 @@ impl KeyedModule for DynamicsModel {
                 .collect()
         };
         self.entity_embedders = keyed(self.entity_embedders, "entity_embedders", mapper);
+        self.patch_embedder = self
+            .patch_embedder
+            .map(|l| l.map_keys(&join_key(prefix, "patch_embedder"), mapper));
         self.proprio_embedder = self
             .proprio_embedder
             .map_keys(&join_key(prefix, "proprio_embedder"), mapper);
@@ -495,6 +661,9 @@ impl KeyedModule for DynamicsModel {
             .transformer
             .map_keys(&join_key(prefix, "state_decoder_transformer"), mapper);
         self.entity_heads = keyed(self.entity_heads, "entity_heads", mapper);
+        self.patch_head = self
+            .patch_head
+            .map(|l| l.map_keys(&join_key(prefix, "patch_head"), mapper));
         self
     }
 }
@@ -658,6 +827,90 @@ mod tests {
         );
     }
 
+    /// Image layout of 9 patches of width `patch_width` on the tiny model (width 32).
+    fn tiny_image(patch_width: usize) -> DynamicsModelConfig {
+        tiny().with_tokens(TokenLayout::playtable_image(9, patch_width))
+    }
+
+    fn patches(b: usize, patch_width: usize, seed: u64, device: &Device) -> Tensor<3> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..b * 9 * patch_width)
+            .map(|_| rng.random_range(-2.0f32..2.0))
+            .collect();
+        Tensor::from_data(TensorData::new(v, [b, 9, patch_width]), device)
+    }
+
+    #[test]
+    fn image_models_predict_patch_tokens_and_project_only_when_narrower() {
+        let device = Device::flex();
+        let (_, p, a) = tensors(&batch(3, 0), 3, &device);
+        for (patch_width, projected) in [(48, true), (32, false)] {
+            let config = tiny_image(patch_width);
+            config.validate().unwrap();
+            assert_eq!(
+                (config.tokens.num_tokens(), config.tokens.prediction_dim()),
+                (11, 9 * patch_width)
+            );
+            let model = config.init(&device, 1);
+            let x = patches(3, patch_width, 2, &device);
+            let out = model.forward_image(x.clone(), p.clone(), a.clone());
+            assert_eq!(out.dims(), [3, 9, patch_width]);
+            let flat = model.predict(
+                DynamicsObservation::Patches(x),
+                p.clone(),
+                a.clone(),
+                &mut DropoutMasks::none(),
+            );
+            assert_eq!(flat.dims(), [3, 9 * patch_width]);
+            let (out, flat) = (values(out.reshape([3, 9 * patch_width])), values(flat));
+            assert_eq!(out, flat, "forward_image is predict, reshaped");
+            assert!(out.iter().all(|v| v.is_finite()));
+
+            let keys = model.to_tensors("");
+            assert_eq!(keys.get("pos_embedding").unwrap().shape, vec![1, 11, 32]);
+            assert!(!keys.keys().any(|k| k.starts_with("entity_")));
+            for key in ["patch_embedder.weight", "patch_head.weight"] {
+                assert_eq!(keys.get(key).is_some(), projected, "{key}");
+            }
+            if projected {
+                assert_eq!(
+                    keys.get("patch_embedder.weight").unwrap().shape,
+                    vec![32, 48]
+                );
+            }
+            let loaded = DynamicsModel::from_tensors(&config, &keys, "", &device).unwrap();
+            assert_eq!(loaded.to_tensors(""), keys, "image weights round-trip");
+        }
+        // The reference's width: the patch tokens are the observation tokens as they are.
+        let model = tiny_image(32).init(&device, 3);
+        let x = patches(2, 32, 4, &device);
+        let tokens = model.observation_tokens(DynamicsObservation::Patches(x.clone()));
+        assert_eq!(
+            values(tokens.reshape([2, 9 * 32])),
+            values(x.reshape([2, 9 * 32]))
+        );
+
+        assert!(tiny_image(0).validate().unwrap_err().contains("positive"));
+        let mut with_entities = tiny_image(32);
+        with_entities.tokens.entities = TokenLayout::playtable().entities;
+        assert!(with_entities
+            .validate()
+            .unwrap_err()
+            .contains("no scene entities"));
+    }
+
+    #[test]
+    fn state_layouts_from_before_the_image_modality_still_deserialize() {
+        let mut json = serde_json::to_value(tiny()).unwrap();
+        json["tokens"].as_object_mut().unwrap().remove("modality");
+        let old: DynamicsModelConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(old, tiny());
+        assert_eq!(old.tokens.modality, Modality::State);
+        let image: DynamicsModelConfig =
+            serde_json::from_value(serde_json::to_value(tiny_image(48)).unwrap()).unwrap();
+        assert_eq!(image, tiny_image(48));
+    }
+
     #[test]
     fn initialisation_depends_on_the_seed_only() {
         let device = Device::flex();
@@ -724,7 +977,11 @@ mod tests {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let (s, p, a) = tensors(&data, 2, &device);
-        let train = values(model.forward_train(s.clone(), p.clone(), a.clone(), &mut rng));
+        let train_step = |s: Tensor<2>, p, a, rng: &mut ChaCha8Rng| {
+            let observation = DynamicsObservation::Scene(s);
+            values(model.predict(observation, p, a, &mut DropoutMasks::sampled(rng)))
+        };
+        let train = train_step(s.clone(), p.clone(), a.clone(), &mut rng);
         assert!(
             train.iter().zip(&eval).any(|(x, y)| (x - y).abs() > 1e-3),
             "dropout changes training outputs"
@@ -732,7 +989,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         assert_eq!(
             train,
-            values(model.forward_train(s, p, a, &mut rng)),
+            train_step(s, p, a, &mut rng),
             "masks follow the generator"
         );
     }

@@ -48,7 +48,9 @@ pub use dinov2::{
     Dinov2LoadError, Dinov2Naming, IMAGENET_MEAN_255, IMAGENET_STD_255, INTERPOLATE_OFFSET,
     LAYER_NORM_EPS,
 };
-pub use dynamics::{DynamicsModel, DynamicsModelConfig, SceneEntity, TokenLayout};
+pub use dynamics::{
+    DynamicsModel, DynamicsModelConfig, DynamicsObservation, Modality, SceneEntity, TokenLayout,
+};
 pub use ema::{EmaConfig, EmaModel};
 pub use error::{KeyProblem, WeightsError};
 pub use image_encoder::{rgb_to_unit, ImageEncoder, ImageEncoderConfig};

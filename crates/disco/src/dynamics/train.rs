@@ -20,7 +20,10 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::Dataset;
 use disco_nn::burn;
-use disco_nn::{DynamicsModel, DynamicsModelConfig, NoiseSchedule, TensorMap};
+use disco_nn::{
+    DropoutMasks, DynamicsModel, DynamicsModelConfig, DynamicsObservation, NoiseSchedule,
+    TensorMap,
+};
 use rand::Rng;
 use rand_distr::{Distribution, Geometric, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -312,11 +315,11 @@ impl Trainable for DynamicsTrainer {
             |v: &[f32], w: usize| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [b, w]), d);
         let actions = Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), [b, h, a]), d);
         let mut masks = stream(self.train.seed, Purpose::Dropout, s);
-        let predicted = self.model.forward_train(
-            tensor2(&batch.scene, sd),
+        let predicted = self.model.predict(
+            DynamicsObservation::Scene(tensor2(&batch.scene, sd)),
             tensor2(&batch.proprio, p),
             actions,
-            &mut masks,
+            &mut DropoutMasks::sampled(&mut masks),
         );
         (predicted - tensor2(&batch.target, sd)).square().mean()
     }
