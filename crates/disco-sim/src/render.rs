@@ -587,11 +587,29 @@ impl Renderer {
 
     /// Renders `env` through `cam` into `out`, resizing it only if its size differs.
     pub fn render_into(&mut self, env: &PlayTable, cam: &Camera, out: &mut Image) {
-        self.prepare(env, cam);
-        let world = &env.scene().world;
         out.width = cam.width;
         out.height = cam.height;
         out.rgb.resize(cam.width * cam.height * 3, 0);
+        self.render_rgb(env, cam, &mut out.rgb);
+    }
+
+    /// Renders `env` through `cam` into `rgb`, row-major RGB from the top-left pixel: a slice of
+    /// a caller's buffer (one row of a batch of frames, say), so a rollout can render every
+    /// environment's frame into one reused buffer.
+    ///
+    /// # Panics
+    /// If `rgb` is not `width × height × 3` bytes.
+    pub fn render_rgb(&mut self, env: &PlayTable, cam: &Camera, rgb: &mut [u8]) {
+        assert_eq!(
+            rgb.len(),
+            cam.width * cam.height * 3,
+            "render_rgb: {} bytes for a {}×{} frame",
+            rgb.len(),
+            cam.width,
+            cam.height
+        );
+        self.prepare(env, cam);
+        let world = &env.scene().world;
         let basis = cam.basis();
         let light = light_dir();
         let axes = light_axes(light);
@@ -604,9 +622,9 @@ impl Renderer {
                     Some((i, t, n)) => self.shade(world, i, cam.eye + d * t, n, light, axes),
                 };
                 let i = (y * cam.width + x) * 3;
-                out.rgb[i] = to_u8(c[0]);
-                out.rgb[i + 1] = to_u8(c[1]);
-                out.rgb[i + 2] = to_u8(c[2]);
+                rgb[i] = to_u8(c[0]);
+                rgb[i + 1] = to_u8(c[1]);
+                rgb[i + 2] = to_u8(c[2]);
             }
         }
     }

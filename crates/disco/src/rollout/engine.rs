@@ -2,6 +2,7 @@
 
 use anyhow::Result;
 use disco_sim::events::FirstEventTracker;
+use disco_sim::render::{Camera, Renderer};
 use disco_sim::{
     rng_for, sample_reset, EarlyStop, PlayTable, Snapshot, Task, ACTION_DIM, PROPRIO_DIM, SCENE_DIM,
 };
@@ -35,6 +36,81 @@ pub trait ChunkPolicy {
     /// Called before each [`act`](Self::act) with the episode index of each of its rows, for
     /// policies that keep per-episode records (noise matching's visits); ignored by default.
     fn rows_are_episodes(&mut self, _episodes: &[u64]) {}
+
+    /// The side in pixels of the static-camera frames this policy observes, if it observes any
+    /// (an image-modality guide); none by default.
+    fn static_camera(&self) -> Option<usize> {
+        None
+    }
+
+    /// Called before each [`act`](Self::act) when [`static_camera`](Self::static_camera) is
+    /// set, with one static-camera frame per row of that call, rendered from the row's
+    /// environment as it is now (the newest observation frame).
+    fn observe_static(&mut self, _frames: CameraFrames<'_>) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// The static-camera frames of one policy call: one `size × size` RGB frame per row,
+/// back to back (row-major pixels from the top-left, 3 bytes each).
+#[derive(Clone, Copy, Debug)]
+pub struct CameraFrames<'a> {
+    pub size: usize,
+    pub rgb: &'a [u8],
+}
+
+impl<'a> CameraFrames<'a> {
+    /// Frames held.
+    pub fn len(&self) -> usize {
+        self.rgb.len() / (self.size * self.size * 3)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rgb.is_empty()
+    }
+
+    /// Each frame's bytes, in row order.
+    pub fn frames(&self) -> impl Iterator<Item = &'a [u8]> {
+        self.rgb.chunks_exact(self.size * self.size * 3)
+    }
+}
+
+/// The renderers and the frame buffer of a rollout whose policy observes the static camera,
+/// made once per [`run_rollouts`] so that rendering allocates nothing per step.
+struct StaticFrames {
+    camera: Camera,
+    size: usize,
+    /// One per environment slot (each keeps its own scratch).
+    renderers: Vec<Renderer>,
+    /// The current call's frames, row after row.
+    rgb: Vec<u8>,
+}
+
+impl StaticFrames {
+    fn new(size: usize, slots: usize) -> Self {
+        Self {
+            camera: Camera::static_calvin(size, size),
+            size,
+            renderers: (0..slots).map(|_| Renderer::new()).collect(),
+            rgb: Vec::with_capacity(slots * size * size * 3),
+        }
+    }
+
+    /// Renders the environments of `slots[i]` for each `i` in `rows`, in parallel.
+    fn render(&mut self, slots: &[Slot], rows: &[usize]) -> CameraFrames<'_> {
+        let frame = self.size * self.size * 3;
+        self.rgb.resize(rows.len() * frame, 0);
+        let camera = &self.camera;
+        self.rgb
+            .par_chunks_mut(frame)
+            .zip(self.renderers.par_iter_mut())
+            .zip(rows.par_iter())
+            .for_each(|((rgb, renderer), &i)| renderer.render_rgb(&slots[i].env, camera, rgb));
+        CameraFrames {
+            size: self.size,
+            rgb: &self.rgb,
+        }
+    }
 }
 
 /// One evaluation cell's rollout settings.
@@ -190,7 +266,8 @@ impl Slot {
 /// time: a finished episode's slot is refilled with the next episode at once, so the policy's
 /// batch stays full until the last episodes. Returns the outcomes (in episode order) and, with
 /// `cfg.record`, the recorded episodes (also in episode order). `progress` is called after
-/// each finished episode with its outcome.
+/// each finished episode with its outcome. A policy that observes the static camera gets each
+/// call's frames first, rendered in parallel into buffers reused for the whole run.
 pub fn run_rollouts(
     policy: &mut dyn ChunkPolicy,
     cfg: &RolloutConfig,
@@ -206,7 +283,11 @@ pub fn run_rollouts(
     let mut recorded = Vec::new();
     let mut obs: Vec<ObsFrame> = Vec::new();
     let mut actions: Vec<[f32; ACTION_DIM]> = Vec::new();
+    let (mut needy, mut episodes): (Vec<usize>, Vec<u64>) = (Vec::new(), Vec::new());
     let width = cfg.parallel_envs.max(1) as u64;
+    let mut frames = policy
+        .static_camera()
+        .map(|size| StaticFrames::new(size, width as usize));
     let mut next_episode = width.min(cfg.episodes);
     let mut slots: Vec<Slot> = (0..next_episode)
         .into_par_iter()
@@ -215,19 +296,25 @@ pub fn run_rollouts(
     while !slots.is_empty() {
         obs.clear();
         actions.clear();
-        let mut rngs: Vec<&mut ChaCha8Rng> = Vec::new();
-        let mut needy: Vec<usize> = Vec::new();
-        let mut episodes: Vec<u64> = Vec::new();
-        for (i, s) in slots.iter_mut().enumerate() {
+        needy.clear();
+        episodes.clear();
+        for (i, s) in slots.iter().enumerate() {
             if s.needs_chunk() {
                 obs.extend_from_slice(&s.history);
-                rngs.push(&mut s.policy_rng);
                 needy.push(i);
                 episodes.push(s.episode);
             }
         }
         if !needy.is_empty() {
             policy.rows_are_episodes(&episodes);
+            if let Some(frames) = &mut frames {
+                policy.observe_static(frames.render(&slots, &needy))?;
+            }
+            let mut rngs: Vec<&mut ChaCha8Rng> = slots
+                .iter_mut()
+                .filter(|s| s.needs_chunk())
+                .map(|s| &mut s.policy_rng)
+                .collect();
             policy.act(&obs, &mut rngs, &mut actions)?;
             anyhow::ensure!(
                 actions.len() == needy.len() * exec,

@@ -8,7 +8,7 @@ use disco_sim::ACTION_DIM;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::engine::{ChunkPolicy, ObsFrame};
+use super::engine::{CameraFrames, ChunkPolicy, ObsFrame};
 
 /// Time spent in the policy over a batch of rollouts.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -93,5 +93,17 @@ impl ChunkPolicy for TimedPolicy<'_> {
 
     fn rows_are_episodes(&mut self, episodes: &[u64]) {
         self.inner.rows_are_episodes(episodes);
+    }
+
+    fn static_camera(&self) -> Option<usize> {
+        self.inner.static_camera()
+    }
+
+    /// Timed as part of the call: an image policy encodes its frames here.
+    fn observe_static(&mut self, frames: CameraFrames<'_>) -> Result<()> {
+        let t0 = Instant::now();
+        self.inner.observe_static(frames)?;
+        self.timing.policy_s += t0.elapsed().as_secs_f64();
+        Ok(())
     }
 }
