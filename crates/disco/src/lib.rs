@@ -18,3 +18,4 @@ pub mod report;
 pub mod rollout;
 pub mod teacher;
 pub mod training;
+pub mod visual;
