@@ -18,7 +18,7 @@ use disco::training::checkpoint::list;
 use disco::training::ResumeOptions;
 use disco_data::{Dataset, DatasetWriter};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{DynamicsModelConfig, TensorMap, TokenLayout};
+use disco_nn::{DynamicsModelConfig, Modality, TensorMap, TokenLayout};
 use disco_sim::play::PlayConfig;
 
 /// A scripted play dataset of `episodes` episodes in `dir` (a third held out).
@@ -105,13 +105,14 @@ fn samples_target_the_segment_end_and_repeat_its_last_action() {
     writer.finish().unwrap();
     let dataset = Dataset::open(&dir).unwrap();
 
-    let normalizers = DynamicsNormalizers::fit(&dataset, &[0]).unwrap();
+    let normalizers = DynamicsNormalizers::fit(&dataset, &[0], Modality::State).unwrap();
     let data = DynamicsData::new(&dataset, &[0], &normalizers, &TokenLayout::playtable()).unwrap();
     assert_eq!(data.len(), 15);
     let mut batch = HostBatch::default();
-    data.fill(&[3, 5, 14], &mut batch);
-    normalizers.scene.unnormalize_in_place(&mut batch.scene);
-    normalizers.scene.unnormalize_in_place(&mut batch.target);
+    data.fill(&[3, 5, 14], &mut batch).unwrap();
+    let scene = normalizers.scene().unwrap();
+    scene.unnormalize_in_place(&mut batch.observation);
+    scene.unnormalize_in_place(&mut batch.target);
     normalizers.action.unnormalize_in_place(&mut batch.actions);
     normalizers.proprio.unnormalize_in_place(&mut batch.proprio);
     let close = |got: &[f32], expected: &[f32]| {
@@ -124,7 +125,7 @@ fn samples_target_the_segment_end_and_repeat_its_last_action() {
     for (i, (frame, last)) in [(3, 4), (5, 14), (14, 14)].into_iter().enumerate() {
         let [p, s, _] = counting_frame(frame);
         close(&batch.proprio[i * 8..(i + 1) * 8], &p);
-        close(&batch.scene[i * 24..(i + 1) * 24], &s);
+        close(&batch.observation[i * 24..(i + 1) * 24], &s);
         close(
             &batch.target[i * 24..(i + 1) * 24],
             &counting_frame(last)[1],
@@ -143,22 +144,23 @@ fn samples_target_the_segment_end_and_repeat_its_last_action() {
 fn the_scene_normalizer_does_not_stretch_block_wobble_to_full_range() {
     let tmp = tempfile::tempdir().unwrap();
     let dataset = play_dataset(&tmp.path().join("play"), 3);
-    let n = DynamicsNormalizers::fit(&dataset, &[0, 1, 2]).unwrap();
-    let stats = &n.scene.input_stats;
+    let n = DynamicsNormalizers::fit(&dataset, &[0, 1, 2], Modality::State).unwrap();
+    let scene = n.scene().unwrap();
+    let stats = &scene.input_stats;
     let natural = disco_sim::scene_natural_ranges();
     for (j, &floor) in natural.iter().enumerate() {
         let data_range = stats.max[j] - stats.min[j];
         let expected = 2.0 / data_range.max(floor);
         assert!(
-            (n.scene.scale[j] - expected).abs() <= 1e-4 * expected,
+            (scene.scale[j] - expected).abs() <= 1e-4 * expected,
             "dim {j}: scale {} for data range {data_range} and floor {}",
-            n.scene.scale[j],
+            scene.scale[j],
             floor
         );
     }
     // Red block roll (dim 9) wobbles far less than a half turn: its scale is the floor's.
     assert!(stats.max[9] - stats.min[9] < std::f32::consts::PI);
-    assert!((n.scene.scale[9] - 2.0 / std::f32::consts::PI).abs() < 1e-6);
+    assert!((scene.scale[9] - 2.0 / std::f32::consts::PI).abs() < 1e-6);
     // The proprio and action normalizers stay plain limits (the policy's fit).
     let actions = dataset.require_f32("action").unwrap();
     let plain = disco_nn::LinearNormalizer::fit_limits(
@@ -240,7 +242,8 @@ fn loss_falls_and_heldout_error_is_reported_against_the_copy_baseline() {
         .unwrap(),
         &split.heldout,
         trained.device(),
-    );
+    )
+    .unwrap();
     assert_eq!(reeval, report);
     assert!(trained
         .action_map(&trained.normalizers().action)
@@ -310,7 +313,8 @@ fn resume_repeats_the_uninterrupted_run_exactly() {
     let (w2, o2) = files_of(two);
     common::interrupted_copy(&straight, &resumed, &[two, &w2, &o2], 3);
 
-    let mut trainer = DynamicsTrainer::resume(&data, &resumed, ResumeOptions::default()).unwrap();
+    let mut trainer =
+        DynamicsTrainer::resume(&data, &resumed, ResumeOptions::default(), None).unwrap();
     assert_eq!(trainer.step(), 2);
     let summary = trainer.run().unwrap();
     assert_eq!((summary.run.start_step, summary.run.steps), (2, 4));
@@ -346,7 +350,7 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         steps: Some(6),
         lr: Some(f64::NAN),
     };
-    let err = DynamicsTrainer::resume(&data, &run, options)
+    let err = DynamicsTrainer::resume(&data, &run, options, None)
         .err()
         .expect("a NaN rate is refused up front");
     assert!(err.to_string().contains("lr NaN"), "{err}");
@@ -363,7 +367,7 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         steps: Some(6),
         lr: None,
     };
-    let err = DynamicsTrainer::resume(&data, &run, options)
+    let err = DynamicsTrainer::resume(&data, &run, options, None)
         .unwrap()
         .run()
         .unwrap_err();

@@ -22,6 +22,7 @@ use super::config::DynamicsTrainConfig;
 use super::data::DynamicsNormalizers;
 use super::eval::HeldoutReport;
 use crate::training::checkpoint::CheckpointSidecar;
+use crate::visual::EncoderRecord;
 
 /// The sidecar's `format` value.
 pub const SIDECAR_FORMAT: &str = "disco-dynamics/1";
@@ -45,6 +46,10 @@ pub struct DynamicsSidecar {
     pub training: DynamicsTrainingState,
     /// The held-out evaluation of these weights (absent when the split holds nothing out).
     pub heldout: Option<HeldoutReport>,
+    /// The frozen encoder an image model's patch tokens come from (absent for state models,
+    /// and in checkpoints from before the image modality).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<EncoderRecord>,
     /// `git describe --always --dirty` of the source tree that trained it, when known.
     pub git_revision: Option<String>,
     /// Seconds since the Unix epoch when the checkpoint was written.

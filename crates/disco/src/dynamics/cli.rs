@@ -2,12 +2,14 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use disco_data::Dataset;
+use disco_nn::TokenLayout;
 
 use super::{preset_model, preset_training, DynamicsTrainer, Split};
 use crate::policy::Preset;
 use crate::training::{ScheduleArgs, ScheduleFields};
+use crate::visual::PatchEncoder;
 
 /// Arguments of `disco train dynamics`.
 #[derive(Clone, Debug, clap::Args)]
@@ -29,12 +31,44 @@ pub struct TrainDynamicsArgs {
     pub schedule: ScheduleArgs,
 }
 
-/// Runs `disco train dynamics`.
+/// What a dynamics model reads.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModalityChoice {
+    /// The scene state (one token per entity).
+    #[default]
+    State,
+    /// The static camera's frozen DINOv2 patch tokens, as the reference.
+    Image,
+}
+
+/// The observation modality of `disco train dynamics`. It sits beside [`TrainDynamicsArgs`]
+/// rather than in it so that callers building those arguments in code (the pipeline's state
+/// stage) keep training state models unchanged.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ModalityArgs {
+    /// What the model reads: the scene state, or the static camera's DINOv2 patch tokens
+    /// (encoded once into a cache beside the dataset, built on first use).
+    #[arg(long, value_enum, default_value_t = ModalityChoice::State, conflicts_with = "resume")]
+    pub modality: ModalityChoice,
+    /// DINOv2 ViT-S/14 weights (a local safetensors file, torch-hub `dinov2_vits14` or Hugging
+    /// Face `facebook/dinov2-small` naming) for `--modality image`; with `--resume`, only if
+    /// the file the checkpoint records has moved.
+    #[arg(long)]
+    pub dinov2: Option<PathBuf>,
+}
+
+/// Runs `disco train dynamics` for a state model.
 pub fn run_train_dynamics(args: TrainDynamicsArgs) -> Result<()> {
+    run_train_dynamics_with(args, &ModalityArgs::default())
+}
+
+/// Runs `disco train dynamics` in the modality `modality` chooses.
+pub fn run_train_dynamics_with(args: TrainDynamicsArgs, modality: &ModalityArgs) -> Result<()> {
     let dataset = Dataset::open(&args.data)
         .with_context(|| format!("cannot open the dataset {}", args.data.display()))?;
+    let dinov2 = modality.dinov2.as_deref();
     let mut trainer = if args.resume {
-        DynamicsTrainer::resume(&dataset, &args.out, args.schedule.resume_options())?
+        DynamicsTrainer::resume(&dataset, &args.out, args.schedule.resume_options(), dinov2)?
     } else {
         let split = Split::read(&args.data)?;
         let model = preset_model(args.preset);
@@ -46,12 +80,29 @@ pub fn run_train_dynamics(args: TrainDynamicsArgs) -> Result<()> {
             seed: &mut train.seed,
             checkpoint_every: &mut train.checkpoint_every,
         });
-        DynamicsTrainer::new(&dataset, split, model, train, &args.out)?
+        match (modality.modality, dinov2) {
+            (ModalityChoice::State, None) => {
+                DynamicsTrainer::new(&dataset, split, model, train, &args.out)?
+            }
+            (ModalityChoice::State, Some(_)) => {
+                bail!("--dinov2 is for --modality image (a state model reads no images)")
+            }
+            (ModalityChoice::Image, None) => bail!(
+                "--modality image needs --dinov2 WEIGHTS.safetensors (DINOv2 ViT-S/14, torch-hub or Hugging Face naming)"
+            ),
+            (ModalityChoice::Image, Some(weights)) => {
+                let encoder = PatchEncoder::load(weights)?;
+                let layout = TokenLayout::playtable_image(encoder.patches(), encoder.width());
+                let model = model.with_tokens(layout);
+                DynamicsTrainer::new_image(&dataset, split, model, train, &args.out, &encoder)?
+            }
+        }
     };
     let (start, total) = (trainer.step(), trainer.train_config().steps);
     let m = trainer.model_config();
     println!(
-        "training the dynamics model ({} layers, width {}, {} heads) on {} ({} frames) for steps {start}..{total} (batch {}) into {}",
+        "training the {:?}-modality dynamics model ({} layers, width {}, {} heads) on {} ({} frames) for steps {start}..{total} (batch {}) into {}",
+        m.tokens.modality,
         m.layers,
         m.width,
         m.heads,
@@ -92,11 +143,30 @@ mod tests {
     struct Cli {
         #[command(flatten)]
         args: TrainDynamicsArgs,
+        #[command(flatten)]
+        modality: ModalityArgs,
+    }
+
+    fn parse_both(extra: &[&str]) -> Result<(TrainDynamicsArgs, ModalityArgs), clap::Error> {
+        let base = ["disco", "--data", "d", "--out", "r"];
+        Cli::try_parse_from(base.iter().chain(extra)).map(|c| (c.args, c.modality))
     }
 
     fn parse(extra: &[&str]) -> Result<TrainDynamicsArgs, clap::Error> {
-        let base = ["disco", "--data", "d", "--out", "r"];
-        Cli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
+        parse_both(extra).map(|(a, _)| a)
+    }
+
+    #[test]
+    fn the_modality_is_chosen_beside_the_schedule_and_fixed_on_resume() {
+        let (_, m) = parse_both(&[]).unwrap();
+        assert_eq!((m.modality, m.dinov2), (ModalityChoice::State, None));
+        let (_, m) = parse_both(&["--modality", "image", "--dinov2", "w.safetensors"]).unwrap();
+        assert_eq!(m.modality, ModalityChoice::Image);
+        assert_eq!(m.dinov2.unwrap(), PathBuf::from("w.safetensors"));
+        let (a, m) = parse_both(&["--resume", "--dinov2", "moved.safetensors"]).unwrap();
+        assert!(a.resume && m.dinov2.is_some());
+        let err = parse_both(&["--resume", "--modality", "image"]).unwrap_err();
+        assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
     }
 
     #[test]

@@ -1,6 +1,8 @@
 //! Training samples for the dynamics model: one per frame of the chosen episodes, each the
-//! normalised current proprio and scene, the action chunk from that frame, and the normalised
-//! scene at the last frame of the frame's behaviour segment.
+//! normalised current proprio and observation, the action chunk from that frame, and the
+//! observation at the last frame of the frame's behaviour segment. The observation is the
+//! normalised scene (state modality) or the static camera's cached DINOv2 patch tokens (image
+//! modality, read from the [`TokenCache`] as they are: the reference's latents).
 //!
 //! **Chunk padding.** A chunk `a[t .. t+H]` that runs past the segment's end repeats the
 //! segment's last action (the reference's training script hardcodes zero padding "for delta
@@ -11,22 +13,27 @@
 
 use std::ops::Range;
 use std::path::Path;
+use std::sync::Arc;
 
 use anyhow::{bail, Result};
+use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::{Dataset, ACTION, OBS_ENV_STATE, OBS_STATE};
-use disco_nn::{LinearNormalizer, TokenLayout};
+use disco_nn::burn;
+use disco_nn::{DynamicsObservation, LinearNormalizer, Modality, TokenLayout};
 use disco_sim::scene_natural_ranges;
 use serde::{Deserialize, Serialize};
 
 use crate::training::read_split;
+use crate::visual::TokenCache;
 
 /// The proprio, scene and action features of a play dataset.
 pub const PROPRIO_FEATURE: &str = OBS_STATE;
 pub const SCENE_FEATURE: &str = OBS_ENV_STATE;
 pub const ACTION_FEATURE: &str = ACTION;
 
-/// The dynamics model's three "limits" normalizers, fitted on the training episodes' frames and
-/// stored in every checkpoint (never refitted at load).
+/// The dynamics model's "limits" normalizers, fitted on the training episodes' frames and
+/// stored in every checkpoint (never refitted at load): proprio and action, and the scene for
+/// the state modality (the image modality's patch tokens are used raw, as the reference's).
 ///
 /// **The scene normalizer has a floor** (a deliberate difference; the reference's latents are
 /// image features and need none): each dimension is normalised over at least its
@@ -40,13 +47,16 @@ pub const ACTION_FEATURE: &str = ACTION;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DynamicsNormalizers {
     pub proprio: LinearNormalizer,
-    pub scene: LinearNormalizer,
+    /// The scene's (state modality only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene: Option<LinearNormalizer>,
     pub action: LinearNormalizer,
 }
 
 impl DynamicsNormalizers {
-    /// Fits all three on the frames of `episodes`; the scene must be the playtable's.
-    pub fn fit(dataset: &Dataset, episodes: &[usize]) -> Result<Self> {
+    /// Fits them on the frames of `episodes` for a model of `modality`; the state modality's
+    /// scene must be the playtable's.
+    pub fn fit(dataset: &Dataset, episodes: &[usize], modality: Modality) -> Result<Self> {
         let rows = |name: &str| -> Result<(Vec<f32>, usize)> {
             let view = dataset.require_f32(name)?;
             let dim = view.dim();
@@ -67,19 +77,36 @@ impl DynamicsNormalizers {
             let (rows, dim) = rows(name)?;
             Ok(LinearNormalizer::fit_limits(&rows, dim))
         };
-        let (scene, dim) = rows(SCENE_FEATURE)?;
-        let natural = scene_natural_ranges();
-        if dim != natural.len() {
-            bail!(
-                "{}: `{SCENE_FEATURE}` is {dim}-D, not the playtable's {}-D scene state",
-                dataset.root().display(),
-                natural.len()
-            );
-        }
+        let scene = match modality {
+            Modality::Image { .. } => None,
+            Modality::State => {
+                let (scene, dim) = rows(SCENE_FEATURE)?;
+                let natural = scene_natural_ranges();
+                if dim != natural.len() {
+                    bail!(
+                        "{}: `{SCENE_FEATURE}` is {dim}-D, not the playtable's {}-D scene state",
+                        dataset.root().display(),
+                        natural.len()
+                    );
+                }
+                Some(LinearNormalizer::fit_limits_with_min_range(
+                    &scene, dim, &natural,
+                ))
+            }
+        };
         Ok(Self {
             proprio: limits(PROPRIO_FEATURE)?,
-            scene: LinearNormalizer::fit_limits_with_min_range(&scene, dim, &natural),
+            scene,
             action: limits(ACTION_FEATURE)?,
+        })
+    }
+
+    /// The scene normalizer, which only state-modality models have.
+    pub fn scene(&self) -> Result<&LinearNormalizer> {
+        self.scene.as_ref().ok_or_else(|| {
+            anyhow::anyhow!(
+                "an image-modality dynamics model has no scene normalizer (it reads patch tokens)"
+            )
         })
     }
 }
@@ -119,42 +146,132 @@ struct Sample {
     last: usize,
 }
 
-/// Host buffers of one batch, row-major: `proprio [B, P]`, `scene [B, S]`, `actions [B, H, A]`,
-/// `target [B, S]`, all normalised.
+/// Host buffers of one batch, row-major: `proprio [B, P]`, `observation [B, O]`,
+/// `actions [B, H, A]`, `target [B, O]`, where `O` is the layout's prediction width (the
+/// normalised scene, or the flattened patch tokens).
 #[derive(Clone, Debug, Default)]
 pub struct HostBatch {
     pub proprio: Vec<f32>,
-    pub scene: Vec<f32>,
+    pub observation: Vec<f32>,
     pub actions: Vec<f32>,
     pub target: Vec<f32>,
+    /// Raw bytes of cached tokens on their way to `observation` and `target`.
+    scratch: Vec<u8>,
 }
 
 impl HostBatch {
+    /// The batch's observations as the model's input on `device`: `[B, scene_dim]` scenes or
+    /// `[B, patches, patch_width]` patch tokens, as `layout` says.
+    pub fn observation_input(&self, layout: &TokenLayout, device: &Device) -> DynamicsObservation {
+        let values = self.observation.clone();
+        let b = values.len() / layout.prediction_dim().max(1);
+        match layout.modality {
+            Modality::State => DynamicsObservation::Scene(Tensor::from_data(
+                TensorData::new(values, [b, layout.scene_dim()]),
+                device,
+            )),
+            Modality::Image {
+                patches,
+                patch_width,
+            } => DynamicsObservation::Patches(Tensor::from_data(
+                TensorData::new(values, [b, patches, patch_width]),
+                device,
+            )),
+        }
+    }
+
     fn clear(&mut self) {
         self.proprio.clear();
-        self.scene.clear();
+        self.observation.clear();
         self.actions.clear();
         self.target.clear();
     }
 }
 
+/// Where the samples' observations come from.
+enum Observations {
+    /// Every frame's normalised scene, row-major.
+    Scene(Vec<f32>),
+    /// The static camera's cached patch tokens.
+    Tokens(Arc<TokenCache>),
+}
+
 /// The normalised frames of a dataset and the samples of some of its episodes.
 pub struct DynamicsData {
     proprio: Vec<f32>,
-    scene: Vec<f32>,
+    observations: Observations,
     actions: Vec<f32>,
     samples: Vec<Sample>,
     layout: TokenLayout,
 }
 
 impl DynamicsData {
-    /// Every frame of `episodes` as a sample, normalised with `normalizers`. The dataset's
-    /// features must have the layout's widths and every frame must lie in a behaviour segment.
+    /// Every frame of `episodes` as a state-modality sample, normalised with `normalizers`.
+    /// The dataset's features must have the layout's widths and every frame must lie in a
+    /// behaviour segment.
     pub fn new(
         dataset: &Dataset,
         episodes: &[usize],
         normalizers: &DynamicsNormalizers,
         layout: &TokenLayout,
+    ) -> Result<Self> {
+        let scene = normalizers.scene()?;
+        check_width(dataset, SCENE_FEATURE, layout.scene_dim(), scene.dim())?;
+        let mut values = dataset.require_f32(SCENE_FEATURE)?.values.to_vec();
+        scene.normalize_in_place(&mut values);
+        Self::with_observations(
+            dataset,
+            episodes,
+            normalizers,
+            layout,
+            Observations::Scene(values),
+        )
+    }
+
+    /// Every frame of `episodes` as an image-modality sample, its observation and target the
+    /// patch tokens in `cache` (the dataset's static camera), proprio and actions normalised
+    /// with `normalizers`.
+    pub fn with_tokens(
+        dataset: &Dataset,
+        episodes: &[usize],
+        normalizers: &DynamicsNormalizers,
+        layout: &TokenLayout,
+        cache: Arc<TokenCache>,
+    ) -> Result<Self> {
+        let Modality::Image {
+            patches,
+            patch_width,
+        } = layout.modality
+        else {
+            bail!("patch tokens for a state-modality dynamics model");
+        };
+        if (cache.patches(), cache.width(), cache.frames())
+            != (patches, patch_width, dataset.num_frames())
+        {
+            bail!(
+                "{}: {} frames of {} × {} tokens, but the dataset has {} frames and the model takes {patches} × {patch_width}",
+                cache.file_path().display(),
+                cache.frames(),
+                cache.patches(),
+                cache.width(),
+                dataset.num_frames()
+            );
+        }
+        Self::with_observations(
+            dataset,
+            episodes,
+            normalizers,
+            layout,
+            Observations::Tokens(cache),
+        )
+    }
+
+    fn with_observations(
+        dataset: &Dataset,
+        episodes: &[usize],
+        normalizers: &DynamicsNormalizers,
+        layout: &TokenLayout,
+        observations: Observations,
     ) -> Result<Self> {
         let root = dataset.root().display();
         let features = [
@@ -163,16 +280,10 @@ impl DynamicsData {
                 layout.proprio_dim,
                 normalizers.proprio.dim(),
             ),
-            (SCENE_FEATURE, layout.scene_dim(), normalizers.scene.dim()),
             (ACTION_FEATURE, layout.action_dim, normalizers.action.dim()),
         ];
         for (name, model_dim, norm_dim) in features {
-            let dim = dataset.require_f32(name)?.dim();
-            if dim != model_dim || dim != norm_dim {
-                bail!(
-                    "{root}: `{name}` is {dim}-D, but the dynamics model expects {model_dim} and its normalizer {norm_dim}"
-                );
-            }
+            check_width(dataset, name, model_dim, norm_dim)?;
         }
         let normalized = |name: &str, normalizer: &LinearNormalizer| -> Result<Vec<f32>> {
             let mut values = dataset.require_f32(name)?.values.to_vec();
@@ -198,7 +309,7 @@ impl DynamicsData {
         }
         Ok(Self {
             proprio: normalized(PROPRIO_FEATURE, &normalizers.proprio)?,
-            scene: normalized(SCENE_FEATURE, &normalizers.scene)?,
+            observations,
             actions: normalized(ACTION_FEATURE, &normalizers.action)?,
             samples,
             layout: layout.clone(),
@@ -218,8 +329,9 @@ impl DynamicsData {
         &self.layout
     }
 
-    /// Writes samples `ids` into `batch` (cleared first).
-    pub fn fill(&self, ids: &[usize], batch: &mut HostBatch) {
+    /// Writes samples `ids` into `batch` (cleared first). Fails only if the token cache can
+    /// no longer be read (it was checked when opened).
+    pub fn fill(&self, ids: &[usize], batch: &mut HostBatch) -> Result<()> {
         batch.clear();
         let (p, s, a, h) = (
             self.layout.proprio_dim,
@@ -232,20 +344,41 @@ impl DynamicsData {
             batch
                 .proprio
                 .extend_from_slice(&self.proprio[frame * p..(frame + 1) * p]);
-            batch
-                .scene
-                .extend_from_slice(&self.scene[frame * s..(frame + 1) * s]);
+            match &self.observations {
+                Observations::Scene(scene) => {
+                    batch
+                        .observation
+                        .extend_from_slice(&scene[frame * s..(frame + 1) * s]);
+                    batch
+                        .target
+                        .extend_from_slice(&scene[last * s..(last + 1) * s]);
+                }
+                Observations::Tokens(cache) => {
+                    cache.read_frame(frame, &mut batch.observation, &mut batch.scratch)?;
+                    cache.read_frame(last, &mut batch.target, &mut batch.scratch)?;
+                }
+            }
             for k in 0..h {
                 let f = (frame + k).min(last);
                 batch
                     .actions
                     .extend_from_slice(&self.actions[f * a..(f + 1) * a]);
             }
-            batch
-                .target
-                .extend_from_slice(&self.scene[last * s..(last + 1) * s]);
         }
+        Ok(())
     }
+}
+
+/// Fails unless the dataset's feature `name` is as wide as the model and its normalizer expect.
+fn check_width(dataset: &Dataset, name: &str, model_dim: usize, norm_dim: usize) -> Result<()> {
+    let dim = dataset.require_f32(name)?.dim();
+    if dim != model_dim || dim != norm_dim {
+        bail!(
+            "{}: `{name}` is {dim}-D, but the dynamics model expects {model_dim} and its normalizer {norm_dim}",
+            dataset.root().display()
+        );
+    }
+    Ok(())
 }
 
 /// What a random stream of a dynamics run is for; each purpose has its own key.

@@ -1,16 +1,17 @@
 //! Held-out prediction error of a dynamics model against the copy-the-current-state baseline.
 //!
-//! Errors are mean squared errors in the normalised scene space the model is trained in
-//! ("limits": each dimension's training range maps to [−1, 1]), over every frame of the
-//! held-out episodes, with the clean (un-noised) action chunk. The baseline predicts that the
-//! scene at the end of the segment is the current one. Because most entities do not move in
-//! most segments, each entity is also scored on the frames where it does change by the
-//! segment's end (by more than [`CHANGE_THRESHOLD`] in some dimension), where the baseline
-//! is uninformative and the model has to predict the outcome.
+//! Errors are mean squared errors in the space the model is trained in (the normalised scene,
+//! "limits": each dimension's training range maps to [−1, 1]; or the raw patch tokens), over
+//! every frame of the held-out episodes, with the clean (un-noised) action chunk. The baseline
+//! predicts that the observation at the end of the segment is the current one. Because most
+//! entities do not move in most segments, each entity of a state model is also scored on the
+//! frames where it does change by the segment's end (by more than [`CHANGE_THRESHOLD`] in some
+//! dimension), where the baseline is uninformative and the model has to predict the outcome.
 
+use anyhow::Result;
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
-use disco_nn::DynamicsModel;
+use disco_nn::{DropoutMasks, DynamicsModel};
 use serde::{Deserialize, Serialize};
 
 use super::data::{DynamicsData, HostBatch};
@@ -19,8 +20,9 @@ use super::data::{DynamicsData, HostBatch};
 /// its training range).
 pub const CHANGE_THRESHOLD: f32 = 0.02;
 
-/// Samples per forward pass in an evaluation.
-const EVAL_BATCH: usize = 256;
+/// Tokens per forward pass in an evaluation (256 samples of a state model's 11 tokens; an
+/// image model's 258-token samples go 10 at a time).
+const EVAL_TOKENS: usize = 256 * 11;
 
 /// Model and copy-baseline MSE over some set of values.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -47,8 +49,9 @@ pub struct HeldoutReport {
     /// The held-out episodes and their frame count.
     pub episodes: Vec<usize>,
     pub frames: usize,
-    /// Over every scene dimension of every frame.
+    /// Over every predicted value (scene dimension or patch-token value) of every frame.
     pub overall: ErrorPair,
+    /// Per scene entity (none for an image model).
     pub entities: Vec<EntityError>,
 }
 
@@ -101,18 +104,18 @@ impl Sums {
 }
 
 /// Evaluates `model` on every sample of `data` (the held-out episodes `episodes`), without
-/// dropout, in batches on `device` (the model's).
+/// dropout, in batches on `device` (the model's). Fails only if a token cache cannot be read.
 pub fn evaluate(
     model: &DynamicsModel,
     data: &DynamicsData,
     episodes: &[usize],
     device: &Device,
-) -> HeldoutReport {
+) -> Result<HeldoutReport> {
     let layout = data.layout().clone();
     let ranges = layout.entity_ranges();
     let (p, s, a, h) = (
         layout.proprio_dim,
-        layout.scene_dim(),
+        layout.prediction_dim(),
         layout.action_dim,
         layout.horizon,
     );
@@ -121,19 +124,22 @@ pub fn evaluate(
     let mut changed = vec![Sums::default(); ranges.len()];
     let mut batch = HostBatch::default();
     let ids: Vec<usize> = (0..data.len()).collect();
-    for chunk in ids.chunks(EVAL_BATCH) {
-        data.fill(chunk, &mut batch);
+    let squared = |x: &[f32], y: &[f32]| -> f64 {
+        x.iter().zip(y).map(|(a, b)| f64::from(a - b).powi(2)).sum()
+    };
+    for chunk in ids.chunks((EVAL_TOKENS / layout.num_tokens()).max(1)) {
+        data.fill(chunk, &mut batch)?;
         let b = chunk.len();
-        let tensor2 = |v: &[f32], d: usize| {
-            Tensor::<2>::from_data(TensorData::new(v.to_vec(), [b, d]), device)
-        };
+        let proprio =
+            Tensor::<2>::from_data(TensorData::new(batch.proprio.clone(), [b, p]), device);
         let actions =
             Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), [b, h, a]), device);
         let predicted: Vec<f32> = model
-            .forward(
-                tensor2(&batch.scene, s),
-                tensor2(&batch.proprio, p),
+            .predict(
+                batch.observation_input(&layout, device),
+                proprio,
                 actions,
+                &mut DropoutMasks::none(),
             )
             .into_data()
             .try_into_vec_as()
@@ -143,19 +149,19 @@ pub fn evaluate(
             let (pred, target, now) = (
                 &predicted[row.clone()],
                 &batch.target[row.clone()],
-                &batch.scene[row],
+                &batch.observation[row],
             );
+            overall.add(squared(pred, target), squared(now, target), s);
             for (e, range) in ranges.iter().enumerate() {
-                let mut sq = (0.0f64, 0.0f64);
-                let mut moved = false;
-                for j in range.clone() {
-                    sq.0 += f64::from(pred[j] - target[j]).powi(2);
-                    sq.1 += f64::from(now[j] - target[j]).powi(2);
-                    moved |= (now[j] - target[j]).abs() > CHANGE_THRESHOLD;
-                }
+                let r = range.clone();
+                let sq = (
+                    squared(&pred[r.clone()], &target[r.clone()]),
+                    squared(&now[r.clone()], &target[r.clone()]),
+                );
                 all[e].add(sq.0, sq.1, range.len());
-                overall.add(sq.0, sq.1, range.len());
-                if moved {
+                if r.clone()
+                    .any(|j| (now[j] - target[j]).abs() > CHANGE_THRESHOLD)
+                {
                     changed[e].add(sq.0, sq.1, range.len());
                 }
             }
@@ -173,10 +179,10 @@ pub fn evaluate(
             changed: changed.pair(),
         })
         .collect();
-    HeldoutReport {
+    Ok(HeldoutReport {
         episodes: episodes.to_vec(),
         frames: data.len(),
         overall: overall.pair().expect("at least one sample"),
         entities,
-    }
+    })
 }

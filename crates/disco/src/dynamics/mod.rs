@@ -1,13 +1,16 @@
-//! DynaGuide's latent dynamics model h(s, a), state modality: training on play data,
-//! checkpoints, held-out evaluation, and loading for guidance.
+//! DynaGuide's latent dynamics model h(s, a): training on play data, checkpoints, held-out
+//! evaluation, and loading for guidance.
 //!
 //! The network is [`disco_nn::DynamicsModel`]. A training sample is one frame `t` of a
-//! behaviour segment: the input is the normalised proprio and scene at `t` and the action chunk
-//! `a[t .. t+16]` (repeat-padded past the segment's end: see [`DynamicsData`]), the
-//! target the normalised scene at the segment's last frame, the loss their MSE. Training
-//! follows the reference's `train_dynaguide.py`: Adam (lr 1e-4, constant), dropout 0.1, and
-//! the noise augmentation of the action chunk ([`NoiseAugmentation`]). Each checkpoint is
-//! scored on the split's held-out episodes against the copy-the-current-state baseline
+//! behaviour segment: the input is the normalised proprio and observation at `t` and the action
+//! chunk `a[t .. t+16]` (repeat-padded past the segment's end: see [`DynamicsData`]), the
+//! target the observation at the segment's last frame, the loss their MSE. The observation is
+//! the normalised scene (state modality) or, as the reference's `FinalStatePredictionDino`,
+//! the static camera's 256 × 384 DINOv2 patch tokens (image modality, read from the dataset's
+//! [`crate::visual::TokenCache`], so the frozen encoder runs once per frame, not per sample).
+//! Training follows the reference's `train_dynaguide.py`: Adam (lr 1e-4, constant), dropout
+//! 0.1, and the noise augmentation of the action chunk ([`NoiseAugmentation`]). Each checkpoint
+//! is scored on the split's held-out episodes against the copy-the-current-state baseline
 //! ([`HeldoutReport`]).
 //!
 //! **Action spaces.** The model sees actions normalised by its own "limits" normalizer, fitted
@@ -20,7 +23,7 @@
 //! - [`DynamicsTrainer`]: the loop, checkpoints under `RUN/checkpoints/`, `metrics.jsonl`,
 //!   `heldout.json`, exact resume.
 //! - [`TrainedDynamics`]: loads a checkpoint for inference and guidance.
-//! - [`run_train_dynamics`]: `disco train dynamics`.
+//! - [`run_train_dynamics_with`]: `disco train dynamics [--modality image --dinov2 W]`.
 
 pub mod checkpoint;
 pub mod cli;
@@ -30,7 +33,9 @@ mod eval;
 mod model;
 mod train;
 
-pub use cli::{run_train_dynamics, TrainDynamicsArgs};
+pub use cli::{
+    run_train_dynamics, run_train_dynamics_with, ModalityArgs, ModalityChoice, TrainDynamicsArgs,
+};
 pub use config::{preset_model, preset_training, DynamicsTrainConfig, NoiseAugmentation};
 pub use data::{
     DynamicsData, DynamicsNormalizers, HostBatch, Split, ACTION_FEATURE, PROPRIO_FEATURE,

@@ -6,16 +6,17 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
-use disco_nn::{DynamicsModel, DynamicsModelConfig, LinearNormalizer};
+use disco_nn::{DynamicsModel, DynamicsModelConfig, LinearNormalizer, Modality};
 
 use super::checkpoint::{DynamicsSidecar, MODEL_PREFIX};
 use super::data::DynamicsNormalizers;
 use crate::training::checkpoint::{read_weights, resolve};
+use crate::visual::{EncoderRecord, PatchEncoder};
 
 /// A dynamics checkpoint loaded for inference: the weights on the CPU (Flex) device without
-/// autodiff, and the normalizers stored with them.
+/// autodiff, the normalizers stored with them, and for an image model its frozen DINOv2.
 ///
-/// For guidance, give [`DynamicsModel::forward`] (via [`model`](Self::model)) the noisy chunk
+/// For guidance, give [`DynamicsModel::predict`] (via [`model`](Self::model)) the noisy chunk
 /// on an autodiff device with `require_grad`: the weights act as constants, no dropout is
 /// applied, and the chunk's gradient comes back from `backward()`.
 #[derive(Debug)]
@@ -25,12 +26,22 @@ pub struct TrainedDynamics {
     step: u64,
     checkpoint: PathBuf,
     device: Device,
+    /// An image model's encoder and its record.
+    encoder: Option<(PatchEncoder, EncoderRecord)>,
 }
 
 impl TrainedDynamics {
     /// Loads the newest checkpoint of a run directory, or the checkpoint whose sidecar
-    /// (`checkpoints/step-N.json`) `path` names.
+    /// (`checkpoints/step-N.json`) `path` names; an image model's DINOv2 from the weights file
+    /// its checkpoint records.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        Self::load_with(path, None)
+    }
+
+    /// [`load`](Self::load), an image model's DINOv2 from `dinov2` when given (it must be the
+    /// weights the model was trained with, e.g. at another path). A missing weights file fails
+    /// with [`disco_nn::Dinov2LoadError::NotFound`]'s message: where to put it.
+    pub fn load_with(path: impl AsRef<Path>, dinov2: Option<&Path>) -> Result<Self> {
         let sidecar_file = resolve(path.as_ref())?;
         let (sidecar, weights) = read_weights::<DynamicsSidecar>(&sidecar_file)?;
         sidecar
@@ -39,20 +50,44 @@ impl TrainedDynamics {
             .map_err(|e| anyhow::anyhow!("{}: {e}", sidecar_file.display()))?;
         let n = &sidecar.normalizer;
         let t = &sidecar.model.tokens;
-        if (n.proprio.dim(), n.scene.dim(), n.action.dim())
-            != (t.proprio_dim, t.scene_dim(), t.action_dim)
+        let scene = n.scene.as_ref().map_or(0, LinearNormalizer::dim);
+        if (n.proprio.dim(), scene, n.action.dim()) != (t.proprio_dim, t.scene_dim(), t.action_dim)
         {
             bail!(
-                "{}: the normalizers are {}/{}/{}-D, the model's proprio/scene/action {}/{}/{}",
+                "{}: the normalizers are {}/{scene}/{}-D, the model's proprio/scene/action {}/{}/{}",
                 sidecar_file.display(),
                 n.proprio.dim(),
-                n.scene.dim(),
                 n.action.dim(),
                 t.proprio_dim,
                 t.scene_dim(),
                 t.action_dim
             );
         }
+        let encoder = match (t.modality, &sidecar.encoder) {
+            (Modality::State, _) => None,
+            (
+                Modality::Image {
+                    patches,
+                    patch_width,
+                },
+                Some(record),
+            ) => {
+                let encoder = PatchEncoder::from_record(record, dinov2, &sidecar_file)?;
+                if (encoder.patches(), encoder.width()) != (patches, patch_width) {
+                    bail!(
+                        "{}: the encoder gives {} × {} tokens, the model takes {patches} × {patch_width}",
+                        sidecar_file.display(),
+                        encoder.patches(),
+                        encoder.width()
+                    );
+                }
+                Some((encoder, record.clone()))
+            }
+            (Modality::Image { .. }, None) => bail!(
+                "{}: an image-modality model without its encoder record",
+                sidecar_file.display()
+            ),
+        };
         let device = Device::flex();
         let model = DynamicsModel::from_tensors(&sidecar.model, &weights, MODEL_PREFIX, &device)
             .with_context(|| format!("loading {}", sidecar_file.display()))?;
@@ -62,7 +97,18 @@ impl TrainedDynamics {
             step: sidecar.step,
             checkpoint: sidecar_file,
             device,
+            encoder,
         })
+    }
+
+    /// An image model's frozen encoder (None for a state model).
+    pub fn encoder(&self) -> Option<&PatchEncoder> {
+        self.encoder.as_ref().map(|(e, _)| e)
+    }
+
+    /// What an image model's checkpoint records about its encoder: weights, camera, image side.
+    pub fn encoder_record(&self) -> Option<&EncoderRecord> {
+        self.encoder.as_ref().map(|(_, r)| r)
     }
 
     pub fn model(&self) -> &DynamicsModel {
@@ -92,15 +138,31 @@ impl TrainedDynamics {
         &self.device
     }
 
-    /// The normalised current states of a batch on `device`: `proprio` rows `[B, P]` and
-    /// `scene` rows `[B, S]` in dataset units → `([B, P], [B, S])` tensors.
+    /// The normalised proprio `[B, P]` of a batch of rows in dataset units, on `device`.
+    pub fn proprio_tensor(&self, proprio: &[f32], device: &Device) -> Result<Tensor<2>> {
+        let p = self.normalizers.proprio.dim();
+        if proprio.is_empty() || !proprio.len().is_multiple_of(p) {
+            bail!(
+                "{} proprio values are not a batch of {p}-D rows",
+                proprio.len()
+            );
+        }
+        let mut proprio = proprio.to_vec();
+        self.normalizers.proprio.normalize_in_place(&mut proprio);
+        let b = proprio.len() / p;
+        Ok(Tensor::from_data(TensorData::new(proprio, [b, p]), device))
+    }
+
+    /// The normalised current states of a batch on `device` (state modality): `proprio` rows
+    /// `[B, P]` and `scene` rows `[B, S]` in dataset units → `([B, P], [B, S])` tensors.
     pub fn state_tensors(
         &self,
         proprio: &[f32],
         scene: &[f32],
         device: &Device,
     ) -> Result<(Tensor<2>, Tensor<2>)> {
-        let (p, s) = (self.normalizers.proprio.dim(), self.normalizers.scene.dim());
+        let normalizer = self.scene_normalizer()?;
+        let (p, s) = (self.normalizers.proprio.dim(), normalizer.dim());
         if !proprio.len().is_multiple_of(p)
             || !scene.len().is_multiple_of(s)
             || proprio.len() / p != scene.len() / s
@@ -112,21 +174,23 @@ impl TrainedDynamics {
             );
         }
         let b = proprio.len() / p;
-        let mut proprio = proprio.to_vec();
         let mut scene = scene.to_vec();
-        self.normalizers.proprio.normalize_in_place(&mut proprio);
-        self.normalizers.scene.normalize_in_place(&mut scene);
+        normalizer.normalize_in_place(&mut scene);
         Ok((
-            Tensor::from_data(TensorData::new(proprio, [b, p]), device),
+            self.proprio_tensor(proprio, device)?,
             Tensor::from_data(TensorData::new(scene, [b, s]), device),
         ))
     }
 
-    /// The predicted normalised end-of-segment scene `[B, S]` (row-major) for a batch in
-    /// dataset units: `proprio [B, P]`, `scene [B, S]`, `actions [B, horizon, A]`.
-    pub fn predict(&self, proprio: &[f32], scene: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        let (p, s) = self.state_tensors(proprio, scene, &self.device)?;
-        let [b, _] = p.dims();
+    /// The scene normalizer of a state model; an image model is named in the error.
+    fn scene_normalizer(&self) -> Result<&LinearNormalizer> {
+        self.normalizers
+            .scene()
+            .with_context(|| format!("{}", self.checkpoint.display()))
+    }
+
+    /// A normalised action chunk batch `[B, horizon, A]` from `b` chunks in dataset units.
+    fn action_tensor(&self, actions: &[f32], b: usize) -> Result<Tensor<3>> {
         let t = &self.config().tokens;
         let (h, a) = (t.horizon, t.action_dim);
         if actions.len() != b * h * a {
@@ -137,7 +201,18 @@ impl TrainedDynamics {
         }
         let mut actions = actions.to_vec();
         self.normalizers.action.normalize_in_place(&mut actions);
-        let actions = Tensor::<3>::from_data(TensorData::new(actions, [b, h, a]), &self.device);
+        Ok(Tensor::from_data(
+            TensorData::new(actions, [b, h, a]),
+            &self.device,
+        ))
+    }
+
+    /// The predicted normalised end-of-segment scene `[B, S]` (row-major) for a batch in
+    /// dataset units (state modality): `proprio [B, P]`, `scene [B, S]`,
+    /// `actions [B, horizon, A]`.
+    pub fn predict(&self, proprio: &[f32], scene: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
+        let (p, s) = self.state_tensors(proprio, scene, &self.device)?;
+        let actions = self.action_tensor(actions, p.dims()[0])?;
         Ok(self
             .model
             .forward(s, p, actions)
@@ -146,9 +221,44 @@ impl TrainedDynamics {
             .expect("f32 prediction"))
     }
 
-    /// Predicted normalised scenes back in dataset units (rows of `S`, in place).
-    pub fn unnormalize_scene(&self, rows: &mut [f32]) {
-        self.normalizers.scene.unnormalize_in_place(rows);
+    /// The predicted end-of-segment patch tokens `[B, patches · width]` (row-major) of an
+    /// image model from the current ones `tokens` (`[B, patches · width]`), `proprio [B, P]`
+    /// and `actions [B, horizon, A]` in dataset units.
+    pub fn predict_from_tokens(
+        &self,
+        proprio: &[f32],
+        tokens: &[f32],
+        actions: &[f32],
+    ) -> Result<Vec<f32>> {
+        let Modality::Image {
+            patches,
+            patch_width,
+        } = self.config().tokens.modality
+        else {
+            bail!(
+                "{}: a state-modality model predicts from scene states, not patch tokens",
+                self.checkpoint.display()
+            );
+        };
+        let p = self.proprio_tensor(proprio, &self.device)?;
+        let b = p.dims()[0];
+        if tokens.len() != b * patches * patch_width {
+            bail!(
+                "{} token values for a batch of {b} observations of {patches} × {patch_width}",
+                tokens.len()
+            );
+        }
+        let tokens = Tensor::<3>::from_data(
+            TensorData::new(tokens.to_vec(), [b, patches, patch_width]),
+            &self.device,
+        );
+        let actions = self.action_tensor(actions, b)?;
+        Ok(self
+            .model
+            .forward_image(tokens, p, actions)
+            .into_data()
+            .try_into_vec_as()
+            .expect("f32 prediction"))
     }
 
     /// The map from a policy's normalised actions (normalised by `policy_action`, e.g.

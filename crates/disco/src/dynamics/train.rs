@@ -14,15 +14,15 @@
 //! policy's too: [`crate::training`].
 
 use std::path::Path;
+use std::sync::Arc;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::Dataset;
 use disco_nn::burn;
 use disco_nn::{
-    DropoutMasks, DynamicsModel, DynamicsModelConfig, DynamicsObservation, NoiseSchedule,
-    TensorMap,
+    DropoutMasks, DynamicsModel, DynamicsModelConfig, Modality, NoiseSchedule, TensorMap,
 };
 use rand::Rng;
 use rand_distr::{Distribution, Geometric, StandardNormal};
@@ -39,6 +39,7 @@ use crate::training::{
     self, check_same_dataset, create_run_dir, stream, unix_now, EpochOrder, MetricsEntry,
     MetricsLog, ResumeOptions, RunState, Schedule, TrainSummary, Trainable,
 };
+use crate::visual::{camera_size, EncoderRecord, PatchEncoder, TokenCache, STATIC_CAMERA};
 
 /// The final held-out evaluation of a run, beside its checkpoints.
 pub const HELDOUT_FILE: &str = "heldout.json";
@@ -94,12 +95,15 @@ pub struct DynamicsTrainer {
     model: DynamicsModel,
     optim: AdamW<DynamicsModel>,
     last_heldout: Option<HeldoutReport>,
+    /// The encoder behind an image model's tokens (recorded in every checkpoint).
+    encoder: Option<EncoderRecord>,
 }
 
 impl DynamicsTrainer {
-    /// A fresh run into `run_dir` (created if needed) on `split.train` of `dataset`, with the
-    /// normalizers fitted on those episodes, evaluating on `split.heldout`. Fails if `run_dir`
-    /// already has checkpoints: resume it or choose another directory.
+    /// A fresh run of a state-modality model into `run_dir` (created if needed) on
+    /// `split.train` of `dataset`, with the normalizers fitted on those episodes, evaluating on
+    /// `split.heldout`. Fails if `run_dir` already has checkpoints: resume it or choose another
+    /// directory.
     pub fn new(
         dataset: &Dataset,
         split: Split,
@@ -107,11 +111,51 @@ impl DynamicsTrainer {
         train: DynamicsTrainConfig,
         run_dir: &Path,
     ) -> Result<Self> {
+        Self::create(dataset, split, model_config, train, run_dir, None)
+    }
+
+    /// [`new`](Self::new) for an image-modality model: it trains on `encoder`'s patch tokens of
+    /// the dataset's static camera, taken from the dataset's [`TokenCache`] (built first if
+    /// there is none, resuming an interrupted build).
+    pub fn new_image(
+        dataset: &Dataset,
+        split: Split,
+        model_config: DynamicsModelConfig,
+        train: DynamicsTrainConfig,
+        run_dir: &Path,
+        encoder: &PatchEncoder,
+    ) -> Result<Self> {
+        Self::create(dataset, split, model_config, train, run_dir, Some(encoder))
+    }
+
+    fn create(
+        dataset: &Dataset,
+        split: Split,
+        model_config: DynamicsModelConfig,
+        train: DynamicsTrainConfig,
+        run_dir: &Path,
+        encoder: Option<&PatchEncoder>,
+    ) -> Result<Self> {
         model_config.validate().map_err(anyhow::Error::msg)?;
         train.validate().map_err(anyhow::Error::msg)?;
         training::checkpoint::ensure_none(run_dir)?;
-        let normalizers = DynamicsNormalizers::fit(dataset, &split.train)?;
-        let (data, heldout) = load_data(dataset, &split, &normalizers, &model_config)?;
+        let modality = model_config.tokens.modality;
+        let (cache, encoder) = match (modality, encoder) {
+            (Modality::State, None) => (None, None),
+            (Modality::Image { .. }, Some(encoder)) => {
+                let record = image_record(dataset, encoder)?;
+                let cache = TokenCache::open_or_build(dataset, STATIC_CAMERA, encoder)?;
+                (Some(Arc::new(cache)), Some(record))
+            }
+            (Modality::State, Some(_)) => {
+                bail!("a state-modality dynamics model takes no image encoder")
+            }
+            (Modality::Image { .. }, None) => {
+                bail!("an image-modality dynamics model needs its DINOv2 encoder (--dinov2)")
+            }
+        };
+        let normalizers = DynamicsNormalizers::fit(dataset, &split.train, modality)?;
+        let (data, heldout) = load_data(dataset, &split, &normalizers, &model_config, cache)?;
         create_run_dir::<DynamicsMetricsLine>(run_dir)?;
         let device = Device::flex().autodiff();
         let model = model_config.init(&device, train.seed);
@@ -129,14 +173,22 @@ impl DynamicsTrainer {
             model,
             run: RunState::fresh(run_dir, dataset),
             last_heldout: None,
+            encoder,
         })
     }
 
     /// Continues the run in `run_dir` from its newest checkpoint, on the same episodes of
     /// `dataset` (which must have the frame count recorded there) with the checkpoint's
     /// settings and normalizers, except what `options` changes (a longer run, another rate).
-    /// Metrics logged after that checkpoint are dropped from the log.
-    pub fn resume(dataset: &Dataset, run_dir: &Path, options: ResumeOptions) -> Result<Self> {
+    /// Metrics logged after that checkpoint are dropped from the log. An image model reads the
+    /// dataset's token cache, rebuilding it if it is gone with the recorded DINOv2 weights, or
+    /// with `dinov2` when given (which must be the same weights, e.g. moved).
+    pub fn resume(
+        dataset: &Dataset,
+        run_dir: &Path,
+        options: ResumeOptions,
+        dinov2: Option<&Path>,
+    ) -> Result<Self> {
         let sidecar_file = training::checkpoint::resolve(run_dir)?;
         let (sidecar, weights) = training::checkpoint::read_weights(&sidecar_file)?;
         let DynamicsSidecar {
@@ -145,6 +197,7 @@ impl DynamicsTrainer {
             normalizer: normalizers,
             training,
             heldout: last_heldout,
+            encoder,
             ..
         } = sidecar;
         let mut train = training.config;
@@ -156,7 +209,20 @@ impl DynamicsTrainer {
             train: training.train_episodes,
             heldout: training.heldout_episodes,
         };
-        let (data, heldout) = load_data(dataset, &split, &normalizers, &model_config)?;
+        let cache = match &encoder {
+            None => None,
+            Some(record) => {
+                let cache = match TokenCache::open(dataset, &record.camera, &record.fingerprint)? {
+                    Some(cache) => cache,
+                    None => {
+                        let encoder = PatchEncoder::from_record(record, dinov2, &sidecar_file)?;
+                        TokenCache::open_or_build(dataset, &record.camera, &encoder)?
+                    }
+                };
+                Some(Arc::new(cache))
+            }
+        };
+        let (data, heldout) = load_data(dataset, &split, &normalizers, &model_config, cache)?;
         let context = || format!("resuming from {}", sidecar_file.display());
         let device = Device::flex().autodiff();
         let model = DynamicsModel::from_tensors(&model_config, &weights, MODEL_PREFIX, &device)
@@ -185,6 +251,7 @@ impl DynamicsTrainer {
             model,
             run: RunState::resumed(run_dir, dataset, step, sidecar_file),
             last_heldout,
+            encoder,
         })
     }
 
@@ -274,15 +341,12 @@ impl DynamicsTrainer {
     }
 
     /// Evaluates the current weights on the held-out episodes (none when there are none).
-    pub fn evaluate_heldout(&self) -> Option<HeldoutReport> {
-        let data = self.heldout.as_ref()?;
+    pub fn evaluate_heldout(&self) -> Result<Option<HeldoutReport>> {
+        let Some(data) = self.heldout.as_ref() else {
+            return Ok(None);
+        };
         let device = self.device.clone().inner();
-        Some(evaluate(
-            &self.model.valid(),
-            data,
-            &self.split.heldout,
-            &device,
-        ))
+        evaluate(&self.model.valid(), data, &self.split.heldout, &device).map(Some)
     }
 }
 
@@ -303,9 +367,12 @@ impl Trainable for DynamicsTrainer {
     fn loss(&mut self, s: u64, buffers: &mut StepBuffers) -> Tensor<1> {
         let layout = &self.model_config.tokens;
         let (b, h, a) = (self.train.batch_size, layout.horizon, layout.action_dim);
-        let (p, sd) = (layout.proprio_dim, layout.scene_dim());
+        let (p, o) = (layout.proprio_dim, layout.prediction_dim());
         self.order.batch(s, b, &mut buffers.ids);
-        self.data.fill(&buffers.ids, &mut buffers.batch);
+        if let Err(e) = self.data.fill(&buffers.ids, &mut buffers.batch) {
+            // The trait's loss cannot fail; the cache was checked when opened.
+            panic!("{e:#}");
+        }
         let noise_prob = self.train.noise.prob_at(s, self.train.steps);
         self.augment(s, noise_prob, &mut buffers.batch);
 
@@ -316,18 +383,18 @@ impl Trainable for DynamicsTrainer {
         let actions = Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), [b, h, a]), d);
         let mut masks = stream(self.train.seed, Purpose::Dropout, s);
         let predicted = self.model.predict(
-            DynamicsObservation::Scene(tensor2(&batch.scene, sd)),
+            batch.observation_input(layout, d),
             tensor2(&batch.proprio, p),
             actions,
             &mut DropoutMasks::sampled(&mut masks),
         );
-        (predicted - tensor2(&batch.target, sd)).square().mean()
+        (predicted - tensor2(&batch.target, o)).square().mean()
     }
 
     /// Writes the checkpoint of the current step (`loss`: these weights on this step's batch),
     /// with its held-out evaluation, and prunes old ones.
     fn checkpoint(&mut self, loss: f32) -> Result<()> {
-        let heldout = self.evaluate_heldout();
+        let heldout = self.evaluate_heldout()?;
         let sidecar = DynamicsSidecar {
             format: checkpoint::SIDECAR_FORMAT.to_string(),
             step: self.run.step,
@@ -345,6 +412,7 @@ impl Trainable for DynamicsTrainer {
                 heldout_episodes: self.split.heldout.clone(),
             },
             heldout: heldout.clone(),
+            encoder: self.encoder.clone(),
             git_revision: self.run.git_revision.clone(),
             created_unix_s: unix_now(),
         };
@@ -374,25 +442,41 @@ impl Trainable for DynamicsTrainer {
     }
 }
 
-/// The training data and, when the split holds episodes out, the held-out data.
+/// The training data and, when the split holds episodes out, the held-out data: state
+/// samples, or image samples from `cache`.
 fn load_data(
     dataset: &Dataset,
     split: &Split,
     normalizers: &DynamicsNormalizers,
     model: &DynamicsModelConfig,
+    cache: Option<Arc<TokenCache>>,
 ) -> Result<(DynamicsData, Option<DynamicsData>)> {
-    let data = DynamicsData::new(dataset, &split.train, normalizers, &model.tokens)?;
+    let samples = |episodes: &[usize]| match &cache {
+        None => DynamicsData::new(dataset, episodes, normalizers, &model.tokens),
+        Some(cache) => {
+            DynamicsData::with_tokens(dataset, episodes, normalizers, &model.tokens, cache.clone())
+        }
+    };
+    let data = samples(&split.train)?;
     let heldout = if split.heldout.is_empty() {
         None
     } else {
-        Some(DynamicsData::new(
-            dataset,
-            &split.heldout,
-            normalizers,
-            &model.tokens,
-        )?)
+        Some(samples(&split.heldout)?)
     };
     Ok((data, heldout))
+}
+
+/// What an image model's checkpoints record about `encoder`, with the dataset's static camera
+/// (which must be square: rollouts render it at this side).
+fn image_record(dataset: &Dataset, encoder: &PatchEncoder) -> Result<EncoderRecord> {
+    let (height, width) = camera_size(dataset, STATIC_CAMERA)?;
+    if height != width {
+        bail!(
+            "{}: {STATIC_CAMERA} is {width}×{height}; rollouts render square frames",
+            dataset.root().display()
+        );
+    }
+    Ok(encoder.record(STATIC_CAMERA, height))
 }
 
 /// Host buffers of one update, reused.

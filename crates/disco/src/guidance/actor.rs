@@ -1,12 +1,14 @@
 //! A diffusion policy steered by DynaGuide, as a rollout actor.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
+use burn::tensor::Tensor;
+use disco_nn::{burn, Modality};
 use disco_sim::{ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
 use rand_chacha::ChaCha8Rng;
 
 use super::dynaguide::DynaGuide;
 use crate::policy::DiffusionPolicy;
-use crate::rollout::{push_executed, ChunkPolicy, DiffusionActor, ObsFrame};
+use crate::rollout::{push_executed, CameraFrames, ChunkPolicy, DiffusionActor, ObsFrame};
 
 /// Actions executed per guided chunk: the reference's guided path overrides the policy's
 /// action horizon with `Ta = 14` (slots 1..15 of the 16-step chunk, slot 0 being `t − 1`), and
@@ -17,12 +19,20 @@ pub const GUIDED_EXECUTED_STEPS: usize = 14;
 /// Samples with [`DynaGuide`] steering every denoising step: each [`act`](ChunkPolicy::act)
 /// first hands the guide the batch's newest observation frames, then samples all chunks in
 /// one guided DDIM loop.
+///
+/// With an image-modality guide the actor observes the static camera
+/// ([`ChunkPolicy::static_camera`], at the training frames' size): the rollout renders every
+/// row's frame before the call, [`observe_static`](ChunkPolicy::observe_static) encodes the
+/// batch with DINOv2 in one pass, and those tokens are the guide's states for every DDIM step
+/// and repeat of the call.
 pub struct GuidedActor {
     pub policy: DiffusionPolicy,
     pub guide: DynaGuide,
     /// Actions executed per chunk from the now slot ([`GUIDED_EXECUTED_STEPS`] by default,
     /// fewer if the policy's chunk is shorter).
     pub executed_steps: usize,
+    /// The patch tokens `[B, patches, width]` of the coming call's frames (image guides).
+    patches: Option<Tensor<3>>,
 }
 
 impl GuidedActor {
@@ -42,7 +52,11 @@ impl GuidedActor {
                 c.action_dim()
             );
         }
-        if (t.proprio_dim, t.scene_dim()) != (PROPRIO_DIM, SCENE_DIM) {
+        let scene = match t.modality {
+            Modality::State => SCENE_DIM,
+            Modality::Image { .. } => 0,
+        };
+        if (t.proprio_dim, t.scene_dim()) != (PROPRIO_DIM, scene) {
             bail!(
                 "the dynamics model takes {}-D proprio and {}-D scene states; the playtable has {PROPRIO_DIM} and {SCENE_DIM}",
                 t.proprio_dim,
@@ -54,6 +68,7 @@ impl GuidedActor {
             policy,
             guide,
             executed_steps,
+            patches: None,
         })
     }
 }
@@ -67,6 +82,22 @@ impl ChunkPolicy for GuidedActor {
         self.executed_steps
     }
 
+    fn static_camera(&self) -> Option<usize> {
+        self.guide.dynamics().encoder_record().map(|r| r.image_size)
+    }
+
+    /// Encodes the call's frames once (one batched DINOv2 pass) for the coming `act`.
+    fn observe_static(&mut self, frames: CameraFrames<'_>) -> Result<()> {
+        let encoder = self
+            .guide
+            .dynamics()
+            .encoder()
+            .context("static-camera frames for a state-modality guide")?;
+        let rgb: Vec<&[u8]> = frames.frames().collect();
+        self.patches = Some(encoder.encode(&rgb, frames.size, frames.size));
+        Ok(())
+    }
+
     fn act(
         &mut self,
         obs: &[ObsFrame],
@@ -74,7 +105,18 @@ impl ChunkPolicy for GuidedActor {
         out: &mut Vec<[f32; ACTION_DIM]>,
     ) -> Result<()> {
         let horizon = self.obs_horizon();
-        set_newest_states(&mut self.guide, obs, horizon)?;
+        if self.guide.dynamics().encoder().is_some() {
+            let patches = self.patches.take().context(
+                "an image-modality guide acts on static-camera frames: none were observed for this call",
+            )?;
+            let proprio: Vec<f32> = obs
+                .chunks_exact(horizon)
+                .flat_map(|history| history[horizon - 1][..PROPRIO_DIM].iter().copied())
+                .collect();
+            self.guide.set_image_states(&proprio, patches)?;
+        } else {
+            set_newest_states(&mut self.guide, obs, horizon)?;
+        }
         let chunks = self
             .policy
             .sample_chunks_guided(obs.as_flattened(), rngs, &mut self.guide);

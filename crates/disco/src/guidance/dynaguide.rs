@@ -2,7 +2,7 @@
 
 use anyhow::{bail, Result};
 use burn::tensor::{Device, Tensor};
-use disco_nn::{burn, LinearNormalizer};
+use disco_nn::{burn, DropoutMasks, DynamicsObservation, LinearNormalizer, Modality};
 use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
@@ -12,22 +12,34 @@ use crate::policy::Guidance;
 
 /// DynaGuide's classifier guidance for a batch of environments.
 ///
-/// Before each sampling call, [`set_states`](Self::set_states) gives it the batch's current
+/// Before each sampling call, [`set_states`](Self::set_states) (state models) or
+/// [`set_image_states`](Self::set_image_states) (image models) gives it the batch's current
 /// states `s_t` (the newest observation frame of each history, as the reference's
-/// `obs[:, -1]`); they are normalised once per policy query, not per denoising step. Each
-/// [`gradient`](Guidance::gradient) call then runs the dynamics model forward on the whole
-/// batch's noisy chunks — mapped from the policy's normalised action space into the model's
-/// ([`ActionMap`], the identity when both were fitted on the same data) — and backward once
-/// from `Σ_b G_b`. The rows do not interact, so that sum's gradient is each row's own `∇G_b`.
+/// `obs[:, -1]`). They are turned into the dynamics model's observation tokens once per policy
+/// query, not per denoising step: for an image model the frames are encoded by DINOv2 once
+/// (where the reference re-encodes them at every call) and their embedded patch tokens reused
+/// for every DDIM step and repeat. Each [`gradient`](Guidance::gradient) call then runs the
+/// encoder of the dynamics model on the whole batch's noisy chunks — mapped from the policy's
+/// normalised action space into the model's ([`ActionMap`], the identity when both were
+/// fitted on the same data) — and backward once from `Σ_b G_b`. The rows do not interact, so
+/// that sum's gradient is each row's own `∇G_b`.
 pub struct DynaGuide {
     dynamics: TrainedDynamics,
     map: ActionMap,
     targets: GoalTargets,
     config: DynaGuideConfig,
     tape: Device,
-    /// Normalised proprio `[B, P]` and scene `[B, S]` on `tape`.
-    states: Option<(Tensor<2>, Tensor<2>)>,
+    states: Option<States>,
     stats: GuidanceStats,
+}
+
+/// The current states of a batch, in the form every denoising step reuses (on the tape
+/// device, constants there).
+struct States {
+    /// Normalised proprio `[B, P]`.
+    proprio: Tensor<2>,
+    /// The observations' tokens `[B, N, width]` ([`disco_nn::DynamicsModel::observation_tokens`]).
+    tokens: Tensor<3>,
 }
 
 /// How strong the steering was: the root mean square of the guidance term `scale · ∇_a G`
@@ -115,16 +127,54 @@ impl DynaGuide {
         &self.map
     }
 
-    /// The current states of the next sampling call's batch, in dataset units: `proprio`
-    /// rows `[B, P]` and `scene` rows `[B, S]`.
+    /// The current states of the next sampling call's batch for a state model, in dataset
+    /// units: `proprio` rows `[B, P]` and `scene` rows `[B, S]`.
     pub fn set_states(&mut self, proprio: &[f32], scene: &[f32]) -> Result<()> {
-        self.states = Some(self.dynamics.state_tensors(proprio, scene, &self.tape)?);
+        let (proprio, scene) = self.dynamics.state_tensors(proprio, scene, &self.tape)?;
+        self.set_observation(proprio, DynamicsObservation::Scene(scene))
+    }
+
+    /// The current states of the next sampling call's batch for an image model: `proprio`
+    /// rows `[B, P]` in dataset units and the static camera's patch tokens `[B, patches,
+    /// width]` (from [`crate::visual::PatchEncoder::encode`], on any device).
+    pub fn set_image_states(&mut self, proprio: &[f32], patches: Tensor<3>) -> Result<()> {
+        let proprio = self.dynamics.proprio_tensor(proprio, &self.tape)?;
+        let [b, n, w] = patches.dims();
+        let expected = match self.dynamics.config().tokens.modality {
+            Modality::Image {
+                patches,
+                patch_width,
+            } => [patches, patch_width],
+            Modality::State => bail!(
+                "{}: a state-modality guide steers from scene states, not patch tokens",
+                self.dynamics.checkpoint().display()
+            ),
+        };
+        if [n, w] != expected || b != proprio.dims()[0] {
+            bail!(
+                "{b} observations of {n} × {w} patch tokens for {} proprio rows and a model of {} × {}",
+                proprio.dims()[0],
+                expected[0],
+                expected[1]
+            );
+        }
+        let patches = Tensor::from_data(patches.into_data(), &self.tape);
+        self.set_observation(proprio, DynamicsObservation::Patches(patches))
+    }
+
+    fn set_observation(
+        &mut self,
+        proprio: Tensor<2>,
+        observation: DynamicsObservation,
+    ) -> Result<()> {
+        let tokens = self.dynamics.model().observation_tokens(observation);
+        self.states = Some(States { proprio, tokens });
         Ok(())
     }
 
-    /// The batch size [`set_states`](Self::set_states) was given, if any.
+    /// The batch size of the states set last, if any.
     pub fn batch(&self) -> Option<usize> {
-        self.states.as_ref().map(|(p, _)| p.dims()[0])
+        self.states.as_ref().map(|s| s.proprio.dims()[0])
     }
 
     /// `G` per row and the unscaled `∇_x G` (same shape and device as `sample`) at the noisy
@@ -134,23 +184,25 @@ impl DynaGuide {
     /// # Panics
     /// If no states were set or their batch differs from `sample`'s.
     pub fn score_and_gradient(&self, sample: &Tensor<3>) -> (Vec<f32>, Tensor<3>) {
-        let (proprio, scene) = self
+        let states = self
             .states
             .as_ref()
             .expect("DynaGuide: set_states before sampling");
         let [b, _, _] = sample.dims();
         assert_eq!(
-            proprio.dims()[0],
+            states.proprio.dims()[0],
             b,
             "DynaGuide: states for {} environments, chunks for {b}",
-            proprio.dims()[0]
+            states.proprio.dims()[0]
         );
         let chunk = Tensor::<3>::from_data(sample.clone().into_data(), &self.tape).require_grad();
-        let z_hat = self.dynamics.model().forward(
-            scene.clone(),
-            proprio.clone(),
+        let model = self.dynamics.model();
+        let z_hat = model.decode(model.encode(
+            states.tokens.clone(),
+            states.proprio.clone(),
             self.map.apply(chunk.clone()),
-        );
+            &mut DropoutMasks::none(),
+        ));
         let g = self.targets.score_tensor(z_hat, self.config.alpha);
         let values = g
             .clone()
@@ -175,7 +227,7 @@ fn check(
     config: &DynaGuideConfig,
 ) -> Result<()> {
     config.validate().map_err(anyhow::Error::msg)?;
-    let width = dynamics.normalizers().scene.dim();
+    let width = dynamics.config().tokens.prediction_dim();
     if targets.dim() != width {
         bail!(
             "{}-wide targets for a dynamics model that predicts {width} values",

@@ -10,6 +10,7 @@ use disco_sim::Task;
 
 use super::score::score;
 use crate::dynamics::{TrainedDynamics, ACTION_FEATURE, PROPRIO_FEATURE, SCENE_FEATURE};
+use crate::visual::TokenCache;
 
 /// Success segments used per behaviour, as the reference's `*_20.hdf5` example files.
 pub const DEFAULT_MAX_EXAMPLES: usize = 20;
@@ -106,7 +107,11 @@ impl GoalTargets {
         for n in negatives {
             negative.extend(final_state_predictions(dynamics, dataset, segments(n)?)?);
         }
-        Self::new(dynamics.normalizers().scene.dim(), positives, negative)
+        Self::new(
+            dynamics.config().tokens.prediction_dim(),
+            positives,
+            negative,
+        )
     }
 
     /// Width of one target (the flattened prediction).
@@ -170,16 +175,17 @@ impl GoalTargets {
 
 /// `h(s_T, a_T × horizon)` for each segment, `s_T` its last frame and `a_T` that frame's
 /// action (the reference's `pad_mode="repeat"` at `get_labeled_item(idx − 1)`): `[N, S]`.
+/// An image model's `s_T` is the frame's patch tokens from the dataset's [`TokenCache`]
+/// (built with the model's encoder if the dataset has none yet).
 fn final_state_predictions(
     dynamics: &TrainedDynamics,
     dataset: &Dataset,
     segments: &[GoalSegment],
 ) -> Result<Vec<f32>> {
     let proprio = dataset.require_f32(PROPRIO_FEATURE)?;
-    let scene = dataset.require_f32(SCENE_FEATURE)?;
     let action = dataset.require_f32(ACTION_FEATURE)?;
     let horizon = dynamics.config().tokens.horizon;
-    let (mut p, mut s, mut a) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut p, mut a, mut last_frames) = (Vec::new(), Vec::new(), Vec::new());
     for seg in segments {
         let last = seg.final_frame();
         if last >= dataset.num_frames() {
@@ -190,14 +196,32 @@ fn final_state_predictions(
             );
         }
         p.extend_from_slice(proprio.row(last));
-        s.extend_from_slice(scene.row(last));
         for _ in 0..horizon {
             a.extend_from_slice(action.row(last));
         }
+        last_frames.push(last);
     }
-    dynamics
-        .predict(&p, &s, &a)
-        .with_context(|| format!("predicting the goal states of {}", dataset.root().display()))
+    let context = || format!("predicting the goal states of {}", dataset.root().display());
+    match (dynamics.encoder(), dynamics.encoder_record()) {
+        (Some(encoder), Some(record)) => {
+            let cache = TokenCache::open_or_build(dataset, &record.camera, encoder)?;
+            let (mut tokens, mut scratch) = (Vec::new(), Vec::new());
+            for &last in &last_frames {
+                cache.read_frame(last, &mut tokens, &mut scratch)?;
+            }
+            dynamics
+                .predict_from_tokens(&p, &tokens, &a)
+                .with_context(context)
+        }
+        _ => {
+            let scene = dataset.require_f32(SCENE_FEATURE)?;
+            let s: Vec<f32> = last_frames
+                .iter()
+                .flat_map(|&f| scene.row(f).iter().copied())
+                .collect();
+            dynamics.predict(&p, &s, &a).with_context(context)
+        }
+    }
 }
 
 /// The articulated behaviours other than `task` that have goal examples in `examples`, by
