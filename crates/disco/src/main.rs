@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use disco::play_data::{write_play_dataset, PlayArgs};
+use disco_nn::ComputeDevice;
 use disco_sim::play::PlayConfig;
 use disco_sim::render::{Camera, Renderer};
 use disco_sim::reset::{rng_for, sample_reset};
@@ -18,6 +19,10 @@ use disco_sim::task::Task;
     about = "DiSCo: steer diffusion policies with DynaGuide, then make the steering permanent"
 )]
 struct Cli {
+    /// Where the networks compute: `cpu` (burn's Flex backend), or `cuda` / `cuda:N` (GPU N) in a
+    /// build with `--features cuda`. The simulator, rendering and data stay on the CPU.
+    #[arg(long, global = true, env = "DISCO_DEVICE", default_value = "cpu")]
+    device: ComputeDevice,
     #[command(subcommand)]
     command: Command,
 }
@@ -156,6 +161,8 @@ enum CameraKind {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    // Before anything builds a model: every model of the run is built on this device.
+    cli.device.select()?;
     match cli.command {
         Command::Play {
             out,

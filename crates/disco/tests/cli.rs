@@ -57,6 +57,54 @@ fn unknown_task_lists_the_valid_ones() {
     }
 }
 
+#[test]
+fn device_flag_takes_cpu_and_names_a_bad_value() {
+    // Global: before or after the subcommand; `cpu` is the default and always there.
+    let dir = tempfile::tempdir().unwrap();
+    let frame = dir.path().join("frame.png");
+    let frame = frame.to_str().unwrap();
+    for args in [
+        &["--device", "cpu", "render", "--size", "8", "--out", frame][..],
+        &["render", "--size", "8", "--out", frame, "--device", "CPU"][..],
+    ] {
+        let (ok, _, err) = disco(args);
+        assert!(ok, "{args:?}: {err}");
+    }
+    let (ok, _, err) = disco(&["--device", "gpu:0", "bench", "policy"]);
+    assert!(!ok);
+    assert!(err.contains("unknown device `gpu:0`"), "{err}");
+}
+
+/// A build without the `cuda` feature refuses a GPU in one line saying how to get one, whether
+/// asked by flag or by `DISCO_DEVICE`, before any work.
+#[cfg(not(feature = "cuda"))]
+#[test]
+fn cuda_device_without_the_feature_says_how_to_rebuild() {
+    let rebuild =
+        "built without the `cuda` feature: rebuild with `cargo build --release --features cuda`";
+    let (ok, _, err) = disco(&["bench", "policy", "--device", "cuda:1"]);
+    assert!(!ok);
+    assert!(
+        err.starts_with("error: device `cuda:1`: this disco was "),
+        "{err}"
+    );
+    assert!(
+        err.contains(rebuild) && err.trim_end().lines().count() == 1,
+        "{err}"
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_disco"))
+        .args(["bench", "policy"])
+        .env("DISCO_DEVICE", "cuda")
+        .output()
+        .expect("disco runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && out.stdout.is_empty(), "{err}");
+    assert!(
+        err.contains("device `cuda:0`") && err.contains(rebuild),
+        "{err}"
+    );
+}
+
 /// `disco play` of 2 episodes into `out` (half held out, 1 goal example each), then `extra`.
 fn small_play<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
     let mut args = vec![
