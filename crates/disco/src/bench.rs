@@ -5,8 +5,12 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
+use disco_nn::burn::module::Module;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{rgb_to_unit, ImageEncoderConfig, LinearNormalizer, NoiseSchedule};
+use disco_nn::{
+    compute_device, compute_device_name, rgb_to_unit, ImageEncoderConfig, LinearNormalizer,
+    NoiseSchedule,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -63,6 +67,7 @@ pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
         bail!("--batch sizes must be at least 1");
     }
     println!("machine: {}", machine());
+    println!("device: {}", compute_device_name());
     println!(
         "build: {}",
         if cfg!(debug_assertions) {
@@ -106,6 +111,14 @@ pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
     Ok(())
 }
 
+/// Waits until `device` has run all the work queued on it (a no-op on the CPU, which runs each
+/// operation as it is called).
+fn sync(device: &Device) {
+    device
+        .sync()
+        .unwrap_or_else(|e| panic!("the device failed to run the timed work: {e}"));
+}
+
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
@@ -135,7 +148,7 @@ fn random_policy(config: &PolicyConfig) -> Result<DiffusionPolicy> {
         obs: unit(config.obs_dim()),
         action: unit(config.action_dim()),
     };
-    let unet = config.unet.init(&Device::flex());
+    let unet = config.unet.init(&compute_device());
     DiffusionPolicy::new(config.clone(), normalizers, unet, 0)
 }
 
@@ -172,7 +185,7 @@ struct TrainingUpdate {
 impl TrainingUpdate {
     fn new(config: &PolicyConfig, preset: Preset, batch: usize) -> Self {
         let train = preset.training();
-        let device = Device::flex().autodiff();
+        let device = compute_device().autodiff();
         let model = config.unet.init(&device);
         Self {
             optim: AdamW::new(train.optimizer.clone(), &model),
@@ -213,6 +226,8 @@ impl TrainingUpdate {
         let grads = loss.backward();
         self.model = self.optim.step(self.model.clone(), &grads, 1e-4);
         self.ema.step(&self.model);
+        // A GPU queues the update and returns; the timing is of the update done.
+        sync(&self.device);
     }
 }
 
@@ -245,6 +260,7 @@ pub fn run_image_encoder_bench(args: &ImageEncoderBenchArgs) -> Result<()> {
         bail!("--batch and --size must be at least 1");
     }
     println!("machine: {}", machine());
+    println!("device: {}", compute_device_name());
     println!(
         "build: {}",
         if cfg!(debug_assertions) {
@@ -267,7 +283,7 @@ pub fn run_image_encoder_bench(args: &ImageEncoderBenchArgs) -> Result<()> {
                 ms(t.0) / batch as f64
             );
         };
-        let device = Device::flex();
+        let device = compute_device();
         let encoder = config.init(&device);
         for &batch in &args.batch {
             let images = random_images(batch, side, &device);
@@ -279,11 +295,12 @@ pub fn run_image_encoder_bench(args: &ImageEncoderBenchArgs) -> Result<()> {
             row("forward", batch, t);
         }
         if args.train_batch > 0 {
-            let device = Device::flex().autodiff();
+            let device = compute_device().autodiff();
             let encoder = config.init(&device);
             let images = random_images(args.train_batch, side, &device);
             let t = time_median(args.repeats, || {
                 let _ = encoder.forward(images.clone()).sum().backward();
+                sync(&device);
             });
             row("forward + backward", args.train_batch, t);
         }
@@ -343,6 +360,7 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
             p.display().to_string()
         });
     println!("machine: {}", machine());
+    println!("device: {}", compute_device_name());
     println!(
         "policy: {source}, down_dims {:?}, DDIM-{}; task {}, early stop {}, horizon {}",
         policy.config().unet.down_dims,
@@ -476,6 +494,7 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
 
     let c = actor.policy.config().clone();
     println!("machine: {}", machine());
+    println!("device: {}", compute_device_name());
     println!(
         "policy: {} (step {}), down_dims {:?}, {} obs frames, DDIM-{}",
         args.policy.display(),
@@ -578,9 +597,10 @@ fn time_guidance(
     });
 
     // The forward half of `DynaGuide::score_and_gradient`: the chunk on the tape, through the
-    // action map and the model, then the score.
-    let tape = Device::flex().autodiff();
+    // action map and the model, then the score. The tape is the dynamics model's device, as
+    // the guide's (not necessarily the policy's).
     let dynamics = guide.dynamics();
+    let tape = dynamics.model().devices()[0].clone().autodiff();
     let (proprio, scene) = dynamics.state_tensors(&states.proprio, &states.scene, &tape)?;
     let alpha = guide.config().alpha;
     let dyn_forward = time_median(n, || {

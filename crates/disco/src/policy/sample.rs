@@ -4,10 +4,11 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
 use disco_nn::lora::{adapters, merge_adapters};
-use disco_nn::{ConditionalUnet1D, DdimScheduler};
+use disco_nn::{compute_device, ConditionalUnet1D, DdimScheduler};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
@@ -95,8 +96,9 @@ impl ActionChunks {
     }
 }
 
-/// A trained low-dim diffusion policy, ready to sample: EMA weights on the CPU (Flex) device
-/// without autodiff, its normalizers and a DDIM scheduler.
+/// A trained low-dim diffusion policy, ready to sample: EMA weights without autodiff (on the
+/// run's compute device, [`disco_nn::compute_device`], when loaded), its normalizers and a DDIM
+/// scheduler.
 #[derive(Debug)]
 pub struct DiffusionPolicy {
     config: PolicyConfig,
@@ -111,7 +113,8 @@ pub struct DiffusionPolicy {
 
 impl DiffusionPolicy {
     /// Loads the newest checkpoint of a run directory, or the checkpoint whose sidecar
-    /// (`checkpoints/step-N.json`) `path` names. The normalizers come from the checkpoint.
+    /// (`checkpoints/step-N.json`) `path` names, onto the run's compute device. The
+    /// normalizers come from the checkpoint.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let sidecar_file = checkpoint::resolve(path.as_ref())?;
         let Loaded {
@@ -120,7 +123,7 @@ impl DiffusionPolicy {
         } = checkpoint::read_policy(&sidecar_file)?;
         let invalid = |e: String| anyhow::anyhow!("{}: {e}", sidecar_file.display());
         sidecar.policy.validate().map_err(invalid)?;
-        let device = Device::flex();
+        let device = compute_device();
         let unet = checkpoint::network(
             &sidecar.policy,
             &policy_weights,
@@ -136,8 +139,8 @@ impl DiffusionPolicy {
     /// A policy from its parts (`step`: training updates behind `unet`'s weights), checked
     /// for agreement: the configuration must validate, the network must have adapters exactly
     /// when the configuration says so, and the normalizers must fit its observation and action
-    /// dimensions. The network computes on the CPU (Flex) device, with any adapters folded
-    /// into its kernels (the same outputs, at a plain network's cost).
+    /// dimensions. The network computes on the device it was built on, with any adapters
+    /// folded into its kernels (the same outputs, at a plain network's cost).
     pub fn new(
         config: PolicyConfig,
         normalizers: Normalizers,
@@ -155,6 +158,7 @@ impl DiffusionPolicy {
             );
         }
         let unet = merge_adapters(unet);
+        let device = unet.devices()[0].clone().inner();
         let n = &normalizers;
         if (n.obs.dim(), n.action.dim()) != (config.obs_dim(), config.action_dim()) {
             bail!(
@@ -170,7 +174,7 @@ impl DiffusionPolicy {
             config,
             normalizers,
             unet,
-            device: Device::flex(),
+            device,
             step,
             task: None,
         })

@@ -21,8 +21,8 @@ use disco_data::Dataset;
 use disco_nn::burn;
 use disco_nn::lora::{adapters, merge_adapters, set_adapters, with_adapters, Adapters};
 use disco_nn::{
-    ConditionalUnet1D, ConditionalUnet1DConfig, EmaModel, HostTensor, KeyNaming, NoiseSchedule,
-    TensorMap,
+    compute_device, ConditionalUnet1D, ConditionalUnet1DConfig, EmaModel, HostTensor, KeyNaming,
+    NoiseSchedule, TensorMap,
 };
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -169,7 +169,7 @@ impl Learner {
             &policy_weights,
             &sidecar.unet_prefix,
             sidecar.key_naming,
-            &Device::flex().autodiff(),
+            &compute_device().autodiff(),
         )
         .with_context(|| format!("starting from {}", init.display()))?;
         let model = match sidecar.policy.adapters.take() {
@@ -199,7 +199,7 @@ impl Learner {
                 sidecar.policy.adapters
             );
         }
-        let device = Device::flex().autodiff();
+        let device = compute_device().autodiff();
         let policy = &sidecar.policy;
         let model = checkpoint::network(
             policy,
@@ -372,7 +372,7 @@ impl Trainer {
         training::checkpoint::ensure_none(run_dir)?;
         let (data, normalizers) = TrainingData::new(dataset, &episodes, &policy, None)?;
         create_run_dir::<MetricsLine>(run_dir)?;
-        let device = Device::flex().autodiff();
+        let device = compute_device().autodiff();
         let model = init_seeded(&policy.unet, &device, train.seed);
         let learner = Learner::fresh(model, &train);
         Ok(Self::fresh(
