@@ -77,7 +77,12 @@ enum Command {
     },
     /// Roll out a trained policy, optionally steered by DynaGuide (--guide): one JSON per
     /// (task, early-stop rule, seed) cell.
-    Eval(disco::eval::EvalArgs),
+    Eval {
+        #[command(flatten)]
+        args: disco::eval::EvalArgs,
+        #[command(flatten)]
+        encoder: disco::eval::GuideEncoderArgs,
+    },
     /// Everything end to end: play data, base policy, dynamics model, teachers, students,
     /// evaluation and the report (default: the built-in quick configuration).
     Pipeline(disco::pipeline::PipelineArgs),
@@ -133,9 +138,15 @@ enum Command {
 enum TrainCommand {
     /// The low-dim diffusion policy (proprio + scene state -> 16-step action chunks).
     Policy(disco::policy::cli::TrainPolicyArgs),
-    /// DynaGuide's latent dynamics model h(s, a): the end-of-segment scene state from the
-    /// current state and an action chunk.
-    Dynamics(disco::dynamics::TrainDynamicsArgs),
+    /// DynaGuide's latent dynamics model h(s, a): the end-of-segment scene state (or, with
+    /// --modality image, the static camera's DINOv2 patch tokens) from the current ones and an
+    /// action chunk.
+    Dynamics {
+        #[command(flatten)]
+        args: disco::dynamics::TrainDynamicsArgs,
+        #[command(flatten)]
+        modality: disco::dynamics::ModalityArgs,
+    },
 }
 
 #[derive(Subcommand)]
@@ -244,9 +255,9 @@ fn run(cli: Cli) -> Result<()> {
             what: TrainCommand::Policy(args),
         } => disco::policy::cli::run_train_policy(args)?,
         Command::Train {
-            what: TrainCommand::Dynamics(args),
-        } => disco::dynamics::run_train_dynamics(args)?,
-        Command::Eval(args) => disco::eval::run_eval(&args)?,
+            what: TrainCommand::Dynamics { args, modality },
+        } => disco::dynamics::run_train_dynamics_with(args, &modality)?,
+        Command::Eval { args, encoder } => disco::eval::run_eval_with(&args, &encoder)?,
         Command::Pipeline(args) => {
             disco::pipeline::run_pipeline(&args)?;
         }

@@ -19,7 +19,7 @@ use anyhow::{bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
 
 pub use cell::{CellSpec, EvalCell, GuidanceRecord, CELL_FORMAT};
-pub use steering::{GuideArgs, SweepActor};
+pub use steering::{GuideArgs, GuideEncoderArgs, SweepActor};
 
 use crate::output::{git_revision, write_file_atomic};
 use crate::rollout::{
@@ -113,10 +113,21 @@ impl EvalArgs {
 /// Runs `disco eval`, guided when `--guide` is given. Everything is checked (checkpoints,
 /// shapes, goal examples, output paths) before the first rollout.
 pub fn run_eval(args: &EvalArgs) -> Result<()> {
+    run_eval_with(args, &GuideEncoderArgs::default())
+}
+
+/// [`run_eval`], an image-modality guide's DINOv2 weights taken from `encoder`.
+pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> {
     if args.episodes == 0 || args.parallel_envs == 0 || args.horizon == 0 {
         bail!("--episodes, --parallel-envs and --horizon must be at least 1");
     }
-    let mut actor = SweepActor::load(&args.policy, &args.guide, &args.task, args.executed_steps)?;
+    let mut actor = SweepActor::load_with(
+        &args.policy,
+        &args.guide,
+        &args.task,
+        args.executed_steps,
+        encoder.dinov2.as_deref(),
+    )?;
     let label = args.label.clone().unwrap_or_else(|| actor.default_label());
     let cells = args.cells();
     let paths = args.cell_paths(&cells)?;

@@ -70,6 +70,19 @@ impl Default for GuideArgs {
     }
 }
 
+/// Where an image-modality guide's frozen DINOv2 comes from, for `disco eval`.
+///
+/// It sits beside [`GuideArgs`] rather than in it because code elsewhere rebuilds guides from
+/// a field-by-field `GuideArgs` (noise matching's teacher); those guides, like any image guide
+/// run without `--dinov2`, load the weights file their dynamics checkpoint records.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct GuideEncoderArgs {
+    /// DINOv2 ViT-S/14 weights (a local safetensors file) for an image-modality `--guide`,
+    /// instead of the file its checkpoint records; they must be the same weights.
+    #[arg(long, requires = "guide")]
+    pub dinov2: Option<PathBuf>,
+}
+
 impl GuideArgs {
     /// The settings for `task`: its preset, overridden by the options given.
     pub fn config(&self, task: Task) -> DynaGuideConfig {
@@ -145,12 +158,23 @@ impl SweepActor {
     /// Loads the policy at `policy` (a run directory or a checkpoint sidecar) and, with
     /// `guide.guide`, the dynamics model and every task's goal targets, so a missing label or
     /// a shape mismatch fails before the first rollout. `executed_steps` overrides the actions
-    /// executed per chunk.
+    /// executed per chunk. An image guide's DINOv2 is the file its checkpoint records.
     pub fn load(
         policy: &Path,
         guide: &GuideArgs,
         tasks: &[Task],
         executed_steps: Option<usize>,
+    ) -> Result<Self> {
+        Self::load_with(policy, guide, tasks, executed_steps, None)
+    }
+
+    /// [`load`](Self::load), an image guide's DINOv2 from `dinov2` when given.
+    pub fn load_with(
+        policy: &Path,
+        guide: &GuideArgs,
+        tasks: &[Task],
+        executed_steps: Option<usize>,
+        dinov2: Option<&Path>,
     ) -> Result<Self> {
         let sidecar = checkpoint::resolve(policy)?;
         let policy = DiffusionPolicy::load(&sidecar)?;
@@ -161,7 +185,7 @@ impl SweepActor {
                 (Actor::Plain(Box::new(actor)), None)
             }
             Some(run) => {
-                let dynamics = TrainedDynamics::load(run)?;
+                let dynamics = TrainedDynamics::load_with(run, dinov2)?;
                 let mut plan = guidance_plan(guide, tasks, &dynamics)?;
                 let first = plan[0].clone();
                 let steer = DynaGuide::new(

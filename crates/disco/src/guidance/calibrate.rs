@@ -7,6 +7,7 @@
 //! models; [`calibrated_scale`] finds the scale that gives it at the task's reset states.
 
 use anyhow::{bail, Result};
+use disco_sim::render::{Camera, Renderer};
 use disco_sim::{rng_for, sample_reset, PlayTable, Task};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -23,14 +24,36 @@ pub struct ResetStates {
     /// `[B, proprio]` and `[B, scene]`: the newest frame of each history.
     pub proprio: Vec<f32>,
     pub scene: Vec<f32>,
+    /// The static camera's frames, `static_size²` RGB each, back to back (when sampled for an
+    /// image guide; empty otherwise).
+    pub static_rgb: Vec<u8>,
+    pub static_size: usize,
 }
 
 impl ResetStates {
     /// `batch` resets of `task` from the streams `(seed, 0..batch)`.
     pub fn sample(task: Task, seed: u64, batch: usize, n_obs_steps: usize) -> Self {
+        Self::sample_for(task, seed, batch, n_obs_steps, None)
+    }
+
+    /// [`sample`](Self::sample), also rendering each reset's static camera at side
+    /// `static_camera` when given (what an image guide observes).
+    pub fn sample_for(
+        task: Task,
+        seed: u64,
+        batch: usize,
+        n_obs_steps: usize,
+        static_camera: Option<usize>,
+    ) -> Self {
         let mut states = Self::default();
+        let mut renderer = Renderer::new();
         for i in 0..batch as u64 {
             let env = PlayTable::new(&sample_reset(Some(task), &mut rng_for(seed, i)));
+            if let Some(size) = static_camera {
+                let frame = renderer.render(&env, &Camera::static_calvin(size, size));
+                states.static_rgb.extend_from_slice(&frame.rgb);
+                states.static_size = size;
+            }
             let (proprio, scene) = (env.proprio().0, env.scene_obs().0);
             for _ in 0..n_obs_steps {
                 states.obs.extend_from_slice(&proprio);
@@ -40,6 +63,22 @@ impl ResetStates {
             states.scene.extend_from_slice(&scene);
         }
         states
+    }
+
+    /// Makes these the states of `guide`'s next sampling call: the scene states, or for an
+    /// image guide the static frames encoded by its DINOv2 (sampled with
+    /// [`sample_for`](Self::sample_for) at its image side).
+    pub fn set_on(&self, guide: &mut DynaGuide) -> Result<()> {
+        let Some(encoder) = guide.dynamics().encoder() else {
+            return guide.set_states(&self.proprio, &self.scene);
+        };
+        let size = self.static_size;
+        if self.static_rgb.is_empty() {
+            bail!("an image-modality guide needs the resets' static-camera frames");
+        }
+        let frames: Vec<&[u8]> = self.static_rgb.chunks_exact(size * size * 3).collect();
+        let patches = encoder.encode(&frames, size, size);
+        guide.set_image_states(&self.proprio, patches)
     }
 }
 
@@ -63,8 +102,9 @@ pub fn calibrated_scale(
         bail!("the target guidance RMS must be positive, got {target}");
     }
     let n_obs = policy.config().n_obs_steps;
-    let states = ResetStates::sample(task, 0, CALIBRATION_STATES, n_obs);
-    guide.set_states(&states.proprio, &states.scene)?;
+    let camera = guide.dynamics().encoder_record().map(|r| r.image_size);
+    let states = ResetStates::sample_for(task, 0, CALIBRATION_STATES, n_obs, camera);
+    states.set_on(guide)?;
     let mut scale = 1.0f32;
     for _ in 0..3 {
         guide.set_scale(scale);

@@ -4,8 +4,8 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{bail, Context, Result};
-use burn::tensor::{Device, Tensor};
-use disco_nn::{burn, Dinov2, Dinov2Config};
+use burn::tensor::Tensor;
+use disco_nn::{burn, compute_device, Dinov2, Dinov2Config};
 use serde::{Deserialize, Serialize};
 
 /// A 64-bit FNV-1a digest of `bytes`, as `fnv1a64:` and 16 hex digits.
@@ -67,7 +67,7 @@ impl PatchEncoder {
 
     /// [`load`](Self::load) for an encoder of shape `config` (tests use tiny ones).
     pub fn load_with(path: &Path, config: &Dinov2Config) -> Result<Self> {
-        let dinov2 = Dinov2::load_with(path, config, None, &Device::flex())?;
+        let dinov2 = Dinov2::load_with(path, config, None, &compute_device())?;
         let bytes =
             std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
         let weights = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
@@ -134,9 +134,9 @@ impl PatchEncoder {
         self.dinov2.config().width
     }
 
-    /// The final-normed patch tokens `[B, patches, width]` (on the CPU device, no autodiff) of
-    /// RGB `u8` images `height × width × 3`, preprocessed as the reference (resize to the
-    /// encoder's input side, ImageNet normalisation): one batched forward pass.
+    /// The final-normed patch tokens `[B, patches, width]` (on the run's compute device, no
+    /// autodiff) of RGB `u8` images `height × width × 3`, preprocessed as the reference (resize
+    /// to the encoder's input side, ImageNet normalisation): one batched forward pass.
     pub fn encode(&self, images: &[&[u8]], height: usize, width: usize) -> Tensor<3> {
         self.images_encoded
             .fetch_add(images.len() as u64, Ordering::Relaxed);
