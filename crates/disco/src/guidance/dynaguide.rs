@@ -6,6 +6,7 @@ use disco_nn::{burn, DropoutMasks, DynamicsObservation, LinearNormalizer, Modali
 use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
+use super::score::score;
 use super::targets::GoalTargets;
 use crate::dynamics::{ActionMap, TrainedDynamics};
 use crate::policy::Guidance;
@@ -27,6 +28,9 @@ pub struct DynaGuide {
     dynamics: TrainedDynamics,
     map: ActionMap,
     targets: GoalTargets,
+    /// `targets` on `tape`, made once per (re)target rather than at every denoising step (an
+    /// image model's are 20 × 98,304 values).
+    target_tensors: (Tensor<2>, Option<Tensor<2>>),
     config: DynaGuideConfig,
     tape: Device,
     states: Option<States>,
@@ -81,12 +85,14 @@ impl DynaGuide {
     ) -> Result<Self> {
         let map = dynamics.action_map(policy_action)?;
         check(&dynamics, &targets, &config)?;
+        let tape = Device::flex().autodiff();
         Ok(Self {
             dynamics,
             map,
+            target_tensors: targets.tensors(&tape),
             targets,
             config,
-            tape: Device::flex().autodiff(),
+            tape,
             states: None,
             stats: GuidanceStats::default(),
         })
@@ -95,6 +101,7 @@ impl DynaGuide {
     /// New targets and settings (e.g. for the next task of a sweep), same model.
     pub fn retarget(&mut self, targets: GoalTargets, config: DynaGuideConfig) -> Result<()> {
         check(&self.dynamics, &targets, &config)?;
+        self.target_tensors = targets.tensors(&self.tape);
         self.targets = targets;
         self.config = config;
         Ok(())
@@ -203,7 +210,8 @@ impl DynaGuide {
             self.map.apply(chunk.clone()),
             &mut DropoutMasks::none(),
         ));
-        let g = self.targets.score_tensor(z_hat, self.config.alpha);
+        let (positives, negatives) = self.target_tensors.clone();
+        let g = score(z_hat, positives, negatives, self.config.alpha);
         let values = g
             .clone()
             .into_data()

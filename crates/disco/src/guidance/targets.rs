@@ -137,18 +137,24 @@ impl GoalTargets {
         &self.negatives
     }
 
-    /// [`score`] of `z_hat` (`[B, dim]`) against these targets, on `z_hat`'s device (so the
-    /// result is on the tape when `z_hat` is).
-    pub fn score_tensor(&self, z_hat: Tensor<2>, alpha: f32) -> Tensor<1> {
-        let device = z_hat.device();
+    /// The positive targets `[N, dim]` and the negative ones `[K, dim]` (none without
+    /// negatives) as tensors on `device`.
+    pub fn tensors(&self, device: &Device) -> (Tensor<2>, Option<Tensor<2>>) {
         let rows = |v: &[f32]| {
             Tensor::<2>::from_data(
                 TensorData::new(v.to_vec(), [v.len() / self.dim, self.dim]),
-                &device,
+                device,
             )
         };
         let negatives = (!self.negatives.is_empty()).then(|| rows(&self.negatives));
-        score(z_hat, rows(&self.positives), negatives, alpha)
+        (rows(&self.positives), negatives)
+    }
+
+    /// [`score`] of `z_hat` (`[B, dim]`) against these targets, on `z_hat`'s device (so the
+    /// result is on the tape when `z_hat` is).
+    pub fn score_tensor(&self, z_hat: Tensor<2>, alpha: f32) -> Tensor<1> {
+        let (positives, negatives) = self.tensors(&z_hat.device());
+        score(z_hat, positives, negatives, alpha)
     }
 
     /// `G` of host predictions `z_hat` (`[B, dim]` row-major), one value per row.
