@@ -1,6 +1,8 @@
 //! `disco bench`: timings that name their configuration, batch and machine, so figures in
 //! `results/` can be reproduced and compared across machines.
 
+mod visual;
+
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -25,6 +27,8 @@ use crate::guidance::{
 };
 use crate::policy::{epsilon_mse, AdamW, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
+
+pub use visual::{run_visual_bench, VisualBenchArgs};
 
 /// Arguments of `disco bench policy`.
 #[derive(Clone, Debug, clap::Args)]

@@ -161,6 +161,10 @@ enum BenchCommand {
     /// The policy's image encoder (ResNet18 + SpatialSoftmax): ms per image for 84 and 200 px
     /// at batch 1 and 50, and forward + backward at the training batch.
     ImageEncoder(disco::bench::ImageEncoderBenchArgs),
+    /// DynaGuide on the static camera: rendering, the DINOv2 encoding (once per call) and the
+    /// guided chunk with a patch-token dynamics model at batch 1 and 8, M = 1 and 4; rollout
+    /// throughput with rendering on and off.
+    Visual(disco::bench::VisualBenchArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -297,6 +301,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench {
             what: BenchCommand::ImageEncoder(args),
         } => disco::bench::run_image_encoder_bench(&args)?,
+        Command::Bench {
+            what: BenchCommand::Visual(args),
+        } => disco::bench::run_visual_bench(&args)?,
         Command::Render {
             reset_seed,
             task,

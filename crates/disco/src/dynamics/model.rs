@@ -101,6 +101,29 @@ impl TrainedDynamics {
         })
     }
 
+    /// A freshly initialised model of `config` (seed 0) with `normalizers` and, for an image
+    /// model, `encoder`: for timings, whose cost does not depend on the weights.
+    pub fn untrained(
+        config: &DynamicsModelConfig,
+        normalizers: DynamicsNormalizers,
+        encoder: Option<(PatchEncoder, EncoderRecord)>,
+    ) -> Result<Self> {
+        config.validate().map_err(anyhow::Error::msg)?;
+        let image = matches!(config.tokens.modality, Modality::Image { .. });
+        if image != encoder.is_some() || image == normalizers.scene.is_some() {
+            bail!("an image model needs an encoder and no scene normalizer, a state model the reverse");
+        }
+        let device = Device::flex();
+        Ok(Self {
+            model: config.init(&device, 0),
+            normalizers,
+            step: 0,
+            checkpoint: PathBuf::from("(untrained)"),
+            device,
+            encoder,
+        })
+    }
+
     /// An image model's frozen encoder (None for a state model).
     pub fn encoder(&self) -> Option<&PatchEncoder> {
         self.encoder.as_ref().map(|(e, _)| e)
