@@ -1,6 +1,7 @@
-//! The dynamics model's training loop: MSE on the predicted end-of-segment scene, Adam at a
-//! constant rate, the reference's noise augmentation, dropout, periodic checkpoints with a
-//! held-out evaluation, and exact resumption.
+//! The dynamics model's training loop: MSE on the predicted end-of-segment observation (the
+//! normalised scene, or the cached DINOv2 patch tokens of an image model), Adam at a constant
+//! rate, the reference's noise augmentation, dropout, periodic checkpoints with a held-out
+//! evaluation, and exact resumption.
 //!
 //! Update `s` is a pure function of the run's seed and `s`: its samples come from the epoch
 //! order, its noise augmentation from the stream `(seed, Noise, s)`, its dropout masks from
@@ -364,13 +365,16 @@ impl Trainable for DynamicsTrainer {
 
     /// The end-state MSE of the current weights on update `s`'s batch (on the autodiff tape,
     /// with dropout and noise augmentation).
+    ///
+    /// # Panics
+    /// If the token cache can no longer be read (the trait's loss cannot fail; the cache was
+    /// checked when it was opened).
     fn loss(&mut self, s: u64, buffers: &mut StepBuffers) -> Tensor<1> {
         let layout = &self.model_config.tokens;
         let (b, h, a) = (self.train.batch_size, layout.horizon, layout.action_dim);
         let (p, o) = (layout.proprio_dim, layout.prediction_dim());
         self.order.batch(s, b, &mut buffers.ids);
         if let Err(e) = self.data.fill(&buffers.ids, &mut buffers.batch) {
-            // The trait's loss cannot fail; the cache was checked when opened.
             panic!("{e:#}");
         }
         let noise_prob = self.train.noise.prob_at(s, self.train.steps);
