@@ -238,17 +238,8 @@ impl KeyedModule for Adapters {
 /// `module`'s adapters (the same parameters: their gradients are the network's), in key order.
 pub fn adapters<M: KeyedModule + Clone>(module: &M) -> Adapters {
     struct Collect(Adapters);
-    impl KeyMapper for Collect {
-        fn map<const D: usize>(
-            &mut self,
-            _: &str,
-            _: Layout,
-            p: Param<Tensor<D>>,
-        ) -> Param<Tensor<D>> {
-            p
-        }
-
-        fn map_conv(&mut self, key: &str, conv: ChannelsLastConv1d) -> ChannelsLastConv1d {
+    impl ConvWalk for Collect {
+        fn conv(&mut self, key: &str, conv: ChannelsLastConv1d) -> ChannelsLastConv1d {
             if let Some(adapter) = &conv.adapter {
                 self.0.deltas.push(adapter.clone());
                 self.0.keys.push(key.to_string());
@@ -256,12 +247,12 @@ pub fn adapters<M: KeyedModule + Clone>(module: &M) -> Adapters {
             conv
         }
     }
-    let mut collect = Collect(Adapters {
+    let mut walk = ConvsOnly(Collect(Adapters {
         deltas: Vec::new(),
         keys: Vec::new(),
-    });
-    let _ = module.clone().map_keys("", &mut collect);
-    collect.0
+    }));
+    let _ = module.clone().map_keys("", &mut walk);
+    walk.0 .0
 }
 
 /// `module` with its adapters replaced by `adapters` (from [`adapters`] of a network of the
@@ -271,17 +262,8 @@ pub fn adapters<M: KeyedModule + Clone>(module: &M) -> Adapters {
 /// If `adapters` are not those of `module`'s convolutions, key for key.
 pub fn set_adapters<M: KeyedModule>(module: M, adapters: Adapters) -> M {
     struct Replace(std::iter::Zip<std::vec::IntoIter<LoraDelta>, std::vec::IntoIter<String>>);
-    impl KeyMapper for Replace {
-        fn map<const D: usize>(
-            &mut self,
-            _: &str,
-            _: Layout,
-            p: Param<Tensor<D>>,
-        ) -> Param<Tensor<D>> {
-            p
-        }
-
-        fn map_conv(&mut self, key: &str, mut conv: ChannelsLastConv1d) -> ChannelsLastConv1d {
+    impl ConvWalk for Replace {
+        fn conv(&mut self, key: &str, mut conv: ChannelsLastConv1d) -> ChannelsLastConv1d {
             if conv.adapter.is_some() {
                 let (delta, expected) = self.0.next().expect("set_adapters: too few adapters");
                 assert_eq!(expected, key, "set_adapters: adapters of another network");
@@ -290,10 +272,10 @@ pub fn set_adapters<M: KeyedModule>(module: M, adapters: Adapters) -> M {
             conv
         }
     }
-    let mut replace = Replace(adapters.deltas.into_iter().zip(adapters.keys));
+    let mut replace = ConvsOnly(Replace(adapters.deltas.into_iter().zip(adapters.keys)));
     let module = module.map_keys("", &mut replace);
     assert!(
-        replace.0.next().is_none(),
+        replace.0 .0.next().is_none(),
         "set_adapters: more adapters than adapted convolutions"
     );
     module
@@ -303,17 +285,8 @@ pub fn set_adapters<M: KeyedModule>(module: M, adapters: Adapters) -> M {
 /// the function the adapted network computes, at the plain network's cost and with its keys.
 pub fn merge_adapters<M: KeyedModule>(module: M) -> M {
     struct Merge;
-    impl KeyMapper for Merge {
-        fn map<const D: usize>(
-            &mut self,
-            _: &str,
-            _: Layout,
-            p: Param<Tensor<D>>,
-        ) -> Param<Tensor<D>> {
-            p
-        }
-
-        fn map_conv(&mut self, _: &str, mut conv: ChannelsLastConv1d) -> ChannelsLastConv1d {
+    impl ConvWalk for Merge {
+        fn conv(&mut self, _: &str, mut conv: ChannelsLastConv1d) -> ChannelsLastConv1d {
             if let Some(adapter) = conv.adapter.take() {
                 conv.weight = conv
                     .weight
@@ -322,7 +295,26 @@ pub fn merge_adapters<M: KeyedModule>(module: M) -> M {
             conv
         }
     }
-    module.map_keys("", &mut Merge)
+    module.map_keys("", &mut ConvsOnly(Merge))
+}
+
+/// A walk over a network's convolutions alone, the shape of [`adapters`], [`set_adapters`] and
+/// [`merge_adapters`]: [`ConvsOnly`] passes every other parameter through unchanged.
+trait ConvWalk {
+    fn conv(&mut self, key: &str, conv: ChannelsLastConv1d) -> ChannelsLastConv1d;
+}
+
+/// The [`KeyMapper`] of a [`ConvWalk`].
+struct ConvsOnly<W>(W);
+
+impl<W: ConvWalk> KeyMapper for ConvsOnly<W> {
+    fn map<const D: usize>(&mut self, _: &str, _: Layout, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        p
+    }
+
+    fn map_conv(&mut self, key: &str, conv: ChannelsLastConv1d) -> ChannelsLastConv1d {
+        self.0.conv(key, conv)
+    }
 }
 
 #[cfg(test)]
