@@ -7,7 +7,6 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
-use disco_nn::burn::module::Module;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::{
     compute_device, compute_device_name, rgb_to_unit, ImageEncoderConfig, LinearNormalizer,
@@ -602,13 +601,13 @@ fn time_guidance(
 
     // The forward half of `DynaGuide::score_and_gradient`: the chunk on the tape, through the
     // action map and the model, then the score. The tape is the dynamics model's device, as
-    // the guide's (not necessarily the policy's).
+    // the guide's.
     let dynamics = guide.dynamics();
-    let tape = dynamics.model().devices()[0].clone().autodiff();
+    let tape = dynamics.device().clone().autodiff();
     let (proprio, scene) = dynamics.state_tensors(&states.proprio, &states.scene, &tape)?;
     let alpha = guide.config().alpha;
     let dyn_forward = time_median(n, || {
-        let chunk = Tensor::<3>::from_data(x.clone().into_data(), &tape).require_grad();
+        let chunk = x.clone().to_device(&tape).autodiff().require_grad();
         let z_hat = dynamics.model().forward(
             scene.clone(),
             proprio.clone(),

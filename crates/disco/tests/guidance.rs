@@ -12,8 +12,9 @@ use disco::guidance::{
 use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::{DiffusionPolicy, Guidance, PolicyConfig, TrainConfig, Trainer};
 use disco_data::Dataset;
+use disco_nn::burn::module::Module;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{ConditionalUnet1DConfig, DynamicsModelConfig};
+use disco_nn::{compute_device, ConditionalUnet1DConfig, DynamicsModelConfig};
 use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task, PROPRIO_DIM, SCENE_DIM};
 use rand::{Rng, SeedableRng};
@@ -329,6 +330,35 @@ fn gradient_matches_central_finite_differences() {
     for (s, g) in scaled.iter().zip(&grad) {
         assert!((s - 1.5 * g).abs() <= 1e-6 * (1.0 + g.abs()));
     }
+}
+
+/// The dynamics model computes where the run does: its weights on the compute device (Flex
+/// here, where nothing selects another) without autodiff, and the gradient comes back on the
+/// sample's device, off the tape.
+#[test]
+fn the_dynamics_model_and_its_gradient_are_on_the_compute_device() {
+    let f = fixture();
+    let (policy, mut guide) = guide_for(&f, DynaGuideConfig::default());
+    let device = compute_device();
+    let dynamics = guide.dynamics();
+    assert_eq!(dynamics.device(), &device);
+    assert!(!dynamics.device().is_autodiff());
+    assert_eq!(dynamics.model().devices(), vec![device.clone()]);
+    assert_eq!(
+        policy.device(),
+        &device,
+        "the policy's chunks meet the model there"
+    );
+    let frames = [12, 25];
+    guide
+        .set_states(
+            &rows(&f.data, "observation.state", &frames),
+            &rows(&f.data, "observation.environment_state", &frames),
+        )
+        .unwrap();
+    let grad = guide.gradient(&chunk_tensor(&random_chunks(2, 5), 2), 90);
+    assert_eq!(grad.device(), device);
+    assert!(!grad.is_autodiff());
 }
 
 #[test]

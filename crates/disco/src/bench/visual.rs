@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
-use super::{batch_rngs, machine, ms, random_policy, time_median};
+use super::{batch_rngs, machine, ms, random_policy, sync, time_median};
 use crate::dynamics::{preset_model, DynamicsNormalizers, TrainedDynamics};
 use crate::guidance::{DynaGuide, DynaGuideConfig, GoalTargets, ResetStates};
 use crate::policy::{DiffusionPolicy, Preset};
@@ -93,6 +93,7 @@ impl TempWeights {
             "disco-bench-dinov2-{}.safetensors",
             std::process::id()
         ));
+        // On the host on purpose: the weights only go to the file.
         Dinov2Config::vit_small()
             .init(&Device::flex(), 0)
             .to_tensors(Dinov2Naming::TorchHub)
@@ -192,8 +193,10 @@ fn time_batch(
     let frames: Vec<&[u8]> = rgb.chunks_exact(size * size * 3).collect();
     let mut patches = None;
     let encode = time_median(n, || {
+        // The tokens stay on the compute device, where the guide takes them.
         let tokens = encoder.encode(&frames, size, size);
-        patches = Some(Tensor::<3>::from_data(tokens.into_data(), &Device::flex()));
+        sync(&tokens.device());
+        patches = Some(tokens);
     });
     let patches = patches.expect("encoded");
 

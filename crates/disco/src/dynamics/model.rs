@@ -6,19 +6,21 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
-use disco_nn::{DynamicsModel, DynamicsModelConfig, LinearNormalizer, Modality};
+use disco_nn::{compute_device, DynamicsModel, DynamicsModelConfig, LinearNormalizer, Modality};
 
 use super::checkpoint::{DynamicsSidecar, MODEL_PREFIX};
 use super::data::DynamicsNormalizers;
 use crate::training::checkpoint::{read_weights, resolve};
 use crate::visual::{EncoderRecord, PatchEncoder};
 
-/// A dynamics checkpoint loaded for inference: the weights on the CPU (Flex) device without
-/// autodiff, the normalizers stored with them, and for an image model its frozen DINOv2.
+/// A dynamics checkpoint loaded for inference: the weights on the run's compute device
+/// ([`disco_nn::compute_device`]) without autodiff, the normalizers stored with them, and for
+/// an image model its frozen DINOv2.
 ///
 /// For guidance, give [`DynamicsModel::predict`] (via [`model`](Self::model)) the noisy chunk
-/// on an autodiff device with `require_grad`: the weights act as constants, no dropout is
-/// applied, and the chunk's gradient comes back from `backward()`.
+/// on that device with autodiff (`device().clone().autodiff()`) and `require_grad`: the weights
+/// act as constants, no dropout is applied, and the chunk's gradient comes back from
+/// `backward()`.
 #[derive(Debug)]
 pub struct TrainedDynamics {
     model: DynamicsModel,
@@ -88,7 +90,7 @@ impl TrainedDynamics {
                 sidecar_file.display()
             ),
         };
-        let device = Device::flex();
+        let device = compute_device();
         let model = DynamicsModel::from_tensors(&sidecar.model, &weights, MODEL_PREFIX, &device)
             .with_context(|| format!("loading {}", sidecar_file.display()))?;
         Ok(Self {
@@ -113,7 +115,7 @@ impl TrainedDynamics {
         if image != encoder.is_some() || image == normalizers.scene.is_some() {
             bail!("an image model needs an encoder and no scene normalizer, a state model the reverse");
         }
-        let device = Device::flex();
+        let device = compute_device();
         Ok(Self {
             model: config.init(&device, 0),
             normalizers,
@@ -156,7 +158,7 @@ impl TrainedDynamics {
         &self.checkpoint
     }
 
-    /// The device the weights live on (Flex, no autodiff).
+    /// The device the weights live on: the run's compute device, without autodiff.
     pub fn device(&self) -> &Device {
         &self.device
     }

@@ -7,8 +7,8 @@
 //! order, its noise augmentation from the stream `(seed, Noise, s)`, its dropout masks from
 //! `(seed, Dropout, s)`; the initial weights from the seed. The checkpoint holds the weights,
 //! the Adam moments and the step, so a resumed run repeats what the uninterrupted run did (up
-//! to the CPU kernels' own determinism). The noise probability ramps over the run's total
-//! length, so extending a run on resume stretches the ramp.
+//! to the compute device's kernels' own determinism). The noise probability ramps over the
+//! run's total length, so extending a run on resume stretches the ramp.
 //!
 //! The loop, the metrics log, the checkpoint files and the stop on a NaN or infinite loss
 //! ([`TrainError::NonFiniteLoss`](crate::training::TrainError::NonFiniteLoss)) are the
@@ -23,7 +23,8 @@ use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::Dataset;
 use disco_nn::burn;
 use disco_nn::{
-    DropoutMasks, DynamicsModel, DynamicsModelConfig, Modality, NoiseSchedule, TensorMap,
+    compute_device, DropoutMasks, DynamicsModel, DynamicsModelConfig, Modality, NoiseSchedule,
+    TensorMap,
 };
 use rand::Rng;
 use rand_distr::{Distribution, Geometric, StandardNormal};
@@ -158,7 +159,7 @@ impl DynamicsTrainer {
         let normalizers = DynamicsNormalizers::fit(dataset, &split.train, modality)?;
         let (data, heldout) = load_data(dataset, &split, &normalizers, &model_config, cache)?;
         create_run_dir::<DynamicsMetricsLine>(run_dir)?;
-        let device = Device::flex().autodiff();
+        let device = compute_device().autodiff();
         let model = model_config.init(&device, train.seed);
         Ok(Self {
             order: EpochOrder::new(train.seed, data.len()),
@@ -225,7 +226,7 @@ impl DynamicsTrainer {
         };
         let (data, heldout) = load_data(dataset, &split, &normalizers, &model_config, cache)?;
         let context = || format!("resuming from {}", sidecar_file.display());
-        let device = Device::flex().autodiff();
+        let device = compute_device().autodiff();
         let model = DynamicsModel::from_tensors(&model_config, &weights, MODEL_PREFIX, &device)
             .with_context(context)?;
         let moments = TensorMap::read(sidecar_file.with_file_name(&training.optimizer))?;
@@ -324,6 +325,8 @@ impl DynamicsTrainer {
             self.model_config.tokens.horizon,
             self.model_config.tokens.action_dim,
         );
+        // On the host on purpose: the noisy chunks replace rows of the host batch, which
+        // `loss` then uploads once with the rest of it.
         let host = Device::flex();
         let shape = [rows.len(), h, a];
         let noisy: Vec<f32> = self

@@ -85,7 +85,8 @@ impl DynaGuide {
     ) -> Result<Self> {
         let map = dynamics.action_map(policy_action)?;
         check(&dynamics, &targets, &config)?;
-        let tape = Device::flex().autodiff();
+        // The model's own device (the run's compute device) with autodiff.
+        let tape = dynamics.device().clone().autodiff();
         Ok(Self {
             dynamics,
             map,
@@ -165,7 +166,7 @@ impl DynaGuide {
                 expected[1]
             );
         }
-        let patches = Tensor::from_data(patches.into_data(), &self.tape);
+        let patches = patches.to_device(&self.tape).autodiff();
         self.set_observation(proprio, DynamicsObservation::Patches(patches))
     }
 
@@ -202,7 +203,13 @@ impl DynaGuide {
             "DynaGuide: states for {} environments, chunks for {b}",
             states.proprio.dims()[0]
         );
-        let chunk = Tensor::<3>::from_data(sample.clone().into_data(), &self.tape).require_grad();
+        // A fresh leaf on the tape (a no-op move when the policy shares the model's device).
+        let chunk = sample
+            .clone()
+            .without_autodiff()
+            .to_device(&self.tape)
+            .autodiff()
+            .require_grad();
         let model = self.dynamics.model();
         let z_hat = model.decode(model.encode(
             states.tokens.clone(),
@@ -221,10 +228,7 @@ impl DynaGuide {
         let grad = chunk
             .grad(&grads)
             .expect("the chunk is on the tape with require_grad");
-        (
-            values,
-            Tensor::from_data(grad.into_data(), &sample.device()),
-        )
+        (values, grad.to_device(&sample.device()))
     }
 }
 

@@ -168,6 +168,7 @@ impl GoalTargets {
             z_hat.len(),
             self.dim
         );
+        // On the host on purpose: host predictions in, host scores out.
         let z = Tensor::<2>::from_data(
             TensorData::new(z_hat.to_vec(), [z_hat.len() / self.dim, self.dim]),
             &Device::flex(),
