@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The CUDA build's check (issue 9), for a machine with an NVIDIA GPU: the policy benchmark on
 # the CPU and on the GPU with the same cells, then a short policy training and an evaluation on
-# the GPU end to end. Everything it measures goes to stdout as markdown. Sized for about 5
-# minutes on an H100 after the build (not yet timed on one).
+# the GPU end to end, a short dynamics-model training on the GPU and DynaGuide's guided chunk
+# (the guidance gradient) timed on both devices. Everything it measures goes to stdout as
+# markdown. Sized for about 5 minutes on an H100 after the build (not yet timed on one).
 #
 # Usage: scripts/cuda_check.sh [DISCO]
 #   DISCO: a `disco` built with `--features cuda` (default: build target/release/disco here,
@@ -67,3 +68,19 @@ timed "$disco" --device "$gpu" eval --policy "$work/policy" --task drawer_open -
   --episodes 16 --horizon 200 --parallel-envs 16 --out "$work/eval"
 "$disco" report "$work/eval" --out "$work/report" >/dev/null
 cat "$work/report/report.md"
+
+section "disco --device $gpu train dynamics (cpu preset, 300 updates of 64)"
+timed "$disco" --device "$gpu" train dynamics --data "$work/play" --out "$work/dynamics" \
+  --steps 300
+echo
+echo "metrics (every logged line):"
+cat "$work/dynamics/metrics.jsonl"
+
+# The same guided chunks on both devices (the policy and the dynamics model trained above):
+# the U-Net, the dynamics model's forward and its backward to the chunk per denoising call.
+for device in cpu "$gpu"; do
+  section "disco --device $device bench guidance (door_left, batch 1 and 50, M = 1 and 4)"
+  timed "$disco" --device "$device" bench guidance --policy "$work/policy" \
+    --guide "$work/dynamics" --examples "$work/play" --task door_left --batch 1,50 \
+    --repeats 1,4 --timing-repeats 3
+done
