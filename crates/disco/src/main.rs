@@ -136,7 +136,8 @@ enum Command {
 
 #[derive(Subcommand)]
 enum TrainCommand {
-    /// The low-dim diffusion policy (proprio + scene state -> 16-step action chunks).
+    /// The diffusion policy: proprio + scene state (or, with --modality image, camera images
+    /// beside the proprio state) -> 16-step action chunks.
     Policy(disco::policy::cli::TrainPolicyArgs),
     /// DynaGuide's latent dynamics model h(s, a): the end-of-segment scene state (or, with
     /// --modality image, the static camera's DINOv2 patch tokens) from the current ones and an

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use disco::play_data::{state_spec, SPLIT_FILE};
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
-    run_distill, run_train_policy, DistillArgs, ScheduleArgs, TrainPolicyArgs,
+    run_distill, run_train_policy, DistillArgs, ModalityChoice, ScheduleArgs, TrainPolicyArgs,
 };
 use disco::policy::{
     ActionChunks, DiffusionPolicy, Guidance, MetricsLine, PolicyConfig, Preset, ResumeOptions,
@@ -411,6 +411,8 @@ fn cli_trains_on_the_train_split_and_resumes() {
         out: run.clone(),
         preset: Preset::Cpu,
         n_obs_steps: 2,
+        modality: ModalityChoice::State,
+        cameras: Vec::new(),
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),
@@ -472,6 +474,8 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
         out: base.clone(),
         preset: Preset::Cpu,
         n_obs_steps: 3,
+        modality: ModalityChoice::State,
+        cameras: Vec::new(),
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(2),

@@ -39,7 +39,8 @@ use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
 use crate::play_data::{write_play_dataset, PlayArgs};
 use crate::policy::cli::{
-    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, TrainPolicyArgs,
+    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ModalityChoice,
+    TrainPolicyArgs,
 };
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
@@ -274,6 +275,8 @@ fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
         out: run,
         preset: stage.preset,
         n_obs_steps: stage.n_obs_steps,
+        modality: ModalityChoice::State,
+        cameras: Vec::new(),
         resume,
         schedule: schedule(
             resume,

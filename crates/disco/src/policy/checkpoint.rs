@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{PolicyConfig, TrainConfig};
 use super::data::Normalizers;
+use super::obs_encoder::{ObsEncoder, OBS_ENCODER_PREFIX};
 use crate::training::checkpoint::{read_weights, CheckpointSidecar};
 
 // Listed and resolved as every pipeline's; `disco eval` names them from here.
@@ -33,6 +34,9 @@ pub const SIDECAR_FORMAT: &str = "disco-policy/1";
 pub const UNET_PREFIX: &str = "model.";
 /// Prefix of the optimiser moments in the training file.
 pub const OPTIMIZER_PREFIX: &str = "optimizer.";
+/// Prefix of an image policy's encoder moments in the training file (keys as its weights',
+/// `obs_encoder.<camera>.…`, after `exp_avg.` / `exp_avg_sq.`).
+pub const ENCODER_OPTIMIZER_PREFIX: &str = "optimizer.obs_encoder.";
 
 /// The JSON half of a checkpoint.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -151,4 +155,19 @@ pub(crate) fn network(
         None => unet,
     };
     load_keyed(unet, tensors, prefix, naming)
+}
+
+/// An image policy's camera encoders with the weights in `tensors` (under
+/// `obs_encoder.<camera>.`, strictly), on `device`; none for a state policy.
+pub(crate) fn obs_encoder(
+    policy: &PolicyConfig,
+    tensors: &TensorMap,
+    device: &Device,
+) -> Result<Option<ObsEncoder>, WeightsError> {
+    let cameras = policy.modality.cameras();
+    if cameras.is_empty() {
+        return Ok(None);
+    }
+    let encoder = ObsEncoder::init(cameras, device);
+    load_keyed(encoder, tensors, OBS_ENCODER_PREFIX, KeyNaming::Original).map(Some)
 }

@@ -3,13 +3,14 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use disco_data::Dataset;
+use disco_data::{Dataset, OBS_STATE};
 use disco_nn::lora::LoraConfig;
+use disco_nn::ImageEncoderConfig;
 
 use super::data::feature_rows;
 use super::{
-    checkpoint, feature_dim, read_train_episodes, Preset, TaskCondition, TaskConditionKind,
-    TrainConfig, Trainer, ACTION_FEATURE, OBS_FEATURES,
+    checkpoint, feature_dim, read_train_episodes, Modality, PolicyCamera, Preset, TaskCondition,
+    TaskConditionKind, TrainConfig, Trainer, ACTION_FEATURE, OBS_FEATURES,
 };
 pub use crate::training::ScheduleArgs;
 use crate::training::ScheduleFields;
@@ -42,6 +43,14 @@ pub struct TrainPolicyArgs {
     /// starts at the oldest, so To − 1 + 8 executed actions must fit its 16 slots.
     #[arg(long, default_value_t = 2, conflicts_with = "resume")]
     pub n_obs_steps: usize,
+    /// What the policy observes: the state (proprio + scene), or camera images (each through
+    /// its own ResNet18 encoder, trained with the U-Net) beside the proprio state.
+    #[arg(long, value_enum, default_value_t = ModalityChoice::State, conflicts_with = "resume")]
+    pub modality: ModalityChoice,
+    /// The cameras of `--modality image`, comma-separated (static, gripper), each at the size
+    /// the dataset stores it (default: static).
+    #[arg(long, value_delimiter = ',', conflicts_with = "resume")]
+    pub cameras: Vec<String>,
     /// Continue the run in --out from its newest checkpoint, with its settings.
     #[arg(long)]
     pub resume: bool,
@@ -49,15 +58,67 @@ pub struct TrainPolicyArgs {
     pub schedule: ScheduleArgs,
 }
 
-/// A fresh policy of `preset` for `dataset`'s layout, conditioned on `n_obs_steps` frames.
+/// What a policy trained by `disco train policy` observes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModalityChoice {
+    /// The proprio and scene state (the reference's lowdim policy).
+    #[default]
+    State,
+    /// Camera images beside the proprio state (the reference's hybrid image policy).
+    Image,
+}
+
+/// The cameras a fresh image policy sees when `--cameras` names none.
+pub const DEFAULT_POLICY_CAMERAS: [&str; 1] = ["static"];
+
+/// The image modality for `cameras` of `dataset`: each camera's encoder at the size the
+/// dataset stores its frames. Fails naming the dataset and the feature for a camera it lacks.
+pub fn image_modality<S: AsRef<str>>(dataset: &Dataset, cameras: &[S]) -> Result<Modality> {
+    let cameras = cameras
+        .iter()
+        .map(|name| {
+            let name = name.as_ref();
+            let feature = format!("observation.images.{name}");
+            let size = dataset
+                .spec()
+                .feature(&feature)
+                .and_then(|f| f.image_size())
+                .with_context(|| {
+                    format!(
+                        "{}: no image feature `{feature}` for camera {name:?} (record it with `disco play --camera {name}`)",
+                        dataset.root().display()
+                    )
+                })?;
+            Ok(PolicyCamera {
+                name: name.to_string(),
+                feature,
+                encoder: ImageEncoderConfig::new(size.height, size.width),
+            })
+        })
+        .collect::<Result<_>>()?;
+    Ok(Modality::Image { cameras })
+}
+
+/// A fresh policy of `preset` for `dataset`'s layout, conditioned on `n_obs_steps` frames of
+/// `modality` (an image policy sees the proprio state beside its cameras).
 fn fresh_policy(
     dataset: &Dataset,
     preset: Preset,
     n_obs_steps: usize,
+    modality: Modality,
 ) -> Result<super::PolicyConfig> {
-    let obs_dim = feature_dim(dataset, &OBS_FEATURES)?;
     let action_dim = feature_dim(dataset, &[ACTION_FEATURE])?;
-    let policy = preset.policy_with_history(obs_dim, action_dim, n_obs_steps);
+    let policy = match modality {
+        Modality::State => {
+            let obs_dim = feature_dim(dataset, &OBS_FEATURES)?;
+            preset.policy_with_history(obs_dim, action_dim, n_obs_steps)
+        }
+        image => {
+            let lowdim = feature_dim(dataset, &[OBS_STATE])?;
+            let features = vec![OBS_STATE.to_string()];
+            preset.policy_with_modality(features, lowdim, action_dim, n_obs_steps, image)
+        }
+    };
     policy
         .validate()
         .map_err(|e| anyhow::anyhow!("--n-obs-steps {n_obs_steps}: {e}"))?;
@@ -75,7 +136,17 @@ pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
         Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
     } else {
         let episodes = read_train_episodes(&args.data)?;
-        let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps)?;
+        let modality = match args.modality {
+            ModalityChoice::State if !args.cameras.is_empty() => {
+                bail!("--cameras needs --modality image")
+            }
+            ModalityChoice::State => Modality::State,
+            ModalityChoice::Image if args.cameras.is_empty() => {
+                image_modality(&dataset, &DEFAULT_POLICY_CAMERAS)?
+            }
+            ModalityChoice::Image => image_modality(&dataset, &args.cameras)?,
+        };
+        let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
         let train = with_schedule(&args.schedule, args.preset.training());
         Trainer::new(&dataset, episodes, policy, train, &args.out)?
     };
@@ -203,7 +274,8 @@ pub fn run_distill(args: DistillArgs) -> Result<()> {
                 Trainer::from_init(&dataset, episodes, init, condition, train, &args.out)?
             }
             None => {
-                let mut policy = fresh_policy(&dataset, args.preset, args.n_obs_steps)?;
+                let mut policy =
+                    fresh_policy(&dataset, args.preset, args.n_obs_steps, Modality::State)?;
                 if let Some(c) = condition {
                     policy = policy.conditioned_on(c);
                 }

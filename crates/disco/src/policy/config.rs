@@ -6,7 +6,7 @@ use burn::config::Config;
 use disco_data::{ACTION, OBS_ENV_STATE, OBS_STATE};
 use disco_nn::burn;
 use disco_nn::lora::LoraConfig;
-use disco_nn::{ConditionalUnet1DConfig, DdimConfig, EmaConfig};
+use disco_nn::{ConditionalUnet1DConfig, DdimConfig, EmaConfig, ImageEncoderConfig};
 use serde::{Deserialize, Serialize};
 
 use super::optim::AdamWConfig;
@@ -64,6 +64,71 @@ pub struct PolicyConfig {
     /// for a plain network.
     #[config(default = "None")]
     pub adapters: Option<LoraConfig>,
+    /// What one observation step is made of: the low-dim row of `obs_features` alone
+    /// (`state`, what every checkpoint before the image modality holds), or camera images,
+    /// each through its own encoder, beside it.
+    #[config(default = "Modality::State")]
+    pub modality: Modality,
+}
+
+/// The observation modality of a policy. A sidecar without the field (every checkpoint from
+/// before the image modality) reads as `state`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Modality {
+    /// The normalised low-dim row of `obs_features` (the reference's lowdim policy).
+    #[default]
+    State,
+    /// The reference's hybrid image policy (robomimic's obs encoder): per step, each camera's
+    /// image through its own [`disco_nn::ImageEncoder`], trained from scratch with the U-Net,
+    /// then the normalised low-dim row of `obs_features` (the proprio state by default),
+    /// concatenated in that order (cameras as listed, low-dim last).
+    Image { cameras: Vec<PolicyCamera> },
+}
+
+/// One camera an image policy observes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyCamera {
+    /// Its name (`static`, `gripper`): the key of its encoder's weights,
+    /// `obs_encoder.<name>.*`, and the camera a rollout renders.
+    pub name: String,
+    /// The dataset's image feature (`observation.images.<name>`).
+    pub feature: String,
+    /// Its encoder, at the dataset's image size.
+    pub encoder: ImageEncoderConfig,
+}
+
+/// [`Modality`] as stored, read through an `Option` so that a missing field is `state`
+/// (serde hands a missing field to `deserialize_option` as none, and fails for other types).
+#[derive(Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+enum StoredModality {
+    State,
+    Image { cameras: Vec<PolicyCamera> },
+}
+
+impl<'de> Deserialize<'de> for Modality {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        Ok(match Option::<StoredModality>::deserialize(d)? {
+            None | Some(StoredModality::State) => Modality::State,
+            Some(StoredModality::Image { cameras }) => Modality::Image { cameras },
+        })
+    }
+}
+
+impl Modality {
+    /// The cameras observed (none for `state`).
+    pub fn cameras(&self) -> &[PolicyCamera] {
+        match self {
+            Modality::State => &[],
+            Modality::Image { cameras } => cameras,
+        }
+    }
+
+    /// Width of the image features of one observation step (0 for `state`).
+    pub fn image_dim(&self) -> usize {
+        self.cameras().iter().map(|c| c.encoder.feature_dim).sum()
+    }
 }
 
 /// What a task-conditioned student is told about its task: one vector per task, appended to
@@ -135,9 +200,15 @@ impl TaskCondition {
 }
 
 impl PolicyConfig {
-    /// Width of one observation row.
+    /// Width of one observation step's feature (images' features, then the low-dim row).
     pub fn obs_dim(&self) -> usize {
         (self.unet.global_cond_dim - self.condition_dim()) / self.n_obs_steps.max(1)
+    }
+
+    /// Width of one step's low-dim row (`obs_features`, what the obs normalizer covers): the
+    /// whole step for a state policy.
+    pub fn lowdim_dim(&self) -> usize {
+        self.obs_dim().saturating_sub(self.modality.image_dim())
     }
 
     /// Width of the task condition appended to the observation history (0 without one).
@@ -191,6 +262,21 @@ impl PolicyConfig {
         }
         if let Some(a) = &self.adapters {
             a.validate()?;
+        }
+        if let Modality::Image { cameras } = &self.modality {
+            if cameras.is_empty() {
+                return Err("the image modality needs at least one camera".into());
+            }
+            if let Some((i, c)) = cameras
+                .iter()
+                .enumerate()
+                .find(|(i, c)| cameras[..*i].iter().any(|d| d.name == c.name))
+            {
+                return Err(format!("camera {:?} is listed twice (entry {i})", c.name));
+            }
+            if self.task_condition.is_some() {
+                return Err("task conditioning is not supported with the image modality".into());
+            }
         }
         let history = self.unet.global_cond_dim.checked_sub(self.condition_dim());
         if !history.is_some_and(|h| h > 0 && h.is_multiple_of(self.n_obs_steps)) {
@@ -350,6 +436,22 @@ impl Preset {
         PolicyConfig::new(unet).with_n_obs_steps(n_obs_steps)
     }
 
+    /// [`policy_with_history`](Self::policy_with_history) observing `modality` beside the
+    /// `lowdim_dim`-wide rows of `obs_features`.
+    pub fn policy_with_modality(
+        self,
+        obs_features: Vec<String>,
+        lowdim_dim: usize,
+        action_dim: usize,
+        n_obs_steps: usize,
+        modality: Modality,
+    ) -> PolicyConfig {
+        let obs_dim = lowdim_dim + modality.image_dim();
+        self.policy_with_history(obs_dim, action_dim, n_obs_steps)
+            .with_obs_features(obs_features)
+            .with_modality(modality)
+    }
+
     /// The training settings: the reference's, with a run length and checkpoint interval
     /// that suit each size (override with the builder or the command line).
     pub fn training(self) -> TrainConfig {
@@ -398,5 +500,37 @@ mod tests {
             .with_n_action_steps(14)
             .validate()
             .unwrap();
+    }
+
+    fn camera(name: &str) -> PolicyCamera {
+        PolicyCamera {
+            name: name.into(),
+            feature: format!("observation.images.{name}"),
+            encoder: ImageEncoderConfig::new(40, 40),
+        }
+    }
+
+    #[test]
+    fn image_policies_split_their_step_into_images_and_lowdim_and_state_sidecars_still_parse() {
+        let modality = Modality::Image {
+            cameras: vec![camera("static"), camera("gripper")],
+        };
+        let c = Preset::Cpu.policy_with_modality(vec![OBS_STATE.into()], 8, 7, 2, modality);
+        c.validate().unwrap();
+        assert_eq!((c.obs_dim(), c.lowdim_dim()), (8 + 128, 8));
+        assert_eq!(c.unet.global_cond_dim, 2 * 136);
+        let json = serde_json::to_value(&c).unwrap();
+        assert_eq!(json["modality"]["kind"], "image");
+        assert_eq!(serde_json::from_value::<PolicyConfig>(json).unwrap(), c);
+        // A sidecar written before the modality existed has no such field: a state policy.
+        let mut old = serde_json::to_value(Preset::Cpu.policy(32, 7)).unwrap();
+        old.as_object_mut().unwrap().remove("modality");
+        let old: PolicyConfig = serde_json::from_value(old).unwrap();
+        assert_eq!((&old.modality, old.lowdim_dim()), (&Modality::State, 32));
+        let twice = Modality::Image {
+            cameras: vec![camera("static"), camera("static")],
+        };
+        let c = Preset::Cpu.policy_with_modality(vec![OBS_STATE.into()], 8, 7, 2, twice);
+        assert!(c.validate().unwrap_err().contains("listed twice"), "{c:?}");
     }
 }

@@ -14,6 +14,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::config::{PolicyConfig, TaskCondition};
+use super::obs_encoder::{push_unit_chw, read_camera_frames};
 use crate::training::read_split;
 
 /// The policy's two normalizers ("limits" mode), stored in every checkpoint and never refitted
@@ -73,6 +74,9 @@ pub struct TrainingData {
     /// For a task-conditioned policy: its vectors and, per frame, which one a window ending
     /// its history there is paired with.
     condition: Option<(Vec<Vec<f32>>, Vec<usize>)>,
+    /// For an image policy, per camera: its `(height, width)` and every frame's RGB bytes
+    /// (decoded once, so a batch only copies; 21 KB a frame at 84 px).
+    cameras: Vec<((usize, usize), Vec<u8>)>,
 }
 
 impl TrainingData {
@@ -87,14 +91,14 @@ impl TrainingData {
         let (mut obs, obs_dim) = feature_rows(dataset, &config.obs_features)?;
         let (mut actions, action_dim) =
             feature_rows(dataset, std::slice::from_ref(&config.action_feature))?;
-        if (obs_dim, action_dim) != (config.obs_dim(), config.action_dim()) {
+        if (obs_dim, action_dim) != (config.lowdim_dim(), config.action_dim()) {
             bail!(
                 "{}: observation {:?} is {obs_dim}-D and action `{}` {action_dim}-D, \
                  but the policy expects {} and {}",
                 dataset.root().display(),
                 config.obs_features,
                 config.action_feature,
-                config.obs_dim(),
+                config.lowdim_dim(),
                 config.action_dim()
             );
         }
@@ -143,7 +147,15 @@ impl TrainingData {
             None => None,
             Some(c) => Some((c.vectors.clone(), frame_conditions(dataset, episodes, c)?)),
         };
+        let cameras = config
+            .modality
+            .cameras()
+            .iter()
+            .map(|c| (c.encoder.height, c.encoder.width))
+            .zip(read_camera_frames(dataset, config)?)
+            .collect();
         let data = Self {
+            cameras,
             obs,
             actions,
             obs_dim,
@@ -155,14 +167,32 @@ impl TrainingData {
         Ok((data, normalizers))
     }
 
+    /// For an image policy, each camera's observation frames of the windows whose `frames`
+    /// [`batch`](Self::batch) wrote, as [`push_unit_chw`] values `[B·To, 3, H, W]` into
+    /// `images[c]` (resized to the cameras, buffers reused), with each camera's `(H, W)`.
+    pub fn images(&self, frames: &[usize], images: &mut Vec<Vec<f32>>) -> Vec<(usize, usize)> {
+        images.resize_with(self.cameras.len(), Vec::new);
+        for (((h, w), rgb), out) in self.cameras.iter().zip(images.iter_mut()) {
+            let size = h * w * 3;
+            out.clear();
+            for window in frames.chunks_exact(self.sampler.horizon()) {
+                for &f in &window[..self.n_obs_steps] {
+                    push_unit_chw(&rgb[f * size..(f + 1) * size], out);
+                }
+            }
+        }
+        self.cameras.iter().map(|(size, _)| *size).collect()
+    }
+
     /// Number of training windows (one epoch).
     pub fn num_windows(&self) -> usize {
         self.sampler.len()
     }
 
     /// Writes the normalised batch of `window_ids`: the condition `[B, To·obs_dim]`
-    /// (time-major) into `cond` and the actions `[B, horizon, action_dim]` into `actions`.
-    /// `frames` is scratch space.
+    /// (time-major) into `cond` and the actions `[B, horizon, action_dim]` into `actions`;
+    /// the windows' frames go to `frames`. For an image policy `cond` holds the low-dim rows
+    /// alone (`[B·To, L]`, the same values) and [`images`](Self::images) the rest.
     pub fn batch(
         &self,
         window_ids: &[usize],

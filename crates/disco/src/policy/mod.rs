@@ -22,15 +22,17 @@ pub mod checkpoint;
 pub mod cli;
 mod config;
 mod data;
+mod obs_encoder;
 mod optim;
 mod sample;
 mod train;
 
 pub use config::{
-    PolicyConfig, Preset, TaskCondition, TaskConditionKind, TrainConfig, ACTION_FEATURE,
-    OBS_FEATURES,
+    Modality, PolicyCamera, PolicyConfig, Preset, TaskCondition, TaskConditionKind, TrainConfig,
+    ACTION_FEATURE, OBS_FEATURES,
 };
 pub use data::{feature_dim, read_train_episodes, Normalizers};
+pub use obs_encoder::{ObsEncoder, OBS_ENCODER_PREFIX};
 pub use optim::{AdamW, AdamWConfig};
 pub use sample::{ActionChunks, DiffusionPolicy, Guidance};
 pub(crate) use train::Learner;

@@ -160,12 +160,12 @@ impl DiffusionPolicy {
         let unet = merge_adapters(unet);
         let device = unet.devices()[0].clone().inner();
         let n = &normalizers;
-        if (n.obs.dim(), n.action.dim()) != (config.obs_dim(), config.action_dim()) {
+        if (n.obs.dim(), n.action.dim()) != (config.lowdim_dim(), config.action_dim()) {
             bail!(
                 "normalizers are {}-D / {}-D for a {}-D / {}-D policy",
                 n.obs.dim(),
                 n.action.dim(),
-                config.obs_dim(),
+                config.lowdim_dim(),
                 config.action_dim()
             );
         }

@@ -21,16 +21,19 @@ use disco_data::Dataset;
 use disco_nn::burn;
 use disco_nn::lora::{adapters, merge_adapters, set_adapters, with_adapters, Adapters};
 use disco_nn::{
-    compute_device, ConditionalUnet1D, ConditionalUnet1DConfig, EmaModel, HostTensor, KeyNaming,
+    compute_device, keyed_tensors, ConditionalUnet1D, EmaModel, HostTensor, KeyNaming,
     NoiseSchedule, TensorMap,
 };
 use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{self, Loaded, Sidecar, TrainingState, OPTIMIZER_PREFIX, UNET_PREFIX};
+use super::checkpoint::{
+    self, Loaded, Sidecar, TrainingState, ENCODER_OPTIMIZER_PREFIX, OPTIMIZER_PREFIX, UNET_PREFIX,
+};
 use super::config::{PolicyConfig, TaskCondition, TrainConfig};
 use super::data::{Normalizers, Purpose, TrainingData};
+use super::obs_encoder::{image_tensor, ObsEncoder, OBS_ENCODER_PREFIX};
 use super::optim::AdamW;
 use crate::training::{
     self, check_same_dataset, create_run_dir, stream, unix_now, EpochOrder, MetricsEntry,
@@ -88,7 +91,28 @@ pub struct Trainer {
 pub(crate) struct Learner {
     pub(crate) model: ConditionalUnet1D,
     optimised: Optimised,
+    /// An image policy's camera encoders, trained with the U-Net.
+    encoder: Option<EncoderTraining>,
     pub(crate) device: Device,
+}
+
+/// An image policy's observation encoders in training: live weights, EMA and AdamW with the
+/// U-Net's settings and update counts, so that together they are one EMA and one optimiser
+/// over the whole policy (the reference's `ema_model` and optimiser hold the obs encoder too).
+struct EncoderTraining {
+    model: ObsEncoder,
+    ema: EmaModel<ObsEncoder>,
+    optim: AdamW<ObsEncoder>,
+}
+
+impl EncoderTraining {
+    fn fresh(model: ObsEncoder, train: &TrainConfig) -> Self {
+        Self {
+            ema: train.ema.init(&model),
+            optim: AdamW::new(train.optimizer.clone(), &model),
+            model,
+        }
+    }
 }
 
 /// What AdamW and the EMA hold: the whole network (parts `TrainConfig::trainable` leaves out
@@ -112,8 +136,12 @@ enum Optimised {
 impl Learner {
     /// `model` (on the autodiff device) with a fresh EMA and optimiser: with fresh adapters
     /// of `train.adapters` on its frozen weights (drawn from `train.seed`), or with the parts
-    /// `train.trainable` leaves out frozen.
-    pub(crate) fn fresh(model: ConditionalUnet1D, train: &TrainConfig) -> Self {
+    /// `train.trainable` leaves out frozen; an image policy's `encoder` trains beside it.
+    pub(crate) fn fresh(
+        model: ConditionalUnet1D,
+        encoder: Option<ObsEncoder>,
+        train: &TrainConfig,
+    ) -> Self {
         let device = model.devices()[0].clone();
         let (model, optimised) = match &train.adapters {
             Some(config) => {
@@ -137,6 +165,7 @@ impl Learner {
         Self {
             model,
             optimised,
+            encoder: encoder.map(|e| EncoderTraining::fresh(e, train)),
             device,
         }
     }
@@ -164,20 +193,24 @@ impl Learner {
             widen_conditioning(&mut policy_weights, c.width());
             sidecar.policy = sidecar.policy.conditioned_on(c);
         }
+        let device = compute_device().autodiff();
+        let context = || format!("starting from {}", init.display());
         let model = checkpoint::network(
             &sidecar.policy,
             &policy_weights,
             &sidecar.unet_prefix,
             sidecar.key_naming,
-            &compute_device().autodiff(),
+            &device,
         )
-        .with_context(|| format!("starting from {}", init.display()))?;
+        .with_context(context)?;
+        let encoder = checkpoint::obs_encoder(&sidecar.policy, &policy_weights, &device)
+            .with_context(context)?;
         let model = match sidecar.policy.adapters.take() {
             Some(_) => thaw(merge_adapters(model)),
             None => model,
         };
         sidecar.policy.adapters = train.adapters.clone();
-        Ok((Self::fresh(model, train), sidecar))
+        Ok((Self::fresh(model, encoder, train), sidecar))
     }
 
     /// The live weights, EMA and optimiser moments of the checkpoint at `sidecar_file`, whose
@@ -223,6 +256,28 @@ impl Learner {
             sidecar.training.ema_updates,
             sidecar.training.optimizer_steps,
         );
+        let encoder =
+            match checkpoint::obs_encoder(policy, &train_weights, &device).with_context(context)? {
+                None => None,
+                Some(model) => {
+                    let averaged =
+                        checkpoint::obs_encoder(policy, policy_weights, &device.clone().inner())
+                            .with_context(context)?
+                            .expect("the same policy has the same encoders");
+                    Some(EncoderTraining {
+                        model,
+                        optim: AdamW::from_tensors(
+                            train.optimizer.clone(),
+                            &averaged,
+                            &train_weights,
+                            ENCODER_OPTIMIZER_PREFIX,
+                            optimizer_steps,
+                        )
+                        .with_context(context)?,
+                        ema: EmaModel::resume(train.ema.clone(), &averaged, ema_updates),
+                    })
+                }
+            };
         let optimised = match &train.adapters {
             Some(_) => {
                 let averaged = adapters(&averaged);
@@ -252,6 +307,7 @@ impl Learner {
         };
         Ok(Self {
             optimised,
+            encoder,
             device,
             model,
         })
@@ -260,6 +316,10 @@ impl Learner {
     /// AdamW at rate `lr` with the gradients of `loss`, then the EMA.
     pub(crate) fn update(&mut self, loss: Tensor<1>, lr: f64) {
         let grads = loss.backward();
+        if let Some(e) = &mut self.encoder {
+            e.model = e.optim.step(e.model.clone(), &grads, lr);
+            e.ema.step(&e.model);
+        }
         match &mut self.optimised {
             Optimised::Network { ema, optim } => {
                 self.model = optim.step(self.model.clone(), &grads, lr);
@@ -282,6 +342,11 @@ impl Learner {
                 set_adapters(self.model.valid(), ema.model().clone())
             }
         }
+    }
+
+    /// The live observation encoders of an image policy (what its loss differentiates).
+    pub(crate) fn encoder(&self) -> Option<&ObsEncoder> {
+        self.encoder.as_ref().map(|e| &e.model)
     }
 
     /// The EMA decay the next update will use.
@@ -341,9 +406,14 @@ impl Learner {
             git_revision: run.git_revision.clone(),
             created_unix_s: unix_now(),
         };
-        let policy_weights = self.ema_model().to_tensors(UNET_PREFIX);
+        let mut policy_weights = self.ema_model().to_tensors(UNET_PREFIX);
         let mut train_weights = self.model.to_tensors(UNET_PREFIX);
         train_weights.extend(moments);
+        if let Some(e) = &self.encoder {
+            policy_weights.extend(keyed_tensors(e.ema.model(), OBS_ENCODER_PREFIX));
+            train_weights.extend(keyed_tensors(&e.model, OBS_ENCODER_PREFIX));
+            train_weights.extend(e.optim.to_tensors(ENCODER_OPTIMIZER_PREFIX));
+        }
         run.save(
             sidecar,
             [&policy_weights, &train_weights],
@@ -373,8 +443,8 @@ impl Trainer {
         let (data, normalizers) = TrainingData::new(dataset, &episodes, &policy, None)?;
         create_run_dir::<MetricsLine>(run_dir)?;
         let device = compute_device().autodiff();
-        let model = init_seeded(&policy.unet, &device, train.seed);
-        let learner = Learner::fresh(model, &train);
+        let (model, encoder) = init_seeded(&policy, &device, train.seed);
+        let learner = Learner::fresh(model, encoder, &train);
         Ok(Self::fresh(
             dataset,
             episodes,
@@ -550,8 +620,23 @@ impl Trainable for Trainer {
         let d = &self.learner.device;
         let actions = Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), [b, h, a]), d);
         let noise = Tensor::<3>::from_data(TensorData::new(batch.noise.clone(), [b, h, a]), d);
-        let cond_dim = batch.cond.len() / b;
-        let cond = Tensor::<2>::from_data(TensorData::new(batch.cond.clone(), [b, cond_dim]), d);
+        let cond = match self.learner.encoder() {
+            None => {
+                let cond_dim = batch.cond.len() / b;
+                Tensor::<2>::from_data(TensorData::new(batch.cond.clone(), [b, cond_dim]), d)
+            }
+            Some(encoder) => {
+                let sizes = self.data.images(&batch.frames, &mut batch.images);
+                let images = sizes
+                    .iter()
+                    .zip(&batch.images)
+                    .map(|(&(ih, iw), values)| image_tensor(values.clone(), ih, iw, d))
+                    .collect();
+                let rows = b * self.policy.n_obs_steps;
+                let lowdim = TensorData::new(batch.cond.clone(), [rows, batch.cond.len() / rows]);
+                encoder.condition(images, Tensor::<2>::from_data(lowdim, d), b)
+            }
+        };
         epsilon_mse(
             &self.learner.model,
             &self.schedule,
@@ -618,6 +703,8 @@ pub(crate) struct Batch {
     windows: Vec<usize>,
     frames: Vec<usize>,
     cond: Vec<f32>,
+    /// An image policy's camera frames, one buffer per camera.
+    images: Vec<Vec<f32>>,
     actions: Vec<f32>,
     noise: Vec<f32>,
 }
@@ -699,12 +786,17 @@ fn widen_conditioning(weights: &mut TensorMap, extra: usize) {
     }
 }
 
-/// A freshly initialised U-Net whose weights depend only on `seed`.
+/// A freshly initialised U-Net, and an image policy's encoders, whose weights depend only on
+/// `seed` (the U-Net's first, so a state policy's are what they always were).
 ///
 /// burn draws initial weights from a process-wide generator, lazily on first use; seeding it
 /// and materialising every parameter under one lock keeps concurrent initialisations (tests
 /// run in threads) from interleaving their draws.
-fn init_seeded(config: &ConditionalUnet1DConfig, device: &Device, seed: u64) -> ConditionalUnet1D {
+fn init_seeded(
+    policy: &PolicyConfig,
+    device: &Device,
+    seed: u64,
+) -> (ConditionalUnet1D, Option<ObsEncoder>) {
     static DEVICE_RNG: Mutex<()> = Mutex::new(());
     struct Materialize;
     impl ModuleVisitor for Materialize {
@@ -714,7 +806,13 @@ fn init_seeded(config: &ConditionalUnet1DConfig, device: &Device, seed: u64) -> 
     }
     let _guard = DEVICE_RNG.lock().unwrap_or_else(PoisonError::into_inner);
     device.seed(seed);
-    let model = config.init(device);
+    let model = policy.unet.init(device);
     model.visit(&mut Materialize);
-    model
+    let cameras = policy.modality.cameras();
+    let encoder = (!cameras.is_empty()).then(|| {
+        let encoder = ObsEncoder::init(cameras, device);
+        encoder.visit(&mut Materialize);
+        encoder
+    });
+    (model, encoder)
 }
