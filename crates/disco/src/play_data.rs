@@ -120,7 +120,7 @@ impl CameraKind {
         }
     }
 
-    fn camera(self, env: &PlayTable, size: usize) -> Camera {
+    pub(crate) fn camera(self, env: &PlayTable, size: usize) -> Camera {
         match self {
             CameraKind::Static => Camera::static_calvin(size, size),
             CameraKind::Gripper => Camera::gripper(env, size, size),

@@ -4,18 +4,39 @@
 //! once.
 
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
+use anyhow::Result;
+use disco::eval::{run_cell, GuideArgs, SweepActor};
 use disco::play_data::{write_play_dataset_with_cameras, CameraKind, PlayArgs, PlayCamera};
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{run_train_policy, ModalityChoice, ScheduleArgs, TrainPolicyArgs};
-use disco::policy::{MetricsLine, Modality, METRICS_FILE};
+use disco::policy::{DiffusionPolicy, MetricsLine, Modality, METRICS_FILE, OBS_ENCODER_PREFIX};
+use disco::rollout::{
+    run_rollouts, ChunkPolicy, DiffusionActor, ImageHistories, ObsFrame, RolloutConfig,
+};
+use disco_nn::{keyed_tensors, TensorMap};
 use disco_sim::play::PlayConfig;
+use disco_sim::{EarlyStop, Task, ACTION_DIM};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 /// Side of both cameras' frames.
 const IMAGE: usize = 40;
 
-/// Two short play episodes with both cameras at 40 px; episode 1 held out.
-fn play_data(root: &Path) -> PathBuf {
+/// Two short play episodes with both cameras at 40 px (episode 1 held out), written once
+/// for every test of this file.
+fn play_data() -> &'static Path {
+    static DATA: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    let (_, path) = DATA.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = write_play_data(tmp.path());
+        (tmp, path)
+    });
+    path
+}
+
+fn write_play_data(root: &Path) -> PathBuf {
     let out = root.join("play");
     let args = PlayArgs {
         out: out.clone(),
@@ -65,9 +86,9 @@ fn losses(run: &Path) -> Vec<f32> {
 #[test]
 fn an_image_policy_trains_end_to_end_checkpoints_its_encoders_and_resumes() {
     let tmp = tempfile::tempdir().unwrap();
-    let data = play_data(tmp.path());
+    let data = play_data();
     let run = tmp.path().join("run");
-    let args = train_args(&data, &run, 2);
+    let args = train_args(data, &run, 2);
     run_train_policy(args.clone()).unwrap();
     let sidecar = Sidecar::read(&checkpoint::resolve(&run).unwrap()).unwrap();
     let Modality::Image { cameras } = &sidecar.policy.modality else {
@@ -116,4 +137,136 @@ fn an_image_policy_trains_end_to_end_checkpoints_its_encoders_and_resumes() {
         msg.contains("observation.images.side") && msg.contains(&data.display().to_string()),
         "{msg}"
     );
+}
+
+/// A 1-update image policy of both cameras, trained into `root/run`.
+fn trained_policy(root: &Path) -> PathBuf {
+    let run = root.join("run");
+    run_train_policy(train_args(play_data(), &run, 1)).unwrap();
+    run
+}
+
+/// Row `b`'s history of observation frames for `sample_chunks_with_images`: `n` steps of
+/// proprio, and per camera `n` frames, all of value `shade + b`.
+fn inputs(batch: usize, n: usize, shade: u8) -> (Vec<f32>, Vec<Vec<u8>>) {
+    let lowdim = (0..batch * n * 8).map(|i| (i % 7) as f32 * 0.01).collect();
+    let frame = IMAGE * IMAGE * 3;
+    let images = (0..2)
+        .map(|_| {
+            (0..batch * n)
+                .flat_map(|r| std::iter::repeat_n(shade + (r / n) as u8, frame))
+                .collect()
+        })
+        .collect();
+    (lowdim, images)
+}
+
+fn sample(policy: &DiffusionPolicy, lowdim: &[f32], images: &[Vec<u8>]) -> Vec<f32> {
+    let mut rngs: Vec<ChaCha8Rng> = (0..2).map(ChaCha8Rng::seed_from_u64).collect();
+    let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+    let images: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
+    policy
+        .sample_chunks_with_images(lowdim, &images, &mut refs)
+        .values()
+        .to_vec()
+}
+
+#[test]
+fn a_loaded_image_policy_has_the_saved_weights_and_samples_the_same_chunks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = trained_policy(tmp.path());
+    let sidecar_file = checkpoint::resolve(&run).unwrap();
+    let sidecar = Sidecar::read(&sidecar_file).unwrap();
+    let on_disk = TensorMap::read(sidecar_file.with_file_name(&sidecar.policy_weights)).unwrap();
+    let policy = DiffusionPolicy::load(&run).unwrap();
+    let mut loaded = policy.unet().to_tensors("model.");
+    loaded.extend(keyed_tensors(
+        policy.obs_encoder().unwrap(),
+        OBS_ENCODER_PREFIX,
+    ));
+    assert_eq!(loaded, on_disk, "EMA U-Net and encoders bit for bit");
+
+    let (lowdim, images) = inputs(2, 2, 40);
+    let chunks = sample(&policy, &lowdim, &images);
+    let again = DiffusionPolicy::load(&run).unwrap();
+    assert_eq!(sample(&again, &lowdim, &images), chunks);
+    let (_, brighter) = inputs(2, 2, 200);
+    assert_ne!(
+        sample(&policy, &lowdim, &brighter),
+        chunks,
+        "the chunks depend on the images"
+    );
+}
+
+/// `inner`, recording the rows and renders of every call's camera histories.
+struct Counting {
+    inner: DiffusionActor,
+    calls: Vec<(usize, usize)>,
+}
+
+impl ChunkPolicy for Counting {
+    fn obs_horizon(&self) -> usize {
+        self.inner.obs_horizon()
+    }
+
+    fn executed_steps(&self) -> usize {
+        self.inner.executed_steps()
+    }
+
+    fn act(
+        &mut self,
+        obs: &[ObsFrame],
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<[f32; ACTION_DIM]>,
+    ) -> Result<()> {
+        self.inner.act(obs, rngs, out)
+    }
+
+    fn observed_cameras(&self) -> &[PlayCamera] {
+        self.inner.observed_cameras()
+    }
+
+    fn observe_images(&mut self, images: ImageHistories<'_>) -> Result<()> {
+        let rows = images.rgb[0].len() / (2 * IMAGE * IMAGE * 3);
+        self.calls.push((rows, images.renders));
+        self.inner.observe_images(images)
+    }
+}
+
+#[test]
+fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = trained_policy(tmp.path());
+    let mut cfg = RolloutConfig::new(Task::DoorLeft, 2, 0);
+    cfg.horizon = 16;
+    cfg.early_stop = EarlyStop::None;
+    cfg.parallel_envs = 2;
+
+    let actor = DiffusionActor::of_any_modality(DiffusionPolicy::load(&run).unwrap()).unwrap();
+    let cameras: Vec<&str> = actor
+        .observed_cameras()
+        .iter()
+        .map(|c| c.kind.name())
+        .collect();
+    assert_eq!(cameras, ["static", "gripper"]);
+    let mut counting = Counting {
+        inner: actor,
+        calls: Vec::new(),
+    };
+    let (outcomes, _) = run_rollouts(&mut counting, &cfg, |_| {}).unwrap();
+    assert!(outcomes.iter().all(|o| o.steps == 16), "{outcomes:?}");
+    // Step 0: the reset frame, rendered once for both history slots; step 8: steps 7 and 8.
+    // Steps 15 and 16 feed no call and are not rendered.
+    assert_eq!(counting.calls, [(2, 2), (2, 4)]);
+    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap())
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("image policy"), "{err}");
+
+    // `disco eval --policy RUN` takes the image policy as it takes a state one.
+    let mut sweep = SweepActor::load(&run, &GuideArgs::default(), &[Task::DoorLeft], None).unwrap();
+    let (cell, _) = run_cell(&mut sweep, &cfg, "image", None).unwrap();
+    let timing = cell.policy_timing.unwrap();
+    assert_eq!((timing.calls, timing.chunks), (2, 4));
+    assert!(cell.outcomes.iter().all(|o| o.steps == 16));
 }

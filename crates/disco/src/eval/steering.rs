@@ -180,7 +180,7 @@ impl SweepActor {
         let policy = DiffusionPolicy::load(&sidecar)?;
         let (mut actor, plan) = match &guide.guide {
             None => {
-                let actor = DiffusionActor::new(policy)
+                let actor = DiffusionActor::of_any_modality(policy)
                     .with_context(|| format!("{}", sidecar.display()))?;
                 (Actor::Plain(Box::new(actor)), None)
             }

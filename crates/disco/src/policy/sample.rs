@@ -15,6 +15,7 @@ use rand_distr::StandardNormal;
 use super::checkpoint::{self, Loaded};
 use super::config::PolicyConfig;
 use super::data::Normalizers;
+use super::obs_encoder::{image_tensor, push_unit_chw, ObsEncoder};
 
 /// A steering term for the denoising loop (classifier guidance on ε, as DynaGuide applies it).
 ///
@@ -109,6 +110,8 @@ pub struct DiffusionPolicy {
     step: u64,
     /// The current task's condition vector, for a task-conditioned policy ([`Self::set_task`]).
     task: Option<Vec<f32>>,
+    /// An image policy's camera encoders (EMA weights).
+    encoder: Option<ObsEncoder>,
 }
 
 impl DiffusionPolicy {
@@ -132,8 +135,18 @@ impl DiffusionPolicy {
             &device,
         )
         .with_context(|| format!("loading the policy weights of {}", sidecar_file.display()))?;
-        Self::new(sidecar.policy, sidecar.normalizer, unet, sidecar.step)
-            .map_err(|e| invalid(e.to_string()))
+        let encoder = checkpoint::obs_encoder(&sidecar.policy, &policy_weights, &device)
+            .with_context(|| {
+                format!("loading the camera encoders of {}", sidecar_file.display())
+            })?;
+        Self::build(
+            sidecar.policy,
+            sidecar.normalizer,
+            unet,
+            encoder,
+            sidecar.step,
+        )
+        .map_err(|e| invalid(e.to_string()))
     }
 
     /// A policy from its parts (`step`: training updates behind `unet`'s weights), checked
@@ -147,7 +160,26 @@ impl DiffusionPolicy {
         unet: ConditionalUnet1D,
         step: u64,
     ) -> Result<Self> {
+        Self::build(config, normalizers, unet, None, step)
+    }
+
+    /// [`new`](Self::new) for either modality: an image policy needs its camera `encoder`,
+    /// a state policy has none.
+    fn build(
+        config: PolicyConfig,
+        normalizers: Normalizers,
+        unet: ConditionalUnet1D,
+        encoder: Option<ObsEncoder>,
+        step: u64,
+    ) -> Result<Self> {
         config.validate().map_err(anyhow::Error::msg)?;
+        if encoder.is_some() == config.modality.cameras().is_empty() {
+            bail!(
+                "the policy's modality is {:?}, but it was given {} camera encoders",
+                config.modality,
+                if encoder.is_some() { "its" } else { "no" }
+            );
+        }
         if unet.config() != &config.unet {
             bail!("the network's configuration differs from the policy's");
         }
@@ -177,6 +209,7 @@ impl DiffusionPolicy {
             device,
             step,
             task: None,
+            encoder,
         })
     }
 
@@ -209,6 +242,11 @@ impl DiffusionPolicy {
         &self.unet
     }
 
+    /// An image policy's camera encoders (EMA weights); none for a state policy.
+    pub fn obs_encoder(&self) -> Option<&ObsEncoder> {
+        self.encoder.as_ref()
+    }
+
     /// The device the policy computes on.
     pub fn device(&self) -> &Device {
         &self.device
@@ -229,7 +267,24 @@ impl DiffusionPolicy {
     /// # Panics
     /// If `obs` is not `rngs.len()` histories (or `rngs` is empty).
     pub fn sample_chunks<R: Rng + ?Sized>(&self, obs: &[f32], rngs: &mut [&mut R]) -> ActionChunks {
-        self.sample(obs, rngs, Denoising::default())
+        self.sample(obs, None, rngs, Denoising::default())
+    }
+
+    /// [`sample_chunks`](Self::sample_chunks) for an image policy: `lowdim` holds the
+    /// histories' low-dim rows (`[B, n_obs_steps, L]` of the policy's `obs_features`, dataset
+    /// units) and `images[c]` camera `c`'s frames of the same steps (`B · n_obs_steps` RGB
+    /// frames back to back, row-major from the top-left, 3 bytes a pixel, at its encoder's
+    /// size), in the policy's camera order.
+    ///
+    /// # Panics
+    /// For a state policy, or if a buffer does not hold `rngs.len()` histories.
+    pub fn sample_chunks_with_images<R: Rng + ?Sized>(
+        &self,
+        lowdim: &[f32],
+        images: &[&[u8]],
+        rngs: &mut [&mut R],
+    ) -> ActionChunks {
+        self.sample(lowdim, Some(images), rngs, Denoising::default())
     }
 
     /// [`sample_chunks`](Self::sample_chunks) with `guidance` steering every denoising step.
@@ -243,7 +298,7 @@ impl DiffusionPolicy {
             guidance: Some(guidance),
             visit: None,
         };
-        self.sample(obs, rngs, steps)
+        self.sample(obs, None, rngs, steps)
     }
 
     /// [`sample_chunks`](Self::sample_chunks), calling `visit(x, t, cond)` before every
@@ -261,7 +316,7 @@ impl DiffusionPolicy {
             guidance: None,
             visit: Some(visit),
         };
-        self.sample(obs, rngs, steps)
+        self.sample(obs, None, rngs, steps)
     }
 
     /// The ε the sampler steps with at noisy chunks `x` for train timestep `t` and normalised
@@ -288,35 +343,28 @@ impl DiffusionPolicy {
     fn sample<R: Rng + ?Sized>(
         &self,
         obs: &[f32],
+        images: Option<&[&[u8]]>,
         rngs: &mut [&mut R],
         steps: Denoising<'_>,
     ) -> ActionChunks {
         let c = &self.config;
-        let row = c.n_obs_steps * c.obs_dim();
+        let row = c.n_obs_steps * c.lowdim_dim();
         let batch = rngs.len();
         assert!(
             batch > 0 && obs.len() == batch * row,
             "sample_chunks: {} values for {batch} histories of {} × {}",
             obs.len(),
             c.n_obs_steps,
-            c.obs_dim()
+            c.lowdim_dim()
         );
         let mut cond = obs.to_vec();
         self.normalizers.obs.normalize_in_place(&mut cond);
-        let cond = match &c.task_condition {
-            None => Tensor::<2>::from_data(TensorData::new(cond, [batch, row]), &self.device),
-            Some(_) => {
-                let v = self
-                    .task
-                    .as_ref()
-                    .expect("a task-conditioned policy samples after set_task");
-                let rows: Vec<f32> = cond
-                    .chunks_exact(row)
-                    .flat_map(|history| history.iter().chain(v))
-                    .copied()
-                    .collect();
-                Tensor::<2>::from_data(TensorData::new(rows, [batch, row + v.len()]), &self.device)
-            }
+        let cond = match (&self.encoder, images) {
+            (Some(encoder), Some(images)) => self.image_condition(encoder, cond, images, batch),
+            (None, None) => self.state_condition(cond, batch),
+            _ => panic!(
+                "sample_chunks_with_images is for image policies, the other samplers for state ones"
+            ),
         };
         let shape = [batch, c.horizon, c.action_dim()];
         let per_chunk = c.horizon * c.action_dim();
@@ -339,6 +387,70 @@ impl DiffusionPolicy {
             now_slot: c.now_slot(),
             values,
         }
+    }
+
+    /// The U-Net's condition for a state policy: the normalised histories `cond` (`[batch,
+    /// row]`), with the current task's vector appended for a task-conditioned one.
+    fn state_condition(&self, cond: Vec<f32>, batch: usize) -> Tensor<2> {
+        let row = cond.len() / batch;
+        match &self.config.task_condition {
+            None => Tensor::<2>::from_data(TensorData::new(cond, [batch, row]), &self.device),
+            Some(_) => {
+                let v = self
+                    .task
+                    .as_ref()
+                    .expect("a task-conditioned policy samples after set_task");
+                let rows: Vec<f32> = cond
+                    .chunks_exact(row)
+                    .flat_map(|history| history.iter().chain(v))
+                    .copied()
+                    .collect();
+                Tensor::<2>::from_data(TensorData::new(rows, [batch, row + v.len()]), &self.device)
+            }
+        }
+    }
+
+    /// The U-Net's condition for an image policy: each camera's frames through its encoder
+    /// beside the normalised low-dim rows `lowdim` (`[batch · To, L]`).
+    fn image_condition(
+        &self,
+        encoder: &ObsEncoder,
+        lowdim: Vec<f32>,
+        images: &[&[u8]],
+        batch: usize,
+    ) -> Tensor<2> {
+        let c = &self.config;
+        let rows = batch * c.n_obs_steps;
+        let cameras = c.modality.cameras();
+        assert_eq!(
+            images.len(),
+            cameras.len(),
+            "sample_chunks_with_images: {} image buffers for {} cameras",
+            images.len(),
+            cameras.len()
+        );
+        let tensors = cameras
+            .iter()
+            .zip(images)
+            .map(|(camera, rgb)| {
+                let (h, w) = (camera.encoder.height, camera.encoder.width);
+                assert_eq!(
+                    rgb.len(),
+                    rows * h * w * 3,
+                    "sample_chunks_with_images: {} bytes of camera {:?} for {rows} {w}×{h} frames",
+                    rgb.len(),
+                    camera.name
+                );
+                let mut values = Vec::with_capacity(rgb.len());
+                for frame in rgb.chunks_exact(h * w * 3) {
+                    push_unit_chw(frame, &mut values);
+                }
+                image_tensor(values, h, w, &self.device)
+            })
+            .collect();
+        let width = lowdim.len() / rows;
+        let lowdim = Tensor::<2>::from_data(TensorData::new(lowdim, [rows, width]), &self.device);
+        encoder.condition(tensors, lowdim, batch)
     }
 
     /// Sets every action dimension that was constant in the training data to that constant.

@@ -10,6 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::outcome::{EpisodeOutcome, RecordedEpisode, StopReason};
+use crate::play_data::PlayCamera;
 
 /// One observation frame: proprio then scene state.
 pub const OBS_DIM: usize = PROPRIO_DIM + SCENE_DIM;
@@ -48,6 +49,82 @@ pub trait ChunkPolicy {
     /// environment as it is now (the newest observation frame).
     fn observe_static(&mut self, _frames: CameraFrames<'_>) -> Result<()> {
         Ok(())
+    }
+
+    /// The cameras this policy observes at every step of its history (an image policy), in
+    /// its order; none by default.
+    fn observed_cameras(&self) -> &[PlayCamera] {
+        &[]
+    }
+
+    /// Called before each [`act`](Self::act) when [`observed_cameras`](Self::observed_cameras)
+    /// names any, with each row's last `obs_horizon` frames of every camera.
+    fn observe_images(&mut self, _images: ImageHistories<'_>) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// The camera histories of one policy call ([`ChunkPolicy::observe_images`]): per camera,
+/// `obs_horizon` square RGB frames per row, oldest first, row after row (row-major pixels
+/// from the top-left, 3 bytes each).
+#[derive(Clone, Copy, Debug)]
+pub struct ImageHistories<'a> {
+    pub cameras: &'a [PlayCamera],
+    /// One buffer per camera.
+    pub rgb: &'a [Vec<u8>],
+    /// Observation steps rendered (every camera at one step counts once) since the previous
+    /// call: each step of a history is rendered once, when it happens, and only if it will be
+    /// in a history (the `obs_horizon` steps before a call).
+    pub renders: usize,
+}
+
+/// One environment slot's camera histories and renderer, kept across its episodes.
+struct SlotImages {
+    renderer: Renderer,
+    /// Per camera, the last `obs_horizon` frames, oldest first.
+    history: Vec<Vec<u8>>,
+    /// Steps rendered since the slot's last policy call.
+    renders: usize,
+}
+
+impl SlotImages {
+    fn new(cameras: &[PlayCamera], obs_horizon: usize) -> Self {
+        Self {
+            renderer: Renderer::new(),
+            history: cameras
+                .iter()
+                .map(|c| vec![0; obs_horizon * c.size * c.size * 3])
+                .collect(),
+            renders: 0,
+        }
+    }
+
+    /// Renders every camera's view of `env` as the newest frame of its history.
+    fn push(&mut self, env: &PlayTable, cameras: &[PlayCamera]) {
+        for (c, history) in cameras.iter().zip(&mut self.history) {
+            let frame = c.size * c.size * 3;
+            history.copy_within(frame.., 0);
+            let newest = history.len() - frame;
+            let camera = c.kind.camera(env, c.size);
+            self.renderer
+                .render_rgb(env, &camera, &mut history[newest..]);
+        }
+        self.renders += 1;
+    }
+
+    /// A fresh episode's history: its first frame, rendered once, in every slot (the
+    /// reference fills the observation history with the first frame at reset).
+    fn reset(&mut self, env: &PlayTable, cameras: &[PlayCamera]) {
+        self.renders = 0;
+        self.push(env, cameras);
+        for (c, history) in cameras.iter().zip(&mut self.history) {
+            let frame = c.size * c.size * 3;
+            let split = history.len() - frame;
+            let (older, newest) = history.split_at_mut(split);
+            for f in older.chunks_exact_mut(frame) {
+                f.copy_from_slice(newest);
+            }
+        }
     }
 }
 
@@ -167,6 +244,8 @@ struct Slot {
     steps: usize,
     stop: Option<StopReason>,
     record: Option<RecordedEpisode>,
+    /// The camera histories of an image policy.
+    images: Option<SlotImages>,
 }
 
 fn frame(s: &Snapshot) -> ObsFrame {
@@ -177,9 +256,20 @@ fn frame(s: &Snapshot) -> ObsFrame {
 }
 
 impl Slot {
-    fn new(cfg: &RolloutConfig, episode: u64, obs_horizon: usize) -> Slot {
+    /// Episode `episode` in a slot whose camera histories (for an image policy observing
+    /// `cameras`) are `images`, reused from the slot's previous episode.
+    fn new(
+        cfg: &RolloutConfig,
+        episode: u64,
+        obs_horizon: usize,
+        mut images: Option<SlotImages>,
+        cameras: &[PlayCamera],
+    ) -> Slot {
         let (mut reset_rng, policy_rng) = episode_rngs(cfg.seed, episode);
         let env = PlayTable::new(&sample_reset(Some(cfg.task), &mut reset_rng));
+        if let Some(images) = &mut images {
+            images.reset(&env, cameras);
+        }
         let start = env.snapshot();
         Slot {
             env,
@@ -199,6 +289,7 @@ impl Slot {
                 episode,
                 ..Default::default()
             }),
+            images,
         }
     }
 
@@ -206,8 +297,9 @@ impl Slot {
         self.stop.is_none() && self.next >= self.queue.len()
     }
 
-    /// One control step: act, observe, update metrics and the stop condition.
-    fn step(&mut self, cfg: &RolloutConfig) -> Result<()> {
+    /// One control step: act, observe, update metrics and the stop condition; for an image
+    /// policy, render the new observation if it will be in the next call's history.
+    fn step(&mut self, cfg: &RolloutConfig, cameras: &[PlayCamera]) -> Result<()> {
         let action = self.queue[self.next];
         self.next += 1;
         if let Some(rec) = &mut self.record {
@@ -245,6 +337,13 @@ impl Slot {
         } else {
             None
         };
+        if let Some(images) = &mut self.images {
+            let left = self.queue.len() - self.next;
+            let next_call = self.steps + left;
+            if self.stop.is_none() && left < self.history.len() && next_call < cfg.horizon {
+                images.push(&self.env, cameras);
+            }
+        }
         Ok(())
     }
 
@@ -288,10 +387,13 @@ pub fn run_rollouts(
     let mut frames = policy
         .static_camera()
         .map(|size| StaticFrames::new(size, width as usize));
+    let cameras = policy.observed_cameras().to_vec();
+    let slot_images = || (!cameras.is_empty()).then(|| SlotImages::new(&cameras, to));
+    let mut histories: Vec<Vec<u8>> = cameras.iter().map(|_| Vec::new()).collect();
     let mut next_episode = width.min(cfg.episodes);
     let mut slots: Vec<Slot> = (0..next_episode)
         .into_par_iter()
-        .map(|e| Slot::new(cfg, e, to))
+        .map(|e| Slot::new(cfg, e, to, slot_images(), &cameras))
         .collect();
     while !slots.is_empty() {
         obs.clear();
@@ -309,6 +411,14 @@ pub fn run_rollouts(
             policy.rows_are_episodes(&episodes);
             if let Some(frames) = &mut frames {
                 policy.observe_static(frames.render(&slots, &needy))?;
+            }
+            if !cameras.is_empty() {
+                let renders = gather_histories(&mut slots, &needy, &mut histories);
+                policy.observe_images(ImageHistories {
+                    cameras: &cameras,
+                    rgb: &histories,
+                    renders,
+                })?;
             }
             let mut rngs: Vec<&mut ChaCha8Rng> = slots
                 .iter_mut()
@@ -331,14 +441,18 @@ pub fn run_rollouts(
                 s.chunks += 1;
             }
         }
-        slots.par_iter_mut().try_for_each(|s| s.step(cfg))?;
+        slots
+            .par_iter_mut()
+            .try_for_each(|s| s.step(cfg, &cameras))?;
         for i in (0..slots.len()).rev() {
             if slots[i].stop.is_none() {
                 continue;
             }
             let done = if next_episode < cfg.episodes {
                 next_episode += 1;
-                std::mem::replace(&mut slots[i], Slot::new(cfg, next_episode - 1, to))
+                let images = slots[i].images.take();
+                let next = Slot::new(cfg, next_episode - 1, to, images, &cameras);
+                std::mem::replace(&mut slots[i], next)
             } else {
                 slots.swap_remove(i)
             };
@@ -351,4 +465,23 @@ pub fn run_rollouts(
     outcomes.sort_by_key(|o| o.episode);
     recorded.sort_by_key(|r| r.episode);
     Ok((outcomes, recorded))
+}
+
+/// Copies the camera histories of `slots[i]` for each `i` in `rows` into `histories` (one
+/// buffer per camera, reused across calls) and returns the steps rendered for them since
+/// their previous calls.
+fn gather_histories(slots: &mut [Slot], rows: &[usize], histories: &mut [Vec<u8>]) -> usize {
+    histories.iter_mut().for_each(Vec::clear);
+    let mut renders = 0;
+    for &i in rows {
+        let images = slots[i]
+            .images
+            .as_mut()
+            .expect("an image policy's slots have images");
+        for (out, history) in histories.iter_mut().zip(&images.history) {
+            out.extend_from_slice(history);
+        }
+        renders += std::mem::take(&mut images.renders);
+    }
+    renders
 }

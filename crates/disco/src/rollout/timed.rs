@@ -8,7 +8,8 @@ use disco_sim::ACTION_DIM;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::engine::{CameraFrames, ChunkPolicy, ObsFrame};
+use super::engine::{CameraFrames, ChunkPolicy, ImageHistories, ObsFrame};
+use crate::play_data::PlayCamera;
 
 /// Time spent in the policy over a batch of rollouts.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -103,6 +104,18 @@ impl ChunkPolicy for TimedPolicy<'_> {
     fn observe_static(&mut self, frames: CameraFrames<'_>) -> Result<()> {
         let t0 = Instant::now();
         self.inner.observe_static(frames)?;
+        self.timing.policy_s += t0.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    fn observed_cameras(&self) -> &[PlayCamera] {
+        self.inner.observed_cameras()
+    }
+
+    /// Timed as part of the call, as [`observe_static`](Self::observe_static).
+    fn observe_images(&mut self, images: ImageHistories<'_>) -> Result<()> {
+        let t0 = Instant::now();
+        self.inner.observe_images(images)?;
         self.timing.policy_s += t0.elapsed().as_secs_f64();
         Ok(())
     }
