@@ -1,6 +1,7 @@
 //! `disco bench`: timings that name their configuration, batch and machine, so figures in
 //! `results/` can be reproduced and compared across machines.
 
+mod image_policy;
 mod visual;
 
 use std::path::PathBuf;
@@ -27,6 +28,7 @@ use crate::guidance::{
 use crate::policy::{epsilon_mse, AdamW, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
 
+pub use image_policy::{run_image_policy_bench, ImagePolicyBenchArgs};
 pub use visual::{run_visual_bench, VisualBenchArgs};
 
 /// Arguments of `disco bench policy`.
@@ -143,16 +145,21 @@ fn time_median(repeats: usize, mut f: impl FnMut()) -> (Duration, Duration) {
 /// A freshly initialised policy with normalizers over [-1, 1] (timing does not depend on the
 /// weights' values).
 fn random_policy(config: &PolicyConfig) -> Result<DiffusionPolicy> {
+    let normalizers = unit_normalizers(config.obs_dim(), config.action_dim());
+    let unet = config.unet.init(&compute_device());
+    DiffusionPolicy::new(config.clone(), normalizers, unet, 0)
+}
+
+/// Normalizers that map [-1, 1] to itself, for `obs` and `action` dimensions.
+fn unit_normalizers(obs: usize, action: usize) -> Normalizers {
     let unit = |dim: usize| {
         let rows: Vec<f32> = [-1.0f32, 1.0].iter().flat_map(|&v| vec![v; dim]).collect();
         LinearNormalizer::fit_limits(&rows, dim)
     };
-    let normalizers = Normalizers {
-        obs: unit(config.obs_dim()),
-        action: unit(config.action_dim()),
-    };
-    let unet = config.unet.init(&compute_device());
-    DiffusionPolicy::new(config.clone(), normalizers, unet, 0)
+    Normalizers {
+        obs: unit(obs),
+        action: unit(action),
+    }
 }
 
 /// One `sample_chunks` call for `batch` random observation histories.

@@ -166,6 +166,9 @@ enum BenchCommand {
     /// guided chunk with a patch-token dynamics model at batch 1 and 8, M = 1 and 4; rollout
     /// throughput with rendering on and off.
     Visual(disco::bench::VisualBenchArgs),
+    /// The image-conditioned policy (static camera + proprio): ms per training update at
+    /// batch 16 and 64, and one policy call for 8 environments.
+    ImagePolicy(disco::bench::ImagePolicyBenchArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -305,6 +308,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench {
             what: BenchCommand::Visual(args),
         } => disco::bench::run_visual_bench(&args)?,
+        Command::Bench {
+            what: BenchCommand::ImagePolicy(args),
+        } => disco::bench::run_image_policy_bench(&args)?,
         Command::Render {
             reset_seed,
             task,

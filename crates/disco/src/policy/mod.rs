@@ -32,6 +32,7 @@ pub use config::{
     ACTION_FEATURE, OBS_FEATURES,
 };
 pub use data::{feature_dim, read_train_episodes, Normalizers};
+pub(crate) use obs_encoder::{image_tensor, push_unit_chw};
 pub use obs_encoder::{ObsEncoder, OBS_ENCODER_PREFIX};
 pub use optim::{AdamW, AdamWConfig};
 pub use sample::{ActionChunks, DiffusionPolicy, Guidance};

@@ -165,7 +165,7 @@ impl DiffusionPolicy {
 
     /// [`new`](Self::new) for either modality: an image policy needs its camera `encoder`,
     /// a state policy has none.
-    fn build(
+    pub(crate) fn build(
         config: PolicyConfig,
         normalizers: Normalizers,
         unet: ConditionalUnet1D,
