@@ -445,17 +445,24 @@ pub struct GuidanceBenchArgs {
 impl GuidanceBenchArgs {
     /// Rejects empty or zero batch sizes and repeat counts before anything is loaded.
     pub fn validate(&self) -> Result<()> {
-        if self.batch.is_empty() || self.batch.contains(&0) {
-            bail!("--batch sizes must be at least 1");
-        }
-        if self.repeats.is_empty() || self.repeats.contains(&0) {
-            bail!("--repeats (M) must be at least 1");
-        }
+        batch_and_repeats(&self.batch, &self.repeats)?;
         if self.timing_repeats == 0 {
             bail!("--timing-repeats must be at least 1");
         }
         Ok(())
     }
+}
+
+/// The guided benches' shared check: a non-empty `--batch` list and `--repeats` (M) list,
+/// every entry at least 1.
+fn batch_and_repeats(batch: &[usize], repeats: &[usize]) -> Result<()> {
+    if batch.is_empty() || batch.contains(&0) {
+        bail!("--batch sizes must be at least 1");
+    }
+    if repeats.is_empty() || repeats.contains(&0) {
+        bail!("--repeats (M) must be at least 1");
+    }
+    Ok(())
 }
 
 /// One batch size's timings (median, min) of `disco bench guidance`.

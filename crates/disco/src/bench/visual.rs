@@ -68,12 +68,7 @@ pub struct VisualBenchArgs {
 impl VisualBenchArgs {
     /// Rejects empty or zero sizes before anything is built.
     pub fn validate(&self) -> Result<()> {
-        if self.batch.is_empty() || self.batch.contains(&0) {
-            bail!("--batch sizes must be at least 1");
-        }
-        if self.repeats.is_empty() || self.repeats.contains(&0) {
-            bail!("--repeats (M) must be at least 1");
-        }
+        super::batch_and_repeats(&self.batch, &self.repeats)?;
         if self.image_size == 0 || self.targets == 0 || self.timing_repeats == 0 {
             bail!("--image-size, --targets and --timing-repeats must be at least 1");
         }
