@@ -63,6 +63,22 @@ pub fn machine() -> String {
     )
 }
 
+/// Every bench's first lines, so a pasted table keeps where it was measured: the machine
+/// and the compute device.
+fn print_machine() {
+    println!("machine: {}", machine());
+    println!("device: {}", compute_device_name());
+}
+
+/// The cargo profile this binary was built with (timings from a debug build mean little).
+fn build_profile() -> &'static str {
+    if cfg!(debug_assertions) {
+        "debug"
+    } else {
+        "release"
+    }
+}
+
 /// Runs `disco bench policy`, printing one markdown row per cell as it is measured.
 pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
     if args.repeats == 0 {
@@ -71,16 +87,8 @@ pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
     if args.batch.contains(&0) {
         bail!("--batch sizes must be at least 1");
     }
-    println!("machine: {}", machine());
-    println!("device: {}", compute_device_name());
-    println!(
-        "build: {}",
-        if cfg!(debug_assertions) {
-            "debug"
-        } else {
-            "release"
-        }
-    );
+    print_machine();
+    println!("build: {}", build_profile());
     println!();
     println!("| preset | down_dims | what | batch | median | min | per sample |");
     println!("| --- | --- | --- | ---: | ---: | ---: | ---: |");
@@ -269,16 +277,8 @@ pub fn run_image_encoder_bench(args: &ImageEncoderBenchArgs) -> Result<()> {
     if args.batch.contains(&0) || args.size.contains(&0) {
         bail!("--batch and --size must be at least 1");
     }
-    println!("machine: {}", machine());
-    println!("device: {}", compute_device_name());
-    println!(
-        "build: {}",
-        if cfg!(debug_assertions) {
-            "debug"
-        } else {
-            "release"
-        }
-    );
+    print_machine();
+    println!("build: {}", build_profile());
     println!();
     println!("| image | keypoint grid | what | batch | median | min | per image |");
     println!("| --- | --- | --- | ---: | ---: | ---: | ---: |");
@@ -369,8 +369,7 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
         .map_or(format!("random {:?} weights", args.preset), |p| {
             p.display().to_string()
         });
-    println!("machine: {}", machine());
-    println!("device: {}", compute_device_name());
+    print_machine();
     println!(
         "policy: {source}, down_dims {:?}, DDIM-{}; task {}, early stop {}, horizon {}",
         policy.config().unet.down_dims,
@@ -510,8 +509,7 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
     let mut actor = GuidedActor::new(policy, guide)?;
 
     let c = actor.policy.config().clone();
-    println!("machine: {}", machine());
-    println!("device: {}", compute_device_name());
+    print_machine();
     println!(
         "policy: {} (step {}), down_dims {:?}, {} obs frames, DDIM-{}",
         args.policy.display(),

@@ -6,13 +6,13 @@
 use anyhow::{bail, Result};
 use disco_data::OBS_STATE;
 use disco_nn::burn::tensor::{Tensor, TensorData};
-use disco_nn::{compute_device, compute_device_name, ImageEncoderConfig, NoiseSchedule};
+use disco_nn::{compute_device, ImageEncoderConfig, NoiseSchedule};
 use disco_sim::{ACTION_DIM, PROPRIO_DIM};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::{machine, ms, sync, time_median, unit_normalizers};
+use super::{build_profile, ms, print_machine, sync, time_median, unit_normalizers};
 use crate::play_data::CameraKind;
 use crate::policy::{
     epsilon_mse, image_tensor, push_unit_chw, DiffusionPolicy, Learner, Modality, ObsEncoder,
@@ -52,14 +52,11 @@ pub fn run_image_policy_bench(args: &ImagePolicyBenchArgs) -> Result<()> {
     };
     let features = vec![OBS_STATE.to_string()];
     let config = Preset::Cpu.policy_with_modality(features, PROPRIO_DIM, ACTION_DIM, 2, modality);
-    println!("machine: {}", machine());
-    println!("device: {}", compute_device_name());
-    let build = if cfg!(debug_assertions) {
-        "debug"
-    } else {
-        "release"
-    };
-    println!("build: {build}; policy: cpu preset, To 2, static camera {s}×{s} + proprio");
+    print_machine();
+    println!(
+        "build: {}; policy: cpu preset, To 2, static camera {s}×{s} + proprio",
+        build_profile()
+    );
     println!();
     println!("| what | batch | median | min |");
     println!("| --- | ---: | ---: | ---: |");

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{compute_device_name, Dinov2Config, Dinov2Naming, LinearNormalizer, TokenLayout};
+use disco_nn::{Dinov2Config, Dinov2Naming, LinearNormalizer, TokenLayout};
 use disco_sim::render::{Camera, Renderer};
 use disco_sim::{rng_for, sample_reset, EarlyStop, PlayTable, Task, ACTION_DIM, PROPRIO_DIM};
 use rand::{Rng, SeedableRng};
@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
-use super::{batch_rngs, machine, ms, random_policy, sync, time_median};
+use super::{batch_rngs, build_profile, ms, print_machine, random_policy, sync, time_median};
 use crate::dynamics::{preset_model, DynamicsNormalizers, TrainedDynamics};
 use crate::guidance::{DynaGuide, DynaGuideConfig, GoalTargets, ResetStates};
 use crate::policy::{DiffusionPolicy, Preset};
@@ -260,16 +260,8 @@ pub fn run_visual_bench(args: &VisualBenchArgs) -> Result<()> {
         .unwrap_or_else(|| temp.as_ref().expect("written").0.clone());
     let policy = random_policy(&Preset::Cpu.policy(OBS_DIM, ACTION_DIM))?;
     let c = policy.config().clone();
-    println!("machine: {}", machine());
-    println!("device: {}", compute_device_name());
-    println!(
-        "build: {}",
-        if cfg!(debug_assertions) {
-            "debug"
-        } else {
-            "release"
-        }
-    );
+    print_machine();
+    println!("build: {}", build_profile());
     println!(
         "policy: random cpu-preset weights, down_dims {:?}, {} obs frames, DDIM-{}; DINOv2 ViT-S/14 at 224 px ({}); static camera {s}×{s}; {} goal targets; states: {} resets",
         c.unet.down_dims,
