@@ -2,6 +2,8 @@
 //! differences, batching, the scale-0 equivalence with the unguided sampler, and guided
 //! `disco eval` cells.
 
+mod gradcheck;
+
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split, TrainedDynamics};
@@ -292,29 +294,8 @@ fn gradient_matches_central_finite_differences() {
     };
     assert!((total(&x) - g0.iter().map(|&g| g as f64).sum::<f64>()).abs() < 1e-6);
 
-    let norm = grad.iter().map(|g| (*g as f64).powi(2)).sum::<f64>().sqrt();
-    let mut directions: Vec<Vec<f32>> =
-        vec![grad.iter().map(|g| (*g as f64 / norm) as f32).collect()];
-    for seed in 0..3 {
-        let r = random_chunks(2, 100 + seed);
-        let n = r.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
-        directions.push(r.iter().map(|v| (*v as f64 / n) as f32).collect());
-    }
-    let h = 2e-2f32;
-    for (k, dir) in directions.iter().enumerate() {
-        let shifted = |s: f32| -> Vec<f32> { x.iter().zip(dir).map(|(a, d)| a + s * d).collect() };
-        let fd = (total(&shifted(h)) - total(&shifted(-h))) / (2.0 * h as f64);
-        let analytic: f64 = grad
-            .iter()
-            .zip(dir)
-            .map(|(g, d)| *g as f64 * *d as f64)
-            .sum();
-        // Relative to the gradient's norm, so a direction nearly orthogonal to it is not
-        // judged on a near-zero denominator.
-        let err = (fd - analytic).abs() / norm;
-        eprintln!("direction {k}: finite difference {fd:.6e}, analytic {analytic:.6e}, error {err:.2e} of |∇G| = {norm:.3e}");
-        assert!(err < 1e-3, "direction {k}: {fd} vs {analytic}");
-    }
+    let random = (0..3).map(|seed| random_chunks(2, 100 + seed)).collect();
+    gradcheck::assert_matches_central_differences(&x, &grad, total, random);
 
     // The guidance hook is the scaled gradient.
     guide

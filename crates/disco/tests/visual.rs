@@ -4,6 +4,8 @@
 //! image dynamics model and its guidance gradient, and a guided evaluation cell that renders
 //! and encodes each observation once.
 
+mod gradcheck;
+
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::{
@@ -413,29 +415,14 @@ fn image_dynamics_predict_patch_tokens_and_the_guidance_gradient_matches_finite_
     // model: the same h = 2e-2 and the bound 1e-3 of |∇G| as the state model's test (f32
     // rounding of G, about 1e-7 relative, over 2h gives ~1e-5; the O(h²) truncation of a
     // smooth G is ~1e-4 here), which a wrong sign, scale or missing term exceeds by far.
-    let norm = grad.iter().map(|g| (*g as f64).powi(2)).sum::<f64>().sqrt();
-    let mut directions: Vec<Vec<f32>> =
-        vec![grad.iter().map(|g| (*g as f64 / norm) as f32).collect()];
-    for _ in 0..3 {
-        let r: Vec<f32> = (0..x.len())
-            .map(|_| rng.sample::<f32, _>(StandardNormal))
-            .collect();
-        let n = r.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
-        directions.push(r.iter().map(|v| (*v as f64 / n) as f32).collect());
-    }
-    let h = 2e-2f32;
-    for (k, dir) in directions.iter().enumerate() {
-        let shifted = |s: f32| -> Vec<f32> { x.iter().zip(dir).map(|(a, d)| a + s * d).collect() };
-        let fd = (total(&shifted(h)) - total(&shifted(-h))) / (2.0 * h as f64);
-        let analytic: f64 = grad
-            .iter()
-            .zip(dir)
-            .map(|(g, d)| *g as f64 * *d as f64)
-            .sum();
-        let err = (fd - analytic).abs() / norm;
-        eprintln!("direction {k}: finite difference {fd:.6e}, analytic {analytic:.6e}, error {err:.2e} of |∇G| = {norm:.3e}");
-        assert!(err < 1e-3, "direction {k}: {fd} vs {analytic}");
-    }
+    let random = (0..3)
+        .map(|_| {
+            (0..x.len())
+                .map(|_| rng.sample::<f32, _>(StandardNormal))
+                .collect()
+        })
+        .collect();
+    gradcheck::assert_matches_central_differences(&x, &grad, total, random);
     // No denoising step re-encodes: the frames were encoded once, above.
     assert_eq!(guide.dynamics().encoder().unwrap().images_encoded(), 2);
 }
