@@ -508,12 +508,12 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
     let guide = DynaGuide::new(dynamics, &policy.normalizers().action, targets, config)?;
     let mut actor = GuidedActor::new(policy, guide)?;
 
-    let c = actor.policy.config().clone();
+    let c = actor.policy().config().clone();
     print_machine();
     println!(
         "policy: {} (step {}), down_dims {:?}, {} obs frames, DDIM-{}",
         args.policy.display(),
-        actor.policy.step(),
+        actor.policy().step(),
         c.unet.down_dims,
         c.n_obs_steps,
         c.num_inference_steps
@@ -556,11 +556,11 @@ fn time_guidance(
     batch: usize,
 ) -> Result<GuidanceTimes> {
     let n = args.timing_repeats;
-    let c = actor.policy.config().clone();
+    let c = actor.policy().config().clone();
     let states = ResetStates::sample(args.task, args.seed, batch, c.n_obs_steps);
     actor.guide.set_states(&states.proprio, &states.scene)?;
 
-    let policy = &actor.policy;
+    let policy = actor.policy();
     let unguided = time_median(n, || {
         let mut rngs = batch_rngs(batch);
         let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
@@ -577,7 +577,7 @@ fn time_guidance(
             ..preset
         };
         actor.guide.retarget(targets.clone(), config)?;
-        let (policy, guide) = (&actor.policy, &mut actor.guide);
+        let (policy, guide) = (&actor.base.policy, &mut actor.guide);
         let t = time_median(n, || {
             let mut rngs = batch_rngs(batch);
             let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
@@ -590,7 +590,7 @@ fn time_guidance(
 
     // The parts of one guided denoising call, at a standard normal chunk (the first DDIM
     // step's input) and the middle train timestep (the cost depends on neither).
-    let (policy, guide) = (&actor.policy, &actor.guide);
+    let (policy, guide) = (&actor.base.policy, &actor.guide);
     let device = policy.device();
     let shape = [batch, c.horizon, c.action_dim()];
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed);

@@ -490,7 +490,7 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
     )
     .unwrap();
     assert_eq!(
-        GuidedActor::new(policy, guide).unwrap().executed_steps,
+        GuidedActor::new(policy, guide).unwrap().base.executed_steps,
         GUIDED_EXECUTED_STEPS
     );
 
@@ -1018,7 +1018,7 @@ fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
 
     let f = fixture();
     let task = example_task(&f);
-    let (policy, mut guide) = guide_for(
+    let (policy, guide) = guide_for(
         &f,
         DynaGuideConfig {
             scale: 1.0,
@@ -1026,7 +1026,9 @@ fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
             repeats: 1,
         },
     );
-    let rms_at = |guide: &mut DynaGuide, scale: f32| {
+    let mut actor = GuidedActor::new(policy, guide).unwrap();
+    let rms_at = |actor: &mut GuidedActor, scale: f32| {
+        let (policy, guide) = (&actor.base.policy, &mut actor.guide);
         guide.set_scale(scale);
         let states = ResetStates::sample(task, 0, CALIBRATION_STATES, policy.config().n_obs_steps);
         guide.set_states(&states.proprio, &states.scene).unwrap();
@@ -1039,15 +1041,15 @@ fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
         guide.take_stats().gradient_rms as f32
     };
     for target in [0.01f32, 0.1] {
-        let scale = calibrated_scale(&policy, &mut guide, task, target).unwrap();
-        assert_eq!(guide.config().scale, scale);
-        let rms = rms_at(&mut guide, scale);
+        let scale = calibrated_scale(&mut actor, task, target).unwrap();
+        assert_eq!(actor.guide.config().scale, scale);
+        let rms = rms_at(&mut actor, scale);
         assert!(
             (rms / target - 1.0).abs() < 0.05,
             "target {target}: RMS {rms} at {scale}"
         );
     }
-    let err = calibrated_scale(&policy, &mut guide, task, 0.0).unwrap_err();
+    let err = calibrated_scale(&mut actor, task, 0.0).unwrap_err();
     assert!(err.to_string().contains("must be positive"), "{err}");
 
     // Through an evaluation: the cell records the calibrated scale and its target.

@@ -166,7 +166,7 @@ fn sample(policy: &DiffusionPolicy, lowdim: &[f32], images: &[Vec<u8>]) -> Vec<f
     let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
     let images: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
     policy
-        .sample_chunks_with_images(lowdim, &images, &mut refs)
+        .sample_chunks_with_images(lowdim, &images, &mut refs, None)
         .values()
         .to_vec()
 }
@@ -269,4 +269,71 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
     let timing = cell.policy_timing.unwrap();
     assert_eq!((timing.calls, timing.chunks), (2, 4));
     assert!(cell.outcomes.iter().all(|o| o.steps == 16));
+}
+
+/// A tiny state dynamics model on the play data (3 updates): enough for a guidance gradient.
+fn trained_dynamics(root: &Path) -> PathBuf {
+    use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split};
+    let data = disco_data::Dataset::open(play_data()).unwrap();
+    let model = disco_nn::DynamicsModelConfig::cpu()
+        .with_width(32)
+        .with_layers(2)
+        .with_heads(2)
+        .with_feed_forward(64);
+    let training = DynamicsTrainConfig::new()
+        .with_steps(3)
+        .with_batch_size(4)
+        .with_seed(1)
+        .with_checkpoint_every(3);
+    let split = Split {
+        train: vec![0],
+        heldout: vec![1],
+    };
+    let run = root.join("dynamics");
+    DynamicsTrainer::new(&data, split, model, training, &run)
+        .unwrap()
+        .run()
+        .unwrap();
+    run
+}
+
+#[test]
+fn dynaguide_steers_an_image_policy_through_its_camera_histories() {
+    use disco::guidance::load_goal_examples;
+
+    let tmp = tempfile::tempdir().unwrap();
+    let run = trained_policy(tmp.path());
+    let dynamics = trained_dynamics(tmp.path());
+    let (examples, _, _) = load_goal_examples(play_data()).unwrap();
+    let task: Task = examples
+        .labels
+        .iter()
+        .find_map(|l| l.label.parse().ok())
+        .expect("a goal label that is a task");
+    let guide = GuideArgs {
+        guide: Some(dynamics),
+        examples: Some(play_data().to_path_buf()),
+        target_rms: Some(0.1),
+        repeats: Some(1),
+        ..GuideArgs::default()
+    };
+    // Calibration samples from the cameras' reset frames, so it runs through the image path.
+    let mut sweep = SweepActor::load(&run, &guide, &[task], None).unwrap();
+    assert_eq!(sweep.default_label(), "run+dynaguide");
+    let record = sweep.retarget(task).unwrap().expect("a guided sweep");
+    assert!(record.scale.is_finite() && record.scale > 0.0, "{record:?}");
+    assert_eq!(record.target_rms, Some(0.1));
+
+    let mut cfg = RolloutConfig::new(task, 2, 0);
+    cfg.horizon = 16;
+    cfg.early_stop = EarlyStop::None;
+    cfg.parallel_envs = 2;
+    let (cell, _) = run_cell(&mut sweep, &cfg, "image+dynaguide", Some(record)).unwrap();
+    let stats = cell
+        .guidance_stats
+        .expect("the cell records the guidance strength");
+    assert!(stats.gradient_rms > 0.0, "{stats:?}");
+    // 14 guided actions a call: two calls cover the 16 steps.
+    let timing = cell.policy_timing.unwrap();
+    assert_eq!((timing.calls, timing.chunks), (2, 4));
 }

@@ -487,7 +487,7 @@ fn a_guided_eval_cell_with_an_image_model_renders_and_encodes_each_observation_o
     );
 
     // --target-rms: the calibration renders and encodes its reset states once for its rounds.
-    let scale = calibrated_scale(&guided.policy, &mut guided.guide, Task::DoorLeft, 0.1).unwrap();
+    let scale = calibrated_scale(&mut guided, Task::DoorLeft, 0.1).unwrap();
     assert!(scale.is_finite() && scale > 0.0);
     assert_eq!(encoded(&guided), 4 + CALIBRATION_STATES as u64);
 

@@ -78,7 +78,7 @@ pub fn run_image_policy_bench(args: &ImagePolicyBenchArgs) -> Result<()> {
             .collect();
         let t = time_median(args.repeats, || {
             let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
-            let chunks = policy.sample_chunks_with_images(&lowdim, &[&frames], &mut refs);
+            let chunks = policy.sample_chunks_with_images(&lowdim, &[&frames], &mut refs, None);
             assert_eq!(chunks.batch(), args.envs);
         });
         println!(

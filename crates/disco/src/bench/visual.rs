@@ -174,7 +174,7 @@ fn time_batch(
     let n = args.timing_repeats;
     let size = args.image_size;
     let c = policy.config();
-    let states = ResetStates::sample_for(args.task, 0, batch, c.n_obs_steps, Some(size));
+    let states = ResetStates::sample_for(args.task, 0, batch, c.n_obs_steps, Some(size), &[]);
     let envs: Vec<PlayTable> = (0..batch as u64)
         .map(|i| PlayTable::new(&sample_reset(Some(args.task), &mut rng_for(0, i))))
         .collect();

@@ -118,21 +118,21 @@ impl Actor {
     fn policy(&self) -> &DiffusionPolicy {
         match self {
             Actor::Plain(a) => &a.policy,
-            Actor::Guided(a) => &a.policy,
+            Actor::Guided(a) => a.policy(),
         }
     }
 
     fn policy_mut(&mut self) -> &mut DiffusionPolicy {
         match self {
             Actor::Plain(a) => &mut a.policy,
-            Actor::Guided(a) => &mut a.policy,
+            Actor::Guided(a) => &mut a.base.policy,
         }
     }
 
     fn executed_steps_mut(&mut self) -> &mut usize {
         match self {
             Actor::Plain(a) => &mut a.executed_steps,
-            Actor::Guided(a) => &mut a.executed_steps,
+            Actor::Guided(a) => &mut a.base.executed_steps,
         }
     }
 }
@@ -286,7 +286,7 @@ impl SweepActor {
 fn calibrate(actor: &mut GuidedActor, plan: &mut [PlannedTask], target: f32) -> Result<()> {
     for p in plan.iter_mut() {
         actor.guide.retarget(p.targets.clone(), p.config)?;
-        let scale = calibrated_scale(&actor.policy, &mut actor.guide, p.task, target)?;
+        let scale = calibrated_scale(actor, p.task, target)?;
         println!(
             "{}: guidance scale {scale:.1} gives RMS {target} (calibrated at {CALIBRATION_STATES} resets)",
             p.task.name()

@@ -7,8 +7,11 @@ use disco_sim::{ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
 use rand_chacha::ChaCha8Rng;
 
 use super::dynaguide::DynaGuide;
+use crate::play_data::PlayCamera;
 use crate::policy::DiffusionPolicy;
-use crate::rollout::{push_executed, CameraFrames, ChunkPolicy, DiffusionActor, ObsFrame};
+use crate::rollout::{
+    push_executed, CameraFrames, ChunkPolicy, DiffusionActor, ImageHistories, ObsFrame,
+};
 
 /// Actions executed per guided chunk: the reference's guided path overrides the policy's
 /// action horizon with `Ta = 14` (slots 1..15 of the 16-step chunk, slot 0 being `t − 1`), and
@@ -20,28 +23,29 @@ pub const GUIDED_EXECUTED_STEPS: usize = 14;
 /// first hands the guide the batch's newest observation frames, then samples all chunks in
 /// one guided DDIM loop.
 ///
-/// With an image-modality guide the actor observes the static camera
+/// The base policy is a [`DiffusionActor`] of either modality: an image policy's camera
+/// histories are rendered by the rollout and conditioned on as when it runs unguided. With an
+/// image-modality guide the actor also observes the static camera
 /// ([`ChunkPolicy::static_camera`], at the training frames' size): the rollout renders every
 /// row's frame before the call, [`observe_static`](ChunkPolicy::observe_static) encodes the
 /// batch with DINOv2 in one pass, and those tokens are the guide's states for every DDIM step
 /// and repeat of the call.
 pub struct GuidedActor {
-    pub policy: DiffusionPolicy,
+    /// The policy being steered; its `executed_steps` are [`GUIDED_EXECUTED_STEPS`] by
+    /// default (fewer if the policy's chunk is shorter).
+    pub base: DiffusionActor,
     pub guide: DynaGuide,
-    /// Actions executed per chunk from the now slot ([`GUIDED_EXECUTED_STEPS`] by default,
-    /// fewer if the policy's chunk is shorter).
-    pub executed_steps: usize,
     /// The patch tokens `[B, patches, width]` of the coming call's frames (image guides).
     patches: Option<Tensor<3>>,
 }
 
 impl GuidedActor {
     /// Fails, naming the shapes, when the policy does not fit the playtable (as
-    /// [`DiffusionActor::new`]) or the dynamics model takes other chunks or states.
+    /// [`DiffusionActor::of_any_modality`]) or the dynamics model takes other chunks or
+    /// states.
     pub fn new(policy: DiffusionPolicy, guide: DynaGuide) -> Result<Self> {
-        // The playtable shape check is DiffusionActor's; the actor itself is not needed.
-        let policy = DiffusionActor::new(policy)?.policy;
-        let c = policy.config();
+        let mut base = DiffusionActor::of_any_modality(policy)?;
+        let c = base.policy.config();
         let t = &guide.dynamics().config().tokens;
         if (t.horizon, t.action_dim) != (c.horizon, c.action_dim()) {
             bail!(
@@ -63,23 +67,27 @@ impl GuidedActor {
                 t.scene_dim()
             );
         }
-        let executed_steps = GUIDED_EXECUTED_STEPS.min(c.horizon - c.now_slot());
+        base.executed_steps = GUIDED_EXECUTED_STEPS.min(c.horizon - c.now_slot());
         Ok(Self {
-            policy,
+            base,
             guide,
-            executed_steps,
             patches: None,
         })
+    }
+
+    /// The policy being steered.
+    pub fn policy(&self) -> &DiffusionPolicy {
+        &self.base.policy
     }
 }
 
 impl ChunkPolicy for GuidedActor {
     fn obs_horizon(&self) -> usize {
-        self.policy.config().n_obs_steps
+        self.base.obs_horizon()
     }
 
     fn executed_steps(&self) -> usize {
-        self.executed_steps
+        self.base.executed_steps
     }
 
     fn static_camera(&self) -> Option<usize> {
@@ -96,6 +104,14 @@ impl ChunkPolicy for GuidedActor {
         let rgb: Vec<&[u8]> = frames.frames().collect();
         self.patches = Some(encoder.encode(&rgb, frames.size, frames.size));
         Ok(())
+    }
+
+    fn observed_cameras(&self) -> &[PlayCamera] {
+        self.base.observed_cameras()
+    }
+
+    fn observe_images(&mut self, images: ImageHistories<'_>) -> Result<()> {
+        self.base.observe_images(images)
     }
 
     fn act(
@@ -117,10 +133,8 @@ impl ChunkPolicy for GuidedActor {
         } else {
             set_newest_states(&mut self.guide, obs, horizon)?;
         }
-        let chunks = self
-            .policy
-            .sample_chunks_guided(obs.as_flattened(), rngs, &mut self.guide);
-        push_executed(&chunks, self.executed_steps, out);
+        let chunks = self.base.sample(obs, rngs, Some(&mut self.guide))?;
+        push_executed(&chunks, self.base.executed_steps, out);
         Ok(())
     }
 }

@@ -12,8 +12,10 @@ use disco_sim::{rng_for, sample_reset, PlayTable, Task};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use super::actor::GuidedActor;
 use super::dynaguide::DynaGuide;
-use crate::policy::DiffusionPolicy;
+use crate::play_data::PlayCamera;
+use crate::rollout::{ChunkPolicy, ImageHistories, ObsFrame, OBS_DIM};
 
 /// Observation histories and current states of seeded resets of a task: what the rollout
 /// engine's first call of each episode sees (the history is the reset frame repeated).
@@ -28,24 +30,34 @@ pub struct ResetStates {
     /// image guide; empty otherwise).
     pub static_rgb: Vec<u8>,
     pub static_size: usize,
+    /// An image policy's cameras, and per camera its histories as the engine hands them to
+    /// [`ChunkPolicy::observe_images`] (`n_obs_steps` copies of the reset frame per row).
+    pub cameras: Vec<PlayCamera>,
+    pub histories: Vec<Vec<u8>>,
 }
 
 impl ResetStates {
     /// `batch` resets of `task` from the streams `(seed, 0..batch)`.
     pub fn sample(task: Task, seed: u64, batch: usize, n_obs_steps: usize) -> Self {
-        Self::sample_for(task, seed, batch, n_obs_steps, None)
+        Self::sample_for(task, seed, batch, n_obs_steps, None, &[])
     }
 
     /// [`sample`](Self::sample), also rendering each reset's static camera at side
-    /// `static_camera` when given (what an image guide observes).
+    /// `static_camera` when given (what an image guide observes) and the histories of
+    /// `cameras` (what an image policy observes).
     pub fn sample_for(
         task: Task,
         seed: u64,
         batch: usize,
         n_obs_steps: usize,
         static_camera: Option<usize>,
+        cameras: &[PlayCamera],
     ) -> Self {
-        let mut states = Self::default();
+        let mut states = Self {
+            cameras: cameras.to_vec(),
+            histories: vec![Vec::new(); cameras.len()],
+            ..Self::default()
+        };
         let mut renderer = Renderer::new();
         for i in 0..batch as u64 {
             let env = PlayTable::new(&sample_reset(Some(task), &mut rng_for(seed, i)));
@@ -53,6 +65,12 @@ impl ResetStates {
                 let frame = renderer.render(&env, &Camera::static_calvin(size, size));
                 states.static_rgb.extend_from_slice(&frame.rgb);
                 states.static_size = size;
+            }
+            for (camera, history) in cameras.iter().zip(&mut states.histories) {
+                let frame = renderer.render(&env, &camera.kind.camera(&env, camera.size));
+                for _ in 0..n_obs_steps {
+                    history.extend_from_slice(&frame.rgb);
+                }
             }
             let (proprio, scene) = (env.proprio().0, env.scene_obs().0);
             for _ in 0..n_obs_steps {
@@ -63,6 +81,14 @@ impl ResetStates {
             states.scene.extend_from_slice(&scene);
         }
         states
+    }
+
+    /// The histories as the engine's observation frames.
+    pub fn frames(&self) -> Vec<ObsFrame> {
+        self.obs
+            .chunks_exact(OBS_DIM)
+            .map(|f| f.try_into().expect("chunks_exact yields OBS_DIM values"))
+            .collect()
     }
 
     /// Makes these the states of `guide`'s next sampling call: the scene states, or for an
@@ -85,26 +111,37 @@ impl ResetStates {
 /// Resets the calibration samples (the same for every task and run).
 pub const CALIBRATION_STATES: usize = 32;
 
-/// The scale at which `guide`'s term `scale · ∇ₐG` has RMS `target` over one guided chunk
-/// of each of [`CALIBRATION_STATES`] seeded resets of `task`, sampled by `policy`.
+/// The scale at which `actor`'s guidance term `scale · ∇ₐG` has RMS `target` over one guided
+/// chunk of each of [`CALIBRATION_STATES`] seeded resets of `task`, sampled by its base
+/// policy from what it observes there (an image policy its cameras' reset frames).
 ///
 /// The term is linear in the scale at a fixed sample, but the samples move with the scale, so
-/// the estimate is refined twice: measure at scale s, take s·target/RMS. Leaves `guide` at
+/// the estimate is refined twice: measure at scale s, take s·target/RMS. Leaves the guide at
 /// the calibrated scale. Fails when the gradient vanishes (a model that cannot tell chunks
 /// apart at these states).
-pub fn calibrated_scale(
-    policy: &DiffusionPolicy,
-    guide: &mut DynaGuide,
-    task: Task,
-    target: f32,
-) -> Result<f32> {
+pub fn calibrated_scale(actor: &mut GuidedActor, task: Task, target: f32) -> Result<f32> {
     if !(target.is_finite() && target > 0.0) {
         bail!("the target guidance RMS must be positive, got {target}");
     }
-    let n_obs = policy.config().n_obs_steps;
+    let GuidedActor { base, guide, .. } = actor;
     let camera = guide.dynamics().encoder_record().map(|r| r.image_size);
-    let states = ResetStates::sample_for(task, 0, CALIBRATION_STATES, n_obs, camera);
+    let states = ResetStates::sample_for(
+        task,
+        0,
+        CALIBRATION_STATES,
+        base.obs_horizon(),
+        camera,
+        base.observed_cameras(),
+    );
     states.set_on(guide)?;
+    if !states.cameras.is_empty() {
+        base.observe_images(ImageHistories {
+            cameras: &states.cameras,
+            rgb: &states.histories,
+            renders: CALIBRATION_STATES,
+        })?;
+    }
+    let frames = states.frames();
     let mut scale = 1.0f32;
     for _ in 0..3 {
         guide.set_scale(scale);
@@ -113,7 +150,7 @@ pub fn calibrated_scale(
             .map(ChaCha8Rng::seed_from_u64)
             .collect();
         let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
-        policy.sample_chunks_guided(&states.obs, &mut refs, guide);
+        base.sample(&frames, &mut refs, Some(guide))?;
         let rms = guide.take_stats().gradient_rms as f32;
         if !(rms.is_finite() && rms > 0.0) {
             bail!(

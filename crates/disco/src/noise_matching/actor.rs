@@ -29,8 +29,8 @@ impl<'a> MatchingActor<'a> {
         teacher: &'a mut GuidedActor,
         visits: &'a mut Visits,
     ) -> Result<Self> {
-        if student.config() != teacher.policy.config()
-            || student.normalizers() != teacher.policy.normalizers()
+        if student.config() != teacher.policy().config()
+            || student.normalizers() != teacher.policy().normalizers()
         {
             bail!("the student and the teacher's policy differ in configuration or normalizers");
         }
@@ -58,7 +58,8 @@ impl ChunkPolicy for MatchingActor<'_> {
         rngs: &mut [&mut ChaCha8Rng],
         out: &mut Vec<[f32; ACTION_DIM]>,
     ) -> Result<()> {
-        let GuidedActor { policy, guide, .. } = &mut *self.teacher;
+        let GuidedActor { base, guide, .. } = &mut *self.teacher;
+        let policy = &base.policy;
         set_newest_states(guide, obs, self.student.config().n_obs_steps)?;
         let (visits, episodes) = (&mut *self.visits, &self.episodes);
         let chunks =

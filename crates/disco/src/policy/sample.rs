@@ -274,7 +274,8 @@ impl DiffusionPolicy {
     /// histories' low-dim rows (`[B, n_obs_steps, L]` of the policy's `obs_features`, dataset
     /// units) and `images[c]` camera `c`'s frames of the same steps (`B · n_obs_steps` RGB
     /// frames back to back, row-major from the top-left, 3 bytes a pixel, at its encoder's
-    /// size), in the policy's camera order.
+    /// size), in the policy's camera order. With `guidance`, it steers every denoising step
+    /// as in [`sample_chunks_guided`](Self::sample_chunks_guided).
     ///
     /// # Panics
     /// For a state policy, or if a buffer does not hold `rngs.len()` histories.
@@ -283,8 +284,13 @@ impl DiffusionPolicy {
         lowdim: &[f32],
         images: &[&[u8]],
         rngs: &mut [&mut R],
+        guidance: Option<&mut dyn Guidance>,
     ) -> ActionChunks {
-        self.sample(lowdim, Some(images), rngs, Denoising::default())
+        let steps = Denoising {
+            guidance,
+            visit: None,
+        };
+        self.sample(lowdim, Some(images), rngs, steps)
     }
 
     /// [`sample_chunks`](Self::sample_chunks) with `guidance` steering every denoising step.

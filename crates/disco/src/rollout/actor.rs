@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::engine::{ChunkPolicy, ImageHistories, ObsFrame, OBS_DIM};
 use crate::play_data::{CameraKind, PlayCamera};
-use crate::policy::{ActionChunks, DiffusionPolicy, Modality};
+use crate::policy::{ActionChunks, DiffusionPolicy, Guidance, Modality};
 
 /// Samples one chunk per environment and executes `executed_steps` actions of it from the
 /// "now" slot: 8 by default (the reference low-dim policy), 14 on DynaGuide's path.
@@ -129,6 +129,48 @@ impl DiffusionActor {
     }
 }
 
+impl DiffusionActor {
+    /// One chunk per history of `obs` (`rngs.len()` histories of `obs_horizon` frames), steered
+    /// by `guidance` when given: a state policy conditions on the frames, an image policy on
+    /// its low-dim features of them and the camera histories of the last
+    /// [`observe_images`](ChunkPolicy::observe_images). DynaGuide's actor samples through here
+    /// too, so a guided image policy sees exactly what an unguided one does.
+    pub fn sample(
+        &mut self,
+        obs: &[ObsFrame],
+        rngs: &mut [&mut ChaCha8Rng],
+        guidance: Option<&mut dyn Guidance>,
+    ) -> Result<ActionChunks> {
+        let Some(inputs) = &mut self.images else {
+            return Ok(match guidance {
+                None => self.policy.sample_chunks(obs.as_flattened(), rngs),
+                Some(g) => self
+                    .policy
+                    .sample_chunks_guided(obs.as_flattened(), rngs, g),
+            });
+        };
+        let expected = obs.len();
+        for (camera, frames) in inputs.cameras.iter().zip(&inputs.frames) {
+            let got = frames.len() / (camera.size * camera.size * 3);
+            ensure!(
+                got == expected,
+                "camera {} gave {got} frames for {expected} observations",
+                camera.kind.name()
+            );
+        }
+        inputs.rows.clear();
+        for frame in obs {
+            for r in &inputs.lowdim {
+                inputs.rows.extend_from_slice(&frame[r.clone()]);
+            }
+        }
+        let images: Vec<&[u8]> = inputs.frames.iter().map(Vec::as_slice).collect();
+        Ok(self
+            .policy
+            .sample_chunks_with_images(&inputs.rows, &images, rngs, guidance))
+    }
+}
+
 impl ChunkPolicy for DiffusionActor {
     fn obs_horizon(&self) -> usize {
         self.policy.config().n_obs_steps
@@ -144,29 +186,7 @@ impl ChunkPolicy for DiffusionActor {
         rngs: &mut [&mut ChaCha8Rng],
         out: &mut Vec<[f32; ACTION_DIM]>,
     ) -> Result<()> {
-        let chunks = match &mut self.images {
-            None => self.policy.sample_chunks(obs.as_flattened(), rngs),
-            Some(inputs) => {
-                let expected = obs.len();
-                for (camera, frames) in inputs.cameras.iter().zip(&inputs.frames) {
-                    let got = frames.len() / (camera.size * camera.size * 3);
-                    ensure!(
-                        got == expected,
-                        "camera {} gave {got} frames for {expected} observations",
-                        camera.kind.name()
-                    );
-                }
-                inputs.rows.clear();
-                for frame in obs {
-                    for r in &inputs.lowdim {
-                        inputs.rows.extend_from_slice(&frame[r.clone()]);
-                    }
-                }
-                let images: Vec<&[u8]> = inputs.frames.iter().map(Vec::as_slice).collect();
-                self.policy
-                    .sample_chunks_with_images(&inputs.rows, &images, rngs)
-            }
-        };
+        let chunks = self.sample(obs, rngs, None)?;
         push_executed(&chunks, self.executed_steps, out);
         Ok(())
     }
