@@ -167,6 +167,9 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         r#"tasks = ["drawer_open"]"#,
         r#"tasks = ["drawer_open", "button_on"]"#,
     );
+    // A fixed guidance scale: calibrating it (tested elsewhere) for every evaluated policy
+    // would dominate this test's time.
+    let text = text.replace("[teacher]\n", "[teacher]\nscale = 300.0\n");
     let without_nm = text.split("[noise_matching]").next().unwrap().to_string()
         + "[eval]"
         + text.split("[eval]").nth(1).unwrap();
