@@ -192,6 +192,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
             Method::Adapters,
         ],
         orderings: None,
+        balanced: false,
         shard: None,
         episodes: 2,
         unguided_only: false,

@@ -27,7 +27,9 @@
 //! pipeline's student schedule, the same data and updates as a sequential stage of that task.
 //!
 //! Orderings that share a prefix share its stage runs (64 fine-tunes for 24 orderings of four
-//! tasks, not 96). Everything is resumable: finished stages and cells are skipped, an
+//! tasks, not 96). `--balanced` runs the 4 orderings of a Williams design instead (16
+//! fine-tunes), every task at every position and directly after every other once: what a
+//! 2-core machine can afford. Everything is resumable: finished stages and cells are skipped, an
 //! interrupted stage resumes from its checkpoint. `--shard i/n` takes the orderings whose first
 //! task is the i-th, (i+n)-th, … of the list, so shards never share a stage run and can run
 //! side by side (a cluster's job array); their cells land in the same tree and one `disco
@@ -58,7 +60,7 @@ use disco_nn::lora::LoraConfig;
 use disco_sim::{EarlyStop, Task};
 
 pub use multitask::{run_multitask, task_sets, MultitaskArgs};
-pub use orderings::{orderings, Shard};
+pub use orderings::{balanced_orderings, orderings, Shard};
 
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::pipeline::{guide, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE};
@@ -118,8 +120,13 @@ pub struct ContinualArgs {
     #[arg(long, value_enum, value_delimiter = ',', default_value = "sequential")]
     pub method: Vec<Method>,
     /// Only the first N orderings (lexicographic in the task list's order).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "balanced")]
     pub orderings: Option<usize>,
+    /// Only a balanced subset of the orderings: every task at every position, and directly
+    /// after every other task, equally often (4 of the 24 for four tasks; see
+    /// [`balanced_orderings`]). Each keeps its index, so its evaluation seed, among all.
+    #[arg(long)]
+    pub balanced: bool,
     /// This shard's orderings only: `i/n` takes those whose first task is the i-th, (i+n)-th,
     /// … of the list (0-based; n at most the number of tasks).
     #[arg(long)]
@@ -156,11 +163,15 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
     if let Some(s) = args.shard {
         s.check(tasks.len())?;
     }
-    let mut all = orderings(tasks.len());
+    let mut all: Vec<(usize, Vec<usize>)> =
+        orderings(tasks.len()).into_iter().enumerate().collect();
+    if args.balanced {
+        let keep = balanced_orderings(tasks.len());
+        all.retain(|(k, _)| keep.contains(k));
+    }
     all.truncate(args.orderings.unwrap_or(all.len()));
     let chosen: Vec<(usize, Vec<usize>)> = all
         .into_iter()
-        .enumerate()
         .filter(|(_, o)| args.shard.is_none_or(|s| s.takes(o[0])))
         .collect();
     let plan = Plan {

@@ -25,6 +25,44 @@ pub fn orderings(n: usize) -> Vec<Vec<usize>> {
     out
 }
 
+/// A balanced subset of [`orderings`] for machines that cannot run all `n!`: a Williams
+/// design, in which every task comes at every position equally often and every task directly
+/// follows every other equally often (once each for even `n`, from `n` orderings; odd `n` needs
+/// the `2n` rows of the square and its mirror). Forgetting depends on what comes after a task,
+/// so balancing the direct successors matters as much as balancing positions. Returned as
+/// indices into [`orderings`]`(n)`, ascending, so each keeps its evaluation seed.
+pub fn balanced_orderings(n: usize) -> Vec<usize> {
+    // First row 0, 1, n−1, 2, n−2, …; row r adds r to each entry, modulo n.
+    let mut first = vec![0];
+    let (mut lo, mut hi) = (1, n.saturating_sub(1));
+    while first.len() < n {
+        first.push(lo);
+        lo += 1;
+        if first.len() < n {
+            first.push(hi);
+            hi -= 1;
+        }
+    }
+    let mut rows: Vec<Vec<usize>> = (0..n)
+        .map(|r| first.iter().map(|&v| (v + r) % n).collect())
+        .collect();
+    if n % 2 == 1 {
+        let mirrored: Vec<Vec<usize>> = rows
+            .iter()
+            .map(|r| r.iter().rev().copied().collect())
+            .collect();
+        rows.extend(mirrored);
+    }
+    let all = orderings(n);
+    let mut indices: Vec<usize> = rows
+        .iter()
+        .map(|r| all.iter().position(|o| o == r).expect("a permutation"))
+        .collect();
+    indices.sort_unstable();
+    indices.dedup();
+    indices
+}
+
 /// `i/n`: shard `i` of `n`, taking the orderings whose first task index is `i` modulo `n`.
 /// Splitting by the first task keeps every stage run in one shard (all of an ordering's
 /// prefixes start with its first task).
@@ -85,6 +123,37 @@ mod tests {
         sorted.sort();
         sorted.dedup();
         assert_eq!(sorted, all);
+    }
+
+    #[test]
+    fn balanced_orderings_put_every_task_at_every_position_after_every_other() {
+        for n in [2usize, 3, 4, 5] {
+            let all = orderings(n);
+            let chosen: Vec<&Vec<usize>> = balanced_orderings(n).iter().map(|&k| &all[k]).collect();
+            let rows = if n % 2 == 0 { n } else { 2 * n };
+            assert_eq!(chosen.len(), rows, "n = {n}");
+            // Odd n: the mirror doubles every count.
+            let per_position = rows / n;
+            for task in 0..n {
+                for pos in 0..n {
+                    let count = chosen.iter().filter(|o| o[pos] == task).count();
+                    assert_eq!(count, per_position, "n = {n}: task {task} at {pos}");
+                }
+            }
+            let per_pair = per_position;
+            for a in 0..n {
+                for b in (0..n).filter(|&b| b != a) {
+                    let count = chosen
+                        .iter()
+                        .filter(|o| o.windows(2).any(|w| w == [a, b]))
+                        .count();
+                    assert_eq!(count, per_pair, "n = {n}: {a} then {b}");
+                }
+            }
+        }
+        let all = orderings(4);
+        let four: Vec<&Vec<usize>> = balanced_orderings(4).iter().map(|&k| &all[k]).collect();
+        assert!(four.contains(&&vec![0, 1, 3, 2]), "{four:?}");
     }
 
     #[test]
