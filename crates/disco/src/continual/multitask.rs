@@ -53,6 +53,10 @@ pub struct MultitaskArgs {
     /// beside its shuffled-condition control (`SET@KIND`, `SET@KIND-shuffled`), comma-separated.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub task_condition: Vec<TaskConditionKind>,
+    /// Train only the merged student of all the tasks, not every set of two or more (11
+    /// for four tasks): the reference a continual run is measured against.
+    #[arg(long)]
+    pub whole_set_only: bool,
     /// Output directory (default: PIPELINE/multitask).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -110,7 +114,12 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
                 condition: None,
             })
             .collect();
-        for set in task_sets(tasks.len()) {
+        let sets = if args.whole_set_only {
+            vec![(0..tasks.len()).collect()]
+        } else {
+            task_sets(tasks.len())
+        };
+        for set in sets {
             let name = names(&tasks, &set);
             let mut variants = vec![(name.clone(), None)];
             for &kind in &args.task_condition {
