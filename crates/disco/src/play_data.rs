@@ -24,7 +24,7 @@ use disco_data::{
 use disco_sim::play::{play_episode, PlayConfig, PlayEpisode, OTHER};
 use disco_sim::render::{Camera, Image, Renderer};
 use disco_sim::task::Task;
-use disco_sim::{rng_for, sample_reset, PlayTable};
+use disco_sim::{rng_for, sample_reset, PlayTable, Proprio, ResetState, SceneObs, ACTION_DIM};
 use rayon::prelude::*;
 
 /// The task string of every play episode (play is undirected).
@@ -197,7 +197,13 @@ pub fn resolve_cameras(
 /// The dataset spec of play data with these cameras: [`state_spec`] plus one image feature
 /// per camera, in the order given.
 pub fn play_spec(cameras: &[PlayCamera]) -> DatasetSpec {
-    cameras.iter().fold(state_spec(), |spec, c| {
+    with_cameras(state_spec(), cameras)
+}
+
+/// `spec` plus one image feature per camera, in the order given: how every dataset of
+/// rendered frames (play data, recorded rollouts) stores them.
+pub(crate) fn with_cameras(spec: DatasetSpec, cameras: &[PlayCamera]) -> DatasetSpec {
+    cameras.iter().fold(spec, |spec, c| {
         spec.with_feature(FeatureSpec::image(c.kind.feature(), c.size, c.size))
     })
 }
@@ -212,6 +218,55 @@ pub struct PlaySummary {
     pub goal_labels_skipped: Vec<(String, usize)>,
     /// Segments per label over the whole dataset.
     pub label_counts: Vec<(String, usize)>,
+}
+
+/// Renders `cameras` at every frame of an episode recorded from `reset`, by replaying its
+/// `action`s in a fresh playtable: each replayed state is checked to equal the recorded
+/// `proprio` and `scene` bit for bit, and `frame(t, views)` gets every camera's view before
+/// action `t` is applied, as the state columns are observed. Simulating costs ~0.1 ms a frame
+/// against 1–6 ms of rendering, so replaying is cheap next to rendering, and the recording
+/// run never has to keep frames. `what` names the episode in errors. Used for play data and
+/// for teacher datasets (`disco collect` with an image policy), so both render alike.
+pub(crate) fn render_replayed(
+    what: &str,
+    reset: &ResetState,
+    proprio: &[Proprio],
+    scene: &[SceneObs],
+    action: &[[f32; ACTION_DIM]],
+    cameras: &[PlayCamera],
+    mut frame: impl FnMut(usize, &[ImageView<'_>]) -> Result<()>,
+) -> Result<()> {
+    if proprio.len() != action.len() || scene.len() != action.len() {
+        bail!(
+            "{what}: {} proprio and {} scene states recorded for {} actions",
+            proprio.len(),
+            scene.len(),
+            action.len()
+        );
+    }
+    let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+    let mut env = PlayTable::new(reset);
+    let mut renderer = Renderer::new();
+    let mut images: Vec<Image> = cameras.iter().map(|c| Image::new(c.size, c.size)).collect();
+    for (t, a) in action.iter().enumerate() {
+        if !same(&env.proprio().0, &proprio[t].0) || !same(&env.scene_obs().0, &scene[t].0) {
+            bail!(
+                "{what}: replaying its actions from its reset for the cameras left the recorded \
+                 states at frame {t} (the simulation is not deterministic, or the episode did not \
+                 start from the reset it is replayed from)"
+            );
+        }
+        for (c, image) in cameras.iter().zip(&mut images) {
+            renderer.render_into(&env, &c.kind.camera(&env, c.size), image);
+        }
+        let views: Vec<ImageView> = images
+            .iter()
+            .map(|f| ImageView::new(f.width, f.height, &f.rgb))
+            .collect();
+        frame(t, &views)?;
+        env.step(a)?;
+    }
+    Ok(())
 }
 
 /// Episode `index` of `ep` as a dataset buffer, with its camera frames rendered by replaying
@@ -233,48 +288,45 @@ fn episode_buffer(
         }
         return Ok(buf);
     }
-    // The reset `play_episode` starts from (the first draw of the episode's RNG stream).
-    let mut env = PlayTable::new(&sample_reset(None, &mut rng_for(seed, index as u64)));
-    let mut renderer = Renderer::new();
-    let mut frames: Vec<Image> = cameras.iter().map(|c| Image::new(c.size, c.size)).collect();
+    // The frames are rendered in order, so the segments must tile the episode.
+    let mut covered = 0;
     for seg in &ep.segments {
-        buf.begin_segment(&seg.label)?;
-        for t in seg.start..seg.end {
-            if t != buf.len() {
-                bail!(
-                    "play episode {index}: segment at frame {t} does not follow frame {}",
-                    buf.len()
-                );
-            }
-            if env.proprio().0 != ep.proprio[t].0 || env.scene_obs().0 != ep.scene[t].0 {
-                bail!(
-                    "play episode {index}: replaying its actions for the cameras left the recorded \
-                     states at frame {t} (the simulation is not deterministic, or play episodes \
-                     no longer start from rng_for(seed, index)'s first reset)"
-                );
-            }
-            for (c, frame) in cameras.iter().zip(&mut frames) {
-                renderer.render_into(&env, &c.kind.camera(&env, c.size), frame);
-            }
-            let views: Vec<ImageView> = frames
-                .iter()
-                .map(|f| ImageView::new(f.width, f.height, &f.rgb))
-                .collect();
-            buf.push_frame_with_images(
-                &[&ep.proprio[t].0, &ep.scene[t].0, &ep.action[t]],
-                &[],
-                &views,
-            )?;
-            env.step(&ep.action[t])?;
+        if seg.start != covered {
+            bail!(
+                "play episode {index}: segment at frame {} does not follow frame {covered}",
+                seg.start
+            );
         }
+        covered = seg.end;
     }
-    if buf.len() != ep.len() {
+    if covered != ep.len() {
         bail!(
-            "play episode {index}: its segments cover {} of {} frames",
-            buf.len(),
+            "play episode {index}: its segments cover {covered} of {} frames",
             ep.len()
         );
     }
+    // The reset `play_episode` starts from (the first draw of the episode's RNG stream).
+    let reset = sample_reset(None, &mut rng_for(seed, index as u64));
+    let mut segments = ep.segments.iter().peekable();
+    render_replayed(
+        &format!("play episode {index}"),
+        &reset,
+        &ep.proprio,
+        &ep.scene,
+        &ep.action,
+        cameras,
+        |t, views| {
+            while let Some(seg) = segments.next_if(|s| s.start == t) {
+                buf.begin_segment(&seg.label)?;
+            }
+            buf.push_frame_with_images(
+                &[&ep.proprio[t].0, &ep.scene[t].0, &ep.action[t]],
+                &[],
+                views,
+            )?;
+            Ok(())
+        },
+    )?;
     Ok(buf)
 }
 

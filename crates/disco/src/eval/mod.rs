@@ -66,7 +66,8 @@ pub struct EvalArgs {
     #[arg(long)]
     pub overwrite: bool,
     /// Also record every rollout: one dataset per cell under this directory, named as the
-    /// cell's file without `.json` (play-data layout plus the chunk each action came from).
+    /// cell's file without `.json` (play-data layout plus the chunk each action came from,
+    /// and an image policy's camera frames).
     #[arg(long)]
     pub record: Option<PathBuf>,
     /// DynaGuide steering (none by default).
@@ -159,7 +160,15 @@ pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> 
         if let Some(root) = &args.record {
             let name = spec.file_name();
             let dir = root.join(name.trim_end_matches(".json"));
-            write_recorded(&dir, spec.task, &recorded, &cell.outcomes, args.overwrite)?;
+            let cameras = actor.chunk_policy().observed_cameras().to_vec();
+            write_recorded(
+                &dir,
+                &cfg,
+                &cameras,
+                &recorded,
+                &cell.outcomes,
+                args.overwrite,
+            )?;
         }
         write_file_atomic(path, &serde_json::to_vec_pretty(&cell)?)?;
         println!("{}: {}", path.display(), cell.describe());

@@ -4,7 +4,8 @@ use anyhow::Result;
 use disco_sim::events::FirstEventTracker;
 use disco_sim::render::{Camera, Renderer};
 use disco_sim::{
-    rng_for, sample_reset, EarlyStop, PlayTable, Snapshot, Task, ACTION_DIM, PROPRIO_DIM, SCENE_DIM,
+    rng_for, sample_reset, EarlyStop, PlayTable, ResetState, Snapshot, Task, ACTION_DIM,
+    PROPRIO_DIM, SCENE_DIM,
 };
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -229,6 +230,12 @@ fn episode_rngs(seed: u64, episode: u64) -> (ChaCha8Rng, ChaCha8Rng) {
     (rng_for(seed, 2 * episode), rng_for(seed, 2 * episode + 1))
 }
 
+/// The reset episode `episode` of a cell of `task` under `seed` starts from: what a recorded
+/// rollout is replayed from to render its camera frames.
+pub fn episode_reset(task: Task, seed: u64, episode: u64) -> ResetState {
+    sample_reset(Some(task), &mut episode_rngs(seed, episode).0)
+}
+
 struct Slot {
     env: PlayTable,
     episode: u64,
@@ -265,8 +272,8 @@ impl Slot {
         mut images: Option<SlotImages>,
         cameras: &[PlayCamera],
     ) -> Slot {
-        let (mut reset_rng, policy_rng) = episode_rngs(cfg.seed, episode);
-        let env = PlayTable::new(&sample_reset(Some(cfg.task), &mut reset_rng));
+        let policy_rng = episode_rngs(cfg.seed, episode).1;
+        let env = PlayTable::new(&episode_reset(cfg.task, cfg.seed, episode));
         if let Some(images) = &mut images {
             images.reset(&env, cameras);
         }

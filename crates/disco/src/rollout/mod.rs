@@ -16,7 +16,8 @@ mod timed;
 pub(crate) use actor::push_executed;
 pub use actor::DiffusionActor;
 pub use engine::{
-    run_rollouts, CameraFrames, ChunkPolicy, ImageHistories, ObsFrame, RolloutConfig, OBS_DIM,
+    episode_reset, run_rollouts, CameraFrames, ChunkPolicy, ImageHistories, ObsFrame,
+    RolloutConfig, OBS_DIM,
 };
 pub use outcome::{CellSummary, EpisodeOutcome, RecordedEpisode, StopReason};
 pub use record::{write_recorded, CHUNK_FEATURE};

@@ -1,7 +1,9 @@
 //! `disco collect`: DynaGuide as a teacher. Full-episode guided rollouts of one task (no early
 //! stop by default: what happens after first contact is what the student must learn), the
 //! completion-quality ones kept ([`Selection`]) and written as a dataset the student trains on
-//! as it is, with a summary of what was collected and kept.
+//! as it is, with a summary of what was collected and kept. An image base policy's teacher
+//! dataset also stores the frames of its cameras (rendered as play data's are), so the
+//! student, of the base's modality, trains on it.
 
 use std::path::{Path, PathBuf};
 
@@ -198,7 +200,10 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
         );
     }
     let episodes = cut(&recorded, &kept);
-    write_recorded(&args.out, args.task, &episodes, &cell.outcomes, true)?;
+    // An image base policy's teacher data carries the frames of the cameras it observes, at
+    // its sizes, so a student of the same modality trains on it.
+    let cameras = actor.chunk_policy().observed_cameras().to_vec();
+    write_recorded(&args.out, &cfg, &cameras, &episodes, &cell.outcomes, true)?;
     let summary = TeacherSummary {
         format: TEACHER_FORMAT.to_string(),
         settings,
