@@ -31,8 +31,19 @@ pub struct TrainDynamicsArgs {
     pub schedule: ScheduleArgs,
 }
 
-/// What a dynamics model reads.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+/// What a dynamics model reads (`modality` in a pipeline's `[dynamics]`).
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
 pub enum ModalityChoice {
     /// The scene state (one token per entity).
     #[default]

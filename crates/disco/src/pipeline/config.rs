@@ -1,13 +1,16 @@
 //! The pipeline's configuration: one TOML file, every stage a table, every field optional
 //! (missing ones take the built-in quick configuration's value).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
+use crate::dynamics::ModalityChoice as DynamicsModality;
 use crate::noise_matching::VisitSelection;
+use crate::play_data::{parse_camera_request, resolve_cameras, CameraKind, PlayCamera};
+use crate::policy::cli::{ModalityChoice, DEFAULT_POLICY_CAMERAS};
 use crate::policy::Preset;
 use crate::teacher::Selection;
 
@@ -40,6 +43,12 @@ pub struct PlayStage {
     /// Fraction of episodes held out (the goal examples come from them).
     pub heldout: f64,
     pub goal_examples: usize,
+    /// Cameras rendered at every frame, as `disco play --camera` takes them (`static`,
+    /// `gripper`, each optionally `:N` for N × N pixels; CALVIN's size otherwise); none: state
+    /// play data. Left out of the stored file when empty, so configurations from before the
+    /// visual pipeline read back equal.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<String>,
 }
 
 /// The unconditioned base policy (`disco train policy`).
@@ -53,6 +62,14 @@ pub struct BaseStage {
     pub n_obs_steps: usize,
     pub seed: u64,
     pub checkpoint_every: u64,
+    /// What the base observes: `state`, or `image` (its `cameras` beside the proprio state).
+    /// Students take the base's modality, from the base or from scratch.
+    #[serde(skip_serializing_if = "is_default")]
+    pub modality: ModalityChoice,
+    /// The image base's cameras, by name, each at the size `play.cameras` renders it
+    /// (default: static).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<String>,
 }
 
 /// DynaGuide's dynamics model (`disco train dynamics`).
@@ -64,6 +81,21 @@ pub struct DynamicsStage {
     pub batch_size: usize,
     pub seed: u64,
     pub checkpoint_every: u64,
+    /// What the model reads: `state`, or `image` (the static camera's frozen DINOv2 patch
+    /// tokens, as the reference; needs the static camera in `play.cameras` and `dinov2`).
+    #[serde(skip_serializing_if = "is_default")]
+    pub modality: DynamicsModality,
+    /// DINOv2 ViT-S/14 weights (a local safetensors file, torch-hub `dinov2_vits14` or Hugging
+    /// Face `facebook/dinov2-small` naming) for the image model; a relative path is taken
+    /// from the directory `disco pipeline` runs in.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dinov2: Option<PathBuf>,
+}
+
+/// Whether `v` is its type's default: optional fields added after configurations were stored
+/// are left out of the stored file at their default, so older files read back equal.
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
 }
 
 /// The teacher (`disco collect`), one collection per task and seed.
@@ -175,6 +207,7 @@ impl Default for PlayStage {
             seed: 0,
             heldout: 0.2,
             goal_examples: 20,
+            cameras: Vec::new(),
         }
     }
 }
@@ -189,6 +222,8 @@ impl Default for BaseStage {
             n_obs_steps: 8,
             seed: 0,
             checkpoint_every: 500,
+            modality: ModalityChoice::State,
+            cameras: Vec::new(),
         }
     }
 }
@@ -205,6 +240,8 @@ impl Default for DynamicsStage {
             batch_size: 64,
             seed: 0,
             checkpoint_every: 1000,
+            modality: DynamicsModality::State,
+            dinov2: None,
         }
     }
 }
@@ -270,6 +307,8 @@ impl Default for EvalStage {
 #[derive(Clone, Debug)]
 pub struct Resolved {
     pub tasks: Vec<Task>,
+    /// The cameras of `play.cameras`, with their sizes.
+    pub play_cameras: Vec<PlayCamera>,
     pub teacher_early_stop: EarlyStop,
     pub eval_early_stop: Vec<EarlyStop>,
 }
@@ -371,11 +410,83 @@ impl PipelineConfig {
         if eval_early_stop.is_empty() {
             bail!("`eval.early_stop` must name at least one rule");
         }
+        let play_cameras = self.check_modalities()?;
         Ok(Resolved {
             tasks,
+            play_cameras,
             teacher_early_stop,
             eval_early_stop,
         })
+    }
+}
+
+impl PipelineConfig {
+    /// The play cameras, after checking that they render what the base and the dynamics
+    /// model observe, so a visual configuration fails here and not after play data and
+    /// training.
+    fn check_modalities(&self) -> Result<Vec<PlayCamera>> {
+        let requests = self
+            .play
+            .cameras
+            .iter()
+            .map(|c| parse_camera_request(c).map_err(|e| anyhow!("`play.cameras`: {e}")))
+            .collect::<Result<Vec<_>>>()?;
+        let cameras = resolve_cameras(&requests, None).context("`play.cameras`")?;
+        let rendered = |name: &str| cameras.iter().any(|c| c.kind.name() == name);
+        let names: Vec<&str> = cameras.iter().map(|c| c.kind.name()).collect();
+        let missing = |what: &str, name: &str| {
+            anyhow!(
+                "`{what}` needs the {name} camera, which `play.cameras` does not render \
+                 (it renders: {})",
+                if names.is_empty() {
+                    "none".to_string()
+                } else {
+                    names.join(", ")
+                }
+            )
+        };
+        match self.base.modality {
+            ModalityChoice::State if !self.base.cameras.is_empty() => {
+                bail!("`base.cameras` needs `base.modality = \"image\"`")
+            }
+            ModalityChoice::State => {}
+            ModalityChoice::Image => {
+                let default: Vec<String> = DEFAULT_POLICY_CAMERAS
+                    .iter()
+                    .map(|c| c.to_string())
+                    .collect();
+                let wanted = if self.base.cameras.is_empty() {
+                    &default
+                } else {
+                    &self.base.cameras
+                };
+                if let Some(name) = wanted.iter().find(|c| !rendered(c)) {
+                    return Err(missing("base.modality = \"image\"", name));
+                }
+                if self.noise_matching.is_some() {
+                    bail!(
+                        "`[noise_matching]` students are state policies: drop it, or use \
+                         `base.modality = \"state\"`"
+                    );
+                }
+            }
+        }
+        match (self.dynamics.modality, &self.dynamics.dinov2) {
+            (DynamicsModality::State, Some(_)) => {
+                bail!("`dynamics.dinov2` is for `dynamics.modality = \"image\"` (a state model reads no images)")
+            }
+            (DynamicsModality::State, None) => {}
+            (DynamicsModality::Image, None) => bail!(
+                "`dynamics.modality = \"image\"` needs `dynamics.dinov2`: the path of DINOv2 ViT-S/14 weights (safetensors)"
+            ),
+            (DynamicsModality::Image, Some(_)) => {
+                let name = CameraKind::Static.name();
+                if !rendered(name) {
+                    return Err(missing("dynamics.modality = \"image\"", name));
+                }
+            }
+        }
+        Ok(cameras)
     }
 }
 
@@ -398,6 +509,63 @@ mod tests {
         // Written out and read back, a configuration is unchanged.
         let again = PipelineConfig::parse(&quick.to_toml()).unwrap();
         assert_eq!(again, quick);
+    }
+
+    #[test]
+    fn the_visual_file_runs_the_image_modality_and_state_files_store_none_of_it() {
+        let visual = PipelineConfig::load(&configs_dir().join("visual.toml")).unwrap();
+        let resolved = visual.resolve().unwrap();
+        let cameras: Vec<(&str, usize)> = resolved
+            .play_cameras
+            .iter()
+            .map(|c| (c.kind.name(), c.size))
+            .collect();
+        assert_eq!(cameras, [("static", 84), ("gripper", 84)]);
+        assert_eq!(visual.base.modality, ModalityChoice::Image);
+        assert_eq!(visual.base.cameras, ["static", "gripper"]);
+        assert_eq!(visual.dynamics.modality, DynamicsModality::Image);
+        assert_eq!(
+            visual.dynamics.dinov2.as_deref(),
+            Some(Path::new("weights/dinov2_vits14.safetensors"))
+        );
+        assert_eq!(PipelineConfig::parse(&visual.to_toml()).unwrap(), visual);
+        // A state configuration (the quick one, or a file stored before the visual fields)
+        // writes none of them, so it reads back as it was stored.
+        let text = PipelineConfig::default().to_toml();
+        for field in ["cameras", "modality", "dinov2"] {
+            assert!(!text.contains(field), "{field} in\n{text}");
+        }
+    }
+
+    #[test]
+    fn visual_settings_that_cannot_run_fail_naming_the_key() {
+        for (text, needle) in [
+            ("[play]\ncameras = [\"side\"]\n", "unknown camera 'side'"),
+            ("[play]\ncameras = [\"static\", \"static:8\"]\n", "play.cameras"),
+            ("[base]\ncameras = [\"static\"]\n", "`base.cameras` needs"),
+            (
+                "[play]\ncameras = [\"static\"]\n[base]\nmodality = \"image\"\ncameras = [\"gripper\"]\n",
+                "needs the gripper camera",
+            ),
+            ("[base]\nmodality = \"image\"\n", "needs the static camera"),
+            ("[base]\nmodality = \"pixels\"\n", "pixels"),
+            (
+                "[play]\ncameras = [\"static\"]\n[base]\nmodality = \"image\"\n[noise_matching]\n",
+                "state policies",
+            ),
+            ("[dynamics]\nmodality = \"image\"\n", "needs `dynamics.dinov2`"),
+            ("[dynamics]\ndinov2 = \"w.safetensors\"\n", "`dynamics.dinov2` is for"),
+            (
+                "[dynamics]\nmodality = \"image\"\ndinov2 = \"w.safetensors\"\n",
+                "needs the static camera",
+            ),
+        ] {
+            let err = PipelineConfig::parse(text)
+                .and_then(|c| c.resolve().map(|_| ()))
+                .unwrap_err();
+            let err = format!("{err:#}");
+            assert!(err.contains(needle), "{text:?}: {err}");
+        }
     }
 
     #[test]

@@ -8,6 +8,12 @@
 //! continues it; the configuration is stored in the directory and a rerun with another one is
 //! refused rather than mixing results.
 //!
+//! The visuomotor setting (`configs/visual.toml`) runs the same stages: `[play] cameras`
+//! renders the play data's frames, `[base] modality = "image"` trains an image base on them,
+//! `[dynamics] modality = "image"` a dynamics model on the static camera's DINOv2 tokens. The
+//! teacher's datasets then store the base's camera frames, and the students, from the base or
+//! from scratch, observe what the base does.
+//!
 //! Layout of `--out`:
 //!
 //! ```text
@@ -34,13 +40,12 @@ pub use config::{
     StudentStage, TeacherStage,
 };
 
-use crate::dynamics::TrainDynamicsArgs;
+use crate::dynamics::{ModalityArgs, TrainDynamicsArgs};
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
-use crate::play_data::{write_play_dataset, PlayArgs};
+use crate::play_data::{write_play_dataset_with_cameras, PlayArgs, PlayCamera};
 use crate::policy::cli::{
-    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ModalityChoice,
-    TrainPolicyArgs,
+    run_distill_with, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, TrainPolicyArgs,
 };
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
@@ -117,12 +122,21 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
         return Ok(None);
     }
     let resolved = config.resolve()?;
+    if let Some(weights) = &config.dynamics.dinov2 {
+        // Hours of play data and training would come first: fail before them.
+        if !weights.exists() {
+            return Err(disco_nn::Dinov2LoadError::NotFound {
+                path: weights.clone(),
+            })
+            .context("`dynamics.dinov2`");
+        }
+    }
     adopt_directory(&args.out, &config)?;
     let layout = Layout {
         root: args.out.clone(),
     };
     stage("play data");
-    play(&config.play, &layout.play())?;
+    play(&config.play, &resolved.play_cameras, &layout.play())?;
     check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
     stage("base policy");
     base(&config.base, &layout)?;
@@ -202,12 +216,12 @@ fn adopt_directory(out: &Path, config: &PipelineConfig) -> Result<()> {
     crate::output::write_file_atomic(&path, config.to_toml().as_bytes())
 }
 
-fn play(stage: &PlayStage, dir: &Path) -> Result<()> {
+fn play(stage: &PlayStage, cameras: &[PlayCamera], dir: &Path) -> Result<()> {
     if dir.join(disco_data::INFO_PATH).exists() {
         println!("{}: done already", dir.display());
         return Ok(());
     }
-    let summary = write_play_dataset(&PlayArgs {
+    let args = PlayArgs {
         out: dir.to_path_buf(),
         episodes: stage.episodes,
         seed: stage.seed,
@@ -215,7 +229,8 @@ fn play(stage: &PlayStage, dir: &Path) -> Result<()> {
         goal_examples: stage.goal_examples,
         overwrite: false,
         config: PlayConfig::default(),
-    })?;
+    };
+    let summary = write_play_dataset_with_cameras(&args, cameras)?;
     println!(
         "{}: {} episodes, {} frames",
         dir.display(),
@@ -275,8 +290,8 @@ fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
         out: run,
         preset: stage.preset,
         n_obs_steps: stage.n_obs_steps,
-        modality: ModalityChoice::State,
-        cameras: Vec::new(),
+        modality: stage.modality,
+        cameras: stage.cameras.clone(),
         resume,
         schedule: schedule(
             resume,
@@ -318,7 +333,7 @@ fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
     let Some(resume) = pending(&run, stage.steps) else {
         return Ok(());
     };
-    crate::dynamics::run_train_dynamics(TrainDynamicsArgs {
+    let args = TrainDynamicsArgs {
         data: layout.play(),
         out: run,
         preset: stage.preset,
@@ -331,7 +346,12 @@ fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
             stage.seed,
             stage.checkpoint_every,
         ),
-    })
+    };
+    let modality = ModalityArgs {
+        modality: stage.modality,
+        dinov2: stage.dinov2.clone(),
+    };
+    crate::dynamics::run_train_dynamics_with(args, &modality)
 }
 
 /// DynaGuide towards the task through the pipeline's dynamics model and goal examples, with
@@ -420,13 +440,15 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
         return Ok(());
     };
     let fresh = !resume;
-    run_distill(DistillArgs {
+    let base = &config.base;
+    let args = DistillArgs {
         data: student.data,
         out: student.run.clone(),
         init: student.init.filter(|_| fresh),
-        // From scratch, the student gets the base's architecture (a fair comparison).
-        preset: config.base.preset,
-        n_obs_steps: config.base.n_obs_steps,
+        // From scratch, the student gets the base's architecture and inputs (a fair
+        // comparison; from the base it has them already).
+        preset: base.preset,
+        n_obs_steps: base.n_obs_steps,
         condition: if fresh {
             student.condition
         } else {
@@ -451,8 +473,9 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
             student.seed,
             stage.checkpoint_every,
         ),
-    })
-    .with_context(|| format!("student {}", student.run.display()))
+    };
+    run_distill_with(args, base.modality, &base.cameras)
+        .with_context(|| format!("student {}", student.run.display()))
 }
 
 /// The noise-matching student of `task` and `seed`: the base as student, labelled by the

@@ -58,8 +58,20 @@ pub struct TrainPolicyArgs {
     pub schedule: ScheduleArgs,
 }
 
-/// What a policy trained by `disco train policy` observes.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+/// What a policy trained by `disco train policy` observes (`modality` in a pipeline's
+/// `[base]`).
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
 pub enum ModalityChoice {
     /// The proprio and scene state (the reference's lowdim policy).
     #[default]
@@ -99,6 +111,23 @@ pub fn image_modality<S: AsRef<str>>(dataset: &Dataset, cameras: &[S]) -> Result
     Ok(Modality::Image { cameras })
 }
 
+/// The modality `--modality` and `--cameras` ask a fresh policy on `dataset` to observe
+/// (an image policy without cameras sees [`DEFAULT_POLICY_CAMERAS`]).
+fn requested_modality(
+    dataset: &Dataset,
+    choice: ModalityChoice,
+    cameras: &[String],
+) -> Result<Modality> {
+    match choice {
+        ModalityChoice::State if !cameras.is_empty() => bail!("--cameras needs --modality image"),
+        ModalityChoice::State => Ok(Modality::State),
+        ModalityChoice::Image if cameras.is_empty() => {
+            image_modality(dataset, &DEFAULT_POLICY_CAMERAS)
+        }
+        ModalityChoice::Image => image_modality(dataset, cameras),
+    }
+}
+
 /// A fresh policy of `preset` for `dataset`'s layout, conditioned on `n_obs_steps` frames of
 /// `modality` (an image policy sees the proprio state beside its cameras).
 fn fresh_policy(
@@ -136,16 +165,7 @@ pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
         Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
     } else {
         let episodes = read_train_episodes(&args.data)?;
-        let modality = match args.modality {
-            ModalityChoice::State if !args.cameras.is_empty() => {
-                bail!("--cameras needs --modality image")
-            }
-            ModalityChoice::State => Modality::State,
-            ModalityChoice::Image if args.cameras.is_empty() => {
-                image_modality(&dataset, &DEFAULT_POLICY_CAMERAS)?
-            }
-            ModalityChoice::Image => image_modality(&dataset, &args.cameras)?,
-        };
+        let modality = requested_modality(&dataset, args.modality, &args.cameras)?;
         let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
         let train = with_schedule(&args.schedule, args.preset.training());
         Trainer::new(&dataset, episodes, policy, train, &args.out)?
@@ -251,6 +271,18 @@ pub const MERGED_DATA_DIR: &str = "data";
 
 /// Runs `disco distill`: ordinary diffusion BC of a student policy on teacher data.
 pub fn run_distill(args: DistillArgs) -> Result<()> {
+    run_distill_with(args, ModalityChoice::State, &[])
+}
+
+/// [`run_distill`], a student from scratch observing `modality` through `cameras` (as
+/// `disco train policy --modality --cameras`), so that `disco pipeline` gives it its base's
+/// inputs as it gives it its base's size. A student from `--init` or resumed observes what
+/// that policy does, whatever these say.
+pub fn run_distill_with(
+    args: DistillArgs,
+    modality: ModalityChoice,
+    cameras: &[String],
+) -> Result<()> {
     let data = match args.data.as_slice() {
         [one] => one.clone(),
         many => merged_data(many, &args.out)?,
@@ -274,8 +306,8 @@ pub fn run_distill(args: DistillArgs) -> Result<()> {
                 Trainer::from_init(&dataset, episodes, init, condition, train, &args.out)?
             }
             None => {
-                let mut policy =
-                    fresh_policy(&dataset, args.preset, args.n_obs_steps, Modality::State)?;
+                let modality = requested_modality(&dataset, modality, cameras)?;
+                let mut policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
                 if let Some(c) = condition {
                     policy = policy.conditioned_on(c);
                 }

@@ -1,0 +1,325 @@
+//! The visual modality through `disco collect` and `disco pipeline`: an image base policy's
+//! teacher dataset stores its cameras' frames (each one the render of the replayed recorded
+//! state), a replay that leaves the recording fails naming the episode and frame, students
+//! train on it from the base or from scratch in the base's modality, and a tiny visual
+//! pipeline runs every stage. Cameras are 40 px, the smallest side the ResNet takes.
+
+use std::path::{Path, PathBuf};
+
+use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
+use disco::play_data::{write_play_dataset_with_cameras, CameraKind, PlayArgs, PlayCamera};
+use disco::policy::checkpoint::{self, Sidecar};
+use disco::policy::cli::{
+    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ModalityChoice,
+    ScheduleArgs, TrainPolicyArgs,
+};
+use disco::policy::Modality;
+use disco::rollout::{
+    episode_reset, write_recorded, EpisodeOutcome, RecordedEpisode, RolloutConfig, StopReason,
+};
+use disco::teacher::{run_collect, CollectArgs, Selection, TeacherSummary};
+use disco_data::{Dataset, ACTION};
+use disco_sim::play::PlayConfig;
+use disco_sim::render::{Camera, Renderer};
+use disco_sim::{EarlyStop, PlayTable, Task, ACTION_DIM};
+
+/// Side of both cameras' frames.
+const IMAGE: usize = 40;
+const CAMERAS: [&str; 2] = ["static", "gripper"];
+
+fn cameras() -> [PlayCamera; 2] {
+    [CameraKind::Static, CameraKind::Gripper].map(|kind| PlayCamera { kind, size: IMAGE })
+}
+
+fn schedule(steps: u64) -> ScheduleArgs {
+    ScheduleArgs {
+        steps: Some(steps),
+        batch_size: Some(2),
+        seed: Some(4),
+        checkpoint_every: Some(steps),
+        ..Default::default()
+    }
+}
+
+/// An image policy (both cameras, one update) on two short play episodes.
+fn image_policy(root: &Path) -> PathBuf {
+    let play = root.join("play");
+    let args = PlayArgs {
+        out: play.clone(),
+        episodes: 2,
+        seed: 3,
+        heldout: 0.5,
+        goal_examples: 1,
+        overwrite: false,
+        config: PlayConfig {
+            skills_per_episode: 2,
+            ..PlayConfig::default()
+        },
+    };
+    write_play_dataset_with_cameras(&args, &cameras()).unwrap();
+    let run = root.join("base");
+    run_train_policy(TrainPolicyArgs {
+        data: play,
+        out: run.clone(),
+        preset: disco::policy::Preset::Cpu,
+        n_obs_steps: 2,
+        modality: ModalityChoice::Image,
+        cameras: CAMERAS.map(String::from).to_vec(),
+        resume: false,
+        schedule: schedule(1),
+    })
+    .unwrap();
+    run
+}
+
+/// The camera names and frame sides a policy run observes.
+fn observed(run: &Path) -> Vec<(String, usize)> {
+    let sidecar = Sidecar::read(&checkpoint::resolve(run).unwrap()).unwrap();
+    let Modality::Image { cameras } = sidecar.policy.modality else {
+        panic!("{}: a state policy", run.display());
+    };
+    cameras
+        .iter()
+        .map(|c| (c.name.clone(), c.encoder.height))
+        .collect()
+}
+
+/// Checks that `data` stores both cameras at [`IMAGE`] px and that every frame of each
+/// episode equals the render of the state reached by replaying the stored actions from the
+/// reset of that episode of the cell (`task`, `seed`); `episodes[i]` is dataset episode i's
+/// rollout episode.
+fn assert_frames_are_replayed_renders(data: &Dataset, task: Task, seed: u64, episodes: &[u64]) {
+    for camera in CAMERAS {
+        let feature = data
+            .spec()
+            .feature(&format!("observation.images.{camera}"))
+            .unwrap_or_else(|| panic!("no {camera} frames"));
+        assert_eq!(feature.dim, IMAGE * IMAGE * 3);
+    }
+    assert_eq!(data.num_episodes(), episodes.len());
+    let actions = data.f32_feature(ACTION).unwrap();
+    let mut renderer = Renderer::new();
+    for (info, &episode) in data.episodes().iter().zip(episodes) {
+        let mut env = PlayTable::new(&episode_reset(task, seed, episode));
+        for frame in info.frames() {
+            for camera in CAMERAS {
+                let view = match camera {
+                    "static" => Camera::static_calvin(IMAGE, IMAGE),
+                    _ => Camera::gripper(&env, IMAGE, IMAGE),
+                };
+                let stored = data
+                    .image(&format!("observation.images.{camera}"), frame)
+                    .unwrap();
+                assert!(
+                    stored.rgb == renderer.render(&env, &view).rgb,
+                    "episode {episode}, frame {frame}: the {camera} frame is not the replayed state's"
+                );
+            }
+            let action: [f32; ACTION_DIM] = actions.row(frame).try_into().unwrap();
+            env.step(&action).unwrap();
+        }
+    }
+}
+
+#[test]
+fn an_image_teacher_stores_its_cameras_frames_and_students_train_on_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = image_policy(tmp.path());
+    let (task, seed) = (Task::DoorLeft, 5);
+    let teacher = tmp.path().join("teacher");
+    let summary = run_collect(&CollectArgs {
+        policy: base.clone(),
+        task,
+        out: teacher.clone(),
+        episodes: 3,
+        seed,
+        horizon: 16,
+        parallel_envs: 3,
+        executed_steps: None,
+        early_stop: EarlyStop::None,
+        selection: Selection::Progress,
+        top_k: Some(2),
+        after_success: 16,
+        overwrite: false,
+        guide: Default::default(),
+    })
+    .unwrap();
+    assert_eq!(summary.kept, 2);
+    let data = Dataset::open(&teacher).unwrap();
+    assert_eq!(data.num_frames(), summary.kept_frames);
+    let kept: Vec<u64> = summary.episodes.iter().map(|k| k.episode).collect();
+    assert_frames_are_replayed_renders(&data, task, seed, &kept);
+
+    // A student from the base observes what the base does, on these frames (the pipeline
+    // test below trains one from scratch in the base's modality).
+    run_distill(DistillArgs {
+        data: vec![teacher.clone()],
+        out: tmp.path().join("from-base"),
+        init: Some(base.clone()),
+        preset: disco::policy::Preset::Cpu,
+        n_obs_steps: 2,
+        resume: false,
+        condition: ConditionArgs::default(),
+        train_only: Vec::new(),
+        adapters: AdapterArgs::default(),
+        schedule: schedule(1),
+    })
+    .unwrap();
+    assert_eq!(observed(&tmp.path().join("from-base")), observed(&base));
+}
+
+#[test]
+fn recorded_rollouts_replay_to_their_frames_or_fail_naming_the_episode_and_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = RolloutConfig::new(Task::DoorLeft, 1, 7);
+    // Episode 3 of the cell, recorded by hand: two steps of one action from its reset.
+    let mut env = PlayTable::new(&episode_reset(cfg.task, cfg.seed, 3));
+    let mut rec = RecordedEpisode {
+        episode: 3,
+        ..Default::default()
+    };
+    let action = [0.5, -0.3, 0.2, 0.0, 0.0, 0.1, 1.0];
+    for _ in 0..2 {
+        let s = env.snapshot();
+        rec.proprio.push(s.proprio);
+        rec.scene.push(s.scene);
+        rec.action.push(action);
+        rec.chunk.push(0);
+        env.step(&action).unwrap();
+    }
+    let outcome = EpisodeOutcome {
+        episode: 3,
+        success: false,
+        steps_to_success: None,
+        first_event: None,
+        target_first: false,
+        steps: 2,
+        stop: StopReason::Horizon,
+    };
+    let write = |name: &str, rec: &RecordedEpisode, cameras: &[PlayCamera]| {
+        write_recorded(
+            &tmp.path().join(name),
+            &cfg,
+            cameras,
+            std::slice::from_ref(rec),
+            std::slice::from_ref(&outcome),
+            false,
+        )
+    };
+    // Without cameras (a state policy's rollouts): the state, action and chunk columns only.
+    write("state", &rec, &[]).unwrap();
+    let state = Dataset::open(tmp.path().join("state")).unwrap();
+    let names: Vec<&str> = state
+        .spec()
+        .features
+        .iter()
+        .map(|f| f.name.as_str())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "observation.state",
+            "observation.environment_state",
+            "action",
+            "rollout.chunk"
+        ]
+    );
+    write("images", &rec, &cameras()).unwrap();
+    let images = Dataset::open(tmp.path().join("images")).unwrap();
+    assert_frames_are_replayed_renders(&images, cfg.task, cfg.seed, &[3]);
+
+    let mut moved = rec.clone();
+    moved.scene[1].0[0] += 1e-3;
+    let err = write("moved", &moved, &cameras()).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("recorded episode 3 of door_left") && msg.contains("frame 1"),
+        "{msg}"
+    );
+}
+
+/// A visual pipeline at the smallest scale: 40 px cameras, two play episodes, one update
+/// per training stage, a state dynamics model (no DINOv2 weights needed), students from
+/// scratch (the pipeline's own modality wiring; the test above trains one from the base).
+const TINY_VISUAL: &str = r#"
+tasks = ["door_left"]
+seeds = [0]
+
+[play]
+episodes = 2
+seed = 1
+heldout = 0.5
+goal_examples = 1
+cameras = ["static:40", "gripper:40"]
+
+[base]
+modality = "image"
+cameras = ["static", "gripper"]
+steps = 1
+batch_size = 2
+n_obs_steps = 2
+checkpoint_every = 1
+
+[dynamics]
+steps = 1
+batch_size = 4
+checkpoint_every = 1
+
+[teacher]
+episodes = 2
+select = "progress"
+top_k = 1
+after_success = 16
+scale = 1.0
+repeats = 1
+
+[student]
+steps = 1
+batch_size = 2
+from_base = false
+checkpoint_every = 1
+
+[eval]
+episodes = 2
+horizon = 16
+parallel_envs = 2
+early_stop = ["none"]
+"#;
+
+#[test]
+fn a_tiny_visual_pipeline_runs_every_stage_in_the_image_modality() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = tmp.path().join("visual.toml");
+    std::fs::write(&config, TINY_VISUAL).unwrap();
+    let out = tmp.path().join("run");
+    let args = PipelineArgs {
+        config: Some(config),
+        out: out.clone(),
+        print_config: false,
+    };
+    let report = run_pipeline(&args).unwrap().expect("a report");
+    assert!(report.markdown.exists());
+    let stored = std::fs::read_to_string(out.join(CONFIG_FILE)).unwrap();
+    assert!(stored.contains("modality = \"image\""), "{stored}");
+
+    let teacher_dir = out.join("teacher/door_left/seed0");
+    let teacher = TeacherSummary::read(&teacher_dir).unwrap().unwrap();
+    assert!(teacher.rollouts.guidance.is_some(), "a guided teacher");
+    let kept: Vec<u64> = teacher.episodes.iter().map(|k| k.episode).collect();
+    let data = Dataset::open(&teacher_dir).unwrap();
+    assert_frames_are_replayed_renders(&data, Task::DoorLeft, 0, &kept);
+
+    let base = observed(&out.join("base"));
+    assert_eq!(
+        base,
+        CAMERAS.map(|c| (c.to_string(), IMAGE)),
+        "the base observes both cameras"
+    );
+    assert_eq!(observed(&out.join("student/door_left/seed0")), base);
+    let labels: Vec<&str> = report.rows.iter().map(|r| r.label.as_str()).collect();
+    for label in ["base", "base+dynaguide", "student"] {
+        assert!(labels.contains(&label), "{label}: {labels:?}");
+    }
+    // A rerun finds every stage done.
+    run_pipeline(&args).unwrap();
+}
