@@ -122,9 +122,9 @@ pub struct ContinualArgs {
     /// Only the first N orderings (lexicographic in the task list's order).
     #[arg(long, conflicts_with = "balanced")]
     pub orderings: Option<usize>,
-    /// Only a balanced subset of the orderings: every task at every position, and directly
-    /// after every other task, equally often (4 of the 24 for four tasks; see
-    /// [`balanced_orderings`]). Each keeps its index, so its evaluation seed, among all.
+    /// Only a balanced subset of the orderings (a Williams design): every task at every
+    /// position, and directly after every other task, equally often (4 of the 24 for four
+    /// tasks). Each keeps its index, so its evaluation seed, among all.
     #[arg(long)]
     pub balanced: bool,
     /// This shard's orderings only: `i/n` takes those whose first task is the i-th, (i+n)-th,
