@@ -246,8 +246,9 @@ tasks = ["door_left"]
 seeds = [0]
 
 [play]
+# Seed 10: two short episodes (1,162 frames), the held-out one with a door_left segment.
 episodes = 2
-seed = 1
+seed = 10
 heldout = 0.5
 goal_examples = 1
 cameras = ["static:40", "gripper:40"]
@@ -322,4 +323,32 @@ fn a_tiny_visual_pipeline_runs_every_stage_in_the_image_modality() {
     }
     // A rerun finds every stage done.
     run_pipeline(&args).unwrap();
+}
+
+#[test]
+fn a_visual_pipeline_without_its_dinov2_weights_stops_before_any_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = tmp.path().join("weights/dinov2_vits14.safetensors");
+    let text = TINY_VISUAL.replace(
+        "[dynamics]\n",
+        &format!("[dynamics]\nmodality = \"image\"\ndinov2 = {weights:?}\n"),
+    );
+    let config = tmp.path().join("visual.toml");
+    std::fs::write(&config, text).unwrap();
+    let out = tmp.path().join("run");
+    let err = run_pipeline(&PipelineArgs {
+        config: Some(config),
+        out: out.clone(),
+        print_config: false,
+    })
+    .unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains(&format!(
+            "DINOv2 weights not found at {}",
+            weights.display()
+        )) && msg.contains("put it there"),
+        "{msg}"
+    );
+    assert!(!out.exists(), "nothing is written");
 }
