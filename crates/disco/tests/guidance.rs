@@ -4,9 +4,11 @@
 
 mod gradcheck;
 
+mod tiny;
+
 use std::path::{Path, PathBuf};
 
-use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split, TrainedDynamics};
+use disco::dynamics::TrainedDynamics;
 use disco::eval::{run_eval, EvalArgs, EvalCell, GuideArgs};
 use disco::guidance::{
     load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, GUIDED_EXECUTED_STEPS,
@@ -16,7 +18,7 @@ use disco::policy::{DiffusionPolicy, Guidance, PolicyConfig, TrainConfig, Traine
 use disco_data::Dataset;
 use disco_nn::burn::module::Module;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{compute_device, ConditionalUnet1DConfig, DynamicsModelConfig};
+use disco_nn::{compute_device, ConditionalUnet1DConfig};
 use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task, PROPRIO_DIM, SCENE_DIM};
 use rand::{Rng, SeedableRng};
@@ -68,26 +70,7 @@ fn fixture() -> Fixture {
         .run()
         .unwrap();
 
-    let model = DynamicsModelConfig::cpu()
-        .with_width(32)
-        .with_layers(2)
-        .with_heads(2)
-        .with_feed_forward(64);
-    let training = DynamicsTrainConfig::new()
-        .with_steps(3)
-        .with_batch_size(4)
-        .with_seed(1)
-        .with_checkpoint_every(3)
-        .with_log_every(1);
-    let dynamics_run = tmp.path().join("dynamics");
-    let split = Split {
-        train: vec![0],
-        heldout: vec![1],
-    };
-    DynamicsTrainer::new(&data, split, model, training, &dynamics_run)
-        .unwrap()
-        .run()
-        .unwrap();
+    let dynamics_run = tiny::train_dynamics(&data, &tmp.path().join("dynamics"));
     Fixture {
         tmp,
         data_dir,

@@ -3,12 +3,14 @@
 //! a few updates, checkpoints that reload and resume, and rollouts that render each observation
 //! once.
 
+mod tiny;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::Result;
 use disco::eval::{run_cell, GuideArgs, SweepActor};
-use disco::play_data::{write_play_dataset_with_cameras, CameraKind, PlayArgs, PlayCamera};
+use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{run_train_policy, ModalityChoice, ScheduleArgs, TrainPolicyArgs};
 use disco::policy::{DiffusionPolicy, MetricsLine, Modality, METRICS_FILE, OBS_ENCODER_PREFIX};
@@ -16,7 +18,6 @@ use disco::rollout::{
     run_rollouts, ChunkPolicy, DiffusionActor, ImageHistories, ObsFrame, RolloutConfig,
 };
 use disco_nn::{keyed_tensors, TensorMap};
-use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task, ACTION_DIM};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -37,23 +38,7 @@ fn play_data() -> &'static Path {
 }
 
 fn write_play_data(root: &Path) -> PathBuf {
-    let out = root.join("play");
-    let args = PlayArgs {
-        out: out.clone(),
-        episodes: 2,
-        seed: 3,
-        heldout: 0.5,
-        goal_examples: 1,
-        overwrite: false,
-        config: PlayConfig {
-            skills_per_episode: 2,
-            ..PlayConfig::default()
-        },
-    };
-    let cameras =
-        [CameraKind::Static, CameraKind::Gripper].map(|kind| PlayCamera { kind, size: IMAGE });
-    write_play_dataset_with_cameras(&args, &cameras).unwrap();
-    out
+    tiny::write_two_episode_play(&root.join("play"), &tiny::both_cameras(IMAGE))
 }
 
 fn train_args(data: &Path, out: &Path, steps: u64) -> TrainPolicyArgs {
@@ -271,39 +256,14 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
     assert!(cell.outcomes.iter().all(|o| o.steps == 16));
 }
 
-/// A tiny state dynamics model on the play data (3 updates): enough for a guidance gradient.
-fn trained_dynamics(root: &Path) -> PathBuf {
-    use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split};
-    let data = disco_data::Dataset::open(play_data()).unwrap();
-    let model = disco_nn::DynamicsModelConfig::cpu()
-        .with_width(32)
-        .with_layers(2)
-        .with_heads(2)
-        .with_feed_forward(64);
-    let training = DynamicsTrainConfig::new()
-        .with_steps(3)
-        .with_batch_size(4)
-        .with_seed(1)
-        .with_checkpoint_every(3);
-    let split = Split {
-        train: vec![0],
-        heldout: vec![1],
-    };
-    let run = root.join("dynamics");
-    DynamicsTrainer::new(&data, split, model, training, &run)
-        .unwrap()
-        .run()
-        .unwrap();
-    run
-}
-
 #[test]
 fn dynaguide_steers_an_image_policy_through_its_camera_histories() {
     use disco::guidance::load_goal_examples;
 
     let tmp = tempfile::tempdir().unwrap();
     let run = trained_policy(tmp.path());
-    let dynamics = trained_dynamics(tmp.path());
+    let data = disco_data::Dataset::open(play_data()).unwrap();
+    let dynamics = tiny::train_dynamics(&data, &tmp.path().join("dynamics"));
     let (examples, _, _) = load_goal_examples(play_data()).unwrap();
     let task: Task = examples
         .labels

@@ -6,11 +6,13 @@
 
 mod gradcheck;
 
+mod tiny;
+
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::{
-    run_train_dynamics_with, DynamicsTrainConfig, DynamicsTrainer, ModalityArgs, ModalityChoice,
-    Split, TrainDynamicsArgs, TrainedDynamics,
+    run_train_dynamics_with, DynamicsTrainer, ModalityArgs, ModalityChoice, TrainDynamicsArgs,
+    TrainedDynamics,
 };
 use disco::eval::SweepActor;
 use disco::eval::{run_cell, run_eval_with, EvalArgs, EvalCell, GuideArgs, GuideEncoderArgs};
@@ -120,17 +122,8 @@ fn tiny_image_model(encoder: &PatchEncoder) -> DynamicsModelConfig {
 
 /// Three updates of batch 4 on episode 0, held-out episode 1, into `run`.
 fn train_image_model(f: &Fixture, encoder: &PatchEncoder, run: &Path) {
-    let training = DynamicsTrainConfig::new()
-        .with_steps(3)
-        .with_batch_size(4)
-        .with_seed(1)
-        .with_checkpoint_every(3)
-        .with_log_every(1);
-    let split = Split {
-        train: vec![0],
-        heldout: vec![1],
-    };
     let model = tiny_image_model(encoder);
+    let (split, training) = (tiny::two_episode_split(), tiny::dynamics_training());
     DynamicsTrainer::new_image(&f.data(), split, model, training, run, encoder)
         .unwrap()
         .run()

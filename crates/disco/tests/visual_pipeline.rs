@@ -4,10 +4,12 @@
 //! train on it from the base or from scratch in the base's modality, and a tiny visual
 //! pipeline runs every stage. Cameras are 40 px, the smallest side the ResNet takes.
 
+mod tiny;
+
 use std::path::{Path, PathBuf};
 
 use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
-use disco::play_data::{write_play_dataset_with_cameras, CameraKind, PlayArgs, PlayCamera};
+use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
     run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ModalityChoice,
@@ -19,17 +21,12 @@ use disco::rollout::{
 };
 use disco::teacher::{run_collect, CollectArgs, Selection, TeacherSummary};
 use disco_data::{Dataset, ACTION};
-use disco_sim::play::PlayConfig;
 use disco_sim::render::{Camera, Renderer};
 use disco_sim::{EarlyStop, PlayTable, Task, ACTION_DIM};
 
 /// Side of both cameras' frames.
 const IMAGE: usize = 40;
 const CAMERAS: [&str; 2] = ["static", "gripper"];
-
-fn cameras() -> [PlayCamera; 2] {
-    [CameraKind::Static, CameraKind::Gripper].map(|kind| PlayCamera { kind, size: IMAGE })
-}
 
 fn schedule(steps: u64) -> ScheduleArgs {
     ScheduleArgs {
@@ -43,20 +40,7 @@ fn schedule(steps: u64) -> ScheduleArgs {
 
 /// An image policy (both cameras, one update) on two short play episodes.
 fn image_policy(root: &Path) -> PathBuf {
-    let play = root.join("play");
-    let args = PlayArgs {
-        out: play.clone(),
-        episodes: 2,
-        seed: 3,
-        heldout: 0.5,
-        goal_examples: 1,
-        overwrite: false,
-        config: PlayConfig {
-            skills_per_episode: 2,
-            ..PlayConfig::default()
-        },
-    };
-    write_play_dataset_with_cameras(&args, &cameras()).unwrap();
+    let play = tiny::write_two_episode_play(&root.join("play"), &tiny::both_cameras(IMAGE));
     let run = root.join("base");
     run_train_policy(TrainPolicyArgs {
         data: play,
@@ -224,13 +208,13 @@ fn recorded_rollouts_replay_to_their_frames_or_fail_naming_the_episode_and_frame
             "rollout.chunk"
         ]
     );
-    write("images", &rec, &cameras()).unwrap();
+    write("images", &rec, &tiny::both_cameras(IMAGE)).unwrap();
     let images = Dataset::open(tmp.path().join("images")).unwrap();
     assert_frames_are_replayed_renders(&images, cfg.task, cfg.seed, &[3]);
 
     let mut moved = rec.clone();
     moved.scene[1].0[0] += 1e-3;
-    let err = write("moved", &moved, &cameras()).unwrap_err();
+    let err = write("moved", &moved, &tiny::both_cameras(IMAGE)).unwrap_err();
     let msg = format!("{err:#}");
     assert!(
         msg.contains("recorded episode 3 of door_left") && msg.contains("frame 1"),
