@@ -12,7 +12,9 @@ use anyhow::Result;
 use disco::eval::{run_cell, GuideArgs, SweepActor};
 use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
-use disco::policy::cli::{run_train_policy, ModalityChoice, ScheduleArgs, TrainPolicyArgs};
+use disco::policy::cli::{
+    run_train_policy, ModalityChoice, ObservationArgs, ScheduleArgs, TrainPolicyArgs,
+};
 use disco::policy::{DiffusionPolicy, MetricsLine, Modality, METRICS_FILE, OBS_ENCODER_PREFIX};
 use disco::rollout::{
     run_rollouts, ChunkPolicy, DiffusionActor, ImageHistories, ObsFrame, RolloutConfig,
@@ -47,8 +49,10 @@ fn train_args(data: &Path, out: &Path, steps: u64) -> TrainPolicyArgs {
         out: out.to_path_buf(),
         preset: disco::policy::Preset::Cpu,
         n_obs_steps: 2,
-        modality: ModalityChoice::Image,
-        cameras: vec!["static".into(), "gripper".into()],
+        observe: ObservationArgs {
+            modality: ModalityChoice::Image,
+            cameras: vec!["static".into(), "gripper".into()],
+        },
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(steps),
@@ -113,7 +117,10 @@ fn an_image_policy_trains_end_to_end_checkpoints_its_encoders_and_resumes() {
     // A dataset without the camera fails in one line naming it and the feature.
     let err = run_train_policy(TrainPolicyArgs {
         out: tmp.path().join("nope"),
-        cameras: vec!["static".into(), "side".into()],
+        observe: ObservationArgs {
+            cameras: vec!["static".into(), "side".into()],
+            ..args.observe.clone()
+        },
         ..args
     })
     .unwrap_err();

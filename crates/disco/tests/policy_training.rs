@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 use disco::play_data::{state_spec, SPLIT_FILE};
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
-    run_distill, run_train_policy, DistillArgs, ModalityChoice, ScheduleArgs, TrainPolicyArgs,
+    run_distill, run_train_policy, DistillArgs, ModalityChoice, ObservationArgs, ScheduleArgs,
+    TrainPolicyArgs,
 };
 use disco::policy::{
     ActionChunks, DiffusionPolicy, Guidance, MetricsLine, PolicyConfig, Preset, ResumeOptions,
@@ -411,8 +412,10 @@ fn cli_trains_on_the_train_split_and_resumes() {
         out: run.clone(),
         preset: Preset::Cpu,
         n_obs_steps: 2,
-        modality: ModalityChoice::State,
-        cameras: Vec::new(),
+        observe: ObservationArgs {
+            modality: ModalityChoice::State,
+            cameras: Vec::new(),
+        },
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),
@@ -474,8 +477,10 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
         out: base.clone(),
         preset: Preset::Cpu,
         n_obs_steps: 3,
-        modality: ModalityChoice::State,
-        cameras: Vec::new(),
+        observe: ObservationArgs {
+            modality: ModalityChoice::State,
+            cameras: Vec::new(),
+        },
         resume: false,
         schedule: ScheduleArgs {
             steps: Some(2),
@@ -498,6 +503,7 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
         init: Some(base.clone()),
         preset: Preset::Cpu,
         n_obs_steps: 2,
+        observe: Default::default(),
         condition: disco::policy::cli::ConditionArgs::default(),
         train_only: Vec::new(),
         adapters: disco::policy::cli::AdapterArgs::default(),

@@ -13,7 +13,7 @@ use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
     run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ModalityChoice,
-    ScheduleArgs, TrainPolicyArgs,
+    ObservationArgs, ScheduleArgs, TrainPolicyArgs,
 };
 use disco::policy::Modality;
 use disco::rollout::{
@@ -47,8 +47,10 @@ fn image_policy(root: &Path) -> PathBuf {
         out: run.clone(),
         preset: disco::policy::Preset::Cpu,
         n_obs_steps: 2,
-        modality: ModalityChoice::Image,
-        cameras: CAMERAS.map(String::from).to_vec(),
+        observe: ObservationArgs {
+            modality: ModalityChoice::Image,
+            cameras: CAMERAS.map(String::from).to_vec(),
+        },
         resume: false,
         schedule: schedule(1),
     })
@@ -136,20 +138,35 @@ fn an_image_teacher_stores_its_cameras_frames_and_students_train_on_them() {
 
     // A student from the base observes what the base does, on these frames (the pipeline
     // test below trains one from scratch in the base's modality).
-    run_distill(DistillArgs {
+    let from_base = DistillArgs {
         data: vec![teacher.clone()],
         out: tmp.path().join("from-base"),
         init: Some(base.clone()),
         preset: disco::policy::Preset::Cpu,
         n_obs_steps: 2,
+        observe: Default::default(),
         resume: false,
         condition: ConditionArgs::default(),
         train_only: Vec::new(),
         adapters: AdapterArgs::default(),
         schedule: schedule(1),
-    })
-    .unwrap();
+    };
+    run_distill(from_base.clone()).unwrap();
     assert_eq!(observed(&tmp.path().join("from-base")), observed(&base));
+
+    // `disco distill --modality image --cameras …` is for a student from scratch: with
+    // --init it is refused rather than ignored.
+    let err = run_distill(DistillArgs {
+        out: tmp.path().join("refused"),
+        observe: ObservationArgs {
+            modality: ModalityChoice::Image,
+            cameras: CAMERAS.map(String::from).to_vec(),
+        },
+        ..from_base
+    })
+    .unwrap_err();
+    assert!(err.to_string().contains("student from scratch"), "{err}");
+    assert!(!tmp.path().join("refused").exists());
 }
 
 #[test]

@@ -45,7 +45,8 @@ use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
 use crate::play_data::{write_play_dataset_with_cameras, PlayArgs, PlayCamera};
 use crate::policy::cli::{
-    run_distill_with, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, TrainPolicyArgs,
+    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ObservationArgs,
+    TrainPolicyArgs,
 };
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
@@ -290,8 +291,10 @@ fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
         out: run,
         preset: stage.preset,
         n_obs_steps: stage.n_obs_steps,
-        modality: stage.modality,
-        cameras: stage.cameras.clone(),
+        observe: ObservationArgs {
+            modality: stage.modality,
+            cameras: stage.cameras.clone(),
+        },
         resume,
         schedule: schedule(
             resume,
@@ -441,10 +444,21 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
     };
     let fresh = !resume;
     let base = &config.base;
+    let init = student.init.filter(|_| fresh);
+    // From scratch, the student observes what the base does; from the base (or resumed) it
+    // observes what that policy does already.
+    let observe = match init {
+        None if fresh => ObservationArgs {
+            modality: base.modality,
+            cameras: base.cameras.clone(),
+        },
+        _ => ObservationArgs::default(),
+    };
     let args = DistillArgs {
         data: student.data,
         out: student.run.clone(),
-        init: student.init.filter(|_| fresh),
+        init,
+        observe,
         // From scratch, the student gets the base's architecture and inputs (a fair
         // comparison; from the base it has them already).
         preset: base.preset,
@@ -474,8 +488,7 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
             stage.checkpoint_every,
         ),
     };
-    run_distill_with(args, base.modality, &base.cameras)
-        .with_context(|| format!("student {}", student.run.display()))
+    run_distill(args).with_context(|| format!("student {}", student.run.display()))
 }
 
 /// The noise-matching student of `task` and `seed`: the base as student, labelled by the

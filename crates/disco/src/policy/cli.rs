@@ -43,6 +43,19 @@ pub struct TrainPolicyArgs {
     /// starts at the oldest, so To − 1 + 8 executed actions must fit its 16 slots.
     #[arg(long, default_value_t = 2, conflicts_with = "resume")]
     pub n_obs_steps: usize,
+    #[command(flatten)]
+    pub observe: ObservationArgs,
+    /// Continue the run in --out from its newest checkpoint, with its settings.
+    #[arg(long)]
+    pub resume: bool,
+    #[command(flatten)]
+    pub schedule: ScheduleArgs,
+}
+
+/// What a new policy observes (`disco train policy`, and `disco distill` from scratch); a
+/// resumed run, or a student from `--init`, observes what that policy does.
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ObservationArgs {
     /// What the policy observes: the state (proprio + scene), or camera images (each through
     /// its own ResNet18 encoder, trained with the U-Net) beside the proprio state.
     #[arg(long, value_enum, default_value_t = ModalityChoice::State, conflicts_with = "resume")]
@@ -51,11 +64,13 @@ pub struct TrainPolicyArgs {
     /// the dataset stores it (default: static).
     #[arg(long, value_delimiter = ',', conflicts_with = "resume")]
     pub cameras: Vec<String>,
-    /// Continue the run in --out from its newest checkpoint, with its settings.
-    #[arg(long)]
-    pub resume: bool,
-    #[command(flatten)]
-    pub schedule: ScheduleArgs,
+}
+
+impl ObservationArgs {
+    /// Whether anything other than the default (the state) was asked for.
+    fn is_default(&self) -> bool {
+        self.modality == ModalityChoice::State && self.cameras.is_empty()
+    }
 }
 
 /// What a policy trained by `disco train policy` observes (`modality` in a pipeline's
@@ -165,7 +180,7 @@ pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
         Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
     } else {
         let episodes = read_train_episodes(&args.data)?;
-        let modality = requested_modality(&dataset, args.modality, &args.cameras)?;
+        let modality = requested_modality(&dataset, args.observe.modality, &args.observe.cameras)?;
         let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
         let train = with_schedule(&args.schedule, args.preset.training());
         Trainer::new(&dataset, episodes, policy, train, &args.out)?
@@ -193,6 +208,9 @@ pub struct DistillArgs {
     /// Observation frames of a student from scratch.
     #[arg(long, default_value_t = 2, conflicts_with_all = ["resume", "init"])]
     pub n_obs_steps: usize,
+    /// What a student from scratch observes (the state by default).
+    #[command(flatten)]
+    pub observe: ObservationArgs,
     /// Continue the run in --out from its newest checkpoint, with its settings.
     #[arg(long)]
     pub resume: bool,
@@ -271,18 +289,11 @@ pub const MERGED_DATA_DIR: &str = "data";
 
 /// Runs `disco distill`: ordinary diffusion BC of a student policy on teacher data.
 pub fn run_distill(args: DistillArgs) -> Result<()> {
-    run_distill_with(args, ModalityChoice::State, &[])
-}
-
-/// [`run_distill`], a student from scratch observing `modality` through `cameras` (as
-/// `disco train policy --modality --cameras`), so that `disco pipeline` gives it its base's
-/// inputs as it gives it its base's size. A student from `--init` or resumed observes what
-/// that policy does, whatever these say.
-pub fn run_distill_with(
-    args: DistillArgs,
-    modality: ModalityChoice,
-    cameras: &[String],
-) -> Result<()> {
+    if args.init.is_some() && !args.observe.is_default() {
+        bail!(
+            "--modality and --cameras are for a student from scratch: one from --init observes what that policy does"
+        );
+    }
     let data = match args.data.as_slice() {
         [one] => one.clone(),
         many => merged_data(many, &args.out)?,
@@ -306,7 +317,8 @@ pub fn run_distill_with(
                 Trainer::from_init(&dataset, episodes, init, condition, train, &args.out)?
             }
             None => {
-                let modality = requested_modality(&dataset, modality, cameras)?;
+                let observe = &args.observe;
+                let modality = requested_modality(&dataset, observe.modality, &observe.cameras)?;
                 let mut policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
                 if let Some(c) = condition {
                     policy = policy.conditioned_on(c);
