@@ -24,6 +24,11 @@ pub enum Selection {
     /// Rollouts whose first event was the task's, whole: the research's prefix-only teacher
     /// (with first-motion early stop it ends at that first contact).
     TargetFirst,
+    /// Strict successes whose first event was also the task's, whole: completion without a
+    /// detour. A full-episode teacher also succeeds after moving something else first (a
+    /// third of switch_on's successes on the paper base), and BC on those teaches the detour
+    /// too; this keeps fewer, cleaner trajectories.
+    Direct,
 }
 
 impl Selection {
@@ -32,6 +37,7 @@ impl Selection {
             Selection::Strict => "strict",
             Selection::Progress => "progress",
             Selection::TargetFirst => "target-first",
+            Selection::Direct => "direct",
         }
     }
 }
@@ -84,6 +90,7 @@ pub fn select(
         let frames = match rule {
             Selection::Strict if outcome.success => rec.action.len(),
             Selection::TargetFirst if outcome.target_first => rec.action.len(),
+            Selection::Direct if outcome.success && outcome.target_first => rec.action.len(),
             Selection::Progress => (best_frame + after_best + 1).min(rec.action.len()),
             _ => continue,
         };
@@ -230,6 +237,15 @@ mod tests {
         );
         let got: Vec<_> = kept.iter().map(|k| k.episode).collect();
         assert_eq!(got, vec![0, 2]);
+    }
+
+    #[test]
+    fn direct_keeps_the_successes_whose_first_motion_was_the_targets() {
+        let (rec, out) = cell();
+        let kept = select(Task::DrawerOpen, Selection::Direct, None, 0, &rec, &out);
+        // 1 and 2 succeed; of them only 2 moved the drawer first (0 did, but failed).
+        let got: Vec<_> = kept.iter().map(|k| (k.episode, k.frames)).collect();
+        assert_eq!(got, vec![(2, 5)]);
     }
 
     #[test]
