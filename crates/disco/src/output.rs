@@ -7,6 +7,13 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
+/// `path` with symlinks, `.`/`..` and the working directory resolved (itself when it does not
+/// exist), so that records naming the same file through different paths compare equal: a run
+/// directory that reuses another's stages through symlinks finds their results done.
+pub fn resolved_path(path: &Path) -> PathBuf {
+    std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf())
+}
+
 /// Fails unless a file can be created at `path`: its directory must exist and be writable.
 /// Probes with a temporary file that is removed again.
 pub fn check_writable_file(path: &Path) -> Result<()> {

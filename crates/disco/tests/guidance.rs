@@ -508,9 +508,23 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
         (preset.scale, preset.alpha, 2, 1)
     );
 
-    // Rerunning skips the cell; an unguided run on the same file does not take it as its own.
+    // Rerunning skips the cell, also when the policy and the guide are reached through
+    // symlinks (the same files); an unguided run on the same file does not take it as its own.
     let written = std::fs::metadata(&path).unwrap().modified().unwrap();
     run_eval(&guided).unwrap();
+    let linked = f.tmp.path().join("linked-eval");
+    std::fs::create_dir(&linked).unwrap();
+    std::os::unix::fs::symlink(&f.policy_run, linked.join("policy")).unwrap();
+    std::os::unix::fs::symlink(&f.dynamics_run, linked.join("dynamics")).unwrap();
+    run_eval(&EvalArgs {
+        policy: linked.join("policy"),
+        guide: GuideArgs {
+            guide: Some(linked.join("dynamics")),
+            ..guided.guide.clone()
+        },
+        ..guided.clone()
+    })
+    .unwrap();
     assert_eq!(
         std::fs::metadata(&path).unwrap().modified().unwrap(),
         written
@@ -648,6 +662,27 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
         .modified()
         .unwrap();
     run_collect(&args).unwrap();
+    // Reached through symlinks (a run directory reusing another's stages), the base and the
+    // guide are the same files: found done too.
+    let linked = f.tmp.path().join("linked");
+    std::fs::create_dir(&linked).unwrap();
+    for (from, name) in [
+        (&f.policy_run, "base"),
+        (&f.dynamics_run, "dynamics"),
+        (&f.data_dir, "play"),
+    ] {
+        std::os::unix::fs::symlink(from, linked.join(name)).unwrap();
+    }
+    run_collect(&CollectArgs {
+        policy: linked.join("base"),
+        guide: GuideArgs {
+            guide: Some(linked.join("dynamics")),
+            examples: Some(linked.join("play")),
+            ..args.guide.clone()
+        },
+        ..args.clone()
+    })
+    .unwrap();
     let again = std::fs::metadata(out.join(disco::teacher::TEACHER_FILE))
         .unwrap()
         .modified()

@@ -8,6 +8,7 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 use crate::guidance::GuidanceStats;
+use crate::output::resolved_path;
 use crate::rollout::{CellSummary, EpisodeOutcome, PolicyTiming};
 
 /// Format tag of a cell file.
@@ -95,7 +96,7 @@ impl EvalCell {
         self.task == spec.task.name()
             && self.early_stop == spec.early_stop.name()
             && self.seed == spec.seed
-            && self.policy == policy
+            && resolved_path(&self.policy) == resolved_path(policy)
             && self.outcomes.len() as u64 == episodes
             && self.horizon == horizon
     }
@@ -126,6 +127,28 @@ pub struct GuidanceRecord {
     pub target_rms: Option<f32>,
     pub alpha: f32,
     pub repeats: usize,
+}
+
+impl GuidanceRecord {
+    /// Whether `other` records the same steering, its dynamics checkpoint and goal examples
+    /// compared as files ([`resolved_path`]), not as the paths they were reached by.
+    pub fn same_as(&self, other: &Self) -> bool {
+        let resolved = |r: &Self| Self {
+            dynamics: resolved_path(&r.dynamics),
+            examples: resolved_path(&r.examples),
+            ..r.clone()
+        };
+        resolved(self) == resolved(other)
+    }
+}
+
+/// [`GuidanceRecord::same_as`] for optional records: both absent, or the same steering.
+pub fn same_guidance(a: &Option<GuidanceRecord>, b: &Option<GuidanceRecord>) -> bool {
+    match (a, b) {
+        (None, None) => true,
+        (Some(a), Some(b)) => a.same_as(b),
+        _ => false,
+    }
 }
 
 /// Which cell: task, early-stop rule, seed.

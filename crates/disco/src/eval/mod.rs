@@ -18,7 +18,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
 
-pub use cell::{CellSpec, EvalCell, GuidanceRecord, CELL_FORMAT};
+pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, CELL_FORMAT};
 pub use steering::{GuideArgs, GuideEncoderArgs, SweepActor};
 
 use crate::output::{git_revision, write_file_atomic};
@@ -137,7 +137,7 @@ pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> 
         if path.exists() && !args.overwrite {
             let existing = EvalCell::read(path)?;
             if existing.matches(spec, actor.sidecar(), args.episodes, args.horizon)
-                && existing.guidance == guidance
+                && same_guidance(&existing.guidance, &guidance)
             {
                 println!(
                     "{}: done already (strict {:.3})",

@@ -12,8 +12,8 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 use super::select::{cut, select, Kept, Selection};
-use crate::eval::{run_cell, EvalCell, GuidanceRecord, GuideArgs, SweepActor};
-use crate::output::write_file_atomic;
+use crate::eval::{run_cell, same_guidance, EvalCell, GuidanceRecord, GuideArgs, SweepActor};
+use crate::output::{resolved_path, write_file_atomic};
 use crate::rollout::{write_recorded, RolloutConfig};
 
 /// The teacher summary inside a teacher dataset; written last, so its presence marks a
@@ -87,6 +87,19 @@ pub struct TeacherSettings {
     pub guidance: Option<GuidanceRecord>,
 }
 
+impl TeacherSettings {
+    /// Whether `other` is the same collection, its base policy and guidance compared as
+    /// files ([`resolved_path`]), not as the paths they were reached by.
+    pub fn same_as(&self, other: &Self) -> bool {
+        let resolved = |s: &Self| Self {
+            policy: resolved_path(&s.policy),
+            guidance: None,
+            ..s.clone()
+        };
+        resolved(self) == resolved(other) && same_guidance(&self.guidance, &other.guidance)
+    }
+}
+
 /// [`TEACHER_FILE`]: the settings, what was kept, and the rollouts as an evaluation cell.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TeacherSummary {
@@ -152,7 +165,7 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
     };
     let existing = TeacherSummary::read(&args.out)?;
     match &existing {
-        Some(s) if s.settings == settings && !args.overwrite => {
+        Some(s) if s.settings.same_as(&settings) && !args.overwrite => {
             println!(
                 "{}: collected already ({} of {} rollouts kept)",
                 args.out.display(),
