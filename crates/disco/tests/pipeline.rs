@@ -131,6 +131,50 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
 }
 
 #[test]
+fn a_second_round_steers_the_first_rounds_student_and_reports_its_own_student() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = tmp.path().join("two-rounds.toml");
+    let text = std::fs::read_to_string(ci_config()).unwrap();
+    let text = text.split("[noise_matching]").next().unwrap().to_string()
+        + "[eval]"
+        + text.split("[eval]").nth(1).unwrap();
+    // A fixed guidance scale, as in the continual test: calibration is tested elsewhere.
+    let text = text.replace("[teacher]\n", "[teacher]\nrounds = 2\nscale = 300.0\n");
+    std::fs::write(&config, text).unwrap();
+    let out = tmp.path().join("run");
+    let report = run_pipeline(&PipelineArgs {
+        config: Some(config),
+        out: out.clone(),
+        print_config: false,
+    })
+    .unwrap()
+    .expect("a report");
+    let round1 =
+        disco::policy::checkpoint::resolve(&out.join("student/drawer_open/seed0")).unwrap();
+    let teacher = TeacherSummary::read(&out.join("teacher-r2/drawer_open/seed0"))
+        .unwrap()
+        .expect("a finished round-2 teacher");
+    assert_eq!(
+        teacher.settings.policy, round1,
+        "round 2 steers round 1's student"
+    );
+    let cell = EvalCell::read(
+        &out.join("eval/student-r2/drawer_open_seed0/drawer_open__none__seed1000.json"),
+    )
+    .unwrap();
+    assert!(cell
+        .policy
+        .starts_with(out.join("student-r2/drawer_open/seed0")));
+    assert!(cell.guidance.is_none());
+    let md = std::fs::read_to_string(&report.markdown).unwrap();
+    assert!(md.contains("student-r2"), "{md}");
+    // One round is the default and is not written out, so older directories still match.
+    let stored = std::fs::read_to_string(out.join(CONFIG_FILE)).unwrap();
+    assert!(stored.contains("rounds = 2"), "{stored}");
+    assert!(!PipelineConfig::default().to_toml().contains("rounds = 1"));
+}
+
+#[test]
 fn a_task_without_goal_examples_stops_the_pipeline_before_any_training() {
     let tmp = tempfile::tempdir().unwrap();
     let config = tmp.path().join("few.toml");

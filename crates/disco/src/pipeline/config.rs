@@ -123,6 +123,17 @@ pub struct TeacherStage {
     /// The other articulated behaviours' goal examples as negative targets (`disco eval
     /// --other-negatives`).
     pub other_negatives: bool,
+    /// Rounds of consolidation: round 1's teacher steers the base; round r's steers round
+    /// r − 1's student (with the same settings, its scale calibrated on it), and round r's
+    /// student is trained from the base on round r's teacher alone. On switch_on (paper
+    /// base, seed 0) round 2's teacher completed 0.60 against round 1's 0.32, and its
+    /// student 0.72 against 0.55 (results/disco.md §5).
+    #[serde(skip_serializing_if = "is_one")]
+    pub rounds: u32,
+}
+
+fn is_one(v: &u32) -> bool {
+    *v == 1
 }
 
 /// The student (`disco distill`), one per task and seed.
@@ -270,6 +281,7 @@ impl Default for TeacherStage {
             repeats: Some(1),
             scale: None,
             other_negatives: true,
+            rounds: 1,
         }
     }
 }
@@ -388,6 +400,7 @@ impl PipelineConfig {
             ("base.steps", self.base.steps),
             ("dynamics.steps", self.dynamics.steps),
             ("teacher.episodes", self.teacher.episodes),
+            ("teacher.rounds", u64::from(self.teacher.rounds)),
             ("student.steps", self.student.steps),
             ("eval.episodes", self.eval.episodes),
         ];
@@ -630,6 +643,7 @@ mod tests {
             ("[teacher]\nselect = \"best\"\n", "best"),
             ("[student]\nsteps = 0\n", "student.steps"),
             ("[noise_matching]\nrounds = 0\n", "noise_matching.rounds"),
+            ("[teacher]\nrounds = 0\n", "teacher.rounds"),
             ("seeds = []\n", "seeds"),
         ] {
             let p = write("bad.toml", text);

@@ -22,8 +22,10 @@
 //! base/  dynamics/              training runs
 //! teacher/TASK/seedS/           teacher datasets (meta/disco_teacher.json: what was kept)
 //! student/TASK/seedS/           student runs
+//! teacher-rR/ student-rR/       round R's teachers (steering round R − 1's student) and
+//!                               students (`teacher.rounds` ≥ R; round 1 is teacher/, student/)
 //! student-nm/TASK/seedS/        noise-matching student runs ([noise_matching] only)
-//! eval/base/ eval/dynaguide/ eval/student/TASK_seedS/ eval/student-nm/TASK_seedS/   cells
+//! eval/base/ eval/dynaguide/ eval/student/TASK_seedS/ eval/student-rR/… eval/student-nm/…   cells
 //! report/                       report.md + charts (mean ± std over seeds, a dot per seed)
 //! ```
 
@@ -90,14 +92,24 @@ impl Layout {
         self.root.join("dynamics")
     }
     pub fn teacher(&self, task: Task, seed: u64) -> PathBuf {
-        self.root
-            .join("teacher")
-            .join(task.name())
-            .join(format!("seed{seed}"))
+        self.teacher_round(task, seed, 1)
     }
     pub fn student(&self, task: Task, seed: u64) -> PathBuf {
+        self.student_round(task, seed, 1)
+    }
+    /// Round `round`'s teacher: round 1's is [`teacher`](Self::teacher), later ones sit
+    /// in `teacher-rR/`.
+    pub fn teacher_round(&self, task: Task, seed: u64, round: u32) -> PathBuf {
+        self.in_round("teacher", round, task, seed)
+    }
+    /// Round `round`'s student: round 1's is [`student`](Self::student), later ones sit in
+    /// `student-rR/`.
+    pub fn student_round(&self, task: Task, seed: u64, round: u32) -> PathBuf {
+        self.in_round("student", round, task, seed)
+    }
+    fn in_round(&self, stage: &str, round: u32, task: Task, seed: u64) -> PathBuf {
         self.root
-            .join("student")
+            .join(round_label(stage, round))
             .join(task.name())
             .join(format!("seed{seed}"))
     }
@@ -145,9 +157,18 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
     dynamics(&config.dynamics, &layout)?;
     for &task in &resolved.tasks {
         for &seed in &config.seeds {
-            stage(&format!("teacher and student: {} seed {seed}", task.name()));
-            teacher(&config, &resolved, &layout, task, seed)?;
-            student(&config, &layout, task, seed)?;
+            for round in 1..=config.teacher.rounds {
+                let what = match round {
+                    1 => String::new(),
+                    r => format!(", round {r}"),
+                };
+                stage(&format!(
+                    "teacher and student: {} seed {seed}{what}",
+                    task.name()
+                ));
+                teacher(&config, &resolved, &layout, task, seed, round)?;
+                student(&config, &layout, task, seed, round)?;
+            }
             if let Some(stage) = &config.noise_matching {
                 noise_matching(stage, &config, &layout, task, seed)?;
             }
@@ -176,7 +197,10 @@ fn headline(config: &PipelineConfig, resolved: &Resolved) -> Vec<HeadlineColumn>
         columns.push(HeadlineColumn::new(label, none, Metric::Strict));
         columns.push(HeadlineColumn::new(label, first, Metric::TargetFirst));
     }
-    columns.push(HeadlineColumn::new("student", none, Metric::Strict));
+    for round in 1..=config.teacher.rounds {
+        let label = round_label("student", round);
+        columns.push(HeadlineColumn::new(&label, none, Metric::Strict));
+    }
     if config.noise_matching.is_some() {
         columns.push(HeadlineColumn::new(
             NOISE_MATCHING_LABEL,
@@ -187,6 +211,15 @@ fn headline(config: &PipelineConfig, resolved: &Resolved) -> Vec<HeadlineColumn>
     let evaluated: Vec<&str> = resolved.eval_early_stop.iter().map(|r| r.name()).collect();
     columns.retain(|c| evaluated.contains(&c.early_stop.as_str()));
     columns
+}
+
+/// A round's name for a stage's directory and label: `student` in round 1, `student-r2` in
+/// round 2, …
+fn round_label(stage: &str, round: u32) -> String {
+    match round {
+        1 => stage.to_string(),
+        r => format!("{stage}-r{r}"),
+    }
 }
 
 fn stage(name: &str) {
@@ -378,12 +411,17 @@ fn teacher(
     layout: &Layout,
     task: Task,
     seed: u64,
+    round: u32,
 ) -> Result<TeacherSummary> {
     let t = &config.teacher;
+    let policy = match round {
+        1 => layout.base(),
+        r => layout.student_round(task, seed, r - 1),
+    };
     run_collect(&CollectArgs {
-        policy: layout.base(),
+        policy,
         task,
-        out: layout.teacher(task, seed),
+        out: layout.teacher_round(task, seed, round),
         episodes: t.episodes,
         seed,
         horizon: config.eval.horizon,
@@ -402,11 +440,17 @@ fn teacher(
     })
 }
 
-fn student(config: &PipelineConfig, layout: &Layout, task: Task, seed: u64) -> Result<()> {
+fn student(
+    config: &PipelineConfig,
+    layout: &Layout,
+    task: Task,
+    seed: u64,
+    round: u32,
+) -> Result<()> {
     train_student(
         StudentRun {
-            data: vec![layout.teacher(task, seed)],
-            run: layout.student(task, seed),
+            data: vec![layout.teacher_round(task, seed, round)],
+            run: layout.student_round(task, seed, round),
             init: config.student.from_base.then(|| layout.base()),
             steps: config.student.steps,
             seed,
@@ -567,13 +611,16 @@ fn evaluate(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Re
     })?;
     for &task in &resolved.tasks {
         for (&seed, &eval_seed) in config.seeds.iter().zip(&seeds) {
-            run_eval(&cells(
-                layout.student(task, seed),
-                vec![task],
-                vec![eval_seed],
-                "student",
-                layout.eval(&format!("student/{}_seed{seed}", task.name())),
-            ))?;
+            for round in 1..=config.teacher.rounds {
+                let label = round_label("student", round);
+                run_eval(&cells(
+                    layout.student_round(task, seed, round),
+                    vec![task],
+                    vec![eval_seed],
+                    &label,
+                    layout.eval(&format!("{label}/{}_seed{seed}", task.name())),
+                ))?;
+            }
             if config.noise_matching.is_some() {
                 run_eval(&cells(
                     layout.noise_matching(task, seed),
