@@ -112,8 +112,11 @@ pub fn run_train_dynamics_with(args: TrainDynamicsArgs, modality: &ModalityArgs)
     let (start, total) = (trainer.step(), trainer.train_config().steps);
     let m = trainer.model_config();
     println!(
-        "training the {:?}-modality dynamics model ({} layers, width {}, {} heads) on {} ({} frames) for steps {start}..{total} (batch {}) into {}",
-        m.tokens.modality,
+        "training the {}-modality dynamics model ({} layers, width {}, {} heads) on {} ({} frames) for steps {start}..{total} (batch {}) into {}",
+        match m.tokens.modality {
+            disco_nn::Modality::State => "state",
+            disco_nn::Modality::Image { .. } => "image",
+        },
         m.layers,
         m.width,
         m.heads,
