@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::dynamics::ModalityChoice as DynamicsModality;
 use crate::noise_matching::VisitSelection;
 use crate::play_data::{parse_camera_request, resolve_cameras, CameraKind, PlayCamera};
-use crate::policy::cli::{ModalityChoice, DEFAULT_POLICY_CAMERAS};
+use crate::policy::cli::{policy_cameras, ModalityChoice};
 use crate::policy::Preset;
 use crate::teacher::Selection;
 
@@ -464,15 +464,7 @@ impl PipelineConfig {
             }
             ModalityChoice::State => {}
             ModalityChoice::Image => {
-                let default: Vec<String> = DEFAULT_POLICY_CAMERAS
-                    .iter()
-                    .map(|c| c.to_string())
-                    .collect();
-                let wanted = if self.base.cameras.is_empty() {
-                    &default
-                } else {
-                    &self.base.cameras
-                };
+                let wanted = policy_cameras(&self.base.cameras);
                 if let Some(name) = wanted.iter().find(|c| !rendered(c)) {
                     return Err(missing("base.modality = \"image\"", name));
                 }

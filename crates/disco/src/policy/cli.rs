@@ -71,6 +71,18 @@ impl ObservationArgs {
     fn is_default(&self) -> bool {
         self.modality == ModalityChoice::State && self.cameras.is_empty()
     }
+
+    /// The modality these ask a fresh policy on `dataset` to observe (an image policy without
+    /// cameras sees [`policy_cameras`]'s default).
+    fn modality(&self, dataset: &Dataset) -> Result<Modality> {
+        match self.modality {
+            ModalityChoice::State if !self.cameras.is_empty() => {
+                bail!("--cameras needs --modality image")
+            }
+            ModalityChoice::State => Ok(Modality::State),
+            ModalityChoice::Image => image_modality(dataset, &policy_cameras(&self.cameras)),
+        }
+    }
 }
 
 /// What a policy trained by `disco train policy` observes (`modality` in a pipeline's
@@ -95,8 +107,15 @@ pub enum ModalityChoice {
     Image,
 }
 
-/// The cameras a fresh image policy sees when `--cameras` names none.
-pub const DEFAULT_POLICY_CAMERAS: [&str; 1] = ["static"];
+/// The cameras an image policy asked for `named` cameras observes: those, or the static one
+/// when none are named (`--cameras`, a pipeline's `base.cameras`).
+pub fn policy_cameras(named: &[String]) -> Vec<&str> {
+    if named.is_empty() {
+        vec!["static"]
+    } else {
+        named.iter().map(String::as_str).collect()
+    }
+}
 
 /// The image modality for `cameras` of `dataset`: each camera's encoder at the size the
 /// dataset stores its frames. Fails naming the dataset and the feature for a camera it lacks.
@@ -124,23 +143,6 @@ pub fn image_modality<S: AsRef<str>>(dataset: &Dataset, cameras: &[S]) -> Result
         })
         .collect::<Result<_>>()?;
     Ok(Modality::Image { cameras })
-}
-
-/// The modality `--modality` and `--cameras` ask a fresh policy on `dataset` to observe
-/// (an image policy without cameras sees [`DEFAULT_POLICY_CAMERAS`]).
-fn requested_modality(
-    dataset: &Dataset,
-    choice: ModalityChoice,
-    cameras: &[String],
-) -> Result<Modality> {
-    match choice {
-        ModalityChoice::State if !cameras.is_empty() => bail!("--cameras needs --modality image"),
-        ModalityChoice::State => Ok(Modality::State),
-        ModalityChoice::Image if cameras.is_empty() => {
-            image_modality(dataset, &DEFAULT_POLICY_CAMERAS)
-        }
-        ModalityChoice::Image => image_modality(dataset, cameras),
-    }
 }
 
 /// A fresh policy of `preset` for `dataset`'s layout, conditioned on `n_obs_steps` frames of
@@ -180,7 +182,7 @@ pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
         Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
     } else {
         let episodes = read_train_episodes(&args.data)?;
-        let modality = requested_modality(&dataset, args.observe.modality, &args.observe.cameras)?;
+        let modality = args.observe.modality(&dataset)?;
         let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
         let train = with_schedule(&args.schedule, args.preset.training());
         Trainer::new(&dataset, episodes, policy, train, &args.out)?
@@ -317,8 +319,7 @@ pub fn run_distill(args: DistillArgs) -> Result<()> {
                 Trainer::from_init(&dataset, episodes, init, condition, train, &args.out)?
             }
             None => {
-                let observe = &args.observe;
-                let modality = requested_modality(&dataset, observe.modality, &observe.cameras)?;
+                let modality = args.observe.modality(&dataset)?;
                 let mut policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
                 if let Some(c) = condition {
                     policy = policy.conditioned_on(c);

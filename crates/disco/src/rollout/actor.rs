@@ -127,9 +127,7 @@ impl DiffusionActor {
             }),
         })
     }
-}
 
-impl DiffusionActor {
     /// One chunk per history of `obs` (`rngs.len()` histories of `obs_horizon` frames), steered
     /// by `guidance` when given: a state policy conditions on the frames, an image policy on
     /// its low-dim features of them and the camera histories of the last

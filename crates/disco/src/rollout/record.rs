@@ -25,7 +25,8 @@ pub const CHUNK_FEATURE: &str = "rollout.chunk";
 /// so the dataset trains a policy as it is. With `cameras` (an image policy's), every frame
 /// also stores each camera's view as play data does, rendered by replaying the episode from
 /// its reset in `cfg` with the replay play data renders with (checked bit for bit against
-/// the recorded states; in parallel over episodes), so an image student trains on it. Fails before writing anything if `dir` exists (unless `overwrite`).
+/// the recorded states; in parallel over episodes), so an image student trains on it. Fails
+/// before writing anything if `dir` exists (unless `overwrite`).
 pub fn write_recorded(
     dir: &Path,
     cfg: &RolloutConfig,
