@@ -244,15 +244,23 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     };
     let report = run_continual(&args).unwrap();
     let out = pipeline.join("continual/seed0");
+    // A first stage is the pipeline's student of its task; the second starts from it.
     for method in ["sequential", "replay"] {
-        for run in [
-            "drawer_open",
-            "drawer_open+button_on",
-            "button_on",
-            "button_on+drawer_open",
+        for (first, run) in [
+            ("drawer_open", "drawer_open+button_on"),
+            ("button_on", "button_on+drawer_open"),
         ] {
-            let ckpt = out.join(method).join("runs").join(run).join("checkpoints");
-            assert!(ckpt.join("step-00000002.json").exists(), "{method} {run}");
+            assert!(!out.join(method).join("runs").join(first).exists());
+            let file = disco::policy::checkpoint::resolve(&out.join(method).join("runs").join(run))
+                .unwrap();
+            assert!(file.ends_with("step-00000002.json"), "{}", file.display());
+            let s = disco::policy::checkpoint::Sidecar::read(&file).unwrap();
+            let init = s.training.init.expect(run);
+            assert!(
+                init.starts_with(pipeline.join("student").join(first).join("seed0")),
+                "{method} {run}: {}",
+                init.display()
+            );
         }
     }
     // Heads: one per task, only the final block and convolution trained, each playing its task.

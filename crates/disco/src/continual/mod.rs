@@ -26,10 +26,11 @@
 //! Heads and adapters train each task's run from the base on the task's teacher data with the
 //! pipeline's student schedule, the same data and updates as a sequential stage of that task.
 //!
-//! Orderings that share a prefix share its stage runs (64 fine-tunes for 24 orderings of four
-//! tasks, not 96). `--balanced` runs the 4 orderings of a Williams design instead (16
-//! fine-tunes), every task at every position and directly after every other once: what a
-//! 2-core machine can afford. Everything is resumable: finished stages and cells are skipped, an
+//! Orderings that share a prefix share its stage runs, and a first stage is the pipeline's
+//! student of its task (when those start from the base): 60 fine-tunes per method for 24
+//! orderings of four tasks, not 96. `--balanced` runs the 4 orderings of a Williams design
+//! instead (12 fine-tunes), every task at every position and directly after every other
+//! once: what a 2-core machine can afford. Everything is resumable: finished stages and cells are skipped, an
 //! interrupted stage resumes from its checkpoint. `--shard i/n` takes the orderings whose first
 //! task is the i-th, (i+n)-th, … of the list, so shards never share a stage run and can run
 //! side by side (a cluster's job array); their cells land in the same tree and one `disco
@@ -38,7 +39,8 @@
 //! Layout of `--out` (default `PIPELINE/continual/seedS`):
 //!
 //! ```text
-//! METHOD/runs/T1+T2+…/               the student after training on that prefix
+//! METHOD/runs/T1+T2+…/               the student after training on that prefix (two or more
+//!                                    tasks; a first stage is the pipeline's student)
 //! METHOD/runs/T/                     heads, adapters: task T's own run
 //! METHOD/eval/T1+T2+T3+T4/           the final checkpoint's cells, unguided and guided
 //! report/                            every method's cells: mean ± std over orderings
@@ -279,11 +281,7 @@ impl Plan<'_> {
         let mut previous = self.layout.base();
         for k in 1..=ordering.len() {
             let prefix = &ordering[..k];
-            let run = self
-                .out
-                .join(method.name())
-                .join("runs")
-                .join(names(self.tasks, prefix));
+            let run = self.stage_run(method, prefix);
             train_student(
                 StudentRun {
                     data: self.stage_data(method, prefix)?,
@@ -300,6 +298,22 @@ impl Plan<'_> {
             previous = run;
         }
         Ok(previous)
+    }
+
+    /// Where the stage that ends `prefix` trains. A first stage, from the base on its task's
+    /// teacher data alone, is the pipeline's student of that task and seed when the
+    /// pipeline's students start from the base (the same data, initial weights, updates and
+    /// seed), so both methods reuse it rather than train it twice more.
+    fn stage_run(&self, method: Method, prefix: &[usize]) -> PathBuf {
+        if let [task] = prefix {
+            if self.config.student.from_base {
+                return self.layout.student(self.tasks[*task], self.seed);
+            }
+        }
+        self.out
+            .join(method.name())
+            .join("runs")
+            .join(names(self.tasks, prefix))
     }
 
     /// The run of every task (indexed as the task list) for a method that gives each task
@@ -369,8 +383,6 @@ impl Plan<'_> {
         }
     }
 
-    /// The final checkpoint of ordering `index` on every task, unguided and (unless
-    /// `--unguided-only`) with DynaGuide reapplied.
     /// Ordering `index`'s final policies on every task (`policies[t]` plays task `t`: the
     /// last stage's run for every task, or each task's head), unguided and (unless
     /// `--unguided-only`) with DynaGuide reapplied.
