@@ -8,6 +8,7 @@ pub mod continual;
 pub mod dynamics;
 pub mod eval;
 pub mod guidance;
+pub mod modality;
 pub mod noise_matching;
 pub mod output;
 pub mod pipeline;

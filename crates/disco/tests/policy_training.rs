@@ -6,11 +6,11 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
+use disco::modality::ModalityChoice;
 use disco::play_data::{state_spec, SPLIT_FILE};
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
-    run_distill, run_train_policy, DistillArgs, ModalityChoice, ObservationArgs, ScheduleArgs,
-    TrainPolicyArgs,
+    run_distill, run_train_policy, DistillArgs, ObservationArgs, ScheduleArgs, TrainPolicyArgs,
 };
 use disco::policy::{
     ActionChunks, DiffusionPolicy, Guidance, MetricsLine, PolicyConfig, Preset, ResumeOptions,

@@ -11,8 +11,7 @@ mod tiny;
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::{
-    run_train_dynamics_with, DynamicsTrainer, ModalityArgs, ModalityChoice, TrainDynamicsArgs,
-    TrainedDynamics,
+    run_train_dynamics_with, DynamicsTrainer, ModalityArgs, TrainDynamicsArgs, TrainedDynamics,
 };
 use disco::eval::SweepActor;
 use disco::eval::{run_cell, run_eval_with, EvalArgs, EvalCell, GuideArgs, GuideEncoderArgs};
@@ -20,6 +19,7 @@ use disco::guidance::{
     calibrated_scale, load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor,
     CALIBRATION_STATES,
 };
+use disco::modality::ModalityChoice;
 use disco::play_data::{write_play_dataset_with_cameras, CameraKind, PlayArgs, PlayCamera};
 use disco::policy::{PolicyConfig, TrainConfig, Trainer};
 use disco::rollout::RolloutConfig;

@@ -8,12 +8,13 @@ mod tiny;
 
 use std::path::{Path, PathBuf};
 
+use disco::modality::ModalityChoice;
 use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
 use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
-    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ModalityChoice,
-    ObservationArgs, ScheduleArgs, TrainPolicyArgs,
+    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ObservationArgs,
+    ScheduleArgs, TrainPolicyArgs,
 };
 use disco::policy::Modality;
 use disco::rollout::{

@@ -7,6 +7,7 @@ use disco_data::Dataset;
 use disco_nn::TokenLayout;
 
 use super::{preset_model, preset_training, DynamicsTrainer, Split};
+use crate::modality::ModalityChoice;
 use crate::policy::Preset;
 use crate::training::{ScheduleArgs, ScheduleFields};
 use crate::visual::PatchEncoder;
@@ -32,26 +33,6 @@ pub struct TrainDynamicsArgs {
 }
 
 /// What a dynamics model reads (`modality` in a pipeline's `[dynamics]`).
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    clap::ValueEnum,
-    serde::Serialize,
-    serde::Deserialize,
-)]
-#[serde(rename_all = "lowercase")]
-pub enum ModalityChoice {
-    /// The scene state (one token per entity).
-    #[default]
-    State,
-    /// The static camera's frozen DINOv2 patch tokens, as the reference.
-    Image,
-}
-
 /// The observation modality of `disco train dynamics`. It sits beside [`TrainDynamicsArgs`]
 /// rather than in it so that callers building those arguments in code (the pipeline's state
 /// stage) keep training state models unchanged.

@@ -33,9 +33,7 @@ mod eval;
 mod model;
 mod train;
 
-pub use cli::{
-    run_train_dynamics, run_train_dynamics_with, ModalityArgs, ModalityChoice, TrainDynamicsArgs,
-};
+pub use cli::{run_train_dynamics, run_train_dynamics_with, ModalityArgs, TrainDynamicsArgs};
 pub use config::{preset_model, preset_training, DynamicsTrainConfig, NoiseAugmentation};
 pub use data::{
     DynamicsData, DynamicsNormalizers, HostBatch, Split, ACTION_FEATURE, PROPRIO_FEATURE,

@@ -7,10 +7,10 @@ use anyhow::{anyhow, bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
-use crate::dynamics::ModalityChoice as DynamicsModality;
+use crate::modality::ModalityChoice;
 use crate::noise_matching::VisitSelection;
 use crate::play_data::{parse_camera_request, resolve_cameras, CameraKind, PlayCamera};
-use crate::policy::cli::{policy_cameras, ModalityChoice};
+use crate::policy::cli::policy_cameras;
 use crate::policy::Preset;
 use crate::teacher::Selection;
 
@@ -84,7 +84,7 @@ pub struct DynamicsStage {
     /// What the model reads: `state`, or `image` (the static camera's frozen DINOv2 patch
     /// tokens, as the reference; needs the static camera in `play.cameras` and `dinov2`).
     #[serde(skip_serializing_if = "is_default")]
-    pub modality: DynamicsModality,
+    pub modality: ModalityChoice,
     /// DINOv2 ViT-S/14 weights (a local safetensors file, torch-hub `dinov2_vits14` or Hugging
     /// Face `facebook/dinov2-small` naming) for the image model; a relative path is taken
     /// from the directory `disco pipeline` runs in.
@@ -251,7 +251,7 @@ impl Default for DynamicsStage {
             batch_size: 64,
             seed: 0,
             checkpoint_every: 1000,
-            modality: DynamicsModality::State,
+            modality: ModalityChoice::State,
             dinov2: None,
         }
     }
@@ -477,14 +477,14 @@ impl PipelineConfig {
             }
         }
         match (self.dynamics.modality, &self.dynamics.dinov2) {
-            (DynamicsModality::State, Some(_)) => {
+            (ModalityChoice::State, Some(_)) => {
                 bail!("`dynamics.dinov2` is for `dynamics.modality = \"image\"` (a state model reads no images)")
             }
-            (DynamicsModality::State, None) => {}
-            (DynamicsModality::Image, None) => bail!(
+            (ModalityChoice::State, None) => {}
+            (ModalityChoice::Image, None) => bail!(
                 "`dynamics.modality = \"image\"` needs `dynamics.dinov2`: the path of DINOv2 ViT-S/14 weights (safetensors)"
             ),
-            (DynamicsModality::Image, Some(_)) => {
+            (ModalityChoice::Image, Some(_)) => {
                 let name = CameraKind::Static.name();
                 if !rendered(name) {
                     return Err(missing("dynamics.modality = \"image\"", name));
@@ -528,7 +528,7 @@ mod tests {
         assert_eq!(cameras, [("static", 84), ("gripper", 84)]);
         assert_eq!(visual.base.modality, ModalityChoice::Image);
         assert_eq!(visual.base.cameras, ["static", "gripper"]);
-        assert_eq!(visual.dynamics.modality, DynamicsModality::Image);
+        assert_eq!(visual.dynamics.modality, ModalityChoice::Image);
         assert_eq!(
             visual.dynamics.dinov2.as_deref(),
             Some(Path::new("weights/dinov2_vits14.safetensors"))

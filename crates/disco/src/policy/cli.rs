@@ -12,6 +12,7 @@ use super::{
     checkpoint, feature_dim, read_train_episodes, Modality, PolicyCamera, Preset, TaskCondition,
     TaskConditionKind, TrainConfig, Trainer, ACTION_FEATURE, OBS_FEATURES,
 };
+use crate::modality::ModalityChoice;
 pub use crate::training::ScheduleArgs;
 use crate::training::ScheduleFields;
 
@@ -87,26 +88,6 @@ impl ObservationArgs {
 
 /// What a policy trained by `disco train policy` observes (`modality` in a pipeline's
 /// `[base]`).
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    clap::ValueEnum,
-    serde::Serialize,
-    serde::Deserialize,
-)]
-#[serde(rename_all = "lowercase")]
-pub enum ModalityChoice {
-    /// The proprio and scene state (the reference's lowdim policy).
-    #[default]
-    State,
-    /// Camera images beside the proprio state (the reference's hybrid image policy).
-    Image,
-}
-
 /// The cameras an image policy asked for `named` cameras observes: those, or the static one
 /// when none are named (`--cameras`, a pipeline's `base.cameras`).
 pub fn policy_cameras(named: &[String]) -> Vec<&str> {
