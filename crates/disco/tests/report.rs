@@ -183,7 +183,7 @@ fn markdown_has_the_tables_footnote_and_provenance() {
     assert!(
         md.contains(
             "| task | base strict (first-motion) | steered target-first (first-motion) |\n|---|---|---|\n\
-             | door_left | 0.700 ± 0.000 (1) | — |\n\
+             | door_left | 0.700 (1) | — |\n\
              | drawer_open | 0.300 ± 0.141 (2) | 0.700 ± 0.141 (2) |\n"
         ),
         "summary table: {md}"
@@ -198,7 +198,7 @@ fn markdown_has_the_tables_footnote_and_provenance() {
         md.contains("| drawer_open | 0.400 ± 0.141 | 0.700 ± 0.141 |"),
         "target-first table: {md}"
     );
-    assert!(md.contains("| door_left | 0.700 ± 0.000 | — |"), "{md}");
+    assert!(md.contains("| door_left | 0.700 | — |"), "{md}");
     assert!(
         md.contains(
             "cells differ: 1 seed × 10 episodes; 2 seeds × 10 episodes; early stop: first-motion"
