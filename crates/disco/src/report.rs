@@ -125,12 +125,12 @@ impl MeanStd {
         }
     }
 
-    /// A table entry over `seeds` seeds: "mean ± std", or the mean alone for one seed, whose
-    /// spread is not measured (not zero).
-    fn text(&self, seeds: usize) -> String {
+    /// An entry over `seeds` seeds with `decimals` places: "mean ± std", or the mean alone for
+    /// one seed, whose spread is not measured (not zero).
+    pub(crate) fn text(&self, seeds: usize, decimals: usize) -> String {
         match seeds {
-            0 | 1 => format!("{:.3}", self.mean),
-            _ => format!("{:.3} ± {:.3}", self.mean, self.std),
+            0 | 1 => format!("{:.*}", decimals, self.mean),
+            _ => format!("{:.*} ± {:.*}", decimals, self.mean, decimals, self.std),
         }
     }
 }
@@ -549,7 +549,7 @@ fn headline_table(rows: &[ReportRow], columns: &[HeadlineColumn]) -> String {
         let entries = columns.iter().map(|c| {
             find(rows, &c.early_stop, &c.label, task).map_or("—".to_string(), |r| {
                 let (m, _) = c.metric.of(r);
-                format!("{} ({})", m.text(r.seeds.len()), r.seeds.len())
+                format!("{} ({})", m.text(r.seeds.len(), 3), r.seeds.len())
             })
         });
         t += &table_line(task, entries);
@@ -569,7 +569,7 @@ fn success_table(rows: &[ReportRow], rule: &str, metric: Metric) -> String {
         let entries = labels.iter().map(|l| {
             find(rows, rule, l, &task).map_or("—".to_string(), |r| {
                 let (m, _) = metric.of(r);
-                m.text(r.seeds.len())
+                m.text(r.seeds.len(), 3)
             })
         });
         t += &table_line(&task, entries);
@@ -1023,8 +1023,8 @@ mod tests {
         let m = MeanStd::of(&[0.2, 0.4]);
         assert!((m.mean - 0.3).abs() < 1e-12 && (m.std - 0.02f64.sqrt()).abs() < 1e-12);
         assert_eq!(MeanStd::of(&[0.7]).std, 0.0);
-        assert_eq!(m.text(2), "0.300 ± 0.141");
-        assert_eq!(MeanStd::of(&[0.7]).text(1), "0.700");
+        assert_eq!(m.text(2, 3), "0.300 ± 0.141");
+        assert_eq!(MeanStd::of(&[0.7]).text(1, 2), "0.70");
         assert_eq!(file_safe("first-motion"), "first-motion");
         assert_eq!(file_safe("a/b c"), "a_b_c");
         assert!(

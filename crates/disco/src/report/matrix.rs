@@ -84,7 +84,7 @@ fn draw(
             let (fill, text) = match find(rows, rule, label, task) {
                 Some(r) => {
                     let (m, _) = metric.of(r);
-                    (shade(m.mean), format!("{:.2} ± {:.2}", m.mean, m.std))
+                    (shade(m.mean), m.text(r.seeds.len(), 2))
                 }
                 None => (RGBColor(235, 235, 235), "–".to_string()),
             };
