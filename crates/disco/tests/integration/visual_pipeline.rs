@@ -4,7 +4,7 @@
 //! train on it from the base or from scratch in the base's modality, and a tiny visual
 //! pipeline runs every stage. Cameras are 40 px, the smallest side the ResNet takes.
 
-mod tiny;
+use crate::tiny;
 
 use std::path::{Path, PathBuf};
 

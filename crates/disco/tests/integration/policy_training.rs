@@ -2,7 +2,7 @@
 //! learning (two modes, falling loss), checkpoints (bit-exact reload, named key errors),
 //! divergence handling, exact resume, the CLI and the guidance hook.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -2,7 +2,7 @@
 //! padding), learning (a falling loss), the held-out evaluation against the copy baseline,
 //! exact resume, divergence handling, loading for guidance and the CLI.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -2,9 +2,9 @@
 //! differences, batching, the scale-0 equivalence with the unguided sampler, and guided
 //! `disco eval` cells.
 
-mod gradcheck;
+use crate::gradcheck;
 
-mod tiny;
+use crate::tiny;
 
 use std::path::{Path, PathBuf};
 

@@ -1,5 +1,4 @@
 //! Shared helpers: the reference fixtures in `../shared` and small tensor utilities.
-#![allow(dead_code)] // each test binary uses a subset
 
 use std::path::PathBuf;
 

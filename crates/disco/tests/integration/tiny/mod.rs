@@ -1,7 +1,5 @@
 //! The tiny fixtures several test files build alike: a two-episode play dataset (optionally
-//! with both cameras), and a three-update dynamics model on it. Each test binary uses a
-//! subset, hence the `dead_code` allowance.
-#![allow(dead_code)]
+//! with both cameras), and a three-update dynamics model on it.
 
 use std::path::{Path, PathBuf};
 

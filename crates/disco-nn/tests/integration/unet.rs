@@ -1,6 +1,6 @@
 //! ConditionalUnet1D: agreement with the reference PyTorch output, key names, checkpoints.
 
-mod common;
+use crate::common;
 
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Tensor};

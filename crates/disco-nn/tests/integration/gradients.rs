@@ -1,7 +1,7 @@
 //! The U-Net's gradient w.r.t. its noisy-sample input (what DynaGuide steers with) matches
 //! central finite differences.
 
-mod common;
+use crate::common;
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};

@@ -3,7 +3,7 @@
 //! a few updates, checkpoints that reload and resume, and rollouts that render each observation
 //! once.
 
-mod tiny;
+use crate::tiny;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

@@ -1,6 +1,6 @@
 //! LinearNormalizer ("limits") and EMA semantics.
 
-mod common;
+use crate::common;
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};

@@ -4,9 +4,9 @@
 //! image dynamics model and its guidance gradient, and a guided evaluation cell that renders
 //! and encodes each observation once.
 
-mod gradcheck;
+use crate::gradcheck;
 
-mod tiny;
+use crate::tiny;
 
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,6 @@
 //! Noise schedule and DDPM/DDIM against the reference values and diffusers' trajectory.
 
-mod common;
+use crate::common;
 
 use burn::tensor::Device;
 use common::*;
