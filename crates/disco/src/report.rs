@@ -765,8 +765,19 @@ fn draw_chart(
             .cloned()
             .unwrap_or_default()
     };
+    // The largest size up to 22 px at which the caption fits: a long `--title` would
+    // otherwise be cut at both edges.
+    let mut caption_px = 22;
+    while caption_px > 10
+        && root
+            .estimate_text_size(caption, &("sans-serif", caption_px).into_text_style(&root))?
+            .0
+            > size.0 - 30
+    {
+        caption_px -= 1;
+    }
     let mut chart = ChartBuilder::on(&plot)
-        .caption(caption, ("sans-serif", 22))
+        .caption(caption, ("sans-serif", caption_px))
         .margin(15)
         .x_label_area_size(30)
         .y_label_area_size(60)
