@@ -30,8 +30,8 @@
 //! student of its task (when those start from the base): 60 fine-tunes per method for 24
 //! orderings of four tasks, not 96. `--balanced` runs the 4 orderings of a Williams design
 //! instead (12 fine-tunes), every task at every position and directly after every other
-//! once: what a 2-core machine can afford. Everything is resumable: finished stages and cells are skipped, an
-//! interrupted stage resumes from its checkpoint. `--shard i/n` takes the orderings whose first
+//! once: what a 2-core machine can afford. Everything is resumable: finished stages and cells
+//! are skipped, an interrupted stage resumes from its checkpoint. `--shard i/n` takes the orderings whose first
 //! task is the i-th, (i+n)-th, … of the list, so shards never share a stage run and can run
 //! side by side (a cluster's job array); their cells land in the same tree and one `disco
 //! report` over it merges them.

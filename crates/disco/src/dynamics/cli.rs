@@ -32,7 +32,6 @@ pub struct TrainDynamicsArgs {
     pub schedule: ScheduleArgs,
 }
 
-/// What a dynamics model reads (`modality` in a pipeline's `[dynamics]`).
 /// The observation modality of `disco train dynamics`. It sits beside [`TrainDynamicsArgs`]
 /// rather than in it so that callers building those arguments in code (the pipeline's state
 /// stage) keep training state models unchanged.

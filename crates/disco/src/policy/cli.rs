@@ -86,8 +86,6 @@ impl ObservationArgs {
     }
 }
 
-/// What a policy trained by `disco train policy` observes (`modality` in a pipeline's
-/// `[base]`).
 /// The cameras an image policy asked for `named` cameras observes: those, or the static one
 /// when none are named (`--cameras`, a pipeline's `base.cameras`).
 pub fn policy_cameras(named: &[String]) -> Vec<&str> {
