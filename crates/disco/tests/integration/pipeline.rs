@@ -12,6 +12,20 @@ fn ci_config() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/ci.toml")
 }
 
+/// CI's configuration without its noise-matching students and with a fixed guidance scale
+/// (calibration, tested elsewhere, would dominate a test that guides many policies), plus
+/// `teacher_extra` lines in `[teacher]`.
+fn fixed_scale_ci_config(teacher_extra: &str) -> String {
+    let text = std::fs::read_to_string(ci_config()).unwrap();
+    let text = text.split("[noise_matching]").next().unwrap().to_string()
+        + "[eval]"
+        + text.split("[eval]").nth(1).unwrap();
+    text.replace(
+        "[teacher]\n",
+        &format!("[teacher]\n{teacher_extra}scale = 300.0\n"),
+    )
+}
+
 /// Every file under `dir` with its modification time.
 fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
     let mut out = Vec::new();
@@ -134,13 +148,7 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
 fn a_second_round_steers_the_first_rounds_student_and_reports_its_own_student() {
     let tmp = tempfile::tempdir().unwrap();
     let config = tmp.path().join("two-rounds.toml");
-    let text = std::fs::read_to_string(ci_config()).unwrap();
-    let text = text.split("[noise_matching]").next().unwrap().to_string()
-        + "[eval]"
-        + text.split("[eval]").nth(1).unwrap();
-    // A fixed guidance scale, as in the continual test: calibration is tested elsewhere.
-    let text = text.replace("[teacher]\n", "[teacher]\nrounds = 2\nscale = 300.0\n");
-    std::fs::write(&config, text).unwrap();
+    std::fs::write(&config, fixed_scale_ci_config("rounds = 2\n")).unwrap();
     let out = tmp.path().join("run");
     let report = run_pipeline(&PipelineArgs {
         config: Some(config),
@@ -206,18 +214,11 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
 
     let tmp = tempfile::tempdir().unwrap();
     let config = tmp.path().join("two.toml");
-    let text = std::fs::read_to_string(ci_config()).unwrap();
-    let text = text.replace(
+    let text = fixed_scale_ci_config("").replace(
         r#"tasks = ["drawer_open"]"#,
         r#"tasks = ["drawer_open", "button_on"]"#,
     );
-    // A fixed guidance scale: calibrating it (tested elsewhere) for every evaluated policy
-    // would dominate this test's time.
-    let text = text.replace("[teacher]\n", "[teacher]\nscale = 300.0\n");
-    let without_nm = text.split("[noise_matching]").next().unwrap().to_string()
-        + "[eval]"
-        + text.split("[eval]").nth(1).unwrap();
-    std::fs::write(&config, without_nm).unwrap();
+    std::fs::write(&config, text).unwrap();
     let pipeline = tmp.path().join("run");
     run_pipeline(&PipelineArgs {
         config: Some(config),
