@@ -5,7 +5,8 @@
 //! [`RolloutConfig::steps_after_success`](crate::rollout::RolloutConfig)). Two alternatives
 //! are kept for the research's comparisons: ranking by task progress (completion-aware
 //! ranking, which also admits near-misses) and the prefix-only teacher that keeps the rollouts
-//! whose first motion was the target's.
+//! whose first motion was the target's. Two refine the strict successes: those with no detour
+//! ([`Selection::Direct`]) and the faster half ([`Selection::FastestHalf`]).
 
 use disco_sim::{Snapshot, Task};
 use serde::{Deserialize, Serialize};
@@ -29,6 +30,14 @@ pub enum Selection {
     /// third of switch_on's successes on the paper base), and BC on those teaches the detour
     /// too; this keeps fewer, cleaner trajectories.
     Direct,
+    /// The faster half of the strict successes, whole, fastest first: those whose steps to
+    /// success are at most the median of the cell's successes (ties at the median kept). A
+    /// switch_on teacher on the paper base (round 2) completes 2–3 steps after it first
+    /// touches the switch, yet first touches it at step 119–141 in the median success and
+    /// after step 216–226 in a quarter of them: its slow successes teach wandering before the
+    /// approach, and its students fail by not reaching the switch. The median adapts to the
+    /// task and the teacher, as a fixed step limit would not.
+    FastestHalf,
 }
 
 impl Selection {
@@ -38,6 +47,7 @@ impl Selection {
             Selection::Progress => "progress",
             Selection::TargetFirst => "target-first",
             Selection::Direct => "direct",
+            Selection::FastestHalf => "fastest-half",
         }
     }
 }
@@ -69,8 +79,9 @@ fn best_progress(task: Task, rec: &RecordedEpisode) -> (f32, usize) {
     best
 }
 
-/// The rollouts of `task` that `rule` keeps, best first for [`Selection::Progress`] and in
-/// episode order otherwise; at most `top_k` when given. `recorded` and `outcomes` are one
+/// The rollouts of `task` that `rule` keeps, best first for [`Selection::Progress`], fastest
+/// first for [`Selection::FastestHalf`] and in episode order otherwise; at most `top_k` when
+/// given. `recorded` and `outcomes` are one
 /// cell's (matched by episode number); a progress-ranked rollout keeps `after_best` frames
 /// past its best one.
 pub fn select(
@@ -91,6 +102,7 @@ pub fn select(
             Selection::Strict if outcome.success => rec.action.len(),
             Selection::TargetFirst if outcome.target_first => rec.action.len(),
             Selection::Direct if outcome.success && outcome.target_first => rec.action.len(),
+            Selection::FastestHalf if outcome.success => rec.action.len(),
             Selection::Progress => (best_frame + after_best + 1).min(rec.action.len()),
             _ => continue,
         };
@@ -102,13 +114,21 @@ pub fn select(
         };
         kept.push((k, outcome.steps_to_success));
     }
-    if rule == Selection::Progress {
-        kept.sort_by(|(a, sa), (b, sb)| {
+    match rule {
+        Selection::Progress => kept.sort_by(|(a, sa), (b, sb)| {
             b.best_progress
                 .total_cmp(&a.best_progress)
                 .then(sa.unwrap_or(usize::MAX).cmp(&sb.unwrap_or(usize::MAX)))
                 .then(a.episode.cmp(&b.episode))
-        });
+        }),
+        Selection::FastestHalf => {
+            kept.sort_by_key(|(k, steps)| (*steps, k.episode));
+            // The lower median: of an even count, the last of the faster half.
+            if let Some(&(_, median)) = kept.len().checked_sub(1).map(|n| &kept[n / 2]) {
+                kept.retain(|(_, steps)| *steps <= median);
+            }
+        }
+        Selection::Strict | Selection::TargetFirst | Selection::Direct => {}
     }
     kept.truncate(top_k.unwrap_or(usize::MAX));
     kept.into_iter().map(|(k, _)| k).collect()
@@ -246,6 +266,62 @@ mod tests {
         // 1 and 2 succeed; of them only 2 moved the drawer first (0 did, but failed).
         let got: Vec<_> = kept.iter().map(|k| (k.episode, k.frames)).collect();
         assert_eq!(got, vec![(2, 5)]);
+    }
+
+    #[test]
+    fn fastest_half_keeps_the_successes_at_or_under_the_median_fastest_first() {
+        let drawer = [0.0, 0.13, 0.13, 0.13, 0.13, 0.13, 0.13];
+        let (rec, out): (Vec<_>, Vec<_>) = [
+            (0, Some(5)),
+            (1, Some(1)),
+            (2, None),
+            (3, Some(3)),
+            (4, Some(3)),
+            (5, Some(6)),
+        ]
+        .into_iter()
+        .map(|(e, at)| episode(e, &drawer, at))
+        .unzip();
+        let kept = |top_k| {
+            select(
+                Task::DrawerOpen,
+                Selection::FastestHalf,
+                top_k,
+                0,
+                &rec,
+                &out,
+            )
+            .iter()
+            .map(|k| (k.episode, k.frames))
+            .collect::<Vec<_>>()
+        };
+        // Successes at 1, 3, 3, 5, 6 steps: the median is 3, both ties at it are kept.
+        assert_eq!(kept(None), vec![(1, 7), (3, 7), (4, 7)]);
+        assert_eq!(kept(Some(2)), vec![(1, 7), (3, 7)]);
+        // Of an even count the faster half: 1, 3 of 1, 3, 5, 6 (episode 3 left out).
+        let even: Vec<_> = out.iter().filter(|o| o.episode != 3).cloned().collect();
+        let got: Vec<_> = select(
+            Task::DrawerOpen,
+            Selection::FastestHalf,
+            None,
+            0,
+            &rec,
+            &even,
+        )
+        .iter()
+        .map(|k| k.episode)
+        .collect();
+        assert_eq!(got, vec![1, 4]);
+        let none: Vec<_> = out.iter().filter(|o| !o.success).cloned().collect();
+        assert!(select(
+            Task::DrawerOpen,
+            Selection::FastestHalf,
+            None,
+            0,
+            &rec,
+            &none
+        )
+        .is_empty());
     }
 
     #[test]
