@@ -27,8 +27,8 @@
 //! pipeline's student schedule, the same data and updates as a sequential stage of that task.
 //!
 //! Orderings that share a prefix share its stage runs, and a first stage is the pipeline's
-//! student of its task (when those start from the base): 60 fine-tunes per method for 24
-//! orderings of four tasks, not 96. `--balanced` runs the 4 orderings of a Williams design
+//! student of its task (when those start from the base; else one run both methods share):
+//! 60 fine-tunes per method for 24 orderings of four tasks, not 96. `--balanced` runs the 4 orderings of a Williams design
 //! instead (12 fine-tunes), every task at every position and directly after every other
 //! once: what a 2-core machine can afford. Everything is resumable: finished stages and cells
 //! are skipped, an interrupted stage resumes from its checkpoint. `--shard i/n` takes the orderings whose first
@@ -41,6 +41,8 @@
 //! ```text
 //! METHOD/runs/T1+T2+…/               the student after training on that prefix (two or more
 //!                                    tasks; a first stage is the pipeline's student)
+//! first/T/                           sequential and replay's shared first stage on T, when
+//!                                    the pipeline's students start from scratch
 //! METHOD/runs/T/                     heads, adapters: task T's own run
 //! METHOD/eval/T1+T2+T3+T4/           the final checkpoint's cells, unguided and guided
 //! report/                            every method's cells: mean ± std over orderings
@@ -301,14 +303,16 @@ impl Plan<'_> {
     }
 
     /// Where the stage that ends `prefix` trains. A first stage, from the base on its task's
-    /// teacher data alone, is the pipeline's student of that task and seed when the
-    /// pipeline's students start from the base (the same data, initial weights, updates and
-    /// seed), so both methods reuse it rather than train it twice more.
+    /// teacher data alone, is the same for both methods: the pipeline's student of that task
+    /// and seed when the pipeline's students start from the base (the same data, initial
+    /// weights, updates and seed), else one run in `first/` that both share.
     fn stage_run(&self, method: Method, prefix: &[usize]) -> PathBuf {
         if let [task] = prefix {
-            if self.config.student.from_base {
-                return self.layout.student(self.tasks[*task], self.seed);
-            }
+            let task = self.tasks[*task];
+            return match self.config.student.from_base {
+                true => self.layout.student(task, self.seed),
+                false => self.out.join("first").join(task.name()),
+            };
         }
         self.out
             .join(method.name())
@@ -439,6 +443,38 @@ fn replay_repeats(target: usize, frames: usize) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_first_stage_is_one_run_for_sequential_and_replay() {
+        let layout = Layout {
+            root: PathBuf::from("pipe"),
+        };
+        let tasks = [Task::DrawerOpen, Task::ButtonOn];
+        let out = PathBuf::from("pipe/continual/seed3");
+        let mut config = PipelineConfig::default();
+        for from_base in [true, false] {
+            config.student.from_base = from_base;
+            let plan = Plan {
+                config: &config,
+                layout: &layout,
+                tasks: &tasks,
+                teachers: &[],
+                seed: 3,
+                out: &out,
+            };
+            let first = plan.stage_run(Method::Sequential, &[1]);
+            assert_eq!(first, plan.stage_run(Method::Replay, &[1]));
+            let expected = match from_base {
+                true => layout.student(Task::ButtonOn, 3),
+                false => out.join("first/button_on"),
+            };
+            assert_eq!(first, expected);
+            assert_eq!(
+                plan.stage_run(Method::Replay, &[1, 0]),
+                out.join("replay/runs/button_on+drawer_open")
+            );
+        }
+    }
 
     #[test]
     fn replay_balances_earlier_sets_by_whole_copies() {
