@@ -21,8 +21,8 @@ use disco_data::Dataset;
 use disco_nn::burn;
 use disco_nn::lora::{adapters, merge_adapters, set_adapters, with_adapters, Adapters};
 use disco_nn::{
-    compute_device, keyed_tensors, ConditionalUnet1D, EmaModel, HostTensor, KeyNaming,
-    NoiseSchedule, TensorMap,
+    compute_device, keyed_tensors, ConditionalUnet1D, EmaModel, HostTensor, KeyNaming, KeyedModule,
+    NoiseSchedule, TensorMap, WeightsError,
 };
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -131,6 +131,35 @@ enum Optimised {
         ema: EmaModel<Adapters>,
         optim: AdamW<Adapters>,
     },
+}
+
+/// The update counts a checkpoint records, where a resumed optimiser and EMA go on from.
+#[derive(Clone, Copy)]
+struct UpdateCounts {
+    optimizer: u64,
+    ema: u64,
+}
+
+/// AdamW and the EMA over the parameters of `averaged` (the checkpoint's averages), resumed:
+/// the moments saved under `prefix` in the checkpoint's training state, the counts it records.
+fn resume_optimised<M: Module + KeyedModule>(
+    train: &TrainConfig,
+    averaged: &M,
+    train_weights: &TensorMap,
+    prefix: &str,
+    counts: UpdateCounts,
+) -> Result<(AdamW<M>, EmaModel<M>), WeightsError> {
+    let optim = AdamW::from_tensors(
+        train.optimizer.clone(),
+        averaged,
+        train_weights,
+        prefix,
+        counts.optimizer,
+    )?;
+    Ok((
+        optim,
+        EmaModel::resume(train.ema.clone(), averaged, counts.ema),
+    ))
 }
 
 impl Learner {
@@ -252,10 +281,10 @@ impl Learner {
             &device.clone().inner(),
         )
         .with_context(context)?;
-        let (ema_updates, optimizer_steps) = (
-            sidecar.training.ema_updates,
-            sidecar.training.optimizer_steps,
-        );
+        let counts = UpdateCounts {
+            optimizer: sidecar.training.optimizer_steps,
+            ema: sidecar.training.ema_updates,
+        };
         let encoder =
             match checkpoint::obs_encoder(policy, &train_weights, &device).with_context(context)? {
                 None => None,
@@ -264,46 +293,35 @@ impl Learner {
                         checkpoint::obs_encoder(policy, policy_weights, &device.clone().inner())
                             .with_context(context)?
                             .expect("the same policy has the same encoders");
-                    Some(EncoderTraining {
-                        model,
-                        optim: AdamW::from_tensors(
-                            train.optimizer.clone(),
-                            &averaged,
-                            &train_weights,
-                            ENCODER_OPTIMIZER_PREFIX,
-                            optimizer_steps,
-                        )
-                        .with_context(context)?,
-                        ema: EmaModel::resume(train.ema.clone(), &averaged, ema_updates),
-                    })
+                    let (optim, ema) = resume_optimised(
+                        train,
+                        &averaged,
+                        &train_weights,
+                        ENCODER_OPTIMIZER_PREFIX,
+                        counts,
+                    )
+                    .with_context(context)?;
+                    Some(EncoderTraining { model, optim, ema })
                 }
             };
         let optimised = match &train.adapters {
             Some(_) => {
-                let averaged = adapters(&averaged);
-                Optimised::Adapters {
-                    optim: AdamW::from_tensors(
-                        train.optimizer.clone(),
-                        &averaged,
-                        &train_weights,
-                        OPTIMIZER_PREFIX,
-                        optimizer_steps,
-                    )
-                    .with_context(context)?,
-                    ema: EmaModel::resume(train.ema.clone(), &averaged, ema_updates),
-                }
-            }
-            None => Optimised::Network {
-                optim: AdamW::from_tensors(
-                    train.optimizer.clone(),
-                    &averaged,
+                let (optim, ema) = resume_optimised(
+                    train,
+                    &adapters(&averaged),
                     &train_weights,
                     OPTIMIZER_PREFIX,
-                    optimizer_steps,
+                    counts,
                 )
-                .with_context(context)?,
-                ema: EmaModel::resume(train.ema.clone(), &averaged, ema_updates),
-            },
+                .with_context(context)?;
+                Optimised::Adapters { optim, ema }
+            }
+            None => {
+                let (optim, ema) =
+                    resume_optimised(train, &averaged, &train_weights, OPTIMIZER_PREFIX, counts)
+                        .with_context(context)?;
+                Optimised::Network { optim, ema }
+            }
         };
         Ok(Self {
             optimised,
