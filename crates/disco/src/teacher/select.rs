@@ -20,23 +20,26 @@ pub enum Selection {
     /// Rollouts that reached strict success, whole (they end shortly after it).
     Strict,
     /// Rollouts ranked by their best progress toward the goal, each cut shortly after its
-    /// best frame; with `top_k`, the k best (ties: the earlier success, then the episode).
+    /// best frame; with --top-k, the k best (ties: the earlier success, then the episode).
     Progress,
     /// Rollouts whose first event was the task's, whole: the research's prefix-only teacher
     /// (with first-motion early stop it ends at that first contact).
     TargetFirst,
     /// Strict successes whose first event was also the task's, whole: completion without a
-    /// detour. A full-episode teacher also succeeds after moving something else first (a
-    /// third of switch_on's successes on the paper base), and BC on those teaches the detour
-    /// too; this keeps fewer, cleaner trajectories.
+    /// detour.
+    ///
+    /// A full-episode teacher also succeeds after moving something else first (a third of
+    /// switch_on's successes on the paper base), and BC on those teaches the detour too; this
+    /// keeps fewer, cleaner trajectories.
     Direct,
-    /// The faster half of the strict successes, whole, fastest first: those whose steps to
-    /// success are at most the median of the cell's successes (ties at the median kept). A
-    /// switch_on teacher on the paper base (round 2) completes 2–3 steps after it first
-    /// touches the switch, yet first touches it at step 119–141 in the median success and
-    /// after step 216–226 in a quarter of them: its slow successes teach wandering before the
-    /// approach, and its students fail by not reaching the switch. The median adapts to the
-    /// task and the teacher, as a fixed step limit would not.
+    /// The faster half of the strict successes, whole, fastest first: those at or under the
+    /// median steps to success.
+    ///
+    /// Ties at the median are kept. A switch_on teacher on the paper base (round 2) completes
+    /// 2–3 steps after it first touches the switch, yet first touches it at step 119–141 in
+    /// the median success and after step 216–226 in a quarter of them: its slow successes
+    /// teach wandering before the approach, and its students fail by not reaching the switch.
+    /// The median adapts to the task and the teacher, as a fixed step limit would not.
     FastestHalf,
 }
 
