@@ -210,6 +210,26 @@ pub struct DistillArgs {
     pub schedule: ScheduleArgs,
 }
 
+impl DistillArgs {
+    /// `disco distill --data DATA --out OUT`: a student from scratch with every other flag at
+    /// its command-line default; callers set what differs with struct update syntax.
+    pub fn new(data: Vec<PathBuf>, out: PathBuf) -> Self {
+        Self {
+            data,
+            out,
+            init: None,
+            preset: Preset::Cpu,
+            n_obs_steps: 2,
+            observe: ObservationArgs::default(),
+            resume: false,
+            condition: ConditionArgs::default(),
+            train_only: Vec::new(),
+            adapters: AdapterArgs::default(),
+            schedule: ScheduleArgs::default(),
+        }
+    }
+}
+
 /// How `disco distill` conditions the student on its task (issue 8's controls).
 #[derive(Clone, Debug, Default, clap::Args)]
 pub struct ConditionArgs {
@@ -462,6 +482,11 @@ mod tests {
             );
         }
         assert!(parse(&["--init", "b"]).is_err(), "--data is required");
+        // `DistillArgs::new` is the command line with only --data and --out.
+        assert_eq!(
+            format!("{:?}", parse(&["--data", "t"]).unwrap()),
+            format!("{:?}", DistillArgs::new(vec!["t".into()], "s".into()))
+        );
     }
 
     #[test]

@@ -605,7 +605,7 @@ fn discrimination_scores_every_heldout_segment_frame_once_per_phase() {
 #[test]
 fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on() {
     use disco::policy::cli::{run_distill, DistillArgs, ScheduleArgs};
-    use disco::policy::{checkpoint, read_train_episodes, Preset};
+    use disco::policy::{checkpoint, read_train_episodes};
     use disco::teacher::{run_collect, CollectArgs, Selection, TeacherSummary};
 
     let f = fixture();
@@ -717,21 +717,13 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
     // The student trains on it from the base policy.
     let student = f.tmp.path().join("student");
     run_distill(DistillArgs {
-        data: vec![out],
-        out: student.clone(),
         init: Some(f.policy_run.clone()),
-        preset: Preset::Cpu,
-        n_obs_steps: 2,
-        observe: Default::default(),
-        condition: disco::policy::cli::ConditionArgs::default(),
-        train_only: Vec::new(),
-        adapters: disco::policy::cli::AdapterArgs::default(),
-        resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),
             batch_size: Some(2),
             ..Default::default()
         },
+        ..DistillArgs::new(vec![out], student.clone())
     })
     .unwrap();
     let student = DiffusionPolicy::load(checkpoint::resolve(&student).unwrap()).unwrap();
@@ -742,8 +734,7 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
 #[test]
 fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resumes_exactly() {
     use disco::noise_matching::{run_match_noise, MatchNoiseArgs, VisitSelection, SPEC_FILE};
-    use disco::policy::cli::{run_distill, DistillArgs, ScheduleArgs};
-    use disco::policy::Preset;
+    use disco::policy::cli::{run_distill, DistillArgs};
 
     let f = fixture();
     let task = example_task(&f);
@@ -847,17 +838,8 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
     let student = DiffusionPolicy::load(f.tmp.path().join("whole")).unwrap();
     assert_eq!(student.step(), 4);
     let err = run_distill(DistillArgs {
-        data: vec![f.data_dir.clone()],
-        out: f.tmp.path().join("whole"),
-        init: None,
-        preset: Preset::Cpu,
-        n_obs_steps: 2,
-        observe: Default::default(),
-        condition: disco::policy::cli::ConditionArgs::default(),
-        train_only: Vec::new(),
-        adapters: disco::policy::cli::AdapterArgs::default(),
         resume: true,
-        schedule: ScheduleArgs::default(),
+        ..DistillArgs::new(vec![f.data_dir.clone()], f.tmp.path().join("whole"))
     })
     .unwrap_err()
     .to_string();
@@ -867,7 +849,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
 #[test]
 fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     use disco::policy::cli::{run_distill, ConditionArgs, DistillArgs, ScheduleArgs};
-    use disco::policy::{Preset, TaskConditionKind};
+    use disco::policy::TaskConditionKind;
     use disco::teacher::{run_collect, CollectArgs, Selection};
 
     let f = fixture();
@@ -906,26 +888,19 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     let distill = |name: &str, kind: TaskConditionKind| {
         let out = f.tmp.path().join(name);
         run_distill(DistillArgs {
-            data: teachers.clone(),
-            out: out.clone(),
             init: Some(f.policy_run.clone()),
-            preset: Preset::Cpu,
-            n_obs_steps: 2,
-            observe: Default::default(),
             condition: ConditionArgs {
                 task_condition: Some(kind),
                 examples: Some(f.data_dir.clone()),
                 ..ConditionArgs::default()
             },
-            train_only: Vec::new(),
-            adapters: disco::policy::cli::AdapterArgs::default(),
-            resume: false,
             // One update at the warmup's rate 0: the weights stay the base's.
             schedule: ScheduleArgs {
                 steps: Some(1),
                 batch_size: Some(2),
                 ..Default::default()
             },
+            ..DistillArgs::new(teachers.clone(), out.clone())
         })
         .unwrap();
         DiffusionPolicy::load(&out).unwrap()
@@ -990,22 +965,15 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     // A frozen-backbone head: only the final block and convolution move.
     let head = f.tmp.path().join("head");
     run_distill(DistillArgs {
-        data: teachers.clone(),
-        out: head.clone(),
         init: Some(f.policy_run.clone()),
-        preset: Preset::Cpu,
-        n_obs_steps: 2,
-        observe: Default::default(),
-        condition: ConditionArgs::default(),
         train_only: vec!["final_block".into(), "final_conv".into()],
-        adapters: disco::policy::cli::AdapterArgs::default(),
-        resume: false,
         schedule: ScheduleArgs {
             steps: Some(3),
             batch_size: Some(2),
             lr: Some(10.0),
             ..Default::default()
         },
+        ..DistillArgs::new(teachers.clone(), head.clone())
     })
     .unwrap();
     let weights = |p: &DiffusionPolicy| p.unet().to_tensors("");

@@ -498,21 +498,13 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
     write_split(&t2, &[0, 1], &[]);
     let student = tmp.path().join("student");
     let args = DistillArgs {
-        data: vec![t1.clone(), t2.clone()],
-        out: student.clone(),
         init: Some(base.clone()),
-        preset: Preset::Cpu,
-        n_obs_steps: 2,
-        observe: Default::default(),
-        condition: disco::policy::cli::ConditionArgs::default(),
-        train_only: Vec::new(),
-        adapters: disco::policy::cli::AdapterArgs::default(),
-        resume: false,
         schedule: ScheduleArgs {
             steps: Some(1),
             batch_size: Some(2),
             ..Default::default()
         },
+        ..DistillArgs::new(vec![t1.clone(), t2.clone()], student.clone())
     };
     run_distill(args.clone()).unwrap();
     let s = Sidecar::read(&checkpoint::resolve(&student).unwrap()).unwrap();

@@ -13,8 +13,7 @@ use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
 use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
-    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ObservationArgs,
-    ScheduleArgs, TrainPolicyArgs,
+    run_distill, run_train_policy, DistillArgs, ObservationArgs, ScheduleArgs, TrainPolicyArgs,
 };
 use disco::policy::Modality;
 use disco::rollout::{
@@ -140,17 +139,9 @@ fn an_image_teacher_stores_its_cameras_frames_and_students_train_on_them() {
     // A student from the base observes what the base does, on these frames (the pipeline
     // test below trains one from scratch in the base's modality).
     let from_base = DistillArgs {
-        data: vec![teacher.clone()],
-        out: tmp.path().join("from-base"),
         init: Some(base.clone()),
-        preset: disco::policy::Preset::Cpu,
-        n_obs_steps: 2,
-        observe: Default::default(),
-        resume: false,
-        condition: ConditionArgs::default(),
-        train_only: Vec::new(),
-        adapters: AdapterArgs::default(),
         schedule: schedule(1),
+        ..DistillArgs::new(vec![teacher.clone()], tmp.path().join("from-base"))
     };
     run_distill(from_base.clone()).unwrap();
     assert_eq!(observed(&tmp.path().join("from-base")), observed(&base));
