@@ -127,7 +127,7 @@ pub fn select(
         Selection::FastestHalf => {
             kept.sort_by_key(|(k, steps)| (*steps, k.episode));
             // The lower median: of an even count, the last of the faster half.
-            if let Some(&(_, median)) = kept.len().checked_sub(1).map(|n| &kept[n / 2]) {
+            if let Some(&(_, median)) = kept.get(kept.len().saturating_sub(1) / 2) {
                 kept.retain(|(_, steps)| *steps <= median);
             }
         }
