@@ -357,14 +357,19 @@ impl PipelineConfig {
         toml::to_string_pretty(self).expect("a configuration serializes")
     }
 
-    /// Whether this configuration is `earlier` with tasks, seeds or the noise-matching
-    /// students added: every other stage's settings equal, every earlier task and seed still
-    /// there.
+    /// Whether this configuration is `earlier` with tasks, seeds, rounds of consolidation or
+    /// the noise-matching students added: every other stage's settings equal, every earlier
+    /// task, seed and round still there. (Round r reads only round r − 1's student, so the
+    /// finished rounds stay valid.)
     pub fn extends(&self, earlier: &PipelineConfig) -> bool {
         let added_noise_matching = earlier.noise_matching.is_none();
         let same_stages = PipelineConfig {
             tasks: earlier.tasks.clone(),
             seeds: earlier.seeds.clone(),
+            teacher: TeacherStage {
+                rounds: earlier.teacher.rounds,
+                ..self.teacher.clone()
+            },
             noise_matching: if added_noise_matching {
                 None
             } else {
@@ -373,6 +378,7 @@ impl PipelineConfig {
             ..self.clone()
         } == *earlier;
         same_stages
+            && self.teacher.rounds >= earlier.teacher.rounds
             && earlier.tasks.iter().all(|t| self.tasks.contains(t))
             && earlier.seeds.iter().all(|s| self.seeds.contains(s))
     }
@@ -589,7 +595,7 @@ mod tests {
     }
 
     #[test]
-    fn only_added_tasks_or_seeds_extend_a_configuration() {
+    fn only_added_tasks_seeds_or_rounds_extend_a_configuration() {
         let base = PipelineConfig::default();
         let mut more = base.clone();
         more.seeds.push(7);
@@ -612,6 +618,12 @@ mod tests {
         changed.noise_matching.as_mut().unwrap().rounds += 1;
         assert!(!changed.extends(&matched), "but not changed once there");
         assert!(!more.extends(&matched), "nor dropped");
+        let mut longer = more.clone();
+        longer.teacher.rounds += 1;
+        assert!(longer.extends(&more), "a round may be added");
+        assert!(!more.extends(&longer), "but not dropped");
+        longer.teacher.episodes += 1;
+        assert!(!longer.extends(&more), "nor the teacher changed with it");
     }
 
     #[test]

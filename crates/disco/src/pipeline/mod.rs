@@ -227,9 +227,9 @@ fn stage(name: &str) {
 }
 
 /// Makes `out` this configuration's directory: stores the configuration on the first run,
-/// refuses a directory made with another one. A configuration that only adds tasks or seeds
-/// extends the directory (its play data, base and dynamics model are reused, finished seeds
-/// are skipped) and becomes the stored one.
+/// refuses a directory made with another one. A configuration that only adds tasks, seeds or
+/// rounds extends the directory (its play data, base and dynamics model are reused, finished
+/// seeds and rounds are skipped) and becomes the stored one.
 fn adopt_directory(out: &Path, config: &PipelineConfig) -> Result<()> {
     let path = out.join(CONFIG_FILE);
     if path.exists() {
@@ -240,7 +240,7 @@ fn adopt_directory(out: &Path, config: &PipelineConfig) -> Result<()> {
         if !config.extends(&stored) {
             bail!(
                 "{} was made with another configuration ({}): use another --out, or that \
-                 configuration (adding tasks or seeds is allowed)",
+                 configuration (adding tasks, seeds or rounds is allowed)",
                 out.display(),
                 path.display()
             );
