@@ -3,14 +3,16 @@
 Reads stored teacher summaries (meta/disco_teacher.json copies) and evaluation cells, all in
 this directory tree, and prints per file: the strict successes whose first event is the task's,
 the quartiles of the step of that first event and of the steps from it to success, and the
-failures by first event ("none": nothing moved in 400 steps). Standard library only:
+failures by first event ("none": nothing moved in 400 steps). Other files can be named on
+the command line instead. Standard library only:
 
-    python3 results/disco/paper/approach_times.py
+    python3 results/disco/paper/approach_times.py [FILE ...]
 """
 
 import collections
 import json
 import pathlib
+import sys
 
 HERE = pathlib.Path(__file__).parent / "student_length"
 FILES = [
@@ -31,8 +33,10 @@ def quantiles(values):
 
 
 def main():
-    for name in FILES:
-        data = json.loads((HERE / name).read_text())
+    paths = [pathlib.Path(a) for a in sys.argv[1:]] or [HERE / name for name in FILES]
+    for path in paths:
+        name = path.name if path.parent == HERE else str(path)
+        data = json.loads(path.read_text())
         outcomes = data["rollouts"]["outcomes"] if "rollouts" in data else data["outcomes"]
         direct = [o for o in outcomes if o["success"] and o["target_first"]]
         fails = collections.Counter(
