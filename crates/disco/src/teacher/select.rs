@@ -39,7 +39,10 @@ pub enum Selection {
     /// 2–3 steps after it first touches the switch, yet first touches it at step 119–141 in
     /// the median success and after step 216–226 in a quarter of them: its slow successes
     /// teach wandering before the approach, and its students fail by not reaching the switch.
-    /// The median adapts to the task and the teacher, as a fixed step limit would not.
+    /// The median adapts to the task and the teacher, as a fixed step limit would not. On
+    /// the paper base it lifts round 1's students (4 seeds) from 0.557 / 0.790 / 0.645 to
+    /// 0.887 / 0.910 / 0.885 strict on switch_on / drawer_close / door_left, and the paper
+    /// configuration uses it.
     FastestHalf,
 }
 
