@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The same teacher rollouts (switch_on seed 0) with the default strict selection -> student -> eval: the control for fastest.sh.
+# The same teacher rollouts (switch_on seed 0; session 12 ran seed 1 the same way, disco-v37) with the default strict selection -> student -> eval: the control for fastest.sh.
 set -euo pipefail
 cd /work/runs
 D=./disco-v36
