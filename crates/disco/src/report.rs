@@ -40,6 +40,14 @@ pub struct ReportArgs {
     /// layout for `disco pipeline`.
     #[arg(long, value_delimiter = ',')]
     pub headline: Vec<HeadlineColumn>,
+    /// Measure every other label against LABEL (say, the merged multitask student): a table
+    /// of each label's strict success as a share of LABEL's, per task, and whether it keeps at
+    /// least `--keep` of it on every task (issue 8's bar for a continual method).
+    #[arg(long, value_name = "LABEL")]
+    pub reference: Option<String>,
+    /// The share of `--reference`'s strict success a label must keep on every task.
+    #[arg(long, default_value_t = DEFAULT_KEEP, requires = "reference")]
+    pub keep: f64,
 }
 
 /// One column of the headline table: one label's rate under one early-stop rule.
@@ -79,6 +87,10 @@ impl std::str::FromStr for HeadlineColumn {
         Ok(Self::new(label, rule, metric))
     }
 }
+
+/// The share of the reference a label must keep when `--keep` is not given: issue 8's bar,
+/// 80 % of the merged multitask student's strict success on every task.
+pub const DEFAULT_KEEP: f64 = 0.8;
 
 /// The heading when `--title` is not given.
 pub const DEFAULT_TITLE: &str = "DiSCo evaluation";
@@ -192,6 +204,9 @@ pub fn run_report(args: &ReportArgs) -> Result<Report> {
     let files = cell_files(&args.inputs)?;
     let cells = read_cells(&files)?;
     let rows = aggregate(&cells)?;
+    if let Some(reference) = &args.reference {
+        check_reference(&rows, reference, args.keep)?;
+    }
     ensure_font()?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
@@ -207,7 +222,7 @@ pub fn run_report(args: &ReportArgs) -> Result<Report> {
         }
     }
     let markdown = args.out.join(MARKDOWN_FILE);
-    let md = render_markdown(title, &rows, &cells, &args.headline);
+    let md = render_markdown(title, &rows, &cells, args);
     write_file_atomic(&markdown, md.as_bytes())?;
     Ok(Report {
         rows,
@@ -444,7 +459,7 @@ fn render_markdown(
     title: &str,
     rows: &[ReportRow],
     cells: &[LoadedCell],
-    headline: &[HeadlineColumn],
+    args: &ReportArgs,
 ) -> String {
     let mut md = format!("# {title}\n\n");
     let seeds: usize = rows.iter().map(|r| r.seeds.len()).sum();
@@ -452,8 +467,8 @@ fn render_markdown(
         "{seeds} evaluation cells, {} (label, task, early-stop) groups.\n\n",
         rows.len()
     );
-    if !headline.is_empty() {
-        md += &headline_table(rows, headline);
+    if !args.headline.is_empty() {
+        md += &headline_table(rows, &args.headline);
     }
     for rule in rules(rows) {
         md += &format!("## Early stop: {rule}\n\n");
@@ -465,6 +480,9 @@ fn render_markdown(
             );
         }
         md += &footnote(rows, &rule);
+        if let Some(reference) = &args.reference {
+            md += &share_table(rows, &rule, reference, args.keep);
+        }
         for metric in [Metric::Strict, Metric::TargetFirst] {
             md += &format!(
                 "![{} ({rule})]({})\n\n",
@@ -575,6 +593,67 @@ fn success_table(rows: &[ReportRow], rule: &str, metric: Metric) -> String {
         t += &table_line(&task, entries);
     }
     t
+}
+
+/// Fails unless `reference` labels some row and `keep` is a share above 0.
+fn check_reference(rows: &[ReportRow], reference: &str, keep: f64) -> Result<()> {
+    if !(keep > 0.0 && keep.is_finite()) {
+        bail!("--keep {keep}: give a share above 0, such as 0.8");
+    }
+    if !rows.iter().any(|r| r.label == reference) {
+        let labels = distinct(rows.iter().map(|r| r.label.clone()));
+        bail!(
+            "--reference {reference}: no cell has this label (labels: {})",
+            labels.join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// Rows the labels other than `reference`, columns the tasks `reference` was evaluated on
+/// under `rule`: each label's mean strict success as a percentage of the reference's, and
+/// whether it keeps `keep` of it on every one of those tasks (a task the label lacks fails
+/// it). A share of a reference at 0 is undefined ("—") and kept by anything. Empty when the
+/// reference has no row under `rule`.
+fn share_table(rows: &[ReportRow], rule: &str, reference: &str, keep: f64) -> String {
+    let tasks: Vec<(String, f64)> = tasks_of(rows, rule)
+        .into_iter()
+        .filter_map(|t| find(rows, rule, reference, &t).map(|r| (t, r.strict.mean)))
+        .collect();
+    if tasks.is_empty() {
+        return String::new();
+    }
+    let bar = format!("≥ {:.0} % on every task", 100.0 * keep);
+    let mut columns: Vec<String> = tasks.iter().map(|(t, _)| t.clone()).collect();
+    columns.push(bar.clone());
+    let mut t = table_header("label", &columns);
+    for label in labels_of(rows, rule).iter().filter(|l| *l != reference) {
+        let mut kept = true;
+        let mut entries: Vec<String> = tasks
+            .iter()
+            .map(|(task, of)| match find(rows, rule, label, task) {
+                None => {
+                    kept = false;
+                    "—".to_string()
+                }
+                Some(r) => {
+                    kept &= r.strict.mean >= keep * of;
+                    match *of > 0.0 {
+                        true => format!("{:.0} %", 100.0 * r.strict.mean / of),
+                        false => "—".to_string(),
+                    }
+                }
+            })
+            .collect();
+        entries.push(if kept { "yes" } else { "no" }.to_string());
+        t += &table_line(label, entries.into_iter());
+    }
+    format!(
+        "### Strict success as a share of {reference}'s\n\nMeans over seeds; a label keeps the \
+         bar when its mean is at least {:.0} % of {reference}'s on every task {reference} was \
+         evaluated on.\n\n{t}\n",
+        100.0 * keep
+    )
 }
 
 /// What each entry of `rule`'s tables averages: seeds × episodes, or every distinct shape

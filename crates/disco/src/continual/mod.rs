@@ -69,7 +69,7 @@ pub use orderings::{balanced_orderings, orderings, Shard};
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::pipeline::{guide, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE};
 use crate::policy::cli::{AdapterArgs, ConditionArgs};
-use crate::report::{run_report, ReportArgs};
+use crate::report::{run_report, ReportArgs, DEFAULT_KEEP};
 
 /// How a stage's training data is made.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -216,6 +216,8 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
             args.seed
         )),
         headline: Vec::new(),
+        reference: None,
+        keep: DEFAULT_KEEP,
     })?;
     println!("report: {}", report.markdown.display());
     Ok(report.markdown)

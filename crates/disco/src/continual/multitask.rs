@@ -32,7 +32,7 @@ use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::pipeline::{train_student, StudentRun};
 use crate::policy::cli::{AdapterArgs, ConditionArgs};
 use crate::policy::TaskConditionKind;
-use crate::report::{run_report, write_matrix, Metric, ReportArgs};
+use crate::report::{run_report, write_matrix, Metric, ReportArgs, DEFAULT_KEEP};
 
 /// Arguments of `disco multitask`.
 #[derive(Clone, Debug, clap::Args)]
@@ -205,6 +205,8 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
             args.pipeline.display()
         )),
         headline: Vec::new(),
+        reference: None,
+        keep: DEFAULT_KEEP,
     })?;
     let none = EarlyStop::None.name();
     for metric in [Metric::Strict, Metric::TargetFirst] {

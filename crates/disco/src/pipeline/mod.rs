@@ -50,7 +50,7 @@ use crate::policy::cli::{
     run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ObservationArgs,
     TrainPolicyArgs,
 };
-use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs};
+use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs, DEFAULT_KEEP};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
 use crate::training::{checkpoint, ScheduleArgs};
 
@@ -182,6 +182,8 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
         out: layout.root.join("report"),
         title: Some("DiSCo pipeline".into()),
         headline: headline(&config, &resolved),
+        reference: None,
+        keep: DEFAULT_KEEP,
     })?;
     println!("report: {}", report.markdown.display());
     Ok(Some(report))

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use disco::eval::{EvalCell, CELL_FORMAT};
-use disco::report::{chart_size, run_report, Report, ReportArgs};
+use disco::report::{chart_size, run_report, Report, ReportArgs, DEFAULT_KEEP};
 use disco::rollout::{CellSummary, EpisodeOutcome, PolicyTiming, StopReason};
 use disco_sim::{Event, FirstEvent, Task};
 
@@ -79,6 +79,8 @@ fn args(inputs: Vec<PathBuf>, out: PathBuf) -> ReportArgs {
             "base:first-motion:strict".parse().unwrap(),
             "steered:first-motion:target-first".parse().unwrap(),
         ],
+        reference: None,
+        keep: DEFAULT_KEEP,
     }
 }
 
@@ -235,6 +237,53 @@ fn markdown_has_the_tables_footnote_and_provenance() {
         md.contains("- test-machine\n") && md.contains("- abc123\n"),
         "{md}"
     );
+}
+
+#[test]
+fn a_reference_label_gives_every_other_label_its_share_and_the_bar() {
+    let dir = tempfile::tempdir().unwrap();
+    sweep(dir.path());
+    let inputs = vec![dir.path().join("base"), dir.path().join("steered")];
+    let share = |reference: &str, keep: f64| {
+        let mut a = args(inputs.clone(), dir.path().join("report"));
+        a.reference = Some(reference.into());
+        a.keep = keep;
+        let report = run_report(&a).unwrap();
+        std::fs::read_to_string(&report.markdown).unwrap()
+    };
+    // base keeps 0.3 of steered's 0.6 on drawer_open, steered's only task.
+    let md = share("steered", DEFAULT_KEEP);
+    assert!(
+        md.contains(
+            "### Strict success as a share of steered's\n\n\
+             Means over seeds; a label keeps the bar when its mean is at least 80 % of \
+             steered's on every task steered was evaluated on.\n\n\
+             | label | drawer_open | ≥ 80 % on every task |\n|---|---|---|\n\
+             | base | 50 % | no |\n"
+        ),
+        "{md}"
+    );
+    assert!(share("steered", 0.5).contains(
+        "| label | drawer_open | ≥ 50 % on every task |\n|---|---|---|\n| base | 50 % | yes |\n"
+    ));
+    // steered doubles base on drawer_open but was never evaluated on door_left.
+    assert!(share("base", DEFAULT_KEEP).contains("| steered | — | 200 % | no |\n"));
+
+    let mut a = args(inputs.clone(), dir.path().join("missing"));
+    a.reference = Some("merged".into());
+    let err = format!("{:#}", run_report(&a).unwrap_err());
+    assert!(
+        err.contains("--reference merged") && err.contains("labels: base, steered"),
+        "{err}"
+    );
+    assert!(
+        !dir.path().join("missing").exists(),
+        "nothing written on bad input"
+    );
+    a.reference = Some("base".into());
+    a.keep = 0.0;
+    let err = format!("{:#}", run_report(&a).unwrap_err());
+    assert!(err.contains("--keep 0"), "{err}");
 }
 
 #[test]
