@@ -9,10 +9,13 @@ use plotters::prelude::*;
 use super::{encode_png, ensure_font, find, labels_of, tasks_of, DrawResult, Metric, ReportRow};
 use crate::output::write_file_atomic;
 
-/// Pixels per matrix cell and for the row labels' column.
+/// Pixels per matrix cell, the narrowest row-label column, and the header's height.
 const CELL: (u32, u32) = (150, 44);
-const LABEL_WIDTH: u32 = 320;
+const MIN_LABEL_WIDTH: u32 = 320;
 const HEADER: u32 = 90;
+/// Text size of the labels, task names and entries, and the margin left of a row label.
+const TEXT_PX: u32 = 15;
+const MARGIN: u32 = 12;
 
 /// Writes `dir/matrix_{metric}_{rule}.png`: `metric`'s mean over seeds for every (label,
 /// task) of `rule`'s rows, "–" where a label was not evaluated on a task.
@@ -28,7 +31,8 @@ pub fn write_matrix(
         bail!("no rows for early stop {rule}: nothing to draw");
     }
     ensure_font()?;
-    let w = LABEL_WIDTH + CELL.0 * tasks.len() as u32 + 20;
+    let label_width = label_width(&labels)?;
+    let w = label_width + CELL.0 * tasks.len() as u32 + 20;
     let h = HEADER + CELL.1 * labels.len() as u32 + 20;
     let mut rgb = vec![255u8; (w * h * 3) as usize];
     let caption = format!("{title}: {} (early stop {rule})", metric.title());
@@ -36,6 +40,7 @@ pub fn write_matrix(
         &mut rgb,
         (w, h),
         &caption,
+        label_width,
         rows,
         rule,
         metric,
@@ -46,6 +51,20 @@ pub fn write_matrix(
     let path = dir.join(format!("matrix_{}_{rule}.png", metric.file_stem()));
     write_file_atomic(&path, &encode_png(&rgb, w, h)?)?;
     Ok(path)
+}
+
+/// The row labels' column: wide enough for the longest label (a conditioned merged
+/// student's, such as `button_on+switch_on+drawer_close+door_left@task-id-shuffled`, runs
+/// past 400 pixels, and a cut one would hide which control a row is), at least
+/// [`MIN_LABEL_WIDTH`].
+fn label_width(labels: &[String]) -> Result<u32> {
+    let font = ("sans-serif", TEXT_PX).into_font();
+    labels.iter().try_fold(MIN_LABEL_WIDTH, |w, label| {
+        let (text, _) = font
+            .box_size(label)
+            .map_err(|e| anyhow!("measuring the label {label:?}: {e}"))?;
+        Ok(w.max(text + 2 * MARGIN))
+    })
 }
 
 /// White at 0, a saturated blue at 1.
@@ -60,6 +79,7 @@ fn draw(
     rgb: &mut [u8],
     size: (u32, u32),
     caption: &str,
+    label_width: u32,
     rows: &[ReportRow],
     rule: &str,
     metric: Metric,
@@ -69,16 +89,18 @@ fn draw(
     let root = BitMapBackend::with_buffer(rgb, size).into_drawing_area();
     root.fill(&WHITE)?;
     let font = |px: u32| ("sans-serif", px).into_font();
-    root.draw_text(caption, &font(20).into_text_style(&root), (12, 12))?;
+    let margin = MARGIN as i32;
+    root.draw_text(caption, &font(20).into_text_style(&root), (margin, margin))?;
     let (cw, ch) = (CELL.0 as i32, CELL.1 as i32);
-    let (x0, y0) = (LABEL_WIDTH as i32, HEADER as i32);
+    let (x0, y0) = (label_width as i32, HEADER as i32);
     for (j, task) in tasks.iter().enumerate() {
-        let style = font(15).into_text_style(&root);
+        let style = font(TEXT_PX).into_text_style(&root);
         root.draw_text(task, &style, (x0 + j as i32 * cw + 8, y0 - 24))?;
     }
     for (i, label) in labels.iter().enumerate() {
         let y = y0 + i as i32 * ch;
-        root.draw_text(label, &font(15).into_text_style(&root), (12, y + ch / 3))?;
+        let style = font(TEXT_PX).into_text_style(&root);
+        root.draw_text(label, &style, (margin, y + ch / 3))?;
         for (j, task) in tasks.iter().enumerate() {
             let x = x0 + j as i32 * cw;
             let (fill, text) = match find(rows, rule, label, task) {
@@ -93,10 +115,29 @@ fn draw(
                 fill.filled(),
             ))?;
             let ink = if fill.0 < 120 { WHITE } else { BLACK };
-            let style = font(15).into_text_style(&root).color(&ink);
+            let style = font(TEXT_PX).into_text_style(&root).color(&ink);
             root.draw_text(&text, &style, (x + 10, y + ch / 3))?;
         }
     }
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_label_column_grows_to_the_longest_label() {
+        ensure_font().unwrap();
+        let short = vec!["button_on".to_string()];
+        assert_eq!(label_width(&short).unwrap(), MIN_LABEL_WIDTH);
+        let long = "button_on+switch_on+drawer_close+door_left@task-id-shuffled".to_string();
+        let (text, _) = ("sans-serif", TEXT_PX).into_font().box_size(&long).unwrap();
+        let w = label_width(&[short[0].clone(), long]).unwrap();
+        assert!(
+            text > MIN_LABEL_WIDTH && w == text + 2 * MARGIN,
+            "{text} px, column {w}"
+        );
+    }
 }
