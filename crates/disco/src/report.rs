@@ -623,30 +623,20 @@ fn share_table(rows: &[ReportRow], rule: &str, reference: &str, keep: f64) -> St
     if tasks.is_empty() {
         return String::new();
     }
-    let bar = format!("≥ {:.0} % on every task", 100.0 * keep);
     let mut columns: Vec<String> = tasks.iter().map(|(t, _)| t.clone()).collect();
-    columns.push(bar.clone());
+    columns.push(format!("≥ {:.0} % on every task", 100.0 * keep));
     let mut t = table_header("label", &columns);
     for label in labels_of(rows, rule).iter().filter(|l| *l != reference) {
-        let mut kept = true;
-        let mut entries: Vec<String> = tasks
+        let strict = |task: &str| find(rows, rule, label, task).map(|r| r.strict.mean);
+        let kept = tasks
             .iter()
-            .map(|(task, of)| match find(rows, rule, label, task) {
-                None => {
-                    kept = false;
-                    "—".to_string()
-                }
-                Some(r) => {
-                    kept &= r.strict.mean >= keep * of;
-                    match *of > 0.0 {
-                        true => format!("{:.0} %", 100.0 * r.strict.mean / of),
-                        false => "—".to_string(),
-                    }
-                }
-            })
-            .collect();
-        entries.push(if kept { "yes" } else { "no" }.to_string());
-        t += &table_line(label, entries.into_iter());
+            .all(|(task, of)| strict(task).is_some_and(|m| m >= keep * of));
+        let shares = tasks.iter().map(|(task, of)| match strict(task) {
+            Some(m) if *of > 0.0 => format!("{:.0} %", 100.0 * m / of),
+            _ => "—".to_string(),
+        });
+        let bar = if kept { "yes" } else { "no" }.to_string();
+        t += &table_line(label, shares.chain(std::iter::once(bar)));
     }
     format!(
         "### Strict success as a share of {reference}'s\n\nMeans over seeds; a label keeps the \
