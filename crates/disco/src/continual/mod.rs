@@ -31,10 +31,14 @@
 //! 60 fine-tunes per method for 24 orderings of four tasks, not 96. `--balanced` runs the 4 orderings of a Williams design
 //! instead (12 fine-tunes), every task at every position and directly after every other
 //! once: what a 2-core machine can afford. Everything is resumable: finished stages and cells
-//! are skipped, an interrupted stage resumes from its checkpoint. `--shard i/n` takes the orderings whose first
-//! task is the i-th, (i+n)-th, … of the list, so shards never share a stage run and can run
-//! side by side (a cluster's job array); their cells land in the same tree and one `disco
-//! report` over it merges them.
+//! are skipped, an interrupted stage resumes from its checkpoint. `--shard i/n` groups the
+//! orderings by their first two tasks (12 groups of 2 orderings for four tasks; by the first
+//! task, 4 groups of 6, when the first stages are not the pipeline's students, since then the
+//! run trains those too) and takes every n-th group, so shards never train the same stage and can run side by
+//! side (a cluster's job array, or one group at a time on a small machine); their cells land
+//! in the same tree and one `disco report` over it merges them. Heads and adapters train one
+//! run per task that every ordering shares, so shards of theirs run at once would each train
+//! all of them: train those runs first (unsharded) or run them one shard after another.
 //!
 //! Layout of `--out` (default `PIPELINE/continual/seedS`):
 //!
@@ -67,7 +71,9 @@ pub use multitask::{run_multitask, task_sets, MultitaskArgs};
 pub use orderings::{balanced_orderings, orderings, Shard};
 
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
-use crate::pipeline::{guide, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE};
+use crate::pipeline::{
+    guide, pending, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE,
+};
 use crate::policy::cli::{AdapterArgs, ConditionArgs};
 use crate::report::{run_report, ReportArgs, DEFAULT_KEEP};
 
@@ -131,8 +137,9 @@ pub struct ContinualArgs {
     /// tasks). Each keeps its index, so its evaluation seed, among all.
     #[arg(long)]
     pub balanced: bool,
-    /// This shard's orderings only: `i/n` takes those whose first task is the i-th, (i+n)-th,
-    /// … of the list (0-based; n at most the number of tasks).
+    /// This shard's orderings only: `i/n` takes the i-th, (i+n)-th, … group of orderings
+    /// sharing their first two tasks (0-based, lexicographic; n at most 12 for four tasks),
+    /// or their first task when the first stages are not the pipeline's students.
     #[arg(long)]
     pub shard: Option<Shard>,
     /// Rollouts per evaluation cell (full episodes).
@@ -164,8 +171,24 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
             .join("continual")
             .join(format!("seed{}", args.seed))
     });
+    // A first stage is the pipeline's student when those start from the base: trained
+    // already, so shards may share it, and the first stage a shard trains ends a prefix of two.
+    let shard_depth = match config.student.from_base {
+        true => 2,
+        false => 1,
+    };
     if let Some(s) = args.shard {
-        s.check(tasks.len())?;
+        s.check(tasks.len(), shard_depth)?;
+        for &task in tasks.iter().filter(|_| config.student.from_base) {
+            let student = layout.student(task, args.seed);
+            if pending(&student, config.student.steps).is_some() {
+                bail!(
+                    "{}: the pipeline's student of {} is not finished, and every shard would train it: finish the pipeline first",
+                    student.display(),
+                    task.name()
+                );
+            }
+        }
     }
     let mut all: Vec<(usize, Vec<usize>)> =
         orderings(tasks.len()).into_iter().enumerate().collect();
@@ -176,7 +199,10 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
     all.truncate(args.orderings.unwrap_or(all.len()));
     let chosen: Vec<(usize, Vec<usize>)> = all
         .into_iter()
-        .filter(|(_, o)| args.shard.is_none_or(|s| s.takes(o[0])))
+        .filter(|(_, o)| {
+            args.shard
+                .is_none_or(|s| s.takes(o, shard_depth, tasks.len()))
+        })
         .collect();
     let plan = Plan {
         config: &config,

@@ -63,9 +63,11 @@ pub fn balanced_orderings(n: usize) -> Vec<usize> {
     indices
 }
 
-/// `i/n`: shard `i` of `n`, taking the orderings whose first task index is `i` modulo `n`.
-/// Splitting by the first task keeps every stage run in one shard (all of an ordering's
-/// prefixes start with its first task).
+/// `i/n`: shard `i` of `n`. The orderings are grouped by their first `depth` tasks, and
+/// shard `i` takes groups `i`, `i + n`, … (in lexicographic order of the prefixes). Every stage
+/// a run trains ends a prefix at least `depth` long, so with `depth` the shortest prefix whose
+/// stage the run trains itself, no two shards ever train the same stage: a job array's
+/// shards can run at once and one report merges them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Shard {
     pub index: usize,
@@ -73,22 +75,42 @@ pub struct Shard {
 }
 
 impl Shard {
-    /// Whether this shard runs the orderings starting with task `first`.
-    pub fn takes(self, first: usize) -> bool {
-        first % self.count == self.index
+    /// Whether this shard runs `ordering` (of `tasks` tasks) when grouping by its first
+    /// `depth` tasks.
+    pub fn takes(self, ordering: &[usize], depth: usize, tasks: usize) -> bool {
+        let prefix = &ordering[..depth];
+        let group = prefixes(tasks, depth)
+            .iter()
+            .position(|p| p.as_slice() == prefix)
+            .expect("an ordering's prefix is a prefix of some ordering");
+        group % self.count == self.index
     }
 
     /// Fails when some shard would get no ordering.
-    pub fn check(self, tasks: usize) -> Result<()> {
-        if self.count > tasks {
+    pub fn check(self, tasks: usize, depth: usize) -> Result<()> {
+        let groups = prefixes(tasks, depth).len();
+        if self.count > groups {
             bail!(
-                "--shard {}/{}: at most {tasks} shards for {tasks} tasks (shards split the orderings by their first task)",
+                "--shard {}/{}: at most {groups} shards for {tasks} tasks (shards split the orderings by their first {depth} tasks)",
                 self.index,
                 self.count
             );
         }
         Ok(())
     }
+}
+
+/// The distinct first-`depth`-task prefixes of [`orderings`]`(tasks)`, in lexicographic order.
+fn prefixes(tasks: usize, depth: usize) -> Vec<Vec<usize>> {
+    let mut out: Vec<Vec<usize>> = orderings(tasks)
+        .into_iter()
+        .map(|mut o| {
+            o.truncate(depth);
+            o
+        })
+        .collect();
+    out.dedup();
+    out
 }
 
 impl FromStr for Shard {
@@ -157,16 +179,37 @@ mod tests {
     }
 
     #[test]
-    fn shards_partition_the_orderings_by_first_task() {
+    fn shards_partition_the_orderings_into_groups_of_a_shared_prefix() {
         let all = orderings(4);
-        let shards: Vec<Shard> = (0..3).map(|i| format!("{i}/3").parse().unwrap()).collect();
-        for o in &all {
-            assert_eq!(shards.iter().filter(|s| s.takes(o[0])).count(), 1, "{o:?}");
+        for (depth, groups) in [(1, 4), (2, 12)] {
+            for count in [3, groups] {
+                let shards: Vec<Shard> = (0..count)
+                    .map(|i| format!("{i}/{count}").parse().unwrap())
+                    .collect();
+                for o in &all {
+                    let owners: Vec<&Shard> =
+                        shards.iter().filter(|s| s.takes(o, depth, 4)).collect();
+                    assert_eq!(owners.len(), 1, "depth {depth}, {count} shards: {o:?}");
+                    // Orderings with the same prefix stay together.
+                    for other in all.iter().filter(|p| p[..depth] == o[..depth]) {
+                        assert!(owners[0].takes(other, depth, 4), "{o:?} / {other:?}");
+                    }
+                }
+                shards.iter().for_each(|s| s.check(4, depth).unwrap());
+            }
         }
+        // The 12 first-two-task groups: shard 0/12 is the two orderings starting 0, 1.
+        let first: Vec<&Vec<usize>> = all
+            .iter()
+            .filter(|o| "0/12".parse::<Shard>().unwrap().takes(o, 2, 4))
+            .collect();
+        assert_eq!(first, [&vec![0, 1, 2, 3], &vec![0, 1, 3, 2]]);
         assert!("4/4".parse::<Shard>().is_err());
         assert!("1/0".parse::<Shard>().is_err());
         assert!("a/2".parse::<Shard>().is_err());
-        let err = "0/5".parse::<Shard>().unwrap().check(4).unwrap_err();
+        let err = "0/5".parse::<Shard>().unwrap().check(4, 1).unwrap_err();
         assert!(err.to_string().contains("at most 4 shards"), "{err}");
+        let err = "0/13".parse::<Shard>().unwrap().check(4, 2).unwrap_err();
+        assert!(err.to_string().contains("at most 12 shards"), "{err}");
     }
 }

@@ -305,7 +305,7 @@ fn check_goal_examples(play: &Path, stage: &PlayStage, tasks: &[Task]) -> Result
 
 /// What a training stage has left to do at `run`: `None` when it has reached `steps`, else
 /// whether it resumes (`true`, a checkpoint exists) or starts.
-fn pending(run: &Path, steps: u64) -> Option<bool> {
+pub(crate) fn pending(run: &Path, steps: u64) -> Option<bool> {
     match checkpoint::list(run).unwrap_or_default().last() {
         Some((step, _)) if *step >= steps => {
             println!("{}: done already", run.display());

@@ -335,7 +335,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     assert!(md.contains("replay+dynaguide"), "{md}");
     assert!(md.contains("adapters+dynaguide"), "{md}");
 
-    // A rerun trains and evaluates nothing again; a shard takes only its first task's orderings.
+    // A rerun trains and evaluates nothing again; a shard takes only its group's orderings.
     let before = mtimes(&out.join("sequential"));
     run_continual(&ContinualArgs {
         shard: Some("1/2".parse().unwrap()),
