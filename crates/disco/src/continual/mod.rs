@@ -27,18 +27,21 @@
 //! pipeline's student schedule, the same data and updates as a sequential stage of that task.
 //!
 //! Orderings that share a prefix share its stage runs, and a first stage is the pipeline's
-//! student of its task (when those start from the base; else one run both methods share):
-//! 60 fine-tunes per method for 24 orderings of four tasks, not 96. `--balanced` runs the 4 orderings of a Williams design
-//! instead (12 fine-tunes), every task at every position and directly after every other
-//! once: what a 2-core machine can afford. Everything is resumable: finished stages and cells
-//! are skipped, an interrupted stage resumes from its checkpoint. `--shard i/n` groups the
+//! student of its task (when those start from the base; else one run both methods share): 60
+//! fine-tunes per method for 24 orderings of four tasks, not 96. `--balanced` runs the 4
+//! orderings of a Williams design instead (12 fine-tunes), every task at every position and
+//! directly after every other once: what a 2-core machine can afford. Everything is resumable:
+//! finished stages and cells are skipped, an interrupted stage resumes from its checkpoint, and
+//! an ordering whose cells are all there is skipped before any training, so its stage runs may
+//! be gone (cells kept from a machine that is not there any more). `--shard i/n` groups the
 //! orderings by their first two tasks (12 groups of 2 orderings for four tasks; by the first
 //! task, 4 groups of 6, when the first stages are not the pipeline's students, since then the
-//! run trains those too) and takes every n-th group, so shards never train the same stage and can run side by
-//! side (a cluster's job array, or one group at a time on a small machine); their cells land
-//! in the same tree and one `disco report` over it merges them. Heads and adapters train one
-//! run per task that every ordering shares, so shards of theirs run at once would each train
-//! all of them: train those runs first (unsharded) or run them one shard after another.
+//! run trains those too) and takes every n-th group, so shards never train the same stage and
+//! can run side by side (a cluster's job array, or one group at a time on a small machine);
+//! their cells land in the same tree and one `disco report` over it merges them. Heads and
+//! adapters train one run per task that every ordering shares, so shards of theirs run at once
+//! would each train all of them: train those runs first (unsharded) or run them one shard after
+//! another.
 //!
 //! Layout of `--out` (default `PIPELINE/continual/seedS`):
 //!
@@ -70,10 +73,11 @@ use disco_sim::{EarlyStop, Task};
 pub use multitask::{run_multitask, task_sets, MultitaskArgs};
 pub use orderings::{balanced_orderings, orderings, Shard};
 
-use crate::eval::{run_eval, EvalArgs, GuideArgs};
+use crate::eval::{cells_done, run_eval, EvalArgs, GuideArgs};
 use crate::pipeline::{
     guide, pending, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE,
 };
+use crate::policy::checkpoint;
 use crate::policy::cli::{AdapterArgs, ConditionArgs};
 use crate::report::{run_report, ReportArgs, DEFAULT_KEEP};
 
@@ -219,13 +223,19 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
                 method.name(),
                 names(&tasks, ordering)
             );
+            if plan.evaluated(method, *index, ordering, args)? {
+                println!("every cell done already");
+                continue;
+            }
             let policies = match method {
                 Method::Heads | Method::Adapters => plan.per_task(method, ordering)?,
                 Method::Sequential | Method::Replay => {
                     vec![plan.train(method, ordering)?; tasks.len()]
                 }
             };
-            plan.evaluate(method, *index, ordering, &policies, args)?;
+            for cell in plan.sweeps(method, *index, ordering, &policies, args) {
+                run_eval(&cell)?;
+            }
         }
     }
     let report = run_report(&ReportArgs {
@@ -415,23 +425,64 @@ impl Plan<'_> {
         }
     }
 
-    /// Ordering `index`'s final policies on every task (`policies[t]` plays task `t`: the
-    /// last stage's run for every task, or each task's head), unguided and (unless
-    /// `--unguided-only`) with DynaGuide reapplied.
-    fn evaluate(
+    /// The final policy of every task (indexed as the task list) as `train` or `per_task`
+    /// will leave it: the checkpoint sidecar of the student schedule's last update, which
+    /// need not exist yet.
+    fn final_checkpoints(&self, method: Method, ordering: &[usize]) -> Vec<PathBuf> {
+        let step = self.config.student.steps;
+        match method {
+            Method::Sequential | Method::Replay => {
+                let last = self.stage_run(method, ordering);
+                vec![checkpoint::sidecar_path(&last, step); self.tasks.len()]
+            }
+            Method::Heads | Method::Adapters => self
+                .tasks
+                .iter()
+                .map(|t| {
+                    let run = self.out.join(method.name()).join("runs").join(t.name());
+                    checkpoint::sidecar_path(&run, step)
+                })
+                .collect(),
+        }
+    }
+
+    /// Whether every cell of ordering `index` is done already for its final checkpoints:
+    /// then nothing of it needs training again, even where its stage runs are gone (a shard
+    /// rerun on a fresh machine with its cells kept).
+    fn evaluated(
+        &self,
+        method: Method,
+        index: usize,
+        ordering: &[usize],
+        args: &ContinualArgs,
+    ) -> Result<bool> {
+        let finals = self.final_checkpoints(method, ordering);
+        for sweep in self.sweeps(method, index, ordering, &finals, args) {
+            if !cells_done(&sweep, &sweep.policy)? {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+
+    /// The evaluations of ordering `index`'s final policies on every task (`policies[t]`
+    /// plays task `t`: the last stage's run for every task, or each task's own run):
+    /// per task, unguided and then (unless `--unguided-only`) with DynaGuide reapplied.
+    fn sweeps(
         &self,
         method: Method,
         index: usize,
         ordering: &[usize],
         policies: &[PathBuf],
         args: &ContinualArgs,
-    ) -> Result<()> {
+    ) -> Vec<EvalArgs> {
         let e = &self.config.eval;
         let dir = self
             .out
             .join(method.name())
             .join("eval")
             .join(names(self.tasks, ordering));
+        let mut sweeps = Vec::new();
         for (&task, policy) in self.tasks.iter().zip(policies) {
             let unguided = EvalArgs {
                 policy: policy.clone(),
@@ -448,17 +499,18 @@ impl Plan<'_> {
                 record: None,
                 guide: GuideArgs::default(),
             };
-            run_eval(&unguided)?;
+            let guided = EvalArgs {
+                label: Some(format!("{}+dynaguide", method.name())),
+                out: dir.join("dynaguide"),
+                guide: guide(self.config, self.layout),
+                ..unguided.clone()
+            };
+            sweeps.push(unguided);
             if !args.unguided_only {
-                run_eval(&EvalArgs {
-                    label: Some(format!("{}+dynaguide", method.name())),
-                    out: dir.join("dynaguide"),
-                    guide: guide(self.config, self.layout),
-                    ..unguided
-                })?;
+                sweeps.push(guided);
             }
         }
-        Ok(())
+        sweeps
     }
 }
 

@@ -131,11 +131,17 @@ pub struct GuidanceRecord {
 
 impl GuidanceRecord {
     /// Whether `other` records the same steering, its dynamics checkpoint and goal examples
-    /// compared as files ([`resolved_path`]), not as the paths they were reached by.
+    /// compared as files ([`resolved_path`]), not as the paths they were reached by. Two
+    /// records calibrated to the same RMS compare without their scales: a calibrated scale
+    /// is a function of the rest (the policy, the dynamics, the targets, the RMS and fixed
+    /// calibration states), so a planned sweep is checked against its finished cells before
+    /// anything is calibrated.
     pub fn same_as(&self, other: &Self) -> bool {
+        let calibrated = self.target_rms.is_some() && self.target_rms == other.target_rms;
         let resolved = |r: &Self| Self {
             dynamics: resolved_path(&r.dynamics),
             examples: resolved_path(&r.examples),
+            scale: if calibrated { 0.0 } else { r.scale },
             ..r.clone()
         };
         resolved(self) == resolved(other)
@@ -168,5 +174,41 @@ impl CellSpec {
             self.early_stop.name(),
             self.seed
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(scale: f32, target_rms: Option<f32>) -> GuidanceRecord {
+        GuidanceRecord {
+            method: "dynaguide".into(),
+            dynamics: "no/such/dynamics/step-00000010.json".into(),
+            dynamics_step: 10,
+            examples: "no/such/goals.json".into(),
+            target: "button_on".into(),
+            negatives: Vec::new(),
+            num_positives: 12,
+            num_negatives: 0,
+            scale,
+            target_rms,
+            alpha: 30.0,
+            repeats: 4,
+        }
+    }
+
+    #[test]
+    fn records_calibrated_to_one_rms_compare_without_their_scales() {
+        assert!(record(87.0, Some(0.12)).same_as(&record(1.5, Some(0.12))));
+        assert!(!record(87.0, Some(0.12)).same_as(&record(87.0, Some(0.2))));
+        assert!(!record(87.0, Some(0.12)).same_as(&record(87.0, None)));
+        assert!(!record(1.5, None).same_as(&record(2.0, None)));
+        assert!(record(1.5, None).same_as(&record(1.5, None)));
+        let fewer = GuidanceRecord {
+            num_positives: 11,
+            ..record(1.5, Some(0.12))
+        };
+        assert!(!fewer.same_as(&record(1.5, Some(0.12))));
     }
 }

@@ -12,14 +12,14 @@
 mod cell;
 mod steering;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
 
 pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, CELL_FORMAT};
-pub use steering::{GuideArgs, GuideEncoderArgs, SweepActor};
+pub use steering::{planned_guidance, GuideArgs, GuideEncoderArgs, SweepActor};
 
 use crate::output::{git_revision, write_file_atomic};
 use crate::rollout::{
@@ -92,23 +92,80 @@ impl EvalArgs {
         cells
     }
 
+    /// Whether `--out` names one cell's file rather than a directory of cells.
+    fn out_is_file(&self) -> bool {
+        self.out.extension().is_some_and(|e| e == "json")
+    }
+
     /// Where each cell goes: `--out` itself for one cell named `.json`, else inside `--out`.
     fn cell_paths(&self, cells: &[CellSpec]) -> Result<Vec<PathBuf>> {
-        if self.out.extension().is_some_and(|e| e == "json") {
-            if cells.len() != 1 {
-                bail!(
-                    "--out {} is one file but {} cells were asked for: give a directory",
-                    self.out.display(),
-                    cells.len()
-                );
-            }
-            crate::output::check_writable_file(&self.out)?;
-            return Ok(vec![self.out.clone()]);
+        if !self.out_is_file() {
+            return Ok(cells.iter().map(|c| self.out.join(c.file_name())).collect());
+        }
+        if cells.len() != 1 {
+            bail!(
+                "--out {} is one file but {} cells were asked for: give a directory",
+                self.out.display(),
+                cells.len()
+            );
+        }
+        Ok(vec![self.out.clone()])
+    }
+
+    /// Makes sure the cells can be written: `--out`'s directory exists and is writable for one
+    /// cell's file, else `--out` is created.
+    fn prepare_out(&self) -> Result<()> {
+        if self.out_is_file() {
+            return crate::output::check_writable_file(&self.out);
         }
         std::fs::create_dir_all(&self.out)
-            .with_context(|| format!("cannot create {}", self.out.display()))?;
-        Ok(cells.iter().map(|c| self.out.join(c.file_name())).collect())
+            .with_context(|| format!("cannot create {}", self.out.display()))
     }
+
+    /// The cell at `path` when it answers `spec` already, for the checkpoint `sidecar`
+    /// steered as `planned`, with these episodes and horizon; None when there is none (or
+    /// with `--overwrite`); an error when it holds other settings.
+    fn finished(
+        &self,
+        spec: &CellSpec,
+        path: &Path,
+        sidecar: &Path,
+        planned: &Option<GuidanceRecord>,
+    ) -> Result<Option<EvalCell>> {
+        if self.overwrite || !path.exists() {
+            return Ok(None);
+        }
+        let existing = EvalCell::read(path)?;
+        if existing.matches(spec, sidecar, self.episodes, self.horizon)
+            && same_guidance(&existing.guidance, planned)
+        {
+            return Ok(Some(existing));
+        }
+        bail!(
+            "{} holds a cell with other settings (policy, episodes, horizon or guidance): pass --overwrite or another --out",
+            path.display()
+        )
+    }
+}
+
+/// Whether every cell of `args` is on disk already for the checkpoint `sidecar`, which need
+/// not exist: checked without loading the policy or calibrating (a guided sweep loads its
+/// dynamics model and goal examples only), so a caller that would have to retrain a lost
+/// checkpoint before evaluating it (`disco continual` on a fresh machine, its cells kept)
+/// can skip both. An error when a cell holds other settings, as [`run_eval`] would give.
+pub fn cells_done(args: &EvalArgs, sidecar: &Path) -> Result<bool> {
+    let cells = args.cells();
+    let planned = planned_guidance(&args.guide, &args.task)?;
+    for (spec, path) in cells.iter().zip(args.cell_paths(&cells)?) {
+        let guidance = planned.as_ref().map(|p| {
+            let i = args.task.iter().position(|&t| t == spec.task);
+            p[i.expect("a cell's task is one of the sweep's")].clone()
+        });
+        if args.finished(spec, &path, sidecar, &guidance)?.is_none() {
+            return Ok(false);
+        }
+    }
+    Ok(true)
 }
 
 /// Runs `disco eval`, guided when `--guide` is given. Everything is checked (checkpoints,
@@ -132,25 +189,18 @@ pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> 
     let label = args.label.clone().unwrap_or_else(|| actor.default_label());
     let cells = args.cells();
     let paths = args.cell_paths(&cells)?;
+    args.prepare_out()?;
     for (spec, path) in cells.iter().zip(&paths) {
-        let guidance = actor.retarget(spec.task)?;
-        if path.exists() && !args.overwrite {
-            let existing = EvalCell::read(path)?;
-            if existing.matches(spec, actor.sidecar(), args.episodes, args.horizon)
-                && same_guidance(&existing.guidance, &guidance)
-            {
-                println!(
-                    "{}: done already (strict {:.3})",
-                    path.display(),
-                    existing.summary.strict_success
-                );
-                continue;
-            }
-            bail!(
-                "{} holds a cell with other settings (policy, episodes, horizon or guidance): pass --overwrite or another --out",
-                path.display()
+        let planned = actor.planned(spec.task)?;
+        if let Some(done) = args.finished(spec, path, actor.sidecar(), &planned)? {
+            println!(
+                "{}: done already (strict {:.3})",
+                path.display(),
+                done.summary.strict_success
             );
+            continue;
         }
+        let guidance = actor.retarget(spec.task)?;
         let mut cfg = RolloutConfig::new(spec.task, args.episodes, spec.seed);
         cfg.horizon = args.horizon;
         cfg.early_stop = spec.early_stop;

@@ -31,7 +31,8 @@ pub struct GuideArgs {
     #[arg(long, requires = "guide", conflicts_with = "target_rms")]
     pub scale: Option<f32>,
     /// Instead of a scale, the RMS the guidance term scale·∇G should have (ε has unit RMS):
-    /// each task's scale is calibrated to it at 32 seeded resets of the task before its cells.
+    /// each task's scale is calibrated to it at 32 seeded resets of the task before its first
+    /// cell that is not done already.
     #[arg(long, requires = "guide")]
     pub target_rms: Option<f32>,
     /// Distance temperature α (default: the per-task preset).
@@ -144,6 +145,9 @@ struct PlannedTask {
     targets: GoalTargets,
     config: DynaGuideConfig,
     record: GuidanceRecord,
+    /// Whether `config.scale` is calibrated to `record.target_rms` yet (calibration waits for
+    /// the task's first cell that is not done already).
+    calibrated: bool,
 }
 
 /// A loaded policy, steered or not, ready to roll out the cells of a sweep.
@@ -186,7 +190,7 @@ impl SweepActor {
             }
             Some(run) => {
                 let dynamics = TrainedDynamics::load_with(run, dinov2)?;
-                let mut plan = guidance_plan(guide, tasks, &dynamics)?;
+                let plan = guidance_plan(guide, tasks, &dynamics)?;
                 let first = plan[0].clone();
                 let steer = DynaGuide::new(
                     dynamics,
@@ -194,11 +198,8 @@ impl SweepActor {
                     first.targets,
                     first.config,
                 )?;
-                let mut actor = GuidedActor::new(policy, steer)
+                let actor = GuidedActor::new(policy, steer)
                     .with_context(|| format!("{}", sidecar.display()))?;
-                if let Some(target) = guide.target_rms {
-                    calibrate(&mut actor, &mut plan, target)?;
-                }
                 (Actor::Guided(Box::new(actor)), Some(plan))
             }
         };
@@ -237,23 +238,34 @@ impl SweepActor {
         self.actor.policy()
     }
 
+    /// How `task` is to be steered (None when unguided), before a `--target-rms` scale is
+    /// calibrated: what a finished cell is checked against ([`GuidanceRecord::same_as`]
+    /// compares calibrated records without their scales), so a done cell costs no calibration.
+    pub fn planned(&self, task: Task) -> Result<Option<GuidanceRecord>> {
+        let Some(plan) = &self.plan else {
+            return Ok(None);
+        };
+        Ok(Some(plan[planned_index(plan, task)?].record.clone()))
+    }
+
     /// Rolls out `task` from now on: a task-conditioned policy is told it, a guided one steered
-    /// towards it; returns how it is steered (None when unguided).
+    /// towards it, its scale calibrated first when it is to be and is not yet; returns how it
+    /// is steered (None when unguided).
     pub fn retarget(&mut self, task: Task) -> Result<Option<GuidanceRecord>> {
         self.actor
             .policy_mut()
             .set_task(task.name())
             .with_context(|| format!("{}", self.sidecar.display()))?;
-        let (Some(plan), Actor::Guided(a)) = (&self.plan, &mut self.actor) else {
+        let (Some(plan), Actor::Guided(a)) = (&mut self.plan, &mut self.actor) else {
             return Ok(None);
         };
-        let p = plan
-            .iter()
-            .find(|p| p.task == task)
-            .with_context(|| format!("{} was not planned for guidance", task.name()))?
-            .clone();
-        a.guide.retarget(p.targets, p.config)?;
-        Ok(Some(p.record))
+        let i = planned_index(plan, task)?;
+        let p = &mut plan[i];
+        if let (Some(target), false) = (p.record.target_rms, p.calibrated) {
+            calibrate(a, p, target)?;
+        }
+        a.guide.retarget(p.targets.clone(), p.config)?;
+        Ok(Some(p.record.clone()))
     }
 
     /// The guidance strength since the last call (None when unguided).
@@ -281,23 +293,42 @@ impl SweepActor {
     }
 }
 
-/// Sets every planned task's scale to the one that gives the guidance term RMS `target` at
-/// the task's reset states ([`calibrated_scale`]), printing it.
-fn calibrate(actor: &mut GuidedActor, plan: &mut [PlannedTask], target: f32) -> Result<()> {
-    for p in plan.iter_mut() {
-        actor.guide.retarget(p.targets.clone(), p.config)?;
-        let scale = calibrated_scale(actor, p.task, target)?;
-        println!(
-            "{}: guidance scale {scale:.1} gives RMS {target} (calibrated at {CALIBRATION_STATES} resets)",
-            p.task.name()
-        );
-        p.config.scale = scale;
-        p.record.scale = scale;
-        p.record.target_rms = Some(target);
-    }
-    actor
-        .guide
-        .retarget(plan[0].targets.clone(), plan[0].config)
+/// Where `task` is in a sweep's plan.
+fn planned_index(plan: &[PlannedTask], task: Task) -> Result<usize> {
+    plan.iter()
+        .position(|p| p.task == task)
+        .with_context(|| format!("{} was not planned for guidance", task.name()))
+}
+
+/// How `guide` would steer each of `tasks` (in order; None when unguided), planned without a
+/// policy and before any calibration ([`SweepActor::planned`]): only the dynamics model and
+/// the goal examples are loaded, from the files the dynamics checkpoint records.
+pub fn planned_guidance(guide: &GuideArgs, tasks: &[Task]) -> Result<Option<Vec<GuidanceRecord>>> {
+    let Some(run) = &guide.guide else {
+        return Ok(None);
+    };
+    let dynamics = TrainedDynamics::load_with(run, None)?;
+    let plan = guidance_plan(guide, tasks, &dynamics)?;
+    tasks
+        .iter()
+        .map(|&t| Ok(plan[planned_index(&plan, t)?].record.clone()))
+        .collect::<Result<Vec<_>>>()
+        .map(Some)
+}
+
+/// Sets a planned task's scale to the one that gives the guidance term RMS `target` at the
+/// task's reset states ([`calibrated_scale`]), printing it.
+fn calibrate(actor: &mut GuidedActor, p: &mut PlannedTask, target: f32) -> Result<()> {
+    actor.guide.retarget(p.targets.clone(), p.config)?;
+    let scale = calibrated_scale(actor, p.task, target)?;
+    println!(
+        "{}: guidance scale {scale:.1} gives RMS {target} (calibrated at {CALIBRATION_STATES} resets)",
+        p.task.name()
+    );
+    p.config.scale = scale;
+    p.record.scale = scale;
+    p.calibrated = true;
+    Ok(())
 }
 
 /// A guided sweep's targets and settings per task, all computed before the first rollout so
@@ -343,7 +374,7 @@ fn guidance_plan(
             num_positives: targets.num_positives(),
             num_negatives: targets.num_negatives(),
             scale: config.scale,
-            target_rms: None,
+            target_rms: guide.target_rms,
             alpha: config.alpha,
             repeats: config.repeats,
         };
@@ -352,6 +383,7 @@ fn guidance_plan(
             targets,
             config,
             record,
+            calibrated: false,
         });
     }
     Ok(plan)

@@ -26,7 +26,7 @@ use super::obs_encoder::{ObsEncoder, OBS_ENCODER_PREFIX};
 use crate::training::checkpoint::{read_weights, CheckpointSidecar};
 
 // Listed and resolved as every pipeline's; `disco eval` names them from here.
-pub use crate::training::checkpoint::{list, resolve, CHECKPOINT_DIR};
+pub use crate::training::checkpoint::{list, resolve, sidecar_path, CHECKPOINT_DIR};
 
 /// The sidecar's `format` value.
 pub const SIDECAR_FORMAT: &str = "disco-policy/1";

@@ -149,8 +149,8 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
     }
     let tasks = [args.task];
     let mut actor = SweepActor::load(&args.policy, &args.guide, &tasks, args.executed_steps)?;
-    let guidance = actor.retarget(args.task)?;
-    let settings = TeacherSettings {
+    // Checked against the steering as planned, so a finished teacher costs no calibration.
+    let mut settings = TeacherSettings {
         policy: actor.sidecar().to_path_buf(),
         task: args.task.name().to_string(),
         episodes: args.episodes,
@@ -161,7 +161,7 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
         selection: args.selection,
         top_k: args.top_k,
         after_success: args.after_success,
-        guidance: guidance.clone(),
+        guidance: actor.planned(args.task)?,
     };
     let existing = TeacherSummary::read(&args.out)?;
     match &existing {
@@ -186,6 +186,8 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
         _ => {}
     }
 
+    let guidance = actor.retarget(args.task)?;
+    settings.guidance = guidance.clone();
     let mut cfg = RolloutConfig::new(args.task, args.episodes, args.seed);
     cfg.horizon = args.horizon;
     cfg.early_stop = args.early_stop;

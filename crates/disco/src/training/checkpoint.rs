@@ -58,6 +58,18 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
     }
 }
 
+/// Where the sidecar of `run_dir`'s checkpoint at `step` is (or will be) written.
+pub fn sidecar_path(run_dir: &Path, step: u64) -> PathBuf {
+    run_dir
+        .join(CHECKPOINT_DIR)
+        .join(format!("{}.json", stem(step)))
+}
+
+/// The name every file of the checkpoint at `step` starts with.
+fn stem(step: u64) -> String {
+    format!("step-{step:08}")
+}
+
 /// The checkpoints of a run, oldest first (none when there is no checkpoint directory).
 pub fn list(run_dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
     let dir = run_dir.join(CHECKPOINT_DIR);
@@ -113,7 +125,7 @@ pub(super) fn write<S: CheckpointSidecar>(
     }
     let dir = run_dir.join(CHECKPOINT_DIR);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let stem = format!("step-{step:08}");
+    let stem = stem(step);
     let names = S::TENSOR_SUFFIXES.map(|suffix| format!("{stem}{suffix}"));
     let metadata = HashMap::from([
         ("format".to_string(), S::FORMAT.to_string()),
@@ -125,7 +137,7 @@ pub(super) fn write<S: CheckpointSidecar>(
         })?;
     }
     sidecar.set_tensor_files(names);
-    let sidecar_file = dir.join(format!("{stem}.json"));
+    let sidecar_file = sidecar_path(run_dir, step);
     let json = serde_json::to_vec_pretty(&sidecar)?;
     write_atomic(&sidecar_file, |tmp| Ok(std::fs::write(tmp, &json)?))?;
     Ok(sidecar_file)

@@ -1058,4 +1058,25 @@ fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
     let g = EvalCell::read(&out).unwrap().guidance.unwrap();
     assert_eq!(g.target_rms, Some(0.05));
     assert!(g.scale > 0.0 && g.scale != DynaGuideConfig::preset(task).scale);
+
+    // The finished cell is found without a policy or a calibration; another RMS is not it.
+    let calibrated = |target_rms| EvalArgs {
+        guide: GuideArgs {
+            guide: Some(f.dynamics_run.clone()),
+            examples: Some(f.data_dir.clone()),
+            target_rms: Some(target_rms),
+            repeats: Some(1),
+            ..GuideArgs::default()
+        },
+        ..small_eval(f.policy_run.clone(), vec![task], 0, out.clone())
+    };
+    let sidecar = EvalCell::read(&out).unwrap().policy;
+    assert!(disco::eval::cells_done(&calibrated(0.05), &sidecar).unwrap());
+    let err = disco::eval::cells_done(&calibrated(0.1), &sidecar).unwrap_err();
+    assert!(err.to_string().contains("other settings"), "{err}");
+    let elsewhere = EvalArgs {
+        out: f.tmp.path().join("not-yet.json"),
+        ..calibrated(0.05)
+    };
+    assert!(!disco::eval::cells_done(&elsewhere, &sidecar).unwrap());
 }

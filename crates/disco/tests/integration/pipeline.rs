@@ -343,6 +343,30 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     })
     .unwrap();
     assert_eq!(mtimes(&out.join("sequential")), before);
+    // On a fresh machine with only the cells kept, an ordering whose cells are all there is
+    // not trained again; one with a cell missing is, and only that cell is rolled out.
+    let sequential = ContinualArgs {
+        method: vec![Method::Sequential],
+        ..args.clone()
+    };
+    let cells = mtimes(&out.join("sequential/eval"));
+    std::fs::remove_dir_all(out.join("sequential/runs")).unwrap();
+    run_continual(&sequential).unwrap();
+    assert!(!out.join("sequential/runs").exists());
+    assert_eq!(mtimes(&out.join("sequential/eval")), cells);
+    let lost =
+        out.join("sequential/eval/button_on+drawer_open/dynaguide/button_on__none__seed2001.json");
+    std::fs::remove_file(&lost).unwrap();
+    run_continual(&sequential).unwrap();
+    assert!(out
+        .join("sequential/runs/button_on+drawer_open/checkpoints/step-00000002.json")
+        .exists());
+    assert!(!out.join("sequential/runs/drawer_open+button_on").exists());
+    let after = mtimes(&out.join("sequential/eval"));
+    assert_eq!(after.len(), cells.len());
+    for ((path, then), (_, now)) in cells.iter().zip(&after) {
+        assert_eq!(then == now, path != &lost, "{}", path.display());
+    }
     let err = run_continual(&ContinualArgs {
         shard: Some("0/3".parse().unwrap()),
         ..args
