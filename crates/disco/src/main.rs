@@ -111,6 +111,9 @@ enum Command {
     /// Turn evaluation cells (JSON files or directories of them) into a markdown report and
     /// PNG bar charts, mean ± std over seeds.
     Report(disco::report::ReportArgs),
+    /// A continual run's cells by where each task came in its ordering (1st trained … last,
+    /// every earlier task, every cell): the forgetting curve, mean ± std over orderings.
+    Forgetting(disco::report::ForgettingArgs),
     /// Time the policy and the rollouts (figures for results/).
     Bench {
         #[command(subcommand)]
@@ -292,6 +295,10 @@ fn run(cli: Cli) -> Result<()> {
                 args.out.join(disco::report::MARKDOWN_FILE).display(),
                 report.rows.len()
             );
+        }
+        Command::Forgetting(args) => {
+            let report = disco::report::run_forgetting(&args)?;
+            println!("wrote {}", report.markdown.display());
         }
         Command::Bench {
             what: BenchCommand::Policy(args),

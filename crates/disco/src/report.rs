@@ -15,8 +15,12 @@ use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use serde::Serialize;
 
+mod forgetting;
 mod matrix;
 
+pub use forgetting::{
+    position_name, run_forgetting, ForgettingArgs, EARLIER, FORGETTING_FILE, POOLED,
+};
 pub use matrix::write_matrix;
 
 use crate::eval::EvalCell;

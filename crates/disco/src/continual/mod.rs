@@ -52,7 +52,8 @@
 //!                                    the pipeline's students start from scratch
 //! METHOD/runs/T/                     heads, adapters: task T's own run
 //! METHOD/eval/T1+T2+T3+T4/           the final checkpoint's cells, unguided and guided
-//! report/                            every method's cells: mean ± std over orderings
+//! report/                            every method's cells: mean ± std over orderings, and
+//!                                    by training position (`forgetting.md`)
 //! ```
 //!
 //! Evaluation seeds: ordering `k` (its index among all orderings of the task list) is
@@ -79,7 +80,7 @@ use crate::pipeline::{
 };
 use crate::policy::checkpoint;
 use crate::policy::cli::{AdapterArgs, ConditionArgs};
-use crate::report::{run_report, ReportArgs, DEFAULT_KEEP};
+use crate::report::{run_forgetting, run_report, ForgettingArgs, ReportArgs, DEFAULT_KEEP};
 
 /// How a stage's training data is made.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -238,13 +239,14 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
             }
         }
     }
+    let inputs: Vec<PathBuf> = args
+        .method
+        .iter()
+        .map(|m| out.join(m.name()).join("eval"))
+        .filter(|d| d.exists())
+        .collect();
     let report = run_report(&ReportArgs {
-        inputs: args
-            .method
-            .iter()
-            .map(|m| out.join(m.name()).join("eval"))
-            .filter(|d| d.exists())
-            .collect(),
+        inputs: inputs.clone(),
         out: out.join("report"),
         title: Some(format!(
             "Continual consolidation (pipeline {}, teacher seed {}): final checkpoints, mean ± std over orderings",
@@ -255,7 +257,20 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
         reference: None,
         keep: DEFAULT_KEEP,
     })?;
-    println!("report: {}", report.markdown.display());
+    let forgetting = run_forgetting(&ForgettingArgs {
+        inputs,
+        out: out.join("report"),
+        title: Some(format!(
+            "Continual consolidation (pipeline {}, teacher seed {})",
+            args.pipeline.display(),
+            args.seed
+        )),
+    })?;
+    println!(
+        "report: {} and {}",
+        report.markdown.display(),
+        forgetting.markdown.display()
+    );
     Ok(report.markdown)
 }
 

@@ -334,6 +334,12 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     let md = std::fs::read_to_string(&report).unwrap();
     assert!(md.contains("replay+dynaguide"), "{md}");
     assert!(md.contains("adapters+dynaguide"), "{md}");
+    let by_position = std::fs::read_to_string(report.with_file_name("forgetting.md")).unwrap();
+    assert!(by_position.contains("| 2nd (last) |"), "{by_position}");
+    assert!(
+        by_position.contains("Orderings per label:"),
+        "{by_position}"
+    );
 
     // A rerun trains and evaluates nothing again; a shard takes only its group's orderings.
     let before = mtimes(&out.join("sequential"));

@@ -390,3 +390,80 @@ fn bad_inputs_fail_in_one_line_naming_the_path() {
         "{msg}"
     );
 }
+
+#[test]
+fn forgetting_places_each_cell_by_its_ordering_and_averages_over_orderings() {
+    use disco::report::{run_forgetting, ForgettingArgs, EARLIER, POOLED};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("sequential/eval");
+    // Two orderings of three tasks; strict successes out of EPISODES, the last task high.
+    let orderings = [
+        ("button_on+switch_on+drawer_close", 2000, [1, 2, 9]),
+        ("drawer_close+button_on+switch_on", 2001, [3, 0, 8]),
+    ];
+    for (ordering, seed, strict) in orderings {
+        let dir = root.join(ordering).join("unguided");
+        std::fs::create_dir_all(&dir).unwrap();
+        for (task, s) in ordering.split('+').zip(strict) {
+            write(
+                &dir,
+                &format!("{task}.json"),
+                &cell("sequential", task, seed, s, s / 2),
+            );
+        }
+    }
+    let out = tmp.path().join("report");
+    let args = ForgettingArgs {
+        inputs: vec![root.clone()],
+        out: out.clone(),
+        title: Some("Test run".into()),
+    };
+    let report = run_forgetting(&args).unwrap();
+    let strict = |column: &str| {
+        let r = report.rows.iter().find(|r| r.task == column).unwrap();
+        (r.strict.mean, r.strict_per_seed.clone(), r.seeds.clone())
+    };
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
+    let (m, per, seeds) = strict("1st");
+    assert!(close(m, 0.2) && per.len() == 2, "{m} {per:?}");
+    assert_eq!(seeds, [2000, 2001]);
+    assert!(close(strict("2nd").0, 0.1));
+    assert!(close(strict("3rd (last)").0, 0.85));
+    let (m, per, _) = strict(EARLIER);
+    assert!(close(m, 0.15) && close(per[0], 0.15) && close(per[1], 0.15));
+    assert!(close(strict(POOLED).0, (0.4 + 11.0 / 30.0) / 2.0));
+    let md = std::fs::read_to_string(&report.markdown).unwrap();
+    assert!(md.contains("| 3rd (last) |"), "{md}");
+    assert!(
+        md.contains("| button_on → switch_on → drawer_close | 0.10 | **0.90** | 0.20 |"),
+        "{md}"
+    );
+    for chart in &report.charts {
+        assert!(std::fs::read(chart).unwrap().starts_with(b"\x89PNG"));
+    }
+
+    // An ordering without one of its tasks' cells, and a cell outside an ordering's
+    // directory, are refused by name.
+    let lost = root.join("drawer_close+button_on+switch_on/unguided/switch_on.json");
+    std::fs::remove_file(&lost).unwrap();
+    let err = run_forgetting(&args).unwrap_err().to_string();
+    assert!(
+        err.contains("no cell of switch_on in ordering drawer_close+button_on+switch_on"),
+        "{err}"
+    );
+    let stray = tmp.path().join("stray");
+    std::fs::create_dir_all(&stray).unwrap();
+    let file = write(
+        &stray,
+        "button_on.json",
+        &cell("sequential", "button_on", 7, 1, 1),
+    );
+    let err = run_forgetting(&ForgettingArgs {
+        inputs: vec![file],
+        ..args
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("not in an ORDERING/MODE/ directory"), "{err}");
+}
