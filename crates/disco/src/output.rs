@@ -14,6 +14,25 @@ pub fn resolved_path(path: &Path) -> PathBuf {
     std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf())
 }
 
+/// Where a path that a record in `record_dir` names is, seen from this working directory.
+///
+/// Records name their inputs as the recording command was given them, often relative to the
+/// directory it ran in. That path is taken as it is when it names a file from here (or is
+/// absolute); else, when relative, under the nearest ancestor of `record_dir` where it names
+/// one — the directory the command ran in, when its outputs were below it — so a run resumed
+/// from another working directory, or a tree copied elsewhere whole, still finds what its
+/// records name; else as recorded.
+pub fn recorded_path(path: &Path, record_dir: &Path) -> PathBuf {
+    if path.is_absolute() || path.exists() {
+        return path.to_path_buf();
+    }
+    record_dir
+        .ancestors()
+        .map(|a| a.join(path))
+        .find(|p| p.exists())
+        .unwrap_or_else(|| path.to_path_buf())
+}
+
 /// Fails unless a file can be created at `path`: its directory must exist and be writable.
 /// Probes with a temporary file that is removed again.
 pub fn check_writable_file(path: &Path) -> Result<()> {
@@ -91,5 +110,23 @@ mod tests {
             0,
             "probe removed"
         );
+    }
+
+    #[test]
+    fn a_recorded_relative_path_is_found_under_the_records_ancestors() {
+        let tmp = tempfile::tempdir().unwrap();
+        let tree = tmp.path().join("tree");
+        let base = tree.join("runs/base/checkpoints/step-00000002.json");
+        let record_dir = tree.join("runs/teacher/drawer_open/seed0");
+        std::fs::create_dir_all(base.parent().unwrap()).unwrap();
+        std::fs::create_dir_all(&record_dir).unwrap();
+        std::fs::write(&base, b"{}").unwrap();
+        // Recorded from `tree` as its working directory: found from anywhere else.
+        let recorded = Path::new("runs/base/checkpoints/step-00000002.json");
+        assert_eq!(recorded_path(recorded, &record_dir), base);
+        // What names no file anywhere above the record, and absolute paths, stay as they are.
+        let gone = Path::new("runs/gone/checkpoints/step-00000002.json");
+        assert_eq!(recorded_path(gone, &record_dir), gone);
+        assert_eq!(recorded_path(&base, tmp.path()), base);
     }
 }

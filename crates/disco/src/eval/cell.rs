@@ -8,7 +8,7 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 use crate::guidance::GuidanceStats;
-use crate::output::resolved_path;
+use crate::output::{recorded_path, resolved_path};
 use crate::rollout::{CellSummary, EpisodeOutcome, PolicyTiming};
 
 /// Format tag of a cell file.
@@ -54,7 +54,7 @@ impl EvalCell {
     pub fn read(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        let cell: EvalCell = serde_json::from_str(&text)
+        let mut cell: EvalCell = serde_json::from_str(&text)
             .with_context(|| format!("{}: not an evaluation cell", path.display()))?;
         if cell.format != CELL_FORMAT {
             bail!(
@@ -63,7 +63,17 @@ impl EvalCell {
                 cell.format
             );
         }
+        cell.locate(path.parent().unwrap_or(Path::new("")));
         Ok(cell)
+    }
+
+    /// Points the paths this cell names (policy, dynamics, goal examples), recorded in a file
+    /// of `dir`, at their files as seen from this working directory ([`recorded_path`]).
+    pub fn locate(&mut self, dir: &Path) {
+        self.policy = recorded_path(&self.policy, dir);
+        if let Some(g) = &mut self.guidance {
+            g.locate(dir);
+        }
     }
 
     /// One line for the terminal: the cell's rates, size and cost.
@@ -130,6 +140,12 @@ pub struct GuidanceRecord {
 }
 
 impl GuidanceRecord {
+    /// [`EvalCell::locate`] for the dynamics checkpoint and the goal examples.
+    pub fn locate(&mut self, dir: &Path) {
+        self.dynamics = recorded_path(&self.dynamics, dir);
+        self.examples = recorded_path(&self.examples, dir);
+    }
+
     /// Whether `other` records the same steering, its dynamics checkpoint and goal examples
     /// compared as files ([`resolved_path`]), not as the paths they were reached by. Two
     /// records calibrated to the same RMS compare without their scales: a calibrated scale

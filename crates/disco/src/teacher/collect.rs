@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::select::{cut, select, Kept, Selection};
 use crate::eval::{run_cell, same_guidance, EvalCell, GuidanceRecord, GuideArgs, SweepActor};
-use crate::output::{resolved_path, write_file_atomic};
+use crate::output::{recorded_path, resolved_path, write_file_atomic};
 use crate::rollout::{write_recorded, RolloutConfig};
 
 /// The teacher summary inside a teacher dataset; written last, so its presence marks a
@@ -125,7 +125,7 @@ impl TeacherSummary {
         }
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        let summary: TeacherSummary = serde_json::from_str(&text)
+        let mut summary: TeacherSummary = serde_json::from_str(&text)
             .with_context(|| format!("{}: not a teacher summary", path.display()))?;
         if summary.format != TEACHER_FORMAT {
             bail!(
@@ -134,6 +134,13 @@ impl TeacherSummary {
                 summary.format
             );
         }
+        // What the summary names, as seen from here (`EvalCell::locate`).
+        let settings = &mut summary.settings;
+        settings.policy = recorded_path(&settings.policy, dir);
+        if let Some(g) = &mut settings.guidance {
+            g.locate(dir);
+        }
+        summary.rollouts.locate(dir);
         Ok(Some(summary))
     }
 }

@@ -3,15 +3,7 @@
 use std::process::Command;
 
 fn disco(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_disco"))
-        .args(args)
-        .output()
-        .expect("disco runs");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
+    disco_in(std::path::Path::new("."), args)
 }
 
 #[test]
@@ -317,4 +309,89 @@ fn play_mix_is_configurable_and_checked() {
         !dir.path().join("bad").exists(),
         "nothing written for a bad mix"
     );
+}
+
+/// [`disco`] run in the working directory `dir`.
+fn disco_in<S: AsRef<std::ffi::OsStr>>(
+    dir: &std::path::Path,
+    args: &[S],
+) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_disco"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("disco runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+#[test]
+fn cells_and_teachers_made_with_relative_paths_are_found_done_from_another_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let tree = tmp.path().join("tree");
+    std::fs::create_dir_all(&tree).unwrap();
+    let steps = [
+        vec![
+            "play",
+            "--out",
+            "runs/play",
+            "--episodes",
+            "6",
+            "--heldout",
+            "0.5",
+        ],
+        vec![
+            "train",
+            "policy",
+            "--data",
+            "runs/play",
+            "--out",
+            "runs/policy",
+        ],
+        vec![
+            "train",
+            "dynamics",
+            "--data",
+            "runs/play",
+            "--out",
+            "runs/dyn",
+        ],
+    ];
+    for (k, step) in steps.iter().enumerate() {
+        let mut args = step.clone();
+        args.extend(match k {
+            0 => vec!["--goal-examples", "1", "--seed", "0"],
+            _ => vec!["--steps", "2", "--batch-size", "8"],
+        });
+        let (ok, _, err) = disco_in(&tree, &args);
+        assert!(ok, "{args:?}: {err}");
+    }
+    // A guided cell and a teacher, recorded from `tree` with paths relative to it.
+    let eval = |p: &str| {
+        format!(
+            "eval --policy {p}runs/policy --guide {p}runs/dyn --examples {p}runs/play --scale 1.0 \
+             --task drawer_open --early-stop none --episodes 2 --horizon 16 --parallel-envs 2 \
+             --out {p}runs/eval"
+        )
+    };
+    let collect = |p: &str| {
+        format!(
+            "collect --policy {p}runs/policy --guide {p}runs/dyn --examples {p}runs/play \
+             --scale 1.0 --task drawer_open --episodes 2 --horizon 16 --parallel-envs 2 \
+             --select progress --top-k 1 --out {p}runs/teacher"
+        )
+    };
+    let words = |s: &str| s.split_whitespace().map(String::from).collect::<Vec<_>>();
+    for args in [words(&eval("")), words(&collect(""))] {
+        let (ok, _, err) = disco_in(&tree, &args);
+        assert!(ok, "{args:?}: {err}");
+    }
+    // From the directory above, through other paths to the same files: done already.
+    let (ok, out, err) = disco_in(tmp.path(), &words(&eval("tree/")));
+    assert!(ok && out.contains("done already"), "{out}{err}");
+    let (ok, out, err) = disco_in(tmp.path(), &words(&collect("tree/")));
+    assert!(ok && out.contains("collected already"), "{out}{err}");
 }
