@@ -309,10 +309,41 @@ fn render(
             );
         }
         for ((r, _), group) in orderings.iter().filter(|((r, _), _)| *r == rule) {
+            md += &task_position_table(r, group);
             md += &ordering_table(r, group);
         }
     }
     md
+}
+
+/// One label's strict success by task and position: a row per task (by name), a column per
+/// position, each entry over the orderings that trained the task there ("mean ± std (n)"),
+/// so a task that is forgotten more than another shows apart from where it came.
+fn task_position_table(rule: &str, group: &[OrderingCells]) -> String {
+    let label = &group[0].by_position[0].cell.label;
+    let n = group[0].ordering.len();
+    let mut tasks = group[0].ordering.to_vec();
+    tasks.sort();
+    let columns: Vec<String> = (0..n).map(|p| position_name(p, n)).collect();
+    let mut t = table_header("task", &columns);
+    for task in &tasks {
+        let entries = (0..n).map(|p| {
+            let at: Vec<f64> = group
+                .iter()
+                .filter(|o| o.ordering[p] == *task)
+                .map(|o| o.rate(p, Metric::Strict))
+                .collect();
+            match at.len() {
+                0 => "—".to_string(),
+                k => format!("{} ({k})", MeanStd::of(&at).text(k, 2)),
+            }
+        });
+        t += &table_line(task, entries);
+    }
+    format!(
+        "### Strict success by task and position: {label} ({rule})\n\nEach entry over the \
+         orderings that trained the task at that position (their number in parentheses).\n\n{t}\n"
+    )
 }
 
 /// One label's strict success per ordering: a row per ordering, a column per task (by name,

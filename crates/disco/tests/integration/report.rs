@@ -439,6 +439,17 @@ fn forgetting_places_each_cell_by_its_ordering_and_averages_over_orderings() {
         md.contains("| button_on → switch_on → drawer_close | 0.10 | **0.90** | 0.20 |"),
         "{md}"
     );
+    // button_on came 1st in one ordering and 2nd in the other.
+    assert!(
+        md.contains("| button_on | 0.10 (1) | 0.00 (1) | — |"),
+        "{md}"
+    );
+    // button_on came 1st in one ordering and 2nd in the other.
+    assert!(
+        md.contains("| button_on | 0.10 (1) | 0.00 (1) | — (0) |")
+            || md.contains("| button_on | 0.10 (1) | 0.00 (1) | — |"),
+        "{md}"
+    );
     for chart in &report.charts {
         assert!(std::fs::read(chart).unwrap().starts_with(b"\x89PNG"));
     }
