@@ -37,8 +37,8 @@
 //! orderings by their first two tasks (12 groups of 2 orderings for four tasks; by the first
 //! task, 4 groups of 6, when the first stages are not the pipeline's students, since then the
 //! run trains those too) and takes every n-th group, so shards never train the same stage and
-//! can run side by side (a cluster's job array, or one group at a time on a small machine);
-//! their cells land in the same tree and one `disco report` over it merges them. Heads and
+//! can run side by side (a cluster's job array, or one group at a time on a small machine;
+//! a shard needs only the pipeline's students of its orderings' first tasks); their cells land in the same tree and one `disco report` over it merges them. Heads and
 //! adapters train one run per task that every ordering shares, so shards of theirs run at once
 //! would each train all of them: train those runs first (unsharded) or run them one shard after
 //! another.
@@ -184,16 +184,6 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
     };
     if let Some(s) = args.shard {
         s.check(tasks.len(), shard_depth)?;
-        for &task in tasks.iter().filter(|_| config.student.from_base) {
-            let student = layout.student(task, args.seed);
-            if pending(&student, config.student.steps).is_some() {
-                bail!(
-                    "{}: the pipeline's student of {} is not finished, and every shard would train it: finish the pipeline first",
-                    student.display(),
-                    task.name()
-                );
-            }
-        }
     }
     let mut all: Vec<(usize, Vec<usize>)> =
         orderings(tasks.len()).into_iter().enumerate().collect();
@@ -209,6 +199,23 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
                 .is_none_or(|s| s.takes(o, shard_depth, tasks.len()))
         })
         .collect();
+    if args.shard.is_some() && config.student.from_base {
+        // The students this shard's orderings start from must be trained (by the pipeline),
+        // since its sibling shards share them; the other tasks' students are not needed.
+        let mut firsts: Vec<usize> = chosen.iter().map(|(_, o)| o[0]).collect();
+        firsts.sort_unstable();
+        firsts.dedup();
+        for task in firsts.into_iter().map(|t| tasks[t]) {
+            let student = layout.student(task, args.seed);
+            if pending(&student, config.student.steps).is_some() {
+                bail!(
+                    "{}: the pipeline's student of {} is not finished, and every shard starting from it would train it: finish it first (disco pipeline)",
+                    student.display(),
+                    task.name()
+                );
+            }
+        }
+    }
     let plan = Plan {
         config: &config,
         layout: &layout,

@@ -375,10 +375,27 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     }
     let err = run_continual(&ContinualArgs {
         shard: Some("0/3".parse().unwrap()),
-        ..args
+        ..args.clone()
     })
     .unwrap_err();
     assert!(err.to_string().contains("at most 2 shards"), "{err}");
+    // A shard needs the students its orderings start from, and only those.
+    let student = pipeline.join("student/button_on/seed0");
+    let away = tmp.path().join("button_on-student");
+    std::fs::rename(&student, &away).unwrap();
+    let shard = |s: &str| {
+        run_continual(&ContinualArgs {
+            shard: Some(s.parse().unwrap()),
+            ..sequential.clone()
+        })
+    };
+    let err = shard("1/2").unwrap_err().to_string();
+    assert!(
+        err.contains("student of button_on is not finished"),
+        "{err}"
+    );
+    shard("0/2").unwrap();
+    std::fs::rename(&away, &student).unwrap();
 
     // The merged student of both tasks, for twice the student's updates, and the transfer
     // matrix: it and each single-task student on both tasks.
