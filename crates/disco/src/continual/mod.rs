@@ -38,9 +38,10 @@
 //! task, 4 groups of 6, when the first stages are not the pipeline's students, since then the
 //! run trains those too) and takes every n-th group, so shards never train the same stage and
 //! can run side by side (a cluster's job array, or one group at a time on a small machine;
-//! a shard needs only the pipeline's students of its orderings' first tasks); their cells land in the same tree and one `disco report` over it merges them. Heads and
-//! adapters train one run per task that every ordering shares, so shards of theirs run at once
-//! would each train all of them: train those runs first (unsharded) or run them one shard after
+//! a shard needs only the pipeline's students of its orderings' first tasks); their cells
+//! land in the same tree and one `disco report` over it merges them. Heads and adapters
+//! train one run per task that every ordering shares, so shards of theirs run at once would
+//! each train all of them: train those runs first (unsharded) or run them one shard after
 //! another.
 //!
 //! Layout of `--out` (default `PIPELINE/continual/seedS`):

@@ -375,7 +375,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     }
     let err = run_continual(&ContinualArgs {
         shard: Some("0/3".parse().unwrap()),
-        ..args.clone()
+        ..args
     })
     .unwrap_err();
     assert!(err.to_string().contains("at most 2 shards"), "{err}");
