@@ -3,7 +3,7 @@
 //! final name), and the provenance recorded beside results.
 
 use std::fs::File;
-use std::path::{Path, PathBuf};
+use std::path::{Component, Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
@@ -31,6 +31,43 @@ pub fn recorded_path(path: &Path, record_dir: &Path) -> PathBuf {
         .map(|a| a.join(path))
         .find(|p| p.exists())
         .unwrap_or_else(|| path.to_path_buf())
+}
+
+/// Whether `recorded`, a path that a record in `record_dir` names, names `path`: as files
+/// where the recorded one is found ([`recorded_path`]); else (its file gone, as a lost stage
+/// run's checkpoint) by where it would lie under one of `record_dir`'s ancestors, the
+/// directory the recording command ran in, so that a record made from another working
+/// directory still answers the path it was made for.
+pub fn names_path(recorded: &Path, record_dir: &Path, path: &Path) -> bool {
+    let found = recorded_path(recorded, record_dir);
+    if found.exists() {
+        return resolved_path(&found) == resolved_path(path);
+    }
+    let path = lexical_absolute(path);
+    if recorded.is_absolute() {
+        return lexical_absolute(recorded) == path;
+    }
+    let record_dir = lexical_absolute(record_dir);
+    record_dir
+        .ancestors()
+        .any(|a| lexical_absolute(&a.join(recorded)) == path)
+}
+
+/// `path` made absolute against the working directory with `.` and `..` folded away, without
+/// touching the file system beyond the working directory (the file need not exist).
+fn lexical_absolute(path: &Path) -> PathBuf {
+    let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    let mut folded = PathBuf::new();
+    for part in absolute.components() {
+        match part {
+            Component::CurDir => {}
+            Component::ParentDir => {
+                folded.pop();
+            }
+            other => folded.push(other),
+        }
+    }
+    folded
 }
 
 /// Fails unless a file can be created at `path`: its directory must exist and be writable.
@@ -128,5 +165,35 @@ mod tests {
         let gone = Path::new("runs/gone/checkpoints/step-00000002.json");
         assert_eq!(recorded_path(gone, &record_dir), gone);
         assert_eq!(recorded_path(&base, tmp.path()), base);
+    }
+
+    #[test]
+    fn a_recorded_path_whose_file_is_gone_names_the_path_it_was_recorded_for() {
+        let tmp = tempfile::tempdir().unwrap();
+        let tree = tmp.path().join("tree");
+        let record_dir = tree.join("out/eval/a+b/unguided");
+        std::fs::create_dir_all(&record_dir).unwrap();
+        // Recorded from `tree`; the checkpoint is gone. Asked for from elsewhere, by an
+        // absolute path or one with `.` and `..` in it, it still names the same place.
+        let recorded = Path::new("out/runs/a+b/checkpoints/step-00000002.json");
+        let planned = tree.join("out/runs/a+b/checkpoints/step-00000002.json");
+        assert!(names_path(recorded, &record_dir, &planned));
+        let winding = tree.join("out/eval/../runs/./a+b/checkpoints/step-00000002.json");
+        assert!(names_path(recorded, &record_dir, &winding));
+        assert!(names_path(&planned, tmp.path(), &winding));
+        // Another run's checkpoint, or the same name in another tree, is not it.
+        let other = tree.join("out/runs/b+a/checkpoints/step-00000002.json");
+        assert!(!names_path(recorded, &record_dir, &other));
+        let elsewhere = tmp
+            .path()
+            .join("copy/out/runs/a+b/checkpoints/step-00000002.json");
+        assert!(!names_path(recorded, &record_dir, &elsewhere));
+        // Where the recorded file exists, files are compared, not names.
+        std::fs::create_dir_all(planned.parent().unwrap()).unwrap();
+        std::fs::write(&planned, b"{}").unwrap();
+        std::fs::create_dir_all(elsewhere.parent().unwrap()).unwrap();
+        std::fs::write(&elsewhere, b"{}").unwrap();
+        assert!(names_path(recorded, &record_dir, &winding));
+        assert!(!names_path(recorded, &record_dir, &elsewhere));
     }
 }

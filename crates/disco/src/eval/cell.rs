@@ -8,7 +8,7 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 use crate::guidance::GuidanceStats;
-use crate::output::{recorded_path, resolved_path};
+use crate::output::{names_path, recorded_path, resolved_path};
 use crate::rollout::{CellSummary, EpisodeOutcome, PolicyTiming};
 
 /// Format tag of a cell file.
@@ -95,10 +95,12 @@ impl EvalCell {
         )
     }
 
-    /// Whether this file answers `spec` for the same policy checkpoint and episode count.
+    /// Whether this file, read from `dir`, answers `spec` for the same policy checkpoint
+    /// (which need not exist any more: [`names_path`]) and episode count.
     pub(super) fn matches(
         &self,
         spec: &CellSpec,
+        dir: &Path,
         policy: &Path,
         episodes: u64,
         horizon: usize,
@@ -106,7 +108,7 @@ impl EvalCell {
         self.task == spec.task.name()
             && self.early_stop == spec.early_stop.name()
             && self.seed == spec.seed
-            && resolved_path(&self.policy) == resolved_path(policy)
+            && names_path(&self.policy, dir, policy)
             && self.outcomes.len() as u64 == episodes
             && self.horizon == horizon
     }

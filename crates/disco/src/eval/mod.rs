@@ -136,7 +136,8 @@ impl EvalArgs {
             return Ok(None);
         }
         let existing = EvalCell::read(path)?;
-        if existing.matches(spec, sidecar, self.episodes, self.horizon)
+        let dir = path.parent().unwrap_or(Path::new(""));
+        if existing.matches(spec, dir, sidecar, self.episodes, self.horizon)
             && same_guidance(&existing.guidance, planned)
         {
             return Ok(Some(existing));
