@@ -43,12 +43,9 @@ pub fn names_path(recorded: &Path, record_dir: &Path, path: &Path) -> bool {
     if found.exists() {
         return resolved_path(&found) == resolved_path(path);
     }
+    // An absolute `recorded` joins to itself under every ancestor.
     let path = lexical_absolute(path);
-    if recorded.is_absolute() {
-        return lexical_absolute(recorded) == path;
-    }
-    let record_dir = lexical_absolute(record_dir);
-    record_dir
+    lexical_absolute(record_dir)
         .ancestors()
         .any(|a| lexical_absolute(&a.join(recorded)) == path)
 }
