@@ -6,9 +6,9 @@ use burn::tensor::Device;
 use common::*;
 use disco_nn::{DdimConfig, DdpmConfig, NoiseSchedule};
 
-/// The two comma-separated lists of `reference/schedule_values.txt`, in file order.
+/// The two comma-separated lists of `tests/fixtures/schedule_values.txt`, in file order.
 fn reference_lists() -> (Vec<f32>, Vec<f32>) {
-    let text = std::fs::read_to_string(shared("reference/schedule_values.txt")).unwrap();
+    let text = std::fs::read_to_string(fixture_path("schedule_values.txt")).unwrap();
     let lists: Vec<Vec<f32>> = text
         .lines()
         .filter(|l| !l.trim_end().ends_with(':'))

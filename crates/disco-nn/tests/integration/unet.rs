@@ -12,12 +12,12 @@ use disco_nn::{
 };
 
 fn reference_config() -> ConditionalUnet1DConfig {
-    let json = std::fs::read_to_string(shared("fixtures/unet_ref_config.json")).unwrap();
+    let json = std::fs::read_to_string(fixture_path("unet_ref_config.json")).unwrap();
     serde_json::from_str(&json).unwrap()
 }
 
 fn reference_weights() -> TensorMap {
-    TensorMap::read(shared("fixtures/unet_ref_weights.safetensors")).unwrap()
+    TensorMap::read(fixture_path("unet_ref_weights.safetensors")).unwrap()
 }
 
 /// Runs `model` on the fixture inputs; returns (ours, reference).
@@ -107,7 +107,7 @@ impl KeyMapper for Shapes {
 }
 
 fn key_file(name: &str) -> Vec<(String, Vec<usize>)> {
-    let text = std::fs::read_to_string(shared(&format!("reference/{name}"))).unwrap();
+    let text = std::fs::read_to_string(fixture_path(name)).unwrap();
     text.lines()
         .filter(|l| !l.starts_with("params="))
         .map(|l| {

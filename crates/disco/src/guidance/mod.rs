@@ -1,6 +1,6 @@
 //! DynaGuide: steering a frozen diffusion policy towards goal outcomes at sampling time with
-//! the gradient of a latent-dynamics score (reference: `core/dynaguide.py`, see
-//! `shared/reference/dynaguide.md` §2).
+//! the gradient of a latent-dynamics score (reference: `core/dynaguide.py` of DynaGuide's
+//! public implementation, github.com/MaxDu17/DynaGuide; Du & Song 2025, arXiv 2506.13922).
 //!
 //! - [`GoalTargets`]: the guidance targets `z_i = h(s_T, a_pad)`, the dynamics model's own
 //!   prediction at the last frame of each success segment with that frame's action repeated

@@ -1,5 +1,6 @@
 //! `disco match-noise`: on-policy noise matching (the research's Phase 1.1, after SDFT's
-//! on-policy self-distillation, `shared/reference/dynaguide.md` §7).
+//! on-policy self-distillation: Shenfeld, Damani, Hübotter & Agrawal, "Self-Distillation
+//! Enables Continual Learning", arXiv 2601.19897).
 //!
 //! Behaviour cloning (`disco distill`) trains the student on the teacher's *executed* chunks:
 //! the states it learns from are the teacher's. Here the student learns where it actually

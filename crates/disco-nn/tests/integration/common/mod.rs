@@ -1,18 +1,19 @@
-//! Shared helpers: the reference fixtures in `../shared` and small tensor utilities.
+//! Shared helpers: the reference fixtures in `tests/fixtures/` and small tensor utilities.
 
 use std::path::PathBuf;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use safetensors::tensor::{Dtype, SafeTensors};
 
-/// `shared/` beside the repository root (the layout of every checkout and of CI).
-pub fn shared(rel: &str) -> PathBuf {
+/// `tests/fixtures/<name>` inside this crate: every file a test reads is committed with the
+/// crate (`tests/fixtures/README.md` says where each comes from and how to regenerate it).
+pub fn fixture_path(name: &str) -> PathBuf {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared")
-        .join(rel);
+        .join("tests/fixtures")
+        .join(name);
     assert!(
-        path.exists(),
-        "missing reference file {} (shared/ must sit beside the repo)",
+        path.is_file(),
+        "missing test fixture {} (it is committed with the crate; see tests/fixtures/README.md)",
         path.display()
     );
     path
@@ -20,7 +21,7 @@ pub fn shared(rel: &str) -> PathBuf {
 
 /// A fixture tensor as (shape, f32 values); I64 tensors are converted (they are small ints).
 pub fn fixture(file: &str, key: &str) -> (Vec<usize>, Vec<f32>) {
-    let bytes = std::fs::read(shared(&format!("fixtures/{file}"))).unwrap();
+    let bytes = std::fs::read(fixture_path(file)).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let view = st.tensor(key).unwrap();
     let data = match view.dtype() {
