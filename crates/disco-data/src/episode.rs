@@ -11,7 +11,7 @@
 use std::ops::Range;
 
 use crate::error::{DataError, Result};
-use crate::image::{decode_png, encode_png, ImageRgb, ImageSize, ImageView, PixelSums};
+use crate::image::{decode_png, encode_png, ImageSize, ImageView, PixelSums, RgbImage};
 use crate::spec::{DatasetSpec, Dtype};
 
 /// The frames of one image feature: PNG files back to back, and their pixel sums.
@@ -317,7 +317,7 @@ impl EpisodeBuffer {
     }
 
     /// Frame `frame` of an image feature, decoded.
-    pub fn image(&self, name: &str, frame: usize) -> Result<ImageRgb> {
+    pub fn image(&self, name: &str, frame: usize) -> Result<RgbImage> {
         let png = self.image_png(name, frame).ok_or_else(|| {
             DataError::Argument(format!(
                 "no image feature '{name}' or no frame {frame} (the episode has {})",

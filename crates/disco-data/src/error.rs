@@ -67,6 +67,12 @@ pub enum DataError {
     Argument(String),
 }
 
+impl From<disco_io::IoError> for DataError {
+    fn from(e: disco_io::IoError) -> Self {
+        DataError::io(e.path, e.source)
+    }
+}
+
 /// Crate-wide result type.
 pub type Result<T, E = DataError> = std::result::Result<T, E>;
 

@@ -194,22 +194,13 @@ impl GoalExamples {
         Ok(())
     }
 
-    /// Writes the set as pretty JSON (via a temporary file and a rename).
+    /// Writes the set as pretty JSON, atomically ([`disco_io::write_atomic`]).
     pub fn save(&self, path: &Path) -> Result<()> {
         let text = serde_json::to_string_pretty(self).map_err(|e| DataError::json(path, e))?;
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
         }
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-        std::fs::write(&tmp, text).map_err(|e| DataError::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            DataError::io(path, e)
-        })
+        disco_io::write_atomic(path, text.as_bytes()).map_err(DataError::from)
     }
 
     /// Saves as `dir/goal_examples.json` (a dataset directory or a separate one).

@@ -1,4 +1,5 @@
-//! Camera images: 8-bit RGB frames, stored as PNG in LeRobot's image columns.
+//! Camera images: 8-bit RGB frames ([`RgbImage`], disco-io's), stored as PNG in LeRobot's
+//! image columns.
 //!
 //! LeRobot (through HF `datasets.Image()`) keeps an image feature in the parquet data files
 //! as a `struct<bytes: binary, path: string>` column holding the encoded file; DiSCo writes
@@ -12,51 +13,10 @@
 //! broadcast over `[C, H, W]`). LeRobot samples frames and downsamples them for this; here all
 //! pixels are counted, exactly (integer sums), and `count` is the number of frames.
 
+pub use disco_io::{ImageView, RgbImage};
+use disco_io::{PngCompression, PngError};
+
 use crate::stats::FeatureStats;
-
-/// An 8-bit RGB image, row-major from the top-left pixel (`rgb[(y * width + x) * 3 + c]`).
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ImageRgb {
-    pub width: usize,
-    pub height: usize,
-    pub rgb: Vec<u8>,
-}
-
-impl ImageRgb {
-    /// A black image.
-    pub fn new(width: usize, height: usize) -> ImageRgb {
-        ImageRgb {
-            width,
-            height,
-            rgb: vec![0; width * height * 3],
-        }
-    }
-
-    /// The pixel at column `x`, row `y`.
-    pub fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
-        let i = (y * self.width + x) * 3;
-        [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]
-    }
-
-    /// A borrowed view, as [`crate::EpisodeBuffer::push_frame_with_images`] takes it.
-    pub fn view(&self) -> ImageView<'_> {
-        ImageView::new(self.width, self.height, &self.rgb)
-    }
-}
-
-/// A borrowed 8-bit RGB image (row-major, 3 bytes per pixel), e.g. a renderer's frame buffer.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ImageView<'a> {
-    pub width: usize,
-    pub height: usize,
-    pub rgb: &'a [u8],
-}
-
-impl<'a> ImageView<'a> {
-    pub fn new(width: usize, height: usize, rgb: &'a [u8]) -> Self {
-        ImageView { width, height, rgb }
-    }
-}
 
 /// The size of an image feature (3 channels, RGB).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -72,50 +32,14 @@ impl std::fmt::Display for ImageSize {
     }
 }
 
-/// Appends the PNG encoding of `img` to `out`.
-pub(crate) fn encode_png(img: ImageView<'_>, out: &mut Vec<u8>) -> Result<(), String> {
-    let mut enc = png::Encoder::new(&mut *out, img.width as u32, img.height as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.set_compression(png::Compression::Fast);
-    let mut w = enc.write_header().map_err(|e| e.to_string())?;
-    w.write_image_data(img.rgb).map_err(|e| e.to_string())?;
-    w.finish().map_err(|e| e.to_string())
+/// Appends the PNG encoding of `img` to `out` (at the fast setting, see the module docs).
+pub(crate) fn encode_png(img: ImageView<'_>, out: &mut Vec<u8>) -> Result<(), PngError> {
+    disco_io::encode_png(img, PngCompression::Fast, out)
 }
 
-/// Decodes a PNG of any colour type and bit depth to 8-bit RGB (alpha dropped, gray
-/// replicated), as PIL's `convert("RGB")` would.
-pub(crate) fn decode_png(bytes: &[u8]) -> Result<ImageRgb, String> {
-    let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
-    dec.set_transformations(png::Transformations::normalize_to_color8());
-    let mut reader = dec.read_info().map_err(|e| e.to_string())?;
-    let size = reader
-        .output_buffer_size()
-        .ok_or_else(|| "image too large".to_string())?;
-    let mut buf = vec![0u8; size];
-    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
-    let (w, h) = (info.width as usize, info.height as usize);
-    let channels = match info.color_type {
-        png::ColorType::Rgb => 3,
-        png::ColorType::Rgba => 4,
-        png::ColorType::Grayscale => 1,
-        png::ColorType::GrayscaleAlpha => 2,
-        png::ColorType::Indexed => return Err("indexed colour left unexpanded".into()),
-    };
-    let mut rgb = Vec::with_capacity(w * h * 3);
-    for row in buf.chunks(info.line_size).take(h) {
-        for px in row[..w * channels].chunks_exact(channels) {
-            match channels {
-                3 | 4 => rgb.extend_from_slice(&px[..3]),
-                _ => rgb.extend_from_slice(&[px[0]; 3]),
-            }
-        }
-    }
-    Ok(ImageRgb {
-        width: w,
-        height: h,
-        rgb,
-    })
+/// Decodes a PNG of any colour type and bit depth to 8-bit RGB ([`RgbImage::from_png`]).
+pub(crate) fn decode_png(bytes: &[u8]) -> Result<RgbImage, PngError> {
+    RgbImage::from_png(bytes)
 }
 
 /// Exact per-channel pixel sums of a set of frames, from which the [0, 1]-scaled stats follow.
@@ -193,7 +117,7 @@ mod tests {
 
     #[test]
     fn png_round_trips_exactly() {
-        let mut img = ImageRgb::new(5, 3);
+        let mut img = RgbImage::new(5, 3);
         for (i, v) in img.rgb.iter_mut().enumerate() {
             *v = (i * 37 % 256) as u8;
         }

@@ -44,7 +44,7 @@ pub use concat::{concat, describe_layout};
 pub use episode::EpisodeBuffer;
 pub use error::{DataError, Result};
 pub use goals::{GoalExamples, GoalSegment, LabelExamples, GOAL_EXAMPLES_FILE};
-pub use image::{ImageRgb, ImageSize, ImageView};
+pub use image::{ImageSize, ImageView, RgbImage};
 pub use info::{CODEBASE_VERSION, DEFAULT_DATA_PATH, INFO_PATH, STATS_PATH, TASKS_PATH};
 pub use reader::{Dataset, EpisodeInfo, FeatureView, Segment};
 pub use sampler::{SequenceSampler, Window};

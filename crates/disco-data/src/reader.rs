@@ -20,7 +20,7 @@ use crate::columns::{
 };
 use crate::episode::{EpisodeBuffer, ImageColumn, SegmentRun};
 use crate::error::{DataError, Result};
-use crate::image::{decode_png, ImageRgb};
+use crate::image::{decode_png, RgbImage};
 use crate::info::{format_path, Info, EPISODES_DIR, INFO_PATH, STATS_PATH, TASKS_PATH};
 use crate::spec::{
     DatasetSpec, Dtype, FeatureSpec, EPISODE_INDEX, FRAME_INDEX, INDEX, SEGMENT_INDEX,
@@ -588,7 +588,7 @@ impl Dataset {
 
     /// Frames `frames` (dataset-global) of the image feature `name`, decoded to RGB. A frame
     /// that is not a PNG of the declared size is an error naming the file, feature and frame.
-    pub fn images(&self, name: &str, frames: Range<usize>) -> Result<Vec<ImageRgb>> {
+    pub fn images(&self, name: &str, frames: Range<usize>) -> Result<Vec<RgbImage>> {
         let mut out = Vec::with_capacity(frames.len());
         self.for_each_png(name, frames, |frame, png, path| {
             out.push(self.decode_checked(name, frame, png, path)?);
@@ -598,7 +598,7 @@ impl Dataset {
     }
 
     /// Frame `frame` (dataset-global) of the image feature `name`, decoded to RGB.
-    pub fn image(&self, name: &str, frame: usize) -> Result<ImageRgb> {
+    pub fn image(&self, name: &str, frame: usize) -> Result<RgbImage> {
         let mut v = self.images(name, frame..frame + 1)?;
         v.pop()
             .ok_or_else(|| DataError::Argument(format!("frame {frame} of '{name}' not found")))
@@ -610,7 +610,7 @@ impl Dataset {
         frame: usize,
         png: &[u8],
         path: &Path,
-    ) -> Result<ImageRgb> {
+    ) -> Result<RgbImage> {
         let img = decode_png(png).map_err(|e| {
             DataError::invalid(
                 path,

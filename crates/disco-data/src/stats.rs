@@ -9,7 +9,7 @@
 //! mode only needs min/max.)
 //!
 //! Vector features have stats of shape `[dim]`; image features per-channel stats of shape
-//! `[3, 1, 1]` (see [`crate::ImageRgb`]), written as nested lists the way LeRobot writes its
+//! `[3, 1, 1]` (see [`crate::RgbImage`]), written as nested lists the way LeRobot writes its
 //! numpy arrays. Reading accepts any nesting and keeps the shape.
 
 use std::collections::BTreeMap;

@@ -87,8 +87,8 @@ impl TensorMap {
     }
 
     /// Writes the `f32` tensors as a safetensors file, with optional string metadata in its
-    /// header. The write goes to a temporary file that is then renamed, so a reader never sees
-    /// a half-written checkpoint.
+    /// header. The write is atomic ([`disco_io::write_atomic`]), so a reader never sees a
+    /// half-written checkpoint.
     pub fn write(
         &self,
         path: impl AsRef<Path>,
@@ -101,16 +101,10 @@ impl TensorMap {
                 path: path.to_path_buf(),
                 message: e.to_string(),
             })?;
-        let name = path
-            .file_name()
-            .map_or("weights".into(), |n| n.to_string_lossy());
-        let tmp = path.with_file_name(format!(".{name}.tmp"));
-        let io = |p: &Path| {
-            let p = p.to_path_buf();
-            move |source| WeightsError::Io { path: p, source }
-        };
-        std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
-        std::fs::rename(&tmp, path).map_err(io(path))
+        disco_io::write_atomic(path, &bytes).map_err(|e| WeightsError::Io {
+            path: e.path,
+            source: e.source,
+        })
     }
 
     /// Adds or replaces a tensor.

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use disco_sim::env::PlayTable;
 use disco_sim::play::{play_episode, PlayConfig};
-use disco_sim::render::{Camera, Image, Renderer};
+use disco_sim::render::{Camera, Renderer, RgbImage};
 use disco_sim::reset::{rng_for, sample_reset};
 
 fn cpu_name() -> String {
@@ -57,7 +57,7 @@ fn main() {
         ("gripper 84x84", Camera::gripper(&env, 84, 84), 200),
     ] {
         let mut renderer = Renderer::default();
-        let mut img = Image::new(cam.width, cam.height);
+        let mut img = RgbImage::new(cam.width, cam.height);
         let t0 = Instant::now();
         for _ in 0..frames {
             if name.starts_with("gripper") {

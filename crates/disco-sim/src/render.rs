@@ -18,9 +18,7 @@
 //! millimetres short elsewhere. A test checks every pixel of both cameras against the query
 //! pipeline, and the cylinders against sampling.
 
-use std::io;
-use std::path::Path;
-
+pub use disco_io::RgbImage;
 use rapier3d::prelude::*;
 
 use crate::env::PlayTable;
@@ -135,55 +133,6 @@ impl Camera {
             (sx + 1.0) * 0.5 * self.width as f32,
             (1.0 - sy) * 0.5 * self.height as f32,
         ])
-    }
-}
-
-/// An 8-bit RGB image, row-major from the top-left pixel.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Image {
-    pub width: usize,
-    pub height: usize,
-    pub rgb: Vec<u8>,
-}
-
-impl Image {
-    pub fn new(width: usize, height: usize) -> Image {
-        Image {
-            width,
-            height,
-            rgb: vec![0; width * height * 3],
-        }
-    }
-
-    pub fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
-        let i = (y * self.width + x) * 3;
-        [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]
-    }
-
-    /// Writes a PNG next to `path` and renames it into place, so a reader never sees a
-    /// half-written file.
-    pub fn save_png(&self, path: impl AsRef<Path>) -> io::Result<()> {
-        let path = path.as_ref();
-        let mut tmp_name = path.file_name().unwrap_or_default().to_os_string();
-        tmp_name.push(".tmp");
-        let tmp = path.with_file_name(tmp_name);
-        let write = || -> io::Result<()> {
-            let file = io::BufWriter::new(std::fs::File::create(&tmp)?);
-            let mut enc = png::Encoder::new(file, self.width as u32, self.height as u32);
-            enc.set_color(png::ColorType::Rgb);
-            enc.set_depth(png::BitDepth::Eight);
-            let mut writer = enc.write_header()?;
-            writer.write_image_data(&self.rgb)?;
-            writer.finish()?;
-            Ok(())
-        };
-        match write().and_then(|()| std::fs::rename(&tmp, path)) {
-            Ok(()) => Ok(()),
-            Err(e) => {
-                let _ = std::fs::remove_file(&tmp);
-                Err(e)
-            }
-        }
     }
 }
 
@@ -579,14 +528,14 @@ impl Renderer {
     }
 
     /// Renders `env` through `cam` into a new image.
-    pub fn render(&mut self, env: &PlayTable, cam: &Camera) -> Image {
-        let mut img = Image::new(cam.width, cam.height);
+    pub fn render(&mut self, env: &PlayTable, cam: &Camera) -> RgbImage {
+        let mut img = RgbImage::new(cam.width, cam.height);
         self.render_into(env, cam, &mut img);
         img
     }
 
     /// Renders `env` through `cam` into `out`, resizing it only if its size differs.
-    pub fn render_into(&mut self, env: &PlayTable, cam: &Camera, out: &mut Image) {
+    pub fn render_into(&mut self, env: &PlayTable, cam: &Camera, out: &mut RgbImage) {
         out.width = cam.width;
         out.height = cam.height;
         out.rgb.resize(cam.width * cam.height * 3, 0);
@@ -823,7 +772,7 @@ mod tests {
         Camera::static_calvin(STATIC_SIZE.0, STATIC_SIZE.1)
     }
 
-    fn pixel_at(img: &Image, cam: &Camera, p: [f32; 3]) -> [u8; 3] {
+    fn pixel_at(img: &RgbImage, cam: &Camera, p: [f32; 3]) -> [u8; 3] {
         let [x, y] = cam
             .project(Vector::from_array(p))
             .expect("in front of the camera");
@@ -1205,7 +1154,7 @@ mod tests {
         let cam = static_cam();
         let mut r = Renderer::new();
         let a = r.render(&env, &cam);
-        let mut b = Image::new(1, 1);
+        let mut b = RgbImage::new(1, 1);
         r.render_into(&env, &cam, &mut b);
         assert_eq!(a, b);
         let ptr = b.rgb.as_ptr();
@@ -1248,27 +1197,18 @@ mod tests {
     }
 
     #[test]
-    fn save_png_round_trips() {
-        let dir = std::env::temp_dir().join(format!("disco-render-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("frame.png");
-        let mut img = Image::new(3, 2);
-        img.rgb
-            .iter_mut()
-            .enumerate()
-            .for_each(|(i, v)| *v = (i * 13) as u8);
+    fn rendered_frame_round_trips_through_png() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("frame.png");
+        let env = PlayTable::new(&reset(false));
+        let img = Renderer::new().render(&env, &Camera::static_calvin(8, 6));
         img.save_png(&path).unwrap();
-        let dec = png::Decoder::new(io::BufReader::new(std::fs::File::open(&path).unwrap()));
-        let mut reader = dec.read_info().unwrap();
-        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
-        let info = reader.next_frame(&mut buf).unwrap();
-        assert_eq!((info.width, info.height), (3, 2));
-        assert_eq!(&buf[..info.buffer_size()], &img.rgb[..]);
+        let back = RgbImage::from_png(&std::fs::read(&path).unwrap()).unwrap();
+        assert_eq!(back, img);
         assert_eq!(
-            std::fs::read_dir(&dir).unwrap().count(),
+            std::fs::read_dir(dir.path()).unwrap().count(),
             1,
             "no temp file left"
         );
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

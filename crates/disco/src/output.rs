@@ -2,7 +2,6 @@
 //! fails at its last step), atomic writes (a crash never leaves a half-written file under the
 //! final name), and the provenance recorded beside results.
 
-use std::fs::File;
 use std::path::{Component, Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -96,22 +95,18 @@ pub fn check_writable_file(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Writes `path` through `path.tmp` (filled by `write`), synced to disk, then renamed into
-/// place.
+/// Writes `path` atomically ([`disco_io::AtomicFile`]): `write` fills the temporary file
+/// beside it, at the path it is given (it may truncate or replace that file), which is then
+/// synced to disk and renamed into place. On error the temporary file is removed.
 pub fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    write(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .with_context(|| format!("syncing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+    let file = disco_io::AtomicFile::create(path)?;
+    write(file.temp_path()).with_context(|| format!("writing {}", path.display()))?;
+    Ok(file.commit()?)
 }
 
-/// [`write_atomic`] of a byte string.
+/// [`disco_io::write_atomic`] of a byte string.
 pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_atomic(path, |tmp| Ok(std::fs::write(tmp, bytes)?))
+    Ok(disco_io::write_atomic(path, bytes)?)
 }
 
 /// `git describe --always --dirty` of the tree this binary was built from (embedded by

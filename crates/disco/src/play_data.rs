@@ -22,7 +22,7 @@ use disco_data::{
     GoalExamples, ImageView, WriteOptions, ACTION, OBS_ENV_STATE, OBS_STATE,
 };
 use disco_sim::play::{play_episode, PlayConfig, PlayEpisode, OTHER};
-use disco_sim::render::{Camera, Image, Renderer};
+use disco_sim::render::{Camera, Renderer, RgbImage};
 use disco_sim::task::Task;
 use disco_sim::{rng_for, sample_reset, PlayTable, Proprio, ResetState, SceneObs, ACTION_DIM};
 use rayon::prelude::*;
@@ -247,7 +247,10 @@ pub(crate) fn render_replayed(
     let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
     let mut env = PlayTable::new(reset);
     let mut renderer = Renderer::new();
-    let mut images: Vec<Image> = cameras.iter().map(|c| Image::new(c.size, c.size)).collect();
+    let mut images: Vec<RgbImage> = cameras
+        .iter()
+        .map(|c| RgbImage::new(c.size, c.size))
+        .collect();
     for (t, a) in action.iter().enumerate() {
         if !same(&env.proprio().0, &proprio[t].0) || !same(&env.scene_obs().0, &scene[t].0) {
             bail!(
@@ -259,10 +262,7 @@ pub(crate) fn render_replayed(
         for (c, image) in cameras.iter().zip(&mut images) {
             renderer.render_into(&env, &c.kind.camera(&env, c.size), image);
         }
-        let views: Vec<ImageView> = images
-            .iter()
-            .map(|f| ImageView::new(f.width, f.height, &f.rgb))
-            .collect();
+        let views: Vec<ImageView> = images.iter().map(RgbImage::view).collect();
         frame(t, &views)?;
         env.step(a)?;
     }

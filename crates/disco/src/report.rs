@@ -1006,10 +1006,8 @@ fn draw_bars(
 /// 8-bit RGB pixels to PNG bytes.
 pub(crate) fn encode_png(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {
     let mut bytes = Vec::new();
-    let mut enc = png::Encoder::new(&mut bytes, w, h);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(rgb)?;
+    let image = disco_io::ImageView::new(w as usize, h as usize, rgb);
+    disco_io::encode_png(image, disco_io::PngCompression::Default, &mut bytes)?;
     Ok(bytes)
 }
 

@@ -7,8 +7,8 @@ use std::sync::Arc;
 use arrow::array::{Array, ArrayRef, BinaryArray, RecordBatch, StringArray, StructArray};
 use arrow::datatypes::{DataType, Field, Fields};
 use disco_data::{
-    DataError, Dataset, DatasetSpec, DatasetWriter, EpisodeBuffer, FeatureSpec, ImageRgb,
-    ImageView, WriteOptions, ACTION, STATS_PATH,
+    DataError, Dataset, DatasetSpec, DatasetWriter, EpisodeBuffer, FeatureSpec, ImageView,
+    RgbImage, WriteOptions, ACTION, STATS_PATH,
 };
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
@@ -25,15 +25,15 @@ fn spec() -> DatasetSpec {
 }
 
 /// A frame of `w`×`h` whose bytes depend on (episode, frame, position): every pixel differs.
-fn pattern(w: usize, h: usize, e: usize, t: usize) -> ImageRgb {
-    let mut img = ImageRgb::new(w, h);
+fn pattern(w: usize, h: usize, e: usize, t: usize) -> RgbImage {
+    let mut img = RgbImage::new(w, h);
     for (i, v) in img.rgb.iter_mut().enumerate() {
         *v = ((i * 7 + t * 31 + e * 101) % 256) as u8;
     }
     img
 }
 
-fn episode(spec: &DatasetSpec, e: usize, len: usize) -> (EpisodeBuffer, Vec<[ImageRgb; 2]>) {
+fn episode(spec: &DatasetSpec, e: usize, len: usize) -> (EpisodeBuffer, Vec<[RgbImage; 2]>) {
     let mut b = EpisodeBuffer::new(spec, "play");
     let mut frames = Vec::new();
     for t in 0..len {
@@ -50,7 +50,7 @@ fn episode(spec: &DatasetSpec, e: usize, len: usize) -> (EpisodeBuffer, Vec<[Ima
 }
 
 /// Writes episodes of the given lengths; returns every frame's images in dataset order.
-fn write(dir: &Path, lens: &[usize]) -> Vec<[ImageRgb; 2]> {
+fn write(dir: &Path, lens: &[usize]) -> Vec<[RgbImage; 2]> {
     let spec = spec();
     let mut w = DatasetWriter::create(dir, spec.clone()).unwrap();
     let mut all = Vec::new();
@@ -78,7 +78,7 @@ fn images_round_trip_pixel_for_pixel() {
     }
     // A range across the episode boundary (two row groups).
     let got = ds.images(STATIC, 3..7).unwrap();
-    let want: Vec<ImageRgb> = frames[3..7].iter().map(|f| f[0].clone()).collect();
+    let want: Vec<RgbImage> = frames[3..7].iter().map(|f| f[0].clone()).collect();
     assert_eq!(got, want);
     assert_eq!(ds.require_f32(ACTION).unwrap().row(6), &[1.0, 1.0]);
 
@@ -195,7 +195,7 @@ fn concat_carries_images() {
     assert_eq!((s.total_episodes, s.total_frames), (3, 9));
     let m = Dataset::open(&merged).unwrap();
     let got = m.images(GRIPPER, 0..9).unwrap();
-    let want: Vec<ImageRgb> = frames.iter().map(|f| f[1].clone()).collect();
+    let want: Vec<RgbImage> = frames.iter().map(|f| f[1].clone()).collect();
     assert_eq!(got, want);
     assert_eq!(m.image(STATIC, 7).unwrap(), frames[7][0]);
     // The merged stats are the stats of all frames (here: equal to a direct write of them).
@@ -224,7 +224,7 @@ fn concat_carries_images() {
         .with_feature(FeatureSpec::image(GRIPPER, 3, 3));
     let mut w = DatasetWriter::create(&other, spec2.clone()).unwrap();
     let mut ep = EpisodeBuffer::new(&spec2, "t");
-    let (s6, g3) = (ImageRgb::new(6, 4), ImageRgb::new(3, 3));
+    let (s6, g3) = (RgbImage::new(6, 4), RgbImage::new(3, 3));
     ep.push_frame_with_images(&[&[0.0, 0.0]], &[], &[s6.view(), g3.view()])
         .unwrap();
     w.add_episode(&ep).unwrap();
@@ -246,10 +246,10 @@ fn concat_carries_images() {
 fn wrong_images_are_rejected_naming_the_feature() {
     let spec = spec();
     let mut b = EpisodeBuffer::new(&spec, "t");
-    let (ok_s, ok_g) = (ImageRgb::new(4, 6), ImageRgb::new(3, 3));
+    let (ok_s, ok_g) = (RgbImage::new(4, 6), RgbImage::new(3, 3));
     b.push_frame_with_images(&[&[0.0, 0.0]], &[], &[ok_s.view(), ok_g.view()])
         .unwrap();
-    let big = ImageRgb::new(6, 4); // transposed
+    let big = RgbImage::new(6, 4); // transposed
     let e = b
         .push_frame_with_images(&[&[0.0, 0.0]], &[], &[big.view(), ok_g.view()])
         .unwrap_err();
@@ -330,14 +330,13 @@ fn corrupt_or_wrong_size_pngs_give_errors_naming_file_and_feature() {
     let dir = root.path().join("ds");
     let frames = write(&dir, &[5]);
     replace_png(&dir, STATIC, 3, b"\x89PNG\r\n\x1a\nnot really");
-    let mut small = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut small, 2, 2);
-        enc.set_color(png::ColorType::Rgb);
-        let mut w = enc.write_header().unwrap();
-        w.write_image_data(&[9; 12]).unwrap();
-        w.finish().unwrap();
+    let small = RgbImage {
+        width: 2,
+        height: 2,
+        rgb: vec![9; 12],
     }
+    .to_png(disco_io::PngCompression::Default)
+    .unwrap();
     replace_png(&dir, GRIPPER, 1, &small);
     // Opening does not read images; the good frames still read back.
     let ds = Dataset::open(&dir).unwrap();
