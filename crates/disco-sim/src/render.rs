@@ -31,6 +31,71 @@ pub const STATIC_SIZE: (usize, usize) = (128, 128);
 /// Default gripper-camera resolution (CALVIN's 84 × 84).
 pub const GRIPPER_SIZE: (usize, usize) = (84, 84);
 
+/// Which of the playtable's two cameras (CALVIN's): the one fixed in front of the table or
+/// the one on the gripper. The one camera enum of the tree: the command line, play data,
+/// recorded rollouts and image policies all name cameras by it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum CameraKind {
+    /// CALVIN's static camera ([`Camera::static_calvin`]).
+    Static,
+    /// CALVIN's gripper camera ([`Camera::gripper`]), moving with the hand.
+    Gripper,
+}
+
+impl CameraKind {
+    pub const ALL: [CameraKind; 2] = [CameraKind::Static, CameraKind::Gripper];
+
+    /// `static` or `gripper`, as the command line and configs spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            CameraKind::Static => "static",
+            CameraKind::Gripper => "gripper",
+        }
+    }
+
+    /// The dataset feature its frames are stored as (LeRobot's `observation.images.*`).
+    pub fn feature(self) -> &'static str {
+        match self {
+            CameraKind::Static => "observation.images.static",
+            CameraKind::Gripper => "observation.images.gripper",
+        }
+    }
+
+    /// CALVIN's resolution: static 200 × 200, gripper 84 × 84.
+    pub fn default_size(self) -> usize {
+        match self {
+            CameraKind::Static => 200,
+            CameraKind::Gripper => 84,
+        }
+    }
+
+    /// The camera, square at `size` pixels, in `env` now (the gripper camera follows the hand).
+    pub fn camera(self, env: &PlayTable, size: usize) -> Camera {
+        match self {
+            CameraKind::Static => Camera::static_calvin(size, size),
+            CameraKind::Gripper => Camera::gripper(env, size, size),
+        }
+    }
+}
+
+impl std::fmt::Display for CameraKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for CameraKind {
+    type Err = String;
+
+    /// A camera by its [`CameraKind::name`].
+    fn from_str(s: &str) -> Result<Self, String> {
+        CameraKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| format!("unknown camera '{s}' (known: static, gripper)"))
+    }
+}
+
 /// A pinhole camera in PyBullet's `computeViewMatrix` convention: the image's right axis is
 /// `forward × up`, row 0 is the top of the image, the field of view is vertical.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -1193,6 +1258,26 @@ mod tests {
         assert_eq!(
             r.pick(&env, &cam, x as usize, y as usize),
             Some(Part::Table)
+        );
+    }
+
+    #[test]
+    fn camera_kinds_parse_by_name_and_build_their_cameras() {
+        for kind in CameraKind::ALL {
+            assert_eq!(kind.name().parse::<CameraKind>(), Ok(kind));
+            assert_eq!(kind.to_string(), kind.name());
+            assert_eq!(kind.feature(), format!("observation.images.{kind}"));
+        }
+        let err = "wrist".parse::<CameraKind>().unwrap_err();
+        assert_eq!(err, "unknown camera 'wrist' (known: static, gripper)");
+        let env = PlayTable::new(&reset(false));
+        assert_eq!(
+            CameraKind::Static.camera(&env, 16),
+            Camera::static_calvin(16, 16)
+        );
+        assert_eq!(
+            CameraKind::Gripper.camera(&env, 8),
+            Camera::gripper(&env, 8, 8)
         );
     }
 

@@ -22,7 +22,9 @@ use disco_data::{
     GoalExamples, ImageView, WriteOptions, ACTION, OBS_ENV_STATE, OBS_STATE,
 };
 use disco_sim::play::{play_episode, PlayConfig, PlayEpisode, OTHER};
-use disco_sim::render::{Camera, Renderer, RgbImage};
+/// The camera enum is the simulator's; re-exported where play data names its cameras.
+pub use disco_sim::render::CameraKind;
+use disco_sim::render::{Renderer, RgbImage};
 use disco_sim::task::Task;
 use disco_sim::{rng_for, sample_reset, PlayTable, Proprio, ResetState, SceneObs, ACTION_DIM};
 use rayon::prelude::*;
@@ -85,49 +87,6 @@ pub fn state_spec() -> DatasetSpec {
         .with_segment_labels(segment_labels())
 }
 
-/// A camera `disco play --camera` can render at every frame.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum CameraKind {
-    /// CALVIN's static camera ([`Camera::static_calvin`]).
-    Static,
-    /// CALVIN's gripper camera ([`Camera::gripper`]), moving with the hand.
-    Gripper,
-}
-
-impl CameraKind {
-    pub const ALL: [CameraKind; 2] = [CameraKind::Static, CameraKind::Gripper];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            CameraKind::Static => "static",
-            CameraKind::Gripper => "gripper",
-        }
-    }
-
-    /// The dataset feature its frames are stored as (LeRobot's `observation.images.*`).
-    pub fn feature(self) -> &'static str {
-        match self {
-            CameraKind::Static => "observation.images.static",
-            CameraKind::Gripper => "observation.images.gripper",
-        }
-    }
-
-    /// CALVIN's resolution: static 200 × 200, gripper 84 × 84.
-    pub fn default_size(self) -> usize {
-        match self {
-            CameraKind::Static => 200,
-            CameraKind::Gripper => 84,
-        }
-    }
-
-    pub(crate) fn camera(self, env: &PlayTable, size: usize) -> Camera {
-        match self {
-            CameraKind::Static => Camera::static_calvin(size, size),
-            CameraKind::Gripper => Camera::gripper(env, size, size),
-        }
-    }
-}
-
 /// Largest image side `--camera`/`--image-size` accept.
 pub const MAX_IMAGE_SIZE: usize = 1024;
 
@@ -153,10 +112,7 @@ pub fn parse_camera_request(s: &str) -> std::result::Result<CameraRequest, Strin
         Some((n, size)) => (n, Some(parse_size(size, "image size")?)),
         None => (s, None),
     };
-    let kind = CameraKind::ALL
-        .into_iter()
-        .find(|k| k.name() == name)
-        .ok_or_else(|| format!("unknown camera '{name}' (known: static, gripper)"))?;
+    let kind = name.parse::<CameraKind>()?;
     Ok(CameraRequest { kind, size })
 }
 
