@@ -6,6 +6,8 @@
 //! - [`DdpmScheduler`], [`DdimScheduler`]: diffusers' samplers as the reference configures
 //!   them, on the [`NoiseSchedule`] (`squaredcos_cap_v2`).
 //! - [`LinearNormalizer`] ("limits" mode) and [`EmaModel`].
+//! - [`AdamW`]: PyTorch's AdamW over any burn module, its moments keyed like the weights, so
+//!   every trainer (policy, dynamics model, noise matching) checkpoints and resumes it.
 //! - [`DynamicsModel`]: DynaGuide's latent dynamics transformer h(s, a) (state modality) on a
 //!   PyTorch-equivalent post-norm [`PostNormEncoder`].
 //! - [`Dinov2`]: DINOv2 ViT-S/14 as DynaGuide's frozen image encoder (patch tokens), loaded
@@ -31,6 +33,7 @@ pub mod lora;
 mod mish;
 mod noise_schedule;
 mod normalizer;
+mod optim;
 mod resample;
 mod residual_block;
 mod resnet;
@@ -61,6 +64,7 @@ pub use image_encoder::{rgb_to_unit, ImageEncoder, ImageEncoderConfig};
 pub use keys::{keyed_tensors, load_keyed, KeyNaming, KeyedModule};
 pub use noise_schedule::NoiseSchedule;
 pub use normalizer::{InputStats, LinearNormalizer};
+pub use optim::{AdamW, AdamWConfig};
 pub use resample::{Downsample1d, Upsample1d};
 pub use residual_block::{ConditionalResidualBlock1D, ConditionalResidualBlock1DConfig};
 pub use resnet::{BasicBlock, BasicBlockConfig, ResNet18, ResNet18Config, RESNET18_STAGE_CHANNELS};

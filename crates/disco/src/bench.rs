@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::{
-    compute_device, compute_device_name, rgb_to_unit, ImageEncoderConfig, LinearNormalizer,
+    compute_device, compute_device_name, rgb_to_unit, AdamW, ImageEncoderConfig, LinearNormalizer,
     NoiseSchedule,
 };
 use rand::{Rng, SeedableRng};
@@ -25,7 +25,7 @@ use crate::guidance::{
     load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor,
     ResetStates,
 };
-use crate::policy::{epsilon_mse, AdamW, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
+use crate::policy::{epsilon_mse, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
 
 pub use image_policy::{run_image_policy_bench, ImagePolicyBenchArgs};
@@ -66,8 +66,8 @@ pub fn machine() -> String {
 /// Every bench's first lines, so a pasted table keeps where it was measured: the machine
 /// and the compute device.
 fn print_machine() {
-    println!("machine: {}", machine());
-    println!("device: {}", compute_device_name());
+    crate::say!("machine: {}", machine());
+    crate::say!("device: {}", compute_device_name());
 }
 
 /// The cargo profile this binary was built with (timings from a debug build mean little).
@@ -88,10 +88,10 @@ pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
         bail!("--batch sizes must be at least 1");
     }
     print_machine();
-    println!("build: {}", build_profile());
-    println!();
-    println!("| preset | down_dims | what | batch | median | min | per sample |");
-    println!("| --- | --- | --- | ---: | ---: | ---: | ---: |");
+    crate::say!("build: {}", build_profile());
+    crate::say!("");
+    crate::say!("| preset | down_dims | what | batch | median | min | per sample |");
+    crate::say!("| --- | --- | --- | ---: | ---: | ---: | ---: |");
     for &preset in &args.preset {
         // The playtable's shapes: 32-D observation rows, 7-D actions.
         let config = preset.policy(32, 7);
@@ -102,7 +102,7 @@ pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
                 chunk_call(&policy, batch);
             });
             let what = format!("DDIM-{} chunk", config.num_inference_steps);
-            println!(
+            crate::say!(
                 "| {preset:?} | {dims} | {what} | {batch} | {:.1} ms | {:.1} ms | {:.2} ms |",
                 ms(t.0),
                 ms(t.1),
@@ -113,7 +113,7 @@ pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
             let mut update = TrainingUpdate::new(&config, preset, args.train_batch);
             let t = time_median(args.repeats, || update.run());
             let per_s = args.train_batch as f64 / t.0.as_secs_f64();
-            println!(
+            crate::say!(
                 "| {preset:?} | {dims} | training update | {} | {:.0} ms | {:.0} ms | {per_s:.0} samples/s |",
                 args.train_batch,
                 ms(t.0),
@@ -278,15 +278,15 @@ pub fn run_image_encoder_bench(args: &ImageEncoderBenchArgs) -> Result<()> {
         bail!("--batch and --size must be at least 1");
     }
     print_machine();
-    println!("build: {}", build_profile());
-    println!();
-    println!("| image | keypoint grid | what | batch | median | min | per image |");
-    println!("| --- | --- | --- | ---: | ---: | ---: | ---: |");
+    crate::say!("build: {}", build_profile());
+    crate::say!("");
+    crate::say!("| image | keypoint grid | what | batch | median | min | per image |");
+    crate::say!("| --- | --- | --- | ---: | ---: | ---: | ---: |");
     for &side in &args.size {
         let config = ImageEncoderConfig::new(side, side);
         let [gh, gw] = config.feature_map_size();
         let row = |what: &str, batch: usize, t: (Duration, Duration)| {
-            println!(
+            crate::say!(
                 "| {side}×{side} | {gh}×{gw} | {what} | {batch} | {:.1} ms | {:.1} ms | {:.2} ms |",
                 ms(t.0),
                 ms(t.1),
@@ -370,7 +370,7 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
             p.display().to_string()
         });
     print_machine();
-    println!(
+    crate::say!(
         "policy: {source}, down_dims {:?}, DDIM-{}; task {}, early stop {}, horizon {}",
         policy.config().unet.down_dims,
         policy.config().num_inference_steps,
@@ -378,9 +378,9 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
         args.early_stop,
         args.horizon
     );
-    println!();
-    println!("| envs | episodes | env steps | wall | env steps/s | episodes/min | policy calls | mean batch | policy share | physics + rest |");
-    println!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    crate::say!("");
+    crate::say!("| envs | episodes | env steps | wall | env steps/s | episodes/min | policy calls | mean batch | policy share | physics + rest |");
+    crate::say!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     let mut actor = DiffusionActor::new(policy)?;
     for &envs in &args.envs {
         let episodes = envs as u64 * args.episodes_per_env;
@@ -395,7 +395,7 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
         let timing = timed.timing();
         let steps: usize = outcomes.iter().map(|o| o.steps).sum();
         let share = timing.policy_s / wall;
-        println!(
+        crate::say!(
             "| {envs} | {episodes} | {steps} | {wall:.1} s | {:.0} | {:.1} | {} | {:.1} | {:.0} % | {:.0} % |",
             steps as f64 / wall,
             episodes as f64 * 60.0 / wall,
@@ -510,7 +510,7 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
 
     let c = actor.policy().config().clone();
     print_machine();
-    println!(
+    crate::say!(
         "policy: {} (step {}), down_dims {:?}, {} obs frames, DDIM-{}",
         args.policy.display(),
         actor.policy().step(),
@@ -518,7 +518,7 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
         c.n_obs_steps,
         c.num_inference_steps
     );
-    println!(
+    crate::say!(
         "guide: {} (step {dyn_step}), width {}, {} layers, {} heads, feed-forward {}; task {}, {} positive and {} negative targets, scale {}, α {}",
         args.guide.display(),
         dyn_cfg.width,
@@ -531,9 +531,11 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
         config.scale,
         config.alpha
     );
-    println!(
+    crate::say!(
         "median (min) of {} timed calls after one warm-up; states: {} resets (seed {})",
-        args.timing_repeats, args.task, args.seed
+        args.timing_repeats,
+        args.task,
+        args.seed
     );
 
     let mut all = Vec::new();
@@ -541,7 +543,7 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
         all.push(time_guidance(&mut actor, args, batch)?);
     }
     let steps = c.num_inference_steps;
-    print!("{}", guidance_tables(&all, steps));
+    crate::say!("{}", guidance_tables(&all, steps).trim_end());
     Ok(())
 }
 

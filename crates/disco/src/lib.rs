@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod continual;
+pub mod digest;
 pub mod dynamics;
 pub mod eval;
 pub mod guidance;

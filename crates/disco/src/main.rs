@@ -11,6 +11,9 @@ use disco_sim::play::PlayConfig;
 use disco_sim::render::{Camera, Renderer};
 use disco_sim::reset::{rng_for, sample_reset};
 use disco_sim::task::Task;
+use tracing_subscriber::layer::SubscriberExt as _;
+use tracing_subscriber::util::SubscriberInitExt as _;
+use tracing_subscriber::Layer as _;
 
 #[derive(Parser)]
 #[command(
@@ -223,7 +226,7 @@ fn run(cli: Cli) -> Result<()> {
                 disco::play_data::write_play_dataset_with_cameras(&args, &cameras)?
             };
             let segments: usize = s.label_counts.iter().map(|(_, n)| n).sum();
-            println!(
+            disco::say!(
                 "wrote {}: {} episodes, {} frames, {} segments in {:.1}s",
                 s.dataset.path.display(),
                 s.dataset.total_episodes,
@@ -236,15 +239,15 @@ fn run(cli: Cli) -> Result<()> {
                     .iter()
                     .map(|c| format!("{} {}×{}", c.kind.feature(), c.size, c.size))
                     .collect();
-                println!("camera images: {}", cams.join(", "));
+                disco::say!("camera images: {}", cams.join(", "));
             }
             let counts: Vec<String> = s
                 .label_counts
                 .iter()
                 .map(|(l, n)| format!("{l} {n}"))
                 .collect();
-            println!("segments per behaviour: {}", counts.join(", "));
-            println!(
+            disco::say!("segments per behaviour: {}", counts.join(", "));
+            disco::say!(
                 "goal examples ({} per behaviour, from {} held-out episodes): {}",
                 goal_examples,
                 s.heldout_episodes,
@@ -256,7 +259,7 @@ fn run(cli: Cli) -> Result<()> {
                     .iter()
                     .map(|(l, n)| format!("{l} ({n})"))
                     .collect();
-                println!(
+                disco::say!(
                     "no goal examples for (too few held-out segments): {}",
                     skipped.join(", ")
                 );
@@ -281,7 +284,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::MatchNoise(args) => {
             let checkpoint = disco::noise_matching::run_match_noise(&args)?;
-            println!("student: {}", checkpoint.display());
+            disco::say!("student: {}", checkpoint.display());
         }
         Command::Collect(args) => {
             disco::teacher::run_collect(&args)?;
@@ -290,7 +293,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::GuidanceChoice(args) => disco::guidance::choice::run_guidance_choice(&args)?,
         Command::Report(args) => {
             let report = disco::report::run_report(&args)?;
-            println!(
+            disco::say!(
                 "wrote {} ({} rows)",
                 args.out.join(disco::report::MARKDOWN_FILE).display(),
                 report.rows.len()
@@ -298,7 +301,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Forgetting(args) => {
             let report = disco::report::run_forgetting(&args)?;
-            println!("wrote {}", report.markdown.display());
+            disco::say!("wrote {}", report.markdown.display());
         }
         Command::Bench {
             what: BenchCommand::Policy(args),
@@ -335,16 +338,23 @@ fn run(cli: Cli) -> Result<()> {
             let img = Renderer::new().render(&env, &cam);
             img.save_png(&out)
                 .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
-            println!("wrote {} ({size}x{size})", out.display());
+            disco::say!("wrote {} ({size}x{size})", out.display());
         }
     }
     Ok(())
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+    // Report lines to stdout; diagnostics (`RUST_LOG`) to stderr, never the report lines twice.
+    let diagnostics = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
+        .with_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_filter(tracing_subscriber::filter::filter_fn(|meta| {
+            meta.target() != disco::progress::OUT
+        }));
+    tracing_subscriber::registry()
+        .with(disco::progress::ReportLines::layer())
+        .with(diagnostics)
         .init();
     let cli = Cli::parse();
     // The whole command runs on a rayon worker: every GEMM and fused op of the network splits

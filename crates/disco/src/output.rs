@@ -83,14 +83,15 @@ pub fn check_writable_file(path: &Path) -> Result<()> {
     if path.is_dir() {
         bail!("cannot write {}: it is a directory", path.display());
     }
+    check_writable_dir(dir).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Fails unless files can be created in the existing directory `dir` (a probe file is
+/// written and removed).
+pub fn check_writable_dir(dir: &Path) -> Result<()> {
     let probe = dir.join(format!(".disco-write-probe-{}", std::process::id()));
-    std::fs::write(&probe, b"").with_context(|| {
-        format!(
-            "cannot write {}: directory {} is not writable",
-            path.display(),
-            dir.display()
-        )
-    })?;
+    std::fs::write(&probe, b"")
+        .with_context(|| format!("directory {} is not writable", dir.display()))?;
     std::fs::remove_file(&probe).ok();
     Ok(())
 }

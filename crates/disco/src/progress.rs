@@ -1,6 +1,31 @@
-//! Progress bars in one style for every long-running command.
+//! What a long-running stage tells the person running it: progress bars in one style, and
+//! report lines.
+//!
+//! Stages never print. A report line ("wrote …", "done already", a results table) is a
+//! `tracing` event with the target [`OUT`], made by [`say!`](crate::say); the `disco` binary
+//! writes those events' messages to stdout, one line each, and nothing else there. A program
+//! that uses the library sees them only through a subscriber of its own (silence by default),
+//! and a closed stdout (`disco eval … | head -1`) costs the binary its output, never its work.
+
+use std::fmt::Write as _;
+use std::io::Write as _;
 
 use indicatif::{ProgressBar, ProgressStyle};
+use tracing::field::{Field, Visit};
+use tracing_subscriber::filter::{filter_fn, FilterFn};
+use tracing_subscriber::layer::{Context, Layer};
+
+/// The `tracing` target of report lines ([`say!`](crate::say)).
+pub const OUT: &str = "disco::out";
+
+/// Reports one line to the person running a stage: `say!("wrote {}", path.display())`.
+/// Takes `format!`'s arguments; a multi-line message is one event.
+#[macro_export]
+macro_rules! say {
+    ($($arg:tt)*) => {
+        ::tracing::info!(target: $crate::progress::OUT, "{}", ::std::format_args!($($arg)*))
+    };
+}
 
 /// A bar over `len` items of `unit`; hidden when stderr is not a terminal (CI logs stay short).
 pub fn bar(len: u64, unit: &str) -> ProgressBar {
@@ -9,4 +34,37 @@ pub fn bar(len: u64, unit: &str) -> ProgressBar {
         format!("{{spinner}} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} {unit} {{msg}}");
     pb.set_style(ProgressStyle::with_template(&template).expect("static template is valid"));
     pb
+}
+
+/// A `tracing` layer that writes the message of each report line ([`say!`](crate::say)) to
+/// stdout, one line each, and ignores every other event. A failed write (a closed pipe) is
+/// dropped: the stage's files matter more than its printout.
+pub struct ReportLines;
+
+impl ReportLines {
+    /// The layer with the filter that gives it report lines only.
+    pub fn layer<S: tracing::Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>>(
+    ) -> tracing_subscriber::filter::Filtered<Self, FilterFn, S> {
+        ReportLines.with_filter(filter_fn(|meta| meta.target() == OUT))
+    }
+}
+
+impl<S: tracing::Subscriber> Layer<S> for ReportLines {
+    fn on_event(&self, event: &tracing::Event<'_>, _ctx: Context<'_, S>) {
+        let mut line = Message(String::new());
+        event.record(&mut line);
+        line.0.push('\n');
+        let _ = std::io::stdout().lock().write_all(line.0.as_bytes());
+    }
+}
+
+/// Collects an event's `message` field.
+struct Message(String);
+
+impl Visit for Message {
+    fn record_debug(&mut self, field: &Field, value: &dyn std::fmt::Debug) {
+        if field.name() == "message" {
+            let _ = write!(self.0, "{value:?}");
+        }
+    }
 }

@@ -53,17 +53,17 @@ pub fn run_image_policy_bench(args: &ImagePolicyBenchArgs) -> Result<()> {
     let features = vec![OBS_STATE.to_string()];
     let config = Preset::Cpu.policy_with_modality(features, PROPRIO_DIM, ACTION_DIM, 2, modality);
     print_machine();
-    println!(
+    crate::say!(
         "build: {}; policy: cpu preset, To 2, static camera {s}×{s} + proprio",
         build_profile()
     );
-    println!();
-    println!("| what | batch | median | min |");
-    println!("| --- | ---: | ---: | ---: |");
+    crate::say!("");
+    crate::say!("| what | batch | median | min |");
+    crate::say!("| --- | ---: | ---: | ---: |");
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     for &batch in &args.train_batch {
         let t = time_median(args.repeats, training_update(&config, batch, &mut rng));
-        println!(
+        crate::say!(
             "| training update (forward, backward, AdamW, EMA) | {batch} | {:.0} ms | {:.0} ms |",
             ms(t.0),
             ms(t.1)
@@ -81,7 +81,7 @@ pub fn run_image_policy_bench(args: &ImagePolicyBenchArgs) -> Result<()> {
             let chunks = policy.sample_chunks_with_images(&lowdim, &[&frames], &mut refs, None);
             assert_eq!(chunks.batch(), args.envs);
         });
-        println!(
+        crate::say!(
             "| policy call (encode {} frames, DDIM {}) | {} envs | {:.0} ms | {:.0} ms |",
             args.envs * config.n_obs_steps,
             config.num_inference_steps,

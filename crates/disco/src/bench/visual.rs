@@ -261,8 +261,8 @@ pub fn run_visual_bench(args: &VisualBenchArgs) -> Result<()> {
     let policy = random_policy(&Preset::Cpu.policy(OBS_DIM, ACTION_DIM))?;
     let c = policy.config().clone();
     print_machine();
-    println!("build: {}", build_profile());
-    println!(
+    crate::say!("build: {}", build_profile());
+    crate::say!(
         "policy: random cpu-preset weights, down_dims {:?}, {} obs frames, DDIM-{}; DINOv2 ViT-S/14 at 224 px ({}); static camera {s}×{s}; {} goal targets; states: {} resets",
         c.unet.down_dims,
         c.n_obs_steps,
@@ -275,7 +275,7 @@ pub fn run_visual_bench(args: &VisualBenchArgs) -> Result<()> {
         args.task,
         s = args.image_size,
     );
-    println!(
+    crate::say!(
         "median (min) of {} timed calls after one warm-up\n",
         args.timing_repeats
     );
@@ -283,7 +283,7 @@ pub fn run_visual_bench(args: &VisualBenchArgs) -> Result<()> {
     for &preset in &args.preset {
         let mut guide = image_guide(preset, &weights, args.image_size, args.targets, &policy)?;
         let m = guide.dynamics().config().clone();
-        println!(
+        crate::say!(
             "dynamics {preset:?}: width {}, {} layers, {} heads, feed-forward {}, {} tokens ({} parameters)",
             m.width,
             m.layers,
@@ -296,9 +296,9 @@ pub fn run_visual_bench(args: &VisualBenchArgs) -> Result<()> {
             all.push(time_batch(args, preset, &policy, &mut guide, batch)?);
         }
     }
-    print!("{}", step_tables(&all, c.num_inference_steps));
+    crate::say!("{}", step_tables(&all, c.num_inference_steps).trim_end());
     if args.rollout_envs > 0 {
-        println!();
+        crate::say!("");
         rollout_table(args, policy)?;
     }
     Ok(())
@@ -398,12 +398,12 @@ impl ChunkPolicy for Rendering<'_> {
 /// static camera rendered at every policy call.
 fn rollout_table(args: &VisualBenchArgs, policy: DiffusionPolicy) -> Result<()> {
     let mut actor = DiffusionActor::new(policy)?;
-    println!(
+    crate::say!(
         "Rollout throughput: {} environments × 1 episode of {} steps, {} (no early stop), unguided policy executing {} actions per call\n",
         args.rollout_envs, args.rollout_horizon, args.task, actor.executed_steps
     );
-    println!("| static camera | env steps | wall | env steps/s | episodes/min | policy calls | policy share | rendering + physics + rest |");
-    println!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
+    crate::say!("| static camera | env steps | wall | env steps/s | episodes/min | policy calls | policy share | rendering + physics + rest |");
+    crate::say!("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
     for render in [false, true] {
         let mut cfg = RolloutConfig::new(args.task, args.rollout_envs as u64, 0);
         cfg.horizon = args.rollout_horizon;
@@ -424,7 +424,7 @@ fn rollout_table(args: &VisualBenchArgs, policy: DiffusionPolicy) -> Result<()> 
         let timing = timed.timing();
         let steps: usize = outcomes.iter().map(|o| o.steps).sum();
         let share = timing.policy_s / wall;
-        println!(
+        crate::say!(
             "| {} | {steps} | {wall:.1} s | {:.0} | {:.1} | {} | {:.0} % | {:.0} % |",
             if render {
                 format!("{s}×{s} at every call", s = args.image_size)

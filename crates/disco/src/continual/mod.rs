@@ -227,13 +227,13 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
     };
     for &method in &args.method {
         for (index, ordering) in &chosen {
-            println!(
+            crate::say!(
                 "== {} ordering {index}: {}",
                 method.name(),
                 names(&tasks, ordering)
             );
             if plan.evaluated(method, *index, ordering, args)? {
-                println!("every cell done already");
+                crate::say!("every cell done already");
                 continue;
             }
             let policies = match method {
@@ -274,7 +274,7 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
             args.seed
         )),
     })?;
-    println!(
+    crate::say!(
         "report: {} and {}",
         report.markdown.display(),
         forgetting.markdown.display()

@@ -156,7 +156,7 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
         } in students
         {
             if set.len() > 1 {
-                println!("== merged student {name} (seed {seed})");
+                crate::say!("== merged student {name} (seed {seed})");
                 train_student(
                     StudentRun {
                         data: set.iter().map(|&i| teachers[i].clone()).collect(),
@@ -217,9 +217,9 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
             none,
             metric,
         )?;
-        println!("transfer matrix: {}", png.display());
+        crate::say!("transfer matrix: {}", png.display());
     }
-    println!("report: {}", report.markdown.display());
+    crate::say!("report: {}", report.markdown.display());
     Ok(report.markdown)
 }
 

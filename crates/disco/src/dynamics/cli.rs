@@ -91,7 +91,7 @@ pub fn run_train_dynamics_with(args: TrainDynamicsArgs, modality: &ModalityArgs)
     };
     let (start, total) = (trainer.step(), trainer.train_config().steps);
     let m = trainer.model_config();
-    println!(
+    crate::say!(
         "training the {}-modality dynamics model ({} layers, width {}, {} heads) on {} ({} frames) for steps {start}..{total} (batch {}) into {}",
         match m.tokens.modality {
             disco_nn::Modality::State => "state",
@@ -107,7 +107,7 @@ pub fn run_train_dynamics_with(args: TrainDynamicsArgs, modality: &ModalityArgs)
     );
     let summary = trainer.run()?;
     let s = &summary.run;
-    println!(
+    crate::say!(
         "step {}: loss {:.5} (first {:.5}), {:.0} samples/s; checkpoint {}",
         s.steps,
         s.final_loss,
@@ -116,13 +116,13 @@ pub fn run_train_dynamics_with(args: TrainDynamicsArgs, modality: &ModalityArgs)
         s.checkpoint.display()
     );
     match &summary.heldout {
-        Some(report) => println!(
+        Some(report) => crate::say!(
             "held-out end-state MSE (normalised) over {} frames of episodes {:?}:\n{}",
             report.frames,
             report.episodes,
             report.table()
         ),
-        None => println!("the split holds no episodes out: no held-out evaluation"),
+        None => crate::say!("the split holds no episodes out: no held-out evaluation"),
     }
     Ok(())
 }

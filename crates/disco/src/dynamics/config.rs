@@ -2,9 +2,9 @@
 
 use burn::config::Config;
 use disco_nn::burn;
-use disco_nn::DynamicsModelConfig;
+use disco_nn::{AdamWConfig, DynamicsModelConfig};
 
-use crate::policy::{AdamWConfig, Preset};
+use crate::policy::Preset;
 use crate::training::Schedule;
 
 /// The reference's noise augmentation of the action chunk (`train_dynaguide.py --noised`): each
@@ -100,9 +100,7 @@ impl DynamicsTrainConfig {
     /// Checks the settings that would otherwise fail deep inside a run.
     pub fn validate(&self) -> Result<(), String> {
         self.schedule().validate()?;
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            return Err(format!("lr {} must be positive", self.lr));
-        }
+        crate::training::check_lr(self.lr)?;
         self.noise.validate()
     }
 }

@@ -158,6 +158,12 @@ impl TrainedDynamics {
         &self.checkpoint
     }
 
+    /// The SHA-256 of the weights file this was loaded from: the content key of the guided
+    /// work done with it ([`weights_digest`](crate::training::checkpoint::weights_digest)).
+    pub fn weights_digest(&self) -> Result<String> {
+        crate::training::checkpoint::weights_digest::<DynamicsSidecar>(&self.checkpoint)
+    }
+
     /// The device the weights live on: the run's compute device, without autodiff.
     pub fn device(&self) -> &Device {
         &self.device

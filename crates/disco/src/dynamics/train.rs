@@ -36,12 +36,12 @@ use super::checkpoint::{
 use super::config::DynamicsTrainConfig;
 use super::data::{DynamicsData, DynamicsNormalizers, HostBatch, Purpose, Split};
 use super::eval::{evaluate, HeldoutReport};
-use crate::policy::AdamW;
 use crate::training::{
     self, check_same_dataset, create_run_dir, stream, unix_now, EpochOrder, MetricsEntry,
     MetricsLog, ResumeOptions, RunState, Schedule, TrainSummary, Trainable,
 };
 use crate::visual::{camera_size, EncoderRecord, PatchEncoder, TokenCache, STATIC_CAMERA};
+use disco_nn::AdamW;
 
 /// The final held-out evaluation of a run, beside its checkpoints.
 pub const HELDOUT_FILE: &str = "heldout.json";

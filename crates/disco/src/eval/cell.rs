@@ -24,6 +24,12 @@ pub struct EvalCell {
     pub policy: PathBuf,
     /// Training updates behind the checkpoint.
     pub policy_step: u64,
+    /// SHA-256 of the weights the policy sampled with
+    /// ([`weights_digest`](crate::policy::checkpoint::weights_digest)): what a rerun matches
+    /// the cell to when its checkpoint is on disk. Absent in cells from before it was recorded,
+    /// which are matched by path and step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_digest: Option<String>,
     pub task: String,
     pub early_stop: String,
     pub seed: u64,
@@ -95,22 +101,52 @@ impl EvalCell {
         )
     }
 
-    /// Whether this file, read from `dir`, answers `spec` for the same policy checkpoint
-    /// (which need not exist any more: [`names_path`]) and episode count.
+    /// Whether this file, read from `dir`, answers `spec` for the policy checkpoint `policy`
+    /// with these episodes and horizon. The checkpoint is the same one when its weights digest
+    /// is the cell's; when either digest is unknown (a cell from before digests, or a
+    /// checkpoint deleted since: `disco continual` on a fresh machine), when the cell names
+    /// the same sidecar ([`names_path`]).
     pub(super) fn matches(
         &self,
         spec: &CellSpec,
         dir: &Path,
-        policy: &Path,
+        policy: &PolicyKey,
         episodes: u64,
         horizon: usize,
     ) -> bool {
+        let same_policy = match (&self.policy_digest, &policy.digest) {
+            (Some(recorded), Some(now)) => recorded == now,
+            _ => names_path(&self.policy, dir, &policy.sidecar),
+        };
         self.task == spec.task.name()
             && self.early_stop == spec.early_stop.name()
             && self.seed == spec.seed
-            && names_path(&self.policy, dir, policy)
+            && same_policy
             && self.outcomes.len() as u64 == episodes
             && self.horizon == horizon
+    }
+}
+
+/// The policy checkpoint a cell is for: its sidecar, and its weights digest when the
+/// checkpoint is on disk.
+#[derive(Clone, Debug)]
+pub struct PolicyKey {
+    pub sidecar: PathBuf,
+    pub digest: Option<String>,
+}
+
+impl PolicyKey {
+    /// The key of the checkpoint `sidecar`, its digest read when the file is there.
+    pub fn of(sidecar: &Path) -> Result<Self> {
+        let digest = if sidecar.is_file() {
+            Some(crate::policy::checkpoint::weights_digest(sidecar)?)
+        } else {
+            None
+        };
+        Ok(Self {
+            sidecar: sidecar.to_path_buf(),
+            digest,
+        })
     }
 }
 
@@ -123,8 +159,14 @@ pub struct GuidanceRecord {
     pub dynamics: PathBuf,
     /// Training updates behind it.
     pub dynamics_step: u64,
+    /// SHA-256 of the dynamics model's weights; absent in records from before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dynamics_digest: Option<String>,
     /// The goal-example file.
     pub examples: PathBuf,
+    /// SHA-256 of the goal-example file; absent in records from before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub examples_digest: Option<String>,
     /// The behaviour steered towards (the cell's task).
     pub target: String,
     /// Behaviours steered away from.
@@ -148,19 +190,33 @@ impl GuidanceRecord {
         self.examples = recorded_path(&self.examples, dir);
     }
 
-    /// Whether `other` records the same steering, its dynamics checkpoint and goal examples
-    /// compared as files ([`resolved_path`]), not as the paths they were reached by. Two
-    /// records calibrated to the same RMS compare without their scales: a calibrated scale
-    /// is a function of the rest (the policy, the dynamics, the targets, the RMS and fixed
-    /// calibration states), so a planned sweep is checked against its finished cells before
-    /// anything is calibrated.
+    /// Whether `other` records the same steering: its dynamics checkpoint and goal examples
+    /// compared by content when both records hold their digests, else as files
+    /// ([`resolved_path`]), never as the paths they were reached by. Two records calibrated
+    /// to the same RMS compare without their scales: a calibrated scale is a function of the
+    /// rest (the policy, the dynamics, the targets, the RMS and fixed calibration states), so
+    /// a planned sweep is checked against its finished cells before anything is calibrated.
     pub fn same_as(&self, other: &Self) -> bool {
         let calibrated = self.target_rms.is_some() && self.target_rms == other.target_rms;
-        let resolved = |r: &Self| Self {
-            dynamics: resolved_path(&r.dynamics),
-            examples: resolved_path(&r.examples),
-            scale: if calibrated { 0.0 } else { r.scale },
-            ..r.clone()
+        let by_content = [self, other]
+            .iter()
+            .all(|r| r.dynamics_digest.is_some() && r.examples_digest.is_some());
+        let resolved = |r: &Self| {
+            let (dynamics, examples, dynamics_digest, examples_digest) = if by_content {
+                let digests = (r.dynamics_digest.clone(), r.examples_digest.clone());
+                (PathBuf::new(), PathBuf::new(), digests.0, digests.1)
+            } else {
+                let paths = (resolved_path(&r.dynamics), resolved_path(&r.examples));
+                (paths.0, paths.1, None, None)
+            };
+            Self {
+                dynamics,
+                examples,
+                dynamics_digest,
+                examples_digest,
+                scale: if calibrated { 0.0 } else { r.scale },
+                ..r.clone()
+            }
         };
         resolved(self) == resolved(other)
     }
@@ -204,7 +260,9 @@ mod tests {
             method: "dynaguide".into(),
             dynamics: "no/such/dynamics/step-00000010.json".into(),
             dynamics_step: 10,
+            dynamics_digest: None,
             examples: "no/such/goals.json".into(),
+            examples_digest: None,
             target: "button_on".into(),
             negatives: Vec::new(),
             num_positives: 12,
@@ -228,5 +286,26 @@ mod tests {
             ..record(1.5, Some(0.12))
         };
         assert!(!fewer.same_as(&record(1.5, Some(0.12))));
+    }
+
+    #[test]
+    fn records_with_digests_compare_by_content_not_by_path() {
+        let keyed = |dynamics: &str, digest: &str| GuidanceRecord {
+            dynamics: dynamics.into(),
+            dynamics_digest: Some(digest.into()),
+            examples_digest: Some("e".into()),
+            ..record(1.5, None)
+        };
+        // A tree copied elsewhere: other paths, the same files.
+        assert!(keyed("a/dyn/step.json", "d").same_as(&keyed("b/dyn/step.json", "d")));
+        // Another model retrained at the same path.
+        assert!(!keyed("a/dyn/step.json", "d").same_as(&keyed("a/dyn/step.json", "d2")));
+        // A record from before digests falls back to the paths.
+        assert!(!keyed("a/dyn/step.json", "d").same_as(&record(1.5, None)));
+        let old = GuidanceRecord {
+            dynamics: "a/dyn/step.json".into(),
+            ..record(1.5, None)
+        };
+        assert!(keyed("a/dyn/step.json", "d").same_as(&old));
     }
 }

@@ -18,7 +18,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
 
-pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, CELL_FORMAT};
+pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, PolicyKey, CELL_FORMAT};
 pub use steering::{planned_guidance, GuideArgs, GuideEncoderArgs, SweepActor};
 
 use crate::output::{git_revision, write_file_atomic};
@@ -112,24 +112,27 @@ impl EvalArgs {
         Ok(vec![self.out.clone()])
     }
 
-    /// Makes sure the cells can be written: `--out`'s directory exists and is writable for one
-    /// cell's file, else `--out` is created.
-    fn prepare_out(&self) -> Result<()> {
-        if self.out_is_file() {
-            return crate::output::check_writable_file(&self.out);
+    /// Makes sure the cells at `paths` can be written before any is rolled out: `--out` is
+    /// created when it is a directory, and the cells' directory must take a file.
+    fn prepare_out(&self, paths: &[PathBuf]) -> Result<()> {
+        if !self.out_is_file() {
+            std::fs::create_dir_all(&self.out)
+                .with_context(|| format!("cannot create {}", self.out.display()))?;
         }
-        std::fs::create_dir_all(&self.out)
-            .with_context(|| format!("cannot create {}", self.out.display()))
+        match paths.first() {
+            Some(first) => crate::output::check_writable_file(first),
+            None => Ok(()),
+        }
     }
 
-    /// The cell at `path` when it answers `spec` already, for the checkpoint `sidecar`
+    /// The cell at `path` when it answers `spec` already, for the checkpoint `policy`
     /// steered as `planned`, with these episodes and horizon; None when there is none (or
     /// with `--overwrite`); an error when it holds other settings.
     fn finished(
         &self,
         spec: &CellSpec,
         path: &Path,
-        sidecar: &Path,
+        policy: &PolicyKey,
         planned: &Option<GuidanceRecord>,
     ) -> Result<Option<EvalCell>> {
         if self.overwrite || !path.exists() {
@@ -137,13 +140,13 @@ impl EvalArgs {
         }
         let existing = EvalCell::read(path)?;
         let dir = path.parent().unwrap_or(Path::new(""));
-        if existing.matches(spec, dir, sidecar, self.episodes, self.horizon)
+        if existing.matches(spec, dir, policy, self.episodes, self.horizon)
             && same_guidance(&existing.guidance, planned)
         {
             return Ok(Some(existing));
         }
         bail!(
-            "{} holds a cell with other settings (policy, episodes, horizon or guidance): pass --overwrite or another --out",
+            "{} holds a cell with other settings (policy weights, episodes, horizon or guidance): pass --overwrite or another --out",
             path.display()
         )
     }
@@ -157,12 +160,13 @@ impl EvalArgs {
 pub fn cells_done(args: &EvalArgs, sidecar: &Path) -> Result<bool> {
     let cells = args.cells();
     let planned = planned_guidance(&args.guide, &args.task)?;
+    let policy = PolicyKey::of(sidecar)?;
     for (spec, path) in cells.iter().zip(args.cell_paths(&cells)?) {
         let guidance = planned.as_ref().map(|p| {
             let i = args.task.iter().position(|&t| t == spec.task);
             p[i.expect("a cell's task is one of the sweep's")].clone()
         });
-        if args.finished(spec, &path, sidecar, &guidance)?.is_none() {
+        if args.finished(spec, &path, &policy, &guidance)?.is_none() {
             return Ok(false);
         }
     }
@@ -190,11 +194,11 @@ pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> 
     let label = args.label.clone().unwrap_or_else(|| actor.default_label());
     let cells = args.cells();
     let paths = args.cell_paths(&cells)?;
-    args.prepare_out()?;
+    args.prepare_out(&paths)?;
     for (spec, path) in cells.iter().zip(&paths) {
         let planned = actor.planned(spec.task)?;
-        if let Some(done) = args.finished(spec, path, actor.sidecar(), &planned)? {
-            println!(
+        if let Some(done) = args.finished(spec, path, actor.key(), &planned)? {
+            crate::say!(
                 "{}: done already (strict {:.3})",
                 path.display(),
                 done.summary.strict_success
@@ -222,7 +226,7 @@ pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> 
             )?;
         }
         write_file_atomic(path, &serde_json::to_vec_pretty(&cell)?)?;
-        println!("{}: {}", path.display(), cell.describe());
+        crate::say!("{}: {}", path.display(), cell.describe());
     }
     Ok(())
 }
@@ -245,6 +249,7 @@ pub fn run_cell(
         label: label.to_string(),
         policy: actor.sidecar().to_path_buf(),
         policy_step: actor.policy().step(),
+        policy_digest: actor.key().digest.clone(),
         task: cfg.task.name().to_string(),
         early_stop: cfg.early_stop.name().to_string(),
         seed: cfg.seed,

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use disco_sim::Task;
 
-use super::cell::GuidanceRecord;
+use super::cell::{GuidanceRecord, PolicyKey};
 use crate::dynamics::TrainedDynamics;
 use crate::guidance::{
     calibrated_scale, load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig,
@@ -155,7 +155,8 @@ pub struct SweepActor {
     actor: Actor,
     /// Per task, its targets and settings (guided sweeps only).
     plan: Option<Vec<PlannedTask>>,
-    sidecar: PathBuf,
+    /// The checkpoint rolled out: its sidecar and weights digest, read once.
+    key: PolicyKey,
 }
 
 impl SweepActor {
@@ -217,20 +218,25 @@ impl SweepActor {
         Ok(Self {
             actor,
             plan,
-            sidecar,
+            key: PolicyKey::of(&sidecar)?,
         })
     }
 
     /// The checkpoint sidecar being rolled out.
     pub fn sidecar(&self) -> &Path {
-        &self.sidecar
+        &self.key.sidecar
+    }
+
+    /// The checkpoint's content key: its sidecar and weights digest.
+    pub fn key(&self) -> &PolicyKey {
+        &self.key
     }
 
     /// What reports call this actor by default: the run's name, `+dynaguide` when steered.
     pub fn default_label(&self) -> String {
         match self.plan {
-            None => run_name(&self.sidecar),
-            Some(_) => format!("{}+dynaguide", run_name(&self.sidecar)),
+            None => run_name(&self.key.sidecar),
+            Some(_) => format!("{}+dynaguide", run_name(&self.key.sidecar)),
         }
     }
 
@@ -255,7 +261,7 @@ impl SweepActor {
         self.actor
             .policy_mut()
             .set_task(task.name())
-            .with_context(|| format!("{}", self.sidecar.display()))?;
+            .with_context(|| format!("{}", self.key.sidecar.display()))?;
         let (Some(plan), Actor::Guided(a)) = (&mut self.plan, &mut self.actor) else {
             return Ok(None);
         };
@@ -321,7 +327,7 @@ pub fn planned_guidance(guide: &GuideArgs, tasks: &[Task]) -> Result<Option<Vec<
 fn calibrate(actor: &mut GuidedActor, p: &mut PlannedTask, target: f32) -> Result<()> {
     actor.guide.retarget(p.targets.clone(), p.config)?;
     let scale = calibrated_scale(actor, p.task, target)?;
-    println!(
+    crate::say!(
         "{}: guidance scale {scale:.1} gives RMS {target} (calibrated at {CALIBRATION_STATES} resets)",
         p.task.name()
     );
@@ -343,6 +349,8 @@ fn guidance_plan(
         .as_ref()
         .context("--guide needs --examples")?;
     let (examples, dataset, file) = load_goal_examples(examples_path)?;
+    let dynamics_digest = dynamics.weights_digest()?;
+    let examples_digest = crate::digest::file_digest(&file)?;
     let mut plan: Vec<PlannedTask> = Vec::new();
     for &task in tasks {
         if plan.iter().any(|p| p.task == task) {
@@ -368,7 +376,9 @@ fn guidance_plan(
             method: "dynaguide".into(),
             dynamics: dynamics.checkpoint().to_path_buf(),
             dynamics_step: dynamics.step(),
+            dynamics_digest: Some(dynamics_digest.clone()),
             examples: file.clone(),
+            examples_digest: Some(examples_digest.clone()),
             target: task.name().to_string(),
             negatives,
             num_positives: targets.num_positives(),

@@ -80,7 +80,7 @@ pub fn run_guidance_choice(args: &GuidanceChoiceArgs) -> Result<()> {
     let dynamics = TrainedDynamics::load(&args.guide)?;
     let (examples, dataset, _) = load_goal_examples(&args.examples)?;
     let results = choice(&dynamics, &dataset, &examples, args)?;
-    println!(
+    crate::say!(
         "Guidance-score choice among the chunks of the feasible behaviours at one state, {} reset states (seed {}), {}{}\n",
         args.states,
         args.seed,
@@ -91,7 +91,7 @@ pub fn run_guidance_choice(args: &GuidanceChoiceArgs) -> Result<()> {
             ""
         }
     );
-    print!("{}", table(&results));
+    crate::say!("{}", table(&results).trim_end());
     if let Some(out) = &args.out {
         write_file_atomic(out, &serde_json::to_vec_pretty(&results)?)?;
     }

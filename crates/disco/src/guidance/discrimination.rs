@@ -73,13 +73,13 @@ pub fn run_guidance_auc(args: &GuidanceAucArgs) -> Result<()> {
             max_examples: args.max_examples,
         },
     )?;
-    println!(
+    crate::say!(
         "Guidance-score AUC of each behaviour's own chunks against all others, {} held-out episodes of {}, {}\n",
         split.heldout.len(),
         dataset.root().display(),
         dynamics.checkpoint().display()
     );
-    print!("{}", table(&results));
+    crate::say!("{}", table(&results).trim_end());
     if let Some(out) = &args.out {
         write_file_atomic(out, &serde_json::to_vec_pretty(&results)?)?;
     }

@@ -373,7 +373,7 @@ impl NoiseMatcher {
                 self.run.step
             );
         }
-        println!(
+        crate::say!(
             "noise matching on {} into {}: rounds {}..{} of {} rollouts and {u} updates",
             self.spec.task,
             self.run.dir.display(),
@@ -384,7 +384,7 @@ impl NoiseMatcher {
         while self.run.step < total {
             let round = self.run.step / u;
             let stats = self.collect(round)?;
-            println!(
+            crate::say!(
                 "round {round}: student strict {:.3}, target-first {:.3}; {} visited states, guidance RMS {:.4}",
                 stats.strict_success,
                 stats.target_first_motion,
@@ -430,7 +430,7 @@ impl NoiseMatcher {
                 .map(|o| o.episode)
                 .collect();
             if won.is_empty() {
-                println!(
+                crate::say!(
                     "round {round}: no student rollout succeeded; learning from all {} visited states",
                     self.visits.len()
                 );

@@ -343,8 +343,8 @@ impl PipelineConfig {
     /// (run directories made before `target_rms` became the default among them) keep meaning
     /// what they said.
     fn parse(text: &str) -> Result<Self> {
-        let mut config: PipelineConfig = toml::from_str(text)?;
-        let table: toml::Table = toml::from_str(text)?;
+        let mut config: PipelineConfig = toml::from_str(text).map_err(|e| toml_error(text, e))?;
+        let table: toml::Table = toml::from_str(text).map_err(|e| toml_error(text, e))?;
         let teacher = table.get("teacher").and_then(toml::Value::as_table);
         if teacher.is_some_and(|t| t.contains_key("scale") && !t.contains_key("target_rms")) {
             config.teacher.target_rms = None;
@@ -401,30 +401,9 @@ impl PipelineConfig {
             .iter()
             .map(|s| rule(s))
             .collect::<Result<Vec<_>>>()?;
-        let sizes = [
-            ("play.episodes", self.play.episodes as u64),
-            ("base.steps", self.base.steps),
-            ("dynamics.steps", self.dynamics.steps),
-            ("teacher.episodes", self.teacher.episodes),
-            ("teacher.rounds", u64::from(self.teacher.rounds)),
-            ("student.steps", self.student.steps),
-            ("eval.episodes", self.eval.episodes),
-        ];
-        let nm = self.noise_matching.as_ref();
-        let sizes = sizes.into_iter().chain(nm.into_iter().flat_map(|n| {
-            [
-                ("noise_matching.rounds", n.rounds),
-                ("noise_matching.episodes_per_round", n.episodes_per_round),
-                ("noise_matching.updates_per_round", n.updates_per_round),
-                ("noise_matching.batch_size", n.batch_size as u64),
-            ]
-        }));
-        let sizes: Vec<(&str, u64)> = sizes.collect();
-        if let Some((name, _)) = sizes.iter().find(|(_, v)| *v == 0) {
-            bail!("`{name}` must be at least 1");
-        }
+        self.check_values()?;
         if self.teacher.scale.is_some() && self.teacher.target_rms.is_some() {
-            bail!("`teacher.scale` and `teacher.target_rms` exclude each other: give one");
+            bail!("`[teacher] scale` and `[teacher] target_rms` exclude each other: give one");
         }
         if eval_early_stop.is_empty() {
             bail!("`eval.early_stop` must name at least one rule");
@@ -439,7 +418,100 @@ impl PipelineConfig {
     }
 }
 
+/// A TOML error in one line: the line it is on, quoted (so the key is named), and what is
+/// wrong, instead of the multi-line excerpt `toml` draws.
+fn toml_error(text: &str, e: toml::de::Error) -> anyhow::Error {
+    let message = e.message().trim_end();
+    let Some(span) = e.span() else {
+        return anyhow!("{message}");
+    };
+    let start = span.start.min(text.len());
+    let line_start = text[..start].rfind('\n').map_or(0, |i| i + 1);
+    let line_end = text[start..].find('\n').map_or(text.len(), |i| start + i);
+    let number = text[..start].matches('\n').count() + 1;
+    anyhow!(
+        "line {number} (`{}`): {message}",
+        text[line_start..line_end].trim()
+    )
+}
+
 impl PipelineConfig {
+    /// Checks every count, rate and fraction of every stage, naming `[section] key`, so a
+    /// value that its stage would refuse fails before the stages ahead of it run for hours.
+    fn check_values(&self) -> Result<()> {
+        let (play, base, dynamics, teacher, student, eval) = (
+            &self.play,
+            &self.base,
+            &self.dynamics,
+            &self.teacher,
+            &self.student,
+            &self.eval,
+        );
+        let mut counts = vec![
+            ("play", "episodes", play.episodes as u64),
+            ("play", "goal_examples", play.goal_examples as u64),
+            ("base", "steps", base.steps),
+            ("base", "batch_size", base.batch_size as u64),
+            ("base", "n_obs_steps", base.n_obs_steps as u64),
+            ("base", "checkpoint_every", base.checkpoint_every),
+            ("dynamics", "steps", dynamics.steps),
+            ("dynamics", "batch_size", dynamics.batch_size as u64),
+            ("dynamics", "checkpoint_every", dynamics.checkpoint_every),
+            ("teacher", "episodes", teacher.episodes),
+            ("teacher", "rounds", u64::from(teacher.rounds)),
+            ("student", "steps", student.steps),
+            ("student", "batch_size", student.batch_size as u64),
+            ("student", "checkpoint_every", student.checkpoint_every),
+            ("eval", "episodes", eval.episodes),
+            ("eval", "horizon", eval.horizon as u64),
+            ("eval", "parallel_envs", eval.parallel_envs as u64),
+        ];
+        let optional = [("top_k", teacher.top_k), ("repeats", teacher.repeats)];
+        counts.extend(
+            optional
+                .into_iter()
+                .filter_map(|(key, v)| v.map(|v| ("teacher", key, v as u64))),
+        );
+        let mut rates = vec![("base", "lr", base.lr), ("student", "lr", student.lr)];
+        if let Some(n) = &self.noise_matching {
+            counts.extend([
+                ("noise_matching", "rounds", n.rounds),
+                ("noise_matching", "episodes_per_round", n.episodes_per_round),
+                ("noise_matching", "updates_per_round", n.updates_per_round),
+                ("noise_matching", "batch_size", n.batch_size as u64),
+            ]);
+            rates.push(("noise_matching", "lr", n.lr));
+        }
+        if let Some((section, key, _)) = counts.iter().find(|(_, _, v)| *v == 0) {
+            bail!("`[{section}] {key}` must be at least 1");
+        }
+        let guidance = [("target_rms", teacher.target_rms), ("alpha", teacher.alpha)];
+        rates.extend(
+            guidance
+                .into_iter()
+                .filter_map(|(key, v)| v.map(|v| ("teacher", key, f64::from(v)))),
+        );
+        if let Some((section, key, v)) = rates.iter().find(|(_, _, v)| !(v.is_finite() && *v > 0.0))
+        {
+            bail!("`[{section}] {key}` = {v} must be finite and positive");
+        }
+        if let Some(scale) = teacher.scale.filter(|s| !(s.is_finite() && *s >= 0.0)) {
+            bail!("`[teacher] scale` = {scale} must be finite and not negative");
+        }
+        if !(play.heldout > 0.0 && play.heldout < 1.0) {
+            bail!(
+                "`[play] heldout` = {} must be in (0, 1): the goal examples come from the held-out episodes",
+                play.heldout
+            );
+        }
+        // The base's horizons against its network; the observation width plays no part.
+        base.preset
+            .policy_with_history(1, 1, base.n_obs_steps)
+            .validate()
+            .map_err(|e| anyhow!("`[base] n_obs_steps` = {}: {e}", base.n_obs_steps))?;
+        Ok(())
+    }
+
     /// The play cameras, after checking that they render what the base and the dynamics
     /// model observe, so a visual configuration fails here and not after play data and
     /// training.
@@ -645,9 +717,24 @@ mod tests {
             ("tasks = [\"drawer_opn\"]\n", "drawer_opn"),
             ("[teacher]\nearly_stop = \"sometimes\"\n", "sometimes"),
             ("[teacher]\nselect = \"best\"\n", "best"),
-            ("[student]\nsteps = 0\n", "student.steps"),
-            ("[noise_matching]\nrounds = 0\n", "noise_matching.rounds"),
-            ("[teacher]\nrounds = 0\n", "teacher.rounds"),
+            ("[student]\nsteps = 0\n", "`[student] steps`"),
+            (
+                "[noise_matching]\nrounds = 0\n",
+                "`[noise_matching] rounds`",
+            ),
+            ("[teacher]\nrounds = 0\n", "`[teacher] rounds`"),
+            ("[eval]\nparallel_envs = 0\n", "`[eval] parallel_envs`"),
+            ("[base]\nbatch_size = 0\n", "`[base] batch_size`"),
+            ("[student]\nlr = 0.0\n", "`[student] lr` = 0"),
+            ("[base]\nlr = -1.0\n", "`[base] lr` = -1"),
+            (
+                "[noise_matching]\nlr = nan\n",
+                "`[noise_matching] lr` = NaN",
+            ),
+            ("[teacher]\nalpha = 0.0\n", "`[teacher] alpha`"),
+            ("[teacher]\ntop_k = 0\n", "`[teacher] top_k`"),
+            ("[play]\nheldout = 1.0\n", "`[play] heldout`"),
+            ("[base]\nn_obs_steps = 20\n", "`[base] n_obs_steps` = 20"),
             ("seeds = []\n", "seeds"),
         ] {
             let p = write("bad.toml", text);

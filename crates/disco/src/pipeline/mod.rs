@@ -130,11 +130,12 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
         Some(path) => PipelineConfig::load(path)?,
         None => PipelineConfig::default(),
     };
+    // Checked before it is printed too: a printed configuration is one that runs.
+    let resolved = config.resolve()?;
     if args.print_config {
-        print!("{}", config.to_toml());
+        crate::say!("{}", config.to_toml().trim_end());
         return Ok(None);
     }
-    let resolved = config.resolve()?;
     if let Some(weights) = &config.dynamics.dinov2 {
         // Hours of play data and training would come first: fail before them.
         if !weights.exists() {
@@ -185,7 +186,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
         reference: None,
         keep: DEFAULT_KEEP,
     })?;
-    println!("report: {}", report.markdown.display());
+    crate::say!("report: {}", report.markdown.display());
     Ok(Some(report))
 }
 
@@ -225,7 +226,7 @@ fn round_label(stage: &str, round: u32) -> String {
 }
 
 fn stage(name: &str) {
-    println!("== {name}");
+    crate::say!("== {name}");
 }
 
 /// Makes `out` this configuration's directory: stores the configuration on the first run,
@@ -254,7 +255,7 @@ fn adopt_directory(out: &Path, config: &PipelineConfig) -> Result<()> {
 
 fn play(stage: &PlayStage, cameras: &[PlayCamera], dir: &Path) -> Result<()> {
     if dir.join(disco_data::INFO_PATH).exists() {
-        println!("{}: done already", dir.display());
+        crate::say!("{}: done already", dir.display());
         return Ok(());
     }
     let args = PlayArgs {
@@ -267,7 +268,7 @@ fn play(stage: &PlayStage, cameras: &[PlayCamera], dir: &Path) -> Result<()> {
         config: PlayConfig::default(),
     };
     let summary = write_play_dataset_with_cameras(&args, cameras)?;
-    println!(
+    crate::say!(
         "{}: {} episodes, {} frames",
         dir.display(),
         summary.dataset.total_episodes,
@@ -308,7 +309,7 @@ fn check_goal_examples(play: &Path, stage: &PlayStage, tasks: &[Task]) -> Result
 pub(crate) fn pending(run: &Path, steps: u64) -> Option<bool> {
     match checkpoint::list(run).unwrap_or_default().last() {
         Some((step, _)) if *step >= steps => {
-            println!("{}: done already", run.display());
+            crate::say!("{}: done already", run.display());
             None
         }
         Some(_) => Some(true),

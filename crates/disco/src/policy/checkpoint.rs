@@ -123,6 +123,12 @@ impl CheckpointSidecar for Sidecar {
     }
 }
 
+/// The content key of the policy checkpoint at `sidecar_file`: the SHA-256 of the weights it
+/// samples with ([`crate::training::checkpoint::weights_digest`]).
+pub fn weights_digest(sidecar_file: &Path) -> Result<String> {
+    crate::training::checkpoint::weights_digest::<Sidecar>(sidecar_file)
+}
+
 /// Weights and sidecar of one checkpoint, as read back.
 pub(super) struct Loaded {
     pub sidecar: Sidecar,

@@ -399,7 +399,7 @@ fn merged_data(sources: &[PathBuf], run: &Path) -> Result<PathBuf> {
 /// Trains `trainer` to its last step, printing where it starts and how it ended.
 fn train(mut trainer: Trainer, data: &Path, out: &Path) -> Result<()> {
     let (start, total) = (trainer.step(), trainer.train_config().steps);
-    println!(
+    crate::say!(
         "training {:?} on {} for steps {start}..{total} (batch {}) into {}",
         trainer.policy_config().unet.down_dims,
         data.display(),
@@ -407,7 +407,7 @@ fn train(mut trainer: Trainer, data: &Path, out: &Path) -> Result<()> {
         out.display()
     );
     let s = trainer.run()?;
-    println!(
+    crate::say!(
         "step {}: loss {:.4} (first {:.4}), {:.0} samples/s; checkpoint {}",
         s.steps,
         s.final_loss,

@@ -9,8 +9,8 @@ use disco_nn::lora::LoraConfig;
 use disco_nn::{ConditionalUnet1DConfig, DdimConfig, EmaConfig, ImageEncoderConfig};
 use serde::{Deserialize, Serialize};
 
-use super::optim::AdamWConfig;
 use crate::training::Schedule;
+use disco_nn::AdamWConfig;
 
 /// The playtable's observation row: proprio (8) then scene state (24).
 pub const OBS_FEATURES: [&str; 2] = [OBS_STATE, OBS_ENV_STATE];
@@ -394,6 +394,7 @@ impl TrainConfig {
             }
             a.validate()?;
         }
+        crate::training::check_lr(self.lr)?;
         self.schedule().validate()
     }
 }

@@ -23,7 +23,6 @@ pub mod cli;
 mod config;
 mod data;
 mod obs_encoder;
-mod optim;
 mod sample;
 mod train;
 
@@ -34,7 +33,6 @@ pub use config::{
 pub use data::{feature_dim, read_train_episodes, Normalizers};
 pub(crate) use obs_encoder::{image_tensor, push_unit_chw};
 pub use obs_encoder::{ObsEncoder, OBS_ENCODER_PREFIX};
-pub use optim::{AdamW, AdamWConfig};
 pub use sample::{ActionChunks, DiffusionPolicy, Guidance};
 pub(crate) use train::Learner;
 pub use train::{epsilon_mse, MetricsLine, Trainer};

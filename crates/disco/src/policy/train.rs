@@ -34,11 +34,11 @@ use super::checkpoint::{
 use super::config::{PolicyConfig, TaskCondition, TrainConfig};
 use super::data::{Normalizers, Purpose, TrainingData};
 use super::obs_encoder::{image_tensor, ObsEncoder, OBS_ENCODER_PREFIX};
-use super::optim::AdamW;
 use crate::training::{
     self, check_same_dataset, create_run_dir, stream, unix_now, EpochOrder, MetricsEntry,
     MetricsLog, ResumeOptions, RunState, Schedule, TrainSummary, Trainable,
 };
+use disco_nn::AdamW;
 
 /// One line of [`METRICS_FILE`](crate::training::METRICS_FILE): the mean over the updates
 /// since the previous line.

@@ -75,6 +75,10 @@ pub struct CollectArgs {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TeacherSettings {
     pub policy: PathBuf,
+    /// The base checkpoint's weights digest ([`EvalCell::policy_digest`]); absent in
+    /// teachers from before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_digest: Option<String>,
     pub task: String,
     pub episodes: u64,
     pub seed: u64,
@@ -88,11 +92,18 @@ pub struct TeacherSettings {
 }
 
 impl TeacherSettings {
-    /// Whether `other` is the same collection, its base policy and guidance compared as
-    /// files ([`resolved_path`]), not as the paths they were reached by.
+    /// Whether `other` is the same collection: its base policy compared by weights digest
+    /// when both record one, else as a file ([`resolved_path`]) not as the path it was
+    /// reached by; its guidance as [`same_guidance`] compares it.
     pub fn same_as(&self, other: &Self) -> bool {
+        let by_digest = self.policy_digest.is_some() && other.policy_digest.is_some();
         let resolved = |s: &Self| Self {
-            policy: resolved_path(&s.policy),
+            policy: if by_digest {
+                PathBuf::new()
+            } else {
+                resolved_path(&s.policy)
+            },
+            policy_digest: s.policy_digest.clone().filter(|_| by_digest),
             guidance: None,
             ..s.clone()
         };
@@ -159,6 +170,7 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
     // Checked against the steering as planned, so a finished teacher costs no calibration.
     let mut settings = TeacherSettings {
         policy: actor.sidecar().to_path_buf(),
+        policy_digest: actor.key().digest.clone(),
         task: args.task.name().to_string(),
         episodes: args.episodes,
         seed: args.seed,
@@ -173,7 +185,7 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
     let existing = TeacherSummary::read(&args.out)?;
     match &existing {
         Some(s) if s.settings.same_as(&settings) && !args.overwrite => {
-            println!(
+            crate::say!(
                 "{}: collected already ({} of {} rollouts kept)",
                 args.out.display(),
                 s.kept,
@@ -193,6 +205,15 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
         _ => {}
     }
 
+    // The dataset's directory must take files before any rollout is spent on it.
+    let parent = match args.out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    std::fs::create_dir_all(parent)
+        .with_context(|| format!("cannot create {}", parent.display()))?;
+    crate::output::check_writable_dir(parent)
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
     let guidance = actor.retarget(args.task)?;
     settings.guidance = guidance.clone();
     let mut cfg = RolloutConfig::new(args.task, args.episodes, args.seed);
@@ -241,7 +262,7 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
         &args.out.join(TEACHER_FILE),
         &serde_json::to_vec_pretty(&summary)?,
     )?;
-    println!(
+    crate::say!(
         "{}: teacher {}; kept {} of {} rollouts ({} frames)",
         args.out.display(),
         summary.rollouts.describe(),

@@ -95,8 +95,15 @@ pub fn list(run_dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
 }
 
 /// Fails if `run_dir` already has checkpoints: a fresh run never overwrites one, it is
-/// resumed or written elsewhere.
+/// resumed or written elsewhere. Fails too if `run_dir` is a dataset (it has LeRobot's
+/// `meta/info.json`): a run written into one would be deleted by a later `play --overwrite`.
 pub(crate) fn ensure_none(run_dir: &Path) -> Result<()> {
+    if run_dir.join(disco_data::INFO_PATH).is_file() {
+        bail!(
+            "{} is a dataset: write the run to a directory of its own",
+            run_dir.display()
+        );
+    }
     if let Some((step, _)) = list(run_dir)?.pop() {
         bail!(
             "{} already has checkpoints (up to step {step}): resume it or use another directory",
@@ -164,4 +171,15 @@ pub(crate) fn read_weights<S: CheckpointSidecar>(sidecar_file: &Path) -> Result<
     let sidecar = S::read_sidecar(sidecar_file)?;
     let weights = TensorMap::read(sidecar_file.with_file_name(sidecar.tensor_files()[0]))?;
     Ok((sidecar, weights))
+}
+
+/// The SHA-256 (lowercase hex) of the weights inference loads, in the file beside
+/// `sidecar_file` ([`tensors_digest`](crate::digest::tensors_digest)):
+/// the content key of work done with a checkpoint (an evaluation cell), so a different model
+/// retrained at the same path and step never passes for the old one. The weights, not the
+/// sidecar: a sidecar records provenance (wall time, machine, command) that differs between
+/// two runs which trained bitwise the same model.
+pub(crate) fn weights_digest<S: CheckpointSidecar>(sidecar_file: &Path) -> Result<String> {
+    let sidecar = S::read_sidecar(sidecar_file)?;
+    crate::digest::tensors_digest(&sidecar_file.with_file_name(sidecar.tensor_files()[0]))
 }

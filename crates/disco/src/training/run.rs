@@ -70,6 +70,16 @@ pub struct Schedule {
     pub log_every: u64,
 }
 
+/// Checks an optimiser's learning rate: finite and positive (0 would train nothing and a
+/// negative one ascends the loss, both while looking like a run that succeeded).
+pub(crate) fn check_lr(lr: f64) -> Result<(), String> {
+    if lr.is_finite() && lr > 0.0 {
+        Ok(())
+    } else {
+        Err(format!("lr {lr} must be positive"))
+    }
+}
+
 impl Schedule {
     /// Checks the settings that would otherwise fail deep inside a run.
     pub fn validate(&self) -> Result<(), String> {

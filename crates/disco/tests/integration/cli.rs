@@ -2,9 +2,7 @@
 
 use std::process::Command;
 
-fn disco(args: &[&str]) -> (bool, String, String) {
-    disco_in(std::path::Path::new("."), args)
-}
+use crate::common::{disco, disco_in};
 
 #[test]
 fn unwritable_outputs_fail_before_any_work() {
@@ -309,23 +307,6 @@ fn play_mix_is_configurable_and_checked() {
         !dir.path().join("bad").exists(),
         "nothing written for a bad mix"
     );
-}
-
-/// [`disco`] run in the working directory `dir`.
-fn disco_in<S: AsRef<std::ffi::OsStr>>(
-    dir: &std::path::Path,
-    args: &[S],
-) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_disco"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("disco runs");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
 }
 
 #[test]

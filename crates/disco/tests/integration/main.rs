@@ -8,6 +8,7 @@ mod tiny;
 
 mod cli;
 mod dynamics_training;
+mod faults;
 mod guidance;
 mod image_policy;
 mod pipeline;

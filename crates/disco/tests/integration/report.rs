@@ -42,6 +42,7 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
         label: label.to_string(),
         policy: PathBuf::from(format!("runs/{label}/checkpoints/step-1000.json")),
         policy_step: 1000,
+        policy_digest: None,
         task: task.to_string(),
         early_stop: "first-motion".to_string(),
         seed,

@@ -1,9 +1,11 @@
 //! What the policy's and the dynamics model's training tests check alike: both pipelines
 //! train in the same kind of run directory (`disco::training`), so an interrupted run, its
-//! resumption and a NaN stop look the same in both.
+//! resumption and a NaN stop look the same in both. And the `disco` binary, for the tests
+//! that run it as a user would.
 
 use std::fmt::Debug;
 use std::path::{Path, PathBuf};
+use std::process::Command;
 
 use disco::training::checkpoint::{list, CHECKPOINT_DIR};
 use disco::training::{TrainError, METRICS_FILE};
@@ -86,4 +88,23 @@ pub fn assert_nan_stop(err: anyhow::Error, run: &Path, step: u64, good: &[(u64, 
         good,
         "no checkpoint written after the NaN"
     );
+}
+
+/// The `disco` binary run with `args` in this directory: (exit 0, stdout, stderr).
+pub fn disco(args: &[&str]) -> (bool, String, String) {
+    disco_in(Path::new("."), args)
+}
+
+/// [`disco`] run in the working directory `dir`.
+pub fn disco_in<S: AsRef<std::ffi::OsStr>>(dir: &Path, args: &[S]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_disco"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("disco runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }

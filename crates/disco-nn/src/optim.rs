@@ -1,5 +1,5 @@
 //! AdamW whose moments live in two copies of the model, so that they are saved and restored by
-//! the same reference key names as the weights (`disco_nn::keyed_tensors` / `load_keyed`).
+//! the same reference key names as the weights ([`keyed_tensors`] / [`load_keyed`]).
 //!
 //! burn's own optimisers key their state by `ParamId`, which a keyed load does not preserve
 //! (every freshly initialised module draws new ids), so a resumed run could not find its
@@ -9,8 +9,8 @@
 use burn::config::Config;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Gradients, Tensor};
-use disco_nn::burn;
-use disco_nn::{keyed_tensors, load_keyed, KeyNaming, KeyedModule, TensorMap, WeightsError};
+
+use crate::{keyed_tensors, load_keyed, KeyNaming, KeyedModule, TensorMap, WeightsError};
 
 /// PyTorch's `AdamW` hyper-parameters; the defaults are the reference policy's.
 #[derive(Config, Debug, PartialEq)]
