@@ -52,6 +52,6 @@ pub use spec::{
     DatasetSpec, Dtype, FeatureSpec, ACTION, EPISODE_INDEX, FRAME_INDEX, INDEX, OBS_ENV_STATE,
     OBS_STATE, RESERVED_NAMES, SEGMENT_INDEX, SEGMENT_LABEL, TASK_INDEX, TIMESTAMP,
 };
-pub use split::EpisodeSplit;
+pub use split::{EpisodeSplit, SPLIT_FILE};
 pub use stats::{DatasetStats, FeatureStats};
 pub use writer::{DatasetSummary, DatasetWriter, WriteOptions};

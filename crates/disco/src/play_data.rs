@@ -31,8 +31,8 @@ use rayon::prelude::*;
 
 /// The task string of every play episode (play is undirected).
 pub const PLAY_TASK: &str = "play";
-/// File (under the dataset root) holding the episode split.
-pub const SPLIT_FILE: &str = "meta/disco_split.json";
+/// File (under the dataset root) holding the episode split ([`EpisodeSplit`]).
+pub use disco_data::SPLIT_FILE;
 
 /// Settings of `disco play`.
 #[derive(Clone, Debug)]
@@ -349,7 +349,7 @@ pub fn write_play_dataset_with_cameras(
     let dataset = writer.finish()?;
 
     let split = EpisodeSplit::new(args.episodes, args.heldout, args.seed)?;
-    write_split(&args.out, &split.train, &split.val)?;
+    split.write(&args.out)?;
     let data = disco_data::Dataset::open(&args.out)?;
     let mut goal_labels = Vec::new();
     let mut skipped = Vec::new();
@@ -358,7 +358,7 @@ pub fn write_play_dataset_with_cameras(
             .segments()
             .iter()
             .filter(|s| {
-                split.val.binary_search(&s.episode).is_ok()
+                split.heldout.binary_search(&s.episode).is_ok()
                     && data.segment_labels()[s.label] == *label
             })
             .count();
@@ -370,23 +370,26 @@ pub fn write_play_dataset_with_cameras(
     }
     if !goal_labels.is_empty() {
         let refs: Vec<&str> = goal_labels.iter().map(String::as_str).collect();
-        GoalExamples::select(&data, &split.val, &refs, args.goal_examples, args.seed)?
+        GoalExamples::select(&data, &split.heldout, &refs, args.goal_examples, args.seed)?
             .save_in(&args.out)?;
     }
     Ok(PlaySummary {
         dataset,
-        heldout_episodes: split.val.len(),
+        heldout_episodes: split.heldout.len(),
         goal_labels,
         goal_labels_skipped: skipped,
         label_counts: labels.into_iter().zip(counts).collect(),
     })
 }
 
-/// Writes the episode split of the dataset at `root` as JSON (temp file + rename).
+/// Writes the episode split of the dataset at `root` ([`EpisodeSplit::write`]).
 pub(crate) fn write_split(root: &Path, train: &[usize], heldout: &[usize]) -> Result<()> {
-    let path = root.join(SPLIT_FILE);
-    let json = serde_json::json!({ "train": train, "heldout": heldout });
-    crate::output::write_file_atomic(&path, &serde_json::to_vec_pretty(&json)?)
+    let split = EpisodeSplit {
+        heldout: heldout.to_vec(),
+        train: train.to_vec(),
+    };
+    split.write(root)?;
+    Ok(())
 }
 
 #[cfg(test)]

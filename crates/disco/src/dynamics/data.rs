@@ -12,7 +12,6 @@
 //! the query the guidance targets are made of.
 
 use std::ops::Range;
-use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
@@ -23,7 +22,6 @@ use disco_nn::{DynamicsObservation, LinearNormalizer, Modality, TokenLayout};
 use disco_sim::scene_natural_ranges;
 use serde::{Deserialize, Serialize};
 
-use crate::training::read_split;
 use crate::visual::TokenCache;
 
 /// The proprio, scene and action features of a play dataset.
@@ -111,22 +109,9 @@ impl DynamicsNormalizers {
     }
 }
 
-/// The `train` and `heldout` episodes of a play dataset's split file (written by `disco play`).
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Split {
-    pub train: Vec<usize>,
-    pub heldout: Vec<usize>,
-}
-
-impl Split {
-    pub fn read(root: &Path) -> Result<Self> {
-        read_split(
-            root,
-            "a split with \"train\" and \"heldout\"",
-            |s: &Split| &s.train,
-        )
-    }
-}
+/// The `train` and `heldout` episodes of a play dataset's split file (written by `disco play`):
+/// disco-data's typed split file, [`disco_data::EpisodeSplit`] (`Split::read(root)`).
+pub use disco_data::EpisodeSplit as Split;
 
 fn episode(dataset: &Dataset, e: usize) -> Result<Range<usize>> {
     match dataset.episodes().get(e) {

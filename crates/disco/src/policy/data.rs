@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use disco_data::{Dataset, SequenceSampler};
+use disco_data::{Dataset, EpisodeSplit, SequenceSampler};
 use disco_nn::LinearNormalizer;
 use serde::{Deserialize, Serialize};
 
@@ -15,7 +15,6 @@ use rand_chacha::ChaCha8Rng;
 
 use super::config::{PolicyConfig, TaskCondition};
 use super::obs_encoder::{push_unit_chw, read_camera_frames};
-use crate::training::read_split;
 
 /// The policy's two normalizers ("limits" mode), stored in every checkpoint and never refitted
 /// at load: `obs` for the concatenated observation row, `action` for the action.
@@ -28,12 +27,7 @@ pub struct Normalizers {
 /// The training episodes listed in the dataset's split file (written by `disco play`); the
 /// policy reads nothing else of it, so a split without held-out episodes will do.
 pub fn read_train_episodes(root: &Path) -> Result<Vec<usize>> {
-    #[derive(Deserialize)]
-    struct Split {
-        train: Vec<usize>,
-    }
-    let split: Split = read_split(root, "a split", |s: &Split| &s.train)?;
-    Ok(split.train)
+    Ok(EpisodeSplit::read(root)?.train)
 }
 
 /// One row per frame of the features named in `names`, concatenated in that order.

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 
 use super::engine::{episode_reset, RolloutConfig};
 use super::outcome::{EpisodeOutcome, RecordedEpisode};
-use crate::play_data::{render_replayed, state_spec, with_cameras, write_split, PlayCamera};
+use crate::play_data::{render_replayed, state_spec, with_cameras, PlayCamera};
 
 /// The int64 column holding, per frame, the index (within its episode) of the policy chunk
 /// the frame's action came from.
@@ -64,8 +64,7 @@ pub fn write_recorded(
         }
     }
     let summary = writer.finish()?;
-    let all: Vec<usize> = (0..episodes.len()).collect();
-    write_split(dir, &all, &[])?;
+    disco_data::EpisodeSplit::all_train(episodes.len()).write(dir)?;
     Ok(summary)
 }
 
