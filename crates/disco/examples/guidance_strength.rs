@@ -5,7 +5,8 @@
 //! usage: guidance_strength DYNAMICS_RUN PLAY_DIR   (results/dynamics.md)
 use anyhow::Result;
 use disco::dynamics::{Split, TrainedDynamics, ACTION_FEATURE, PROPRIO_FEATURE, SCENE_FEATURE};
-use disco::guidance::{load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets};
+use disco::goals::load_goal_examples;
+use disco::guidance::{DynaGuide, DynaGuideConfig, GoalTargets};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -21,9 +21,9 @@ use disco_sim::{EarlyStop, Task, ACTION_DIM};
 
 use crate::dynamics::TrainedDynamics;
 use crate::eval::GuideArgs;
+use crate::goals::load_goal_examples;
 use crate::guidance::{
-    load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor,
-    ResetStates,
+    other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, ResetStates,
 };
 use crate::policy::{epsilon_mse, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
@@ -48,25 +48,10 @@ pub struct PolicyBenchArgs {
     pub repeats: usize,
 }
 
-/// The machine a figure was measured on: CPU model, logical CPUs, worker threads.
-pub fn machine() -> String {
-    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let model = cpuinfo
-        .lines()
-        .find_map(|l| l.strip_prefix("model name"))
-        .and_then(|l| l.split_once(':'))
-        .map_or("unknown CPU", |(_, m)| m.trim());
-    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!(
-        "{model}, {cpus} logical CPUs, {} rayon threads",
-        rayon::current_num_threads()
-    )
-}
-
 /// Every bench's first lines, so a pasted table keeps where it was measured: the machine
 /// and the compute device.
 fn print_machine() {
-    crate::say!("machine: {}", machine());
+    crate::say!("machine: {}", crate::output::machine());
     crate::say!("device: {}", compute_device_name());
 }
 

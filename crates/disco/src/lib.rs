@@ -8,6 +8,7 @@ pub mod continual;
 pub mod digest;
 pub mod dynamics;
 pub mod eval;
+pub mod goals;
 pub mod guidance;
 pub mod modality;
 pub mod noise_matching;

@@ -117,6 +117,21 @@ pub fn git_revision() -> Option<String> {
     (!rev.is_empty()).then(|| rev.to_string())
 }
 
+/// The machine a figure was measured on: CPU model, logical CPUs, worker threads.
+pub fn machine() -> String {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo
+        .lines()
+        .find_map(|l| l.strip_prefix("model name"))
+        .and_then(|l| l.split_once(':'))
+        .map_or("unknown CPU", |(_, m)| m.trim());
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!(
+        "{model}, {cpus} logical CPUs, {} rayon threads",
+        rayon::current_num_threads()
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

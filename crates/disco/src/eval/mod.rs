@@ -258,7 +258,7 @@ pub fn run_cell(
         summary: CellSummary::from_outcomes(&outcomes),
         outcomes,
         wall_s: t0.elapsed().as_secs_f64(),
-        machine: crate::bench::machine(),
+        machine: crate::output::machine(),
         command: std::env::args().collect::<Vec<_>>().join(" "),
         git_revision: git_revision(),
         guidance,

@@ -9,9 +9,10 @@ use disco_sim::Task;
 
 use super::cell::{GuidanceRecord, PolicyKey};
 use crate::dynamics::TrainedDynamics;
+use crate::goals::load_goal_examples;
 use crate::guidance::{
-    calibrated_scale, load_goal_examples, other_behaviours, DynaGuide, DynaGuideConfig,
-    GoalTargets, GuidanceStats, GuidedActor, CALIBRATION_STATES, DEFAULT_MAX_EXAMPLES,
+    calibrated_scale, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidanceStats,
+    GuidedActor, CALIBRATION_STATES, DEFAULT_MAX_EXAMPLES,
 };
 use crate::policy::{checkpoint, DiffusionPolicy};
 use crate::rollout::{ChunkPolicy, DiffusionActor};

@@ -21,8 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
 use super::discrimination::auc;
-use super::targets::{load_goal_examples, other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};
+use super::targets::{other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};
 use crate::dynamics::TrainedDynamics;
+use crate::goals::load_goal_examples;
 use crate::output::{check_writable_file, write_file_atomic};
 
 /// `disco guidance-choice`.

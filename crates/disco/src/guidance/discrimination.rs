@@ -18,8 +18,9 @@ use disco_sim::Task;
 use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
-use super::targets::{load_goal_examples, GoalTargets, DEFAULT_MAX_EXAMPLES};
+use super::targets::{GoalTargets, DEFAULT_MAX_EXAMPLES};
 use crate::dynamics::{Split, TrainedDynamics, ACTION_FEATURE, PROPRIO_FEATURE, SCENE_FEATURE};
+use crate::goals::load_goal_examples;
 use crate::output::{check_writable_file, write_file_atomic};
 
 /// `disco guidance-auc`.

@@ -35,4 +35,4 @@ pub use calibrate::{calibrated_scale, ResetStates, CALIBRATION_STATES};
 pub use config::DynaGuideConfig;
 pub use dynaguide::{DynaGuide, GuidanceStats};
 pub use score::{score, MIN_SQUARED_DISTANCE};
-pub use targets::{load_goal_examples, other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};
+pub use targets::{other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};

@@ -1,10 +1,8 @@
 //! Guidance targets from goal examples.
 
-use std::path::{Path, PathBuf};
-
 use anyhow::{bail, Context, Result};
 use burn::tensor::{Device, Tensor, TensorData};
-use disco_data::{Dataset, GoalExamples, GoalSegment, GOAL_EXAMPLES_FILE};
+use disco_data::{Dataset, GoalExamples, GoalSegment};
 use disco_nn::burn;
 use disco_sim::Task;
 
@@ -14,39 +12,6 @@ use crate::visual::TokenCache;
 
 /// Success segments used per behaviour, as the reference's `*_20.hdf5` example files.
 pub const DEFAULT_MAX_EXAMPLES: usize = 20;
-
-/// Loads a goal-example set and the dataset its frame indices refer to.
-///
-/// `path` is a play dataset directory (its `goal_examples.json`) or a `goal_examples.json`
-/// file; for a file the dataset is the one the set names, or else the file's directory (so a
-/// dataset that was moved together with its examples still works). The set is checked against
-/// the dataset, so stale frame indices fail here rather than produce wrong targets.
-pub fn load_goal_examples(path: &Path) -> Result<(GoalExamples, Dataset, PathBuf)> {
-    let (file, root) = if path.is_dir() {
-        (path.join(GOAL_EXAMPLES_FILE), Some(path.to_path_buf()))
-    } else {
-        (path.to_path_buf(), None)
-    };
-    let examples = GoalExamples::load(&file)?;
-    let root = root.unwrap_or_else(|| {
-        if examples.dataset.is_dir() {
-            examples.dataset.clone()
-        } else {
-            match file.parent() {
-                Some(dir) if !dir.as_os_str().is_empty() => dir.to_path_buf(),
-                _ => PathBuf::from("."),
-            }
-        }
-    });
-    let dataset = Dataset::open(&root).with_context(|| {
-        format!(
-            "opening the dataset of the goal examples {}",
-            file.display()
-        )
-    })?;
-    examples.check(&dataset)?;
-    Ok((examples, dataset, file))
-}
 
 /// The guidance targets of one objective: predictions `[N, S]` of positive goals and `[K, S]`
 /// of negative ones (possibly none), flattened, in the dynamics model's normalised output

@@ -44,7 +44,8 @@ use serde::{Deserialize, Serialize};
 use self::actor::MatchingActor;
 use self::visits::Visits;
 use crate::eval::{GuidanceRecord, GuideArgs, SweepActor};
-use crate::guidance::{load_goal_examples, GuidedActor};
+use crate::goals::load_goal_examples;
+use crate::guidance::GuidedActor;
 use crate::output::write_file_atomic;
 use crate::policy::{
     checkpoint, DiffusionPolicy, Learner, MetricsLine, Normalizers, PolicyConfig, TrainConfig,
@@ -57,7 +58,7 @@ use crate::training::{
 
 /// The run's settings besides the training schedule, in `RUN/`[`SPEC_FILE`]; written when
 /// the run starts and read back on resume.
-pub const SPEC_FILE: &str = "noise_matching.json";
+pub const SPEC_FILE: &str = crate::training::NOISE_MATCHING_SPEC_FILE;
 /// Format tag of [`SPEC_FILE`].
 pub const SPEC_FORMAT: &str = "disco-noise-matching/1";
 
@@ -139,11 +140,6 @@ impl NoiseMatchingSpec {
             max_examples: self.max_examples,
         }
     }
-}
-
-/// Whether `run_dir` holds a noise-matching run (so `disco distill --resume` can refuse it).
-pub fn is_noise_matching_run(run_dir: &Path) -> bool {
-    run_dir.join(SPEC_FILE).exists()
 }
 
 /// Arguments of `disco match-noise`.

@@ -283,7 +283,7 @@ fn play(stage: &PlayStage, cameras: &[PlayCamera], dir: &Path) -> Result<()> {
 fn check_goal_examples(play: &Path, stage: &PlayStage, tasks: &[Task]) -> Result<()> {
     let file = play.join(disco_data::GOAL_EXAMPLES_FILE);
     let examples = if file.exists() {
-        Some(crate::guidance::load_goal_examples(play)?.0)
+        Some(crate::goals::load_goal_examples(play)?.0)
     } else {
         None
     };

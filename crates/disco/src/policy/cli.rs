@@ -352,7 +352,7 @@ fn task_condition(
                 bail!("--task-condition goal-demo needs --init (whose normalizers embed the goals) and --examples");
             };
             let sidecar = checkpoint::Sidecar::read(&checkpoint::resolve(init)?)?;
-            let (goals, play, _) = crate::guidance::load_goal_examples(examples)?;
+            let (goals, play, _) = crate::goals::load_goal_examples(examples)?;
             let (rows, dim) = feature_rows(&play, &sidecar.policy.obs_features)?;
             let mut vectors = Vec::new();
             for task in &tasks {

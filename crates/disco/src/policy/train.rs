@@ -540,7 +540,7 @@ impl Trainer {
     /// settings and normalizers, except what `options` changes. Metrics logged after that
     /// checkpoint are dropped from the log.
     pub fn resume(dataset: &Dataset, run_dir: &Path, options: ResumeOptions) -> Result<Self> {
-        if crate::noise_matching::is_noise_matching_run(run_dir) {
+        if crate::training::is_noise_matching_run(run_dir) {
             bail!(
                 "{} is a noise-matching run: resume it with `disco match-noise --out {0} --resume`",
                 run_dir.display()

@@ -25,5 +25,8 @@ pub(crate) use rng::{stream, EpochOrder, Purpose};
 pub(crate) use run::{
     check_lr, check_same_dataset, create_run_dir, read_split, run, unix_now, RunState, Trainable,
 };
-pub use run::{ResumeOptions, Schedule, TrainError, TrainSummary};
+pub use run::{
+    is_noise_matching_run, ResumeOptions, Schedule, TrainError, TrainSummary,
+    NOISE_MATCHING_SPEC_FILE,
+};
 pub use schedule_args::{ScheduleArgs, ScheduleFields};

@@ -70,6 +70,16 @@ pub struct Schedule {
     pub log_every: u64,
 }
 
+/// The file that marks a run directory as a noise-matching run (`disco match-noise`'s spec),
+/// named here, below both trainers, so that behaviour cloning refuses to resume such a run
+/// without depending on the noise-matching module.
+pub const NOISE_MATCHING_SPEC_FILE: &str = "noise_matching.json";
+
+/// Whether `run_dir` holds a noise-matching run (so `disco distill --resume` can refuse it).
+pub fn is_noise_matching_run(run_dir: &Path) -> bool {
+    run_dir.join(NOISE_MATCHING_SPEC_FILE).exists()
+}
+
 /// Checks an optimiser's learning rate: finite and positive (0 would train nothing and a
 /// negative one ascends the loss, both while looking like a run that succeeded).
 pub(crate) fn check_lr(lr: f64) -> Result<(), String> {

@@ -10,8 +10,9 @@ use std::path::{Path, PathBuf};
 
 use disco::dynamics::TrainedDynamics;
 use disco::eval::{run_eval, EvalArgs, EvalCell, GuideArgs};
+use disco::goals::load_goal_examples;
 use disco::guidance::{
-    load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, GUIDED_EXECUTED_STEPS,
+    DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, GUIDED_EXECUTED_STEPS,
 };
 use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::{DiffusionPolicy, Guidance, PolicyConfig, TrainConfig, Trainer};

@@ -264,7 +264,7 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
 
 #[test]
 fn dynaguide_steers_an_image_policy_through_its_camera_histories() {
-    use disco::guidance::load_goal_examples;
+    use disco::goals::load_goal_examples;
 
     let tmp = tempfile::tempdir().unwrap();
     let run = trained_policy(tmp.path());

@@ -15,9 +15,9 @@ use disco::dynamics::{
 };
 use disco::eval::SweepActor;
 use disco::eval::{run_cell, run_eval_with, EvalArgs, EvalCell, GuideArgs, GuideEncoderArgs};
+use disco::goals::load_goal_examples;
 use disco::guidance::{
-    calibrated_scale, load_goal_examples, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor,
-    CALIBRATION_STATES,
+    calibrated_scale, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, CALIBRATION_STATES,
 };
 use disco::modality::ModalityChoice;
 use disco::play_data::{write_play_dataset_with_cameras, CameraKind, PlayArgs, PlayCamera};
