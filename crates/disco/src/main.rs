@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand};
 use disco::play_data::{write_play_dataset, PlayArgs};
 use disco_nn::ComputeDevice;
 use disco_sim::play::PlayConfig;
-use disco_sim::render::{Camera, Renderer};
+use disco_sim::render::{CameraKind, Renderer};
 use disco_sim::reset::{rng_for, sample_reset};
 use disco_sim::task::Task;
 use tracing_subscriber::layer::SubscriberExt as _;
@@ -130,7 +130,7 @@ enum Command {
         /// Make the reset feasible for this task (e.g. drawer_open); random otherwise.
         #[arg(long)]
         task: Option<Task>,
-        #[arg(long, value_enum, default_value_t = CameraKind::Static)]
+        #[arg(long, default_value_t = CameraKind::Static, value_parser = camera_kind())]
         camera: CameraKind,
         /// Image width and height in pixels.
         #[arg(long, default_value_t = 128)]
@@ -177,12 +177,17 @@ enum BenchCommand {
     ImagePolicy(disco::bench::ImagePolicyBenchArgs),
 }
 
-#[derive(Clone, Copy, clap::ValueEnum)]
-enum CameraKind {
-    /// CALVIN's static camera.
-    Static,
-    /// The camera on the gripper.
-    Gripper,
+/// `render --camera`: the simulator's [`CameraKind`], each value with its help line.
+fn camera_kind() -> impl clap::builder::TypedValueParser<Value = CameraKind> {
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    PossibleValuesParser::new([
+        PossibleValue::new(CameraKind::Static.name()).help("CALVIN's static camera"),
+        PossibleValue::new(CameraKind::Gripper.name()).help("The camera on the gripper"),
+    ])
+    .map(|name| {
+        name.parse::<CameraKind>()
+            .expect("one of the possible values")
+    })
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -331,10 +336,7 @@ fn run(cli: Cli) -> Result<()> {
             disco::output::check_writable_file(&out)?;
             let reset = sample_reset(task, &mut rng_for(reset_seed, 0));
             let env = disco_sim::env::PlayTable::new(&reset);
-            let cam = match camera {
-                CameraKind::Static => Camera::static_calvin(size, size),
-                CameraKind::Gripper => Camera::gripper(&env, size, size),
-            };
+            let cam = camera.camera(&env, size);
             let img = Renderer::new().render(&env, &cam);
             img.save_png(&out)
                 .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
