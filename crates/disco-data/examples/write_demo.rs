@@ -80,7 +80,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     let ds = disco_data::Dataset::open(&dir)?;
     let split = disco_data::EpisodeSplit::new(ds.num_episodes(), 0.34, 0)?;
-    let goals = GoalExamples::select(&ds, &split.val, &[], 1, 0)?;
+    let goals = GoalExamples::select(&ds, &split.heldout, &[], 1, 0)?;
     println!(
         "goal examples: {}",
         goals.save_in(std::path::Path::new(&dir))?.display()

@@ -434,7 +434,7 @@ fn sampler_windows_gather_dataset_rows() {
     write(&dir, &[20, 5, 30]);
     let ds = Dataset::open(&dir).unwrap();
     let split = EpisodeSplit::new(ds.num_episodes(), 0.34, 1).unwrap();
-    assert_eq!(split.val.len(), 1);
+    assert_eq!(split.heldout.len(), 1);
     let s = SequenceSampler::for_policy(&ds, &split.train, 16, 2, 8).unwrap();
     let expected: usize = split
         .train
@@ -470,13 +470,16 @@ fn goal_examples_are_deterministic_and_round_trip() {
     write(&dir, &[30, 28, 35, 40, 21]);
     let ds = Dataset::open(&dir).unwrap();
     let split = EpisodeSplit::new(ds.num_episodes(), 0.4, 3).unwrap();
-    let g = GoalExamples::select(&ds, &split.val, &[], 2, 9).unwrap();
-    assert_eq!(g, GoalExamples::select(&ds, &split.val, &[], 2, 9).unwrap());
+    let g = GoalExamples::select(&ds, &split.heldout, &[], 2, 9).unwrap();
+    assert_eq!(
+        g,
+        GoalExamples::select(&ds, &split.heldout, &[], 2, 9).unwrap()
+    );
     assert_eq!(g.labels.len(), 3);
     for l in &g.labels {
         assert_eq!(l.segments.len(), 2);
         for s in &l.segments {
-            assert!(split.val.contains(&s.episode_index));
+            assert!(split.heldout.contains(&s.episode_index));
             let seg = ds.segments()[s.segment_index];
             assert_eq!(ds.segment_labels()[seg.label], l.label);
             assert_eq!(s.final_frame(), seg.final_frame());
@@ -490,14 +493,14 @@ fn goal_examples_are_deterministic_and_round_trip() {
     assert_eq!(GoalExamples::load(&path).unwrap(), g);
     // The dataset still opens with the extra file in it.
     Dataset::open(&dir).unwrap();
-    let other = GoalExamples::select(&ds, &split.val, &["idle"], 1, 10).unwrap();
+    let other = GoalExamples::select(&ds, &split.heldout, &["idle"], 1, 10).unwrap();
     assert_eq!(other.labels.len(), 1);
 
-    let e = GoalExamples::select(&ds, &split.val, &["idle"], 1000, 9)
+    let e = GoalExamples::select(&ds, &split.heldout, &["idle"], 1000, 9)
         .unwrap_err()
         .to_string();
     assert!(e.contains("'idle'") && e.contains("1000 requested"), "{e}");
-    assert!(GoalExamples::select(&ds, &split.val, &["fly"], 1, 9).is_err());
+    assert!(GoalExamples::select(&ds, &split.heldout, &["fly"], 1, 9).is_err());
     let e = GoalExamples::load(&root.path().join("missing.json"))
         .unwrap_err()
         .to_string();
