@@ -17,10 +17,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use disco_sim::Task;
 
-use super::{
-    cell_files, chart_file, chart_png, ensure_font, labels_of, read_cells, rules, success_table,
-    table_header, table_line, LoadedCell, MeanStd, Metric, Report, ReportRow, DEFAULT_TITLE,
-};
+use super::aggregate::{cell_files, labels_of, read_cells, rules};
+use super::charts::{chart_file, chart_png, ensure_font};
+use super::markdown::{success_table, table_header, table_line};
+use super::{LoadedCell, MeanStd, Metric, Report, ReportRow, DEFAULT_TITLE};
 use crate::output::write_file_atomic;
 
 /// Arguments of `disco forgetting`.

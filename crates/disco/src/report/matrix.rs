@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail, Result};
 use plotters::prelude::*;
 
-use super::{encode_png, ensure_font, find, labels_of, tasks_of, DrawResult, Metric, ReportRow};
+use super::aggregate::{find, labels_of, tasks_of};
+use super::charts::{encode_png, ensure_font, DrawResult};
+use super::{Metric, ReportRow};
 use crate::output::write_file_atomic;
 
 /// Pixels per matrix cell, the narrowest row-label column, and the header's height.
