@@ -23,7 +23,7 @@ pub use metrics::METRICS_FILE;
 pub(crate) use metrics::{MetricsEntry, MetricsLog};
 pub(crate) use rng::{stream, EpochOrder, Purpose};
 pub(crate) use run::{
-    check_lr, check_same_dataset, create_run_dir, read_split, run, unix_now, RunState, Trainable,
+    check_lr, check_same_dataset, create_run_dir, run, unix_now, RunState, Trainable,
 };
 pub use run::{
     is_noise_matching_run, ResumeOptions, Schedule, TrainError, TrainSummary,

@@ -9,11 +9,9 @@ use anyhow::{bail, Context, Result};
 use burn::tensor::Tensor;
 use disco_data::Dataset;
 use disco_nn::{burn, TensorMap};
-use serde::de::DeserializeOwned;
 
 use super::checkpoint::{self, CheckpointSidecar};
 use super::metrics::{MetricsEntry, MetricsLog};
-use crate::play_data::SPLIT_FILE;
 
 /// Why training stopped early (other failures are plain I/O or data errors).
 #[derive(Debug, thiserror::Error)]
@@ -297,27 +295,4 @@ pub(crate) fn check_same_dataset(
         );
     }
     Ok(())
-}
-
-/// The episode split of a play dataset at `root` (its `SPLIT_FILE`, written by `disco play`)
-/// as the fields a pipeline reads of it, `T`, described by `what` when it does not parse;
-/// `train` picks out the training episodes, which must not be empty.
-pub(crate) fn read_split<T: DeserializeOwned>(
-    root: &Path,
-    what: &str,
-    train: impl Fn(&T) -> &[usize],
-) -> Result<T> {
-    let path = root.join(SPLIT_FILE);
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "cannot read the episode split {} (written by `disco play`)",
-            path.display()
-        )
-    })?;
-    let split: T =
-        serde_json::from_str(&text).with_context(|| format!("{}: not {what}", path.display()))?;
-    if train(&split).is_empty() {
-        bail!("{}: no training episodes", path.display());
-    }
-    Ok(split)
 }
