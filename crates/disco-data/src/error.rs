@@ -54,6 +54,11 @@ pub enum DataError {
     #[error("{}: {message}", path.display())]
     AlreadyExists { path: PathBuf, message: String },
 
+    /// Overwriting was asked for, but the target is not a dataset (no `meta/info.json`) nor an
+    /// empty directory: it is never replaced.
+    #[error("{} is not a dataset: refusing to overwrite it ({what})", path.display())]
+    NotADataset { path: PathBuf, what: String },
+
     /// The dataset spec is inconsistent (duplicate feature, reserved name, wrong `names` length).
     #[error("invalid dataset spec: {0}")]
     Spec(String),

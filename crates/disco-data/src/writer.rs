@@ -3,7 +3,9 @@
 //! Everything is written into a hidden sibling directory (`.<name>.tmp-<pid>-<n>`) that is
 //! renamed onto the target only after the last metadata file is complete, so an interrupted or
 //! failed write never leaves a half-written dataset at the target path. A writer dropped
-//! without [`DatasetWriter::finish`] (an error, a panic) deletes its temporary directory.
+//! without [`DatasetWriter::finish`] (an error, a panic) deletes its temporary directory; one
+//! whose process was killed cannot, and the next writer of the same target removes it (a
+//! sibling whose pid is no longer a running process).
 //!
 //! Episodes are streamed to `data/chunk-CCC/file-FFF.parquet` as they are added, one parquet row
 //! group per episode (as LeRobot does), and a new file is started once the current one would
@@ -46,8 +48,8 @@ use crate::tasks::write_tasks;
 /// How [`DatasetWriter::create_with`] treats an existing target.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct WriteOptions {
-    /// Replace a dataset already at the target path. A non-empty directory that is not a
-    /// dataset is never replaced.
+    /// Replace a dataset already at the target path. A file, or a non-empty directory that is
+    /// not a dataset (no `meta/info.json`), is never replaced.
     pub overwrite: bool,
 }
 
@@ -117,6 +119,59 @@ fn sibling(dir: &Path, kind: &str) -> PathBuf {
     dir.with_file_name(format!(".{name}.{kind}-{}-{n}", std::process::id()))
 }
 
+/// The pid and counter of a [`sibling`] name of `dir` of this `kind`
+/// (`.<name>.<kind>-<pid>-<n>`), if `entry` is one.
+fn sibling_owner(dir_name: &str, kind: &str, entry: &str) -> Option<(u32, u64)> {
+    let rest = entry.strip_prefix(&format!(".{dir_name}.{kind}-"))?;
+    let (pid, n) = rest.split_once('-')?;
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    if !digits(pid) || !digits(n) {
+        return None;
+    }
+    Some((pid.parse().ok()?, n.parse().ok()?))
+}
+
+/// Whether process `pid` may still be running. Without `/proc` nothing can be told, and every
+/// process counts as running (its files are kept).
+fn process_may_be_alive(pid: u32) -> bool {
+    let proc = Path::new("/proc");
+    !proc.join("self").exists() || proc.join(pid.to_string()).exists()
+}
+
+/// Removes the temporary and replaced siblings of `dir` (`.<name>.tmp-<pid>-<n>`,
+/// `.<name>.old-<pid>-<n>`) left by a writer of the same target whose process is gone (killed
+/// before it could clean up). Those of a running process, this one included, are kept: they
+/// may be another writer's work in progress. Returns what was removed.
+fn remove_stale_siblings(dir: &Path) -> Vec<PathBuf> {
+    let (Some(name), Some(parent)) = (dir.file_name(), dir.parent()) else {
+        return Vec::new();
+    };
+    let name = name.to_string_lossy();
+    let parent = if parent.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        parent
+    };
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return Vec::new();
+    };
+    let mut removed = Vec::new();
+    for entry in entries.flatten() {
+        let entry_name = entry.file_name();
+        let entry_name = entry_name.to_string_lossy();
+        let stale = ["tmp", "old"].into_iter().any(|kind| {
+            sibling_owner(&name, kind, &entry_name)
+                .is_some_and(|(pid, _)| pid != std::process::id() && !process_may_be_alive(pid))
+        });
+        let path = entry.path();
+        let is_dir = std::fs::symlink_metadata(&path).is_ok_and(|m| m.is_dir());
+        if stale && is_dir && std::fs::remove_dir_all(&path).is_ok() {
+            removed.push(path);
+        }
+    }
+    removed
+}
+
 /// What is at the target path now.
 enum Target {
     Absent,
@@ -131,6 +186,12 @@ fn inspect_target(dir: &Path, options: WriteOptions) -> Result<Target> {
         Err(e) => return Err(DataError::io(dir, e)),
     };
     if !meta.is_dir() {
+        if options.overwrite {
+            return Err(DataError::NotADataset {
+                path: dir.to_path_buf(),
+                what: "a file, not a directory".into(),
+            });
+        }
         return Err(DataError::AlreadyExists {
             path: dir.to_path_buf(),
             message: "exists and is not a directory".into(),
@@ -150,6 +211,12 @@ fn inspect_target(dir: &Path, options: WriteOptions) -> Result<Target> {
     }
     let mut entries = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
     if entries.next().is_some() {
+        if options.overwrite {
+            return Err(DataError::NotADataset {
+                path: dir.to_path_buf(),
+                what: "a non-empty directory without meta/info.json".into(),
+            });
+        }
         return Err(DataError::AlreadyExists {
             path: dir.to_path_buf(),
             message:
@@ -169,8 +236,11 @@ impl DatasetWriter {
     /// Starts a dataset at `dir`.
     ///
     /// Everything that can be checked up front is: the spec, the target (an existing dataset
-    /// without `overwrite`, a file, or a non-empty foreign directory is an error), and that the
-    /// parent directory is writable (the temporary directory is created here).
+    /// without `overwrite`, a file, or a non-empty foreign directory is an error; with
+    /// `overwrite`, only a dataset or an empty directory is replaced, anything else is
+    /// [`DataError::NotADataset`]), and that the parent directory is writable (the temporary
+    /// directory is created here). Temporary directories that an earlier writer of the same
+    /// target left behind when its process was killed are removed here.
     pub fn create_with(
         dir: impl AsRef<Path>,
         spec: DatasetSpec,
@@ -188,6 +258,7 @@ impl DatasetWriter {
         if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
         }
+        remove_stale_siblings(&dir);
         let tmp = sibling(&dir, "tmp");
         std::fs::create_dir(&tmp).map_err(|e| DataError::io(&tmp, e))?;
         for sub in ["data", "meta"] {
@@ -678,6 +749,81 @@ mod tests {
         assert!(w.finish().is_err());
         assert_eq!(std::fs::read(target.join(INFO_PATH)).unwrap(), before);
         assert_eq!(entries(root.path()), vec!["ds".to_string()]);
+    }
+
+    #[test]
+    fn a_killed_writers_temporaries_are_removed_by_the_next() {
+        let root = tempfile::tempdir().unwrap();
+        let target = root.path().join("ds");
+        // pid_max is at most 2^22 on Linux: this process cannot be running.
+        let dead = 999_999_999u32;
+        let stale = [
+            root.path().join(format!(".ds.tmp-{dead}-0")),
+            root.path().join(format!(".ds.old-{dead}-3")),
+        ];
+        let kept = [
+            // This process's own (another writer of it may be at work).
+            root.path()
+                .join(format!(".ds.tmp-{}-77", std::process::id())),
+            // Another target's, and names that only look alike.
+            root.path().join(format!(".other.tmp-{dead}-0")),
+            root.path().join(format!(".ds.tmp-{dead}-x")),
+            root.path().join(format!(".ds.tmp-{dead}")),
+        ];
+        for d in stale.iter().chain(&kept) {
+            std::fs::create_dir_all(d.join("data")).unwrap();
+            std::fs::write(d.join("data/file-000.parquet"), b"partial").unwrap();
+        }
+        // A file of the same shape is not a writer's (which makes directories).
+        let file = root.path().join(format!(".ds.tmp-{dead}-9"));
+        std::fs::write(&file, b"").unwrap();
+        let mut w = DatasetWriter::create(&target, spec()).unwrap();
+        for d in &stale {
+            assert!(!d.exists(), "{} left behind", d.display());
+        }
+        for d in &kept {
+            assert!(d.exists(), "{} removed", d.display());
+        }
+        assert!(file.exists());
+        w.add_episode(&episode(&spec(), 2)).unwrap();
+        w.finish().unwrap();
+        assert!(target.join(INFO_PATH).exists());
+    }
+
+    #[test]
+    fn only_a_dataset_or_an_empty_directory_is_overwritten() {
+        let root = tempfile::tempdir().unwrap();
+        let opts = WriteOptions { overwrite: true };
+        let write = |dir: &Path| -> Result<DatasetSummary> {
+            let mut w = DatasetWriter::create_with(dir, spec(), opts)?;
+            w.add_episode(&episode(&spec(), 2))?;
+            w.finish()
+        };
+        let empty = root.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        write(&empty).unwrap();
+        write(&empty).unwrap();
+        let foreign = root.path().join("run");
+        std::fs::create_dir_all(foreign.join("checkpoints")).unwrap();
+        let file = root.path().join("file");
+        std::fs::write(&file, b"keep").unwrap();
+        for dir in [&foreign, &file] {
+            let e = write(dir).unwrap_err();
+            assert!(matches!(e, DataError::NotADataset { .. }), "{e:?}");
+            let msg = e.to_string();
+            assert!(
+                msg.starts_with(&format!(
+                    "{} is not a dataset: refusing to overwrite it",
+                    dir.display()
+                )) && !msg.contains('\n'),
+                "{msg}"
+            );
+        }
+        assert!(foreign.join("checkpoints").is_dir());
+        assert_eq!(std::fs::read(&file).unwrap(), b"keep");
+        // Without overwrite, the messages are the ones they were.
+        let e = DatasetWriter::create(&foreign, spec()).err().unwrap();
+        assert!(e.to_string().contains("non-empty directory"), "{e}");
     }
 
     #[test]

@@ -16,7 +16,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use disco_data::{
     DatasetSpec, DatasetSummary, DatasetWriter, EpisodeBuffer, EpisodeSplit, FeatureSpec,
     GoalExamples, ImageView, WriteOptions, ACTION, OBS_ENV_STATE, OBS_STATE,
@@ -314,9 +314,15 @@ pub fn write_play_dataset_with_cameras(
         overwrite: args.overwrite,
     };
     let spec = play_spec(cameras);
-    // Fails here, before any simulation, when the output is unwritable or already a dataset.
-    let mut writer = DatasetWriter::create_with(&args.out, spec.clone(), options)
-        .with_context(|| format!("cannot write a dataset at {}", args.out.display()))?;
+    // Fails here, before any simulation, when the output is unwritable or already a dataset
+    // (or, with --overwrite, is something else than a dataset or an empty directory: that is
+    // never replaced, and its error names the directory already).
+    let mut writer =
+        DatasetWriter::create_with(&args.out, spec.clone(), options).map_err(|e| match e {
+            e @ disco_data::DataError::NotADataset { .. } => anyhow::Error::new(e),
+            e => anyhow::Error::new(e)
+                .context(format!("cannot write a dataset at {}", args.out.display())),
+        })?;
     let pb = crate::progress::bar(args.episodes as u64, "episodes");
     let labels = segment_labels();
     let mut counts = vec![0usize; labels.len()];
@@ -438,5 +444,46 @@ mod tests {
             128 * 128 * 3
         );
         assert_eq!(play_spec(&[]), state_spec());
+    }
+
+    #[test]
+    fn overwrite_replaces_only_a_dataset_and_stale_temporaries_go() {
+        let root = tempfile::tempdir().unwrap();
+        let out = root.path().join("play");
+        let args = |overwrite| PlayArgs {
+            out: out.clone(),
+            episodes: 2,
+            seed: 0,
+            heldout: 0.5,
+            goal_examples: 1,
+            overwrite,
+            config: PlayConfig::default(),
+        };
+        // What a `disco play` killed mid-write leaves beside its output (pid_max is at most
+        // 2^22 on Linux, so that process is gone).
+        let stale = root.path().join(".play.tmp-999999999-0");
+        std::fs::create_dir_all(stale.join("data/chunk-000")).unwrap();
+        write_play_dataset(&args(false)).unwrap();
+        assert!(
+            !stale.exists(),
+            "the killed run's temporary directory is left"
+        );
+        write_play_dataset(&args(true)).unwrap();
+        let names: Vec<_> = std::fs::read_dir(root.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, ["play"]);
+        // A directory that is not a dataset is refused, in one line naming it, and kept.
+        std::fs::remove_file(out.join(disco_data::INFO_PATH)).unwrap();
+        let err = format!("{:#}", write_play_dataset(&args(true)).unwrap_err());
+        assert!(
+            err.starts_with(&format!(
+                "{} is not a dataset: refusing to overwrite it",
+                out.display()
+            )) && !err.contains('\n'),
+            "{err}"
+        );
+        assert!(out.join(SPLIT_FILE).is_file());
     }
 }
