@@ -105,7 +105,7 @@ impl ChannelsLastConv1d {
     /// `[B, T, C_in]` → `[B, T_out, C_out]`: `T_out = (T + 2p − K)/s + 1`, or
     /// `(T − 1)·s − 2p + K` for a transposed convolution.
     ///
-    /// f32 on the Flex backend runs the fused kernel of [`crate::fused`]; anything else
+    /// f32 on the Flex backend runs the fused kernel of `crate::fused`; anything else
     /// (the CUDA backend) the composition of burn ops in [`Self::forward_reference`].
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         if !fused::supports(&x) {
@@ -169,7 +169,7 @@ impl ChannelsLastConv1d {
 }
 
 impl KeyedModule for ChannelsLastConv1d {
-    /// Through [`KeyMapper::map_conv`], which maps [`Self::map_params`] unless the mapper
+    /// Through [`KeyMapper::map_conv`], which maps `Self::map_params` unless the mapper
     /// works on the layer itself (the adapters of [`crate::lora`]).
     fn map_keys<M: KeyMapper>(self, prefix: &str, mapper: &mut M) -> Self {
         mapper.map_conv(prefix, self)
@@ -231,7 +231,7 @@ pub fn group_norm(x: Tensor<3>, norm: &GroupNorm) -> Tensor<3> {
     }
 }
 
-/// `mish(group_norm(x, norm))`: the fused op of [`crate::fused`] for f32 on Flex with an affine
+/// `mish(group_norm(x, norm))`: the fused op of `crate::fused` for f32 on Flex with an affine
 /// norm, the two burn-op compositions otherwise.
 pub fn group_norm_mish(x: Tensor<3>, norm: &GroupNorm) -> Tensor<3> {
     match (&norm.gamma, &norm.beta) {

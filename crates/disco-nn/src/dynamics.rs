@@ -380,7 +380,7 @@ impl KeyedModule for ActionEmbedding {
 
 /// DynaGuide's dynamics model h(s, a): predicts the observation at the end of the current
 /// behaviour segment from the current observation and proprio and an action chunk. See the
-/// [module docs](self) for the two modalities.
+/// module docs (in its source) for the two modalities.
 ///
 /// [`observation_tokens`](Self::observation_tokens), [`encode`](Self::encode) and
 /// [`decode`](Self::decode) are the parts; [`predict`](Self::predict) chains them. Weight keys:

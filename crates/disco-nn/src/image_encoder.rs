@@ -98,7 +98,7 @@ impl ImageEncoderConfig {
 }
 
 /// One camera's encoder: `[B, C, H, W]` images in [0, 1] → `[B, feature_dim]` features. See the
-/// [module docs](self).
+/// module docs (in its source).
 #[derive(Module, Debug)]
 pub struct ImageEncoder {
     backbone: ResNet18,

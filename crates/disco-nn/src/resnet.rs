@@ -222,7 +222,7 @@ impl ResNet18Config {
 }
 
 /// ResNet18 without its average pool and classifier, GroupNorm for BatchNorm: images
-/// `[B, C, H, W]` → features `[B, 512, ⌈H/32⌉, ⌈W/32⌉]`. See the [module docs](self).
+/// `[B, C, H, W]` → features `[B, 512, ⌈H/32⌉, ⌈W/32⌉]`. See the module docs (in its source).
 #[derive(Module, Debug)]
 pub struct ResNet18 {
     pub(crate) conv1: Conv2d,

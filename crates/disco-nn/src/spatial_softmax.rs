@@ -90,7 +90,7 @@ impl SpatialSoftmaxConfig {
 }
 
 /// Spatial softmax over a `[B, C, H, W]` feature map: `[B, K, 2]` expected (x, y) keypoints in
-/// [−1, 1] (x along the width, y along the height). See the [module docs](self).
+/// [−1, 1] (x along the width, y along the height). See the module docs (in its source).
 ///
 /// Key: `nets.{weight,bias}` (the 1×1 convolution, `[K, C, 1, 1]`), as robomimic.
 #[derive(Module, Debug)]

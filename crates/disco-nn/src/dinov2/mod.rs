@@ -316,7 +316,7 @@ pub enum Dinov2LoadError {
 }
 
 /// DINOv2 ViT encoder (frozen): images → the final-normed patch tokens
-/// (`x_norm_patchtokens`). See the [module docs](self).
+/// (`x_norm_patchtokens`). See the module docs (in its source).
 #[derive(Clone, Debug)]
 pub struct Dinov2 {
     weights: Weights,

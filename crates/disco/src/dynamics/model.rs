@@ -159,7 +159,7 @@ impl TrainedDynamics {
     }
 
     /// The SHA-256 of the weights file this was loaded from: the content key of the guided
-    /// work done with it ([`weights_digest`](crate::training::checkpoint::weights_digest)).
+    /// work done with it ([`tensors_digest`](crate::digest::tensors_digest) of its weights file).
     pub fn weights_digest(&self) -> Result<String> {
         crate::training::checkpoint::weights_digest::<DynamicsSidecar>(&self.checkpoint)
     }

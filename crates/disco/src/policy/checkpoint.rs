@@ -124,7 +124,7 @@ impl CheckpointSidecar for Sidecar {
 }
 
 /// The content key of the policy checkpoint at `sidecar_file`: the SHA-256 of the weights it
-/// samples with ([`crate::training::checkpoint::weights_digest`]).
+/// samples with ([`tensors_digest`](crate::digest::tensors_digest) of its weights file).
 pub fn weights_digest(sidecar_file: &Path) -> Result<String> {
     crate::training::checkpoint::weights_digest::<Sidecar>(sidecar_file)
 }
