@@ -11,9 +11,8 @@ use std::sync::OnceLock;
 
 use crate::common::{disco, disco_in};
 
-/// A play dataset and a policy trained on it, made once for the whole suite (under cargo's
-/// per-target scratch directory, recreated each run). Tests only read them; what a test
-/// changes, it copies first.
+/// A play dataset, a policy and a dynamics model trained on it, made once for the whole suite
+/// ([`scratch`]). Tests only read them; what a test changes, it copies first.
 struct Fixture {
     play: PathBuf,
     policy: PathBuf,
@@ -59,11 +58,25 @@ fn fixture() -> &'static Fixture {
     })
 }
 
-/// A fresh directory of this test binary's scratch space (`CARGO_TARGET_TMPDIR`), emptied.
+/// A fresh directory of this test process's scratch space, emptied: under cargo's per-target
+/// scratch directory (`CARGO_TARGET_TMPDIR`), one folder per process so that two test runs at
+/// once never share a fixture. Folders of processes that are gone are removed.
 fn scratch(name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .join("faults")
-        .join(name);
+    static ROOT: OnceLock<PathBuf> = OnceLock::new();
+    let root = ROOT.get_or_init(|| {
+        let tmp = Path::new(env!("CARGO_TARGET_TMPDIR"));
+        for entry in std::fs::read_dir(tmp).into_iter().flatten().flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let pid = name
+                .strip_prefix("faults-")
+                .and_then(|p| p.parse::<u32>().ok());
+            if pid.is_some_and(|pid| !Path::new(&format!("/proc/{pid}")).exists()) {
+                std::fs::remove_dir_all(entry.path()).ok();
+            }
+        }
+        tmp.join(format!("faults-{}", std::process::id()))
+    });
+    let dir = root.join(name);
     if dir.exists() {
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -307,22 +320,74 @@ fn a_bad_pipeline_config_fails_up_front_naming_section_and_key() {
 }
 
 #[test]
-fn a_copied_run_resumes_and_its_cells_stay_done() {
+fn a_tree_copied_elsewhere_keeps_its_cells_and_teachers_and_resumes() {
     let f = fixture();
     let dir = scratch("copied");
-    let (policy, cells) = (dir.join("a/policy"), dir.join("a/eval"));
-    std::fs::create_dir_all(dir.join("a")).unwrap();
-    copy_dir(&f.policy, &policy);
-    run_ok(&eval_args(&policy, &cells, "drawer_open", "2"));
-    copy_dir(&dir.join("a"), &dir.join("b"));
-    std::fs::remove_dir_all(dir.join("a")).unwrap();
-    let (policy, cells) = (dir.join("b/policy"), dir.join("b/eval"));
-    assert!(run_ok(&eval_args(&policy, &cells, "drawer_open", "2")).contains("done already"));
+    let a = dir.join("a");
+    std::fs::create_dir_all(&a).unwrap();
+    for (from, name) in [
+        (&f.play, "play"),
+        (&f.policy, "policy"),
+        (&f.dynamics, "dyn"),
+    ] {
+        copy_dir(from, &a.join(name));
+    }
+    // Recorded with absolute paths into `a`, which is gone when the copy reruns them.
+    let work = |tree: &Path| -> [Vec<String>; 3] {
+        let p = |name: &str| s(&tree.join(name)).to_string();
+        let guide = [
+            "--guide",
+            &p("dyn"),
+            "--examples",
+            &p("play"),
+            "--scale",
+            "1.0",
+        ];
+        let rollouts = ["--episodes", "2", "--horizon", "16", "--parallel-envs", "2"];
+        let owned = |v: &[&str]| v.iter().map(|a| a.to_string()).collect::<Vec<_>>();
+        let unguided = owned(&eval_args(
+            &tree.join("policy"),
+            &tree.join("eval"),
+            "drawer_open",
+            "2",
+        ));
+        let mut guided = owned(&["eval", "--policy", &p("policy"), "--task", "drawer_open"]);
+        guided.extend(owned(&guide));
+        guided.extend(owned(&rollouts));
+        guided.extend(owned(&["--early-stop", "none", "--out", &p("guided")]));
+        let mut collect = owned(&["collect", "--policy", &p("policy"), "--task", "drawer_open"]);
+        collect.extend(owned(&guide));
+        collect.extend(owned(&rollouts));
+        collect.extend(owned(&[
+            "--select",
+            "progress",
+            "--top-k",
+            "1",
+            "--out",
+            &p("teacher"),
+        ]));
+        [unguided, guided, collect]
+    };
+    for args in work(&a) {
+        let (ok, _, err) = disco_in(Path::new("."), &args);
+        assert!(ok, "{args:?}: {err}");
+    }
+    let b = dir.join("b");
+    copy_dir(&a, &b);
+    std::fs::remove_dir_all(&a).unwrap();
+    for (args, done) in work(&b)
+        .iter()
+        .zip(["done already", "done already", "collected already"])
+    {
+        let (ok, out, err) = disco_in(Path::new("."), args);
+        assert!(ok && out.contains(done), "{args:?}: {out}{err}");
+    }
+    let policy = b.join("policy");
     run_ok(&[
         "train",
         "policy",
         "--data",
-        s(&f.play),
+        s(&b.join("play")),
         "--out",
         s(&policy),
         "--resume",
