@@ -22,6 +22,19 @@ pub enum WeightsError {
         /// What the safetensors crate reported.
         message: String,
     },
+    /// A float tensor in the file holds NaN or an infinity (damaged data, or weights saved
+    /// after training diverged): the first such value, in key order.
+    #[error("{path}: tensor `{key}` is not finite ({value} at index {index})")]
+    NonFinite {
+        /// The file.
+        path: PathBuf,
+        /// The tensor's key.
+        key: String,
+        /// Position of the value in the tensor's row-major data.
+        index: usize,
+        /// The value (NaN, inf or -inf).
+        value: f32,
+    },
     /// The tensors do not fit the model: every problem found, in key order.
     #[error("weights do not match the model ({} problem(s)): {}", .0.len(), join(.0))]
     Mismatch(Vec<KeyProblem>),

@@ -53,17 +53,33 @@ impl TensorMap {
         Self::default()
     }
 
-    /// Reads a safetensors file.
+    /// Reads a safetensors file. Every value of its `f32` tensors must be finite: a NaN or an
+    /// infinity (random bytes in the tensor data, weights of a diverged run) is
+    /// [`WeightsError::NonFinite`], naming the file and the tensor, rather than a model that
+    /// fails later naming neither.
     pub fn read(path: impl AsRef<Path>) -> Result<Self, WeightsError> {
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|source| WeightsError::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::from_bytes(&bytes).map_err(|message| WeightsError::Format {
+        let map = Self::from_bytes(&bytes).map_err(|message| WeightsError::Format {
             path: path.to_path_buf(),
             message,
-        })
+        })?;
+        for (key, tensor) in &map.tensors {
+            if let Some((index, &value)) =
+                tensor.data.iter().enumerate().find(|(_, v)| !v.is_finite())
+            {
+                return Err(WeightsError::NonFinite {
+                    path: path.to_path_buf(),
+                    key: key.clone(),
+                    index,
+                    value,
+                });
+            }
+        }
+        Ok(map)
     }
 
     /// Parses the bytes of a safetensors file.
@@ -178,5 +194,60 @@ impl View for F32View<'_> {
 
     fn data_len(&self) -> usize {
         self.0.data.len() * 4
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_values_are_refused_naming_the_file_and_the_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("weights.safetensors");
+        let mut map = TensorMap::new();
+        map.insert("a.weight", HostTensor::new(vec![2], vec![1.0, -2.0]));
+        map.insert("b.bias", HostTensor::new(vec![3], vec![0.5, f32::NAN, 1.0]));
+        map.write(&path, None).unwrap();
+        let err = TensorMap::read(&path).unwrap_err();
+        match &err {
+            WeightsError::NonFinite {
+                path: p,
+                key,
+                index,
+                value,
+            } => {
+                assert_eq!((p, key.as_str(), *index), (&path, "b.bias", 1));
+                assert!(value.is_nan());
+            }
+            other => panic!("expected NonFinite, got {other:?}"),
+        }
+        let msg = err.to_string();
+        assert!(
+            msg.contains(&*path.to_string_lossy()) && msg.contains("`b.bias` is not finite"),
+            "{msg}"
+        );
+
+        map.insert("b.bias", HostTensor::new(vec![1], vec![f32::NEG_INFINITY]));
+        map.write(&path, None).unwrap();
+        let msg = TensorMap::read(&path).unwrap_err().to_string();
+        assert!(
+            msg.contains("`b.bias` is not finite (-inf at index 0)"),
+            "{msg}"
+        );
+
+        map.insert("b.bias", HostTensor::new(vec![1], vec![f32::MAX]));
+        map.write(&path, None).unwrap();
+        assert_eq!(TensorMap::read(&path).unwrap(), map);
+        // Bytes in memory are parsed as they are; the check is the file loader's.
+        let nan = TensorMap::from_bytes(
+            &safetensors::tensor::serialize(
+                [("x", F32View(&HostTensor::new(vec![1], vec![f32::NAN])))],
+                None,
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        assert!(nan.get("x").unwrap().data[0].is_nan());
     }
 }
