@@ -6,9 +6,10 @@
 //! disk, and is then renamed onto the target, replacing what was there. A write that fails,
 //! or a process that panics part-way, removes its temporary file; only a killed process
 //! leaves one behind, under a hidden name. The file is created with the permissions
-//! `std::fs::write` would give it (`0o666` less the umask), not the temporary-file default.
+//! `std::fs::write` would give it (`0o666` less the umask), not the temporary-file default
+//! (`0o600`), and errors name the target with the OS's own message.
 
-use std::fs::File;
+use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -29,7 +30,7 @@ pub fn write_atomic(path: impl AsRef<Path>, bytes: &[u8]) -> Result<(), IoError>
 /// a commit, it removes its temporary file and leaves the target as it was.
 #[derive(Debug)]
 pub struct AtomicFile {
-    tmp: NamedTempFile,
+    tmp: NamedTempFile<File>,
     path: PathBuf,
 }
 
@@ -50,15 +51,21 @@ impl AtomicFile {
         let mut prefix = std::ffi::OsString::from(".");
         prefix.push(name);
         prefix.push(".");
-        let mut builder = tempfile::Builder::new();
-        builder.prefix(&prefix).suffix(".tmp");
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::PermissionsExt;
-            builder.permissions(std::fs::Permissions::from_mode(0o666));
-        }
-        let tmp = builder
-            .tempfile_in(dir)
+        // Opened by hand (`make_in`, not `tempfile_in`): with the mode `std::fs::write` uses,
+        // and its errors left as the OS gave them (tempfile's own add its temporary's path).
+        let tmp = tempfile::Builder::new()
+            .prefix(&prefix)
+            .suffix(".tmp")
+            .make_in(dir, |p| {
+                let mut options = OpenOptions::new();
+                options.write(true).create_new(true);
+                #[cfg(unix)]
+                {
+                    use std::os::unix::fs::OpenOptionsExt;
+                    options.mode(0o666);
+                }
+                options.open(p)
+            })
             .map_err(|e| IoError::new(&path, e))?;
         Ok(AtomicFile { tmp, path })
     }
@@ -76,31 +83,33 @@ impl AtomicFile {
     }
 
     /// Syncs the temporary file to disk and renames it onto the target.
-    pub fn commit(mut self) -> Result<(), IoError> {
-        let path = self.path;
-        self.tmp.flush().map_err(|e| IoError::new(&path, e))?;
+    pub fn commit(self) -> Result<(), IoError> {
+        let AtomicFile { tmp, path } = self;
         // Opened again by path: a writer given `temp_path` may have put another file there.
-        File::open(self.tmp.path())
+        File::open(tmp.path())
             .and_then(|f| f.sync_all())
             .map_err(|e| IoError::new(&path, e))?;
-        self.tmp
-            .persist(&path)
-            .map_err(|e| IoError::new(&path, e.error))?;
+        // What `persist` does, with the OS's error as it is; dropped on failure, `tmp` removes
+        // the temporary file.
+        std::fs::rename(tmp.path(), &path).map_err(|e| IoError::new(&path, e))?;
+        // Renamed away: nothing is left to remove.
+        let _ = tmp.into_temp_path().keep();
         Ok(())
     }
 }
 
+/// Writes go to the temporary file (its errors as the OS gives them).
 impl Write for AtomicFile {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.tmp.write(buf)
+        self.tmp.as_file_mut().write(buf)
     }
 
     fn write_all(&mut self, buf: &[u8]) -> std::io::Result<()> {
-        self.tmp.write_all(buf)
+        self.tmp.as_file_mut().write_all(buf)
     }
 
     fn flush(&mut self) -> std::io::Result<()> {
-        self.tmp.flush()
+        self.tmp.as_file_mut().flush()
     }
 }
 
@@ -148,7 +157,12 @@ mod tests {
         for path in [file.join("out.png"), dir.path().join("missing/out.png")] {
             let err = write_atomic(&path, b"x").unwrap_err();
             assert_eq!(err.path, path);
-            assert!(err.to_string().contains(&*path.to_string_lossy()), "{err}");
+            let msg = err.to_string();
+            assert!(msg.starts_with(&*path.to_string_lossy()), "{msg}");
+            assert!(
+                !msg.contains("at path"),
+                "the temporary is not named: {msg}"
+            );
         }
         assert_eq!(entries(dir.path()), ["plain-file"]);
     }
