@@ -20,10 +20,10 @@ use rand_distr::StandardNormal;
 use disco_sim::{EarlyStop, Task, ACTION_DIM};
 
 use crate::dynamics::TrainedDynamics;
-use crate::eval::GuideArgs;
 use crate::goals::load_goal_examples;
 use crate::guidance::{
     other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, ResetStates,
+    DEFAULT_MAX_EXAMPLES,
 };
 use crate::policy::{epsilon_mse, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
@@ -468,12 +468,6 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
     let policy = DiffusionPolicy::load(&args.policy)?;
     let dynamics = TrainedDynamics::load(&args.guide)?;
     let (examples, dataset, _) = load_goal_examples(&args.examples)?;
-    let guide_args = GuideArgs {
-        guide: Some(args.guide.clone()),
-        examples: Some(args.examples.clone()),
-        other_negatives: args.other_negatives,
-        ..GuideArgs::default()
-    };
     let negatives = if args.other_negatives {
         other_behaviours(args.task, &examples)
     } else {
@@ -485,9 +479,10 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
         &examples,
         args.task.name(),
         &negatives,
-        guide_args.max_examples,
+        DEFAULT_MAX_EXAMPLES,
     )?;
-    let config = guide_args.config(args.task);
+    // The task's preset, as `disco eval --guide` with no strength options.
+    let config = DynaGuideConfig::preset(args.task);
     let dyn_step = dynamics.step();
     let dyn_cfg = dynamics.config().clone();
     let guide = DynaGuide::new(dynamics, &policy.normalizers().action, targets, config)?;

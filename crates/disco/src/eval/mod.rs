@@ -159,7 +159,7 @@ impl EvalArgs {
 /// can skip both. An error when a cell holds other settings, as [`run_eval`] would give.
 pub fn cells_done(args: &EvalArgs, sidecar: &Path) -> Result<bool> {
     let cells = args.cells();
-    let planned = planned_guidance(&args.guide, &args.task)?;
+    let planned = planned_guidance(&args.guide.steering()?, &args.task)?;
     let policy = PolicyKey::of(sidecar)?;
     for (spec, path) in cells.iter().zip(args.cell_paths(&cells)?) {
         let guidance = planned.as_ref().map(|p| {
@@ -186,7 +186,7 @@ pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> 
     }
     let mut actor = SweepActor::load_with(
         &args.policy,
-        &args.guide,
+        &args.guide.steering()?,
         &args.task,
         args.executed_steps,
         encoder.dinov2.as_deref(),

@@ -12,7 +12,8 @@ use crate::dynamics::TrainedDynamics;
 use crate::goals::load_goal_examples;
 use crate::guidance::{
     calibrated_scale, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidanceStats,
-    GuidedActor, CALIBRATION_STATES, DEFAULT_MAX_EXAMPLES,
+    GuideSpec, GuidedActor, Negatives, SpecError, Steering, Strength, CALIBRATION_STATES,
+    DEFAULT_MAX_EXAMPLES,
 };
 use crate::policy::{checkpoint, DiffusionPolicy};
 use crate::rollout::{ChunkPolicy, DiffusionActor};
@@ -86,14 +87,40 @@ pub struct GuideEncoderArgs {
 }
 
 impl GuideArgs {
-    /// The settings for `task`: its preset, overridden by the options given.
-    pub fn config(&self, task: Task) -> DynaGuideConfig {
-        let preset = DynaGuideConfig::preset(task);
-        DynaGuideConfig {
-            scale: self.scale.unwrap_or(preset.scale),
-            alpha: self.alpha.unwrap_or(preset.alpha),
-            repeats: self.repeats.unwrap_or(preset.repeats),
+    /// The steering these options ask for, each setting checked and a bad one named by its
+    /// flag and value.
+    pub fn steering(&self) -> Result<Steering> {
+        let (Some(dynamics), Some(examples)) = (&self.guide, &self.examples) else {
+            return Ok(Steering::None);
+        };
+        let spec = self.spec(dynamics, examples).map_err(|e| {
+            anyhow::anyhow!("--{} {}: {}", e.field.replace('_', "-"), e.value, e.reason)
+        })?;
+        Ok(Steering::DynaGuide(spec))
+    }
+
+    fn spec(&self, dynamics: &Path, examples: &Path) -> Result<GuideSpec, SpecError> {
+        let strength = match (self.scale, self.target_rms) {
+            (Some(s), _) => Strength::Scale(s),
+            (None, Some(r)) => Strength::TargetRms(r),
+            (None, None) => Strength::Preset,
+        };
+        let negatives = if self.other_negatives {
+            Negatives::AllOthers
+        } else {
+            Negatives::Listed(self.negatives.clone())
+        };
+        let mut spec = GuideSpec::new(dynamics, examples)
+            .with_strength(strength)?
+            .with_negatives(negatives)
+            .with_max_examples(self.max_examples)?;
+        if let Some(alpha) = self.alpha {
+            spec = spec.with_alpha(alpha)?;
         }
+        if let Some(repeats) = self.repeats {
+            spec = spec.with_repeats(repeats)?;
+        }
+        Ok(spec)
     }
 }
 
@@ -161,37 +188,38 @@ pub struct SweepActor {
 }
 
 impl SweepActor {
-    /// Loads the policy at `policy` (a run directory or a checkpoint sidecar) and, with
-    /// `guide.guide`, the dynamics model and every task's goal targets, so a missing label or
-    /// a shape mismatch fails before the first rollout. `executed_steps` overrides the actions
-    /// executed per chunk. An image guide's DINOv2 is the file its checkpoint records.
+    /// Loads the policy at `policy` (a run directory or a checkpoint sidecar) and, when
+    /// `steering` is DynaGuide, the dynamics model and every task's goal targets, so a missing
+    /// label or a shape mismatch fails before the first rollout. `executed_steps` overrides
+    /// the actions executed per chunk. An image guide's DINOv2 is the file its checkpoint
+    /// records.
     pub fn load(
         policy: &Path,
-        guide: &GuideArgs,
+        steering: &Steering,
         tasks: &[Task],
         executed_steps: Option<usize>,
     ) -> Result<Self> {
-        Self::load_with(policy, guide, tasks, executed_steps, None)
+        Self::load_with(policy, steering, tasks, executed_steps, None)
     }
 
     /// [`load`](Self::load), an image guide's DINOv2 from `dinov2` when given.
     pub fn load_with(
         policy: &Path,
-        guide: &GuideArgs,
+        steering: &Steering,
         tasks: &[Task],
         executed_steps: Option<usize>,
         dinov2: Option<&Path>,
     ) -> Result<Self> {
         let sidecar = checkpoint::resolve(policy)?;
         let policy = DiffusionPolicy::load(&sidecar)?;
-        let (mut actor, plan) = match &guide.guide {
-            None => {
+        let (mut actor, plan) = match steering {
+            Steering::None => {
                 let actor = DiffusionActor::of_any_modality(policy)
                     .with_context(|| format!("{}", sidecar.display()))?;
                 (Actor::Plain(Box::new(actor)), None)
             }
-            Some(run) => {
-                let dynamics = TrainedDynamics::load_with(run, dinov2)?;
+            Steering::DynaGuide(guide) => {
+                let dynamics = TrainedDynamics::load_with(guide.dynamics(), dinov2)?;
                 let plan = guidance_plan(guide, tasks, &dynamics)?;
                 let first = plan[0].clone();
                 let steer = DynaGuide::new(
@@ -307,14 +335,17 @@ fn planned_index(plan: &[PlannedTask], task: Task) -> Result<usize> {
         .with_context(|| format!("{} was not planned for guidance", task.name()))
 }
 
-/// How `guide` would steer each of `tasks` (in order; None when unguided), planned without a
-/// policy and before any calibration ([`SweepActor::planned`]): only the dynamics model and
+/// How `steering` would steer each of `tasks` (in order; None when unguided), planned without
+/// a policy and before any calibration ([`SweepActor::planned`]): only the dynamics model and
 /// the goal examples are loaded, from the files the dynamics checkpoint records.
-pub fn planned_guidance(guide: &GuideArgs, tasks: &[Task]) -> Result<Option<Vec<GuidanceRecord>>> {
-    let Some(run) = &guide.guide else {
+pub fn planned_guidance(
+    steering: &Steering,
+    tasks: &[Task],
+) -> Result<Option<Vec<GuidanceRecord>>> {
+    let Steering::DynaGuide(guide) = steering else {
         return Ok(None);
     };
-    let dynamics = TrainedDynamics::load_with(run, None)?;
+    let dynamics = TrainedDynamics::load_with(guide.dynamics(), None)?;
     let plan = guidance_plan(guide, tasks, &dynamics)?;
     tasks
         .iter()
@@ -341,15 +372,11 @@ fn calibrate(actor: &mut GuidedActor, p: &mut PlannedTask, target: f32) -> Resul
 /// A guided sweep's targets and settings per task, all computed before the first rollout so
 /// a missing label fails early.
 fn guidance_plan(
-    guide: &GuideArgs,
+    guide: &GuideSpec,
     tasks: &[Task],
     dynamics: &TrainedDynamics,
 ) -> Result<Vec<PlannedTask>> {
-    let examples_path = guide
-        .examples
-        .as_ref()
-        .context("--guide needs --examples")?;
-    let (examples, dataset, file) = load_goal_examples(examples_path)?;
+    let (examples, dataset, file) = load_goal_examples(guide.examples())?;
     let dynamics_digest = dynamics.weights_digest()?;
     let examples_digest = crate::digest::file_digest(&file)?;
     let mut plan: Vec<PlannedTask> = Vec::new();
@@ -357,10 +384,9 @@ fn guidance_plan(
         if plan.iter().any(|p| p.task == task) {
             continue;
         }
-        let negatives = if guide.other_negatives {
-            other_behaviours(task, &examples)
-        } else {
-            guide.negatives.clone()
+        let negatives = match guide.negatives() {
+            Negatives::AllOthers => other_behaviours(task, &examples),
+            Negatives::Listed(listed) => listed.clone(),
         };
         let targets = GoalTargets::from_examples(
             dynamics,
@@ -368,7 +394,7 @@ fn guidance_plan(
             &examples,
             task.name(),
             &negatives,
-            guide.max_examples,
+            guide.max_examples(),
         )
         .with_context(|| format!("goal targets for {}", task.name()))?;
         let config = guide.config(task);
@@ -385,7 +411,7 @@ fn guidance_plan(
             num_positives: targets.num_positives(),
             num_negatives: targets.num_negatives(),
             scale: config.scale,
-            target_rms: guide.target_rms,
+            target_rms: guide.target_rms(),
             alpha: config.alpha,
             repeats: config.repeats,
         };

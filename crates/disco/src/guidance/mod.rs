@@ -27,6 +27,7 @@ mod config;
 pub mod discrimination;
 mod dynaguide;
 mod score;
+mod spec;
 mod targets;
 
 pub(crate) use actor::set_newest_states;
@@ -35,4 +36,5 @@ pub use calibrate::{calibrated_scale, ResetStates, CALIBRATION_STATES};
 pub use config::DynaGuideConfig;
 pub use dynaguide::{DynaGuide, GuidanceStats};
 pub use score::{score, MIN_SQUARED_DISTANCE};
+pub use spec::{GuideSpec, Negatives, SpecError, Steering, Strength};
 pub use targets::{other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};

@@ -45,7 +45,7 @@ use self::actor::MatchingActor;
 use self::visits::Visits;
 use crate::eval::{GuidanceRecord, GuideArgs, SweepActor};
 use crate::goals::load_goal_examples;
-use crate::guidance::GuidedActor;
+use crate::guidance::{GuideSpec, GuidedActor, Negatives, Steering, Strength};
 use crate::output::write_file_atomic;
 use crate::policy::{
     checkpoint, DiffusionPolicy, Learner, MetricsLine, Normalizers, PolicyConfig, TrainConfig,
@@ -124,21 +124,17 @@ impl NoiseMatchingSpec {
         self.task.parse().map_err(anyhow::Error::msg)
     }
 
-    /// The options that rebuild this teacher.
-    fn guide_args(&self) -> GuideArgs {
+    /// The steering that rebuilds this teacher: the scale as recorded (a calibrated one
+    /// included, which is not redone).
+    fn steering(&self) -> Result<Steering> {
         let g = &self.guidance;
-        GuideArgs {
-            guide: Some(g.dynamics.clone()),
-            examples: Some(g.examples.clone()),
-            // The scale as recorded (a calibrated one included, which is not redone).
-            scale: Some(g.scale),
-            target_rms: None,
-            alpha: Some(g.alpha),
-            repeats: Some(g.repeats),
-            negatives: g.negatives.clone(),
-            other_negatives: false,
-            max_examples: self.max_examples,
-        }
+        let spec = GuideSpec::new(&g.dynamics, &g.examples)
+            .with_strength(Strength::Scale(g.scale))?
+            .with_alpha(g.alpha)?
+            .with_repeats(g.repeats)?
+            .with_negatives(Negatives::Listed(g.negatives.clone()))
+            .with_max_examples(self.max_examples)?;
+        Ok(Steering::DynaGuide(spec))
     }
 }
 
@@ -262,12 +258,13 @@ impl NoiseMatcher {
                 "--episodes-per-round, --updates-per-round and --parallel-envs must be at least 1"
             );
         }
-        let guide = GuideArgs {
+        let steering = GuideArgs {
             repeats: Some(1),
             ..args.guide.clone()
-        };
+        }
+        .steering()?;
         let base = checkpoint::resolve(base)?;
-        let (teacher, guidance) = teacher(&base, &guide, task)?;
+        let (teacher, guidance) = teacher(&base, &steering, task)?;
         let spec = NoiseMatchingSpec {
             format: SPEC_FORMAT.to_string(),
             base: base.clone(),
@@ -317,7 +314,7 @@ impl NoiseMatcher {
         }
         train.validate().map_err(anyhow::Error::msg)?;
         let learner = Learner::resume(&sidecar_file, &sidecar, &policy_weights, &train)?;
-        let (teacher, mut guidance) = teacher(&spec.base, &spec.guide_args(), spec.task()?)?;
+        let (teacher, mut guidance) = teacher(&spec.base, &spec.steering()?, spec.task()?)?;
         guidance.target_rms = spec.guidance.target_rms;
         if guidance != spec.guidance {
             bail!(
@@ -447,9 +444,9 @@ impl NoiseMatcher {
     }
 }
 
-/// The base policy steered towards `task` as `guide` says, and how.
-fn teacher(base: &Path, guide: &GuideArgs, task: Task) -> Result<(GuidedActor, GuidanceRecord)> {
-    let mut sweep = SweepActor::load(base, guide, &[task], None)?;
+/// The base policy steered towards `task` as `steering` says, and how.
+fn teacher(base: &Path, steering: &Steering, task: Task) -> Result<(GuidedActor, GuidanceRecord)> {
+    let mut sweep = SweepActor::load(base, steering, &[task], None)?;
     let record = sweep
         .retarget(task)?
         .context("the teacher needs --guide and --examples")?;

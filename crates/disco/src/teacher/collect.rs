@@ -166,7 +166,8 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
         bail!("--top-k 0 keeps nothing: give at least 1");
     }
     let tasks = [args.task];
-    let mut actor = SweepActor::load(&args.policy, &args.guide, &tasks, args.executed_steps)?;
+    let steering = args.guide.steering()?;
+    let mut actor = SweepActor::load(&args.policy, &steering, &tasks, args.executed_steps)?;
     // Checked against the steering as planned, so a finished teacher costs no calibration.
     let mut settings = TeacherSettings {
         policy: actor.sidecar().to_path_buf(),

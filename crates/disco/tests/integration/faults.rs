@@ -494,6 +494,16 @@ fn bad_values_on_the_command_line_fail_before_any_work() {
         ],
         &["5/4"],
     );
+    let mut guided = eval_args(&f.policy, &cells, "drawer_open", "2");
+    let guide = [
+        "--guide",
+        s(&f.dynamics),
+        "--examples",
+        s(&f.play),
+        "--scale=-1",
+    ];
+    guided.extend(guide);
+    fails_with(&guided, &["--scale -1: must be finite and not negative"]);
     // An `--out` that cannot be written is found before the rollouts, not after them.
     let file = dir.join("a-file");
     std::fs::write(&file, b"").unwrap();

@@ -10,6 +10,7 @@ use std::sync::OnceLock;
 
 use anyhow::Result;
 use disco::eval::{run_cell, GuideArgs, SweepActor};
+use disco::guidance::Steering;
 use disco::modality::ModalityChoice;
 use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
@@ -255,7 +256,7 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
     assert!(err.to_string().contains("image policy"), "{err}");
 
     // `disco eval --policy RUN` takes the image policy as it takes a state one.
-    let mut sweep = SweepActor::load(&run, &GuideArgs::default(), &[Task::DoorLeft], None).unwrap();
+    let mut sweep = SweepActor::load(&run, &Steering::None, &[Task::DoorLeft], None).unwrap();
     let (cell, _) = run_cell(&mut sweep, &cfg, "image", None).unwrap();
     let timing = cell.policy_timing.unwrap();
     assert_eq!((timing.calls, timing.chunks), (2, 4));
@@ -284,7 +285,7 @@ fn dynaguide_steers_an_image_policy_through_its_camera_histories() {
         ..GuideArgs::default()
     };
     // Calibration samples from the cameras' reset frames, so it runs through the image path.
-    let mut sweep = SweepActor::load(&run, &guide, &[task], None).unwrap();
+    let mut sweep = SweepActor::load(&run, &guide.steering().unwrap(), &[task], None).unwrap();
     assert_eq!(sweep.default_label(), "run+dynaguide");
     let record = sweep.retarget(task).unwrap().expect("a guided sweep");
     assert!(record.scale.is_finite() && record.scale > 0.0, "{record:?}");

@@ -453,8 +453,14 @@ fn a_guided_eval_cell_with_an_image_model_renders_and_encodes_each_observation_o
     };
 
     // 2 environments × 16 steps, 14 actions per chunk: 2 calls of 2 rows.
-    let mut actor =
-        SweepActor::load_with(&policy, &guide, &[Task::DoorLeft], None, Some(&f.dinov2)).unwrap();
+    let mut actor = SweepActor::load_with(
+        &policy,
+        &guide.steering().unwrap(),
+        &[Task::DoorLeft],
+        None,
+        Some(&f.dinov2),
+    )
+    .unwrap();
     let record = actor.retarget(Task::DoorLeft).unwrap();
     let mut cfg = RolloutConfig::new(Task::DoorLeft, 2, 0);
     cfg.horizon = 16;
