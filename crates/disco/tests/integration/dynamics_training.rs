@@ -355,7 +355,19 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         .expect("a NaN rate is refused up front");
     assert!(err.to_string().contains("lr NaN"), "{err}");
 
-    // Weights that are already NaN: the loss is NaN at the first step, nothing is written.
+    // A rate that overflows f32: the weights turn non-finite at the first update after step
+    // 2, and training stops there with the good checkpoints kept.
+    let options = ResumeOptions {
+        steps: Some(6),
+        lr: Some(1e300),
+    };
+    let err = DynamicsTrainer::resume(&data, &run, options, None)
+        .unwrap()
+        .run()
+        .unwrap_err();
+    common::assert_nan_stop(err, &run, 3, &good);
+
+    // Weights that are already NaN: refused as they are read, naming the file and the key.
     let (weights_file, _) = files_of(&good.last().unwrap().1);
     let mut weights = TensorMap::read(&weights_file).unwrap();
     let key = "state_decoder_transformer.layers.0.linear1.bias";
@@ -368,10 +380,14 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         lr: None,
     };
     let err = DynamicsTrainer::resume(&data, &run, options, None)
-        .unwrap()
-        .run()
-        .unwrap_err();
-    common::assert_nan_stop(err, &run, 2, &good);
+        .err()
+        .expect("NaN weights are refused at load")
+        .to_string();
+    assert!(
+        err.contains(&weights_file.display().to_string()) && err.contains(key),
+        "{err}"
+    );
+    assert_eq!(list(&run).unwrap(), good, "nothing was written");
 }
 
 #[test]

@@ -346,10 +346,11 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         tiny_training(2, 8).with_checkpoint_every(1),
     );
     let good = checkpoint::list(&run).unwrap();
-    // A NaN learning rate turns every weight into NaN at the first update after step 2.
+    // A learning rate that overflows f32 (a NaN one is refused up front) turns the weights
+    // non-finite at the first update after step 2.
     let options = ResumeOptions {
         steps: Some(6),
-        lr: Some(f64::NAN),
+        lr: Some(1e300),
     };
     let err = Trainer::resume(&data, &run, options)
         .unwrap()
