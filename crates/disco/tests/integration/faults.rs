@@ -111,6 +111,14 @@ fn fails_with(args: &[&str], needles: &[&str]) {
     }
 }
 
+/// `disco train policy` of two updates on `play` into `out`.
+fn train_args<'a>(play: &'a Path, out: &'a Path) -> [&'a str; 8] {
+    let (play, out) = (s(play), s(out));
+    [
+        "train", "policy", "--data", play, "--out", out, "--steps", "2",
+    ]
+}
+
 fn train_policy(play: &Path, out: &Path, seed: &str) {
     run_ok(&[
         "train",
@@ -261,17 +269,7 @@ fn a_run_directory_and_a_dataset_refuse_to_become_each_other() {
     let dir = scratch("run_vs_dataset");
     let play = dir.join("play");
     copy_dir(&f.play, &play);
-    let train = [
-        "train",
-        "policy",
-        "--data",
-        s(&f.play),
-        "--out",
-        s(&play),
-        "--steps",
-        "2",
-    ];
-    fails_with(&train, &[s(&play), "is a dataset"]);
+    fails_with(&train_args(&f.play, &play), &[s(&play), "is a dataset"]);
     assert!(!play.join("checkpoints").exists());
 
     let run = dir.join("run");
@@ -439,17 +437,7 @@ fn damaged_checkpoints_and_datasets_are_named() {
     let info = play.join("meta/info.json");
     std::fs::write(&info, b"{\"codebase_version\": 3").unwrap();
     let run = dir.join("run");
-    let train = [
-        "train",
-        "policy",
-        "--data",
-        s(&play),
-        "--out",
-        s(&run),
-        "--steps",
-        "2",
-    ];
-    fails_with(&train, &[s(&info)]);
+    fails_with(&train_args(&play, &run), &[s(&info)]);
     copy_dir(&f.play, &dir.join("play2"));
     let play = dir.join("play2");
     let parquet = std::fs::read_dir(play.join("data/chunk-000"))
@@ -459,17 +447,7 @@ fn damaged_checkpoints_and_datasets_are_named() {
         .unwrap();
     let bytes = std::fs::read(&parquet).unwrap();
     std::fs::write(&parquet, &bytes[..bytes.len() / 2]).unwrap();
-    let train = [
-        "train",
-        "policy",
-        "--data",
-        s(&play),
-        "--out",
-        s(&run),
-        "--steps",
-        "2",
-    ];
-    fails_with(&train, &[s(&parquet)]);
+    fails_with(&train_args(&play, &run), &[s(&parquet)]);
 }
 
 #[test]
