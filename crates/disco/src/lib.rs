@@ -81,6 +81,7 @@ pub mod pipeline;
 pub mod play_data;
 pub mod policy;
 pub mod progress;
+pub mod recording;
 pub mod report;
 pub mod rollout;
 pub mod teacher;

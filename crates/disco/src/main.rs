@@ -66,11 +66,11 @@ enum Command {
         /// Cameras rendered at every frame, stored as `observation.images.<camera>` (PNG image
         /// features): `static`, `gripper` or `static,gripper`; `CAMERA:N` renders that one at
         /// N×N. Default: none (state-only data).
-        #[arg(long, value_delimiter = ',', value_parser = disco::play_data::parse_camera_request)]
-        camera: Vec<disco::play_data::CameraRequest>,
+        #[arg(long, value_delimiter = ',', value_parser = disco::recording::parse_camera_request)]
+        camera: Vec<disco::recording::CameraRequest>,
         /// Side N (N×N pixels) of every --camera without its own `:N` [default: static 200,
         /// gripper 84, as CALVIN].
-        #[arg(long, value_parser = disco::play_data::parse_image_size)]
+        #[arg(long, value_parser = disco::recording::parse_image_size)]
         image_size: Option<usize>,
     },
     /// Train a model.
@@ -208,7 +208,7 @@ fn run(cli: Cli) -> Result<()> {
             camera,
             image_size,
         } => {
-            let cameras = disco::play_data::resolve_cameras(&camera, image_size)?;
+            let cameras = disco::recording::resolve_cameras(&camera, image_size)?;
             let config = PlayConfig {
                 skills_per_episode,
                 free_motion_prob,

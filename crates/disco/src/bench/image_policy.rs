@@ -13,11 +13,11 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::{build_profile, ms, print_machine, sync, time_median, unit_normalizers};
-use crate::play_data::CameraKind;
 use crate::policy::{
     epsilon_mse, image_tensor, push_unit_chw, DiffusionPolicy, Learner, Modality, ObsEncoder,
     PolicyCamera, PolicyConfig, Preset, TrainConfig,
 };
+use crate::recording::CameraKind;
 
 /// Arguments of `disco bench image-policy`.
 #[derive(Clone, Debug, clap::Args)]

@@ -7,8 +7,8 @@ use disco_sim::{ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
 use rand_chacha::ChaCha8Rng;
 
 use super::dynaguide::DynaGuide;
-use crate::play_data::PlayCamera;
 use crate::policy::DiffusionPolicy;
+use crate::recording::PlayCamera;
 use crate::rollout::{
     push_executed, CameraFrames, ChunkPolicy, DiffusionActor, ImageHistories, ObsFrame,
 };

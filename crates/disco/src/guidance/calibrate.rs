@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::actor::GuidedActor;
 use super::dynaguide::DynaGuide;
-use crate::play_data::PlayCamera;
+use crate::recording::PlayCamera;
 use crate::rollout::{ChunkPolicy, ImageHistories, ObsFrame, OBS_DIM};
 
 /// Observation histories and current states of seeded resets of a task: what the rollout

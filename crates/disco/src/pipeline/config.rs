@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::modality::ModalityChoice;
 use crate::noise_matching::VisitSelection;
-use crate::play_data::{parse_camera_request, resolve_cameras, CameraKind, PlayCamera};
 use crate::policy::cli::policy_cameras;
 use crate::policy::Preset;
+use crate::recording::{parse_camera_request, resolve_cameras, CameraKind, PlayCamera};
 use crate::teacher::Selection;
 
 /// Everything `disco pipeline` does, stage by stage.

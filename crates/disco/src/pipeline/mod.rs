@@ -45,11 +45,12 @@ pub use config::{
 use crate::dynamics::{ModalityArgs, TrainDynamicsArgs};
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
 use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
-use crate::play_data::{write_play_dataset_with_cameras, PlayArgs, PlayCamera};
+use crate::play_data::{write_play_dataset_with_cameras, PlayArgs};
 use crate::policy::cli::{
     run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ObservationArgs,
     TrainPolicyArgs,
 };
+use crate::recording::PlayCamera;
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs, DEFAULT_KEEP};
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
 use crate::training::{checkpoint, ScheduleArgs};

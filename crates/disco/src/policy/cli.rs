@@ -392,7 +392,12 @@ fn merged_data(sources: &[PathBuf], run: &Path) -> Result<PathBuf> {
     let refs: Vec<&Dataset> = datasets.iter().collect();
     let summary = disco_data::concat(&refs, &dir, disco_data::WriteOptions { overwrite: true })?;
     let all: Vec<usize> = (0..summary.total_episodes).collect();
-    crate::play_data::write_split(&dir, &all, &[])?;
+    // Every episode of the merged teachers trains the student; none is held out.
+    disco_data::EpisodeSplit {
+        heldout: Vec::new(),
+        train: all,
+    }
+    .write(&dir)?;
     Ok(dir)
 }
 

@@ -8,8 +8,8 @@ use disco_sim::{ACTION_DIM, PROPRIO_DIM};
 use rand_chacha::ChaCha8Rng;
 
 use super::engine::{ChunkPolicy, ImageHistories, ObsFrame, OBS_DIM};
-use crate::play_data::{CameraKind, PlayCamera};
 use crate::policy::{ActionChunks, DiffusionPolicy, Guidance, Modality};
+use crate::recording::{CameraKind, PlayCamera};
 
 /// Samples one chunk per environment and executes `executed_steps` actions of it from the
 /// "now" slot: 8 by default (the reference low-dim policy), 14 on DynaGuide's path.

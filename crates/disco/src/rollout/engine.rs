@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::outcome::{EpisodeOutcome, RecordedEpisode, StopReason};
-use crate::play_data::PlayCamera;
+use crate::recording::PlayCamera;
 
 /// One observation frame: proprio then scene state.
 pub const OBS_DIM: usize = PROPRIO_DIM + SCENE_DIM;

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 
 use super::engine::{episode_reset, RolloutConfig};
 use super::outcome::{EpisodeOutcome, RecordedEpisode};
-use crate::play_data::{render_replayed, state_spec, with_cameras, PlayCamera};
+use crate::recording::{render_replayed, state_spec, with_cameras, PlayCamera};
 
 /// The int64 column holding, per frame, the index (within its episode) of the policy chunk
 /// the frame's action came from.

@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::engine::{CameraFrames, ChunkPolicy, ImageHistories, ObsFrame};
-use crate::play_data::PlayCamera;
+use crate::recording::PlayCamera;
 
 /// Time spent in the policy over a batch of rollouts.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]

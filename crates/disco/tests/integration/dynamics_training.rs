@@ -12,8 +12,9 @@ use disco::dynamics::{
     DynamicsTrainConfig, DynamicsTrainSummary, DynamicsTrainer, HeldoutReport, HostBatch, Split,
     TrainDynamicsArgs, TrainedDynamics, HELDOUT_FILE,
 };
-use disco::play_data::{state_spec, write_play_dataset, PlayArgs};
+use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::Preset;
+use disco::recording::state_spec;
 use disco::training::checkpoint::list;
 use disco::training::ResumeOptions;
 use disco_data::{Dataset, DatasetWriter};

@@ -12,10 +12,10 @@ use anyhow::Result;
 use disco::eval::{run_cell, GuideArgs, SweepActor};
 use disco::guidance::Steering;
 use disco::modality::ModalityChoice;
-use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{run_train_policy, ObservationArgs, ScheduleArgs, TrainPolicyArgs};
 use disco::policy::{DiffusionPolicy, MetricsLine, Modality, METRICS_FILE, OBS_ENCODER_PREFIX};
+use disco::recording::PlayCamera;
 use disco::rollout::{
     run_rollouts, ChunkPolicy, DiffusionActor, ImageHistories, ObsFrame, RolloutConfig,
 };

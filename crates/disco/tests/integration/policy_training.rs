@@ -7,7 +7,7 @@ use crate::common;
 use std::path::{Path, PathBuf};
 
 use disco::modality::ModalityChoice;
-use disco::play_data::{state_spec, SPLIT_FILE};
+use disco::play_data::SPLIT_FILE;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
     run_distill, run_train_policy, DistillArgs, ObservationArgs, ScheduleArgs, TrainPolicyArgs,
@@ -16,6 +16,7 @@ use disco::policy::{
     ActionChunks, DiffusionPolicy, Guidance, MetricsLine, PolicyConfig, Preset, ResumeOptions,
     TrainConfig, TrainSummary, Trainer,
 };
+use disco::recording::state_spec;
 use disco_data::{Dataset, DatasetSpec, DatasetWriter, FeatureSpec};
 use disco_nn::burn::tensor::Tensor;
 use disco_nn::{ConditionalUnet1DConfig, HostTensor, LinearNormalizer, TensorMap};

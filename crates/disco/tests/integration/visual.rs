@@ -20,8 +20,9 @@ use disco::guidance::{
     calibrated_scale, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, CALIBRATION_STATES,
 };
 use disco::modality::ModalityChoice;
-use disco::play_data::{write_play_dataset_with_cameras, CameraKind, PlayArgs, PlayCamera};
+use disco::play_data::{write_play_dataset_with_cameras, PlayArgs};
 use disco::policy::{PolicyConfig, TrainConfig, Trainer};
+use disco::recording::{CameraKind, PlayCamera};
 use disco::rollout::RolloutConfig;
 use disco::visual::{PatchEncoder, TokenCache, STATIC_CAMERA};
 use disco_data::Dataset;

@@ -10,12 +10,12 @@ use std::path::{Path, PathBuf};
 
 use disco::modality::ModalityChoice;
 use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
-use disco::play_data::PlayCamera;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{
     run_distill, run_train_policy, DistillArgs, ObservationArgs, ScheduleArgs, TrainPolicyArgs,
 };
 use disco::policy::Modality;
+use disco::recording::PlayCamera;
 use disco::rollout::{
     episode_reset, write_recorded, EpisodeOutcome, RecordedEpisode, RolloutConfig, StopReason,
 };

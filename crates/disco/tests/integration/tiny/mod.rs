@@ -4,7 +4,8 @@
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split};
-use disco::play_data::{write_play_dataset_with_cameras, CameraKind, PlayArgs, PlayCamera};
+use disco::play_data::{write_play_dataset_with_cameras, PlayArgs};
+use disco::recording::{CameraKind, PlayCamera};
 use disco_data::Dataset;
 use disco_nn::DynamicsModelConfig;
 use disco_sim::play::PlayConfig;
