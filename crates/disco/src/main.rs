@@ -347,15 +347,21 @@ fn run(cli: Cli) -> Result<()> {
 }
 
 fn main() -> ExitCode {
-    // Report lines to stdout; diagnostics (`RUST_LOG`) to stderr, never the report lines twice.
+    // Report lines to stdout; progress spans as bars on stderr; diagnostics (`RUST_LOG`) to
+    // stderr around the bars, never the report lines twice.
+    let bars = tracing_indicatif::IndicatifLayer::new();
     let diagnostics = tracing_subscriber::fmt::layer()
-        .with_writer(std::io::stderr)
+        .with_writer(bars.get_stderr_writer())
         .with_filter(tracing_subscriber::EnvFilter::from_default_env())
         .with_filter(tracing_subscriber::filter::filter_fn(|meta| {
-            meta.target() != disco::progress::OUT
+            meta.target() != disco::progress::OUT && meta.target() != disco::progress::PROGRESS
         }));
+    let bars = bars.with_filter(tracing_subscriber::filter::filter_fn(|meta| {
+        meta.target() == disco::progress::PROGRESS
+    }));
     tracing_subscriber::registry()
         .with(disco::progress::ReportLines::layer())
+        .with(bars)
         .with(diagnostics)
         .init();
     let cli = Cli::parse();

@@ -156,7 +156,7 @@ pub fn write_play_dataset_with_cameras(
             e => anyhow::Error::new(e)
                 .context(format!("cannot write a dataset at {}", args.out.display())),
         })?;
-    let pb = crate::progress::bar(args.episodes as u64, "episodes");
+    let pb = crate::progress::Progress::new(args.episodes as u64, "episodes");
     let labels = segment_labels();
     let mut counts = vec![0usize; labels.len()];
     // Episodes are generated (and rendered) a chunk at a time and written in order; with
@@ -184,7 +184,7 @@ pub fn write_play_dataset_with_cameras(
             writer.add_episode(buf)?;
         }
     }
-    pb.finish_and_clear();
+    drop(pb);
     let dataset = writer.finish()?;
 
     let split = EpisodeSplit::new(args.episodes, args.heldout, args.seed)?;

@@ -1,5 +1,4 @@
-//! What a long-running stage tells the person running it: progress bars in one style, and
-//! report lines.
+//! What a long-running stage tells the person running it: its progress, and report lines.
 //!
 //! Stages never print. A report line ("wrote …", "done already", a results table) is a
 //! `tracing` event with the target [`OUT`], made by [`say!`](crate::say); the `disco` binary
@@ -10,8 +9,9 @@
 use std::fmt::Write as _;
 use std::io::Write as _;
 
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressStyle;
 use tracing::field::{Field, Visit};
+use tracing_indicatif::span_ext::IndicatifSpanExt as _;
 use tracing_subscriber::filter::{filter_fn, FilterFn};
 use tracing_subscriber::layer::{Context, Layer};
 
@@ -27,13 +27,39 @@ macro_rules! say {
     };
 }
 
-/// A bar over `len` items of `unit`; hidden when stderr is not a terminal (CI logs stay short).
-pub fn bar(len: u64, unit: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    let template =
-        format!("{{spinner}} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} {unit} {{msg}}");
-    pb.set_style(ProgressStyle::with_template(&template).expect("static template is valid"));
-    pb
+/// The `tracing` target of progress spans ([`Progress`]).
+pub const PROGRESS: &str = "disco::progress";
+
+/// A stage's progress over `len` items of `unit`: a `tracing` span with the target
+/// [`PROGRESS`], which the `disco` binary draws as a bar on stderr (tracing-indicatif; hidden
+/// when stderr is not a terminal, so CI logs stay short). A program using the library sees
+/// it only through a layer of its own. The bar ends when this is dropped.
+pub struct Progress(tracing::Span);
+
+impl Progress {
+    pub fn new(len: u64, unit: &str) -> Self {
+        let span = tracing::info_span!(target: PROGRESS, "progress", unit);
+        let template =
+            format!("{{spinner}} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} {unit} {{msg}}");
+        span.pb_set_style(
+            &ProgressStyle::with_template(&template).expect("static template is valid"),
+        );
+        span.pb_set_length(len);
+        span.pb_start();
+        Self(span)
+    }
+
+    pub fn set_position(&self, position: u64) {
+        self.0.pb_set_position(position);
+    }
+
+    pub fn inc(&self, delta: u64) {
+        self.0.pb_inc(delta);
+    }
+
+    pub fn set_message(&self, message: &str) {
+        self.0.pb_set_message(message);
+    }
 }
 
 /// A `tracing` layer that writes the message of each report line ([`say!`](crate::say)) to

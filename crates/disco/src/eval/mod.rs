@@ -273,20 +273,20 @@ pub fn evaluate(
     policy: &mut dyn ChunkPolicy,
     cfg: &RolloutConfig,
 ) -> Result<(Vec<EpisodeOutcome>, Vec<RecordedEpisode>)> {
-    let pb = crate::progress::bar(cfg.episodes, "episodes");
-    pb.set_message(format!("{} {}", cfg.task.name(), cfg.early_stop.name()));
+    let pb = crate::progress::Progress::new(cfg.episodes, "episodes");
+    pb.set_message(&format!("{} {}", cfg.task.name(), cfg.early_stop.name()));
     let (mut done, mut strict, mut first) = (0u64, 0u64, 0u64);
     let result = run_rollouts(policy, cfg, |o| {
         done += 1;
         strict += o.success as u64;
         first += o.target_first as u64;
         pb.set_position(done);
-        pb.set_message(format!(
+        pb.set_message(&format!(
             "{} {}: strict {strict}/{done}, target-first {first}/{done}",
             cfg.task.name(),
             cfg.early_stop.name()
         ));
     })?;
-    pb.finish_and_clear();
+    drop(pb);
     Ok(result)
 }

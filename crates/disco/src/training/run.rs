@@ -215,7 +215,7 @@ pub(crate) fn run<T: Trainable>(model: &mut T) -> Result<TrainSummary> {
         bail!("the run is already at step {start} of {total}: give more steps to extend it");
     }
     let mut metrics = MetricsLog::<T::Line>::open(&model.run_state().dir)?;
-    let pb = crate::progress::bar(total, "steps");
+    let pb = crate::progress::Progress::new(total, "steps");
     pb.set_position(start);
     let mut buffers = T::Buffers::default();
     let (t0, mut window_start, mut window_losses) = (Instant::now(), Instant::now(), Vec::new());
@@ -225,7 +225,6 @@ pub(crate) fn run<T: Trainable>(model: &mut T) -> Result<TrainSummary> {
         let loss = model.loss(s, &mut buffers);
         let value: f32 = loss.clone().into_scalar();
         if !value.is_finite() {
-            pb.abandon();
             return Err(TrainError::NonFiniteLoss {
                 step: s,
                 loss: value,
@@ -237,7 +236,6 @@ pub(crate) fn run<T: Trainable>(model: &mut T) -> Result<TrainSummary> {
             model.checkpoint(value)?;
         }
         if s == total {
-            pb.finish_and_clear();
             let checkpoint = model.run_state().last_checkpoint.clone();
             return Ok(TrainSummary {
                 start_step: start,
@@ -262,7 +260,7 @@ pub(crate) fn run<T: Trainable>(model: &mut T) -> Result<TrainSummary> {
                 samples as f64 / window_start.elapsed().as_secs_f64(),
             );
             metrics.append(&line)?;
-            pb.set_message(line.progress());
+            pb.set_message(&line.progress());
             window_losses.clear();
             window_start = Instant::now();
         }

@@ -297,8 +297,8 @@ impl TokenCache {
         std::fs::create_dir_all(&parts_dir)
             .with_context(|| format!("cannot create {}", parts_dir.display()))?;
         let (p, w) = (encoder.patches(), encoder.width());
-        let pb = crate::progress::bar(dataset.num_frames() as u64, "frames");
-        pb.set_message(format!("DINOv2 tokens of {camera}"));
+        let pb = crate::progress::Progress::new(dataset.num_frames() as u64, "frames");
+        pb.set_message(&format!("DINOv2 tokens of {camera}"));
         let mut parts = Vec::with_capacity(dataset.num_episodes());
         for (e, episode) in dataset.episodes().iter().enumerate() {
             let frames = episode.frames();
@@ -350,7 +350,7 @@ impl TokenCache {
         })?;
         std::fs::remove_dir_all(&parts_dir)
             .with_context(|| format!("cannot remove {}", parts_dir.display()))?;
-        pb.finish_and_clear();
+        drop(pb);
         Self::open(dataset, camera, encoder.fingerprint())?
             .with_context(|| format!("{} vanished after it was written", path.display()))
     }
