@@ -384,6 +384,37 @@ mod tests {
         load_keyed(model, &tensors, "", KeyNaming::Original).unwrap()
     }
 
+    /// dL/dε at 0 of `loss(ε)` from central differences at steps `h` and `h/2`, extrapolated
+    /// (Richardson): (4·D(h/2) − D(h)) / 3 with D(h) = (L(h) − L(−h)) / 2h cancels the h² term.
+    fn extrapolated_difference(loss: impl Fn(f32) -> f64, h: f32) -> f64 {
+        let central = |h: f32| (loss(h) - loss(-h)) / (2.0 * f64::from(h));
+        (4.0 * central(h / 2.0) - central(h)) / 3.0
+    }
+
+    /// `model` with fixed weights in place of burn's random ones, which come from the
+    /// backend's one RNG that the tests running beside this one draw from (and seed): so a
+    /// finite-difference check sees the same function on every run. Weights are a sine
+    /// scaled by 1/sqrt(fan-in); norm scales 1 and biases 0, each with a small ripple.
+    fn fixed(model: ConditionalUnet1D) -> ConditionalUnet1D {
+        let mut tensors = keyed_tensors(&model, "");
+        let keys: Vec<String> = tensors.keys().map(str::to_string).collect();
+        for (n, key) in keys.iter().enumerate() {
+            let shape = tensors.get(key).unwrap().shape.clone();
+            let len = shape.iter().product::<usize>();
+            let fan_in = shape.iter().skip(1).product::<usize>().max(1) as f32;
+            let wave = |i: usize| ((i + 13 * n) as f32 * 0.61).sin();
+            let data = (0..len)
+                .map(|i| match (shape.len(), key.ends_with(".weight")) {
+                    (1, true) => 1.0 + 0.1 * wave(i),
+                    (1, false) => 0.1 * wave(i),
+                    _ => wave(i) / fan_in.sqrt(),
+                })
+                .collect();
+            tensors.insert(key.clone(), crate::HostTensor::new(shape, data));
+        }
+        load_keyed(model, &tensors, "", KeyNaming::Original).unwrap()
+    }
+
     #[test]
     fn zero_b_reproduces_the_trunk_exactly_and_adapters_sit_beside_their_convolutions() {
         for device in [Device::flex(), Device::flex().autodiff()] {
@@ -528,17 +559,19 @@ mod tests {
         f64::from(y[0])
     }
 
-    /// Central differences (step 1e-2, each loss evaluated in f32 on the fused path) against
-    /// the autodiff gradient of every adapter tensor of five convolutions, one entry of each,
-    /// and along one direction through all adapters at once. The f32 tolerance: the losses are
-    /// O(1) and their rounding, ~1e-6, becomes ~1e-4 in a difference over 2e-2; the truncation
-    /// error is O(step²) = 1e-4 times a third derivative of order 1. Measured errors are below
-    /// 1e-4 · (1 + |g|); the bound is 1e-3 · (1 + |g|).
+    /// Central differences at steps h and h/2 combined by Richardson extrapolation
+    /// (`extrapolated_difference`, h = 1e-2, each loss evaluated in f32 on the fused path)
+    /// against the autodiff gradient of every adapter tensor of five convolutions, one entry
+    /// of each, and along one direction through all adapters at once. The extrapolation
+    /// cancels the O(h²) truncation term, which along the all-adapter direction is not small:
+    /// the plain central difference there was 1e-2 · (1 + |g|) off at h = 1e-2 and fell as h²
+    /// towards the autodiff value. What remains is O(h⁴) and the f32 rounding of the losses,
+    /// ~1e-6, made ~1e-4 by the division by h. The bound is 1e-3 · (1 + |g|).
     #[test]
     fn adapter_gradients_match_finite_differences() {
         let device = Device::flex().autodiff();
         let model = trained_b(with_adapters(
-            tiny().init(&device),
+            fixed(tiny().init(&device)),
             &LoraConfig::new(RANK),
             3,
         ));
@@ -572,9 +605,8 @@ mod tests {
         ] {
             for (tensor, index) in [("lora_a", 1), ("lora_b", 2)] {
                 let key = format!("{conv}.{tensor}");
-                let fd = (loss_of(&shifted(&key, index, step), &plain)
-                    - loss_of(&shifted(&key, index, -step), &plain))
-                    / (2.0 * f64::from(step));
+                let fd =
+                    extrapolated_difference(|by| loss_of(&shifted(&key, index, by), &plain), step);
                 let g = f64::from(analytic.get(&key).unwrap().data[index]);
                 assert!(
                     (fd - g).abs() < tolerance(g),
@@ -603,7 +635,7 @@ mod tests {
             }
             loss_of(&t, &plain)
         };
-        let fd = (along(step) - along(-step)) / (2.0 * f64::from(step));
+        let fd = extrapolated_difference(along, step);
         let g: f64 = analytic
             .iter()
             .filter(|(k, _)| is_adapter(k))
