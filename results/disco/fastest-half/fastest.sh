@@ -2,7 +2,8 @@
 # After the paper pipeline's dynamics model: switch_on seed 0, round 1, the teacher's faster
 # half (--select fastest-half) -> student (2,000 updates from the base) -> 100 rollouts at seed 1000.
 set -euo pipefail
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 until [ -f paper/dynamics/checkpoints/step-00010000.json ]; do sleep 20; done
 sleep 5
 pkill -f "disco-v35 pipeline" || true

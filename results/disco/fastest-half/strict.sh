@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The same teacher rollouts (switch_on seed 0; session 12 ran seed 1 the same way, disco-v37) with the default strict selection -> student -> eval: the control for fastest.sh.
 set -euo pipefail
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 D=./disco-v36
 $D collect --policy paper/base --guide paper/dynamics --examples paper/play --task switch_on \
   --episodes 200 --seed 0 --horizon 400 --parallel-envs 50 --repeats 1 --target-rms 0.12 \

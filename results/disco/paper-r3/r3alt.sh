@@ -5,7 +5,8 @@
 #  (a) self-imitation: the round-2 student's own unguided strict successes (seed 0 resets);
 #  (b) round 1 + round 2 teacher data merged.
 set -ex
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 B=./disco-v33
 D="--init paper/base --steps 2000 --batch-size 64 --lr 1e-4 --checkpoint-every 500 --seed 0"
 E="--task switch_on --early-stop none --seed 1000 --episodes 100 --horizon 400 --parallel-envs 50"

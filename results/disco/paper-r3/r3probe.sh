@@ -2,7 +2,8 @@
 # Round 3 probe (session 10): the round-2 switch_on student of seed 0, on the teacher's resets
 # (seed 0, 200 rollouts as the teacher), unguided and at a weaker guidance strength.
 set -ex
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 B=./disco-v33
 P=paper-r2/student-r2/switch_on/seed0
 G="--guide paper/dynamics --examples paper/play --repeats 1 --other-negatives"

@@ -3,7 +3,8 @@
 # first-motion early stop, 3 seeds x 50 rollouts per setting. Reference point: --target-rms 0.12 (scale calibrated per setting),
 # alpha 30 (the preset), M = 1, 20 goal examples, the other behaviours' goals as negatives.
 set -e
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 run() { # name, extra flags
   local name=$1; shift
   ./disco-v27 eval --policy paper/base --guide paper/dynamics --examples paper/play \

@@ -5,7 +5,8 @@
 # M = 1, per-task alpha; 100 rollouts x 3 seeds, both early-stop rules. The base's own cells
 # (same seeds, 100 rollouts) come last. Resumable: finished cells are skipped.
 set -e
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 T=button_on,button_off,switch_on,switch_off,drawer_open,drawer_close,door_left,door_right
 ./disco-v27 eval --policy paper/base --guide paper/dynamics --examples paper/play --task $T \
   --early-stop first-motion,none --seed 0,1,2 --episodes 100 --target-rms 0.12 --repeats 1 \

@@ -3,7 +3,8 @@
 # selection, same teacher rollouts (seed 0), same student schedule (2,000 updates of 64, lr 1e-4,
 # from the base), evaluated unguided at the pipeline's seed 1000, 100 rollouts.
 set -ex
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 B=./disco-v30
 for task in switch_on; do
   $B collect --policy paper/base --guide paper/dynamics --examples paper/play --task $task \

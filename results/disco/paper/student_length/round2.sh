@@ -3,7 +3,8 @@
 # updates) steered by DynaGuide with the pipeline's teacher settings becomes the teacher; a
 # student from the base on its strict successes, 2,000 updates; evaluated unguided, seed 1000, 100.
 set -ex
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 B=./disco-v30
 task=switch_on
 $B collect --policy paper/student/$task/seed0 --guide paper/dynamics --examples paper/play --task $task \

@@ -1,7 +1,8 @@
 #!/bin/bash
 # Round 2 (as round2.sh) on switch_on seed 1, then drawer_close seed 0.
 set -ex
-cd /work/runs
+# The runs directory: runs/ under the repository root unless DISCO_RUNS names another.
+cd "${DISCO_RUNS:-runs}"
 B=./disco-v31
 for ts in switch_on:1 drawer_close:0; do
   task=${ts%:*}; s=${ts#*:}
