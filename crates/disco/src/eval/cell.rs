@@ -201,22 +201,19 @@ impl GuidanceRecord {
         let by_content = [self, other]
             .iter()
             .all(|r| r.dynamics_digest.is_some() && r.examples_digest.is_some());
+        // What is compared: the digests or the resolved paths, never both.
         let resolved = |r: &Self| {
-            let (dynamics, examples, dynamics_digest, examples_digest) = if by_content {
-                let digests = (r.dynamics_digest.clone(), r.examples_digest.clone());
-                (PathBuf::new(), PathBuf::new(), digests.0, digests.1)
+            let mut r = r.clone();
+            if by_content {
+                (r.dynamics, r.examples) = (PathBuf::new(), PathBuf::new());
             } else {
-                let paths = (resolved_path(&r.dynamics), resolved_path(&r.examples));
-                (paths.0, paths.1, None, None)
-            };
-            Self {
-                dynamics,
-                examples,
-                dynamics_digest,
-                examples_digest,
-                scale: if calibrated { 0.0 } else { r.scale },
-                ..r.clone()
+                (r.dynamics, r.examples) = (resolved_path(&r.dynamics), resolved_path(&r.examples));
+                (r.dynamics_digest, r.examples_digest) = (None, None);
             }
+            if calibrated {
+                r.scale = 0.0;
+            }
+            r
         };
         resolved(self) == resolved(other)
     }
