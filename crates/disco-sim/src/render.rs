@@ -46,7 +46,7 @@ impl CameraKind {
     pub const ALL: [CameraKind; 2] = [CameraKind::Static, CameraKind::Gripper];
 
     /// `static` or `gripper`, as the command line and configs spell it.
-    pub fn name(self) -> &'static str {
+    pub const fn name(self) -> &'static str {
         match self {
             CameraKind::Static => "static",
             CameraKind::Gripper => "gripper",

@@ -20,6 +20,7 @@ use rand_distr::StandardNormal;
 use disco_sim::{EarlyStop, Task, ACTION_DIM};
 
 use crate::dynamics::TrainedDynamics;
+use crate::env::{Environment, Playtable};
 use crate::goals::load_goal_examples;
 use crate::guidance::{
     other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, ResetStates,
@@ -346,7 +347,7 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
     }
     let policy = match &args.policy {
         Some(run) => DiffusionPolicy::load(run)?,
-        None => random_policy(&args.preset.policy(crate::rollout::OBS_DIM, ACTION_DIM))?,
+        None => random_policy(&args.preset.policy(Playtable::SPEC.obs_dim(), ACTION_DIM))?,
     };
     let source = args
         .policy
@@ -366,7 +367,7 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
     crate::say!("");
     crate::say!("| envs | episodes | env steps | wall | env steps/s | episodes/min | policy calls | mean batch | policy share | physics + rest |");
     crate::say!("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |");
-    let mut actor = DiffusionActor::new(policy)?;
+    let mut actor = DiffusionActor::new(policy, &Playtable::SPEC)?;
     for &envs in &args.envs {
         let episodes = envs as u64 * args.episodes_per_env;
         let mut cfg = RolloutConfig::new(args.task, episodes, 0);
@@ -486,7 +487,7 @@ pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
     let dyn_step = dynamics.step();
     let dyn_cfg = dynamics.config().clone();
     let guide = DynaGuide::new(dynamics, &policy.normalizers().action, targets, config)?;
-    let mut actor = GuidedActor::new(policy, guide)?;
+    let mut actor = GuidedActor::new(policy, guide, &Playtable::SPEC)?;
 
     let c = actor.policy().config().clone();
     print_machine();

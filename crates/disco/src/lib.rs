@@ -7,6 +7,8 @@
 //! disco (binary)   clap commands, tracing subscriber (report lines to stdout), exit codes
 //!   └─ disco       stages: play_data · policy · dynamics · guidance · rollout · eval ·
 //!                  teacher · noise_matching · pipeline · continual · report
+//!                  over env (the Environment trait; the playtable is one) and
+//!                  rollout::Policy (what every acting policy answers)
 //!        ├─ disco-sim    the playtable: physics, tasks, resets, skills, rendering
 //!        ├─ disco-data   LeRobot v3 datasets, splits, goal examples
 //!        ├─ disco-nn     burn networks, DDPM/DDIM, normalizer, EMA, AdamW
@@ -20,6 +22,7 @@
 //! [`progress::OUT`]; a program sees them only through a subscriber of its own.
 //!
 //! ```
+//! use disco::env::{Environment, Playtable};
 //! use disco::play_data::{write_play_dataset, PlayArgs};
 //! use disco::policy::{DiffusionPolicy, PolicyConfig, TrainConfig, Trainer};
 //! use disco::rollout::{run_rollouts, CellSummary, DiffusionActor, RolloutConfig};
@@ -54,7 +57,7 @@
 //! Trainer::new(&data, vec![0], PolicyConfig::new(unet), train, &run)?.run()?;
 //!
 //! // Four seeded drawer_open episodes, two environments side by side.
-//! let mut actor = DiffusionActor::new(DiffusionPolicy::load(&run)?)?;
+//! let mut actor = DiffusionActor::new(DiffusionPolicy::load(&run)?, &Playtable::SPEC)?;
 //! let mut cell = RolloutConfig::new(Task::DrawerOpen, 4, 0);
 //! cell.horizon = 16;
 //! cell.early_stop = EarlyStop::None;
@@ -71,6 +74,7 @@ pub mod bench;
 pub mod continual;
 pub mod digest;
 pub mod dynamics;
+pub mod env;
 pub mod eval;
 pub mod goals;
 pub mod guidance;

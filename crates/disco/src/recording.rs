@@ -8,9 +8,11 @@ use disco_data::{DatasetSpec, FeatureSpec, ImageView, ACTION, OBS_ENV_STATE, OBS
 use disco_sim::play::OTHER;
 /// The camera enum is the simulator's; re-exported where datasets name their cameras.
 pub use disco_sim::render::CameraKind;
-use disco_sim::render::{Renderer, RgbImage};
+use disco_sim::render::RgbImage;
 use disco_sim::task::Task;
-use disco_sim::{PlayTable, Proprio, ResetState, SceneObs, ACTION_DIM};
+use disco_sim::{Proprio, ResetState, SceneObs, ACTION_DIM};
+
+use crate::env::{replay, CameraView, EnvSpec, Environment, Playtable};
 
 /// Names of the proprio dimensions (CALVIN `robot_obs` without the arm joints).
 pub const PROPRIO_NAMES: [&str; 8] = [
@@ -117,24 +119,29 @@ pub fn resolve_cameras(
 /// The dataset spec of play data with these cameras: [`state_spec`] plus one image feature
 /// per camera, in the order given.
 pub fn play_spec(cameras: &[PlayCamera]) -> DatasetSpec {
-    with_cameras(state_spec(), cameras)
+    let views: Vec<CameraView> = cameras.iter().map(|&c| c.into()).collect();
+    with_cameras(state_spec(), &Playtable::SPEC, &views)
 }
 
-/// `spec` plus one image feature per camera, in the order given: how every dataset of
-/// rendered frames (play data, recorded rollouts) stores them.
-pub(crate) fn with_cameras(spec: DatasetSpec, cameras: &[PlayCamera]) -> DatasetSpec {
+/// `spec` plus one image feature per camera of `env`, in the order given: how every dataset
+/// of rendered frames (play data, recorded rollouts) stores them, as LeRobot's
+/// `observation.images.<camera>`.
+pub(crate) fn with_cameras(
+    spec: DatasetSpec,
+    env: &EnvSpec,
+    cameras: &[CameraView],
+) -> DatasetSpec {
     cameras.iter().fold(spec, |spec, c| {
-        spec.with_feature(FeatureSpec::image(c.kind.feature(), c.size, c.size))
+        let name = format!("observation.images.{}", env.cameras[c.index]);
+        spec.with_feature(FeatureSpec::image(name, c.size, c.size))
     })
 }
 
-/// Renders `cameras` at every frame of an episode recorded from `reset`, by replaying its
-/// `action`s in a fresh playtable: each replayed state is checked to equal the recorded
-/// `proprio` and `scene` bit for bit, and `frame(t, views)` gets every camera's view before
-/// action `t` is applied, as the state columns are observed. Simulating costs ~0.1 ms a frame
-/// against 1–6 ms of rendering, so replaying is cheap next to rendering, and the recording
-/// run never has to keep frames. `what` names the episode in errors. Used for play data and
-/// for teacher datasets (`disco collect` with an image policy), so both render alike.
+/// Renders `cameras` at every frame of a playtable episode recorded from `reset`, by replaying
+/// its `action`s in a fresh playtable ([`render_views`]): each replayed state is checked to
+/// equal the recorded `proprio` and `scene` bit for bit, and `frame(t, views)` gets every
+/// camera's view before action `t` is applied, as the state columns are observed. Used for play
+/// data, whose episodes follow scripted skills rather than a task.
 pub(crate) fn render_replayed(
     what: &str,
     reset: &ResetState,
@@ -142,7 +149,7 @@ pub(crate) fn render_replayed(
     scene: &[SceneObs],
     action: &[[f32; ACTION_DIM]],
     cameras: &[PlayCamera],
-    mut frame: impl FnMut(usize, &[ImageView<'_>]) -> Result<()>,
+    frame: impl FnMut(usize, &[ImageView<'_>]) -> Result<()>,
 ) -> Result<()> {
     if proprio.len() != action.len() || scene.len() != action.len() {
         bail!(
@@ -152,29 +159,48 @@ pub(crate) fn render_replayed(
             action.len()
         );
     }
-    let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
-    let mut env = PlayTable::new(reset);
-    let mut renderer = Renderer::new();
+    let frames: Vec<f32> = proprio
+        .iter()
+        .zip(scene)
+        .flat_map(|(p, s)| p.0.iter().chain(&s.0).copied())
+        .collect();
+    let views: Vec<CameraView> = cameras.iter().map(|&c| c.into()).collect();
+    render_views(
+        what,
+        Playtable::from_reset(reset, None),
+        &frames,
+        action.as_flattened(),
+        &views,
+        frame,
+    )
+}
+
+/// Renders `cameras` at every frame of an episode of `env` (from its start) by replaying
+/// `actions` ([`crate::env::replay`], checking the recorded `frames` bit for bit): `frame(t,
+/// views)` gets every camera's view before action `t` is applied. Simulating costs ~0.1 ms a
+/// frame against 1–6 ms of rendering, so replaying is cheap next to rendering, and the
+/// recording run never has to keep frames. Play data and teacher datasets both render through
+/// it, so they render alike.
+pub(crate) fn render_views<E: Environment>(
+    what: &str,
+    env: E,
+    frames: &[f32],
+    actions: &[f32],
+    cameras: &[CameraView],
+    mut frame: impl FnMut(usize, &[ImageView<'_>]) -> Result<()>,
+) -> Result<()> {
+    let mut renderer = E::Renderer::default();
     let mut images: Vec<RgbImage> = cameras
         .iter()
         .map(|c| RgbImage::new(c.size, c.size))
         .collect();
-    for (t, a) in action.iter().enumerate() {
-        if !same(&env.proprio().0, &proprio[t].0) || !same(&env.scene_obs().0, &scene[t].0) {
-            bail!(
-                "{what}: replaying its actions from its reset for the cameras left the recorded \
-                 states at frame {t} (the simulation is not deterministic, or the episode did not \
-                 start from the reset it is replayed from)"
-            );
-        }
-        for (c, image) in cameras.iter().zip(&mut images) {
-            renderer.render_into(&env, &c.kind.camera(&env, c.size), image);
+    replay(what, env, frames, actions, |t, env| {
+        for (&c, image) in cameras.iter().zip(&mut images) {
+            env.render(c, &mut renderer, &mut image.rgb);
         }
         let views: Vec<ImageView> = images.iter().map(RgbImage::view).collect();
-        frame(t, &views)?;
-        env.step(a)?;
-    }
-    Ok(())
+        frame(t, &views)
+    })
 }
 
 #[cfg(test)]

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::{Dinov2Config, Dinov2Naming, LinearNormalizer, TokenLayout};
-use disco_sim::render::{Camera, Renderer};
+use disco_sim::render::{Camera, CameraKind, Renderer};
 use disco_sim::{rng_for, sample_reset, EarlyStop, PlayTable, Task, ACTION_DIM, PROPRIO_DIM};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -21,11 +21,11 @@ use rayon::prelude::*;
 
 use super::{batch_rngs, build_profile, ms, print_machine, random_policy, sync, time_median};
 use crate::dynamics::{preset_model, DynamicsNormalizers, TrainedDynamics};
+use crate::env::{CameraView, Environment, Playtable};
 use crate::guidance::{DynaGuide, DynaGuideConfig, GoalTargets, ResetStates};
 use crate::policy::{DiffusionPolicy, Preset};
 use crate::rollout::{
-    run_rollouts, CameraFrames, ChunkPolicy, DiffusionActor, ObsFrame, RolloutConfig, TimedPolicy,
-    OBS_DIM,
+    run_rollouts, DiffusionActor, ObsBatch, Policy, PolicyIo, RolloutConfig, TimedPolicy,
 };
 use crate::visual::{PatchEncoder, STATIC_CAMERA};
 
@@ -258,7 +258,7 @@ pub fn run_visual_bench(args: &VisualBenchArgs) -> Result<()> {
         .dinov2
         .clone()
         .unwrap_or_else(|| temp.as_ref().expect("written").0.clone());
-    let policy = random_policy(&Preset::Cpu.policy(OBS_DIM, ACTION_DIM))?;
+    let policy = random_policy(&Preset::Cpu.policy(Playtable::SPEC.obs_dim(), ACTION_DIM))?;
     let c = policy.config().clone();
     print_machine();
     crate::say!("build: {}", build_profile());
@@ -362,42 +362,33 @@ fn step_tables(all: &[Times], steps: usize) -> String {
 /// A policy that asks the rollout for the static camera's frames at every call and ignores
 /// them: what rendering adds to a rollout, without an encoder.
 struct Rendering<'a> {
-    inner: &'a mut dyn ChunkPolicy,
+    inner: &'a mut dyn Policy,
     size: usize,
 }
 
-impl ChunkPolicy for Rendering<'_> {
-    fn obs_horizon(&self) -> usize {
-        self.inner.obs_horizon()
+impl Policy for Rendering<'_> {
+    fn io(&self) -> PolicyIo {
+        PolicyIo {
+            current_view: Some(CameraView::of(CameraKind::Static, self.size)),
+            ..self.inner.io()
+        }
     }
 
-    fn executed_steps(&self) -> usize {
-        self.inner.executed_steps()
-    }
-
-    fn act(
+    fn predict_action_chunk(
         &mut self,
-        obs: &[ObsFrame],
+        obs: &ObsBatch<'_>,
         rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
+        out: &mut Vec<f32>,
     ) -> Result<()> {
-        self.inner.act(obs, rngs, out)
-    }
-
-    fn static_camera(&self) -> Option<usize> {
-        Some(self.size)
-    }
-
-    fn observe_static(&mut self, frames: CameraFrames<'_>) -> Result<()> {
-        std::hint::black_box(frames.rgb);
-        Ok(())
+        std::hint::black_box(obs.current.map(|f| f.rgb));
+        self.inner.predict_action_chunk(obs, rngs, out)
     }
 }
 
 /// Full episodes of the unguided policy on `rollout_envs` environments, with and without the
 /// static camera rendered at every policy call.
 fn rollout_table(args: &VisualBenchArgs, policy: DiffusionPolicy) -> Result<()> {
-    let mut actor = DiffusionActor::new(policy)?;
+    let mut actor = DiffusionActor::new(policy, &Playtable::SPEC)?;
     crate::say!(
         "Rollout throughput: {} environments × 1 episode of {} steps, {} (no early stop), unguided policy executing {} actions per call\n",
         args.rollout_envs, args.rollout_horizon, args.task, actor.executed_steps

@@ -23,7 +23,7 @@ pub use steering::{planned_guidance, GuideArgs, GuideEncoderArgs, SweepActor};
 
 use crate::output::{git_revision, write_file_atomic};
 use crate::rollout::{
-    run_rollouts, write_recorded, CellSummary, ChunkPolicy, EpisodeOutcome, RecordedEpisode,
+    run_rollouts, write_recorded, CellSummary, EpisodeOutcome, Policy, RecordedEpisode,
     RolloutConfig, TimedPolicy,
 };
 
@@ -215,7 +215,7 @@ pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> 
         if let Some(root) = &args.record {
             let name = spec.file_name();
             let dir = root.join(name.trim_end_matches(".json"));
-            let cameras = actor.chunk_policy().observed_cameras().to_vec();
+            let cameras = actor.chunk_policy().io().cameras;
             write_recorded(
                 &dir,
                 &cfg,
@@ -254,7 +254,7 @@ pub fn run_cell(
         early_stop: cfg.early_stop.name().to_string(),
         seed: cfg.seed,
         horizon: cfg.horizon,
-        executed_steps: actor.chunk_policy().executed_steps(),
+        executed_steps: actor.chunk_policy().io().executed_steps,
         summary: CellSummary::from_outcomes(&outcomes),
         outcomes,
         wall_s: t0.elapsed().as_secs_f64(),
@@ -270,7 +270,7 @@ pub fn run_cell(
 /// The episodes of one cell (and their recordings, with `cfg.record`), with a progress bar
 /// showing strict and target-first success so far.
 pub fn evaluate(
-    policy: &mut dyn ChunkPolicy,
+    policy: &mut dyn Policy,
     cfg: &RolloutConfig,
 ) -> Result<(Vec<EpisodeOutcome>, Vec<RecordedEpisode>)> {
     let pb = crate::progress::Progress::new(cfg.episodes, "episodes");

@@ -9,6 +9,7 @@ use disco_sim::Task;
 
 use super::cell::{GuidanceRecord, PolicyKey};
 use crate::dynamics::TrainedDynamics;
+use crate::env::{Environment, Playtable};
 use crate::goals::load_goal_examples;
 use crate::guidance::{
     calibrated_scale, other_behaviours, DynaGuide, DynaGuideConfig, GoalTargets, GuidanceStats,
@@ -16,7 +17,7 @@ use crate::guidance::{
     DEFAULT_MAX_EXAMPLES,
 };
 use crate::policy::{checkpoint, DiffusionPolicy};
-use crate::rollout::{ChunkPolicy, DiffusionActor};
+use crate::rollout::{DiffusionActor, Policy};
 
 /// DynaGuide options of `disco eval`; the default is no guidance.
 #[derive(Clone, Debug, clap::Args)]
@@ -214,7 +215,7 @@ impl SweepActor {
         let policy = DiffusionPolicy::load(&sidecar)?;
         let (mut actor, plan) = match steering {
             Steering::None => {
-                let actor = DiffusionActor::of_any_modality(policy)
+                let actor = DiffusionActor::of_any_modality(policy, &Playtable::SPEC)
                     .with_context(|| format!("{}", sidecar.display()))?;
                 (Actor::Plain(Box::new(actor)), None)
             }
@@ -228,7 +229,7 @@ impl SweepActor {
                     first.targets,
                     first.config,
                 )?;
-                let actor = GuidedActor::new(policy, steer)
+                let actor = GuidedActor::new(policy, steer, &Playtable::SPEC)
                     .with_context(|| format!("{}", sidecar.display()))?;
                 (Actor::Guided(Box::new(actor)), Some(plan))
             }
@@ -320,7 +321,7 @@ impl SweepActor {
         }
     }
 
-    pub fn chunk_policy(&mut self) -> &mut dyn ChunkPolicy {
+    pub fn chunk_policy(&mut self) -> &mut dyn Policy {
         match &mut self.actor {
             Actor::Plain(a) => a.as_mut(),
             Actor::Guided(a) => a.as_mut(),

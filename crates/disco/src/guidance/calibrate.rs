@@ -7,15 +7,15 @@
 //! models; [`calibrated_scale`] finds the scale that gives it at the task's reset states.
 
 use anyhow::{bail, Result};
-use disco_sim::render::{Camera, Renderer};
-use disco_sim::{rng_for, sample_reset, PlayTable, Task};
+use disco_sim::render::{CameraKind, Renderer};
+use disco_sim::{rng_for, Task};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::actor::GuidedActor;
 use super::dynaguide::DynaGuide;
-use crate::recording::PlayCamera;
-use crate::rollout::{ChunkPolicy, ImageHistories, ObsFrame, OBS_DIM};
+use crate::env::{CameraView, Environment, Playtable};
+use crate::rollout::{ImageHistories, ObsBatch};
 
 /// Observation histories and current states of seeded resets of a task: what the rollout
 /// engine's first call of each episode sees (the history is the reset frame repeated).
@@ -30,10 +30,13 @@ pub struct ResetStates {
     /// image guide; empty otherwise).
     pub static_rgb: Vec<u8>,
     pub static_size: usize,
-    /// An image policy's cameras, and per camera its histories as the engine hands them to
-    /// [`ChunkPolicy::observe_images`] (`n_obs_steps` copies of the reset frame per row).
-    pub cameras: Vec<PlayCamera>,
+    /// An image policy's cameras, and per camera its histories as the engine hands them to a
+    /// policy in [`ObsBatch::images`] (`n_obs_steps` copies of the reset frame per row).
+    pub cameras: Vec<CameraView>,
     pub histories: Vec<Vec<u8>>,
+    pub n_obs_steps: usize,
+    /// Row numbers, as the batch's episodes.
+    pub rows: Vec<u64>,
 }
 
 impl ResetStates {
@@ -51,28 +54,35 @@ impl ResetStates {
         batch: usize,
         n_obs_steps: usize,
         static_camera: Option<usize>,
-        cameras: &[PlayCamera],
+        cameras: &[CameraView],
     ) -> Self {
         let mut states = Self {
             cameras: cameras.to_vec(),
             histories: vec![Vec::new(); cameras.len()],
+            n_obs_steps,
+            rows: (0..batch as u64).collect(),
             ..Self::default()
         };
         let mut renderer = Renderer::new();
+        let mut render = |env: &Playtable, view: CameraView| {
+            let mut frame = vec![0; view.frame_len()];
+            env.render(view, &mut renderer, &mut frame);
+            frame
+        };
         for i in 0..batch as u64 {
-            let env = PlayTable::new(&sample_reset(Some(task), &mut rng_for(seed, i)));
+            let env = Playtable::reset(task, &mut rng_for(seed, i));
             if let Some(size) = static_camera {
-                let frame = renderer.render(&env, &Camera::static_calvin(size, size));
-                states.static_rgb.extend_from_slice(&frame.rgb);
+                let view = CameraView::of(CameraKind::Static, size);
+                states.static_rgb.extend_from_slice(&render(&env, view));
                 states.static_size = size;
             }
-            for (camera, history) in cameras.iter().zip(&mut states.histories) {
-                let frame = renderer.render(&env, &camera.kind.camera(&env, camera.size));
+            for (&camera, history) in cameras.iter().zip(&mut states.histories) {
+                let frame = render(&env, camera);
                 for _ in 0..n_obs_steps {
-                    history.extend_from_slice(&frame.rgb);
+                    history.extend_from_slice(&frame);
                 }
             }
-            let (proprio, scene) = (env.proprio().0, env.scene_obs().0);
+            let (proprio, scene) = (env.table().proprio().0, env.table().scene_obs().0);
             for _ in 0..n_obs_steps {
                 states.obs.extend_from_slice(&proprio);
                 states.obs.extend_from_slice(&scene);
@@ -83,12 +93,21 @@ impl ResetStates {
         states
     }
 
-    /// The histories as the engine's observation frames.
-    pub fn frames(&self) -> Vec<ObsFrame> {
-        self.obs
-            .chunks_exact(OBS_DIM)
-            .map(|f| f.try_into().expect("chunks_exact yields OBS_DIM values"))
-            .collect()
+    /// The histories as the engine hands them to a policy (without the static frames).
+    pub fn batch(&self) -> ObsBatch<'_> {
+        ObsBatch {
+            images: ImageHistories {
+                cameras: &self.cameras,
+                rgb: &self.histories,
+                renders: self.rows.len(),
+            },
+            ..ObsBatch::state(
+                &self.obs,
+                self.n_obs_steps,
+                Playtable::SPEC.obs_dim(),
+                &self.rows,
+            )
+        }
     }
 
     /// Makes these the states of `guide`'s next sampling call: the scene states, or for an
@@ -125,23 +144,17 @@ pub fn calibrated_scale(actor: &mut GuidedActor, task: Task, target: f32) -> Res
     }
     let GuidedActor { base, guide, .. } = actor;
     let camera = guide.dynamics().encoder_record().map(|r| r.image_size);
+    let io = base.io();
     let states = ResetStates::sample_for(
         task,
         0,
         CALIBRATION_STATES,
-        base.obs_horizon(),
+        io.obs_horizon,
         camera,
-        base.observed_cameras(),
+        &io.cameras,
     );
     states.set_on(guide)?;
-    if !states.cameras.is_empty() {
-        base.observe_images(ImageHistories {
-            cameras: &states.cameras,
-            rgb: &states.histories,
-            renders: CALIBRATION_STATES,
-        })?;
-    }
-    let frames = states.frames();
+    let batch = states.batch();
     let mut scale = 1.0f32;
     for _ in 0..3 {
         guide.set_scale(scale);
@@ -150,7 +163,7 @@ pub fn calibrated_scale(actor: &mut GuidedActor, task: Task, target: f32) -> Res
             .map(ChaCha8Rng::seed_from_u64)
             .collect();
         let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
-        base.sample(&frames, &mut refs, Some(guide))?;
+        base.sample(&batch, &mut refs, Some(guide))?;
         let rms = guide.take_stats().gradient_rms as f32;
         if !(rms.is_finite() && rms > 0.0) {
             bail!(

@@ -30,7 +30,6 @@ mod score;
 mod spec;
 mod targets;
 
-pub(crate) use actor::set_newest_states;
 pub use actor::{GuidedActor, GUIDED_EXECUTED_STEPS};
 pub use calibrate::{calibrated_scale, ResetStates, CALIBRATION_STATES};
 pub use config::DynaGuideConfig;

@@ -1,13 +1,12 @@
 //! The student acting in the playtable while the guided teacher labels what it visits.
 
 use anyhow::{bail, Result};
-use disco_sim::ACTION_DIM;
 use rand_chacha::ChaCha8Rng;
 
 use super::visits::Visits;
-use crate::guidance::{set_newest_states, GuidedActor};
+use crate::guidance::GuidedActor;
 use crate::policy::DiffusionPolicy;
-use crate::rollout::{push_executed, ChunkPolicy, ObsFrame};
+use crate::rollout::{ObsBatch, Policy, PolicyIo};
 
 /// A rollout actor that samples and executes the **student's** chunks (unguided, its own
 /// executed length, as it is evaluated), and at every denoising step of every call asks the
@@ -17,8 +16,6 @@ pub(crate) struct MatchingActor<'a> {
     student: &'a DiffusionPolicy,
     teacher: &'a mut GuidedActor,
     visits: &'a mut Visits,
-    /// The episode of each row of the coming call.
-    episodes: Vec<u64>,
 }
 
 impl<'a> MatchingActor<'a> {
@@ -38,42 +35,37 @@ impl<'a> MatchingActor<'a> {
             student,
             teacher,
             visits,
-            episodes: Vec::new(),
         })
     }
 }
 
-impl ChunkPolicy for MatchingActor<'_> {
-    fn obs_horizon(&self) -> usize {
-        self.student.config().n_obs_steps
+impl Policy for MatchingActor<'_> {
+    fn io(&self) -> PolicyIo {
+        let c = self.student.config();
+        PolicyIo::state(c.n_obs_steps, c.n_action_steps)
     }
 
-    fn executed_steps(&self) -> usize {
-        self.student.config().n_action_steps
-    }
-
-    fn act(
+    fn predict_action_chunk(
         &mut self,
-        obs: &[ObsFrame],
+        obs: &ObsBatch<'_>,
         rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
+        out: &mut Vec<f32>,
     ) -> Result<()> {
-        let GuidedActor { base, guide, .. } = &mut *self.teacher;
+        let GuidedActor {
+            base,
+            guide,
+            states,
+        } = &mut *self.teacher;
         let policy = &base.policy;
-        set_newest_states(guide, obs, self.student.config().n_obs_steps)?;
-        let (visits, episodes) = (&mut *self.visits, &self.episodes);
-        let chunks =
-            self.student
-                .sample_chunks_visited(obs.as_flattened(), rngs, &mut |x, t, cond| {
-                    let target = policy.epsilon(x, t, cond, Some(&mut *guide));
-                    visits.push(x, t, cond, target, episodes);
-                });
-        push_executed(&chunks, self.executed_steps(), out);
+        states.set_on(guide, obs)?;
+        let (visits, episodes) = (&mut *self.visits, obs.episodes);
+        let chunks = self
+            .student
+            .sample_chunks_visited(obs.frames, rngs, &mut |x, t, cond| {
+                let target = policy.epsilon(x, t, cond, Some(&mut *guide));
+                visits.push(x, t, cond, target, episodes);
+            });
+        chunks.push_executed(self.student.config().n_action_steps, out);
         Ok(())
-    }
-
-    fn rows_are_episodes(&mut self, episodes: &[u64]) {
-        self.episodes.clear();
-        self.episodes.extend_from_slice(episodes);
     }
 }

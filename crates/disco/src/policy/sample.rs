@@ -95,6 +95,14 @@ impl ActionChunks {
         let d = self.action_dim;
         &self.chunk(b)[self.now_slot * d..(self.now_slot + n_steps) * d]
     }
+
+    /// Appends the `n_steps` executed actions of every chunk to `out`, chunk after chunk: what
+    /// [`Policy::predict_action_chunk`](crate::rollout::Policy::predict_action_chunk) answers.
+    pub fn push_executed(&self, n_steps: usize, out: &mut Vec<f32>) {
+        for b in 0..self.batch {
+            out.extend_from_slice(self.executed(b, n_steps));
+        }
+    }
 }
 
 /// A trained low-dim diffusion policy, ready to sample: EMA weights without autodiff (on the

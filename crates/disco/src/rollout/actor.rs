@@ -3,41 +3,36 @@
 use std::ops::Range;
 
 use anyhow::{bail, ensure, Result};
-use disco_data::{OBS_ENV_STATE, OBS_STATE};
-use disco_sim::{ACTION_DIM, PROPRIO_DIM};
 use rand_chacha::ChaCha8Rng;
 
-use super::engine::{ChunkPolicy, ImageHistories, ObsFrame, OBS_DIM};
+use super::policy::{ObsBatch, Policy, PolicyIo};
+use crate::env::{CameraView, EnvSpec};
 use crate::policy::{ActionChunks, DiffusionPolicy, Guidance, Modality};
-use crate::recording::{CameraKind, PlayCamera};
 
 /// Samples one chunk per environment and executes `executed_steps` actions of it from the
 /// "now" slot: 8 by default (the reference low-dim policy), 14 on DynaGuide's path.
 pub struct DiffusionActor {
     pub policy: DiffusionPolicy,
     pub executed_steps: usize,
-    /// What an image policy observes, and the current call's inputs.
+    /// What an image policy observes.
     images: Option<ImageInputs>,
 }
 
 /// An image policy's rollout inputs: the cameras the engine renders, where the policy's
-/// low-dim features sit in an observation frame, and buffers reused across calls.
+/// low-dim features sit in an observation frame, and the low-dim rows of the current call.
 struct ImageInputs {
-    cameras: Vec<PlayCamera>,
+    cameras: Vec<CameraView>,
     lowdim: Vec<Range<usize>>,
-    /// The current call's camera histories, as [`ImageHistories::rgb`].
-    frames: Vec<Vec<u8>>,
-    /// The current call's low-dim rows.
     rows: Vec<f32>,
 }
 
 impl DiffusionActor {
-    /// An actor for a state policy, executing its configured `n_action_steps` per chunk.
-    /// Fails, naming both shapes, when the policy was trained for other observations or
-    /// actions than the playtable's (or is an image policy: see
+    /// An actor for a state policy in the environment `env`, executing its configured
+    /// `n_action_steps` per chunk. Fails, naming both shapes, when the policy was trained for
+    /// other observations or actions than the environment's (or is an image policy: see
     /// [`of_any_modality`](Self::of_any_modality)), so a mismatched checkpoint stops before
     /// any rollout.
-    pub fn new(policy: DiffusionPolicy) -> Result<Self> {
+    pub fn new(policy: DiffusionPolicy, env: &EnvSpec) -> Result<Self> {
         let c = policy.config();
         if c.modality != Modality::State {
             bail!(
@@ -49,11 +44,14 @@ impl DiffusionActor {
                     .collect::<Vec<_>>()
             );
         }
-        if (c.obs_dim(), c.action_dim()) != (OBS_DIM, ACTION_DIM) {
+        let (obs_dim, action_dim) = (env.obs_dim(), env.action_dim);
+        if (c.obs_dim(), c.action_dim()) != (obs_dim, action_dim) {
             bail!(
-                "the policy takes {}-D observations and gives {}-D actions; the playtable has {OBS_DIM}-D observations (proprio + scene) and {ACTION_DIM}-D actions",
+                "the policy takes {}-D observations and gives {}-D actions; {} has {obs_dim}-D observations ({}) and {action_dim}-D actions",
                 c.obs_dim(),
-                c.action_dim()
+                c.action_dim(),
+                env.name,
+                env.features.iter().map(|f| f.name).collect::<Vec<_>>().join(" + ")
             );
         }
         let executed_steps = c.n_action_steps;
@@ -65,35 +63,36 @@ impl DiffusionActor {
     }
 
     /// [`new`](Self::new) for a state or an image policy: an image policy's cameras are
-    /// rendered by the rollout at every step of its history. Fails for a camera the playtable
-    /// does not have, a non-square image, or low-dim features other than the playtable's.
-    pub fn of_any_modality(policy: DiffusionPolicy) -> Result<Self> {
+    /// rendered by the rollout at every step of its history. Fails for a camera the
+    /// environment does not have, a non-square image, or low-dim features it does not observe.
+    pub fn of_any_modality(policy: DiffusionPolicy, env: &EnvSpec) -> Result<Self> {
         let c = policy.config();
         let Modality::Image { cameras } = &c.modality else {
-            return Self::new(policy);
+            return Self::new(policy, env);
         };
-        if c.action_dim() != ACTION_DIM {
+        if c.action_dim() != env.action_dim {
             bail!(
-                "the policy gives {}-D actions; the playtable's are {ACTION_DIM}-D",
-                c.action_dim()
+                "the policy gives {}-D actions; {}'s are {}-D",
+                c.action_dim(),
+                env.name,
+                env.action_dim
             );
         }
         let cameras = cameras
             .iter()
             .map(|camera| {
-                let kind = CameraKind::ALL
-                    .into_iter()
-                    .find(|k| k.name() == camera.name);
                 let (h, w) = (camera.encoder.height, camera.encoder.width);
-                match kind {
-                    Some(kind) if h == w => Ok(PlayCamera { kind, size: h }),
+                match env.camera(&camera.name, h) {
+                    Some(view) if h == w => Ok(view),
                     Some(_) => bail!(
                         "camera {:?} is {w}×{h}: rollouts render square frames",
                         camera.name
                     ),
                     None => bail!(
-                        "the playtable has no camera {:?} (static, gripper)",
-                        camera.name
+                        "{} has no camera {:?} ({})",
+                        env.name,
+                        camera.name,
+                        env.cameras.join(", ")
                     ),
                 }
             })
@@ -101,18 +100,18 @@ impl DiffusionActor {
         let lowdim = c
             .obs_features
             .iter()
-            .map(|f| match f.as_str() {
-                OBS_STATE => Ok(0..PROPRIO_DIM),
-                OBS_ENV_STATE => Ok(PROPRIO_DIM..OBS_DIM),
-                other => bail!("the playtable observes no low-dim feature `{other}`"),
+            .map(|f| match env.feature_range(f) {
+                Some(r) => Ok(r),
+                None => bail!("{} observes no low-dim feature `{f}`", env.name),
             })
             .collect::<Result<Vec<_>>>()?;
         let width: usize = lowdim.iter().map(ExactSizeIterator::len).sum();
         if width != c.lowdim_dim() {
             bail!(
-                "the policy's low-dim rows are {}-D, its features {:?} {width}-D on the playtable",
+                "the policy's low-dim rows are {}-D, its features {:?} {width}-D in {}",
                 c.lowdim_dim(),
-                c.obs_features
+                c.obs_features,
+                env.name
             );
         }
         let executed_steps = c.n_action_steps;
@@ -122,97 +121,81 @@ impl DiffusionActor {
             images: Some(ImageInputs {
                 cameras,
                 lowdim,
-                frames: Vec::new(),
                 rows: Vec::new(),
             }),
         })
     }
 
-    /// One chunk per history of `obs` (`rngs.len()` histories of `obs_horizon` frames), steered
-    /// by `guidance` when given: a state policy conditions on the frames, an image policy on
-    /// its low-dim features of them and the camera histories of the last
-    /// [`observe_images`](ChunkPolicy::observe_images). DynaGuide's actor samples through here
-    /// too, so a guided image policy sees exactly what an unguided one does.
+    /// One chunk per history of `obs`, steered by `guidance` when given: a state policy
+    /// conditions on the frames, an image policy on its low-dim features of them and the
+    /// batch's camera histories. DynaGuide's actor samples through here too, so a guided image
+    /// policy sees exactly what an unguided one does.
     pub fn sample(
         &mut self,
-        obs: &[ObsFrame],
+        obs: &ObsBatch<'_>,
         rngs: &mut [&mut ChaCha8Rng],
         guidance: Option<&mut dyn Guidance>,
     ) -> Result<ActionChunks> {
         let Some(inputs) = &mut self.images else {
             return Ok(match guidance {
-                None => self.policy.sample_chunks(obs.as_flattened(), rngs),
-                Some(g) => self
-                    .policy
-                    .sample_chunks_guided(obs.as_flattened(), rngs, g),
+                None => self.policy.sample_chunks(obs.frames, rngs),
+                Some(g) => self.policy.sample_chunks_guided(obs.frames, rngs, g),
             });
         };
-        let expected = obs.len();
-        for (camera, frames) in inputs.cameras.iter().zip(&inputs.frames) {
-            let got = frames.len() / (camera.size * camera.size * 3);
+        let expected = obs.rows() * obs.horizon;
+        ensure!(
+            obs.images.cameras == inputs.cameras.as_slice(),
+            "the rollout rendered cameras {:?}, the policy observes {:?}",
+            obs.images.cameras,
+            inputs.cameras
+        );
+        for (camera, frames) in inputs.cameras.iter().zip(obs.images.rgb) {
+            let got = frames.len() / camera.frame_len();
             ensure!(
                 got == expected,
                 "camera {} gave {got} frames for {expected} observations",
-                camera.kind.name()
+                camera.index
             );
         }
         inputs.rows.clear();
-        for frame in obs {
+        for frame in obs.frames.chunks_exact(obs.obs_dim) {
             for r in &inputs.lowdim {
                 inputs.rows.extend_from_slice(&frame[r.clone()]);
             }
         }
-        let images: Vec<&[u8]> = inputs.frames.iter().map(Vec::as_slice).collect();
+        let images: Vec<&[u8]> = obs.images.rgb.iter().map(Vec::as_slice).collect();
         Ok(self
             .policy
             .sample_chunks_with_images(&inputs.rows, &images, rngs, guidance))
     }
+
+    /// What this actor observes, executing `executed_steps` per chunk.
+    pub fn io(&self) -> PolicyIo {
+        PolicyIo {
+            obs_horizon: self.policy.config().n_obs_steps,
+            executed_steps: self.executed_steps,
+            cameras: self
+                .images
+                .as_ref()
+                .map_or_else(Vec::new, |i| i.cameras.clone()),
+            current_view: None,
+        }
+    }
 }
 
-impl ChunkPolicy for DiffusionActor {
-    fn obs_horizon(&self) -> usize {
-        self.policy.config().n_obs_steps
+impl Policy for DiffusionActor {
+    fn io(&self) -> PolicyIo {
+        DiffusionActor::io(self)
     }
 
-    fn executed_steps(&self) -> usize {
-        self.executed_steps
-    }
-
-    fn act(
+    fn predict_action_chunk(
         &mut self,
-        obs: &[ObsFrame],
+        obs: &ObsBatch<'_>,
         rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
+        out: &mut Vec<f32>,
     ) -> Result<()> {
         let chunks = self.sample(obs, rngs, None)?;
-        push_executed(&chunks, self.executed_steps, out);
+        chunks.push_executed(self.executed_steps, out);
         Ok(())
-    }
-
-    fn observed_cameras(&self) -> &[PlayCamera] {
-        self.images.as_ref().map_or(&[], |i| &i.cameras)
-    }
-
-    fn observe_images(&mut self, images: ImageHistories<'_>) -> Result<()> {
-        let inputs = self
-            .images
-            .as_mut()
-            .expect("only an image policy observes cameras");
-        inputs.frames.resize_with(images.rgb.len(), Vec::new);
-        for (mine, theirs) in inputs.frames.iter_mut().zip(images.rgb) {
-            mine.clear();
-            mine.extend_from_slice(theirs);
-        }
-        Ok(())
-    }
-}
-
-/// Appends the first `steps` actions from the now slot of every chunk, batch row by batch
-/// row, as [`ChunkPolicy::act`] hands them to the engine. The chunks must be playtable-wide.
-pub(crate) fn push_executed(chunks: &ActionChunks, steps: usize, out: &mut Vec<[f32; ACTION_DIM]>) {
-    for b in 0..chunks.batch() {
-        for a in chunks.executed(b, steps).chunks_exact(ACTION_DIM) {
-            out.push(a.try_into().expect("chunks_exact yields ACTION_DIM values"));
-        }
     }
 }

@@ -1,200 +1,19 @@
 //! The rollout loop.
 
-use anyhow::Result;
-use disco_sim::events::FirstEventTracker;
-use disco_sim::render::{Camera, Renderer};
-use disco_sim::{
-    rng_for, sample_reset, EarlyStop, PlayTable, ResetState, Snapshot, Task, ACTION_DIM,
-    PROPRIO_DIM, SCENE_DIM,
-};
+use anyhow::{ensure, Result};
+use disco_sim::{rng_for, EarlyStop, Task};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::outcome::{EpisodeOutcome, RecordedEpisode, StopReason};
-use crate::recording::PlayCamera;
+use super::outcome::{EpisodeOutcome, FirstEvent, RecordedEpisode, StopReason};
+use super::policy::{CameraFrames, ImageHistories, ObsBatch, Policy};
+use crate::env::{CameraView, EnvTask, Environment};
 
-/// One observation frame: proprio then scene state.
-pub const OBS_DIM: usize = PROPRIO_DIM + SCENE_DIM;
-pub type ObsFrame = [f32; OBS_DIM];
-
-/// A policy that returns a chunk of actions per call, for a batch of environments at once.
-pub trait ChunkPolicy {
-    /// Observation frames the policy conditions on (the most recent last).
-    fn obs_horizon(&self) -> usize;
-
-    /// Actions executed from each chunk before the policy is asked again.
-    fn executed_steps(&self) -> usize;
-
-    /// `obs` holds `rngs.len()` rows of `obs_horizon()` frames each (row-major, oldest frame
-    /// first); `rngs[i]` is row i's own noise stream. Appends `executed_steps()` actions per
-    /// row to `out`, row after row.
-    fn act(
-        &mut self,
-        obs: &[ObsFrame],
-        rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
-    ) -> Result<()>;
-
-    /// Called before each [`act`](Self::act) with the episode index of each of its rows, for
-    /// policies that keep per-episode records (noise matching's visits); ignored by default.
-    fn rows_are_episodes(&mut self, _episodes: &[u64]) {}
-
-    /// The side in pixels of the static-camera frames this policy observes, if it observes any
-    /// (an image-modality guide); none by default.
-    fn static_camera(&self) -> Option<usize> {
-        None
-    }
-
-    /// Called before each [`act`](Self::act) when [`static_camera`](Self::static_camera) is
-    /// set, with one static-camera frame per row of that call, rendered from the row's
-    /// environment as it is now (the newest observation frame).
-    fn observe_static(&mut self, _frames: CameraFrames<'_>) -> Result<()> {
-        Ok(())
-    }
-
-    /// The cameras this policy observes at every step of its history (an image policy), in
-    /// its order; none by default.
-    fn observed_cameras(&self) -> &[PlayCamera] {
-        &[]
-    }
-
-    /// Called before each [`act`](Self::act) when [`observed_cameras`](Self::observed_cameras)
-    /// names any, with each row's last `obs_horizon` frames of every camera.
-    fn observe_images(&mut self, _images: ImageHistories<'_>) -> Result<()> {
-        Ok(())
-    }
-}
-
-/// The camera histories of one policy call ([`ChunkPolicy::observe_images`]): per camera,
-/// `obs_horizon` square RGB frames per row, oldest first, row after row (row-major pixels
-/// from the top-left, 3 bytes each).
-#[derive(Clone, Copy, Debug)]
-pub struct ImageHistories<'a> {
-    pub cameras: &'a [PlayCamera],
-    /// One buffer per camera.
-    pub rgb: &'a [Vec<u8>],
-    /// Observation steps rendered (every camera at one step counts once) since the previous
-    /// call: each step of a history is rendered once, when it happens, and only if it will be
-    /// in a history (the `obs_horizon` steps before a call).
-    pub renders: usize,
-}
-
-/// One environment slot's camera histories and renderer, kept across its episodes.
-struct SlotImages {
-    renderer: Renderer,
-    /// Per camera, the last `obs_horizon` frames, oldest first.
-    history: Vec<Vec<u8>>,
-    /// Steps rendered since the slot's last policy call.
-    renders: usize,
-}
-
-impl SlotImages {
-    fn new(cameras: &[PlayCamera], obs_horizon: usize) -> Self {
-        Self {
-            renderer: Renderer::new(),
-            history: cameras
-                .iter()
-                .map(|c| vec![0; obs_horizon * c.size * c.size * 3])
-                .collect(),
-            renders: 0,
-        }
-    }
-
-    /// Renders every camera's view of `env` as the newest frame of its history.
-    fn push(&mut self, env: &PlayTable, cameras: &[PlayCamera]) {
-        for (c, history) in cameras.iter().zip(&mut self.history) {
-            let frame = c.size * c.size * 3;
-            history.copy_within(frame.., 0);
-            let newest = history.len() - frame;
-            let camera = c.kind.camera(env, c.size);
-            self.renderer
-                .render_rgb(env, &camera, &mut history[newest..]);
-        }
-        self.renders += 1;
-    }
-
-    /// A fresh episode's history: its first frame, rendered once, in every slot (the
-    /// reference fills the observation history with the first frame at reset).
-    fn reset(&mut self, env: &PlayTable, cameras: &[PlayCamera]) {
-        self.renders = 0;
-        self.push(env, cameras);
-        for (c, history) in cameras.iter().zip(&mut self.history) {
-            let frame = c.size * c.size * 3;
-            let split = history.len() - frame;
-            let (older, newest) = history.split_at_mut(split);
-            for f in older.chunks_exact_mut(frame) {
-                f.copy_from_slice(newest);
-            }
-        }
-    }
-}
-
-/// The static-camera frames of one policy call: one `size × size` RGB frame per row,
-/// back to back (row-major pixels from the top-left, 3 bytes each).
-#[derive(Clone, Copy, Debug)]
-pub struct CameraFrames<'a> {
-    pub size: usize,
-    pub rgb: &'a [u8],
-}
-
-impl<'a> CameraFrames<'a> {
-    /// Frames held.
-    pub fn len(&self) -> usize {
-        self.rgb.len() / (self.size * self.size * 3)
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.rgb.is_empty()
-    }
-
-    /// Each frame's bytes, in row order.
-    pub fn frames(&self) -> impl Iterator<Item = &'a [u8]> {
-        self.rgb.chunks_exact(self.size * self.size * 3)
-    }
-}
-
-/// The renderers and the frame buffer of a rollout whose policy observes the static camera,
-/// made once per [`run_rollouts`] so that rendering allocates nothing per step.
-struct StaticFrames {
-    camera: Camera,
-    size: usize,
-    /// One per environment slot (each keeps its own scratch).
-    renderers: Vec<Renderer>,
-    /// The current call's frames, row after row.
-    rgb: Vec<u8>,
-}
-
-impl StaticFrames {
-    fn new(size: usize, slots: usize) -> Self {
-        Self {
-            camera: Camera::static_calvin(size, size),
-            size,
-            renderers: (0..slots).map(|_| Renderer::new()).collect(),
-            rgb: Vec::with_capacity(slots * size * size * 3),
-        }
-    }
-
-    /// Renders the environments of `slots[i]` for each `i` in `rows`, in parallel.
-    fn render(&mut self, slots: &[Slot], rows: &[usize]) -> CameraFrames<'_> {
-        let frame = self.size * self.size * 3;
-        self.rgb.resize(rows.len() * frame, 0);
-        let camera = &self.camera;
-        self.rgb
-            .par_chunks_mut(frame)
-            .zip(self.renderers.par_iter_mut())
-            .zip(rows.par_iter())
-            .for_each(|((rgb, renderer), &i)| renderer.render_rgb(&slots[i].env, camera, rgb));
-        CameraFrames {
-            size: self.size,
-            rgb: &self.rgb,
-        }
-    }
-}
-
-/// One evaluation cell's rollout settings.
+/// One evaluation cell's rollout settings, for a task of any environment (the playtable's by
+/// default).
 #[derive(Clone, Debug)]
-pub struct RolloutConfig {
-    pub task: Task,
+pub struct RolloutConfig<T: EnvTask = Task> {
+    pub task: T,
     pub episodes: u64,
     /// Control steps per episode (DynaGuide: 400).
     pub horizon: usize,
@@ -209,8 +28,8 @@ pub struct RolloutConfig {
     pub record: bool,
 }
 
-impl RolloutConfig {
-    pub fn new(task: Task, episodes: u64, seed: u64) -> Self {
+impl<T: EnvTask> RolloutConfig<T> {
+    pub fn new(task: T, episodes: u64, seed: u64) -> Self {
         RolloutConfig {
             task,
             episodes,
@@ -222,6 +41,12 @@ impl RolloutConfig {
             record: false,
         }
     }
+
+    /// The environment episode `episode` of this cell starts as: what a recorded rollout is
+    /// replayed from to render its camera frames.
+    pub fn episode_start(&self, episode: u64) -> T::Env {
+        T::Env::reset(self.task, &mut episode_rngs(self.seed, episode).0)
+    }
 }
 
 /// RNG streams of an episode: resets use stream (seed, 2·episode), policy noise
@@ -230,72 +55,153 @@ fn episode_rngs(seed: u64, episode: u64) -> (ChaCha8Rng, ChaCha8Rng) {
     (rng_for(seed, 2 * episode), rng_for(seed, 2 * episode + 1))
 }
 
-/// The reset episode `episode` of a cell of `task` under `seed` starts from: what a recorded
-/// rollout is replayed from to render its camera frames.
-pub fn episode_reset(task: Task, seed: u64, episode: u64) -> ResetState {
-    sample_reset(Some(task), &mut episode_rngs(seed, episode).0)
+/// The reset episode `episode` of a playtable cell of `task` under `seed` starts from.
+pub fn episode_reset(task: Task, seed: u64, episode: u64) -> disco_sim::ResetState {
+    disco_sim::sample_reset(Some(task), &mut episode_rngs(seed, episode).0)
 }
 
-struct Slot {
-    env: PlayTable,
+/// One environment slot's camera histories and renderer, kept across its episodes.
+struct SlotImages<R> {
+    renderer: R,
+    /// Per camera, the last `obs_horizon` frames, oldest first.
+    history: Vec<Vec<u8>>,
+    /// Steps rendered since the slot's last policy call.
+    renders: usize,
+}
+
+impl<R: Default> SlotImages<R> {
+    fn new(cameras: &[CameraView], obs_horizon: usize) -> Self {
+        Self {
+            renderer: R::default(),
+            history: cameras
+                .iter()
+                .map(|c| vec![0; obs_horizon * c.frame_len()])
+                .collect(),
+            renders: 0,
+        }
+    }
+
+    /// Renders every camera's view of `env` as the newest frame of its history.
+    fn push<E: Environment<Renderer = R>>(&mut self, env: &E, cameras: &[CameraView]) {
+        for (&c, history) in cameras.iter().zip(&mut self.history) {
+            let frame = c.frame_len();
+            history.copy_within(frame.., 0);
+            let newest = history.len() - frame;
+            env.render(c, &mut self.renderer, &mut history[newest..]);
+        }
+        self.renders += 1;
+    }
+
+    /// A fresh episode's history: its first frame, rendered once, in every slot (the
+    /// reference fills the observation history with the first frame at reset).
+    fn reset<E: Environment<Renderer = R>>(&mut self, env: &E, cameras: &[CameraView]) {
+        self.renders = 0;
+        self.push(env, cameras);
+        for (c, history) in cameras.iter().zip(&mut self.history) {
+            let split = history.len() - c.frame_len();
+            let (older, newest) = history.split_at_mut(split);
+            for f in older.chunks_exact_mut(c.frame_len()) {
+                f.copy_from_slice(newest);
+            }
+        }
+    }
+}
+
+/// The renderers and the frame buffer of a rollout whose policy observes a current view, made
+/// once per [`run_rollouts`] so that rendering allocates nothing per step.
+struct CurrentView<R> {
+    view: CameraView,
+    /// One per batch row (each keeps its own scratch).
+    renderers: Vec<R>,
+    /// The current call's frames, row after row.
+    rgb: Vec<u8>,
+}
+
+impl<R: Default + Send + Sync> CurrentView<R> {
+    fn new(view: CameraView, slots: usize) -> Self {
+        Self {
+            view,
+            renderers: (0..slots).map(|_| R::default()).collect(),
+            rgb: Vec::with_capacity(slots * view.frame_len()),
+        }
+    }
+
+    /// Renders the environments of `slots[i]` for each `i` in `rows`, in parallel.
+    fn render<E: Environment<Renderer = R>>(
+        &mut self,
+        slots: &[Slot<E>],
+        rows: &[usize],
+    ) -> CameraFrames<'_> {
+        let view = self.view;
+        self.rgb.resize(rows.len() * view.frame_len(), 0);
+        self.rgb
+            .par_chunks_mut(view.frame_len())
+            .zip(self.renderers.par_iter_mut())
+            .zip(rows.par_iter())
+            .for_each(|((rgb, renderer), &i)| slots[i].env.render(view, renderer, rgb));
+        CameraFrames {
+            size: view.size,
+            rgb: &self.rgb,
+        }
+    }
+}
+
+struct Slot<E: Environment> {
+    env: E,
     episode: u64,
     policy_rng: ChaCha8Rng,
     /// The last `obs_horizon` frames, oldest first.
-    history: Vec<ObsFrame>,
-    queue: Vec<[f32; ACTION_DIM]>,
+    history: Vec<f32>,
+    /// The current chunk's actions to execute, `action_dim` values each.
+    queue: Vec<f32>,
     next: usize,
     chunks: u32,
-    tracker: FirstEventTracker,
-    start: Snapshot,
+    first_event: Option<FirstEvent>,
     success_step: Option<usize>,
     steps: usize,
     stop: Option<StopReason>,
     record: Option<RecordedEpisode>,
     /// The camera histories of an image policy.
-    images: Option<SlotImages>,
+    images: Option<SlotImages<E::Renderer>>,
 }
 
-fn frame(s: &Snapshot) -> ObsFrame {
-    let mut f = [0.0; OBS_DIM];
-    f[..PROPRIO_DIM].copy_from_slice(&s.proprio.0);
-    f[PROPRIO_DIM..].copy_from_slice(&s.scene.0);
-    f
-}
-
-impl Slot {
+impl<E: Environment> Slot<E> {
     /// Episode `episode` in a slot whose camera histories (for an image policy observing
     /// `cameras`) are `images`, reused from the slot's previous episode.
     fn new(
-        cfg: &RolloutConfig,
+        cfg: &RolloutConfig<E::Task>,
         episode: u64,
         obs_horizon: usize,
-        mut images: Option<SlotImages>,
-        cameras: &[PlayCamera],
-    ) -> Slot {
-        let policy_rng = episode_rngs(cfg.seed, episode).1;
-        let env = PlayTable::new(&episode_reset(cfg.task, cfg.seed, episode));
+        mut images: Option<SlotImages<E::Renderer>>,
+        cameras: &[CameraView],
+    ) -> Self {
+        let (obs_dim, action_dim) = (E::SPEC.obs_dim(), E::SPEC.action_dim);
+        let (mut reset_rng, policy_rng) = episode_rngs(cfg.seed, episode);
+        let env = E::reset(cfg.task, &mut reset_rng);
         if let Some(images) = &mut images {
             images.reset(&env, cameras);
         }
-        let start = env.snapshot();
+        // The reference fills the observation history with the first frame at reset.
+        let mut history = vec![0.0; obs_horizon * obs_dim];
+        env.observe(&mut history[..obs_dim]);
+        for t in 1..obs_horizon {
+            history.copy_within(..obs_dim, t * obs_dim);
+        }
         Slot {
             env,
             episode,
             policy_rng,
-            // The reference fills the observation history with the first frame at reset.
-            history: vec![frame(&start); obs_horizon],
+            history,
             queue: Vec::new(),
             next: 0,
             chunks: 0,
-            tracker: FirstEventTracker::new(start),
-            start,
+            first_event: None,
             success_step: None,
             steps: 0,
             stop: None,
-            record: cfg.record.then(|| RecordedEpisode {
-                episode,
-                ..Default::default()
-            }),
+            record: cfg
+                .record
+                .then(|| RecordedEpisode::new(episode, obs_dim, action_dim)),
             images,
         }
     }
@@ -306,38 +212,45 @@ impl Slot {
 
     /// One control step: act, observe, update metrics and the stop condition; for an image
     /// policy, render the new observation if it will be in the next call's history.
-    fn step(&mut self, cfg: &RolloutConfig, cameras: &[PlayCamera]) -> Result<()> {
-        let action = self.queue[self.next];
-        self.next += 1;
+    fn step(&mut self, cfg: &RolloutConfig<E::Task>, cameras: &[CameraView]) -> Result<()> {
+        let (obs_dim, action_dim) = (E::SPEC.obs_dim(), E::SPEC.action_dim);
+        let action = &self.queue[self.next..self.next + action_dim];
+        self.next += action_dim;
         if let Some(rec) = &mut self.record {
-            let s = self.env.snapshot();
-            rec.proprio.push(s.proprio);
-            rec.scene.push(s.scene);
-            rec.action.push(action);
+            let newest = self.history.len() - obs_dim;
+            rec.obs.extend_from_slice(&self.history[newest..]);
+            rec.action.extend_from_slice(action);
             rec.chunk.push(self.chunks - 1);
         }
-        self.env.step(&action)?;
+        self.env.step(action)?;
         self.steps += 1;
-        let now = self.env.snapshot();
-        let had_event = self.tracker.first().is_some();
-        if let Some(first) = self.tracker.observe(&now) {
-            if !had_event {
+        if self.first_event.is_none() {
+            if let Some(event) = self.env.event() {
+                self.first_event = Some(FirstEvent {
+                    event: event.into(),
+                    step: self.steps,
+                });
                 if let Some(rec) = &mut self.record {
-                    rec.events.push((self.steps - 1, first.event));
+                    rec.events.push((self.steps - 1, event));
                 }
             }
         }
-        if self.success_step.is_none() && cfg.task.success(&self.start, &now) {
+        if self.success_step.is_none() && self.env.success() {
             self.success_step = Some(self.steps);
         }
-        self.history.rotate_left(1);
-        *self.history.last_mut().expect("obs horizon >= 1") = frame(&now);
+        self.history.copy_within(obs_dim.., 0);
+        let newest = self.history.len() - obs_dim;
+        self.env.observe(&mut self.history[newest..]);
+        let stopped_early = || match cfg.early_stop {
+            EarlyStop::FirstMotion => self.env.interacted(),
+            EarlyStop::None => false,
+        };
         self.stop = if self
             .success_step
             .is_some_and(|s| self.steps >= s + cfg.steps_after_success)
         {
             Some(StopReason::Success)
-        } else if self.success_step.is_none() && cfg.early_stop.should_stop(&self.start, &now) {
+        } else if self.success_step.is_none() && stopped_early() {
             Some(StopReason::EarlyStop)
         } else if self.steps >= cfg.horizon {
             Some(StopReason::Horizon)
@@ -345,60 +258,70 @@ impl Slot {
             None
         };
         if let Some(images) = &mut self.images {
-            let left = self.queue.len() - self.next;
+            let left = (self.queue.len() - self.next) / action_dim;
             let next_call = self.steps + left;
-            if self.stop.is_none() && left < self.history.len() && next_call < cfg.horizon {
+            let horizon = self.history.len() / obs_dim;
+            if self.stop.is_none() && left < horizon && next_call < cfg.horizon {
                 images.push(&self.env, cameras);
             }
         }
         Ok(())
     }
 
-    fn outcome(&self, task: Task) -> EpisodeOutcome {
-        let first = self.tracker.first();
+    fn outcome(&self, task: E::Task) -> EpisodeOutcome {
+        let first = self.first_event.clone();
         EpisodeOutcome {
             episode: self.episode,
             success: self.success_step.is_some(),
             steps_to_success: self.success_step,
+            target_first: first.as_ref().is_some_and(|f| f.event == task.event()),
             first_event: first,
-            target_first: first.is_some_and(|f| f.event == task.event()),
             steps: self.steps,
             stop: self.stop.unwrap_or(StopReason::Horizon),
         }
     }
 }
 
-/// Runs `cfg.episodes` episodes of `cfg.task` with `policy`, up to `cfg.parallel_envs` at a
-/// time: a finished episode's slot is refilled with the next episode at once, so the policy's
-/// batch stays full until the last episodes. Returns the outcomes (in episode order) and, with
-/// `cfg.record`, the recorded episodes (also in episode order). `progress` is called after
-/// each finished episode with its outcome. A policy that observes the static camera gets each
-/// call's frames first, rendered in parallel into buffers reused for the whole run.
-pub fn run_rollouts(
-    policy: &mut dyn ChunkPolicy,
-    cfg: &RolloutConfig,
+/// Runs `cfg.episodes` episodes of `cfg.task` in its environment with `policy`, up to
+/// `cfg.parallel_envs` at a time: a finished episode's slot is refilled with the next episode
+/// at once, so the policy's batch stays full until the last episodes. Returns the outcomes (in
+/// episode order) and, with `cfg.record`, the recorded episodes (also in episode order).
+/// `progress` is called after each finished episode with its outcome. A policy that observes a
+/// current view gets each call's frames rendered in parallel into buffers reused for the
+/// whole run; camera histories are rendered as the steps happen.
+pub fn run_rollouts<T: EnvTask>(
+    policy: &mut dyn Policy,
+    cfg: &RolloutConfig<T>,
     mut progress: impl FnMut(&EpisodeOutcome),
 ) -> Result<(Vec<EpisodeOutcome>, Vec<RecordedEpisode>)> {
-    let to = policy.obs_horizon();
-    let exec = policy.executed_steps();
-    anyhow::ensure!(
+    let spec = T::Env::SPEC;
+    let (obs_dim, action_dim) = (spec.obs_dim(), spec.action_dim);
+    let io = policy.io();
+    let (to, exec) = (io.obs_horizon, io.executed_steps);
+    ensure!(
         to >= 1 && exec >= 1,
         "policy must observe >= 1 frame and execute >= 1 action"
     );
+    for c in io.cameras.iter().chain(&io.current_view) {
+        ensure!(
+            c.index < spec.cameras.len(),
+            "{} has no camera {}",
+            spec.name,
+            c.index
+        );
+    }
     let mut outcomes = Vec::with_capacity(cfg.episodes as usize);
     let mut recorded = Vec::new();
-    let mut obs: Vec<ObsFrame> = Vec::new();
-    let mut actions: Vec<[f32; ACTION_DIM]> = Vec::new();
+    let mut obs: Vec<f32> = Vec::new();
+    let mut actions: Vec<f32> = Vec::new();
     let (mut needy, mut episodes): (Vec<usize>, Vec<u64>) = (Vec::new(), Vec::new());
     let width = cfg.parallel_envs.max(1) as u64;
-    let mut frames = policy
-        .static_camera()
-        .map(|size| StaticFrames::new(size, width as usize));
-    let cameras = policy.observed_cameras().to_vec();
+    let mut current = io.current_view.map(|v| CurrentView::new(v, width as usize));
+    let cameras = io.cameras;
     let slot_images = || (!cameras.is_empty()).then(|| SlotImages::new(&cameras, to));
     let mut histories: Vec<Vec<u8>> = cameras.iter().map(|_| Vec::new()).collect();
     let mut next_episode = width.min(cfg.episodes);
-    let mut slots: Vec<Slot> = (0..next_episode)
+    let mut slots: Vec<Slot<T::Env>> = (0..next_episode)
         .into_par_iter()
         .map(|e| Slot::new(cfg, e, to, slot_images(), &cameras))
         .collect();
@@ -415,35 +338,42 @@ pub fn run_rollouts(
             }
         }
         if !needy.is_empty() {
-            policy.rows_are_episodes(&episodes);
-            if let Some(frames) = &mut frames {
-                policy.observe_static(frames.render(&slots, &needy))?;
-            }
-            if !cameras.is_empty() {
-                let renders = gather_histories(&mut slots, &needy, &mut histories);
-                policy.observe_images(ImageHistories {
+            let current = current.as_mut().map(|c| c.render(&slots, &needy));
+            let renders = if cameras.is_empty() {
+                0
+            } else {
+                gather_histories(&mut slots, &needy, &mut histories)
+            };
+            let batch = ObsBatch {
+                frames: &obs,
+                horizon: to,
+                obs_dim,
+                episodes: &episodes,
+                images: ImageHistories {
                     cameras: &cameras,
                     rgb: &histories,
                     renders,
-                })?;
-            }
+                },
+                current,
+            };
             let mut rngs: Vec<&mut ChaCha8Rng> = slots
                 .iter_mut()
                 .filter(|s| s.needs_chunk())
                 .map(|s| &mut s.policy_rng)
                 .collect();
-            policy.act(&obs, &mut rngs, &mut actions)?;
-            anyhow::ensure!(
-                actions.len() == needy.len() * exec,
+            policy.predict_action_chunk(&batch, &mut rngs, &mut actions)?;
+            let per_row = exec * action_dim;
+            ensure!(
+                actions.len() == needy.len() * per_row,
                 "policy returned {} actions for {} environments × {exec} steps",
-                actions.len(),
+                actions.len() / action_dim,
                 needy.len()
             );
             for (row, &i) in needy.iter().enumerate() {
                 let s = &mut slots[i];
                 s.queue.clear();
                 s.queue
-                    .extend_from_slice(&actions[row * exec..(row + 1) * exec]);
+                    .extend_from_slice(&actions[row * per_row..(row + 1) * per_row]);
                 s.next = 0;
                 s.chunks += 1;
             }
@@ -477,7 +407,11 @@ pub fn run_rollouts(
 /// Copies the camera histories of `slots[i]` for each `i` in `rows` into `histories` (one
 /// buffer per camera, reused across calls) and returns the steps rendered for them since
 /// their previous calls.
-fn gather_histories(slots: &mut [Slot], rows: &[usize], histories: &mut [Vec<u8>]) -> usize {
+fn gather_histories<E: Environment>(
+    slots: &mut [Slot<E>],
+    rows: &[usize],
+    histories: &mut [Vec<u8>],
+) -> usize {
     histories.iter_mut().for_each(Vec::clear);
     let mut renders = 0;
     for &i in rows {

@@ -1,8 +1,8 @@
 //! What one rollout episode produced, and the per-cell summary the research reports.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 
-use disco_sim::{Event, FirstEvent, Proprio, SceneObs, ACTION_DIM};
 use serde::{Deserialize, Serialize};
 
 /// Why an episode ended.
@@ -15,6 +15,16 @@ pub enum StopReason {
     EarlyStop,
     /// Full-episode mode stops at strict success (nothing more can be learned from the rest).
     Success,
+}
+
+/// The first event of an episode ([`crate::env::Environment::event`]) and the step it
+/// appeared at.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FirstEvent {
+    /// The event's name (`drawer_open`, `red_block`, …).
+    pub event: Cow<'static, str>,
+    /// 1-based: the event was first seen after this many steps.
+    pub step: usize,
 }
 
 /// The outcome of one episode.
@@ -33,17 +43,69 @@ pub struct EpisodeOutcome {
     pub stop: StopReason,
 }
 
-/// A recorded episode: observations before each action, the action, and which policy chunk
-/// (counted within the episode) it came from.
+/// A recorded episode: the observation frame before each action, the action, and which policy
+/// chunk (counted within the episode) it came from.
 #[derive(Clone, Debug, Default)]
 pub struct RecordedEpisode {
     pub episode: u64,
-    pub proprio: Vec<Proprio>,
-    pub scene: Vec<SceneObs>,
-    pub action: Vec<[f32; ACTION_DIM]>,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    /// One frame per step, `obs_dim` values each.
+    pub obs: Vec<f32>,
+    /// One action per step, `action_dim` values each.
+    pub action: Vec<f32>,
     pub chunk: Vec<u32>,
-    /// Step index (into the vectors above) after which each event was first detected.
-    pub events: Vec<(usize, Event)>,
+    /// Step index (into the steps above) after which each event was first detected.
+    pub events: Vec<(usize, &'static str)>,
+}
+
+impl RecordedEpisode {
+    /// An empty record of `episode` in an environment of these widths.
+    pub fn new(episode: u64, obs_dim: usize, action_dim: usize) -> Self {
+        Self {
+            episode,
+            obs_dim,
+            action_dim,
+            ..Self::default()
+        }
+    }
+
+    /// Steps recorded.
+    pub fn len(&self) -> usize {
+        self.chunk.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.chunk.is_empty()
+    }
+
+    /// The observation frame before step `t`.
+    pub fn frame(&self, t: usize) -> &[f32] {
+        &self.obs[t * self.obs_dim..(t + 1) * self.obs_dim]
+    }
+
+    /// The action of step `t`.
+    pub fn action(&self, t: usize) -> &[f32] {
+        &self.action[t * self.action_dim..(t + 1) * self.action_dim]
+    }
+
+    /// The first `steps` steps.
+    pub fn truncated(&self, steps: usize) -> Self {
+        Self {
+            episode: self.episode,
+            obs_dim: self.obs_dim,
+            action_dim: self.action_dim,
+            obs: self.obs[..steps * self.obs_dim].to_vec(),
+            action: self.action[..steps * self.action_dim].to_vec(),
+            chunk: self.chunk[..steps].to_vec(),
+            events: self
+                .events
+                .iter()
+                .filter(|(t, _)| *t < steps)
+                .copied()
+                .collect(),
+        }
+    }
 }
 
 /// Success rates and the first-event distribution of one evaluation cell.
@@ -65,7 +127,8 @@ impl CellSummary {
         for o in outcomes {
             let key = o
                 .first_event
-                .map_or("none".to_string(), |f| f.event.name().to_string());
+                .as_ref()
+                .map_or("none".to_string(), |f| f.event.to_string());
             *first_events.entry(key).or_insert(0.0) += 1.0 / n;
         }
         let steps: Vec<f64> = outcomes

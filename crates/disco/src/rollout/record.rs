@@ -10,33 +10,35 @@ use disco_data::{
 use disco_sim::play::OTHER;
 use rayon::prelude::*;
 
-use super::engine::{episode_reset, RolloutConfig};
+use super::engine::RolloutConfig;
 use super::outcome::{EpisodeOutcome, RecordedEpisode};
-use crate::recording::{render_replayed, state_spec, with_cameras, PlayCamera};
+use crate::env::{CameraView, EnvTask, Environment};
+use crate::recording::{render_views, with_cameras};
 
 /// The int64 column holding, per frame, the index (within its episode) of the policy chunk
 /// the frame's action came from.
 pub const CHUNK_FEATURE: &str = "rollout.chunk";
 
 /// Writes `episodes` (with their `outcomes`, matched by episode number) of the cell `cfg` as
-/// a dataset at `dir` in the play data's layout plus [`CHUNK_FEATURE`]. Each episode is one
-/// segment labelled with the task's name when it succeeded and "other" when it did not, and
-/// its task string is the task's name; every episode is a training episode of the split file,
-/// so the dataset trains a policy as it is. With `cameras` (an image policy's), every frame
-/// also stores each camera's view as play data does, rendered by replaying the episode from
-/// its reset in `cfg` with the replay play data renders with (checked bit for bit against
-/// the recorded states; in parallel over episodes), so an image student trains on it. Fails
-/// before writing anything if `dir` exists (unless `overwrite`).
-pub fn write_recorded(
+/// a dataset at `dir` in the environment's layout ([`Environment::dataset_spec`]) plus
+/// [`CHUNK_FEATURE`]. Each episode is one segment labelled with the task's name when it
+/// succeeded and "other" when it did not, and its task string is the task's name; every
+/// episode is a training episode of the split file, so the dataset trains a policy as it is.
+/// With `cameras` (an image policy's), every frame also stores each camera's view as play data
+/// does, rendered by replaying the episode from its start in `cfg` (checked bit for bit
+/// against the recorded states; in parallel over episodes), so an image student trains on it.
+/// Fails before writing anything if `dir` exists (unless `overwrite`).
+pub fn write_recorded<T: EnvTask>(
     dir: &Path,
-    cfg: &RolloutConfig,
-    cameras: &[PlayCamera],
+    cfg: &RolloutConfig<T>,
+    cameras: &[CameraView],
     episodes: &[RecordedEpisode],
     outcomes: &[EpisodeOutcome],
     overwrite: bool,
 ) -> Result<DatasetSummary> {
     let spec = with_cameras(
-        state_spec().with_feature(FeatureSpec::int64(CHUNK_FEATURE, 1)),
+        T::Env::dataset_spec().with_feature(FeatureSpec::int64(CHUNK_FEATURE, 1)),
+        &T::Env::SPEC,
         cameras,
     );
     let mut writer = DatasetWriter::create_with(dir, spec.clone(), WriteOptions { overwrite })
@@ -69,35 +71,38 @@ pub fn write_recorded(
 }
 
 /// One recorded episode as a dataset buffer (see [`write_recorded`]).
-fn episode_buffer(
+fn episode_buffer<T: EnvTask>(
     spec: &DatasetSpec,
-    cfg: &RolloutConfig,
-    cameras: &[PlayCamera],
+    cfg: &RolloutConfig<T>,
+    cameras: &[CameraView],
     ep: &RecordedEpisode,
     success: bool,
 ) -> Result<EpisodeBuffer> {
     let task = cfg.task.name();
-    let mut buf = EpisodeBuffer::with_capacity(spec, task, ep.action.len());
+    let mut buf = EpisodeBuffer::with_capacity(spec, task, ep.len());
     buf.begin_segment(if success { task } else { OTHER })?;
-    let floats = |t: usize| -> [&[f32]; 3] { [&ep.proprio[t].0, &ep.scene[t].0, &ep.action[t]] };
-    let chunk = |t: usize| [i64::from(ep.chunk[t])];
+    let features = T::Env::SPEC.feature_ranges();
+    let mut floats: Vec<&[f32]> = Vec::with_capacity(features.len() + 1);
+    let mut push = |buf: &mut EpisodeBuffer, t: usize, views: &[disco_data::ImageView<'_>]| {
+        let frame = ep.frame(t);
+        floats.clear();
+        floats.extend(features.iter().map(|r| &frame[r.clone()]));
+        floats.push(ep.action(t));
+        buf.push_frame_with_images(&floats, &[&[i64::from(ep.chunk[t])]], views)
+    };
     if cameras.is_empty() {
-        for t in 0..ep.action.len() {
-            buf.push_frame_with(&floats(t), &[&chunk(t)])?;
+        for t in 0..ep.len() {
+            push(&mut buf, t, &[])?;
         }
         return Ok(buf);
     }
-    render_replayed(
+    render_views(
         &format!("recorded episode {} of {task}", ep.episode),
-        &episode_reset(cfg.task, cfg.seed, ep.episode),
-        &ep.proprio,
-        &ep.scene,
+        cfg.episode_start(ep.episode),
+        &ep.obs,
         &ep.action,
         cameras,
-        |t, views| {
-            buf.push_frame_with_images(&floats(t), &[&chunk(t)], views)?;
-            Ok(())
-        },
+        |t, views| Ok(push(&mut buf, t, views)?),
     )?;
     Ok(buf)
 }

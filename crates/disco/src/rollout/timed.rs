@@ -4,12 +4,10 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use disco_sim::ACTION_DIM;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::engine::{CameraFrames, ChunkPolicy, ImageHistories, ObsFrame};
-use crate::recording::PlayCamera;
+use super::policy::{ObsBatch, Policy, PolicyIo};
 
 /// Time spent in the policy over a batch of rollouts.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -52,12 +50,12 @@ impl std::iter::Sum for PolicyTiming {
 
 /// `inner`, timed.
 pub struct TimedPolicy<'a> {
-    inner: &'a mut dyn ChunkPolicy,
+    inner: &'a mut dyn Policy,
     timing: PolicyTiming,
 }
 
 impl<'a> TimedPolicy<'a> {
-    pub fn new(inner: &'a mut dyn ChunkPolicy) -> Self {
+    pub fn new(inner: &'a mut dyn Policy) -> Self {
         Self {
             inner,
             timing: PolicyTiming::default(),
@@ -69,54 +67,23 @@ impl<'a> TimedPolicy<'a> {
     }
 }
 
-impl ChunkPolicy for TimedPolicy<'_> {
-    fn obs_horizon(&self) -> usize {
-        self.inner.obs_horizon()
+/// Times the whole call: an image policy encodes its frames inside it.
+impl Policy for TimedPolicy<'_> {
+    fn io(&self) -> PolicyIo {
+        self.inner.io()
     }
 
-    fn executed_steps(&self) -> usize {
-        self.inner.executed_steps()
-    }
-
-    fn act(
+    fn predict_action_chunk(
         &mut self,
-        obs: &[ObsFrame],
+        obs: &ObsBatch<'_>,
         rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
+        out: &mut Vec<f32>,
     ) -> Result<()> {
         let t0 = Instant::now();
-        self.inner.act(obs, rngs, out)?;
+        self.inner.predict_action_chunk(obs, rngs, out)?;
         self.timing.policy_s += t0.elapsed().as_secs_f64();
         self.timing.calls += 1;
         self.timing.chunks += rngs.len();
-        Ok(())
-    }
-
-    fn rows_are_episodes(&mut self, episodes: &[u64]) {
-        self.inner.rows_are_episodes(episodes);
-    }
-
-    fn static_camera(&self) -> Option<usize> {
-        self.inner.static_camera()
-    }
-
-    /// Timed as part of the call: an image policy encodes its frames here.
-    fn observe_static(&mut self, frames: CameraFrames<'_>) -> Result<()> {
-        let t0 = Instant::now();
-        self.inner.observe_static(frames)?;
-        self.timing.policy_s += t0.elapsed().as_secs_f64();
-        Ok(())
-    }
-
-    fn observed_cameras(&self) -> &[PlayCamera] {
-        self.inner.observed_cameras()
-    }
-
-    /// Timed as part of the call, as [`observe_static`](Self::observe_static).
-    fn observe_images(&mut self, images: ImageHistories<'_>) -> Result<()> {
-        let t0 = Instant::now();
-        self.inner.observe_images(images)?;
-        self.timing.policy_s += t0.elapsed().as_secs_f64();
         Ok(())
     }
 }

@@ -177,7 +177,7 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
         seed: args.seed,
         horizon: args.horizon,
         early_stop: args.early_stop.name().to_string(),
-        executed_steps: actor.chunk_policy().executed_steps(),
+        executed_steps: actor.chunk_policy().io().executed_steps,
         selection: args.selection,
         top_k: args.top_k,
         after_success: args.after_success,
@@ -246,7 +246,7 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
     let episodes = cut(&recorded, &kept);
     // An image base policy's teacher data carries the frames of the cameras it observes, at
     // its sizes, so a student of the same modality trains on it.
-    let cameras = actor.chunk_policy().observed_cameras().to_vec();
+    let cameras = actor.chunk_policy().io().cameras;
     write_recorded(&args.out, &cfg, &cameras, &episodes, &cell.outcomes, true)?;
     let summary = TeacherSummary {
         format: TEACHER_FORMAT.to_string(),

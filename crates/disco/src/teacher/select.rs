@@ -8,7 +8,7 @@
 //! whose first motion was the target's. Two refine the strict successes: those with no detour
 //! ([`Selection::Direct`]) and the faster half ([`Selection::FastestHalf`]).
 
-use disco_sim::{Snapshot, Task};
+use disco_sim::{SceneObs, Snapshot, Task, PROPRIO_DIM};
 use serde::{Deserialize, Serialize};
 
 use crate::rollout::{EpisodeOutcome, RecordedEpisode};
@@ -68,15 +68,20 @@ pub struct Kept {
     pub best_progress: f32,
 }
 
-/// The best progress of `rec` toward `task` and the frame where it was first reached.
+/// The best progress of `rec` (a playtable episode) toward `task` and the frame where it was
+/// first reached.
 fn best_progress(task: Task, rec: &RecordedEpisode) -> (f32, usize) {
     let at = |t: usize| Snapshot {
-        scene: rec.scene[t],
+        scene: SceneObs(
+            rec.frame(t)[PROPRIO_DIM..]
+                .try_into()
+                .expect("a playtable frame ends with its scene state"),
+        ),
         ..Default::default()
     };
     let start = at(0);
     let mut best = (f32::NEG_INFINITY, 0);
-    for t in 0..rec.scene.len() {
+    for t in 0..rec.len() {
         let p = task.progress(&start, &at(t));
         if p > best.0 {
             best = (p, t);
@@ -99,17 +104,17 @@ pub fn select(
     outcomes: &[EpisodeOutcome],
 ) -> Vec<Kept> {
     let mut kept: Vec<(Kept, Option<usize>)> = Vec::new();
-    for rec in recorded.iter().filter(|r| !r.action.is_empty()) {
+    for rec in recorded.iter().filter(|r| !r.is_empty()) {
         let Some(outcome) = outcomes.iter().find(|o| o.episode == rec.episode) else {
             continue;
         };
         let (best, best_frame) = best_progress(task, rec);
         let frames = match rule {
-            Selection::Strict if outcome.success => rec.action.len(),
-            Selection::TargetFirst if outcome.target_first => rec.action.len(),
-            Selection::Direct if outcome.success && outcome.target_first => rec.action.len(),
-            Selection::FastestHalf if outcome.success => rec.action.len(),
-            Selection::Progress => (best_frame + after_best + 1).min(rec.action.len()),
+            Selection::Strict if outcome.success => rec.len(),
+            Selection::TargetFirst if outcome.target_first => rec.len(),
+            Selection::Direct if outcome.success && outcome.target_first => rec.len(),
+            Selection::FastestHalf if outcome.success => rec.len(),
+            Selection::Progress => (best_frame + after_best + 1).min(rec.len()),
             _ => continue,
         };
         let k = Kept {
@@ -145,22 +150,14 @@ pub fn cut(recorded: &[RecordedEpisode], kept: &[Kept]) -> Vec<RecordedEpisode> 
     kept.iter()
         .filter_map(|k| {
             let rec = recorded.iter().find(|r| r.episode == k.episode)?;
-            let n = k.frames;
-            Some(RecordedEpisode {
-                episode: rec.episode,
-                proprio: rec.proprio[..n].to_vec(),
-                scene: rec.scene[..n].to_vec(),
-                action: rec.action[..n].to_vec(),
-                chunk: rec.chunk[..n].to_vec(),
-                events: rec.events.iter().filter(|(t, _)| *t < n).copied().collect(),
-            })
+            Some(rec.truncated(k.frames))
         })
         .collect()
 }
 
 #[cfg(test)]
 mod tests {
-    use disco_sim::{Proprio, SceneObs};
+    use disco_sim::{ACTION_DIM, SCENE_DIM};
 
     use super::*;
     use crate::rollout::StopReason;
@@ -171,23 +168,15 @@ mod tests {
         drawer: &[f32],
         success_at: Option<usize>,
     ) -> (RecordedEpisode, EpisodeOutcome) {
-        let scene = drawer
-            .iter()
-            .map(|&d| {
-                let mut s = SceneObs::default();
-                s.0[disco_sim::layout::DRAWER] = d;
-                s
-            })
-            .collect::<Vec<_>>();
         let n = drawer.len();
-        let rec = RecordedEpisode {
-            episode,
-            proprio: vec![Proprio::default(); n],
-            scene,
-            action: vec![[0.0; 7]; n],
-            chunk: (0..n as u32).collect(),
-            events: vec![],
-        };
+        let mut rec = RecordedEpisode::new(episode, PROPRIO_DIM + SCENE_DIM, ACTION_DIM);
+        for &d in drawer {
+            let mut frame = [0.0; PROPRIO_DIM + SCENE_DIM];
+            frame[PROPRIO_DIM + disco_sim::layout::DRAWER] = d;
+            rec.obs.extend_from_slice(&frame);
+        }
+        rec.action = vec![0.0; n * ACTION_DIM];
+        rec.chunk = (0..n as u32).collect();
         let outcome = EpisodeOutcome {
             episode,
             success: success_at.is_some(),
@@ -333,10 +322,7 @@ mod tests {
     #[test]
     fn cut_keeps_the_kept_frames_and_their_events() {
         let (mut rec, _) = cell();
-        rec[1].events = vec![
-            (0, disco_sim::Event::DrawerOpen),
-            (3, disco_sim::Event::ButtonOn),
-        ];
+        rec[1].events = vec![(0, "drawer_open"), (3, "button_on")];
         let kept = vec![Kept {
             episode: 1,
             frames: 2,
@@ -345,7 +331,10 @@ mod tests {
         }];
         let c = cut(&rec, &kept);
         assert_eq!(c.len(), 1);
-        assert_eq!((c[0].action.len(), c[0].scene.len()), (2, 2));
-        assert_eq!(c[0].events, vec![(0, disco_sim::Event::DrawerOpen)]);
+        assert_eq!(
+            (c[0].len(), c[0].obs.len()),
+            (2, 2 * (PROPRIO_DIM + SCENE_DIM))
+        );
+        assert_eq!(c[0].events, vec![(0, "drawer_open")]);
     }
 }

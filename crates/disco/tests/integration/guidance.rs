@@ -9,6 +9,7 @@ use crate::tiny;
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::TrainedDynamics;
+use disco::env::{Environment, Playtable};
 use disco::eval::{run_eval, EvalArgs, EvalCell, GuideArgs};
 use disco::goals::load_goal_examples;
 use disco::guidance::{
@@ -474,7 +475,10 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
     )
     .unwrap();
     assert_eq!(
-        GuidedActor::new(policy, guide).unwrap().base.executed_steps,
+        GuidedActor::new(policy, guide, &Playtable::SPEC)
+            .unwrap()
+            .base
+            .executed_steps,
         GUIDED_EXECUTED_STEPS
     );
 
@@ -1017,7 +1021,7 @@ fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
             repeats: 1,
         },
     );
-    let mut actor = GuidedActor::new(policy, guide).unwrap();
+    let mut actor = GuidedActor::new(policy, guide, &Playtable::SPEC).unwrap();
     let rms_at = |actor: &mut GuidedActor, scale: f32| {
         let (policy, guide) = (&actor.base.policy, &mut actor.guide);
         guide.set_scale(scale);

@@ -9,18 +9,16 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::Result;
+use disco::env::{Environment, Playtable};
 use disco::eval::{run_cell, GuideArgs, SweepActor};
 use disco::guidance::Steering;
 use disco::modality::ModalityChoice;
 use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::cli::{run_train_policy, ObservationArgs, ScheduleArgs, TrainPolicyArgs};
 use disco::policy::{DiffusionPolicy, MetricsLine, Modality, METRICS_FILE, OBS_ENCODER_PREFIX};
-use disco::recording::PlayCamera;
-use disco::rollout::{
-    run_rollouts, ChunkPolicy, DiffusionActor, ImageHistories, ObsFrame, RolloutConfig,
-};
+use disco::rollout::{run_rollouts, DiffusionActor, ObsBatch, Policy, PolicyIo, RolloutConfig};
 use disco_nn::{keyed_tensors, TensorMap};
-use disco_sim::{EarlyStop, Task, ACTION_DIM};
+use disco_sim::{EarlyStop, Task};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -196,32 +194,20 @@ struct Counting {
     calls: Vec<(usize, usize)>,
 }
 
-impl ChunkPolicy for Counting {
-    fn obs_horizon(&self) -> usize {
-        self.inner.obs_horizon()
+impl Policy for Counting {
+    fn io(&self) -> PolicyIo {
+        Policy::io(&self.inner)
     }
 
-    fn executed_steps(&self) -> usize {
-        self.inner.executed_steps()
-    }
-
-    fn act(
+    fn predict_action_chunk(
         &mut self,
-        obs: &[ObsFrame],
+        obs: &ObsBatch<'_>,
         rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
+        out: &mut Vec<f32>,
     ) -> Result<()> {
-        self.inner.act(obs, rngs, out)
-    }
-
-    fn observed_cameras(&self) -> &[PlayCamera] {
-        self.inner.observed_cameras()
-    }
-
-    fn observe_images(&mut self, images: ImageHistories<'_>) -> Result<()> {
-        let rows = images.rgb[0].len() / (2 * IMAGE * IMAGE * 3);
-        self.calls.push((rows, images.renders));
-        self.inner.observe_images(images)
+        let rows = obs.images.rgb[0].len() / (2 * IMAGE * IMAGE * 3);
+        self.calls.push((rows, obs.images.renders));
+        self.inner.predict_action_chunk(obs, rngs, out)
     }
 }
 
@@ -234,12 +220,10 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
     cfg.early_stop = EarlyStop::None;
     cfg.parallel_envs = 2;
 
-    let actor = DiffusionActor::of_any_modality(DiffusionPolicy::load(&run).unwrap()).unwrap();
-    let cameras: Vec<&str> = actor
-        .observed_cameras()
-        .iter()
-        .map(|c| c.kind.name())
-        .collect();
+    let actor =
+        DiffusionActor::of_any_modality(DiffusionPolicy::load(&run).unwrap(), &Playtable::SPEC)
+            .unwrap();
+    let cameras: Vec<&str> = actor.io().cameras.iter().map(|c| c.kind().name()).collect();
     assert_eq!(cameras, ["static", "gripper"]);
     let mut counting = Counting {
         inner: actor,
@@ -250,7 +234,7 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
     // Step 0: the reset frame, rendered once for both history slots; step 8: steps 7 and 8.
     // Steps 15 and 16 feed no call and are not rendered.
     assert_eq!(counting.calls, [(2, 2), (2, 4)]);
-    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap())
+    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap(), &Playtable::SPEC)
         .err()
         .unwrap();
     assert!(err.to_string().contains("image policy"), "{err}");

@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use disco::eval::{EvalCell, CELL_FORMAT};
 use disco::report::{chart_size, run_report, Report, ReportArgs, DEFAULT_KEEP};
-use disco::rollout::{CellSummary, EpisodeOutcome, PolicyTiming, StopReason};
-use disco_sim::{Event, FirstEvent, Task};
+use disco::rollout::{CellSummary, EpisodeOutcome, FirstEvent, PolicyTiming, StopReason};
+use disco_sim::{Event, Task};
 
 const EPISODES: usize = 10;
 
@@ -30,7 +30,10 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
                 episode: k as u64,
                 success: k < strict,
                 steps_to_success: (k < strict).then_some(40 + k),
-                first_event: event.map(|event| FirstEvent { event, step: 12 }),
+                first_event: event.map(|event| FirstEvent {
+                    event: event.name().into(),
+                    step: 12,
+                }),
                 target_first: k < target,
                 steps: 60,
                 stop: StopReason::EarlyStop,

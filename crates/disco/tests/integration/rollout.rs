@@ -1,7 +1,9 @@
 //! The rollout engine: metrics semantics, early stop, batching independence, recording.
 
 use anyhow::Result;
-use disco::rollout::{run_rollouts, CellSummary, ChunkPolicy, ObsFrame, RolloutConfig, StopReason};
+use disco::rollout::{
+    run_rollouts, CellSummary, ObsBatch, Policy, PolicyIo, RolloutConfig, StopReason,
+};
 use disco_sim::{EarlyStop, Event, Task, ACTION_DIM};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -13,23 +15,19 @@ struct DoorPusher {
     batch_sizes: Vec<usize>,
 }
 
-impl ChunkPolicy for DoorPusher {
-    fn obs_horizon(&self) -> usize {
-        2
+impl Policy for DoorPusher {
+    fn io(&self) -> PolicyIo {
+        PolicyIo::state(2, 4)
     }
-    fn executed_steps(&self) -> usize {
-        4
-    }
-    fn act(
+    fn predict_action_chunk(
         &mut self,
-        obs: &[ObsFrame],
+        obs: &ObsBatch<'_>,
         rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
+        out: &mut Vec<f32>,
     ) -> Result<()> {
         self.calls += 1;
         self.batch_sizes.push(rngs.len());
-        for row in obs.chunks(2) {
-            let now = &row[1];
+        for now in obs.newest() {
             let (tcp, door) = ([now[0], now[1], now[2]], now[8]);
             let handle_x = 0.04 - door;
             let beside = [handle_x + 0.045, 0.03, 0.555];
@@ -48,7 +46,7 @@ impl ChunkPolicy for DoorPusher {
                     a[i] = ((goal[i] - tcp[i]) / 0.02).clamp(-0.5, 0.5);
                 }
                 a[6] = -1.0;
-                out.push(a);
+                out.extend_from_slice(&a);
             }
         }
         Ok(())
@@ -58,23 +56,18 @@ impl ChunkPolicy for DoorPusher {
 /// Random actions from each row's own noise stream.
 struct Random;
 
-impl ChunkPolicy for Random {
-    fn obs_horizon(&self) -> usize {
-        1
+impl Policy for Random {
+    fn io(&self) -> PolicyIo {
+        PolicyIo::state(1, 8)
     }
-    fn executed_steps(&self) -> usize {
-        8
-    }
-    fn act(
+    fn predict_action_chunk(
         &mut self,
-        _obs: &[ObsFrame],
+        _obs: &ObsBatch<'_>,
         rngs: &mut [&mut ChaCha8Rng],
-        out: &mut Vec<[f32; ACTION_DIM]>,
+        out: &mut Vec<f32>,
     ) -> Result<()> {
         for rng in rngs.iter_mut() {
-            for _ in 0..8 {
-                out.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
-            }
+            out.extend((0..8 * ACTION_DIM).map(|_| rng.random_range(-1.0f32..1.0)));
         }
         Ok(())
     }
@@ -94,8 +87,8 @@ fn early_stop_cuts_strict_success_but_keeps_target_first() {
     assert_eq!(policy.batch_sizes[0], 4);
     for o in &stopped {
         assert_eq!(
-            o.first_event.map(|f| f.event),
-            Some(Event::DoorLeft),
+            o.first_event.as_ref().map(|f| f.event.as_ref()),
+            Some(Event::DoorLeft.name()),
             "{o:?}"
         );
         assert!(o.target_first);
@@ -158,8 +151,9 @@ fn recording_keeps_every_step_with_its_chunk() {
     assert_eq!(seen, 2, "progress called once per episode");
     for (o, r) in outcomes.iter().zip(&recorded) {
         assert_eq!(o.episode, r.episode);
-        assert_eq!(r.action.len(), o.steps);
-        assert_eq!(r.proprio.len(), o.steps);
+        assert_eq!(r.len(), o.steps);
+        assert_eq!(r.action.len(), o.steps * ACTION_DIM);
+        assert_eq!(r.obs.len(), o.steps * r.obs_dim);
         // Four actions per chunk, counted from 0.
         assert_eq!(
             r.chunk,

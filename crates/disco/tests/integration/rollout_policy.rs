@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use disco::env::{Environment, Playtable};
 use disco::eval::{run_eval, EvalArgs, EvalCell, GuideArgs};
 use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::{DiffusionPolicy, PolicyConfig, TrainConfig, Trainer};
@@ -66,12 +67,13 @@ fn a_trained_policy_rolls_out_reproducibly() {
     cfg.early_stop = EarlyStop::None;
     cfg.parallel_envs = 3;
     cfg.record = true;
-    let mut actor = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap()).unwrap();
+    let mut actor =
+        DiffusionActor::new(DiffusionPolicy::load(&run).unwrap(), &Playtable::SPEC).unwrap();
     assert_eq!(actor.executed_steps, 8);
     let (a, rec_a) = run_rollouts(&mut actor, &cfg, |_| {}).unwrap();
     for (o, r) in a.iter().zip(&rec_a) {
-        assert_eq!(r.action.len(), o.steps);
-        assert!(r.action.iter().flatten().all(|v| v.is_finite()));
+        assert_eq!(r.len(), o.steps);
+        assert!(r.action.iter().all(|v| v.is_finite()));
         // 8 actions per chunk from the "now" slot.
         assert_eq!(
             r.chunk[..o.steps.min(9)]
@@ -91,7 +93,7 @@ fn a_trained_policy_rolls_out_reproducibly() {
 fn a_policy_of_the_wrong_shape_fails_before_any_rollout_naming_both() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tiny_policy(tmp.path(), 8);
-    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap())
+    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap(), &Playtable::SPEC)
         .err()
         .expect("8-D observations do not fit");
     let msg = err.to_string();

@@ -8,6 +8,7 @@ use crate::tiny;
 
 use std::path::{Path, PathBuf};
 
+use disco::env::CameraView;
 use disco::modality::ModalityChoice;
 use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
 use disco::policy::checkpoint::{self, Sidecar};
@@ -22,7 +23,7 @@ use disco::rollout::{
 use disco::teacher::{run_collect, CollectArgs, Selection, TeacherSummary};
 use disco_data::{Dataset, ACTION};
 use disco_sim::render::{Camera, Renderer};
-use disco_sim::{EarlyStop, PlayTable, Task, ACTION_DIM};
+use disco_sim::{EarlyStop, PlayTable, Task, ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
 
 /// Side of both cameras' frames.
 const IMAGE: usize = 40;
@@ -167,16 +168,13 @@ fn recorded_rollouts_replay_to_their_frames_or_fail_naming_the_episode_and_frame
     let cfg = RolloutConfig::new(Task::DoorLeft, 1, 7);
     // Episode 3 of the cell, recorded by hand: two steps of one action from its reset.
     let mut env = PlayTable::new(&episode_reset(cfg.task, cfg.seed, 3));
-    let mut rec = RecordedEpisode {
-        episode: 3,
-        ..Default::default()
-    };
+    let mut rec = RecordedEpisode::new(3, PROPRIO_DIM + SCENE_DIM, ACTION_DIM);
     let action = [0.5, -0.3, 0.2, 0.0, 0.0, 0.1, 1.0];
     for _ in 0..2 {
         let s = env.snapshot();
-        rec.proprio.push(s.proprio);
-        rec.scene.push(s.scene);
-        rec.action.push(action);
+        rec.obs.extend_from_slice(&s.proprio.0);
+        rec.obs.extend_from_slice(&s.scene.0);
+        rec.action.extend_from_slice(&action);
         rec.chunk.push(0);
         env.step(&action).unwrap();
     }
@@ -190,10 +188,11 @@ fn recorded_rollouts_replay_to_their_frames_or_fail_naming_the_episode_and_frame
         stop: StopReason::Horizon,
     };
     let write = |name: &str, rec: &RecordedEpisode, cameras: &[PlayCamera]| {
+        let views: Vec<CameraView> = cameras.iter().map(|&c| c.into()).collect();
         write_recorded(
             &tmp.path().join(name),
             &cfg,
-            cameras,
+            &views,
             std::slice::from_ref(rec),
             std::slice::from_ref(&outcome),
             false,
@@ -222,7 +221,7 @@ fn recorded_rollouts_replay_to_their_frames_or_fail_naming_the_episode_and_frame
     assert_frames_are_replayed_renders(&images, cfg.task, cfg.seed, &[3]);
 
     let mut moved = rec.clone();
-    moved.scene[1].0[0] += 1e-3;
+    moved.obs[PROPRIO_DIM + SCENE_DIM + PROPRIO_DIM] += 1e-3;
     let err = write("moved", &moved, &tiny::both_cameras(IMAGE)).unwrap_err();
     let msg = format!("{err:#}");
     assert!(
