@@ -1,57 +1,23 @@
-//! How the playtable is written as a dataset: its state features, the cameras a dataset
-//! records and their frames, rendered by replaying an episode. Play data (`disco play`) and
+//! How episodes are written as datasets: the cameras a dataset records and their frames,
+//! rendered by replaying an episode (the playtable's state features are
+//! [`crate::env::Playtable`]'s and re-exported here). Play data (`disco play`) and
 //! recorded rollouts (`disco eval --record`, teacher datasets) share it, so the rollout engine
 //! depends on this, not on the play-data command.
 
 use anyhow::{bail, Result};
-use disco_data::{DatasetSpec, FeatureSpec, ImageView, ACTION, OBS_ENV_STATE, OBS_STATE};
-use disco_sim::play::OTHER;
+use disco_data::{DatasetSpec, FeatureSpec, ImageView};
 /// The camera enum is the simulator's; re-exported where datasets name their cameras.
 pub use disco_sim::render::CameraKind;
 use disco_sim::render::RgbImage;
-use disco_sim::task::Task;
 use disco_sim::{Proprio, ResetState, SceneObs, ACTION_DIM};
 
 use crate::env::{replay, CameraView, EnvSpec, Environment, Playtable};
 
-/// Names of the proprio dimensions (CALVIN `robot_obs` without the arm joints).
-pub const PROPRIO_NAMES: [&str; 8] = [
-    "tcp_x",
-    "tcp_y",
-    "tcp_z",
-    "tcp_roll",
-    "tcp_pitch",
-    "tcp_yaw",
-    "gripper_width",
-    "gripper_action",
-];
-/// Names of the scene-state dimensions (CALVIN `scene_obs`).
-pub const SCENE_NAMES: [&str; 24] = [
-    "door", "drawer", "button", "switch", "bulb", "led", "red_x", "red_y", "red_z", "red_rx",
-    "red_ry", "red_rz", "blue_x", "blue_y", "blue_z", "blue_rx", "blue_ry", "blue_rz", "pink_x",
-    "pink_y", "pink_z", "pink_rx", "pink_ry", "pink_rz",
-];
-/// Names of the action dimensions.
-pub const ACTION_NAMES: [&str; 7] = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"];
-
-/// Every behaviour label a play segment can carry: each task's name, then "other".
-pub fn segment_labels() -> Vec<String> {
-    Task::ALL
-        .iter()
-        .map(|t| t.name().to_string())
-        .chain([OTHER.to_string()])
-        .collect()
-}
-
-/// The dataset spec of state-modality playtable data.
-pub fn state_spec() -> DatasetSpec {
-    DatasetSpec::new(30)
-        .with_robot_type("disco_playtable_gripper")
-        .with_feature(FeatureSpec::float32(OBS_STATE, 8).with_names(PROPRIO_NAMES))
-        .with_feature(FeatureSpec::float32(OBS_ENV_STATE, 24).with_names(SCENE_NAMES))
-        .with_feature(FeatureSpec::float32(ACTION, 7).with_names(ACTION_NAMES))
-        .with_segment_labels(segment_labels())
-}
+/// The playtable's dataset layout lives with the playtable environment; re-exported where
+/// datasets are written.
+pub use crate::env::playtable::{
+    segment_labels, state_spec, ACTION_NAMES, PLAYTABLE_ROBOT_TYPE, PROPRIO_NAMES, SCENE_NAMES,
+};
 
 /// Largest image side `--camera`/`--image-size` accept.
 pub const MAX_IMAGE_SIZE: usize = 1024;
@@ -92,6 +58,12 @@ pub fn parse_image_size(s: &str) -> std::result::Result<usize, String> {
 pub struct PlayCamera {
     pub kind: CameraKind,
     pub size: usize,
+}
+
+impl From<PlayCamera> for CameraView {
+    fn from(c: PlayCamera) -> Self {
+        CameraView::of(c.kind, c.size)
+    }
 }
 
 /// The cameras of `--camera` entries: each at its own `:N`, else at `image_size`, else at

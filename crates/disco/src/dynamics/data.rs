@@ -19,9 +19,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::{Dataset, ACTION, OBS_ENV_STATE, OBS_STATE};
 use disco_nn::burn;
 use disco_nn::{DynamicsObservation, LinearNormalizer, Modality, TokenLayout};
-use disco_sim::scene_natural_ranges;
+use disco_sim::{scene_natural_ranges, SCENE_DIM};
 use serde::{Deserialize, Serialize};
 
+use crate::env::PLAYTABLE_ROBOT_TYPE;
 use crate::visual::TokenCache;
 
 /// The proprio, scene and action features of a play dataset.
@@ -52,8 +53,8 @@ pub struct DynamicsNormalizers {
 }
 
 impl DynamicsNormalizers {
-    /// Fits them on the frames of `episodes` for a model of `modality`; the state modality's
-    /// scene must be the playtable's.
+    /// Fits them on the frames of `episodes` for a model of `modality`; the playtable's scene
+    /// gets its natural ranges as a floor ([`scene_floor`]).
     pub fn fit(dataset: &Dataset, episodes: &[usize], modality: Modality) -> Result<Self> {
         let rows = |name: &str| -> Result<(Vec<f32>, usize)> {
             let view = dataset.require_f32(name)?;
@@ -79,17 +80,12 @@ impl DynamicsNormalizers {
             Modality::Image { .. } => None,
             Modality::State => {
                 let (scene, dim) = rows(SCENE_FEATURE)?;
-                let natural = scene_natural_ranges();
-                if dim != natural.len() {
-                    bail!(
-                        "{}: `{SCENE_FEATURE}` is {dim}-D, not the playtable's {}-D scene state",
-                        dataset.root().display(),
-                        natural.len()
-                    );
-                }
-                Some(LinearNormalizer::fit_limits_with_min_range(
-                    &scene, dim, &natural,
-                ))
+                Some(match scene_floor(dataset, dim) {
+                    Some(natural) => {
+                        LinearNormalizer::fit_limits_with_min_range(&scene, dim, &natural)
+                    }
+                    None => LinearNormalizer::fit_limits(&scene, dim),
+                })
             }
         };
         Ok(Self {
@@ -107,6 +103,17 @@ impl DynamicsNormalizers {
             )
         })
     }
+}
+
+/// The floor of the scene normalizer: the playtable's natural ranges when `dataset` holds the
+/// playtable's `dim`-wide scene (24-D, and a playtable robot type or none, as datasets written
+/// before the type was recorded); none for another environment's, whose scene is normalised by
+/// its plain limits.
+fn scene_floor(dataset: &Dataset, dim: usize) -> Option<[f32; SCENE_DIM]> {
+    let natural = scene_natural_ranges();
+    let robot = dataset.spec().robot_type.as_deref();
+    let playtable = dim == natural.len() && robot.is_none_or(|r| r == PLAYTABLE_ROBOT_TYPE);
+    playtable.then_some(natural)
 }
 
 /// The `train` and `heldout` episodes of a play dataset's split file (written by `disco play`):

@@ -14,7 +14,7 @@
 //! The playtable is [`Playtable`]; the integration tests add a 2-D point mass to prove the
 //! engine is not bound to it.
 
-mod playtable;
+pub(crate) mod playtable;
 
 use std::fmt::Debug;
 use std::ops::Range;
@@ -23,7 +23,7 @@ use anyhow::Result;
 use disco_data::DatasetSpec;
 use rand_chacha::ChaCha8Rng;
 
-pub use playtable::Playtable;
+pub use playtable::{Playtable, PLAYTABLE_ROBOT_TYPE};
 
 /// One low-dim observation feature: its LeRobot name and width.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

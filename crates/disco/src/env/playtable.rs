@@ -1,8 +1,10 @@
 //! The playtable as an [`Environment`]: CALVIN's tabletop with its tasks, strict predicates,
-//! DynaGuide's early stop and event detection, and its static and gripper cameras.
+//! DynaGuide's early stop and event detection, its static and gripper cameras, and the layout
+//! of its datasets.
 
 use anyhow::Result;
-use disco_data::{DatasetSpec, OBS_ENV_STATE, OBS_STATE};
+use disco_data::{DatasetSpec, FeatureSpec, ACTION, OBS_ENV_STATE, OBS_STATE};
+use disco_sim::play::OTHER;
 use disco_sim::render::{CameraKind, Renderer};
 use disco_sim::{
     detect, early_stop, sample_reset, PlayTable, ResetState, Snapshot, Task, ACTION_DIM,
@@ -46,6 +48,48 @@ impl Playtable {
     }
 }
 
+/// Names of the proprio dimensions (CALVIN `robot_obs` without the arm joints).
+pub const PROPRIO_NAMES: [&str; 8] = [
+    "tcp_x",
+    "tcp_y",
+    "tcp_z",
+    "tcp_roll",
+    "tcp_pitch",
+    "tcp_yaw",
+    "gripper_width",
+    "gripper_action",
+];
+/// Names of the scene-state dimensions (CALVIN `scene_obs`).
+pub const SCENE_NAMES: [&str; 24] = [
+    "door", "drawer", "button", "switch", "bulb", "led", "red_x", "red_y", "red_z", "red_rx",
+    "red_ry", "red_rz", "blue_x", "blue_y", "blue_z", "blue_rx", "blue_ry", "blue_rz", "pink_x",
+    "pink_y", "pink_z", "pink_rx", "pink_ry", "pink_rz",
+];
+/// Names of the action dimensions.
+pub const ACTION_NAMES: [&str; 7] = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"];
+
+/// Every behaviour label a play segment can carry: each task's name, then "other".
+pub fn segment_labels() -> Vec<String> {
+    Task::ALL
+        .iter()
+        .map(|t| t.name().to_string())
+        .chain([OTHER.to_string()])
+        .collect()
+}
+
+/// The `robot_type` of every playtable dataset (`info.json`).
+pub const PLAYTABLE_ROBOT_TYPE: &str = "disco_playtable_gripper";
+
+/// The dataset spec of state-modality playtable data.
+pub fn state_spec() -> DatasetSpec {
+    DatasetSpec::new(30)
+        .with_robot_type(PLAYTABLE_ROBOT_TYPE)
+        .with_feature(FeatureSpec::float32(OBS_STATE, 8).with_names(PROPRIO_NAMES))
+        .with_feature(FeatureSpec::float32(OBS_ENV_STATE, 24).with_names(SCENE_NAMES))
+        .with_feature(FeatureSpec::float32(ACTION, 7).with_names(ACTION_NAMES))
+        .with_segment_labels(segment_labels())
+}
+
 /// The cameras in [`CameraKind::ALL`] order, so a [`CameraView`]'s index is the kind's.
 const CAMERAS: [&str; 2] = [CameraKind::ALL[0].name(), CameraKind::ALL[1].name()];
 
@@ -62,12 +106,6 @@ impl CameraView {
     /// The playtable camera this view shows.
     pub fn kind(&self) -> CameraKind {
         CameraKind::ALL[self.index]
-    }
-}
-
-impl From<crate::recording::PlayCamera> for CameraView {
-    fn from(c: crate::recording::PlayCamera) -> Self {
-        CameraView::of(c.kind, c.size)
     }
 }
 
@@ -139,7 +177,7 @@ impl Environment for Playtable {
     }
 
     fn dataset_spec() -> DatasetSpec {
-        crate::recording::state_spec()
+        state_spec()
     }
 
     fn render(&self, view: CameraView, renderer: &mut Renderer, rgb: &mut [u8]) {

@@ -12,6 +12,7 @@ mod faults;
 mod guidance;
 mod image_policy;
 mod pipeline;
+mod point_mass;
 mod policy_training;
 mod report;
 mod rollout;
