@@ -83,6 +83,7 @@ pub mod policy;
 pub mod progress;
 pub mod recording;
 pub mod report;
+pub mod shard;
 pub mod rollout;
 pub mod teacher;
 pub mod training;

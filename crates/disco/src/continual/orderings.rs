@@ -1,8 +1,8 @@
 //! The task orderings of a continual run and how shards split them.
 
-use std::str::FromStr;
+use anyhow::Result;
 
-use anyhow::{bail, Result};
+pub use crate::shard::Shard;
 
 /// Every ordering of `n` items (as indices), in lexicographic order: ordering `k` is the
 /// same for every run over the same task list, so its evaluation seed is too.
@@ -63,17 +63,11 @@ pub fn balanced_orderings(n: usize) -> Vec<usize> {
     indices
 }
 
-/// `i/n`: shard `i` of `n`. The orderings are grouped by their first `depth` tasks, and
-/// shard `i` takes groups `i`, `i + n`, … (in lexicographic order of the prefixes). Every stage
-/// a run trains ends a prefix at least `depth` long, so with `depth` the shortest prefix whose
-/// stage the run trains itself, no two shards ever train the same stage: a job array's
-/// shards can run at once and one report merges them.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Shard {
-    pub index: usize,
-    pub count: usize,
-}
-
+/// How `disco continual` cuts its orderings into shards: they are grouped by their first
+/// `depth` tasks, and shard `i` takes groups `i`, `i + n`, … (in lexicographic order of the
+/// prefixes). Every stage a run trains ends a prefix at least `depth` long, so with `depth`
+/// the shortest prefix whose stage the run trains itself, no two shards ever train the same
+/// stage: a job array's shards can run at once and one report merges them.
 impl Shard {
     /// Whether this shard runs `ordering` (of `tasks` tasks) when grouping by its first
     /// `depth` tasks.
@@ -83,20 +77,17 @@ impl Shard {
             .iter()
             .position(|p| p.as_slice() == prefix)
             .expect("an ordering's prefix is a prefix of some ordering");
-        group % self.count == self.index
+        self.owns(group)
     }
 
     /// Fails when some shard would get no ordering.
     pub fn check(self, tasks: usize, depth: usize) -> Result<()> {
-        let groups = prefixes(tasks, depth).len();
-        if self.count > groups {
-            bail!(
-                "--shard {}/{}: at most {groups} shards for {tasks} tasks (shards split the orderings by their first {depth} tasks)",
-                self.index,
-                self.count
-            );
-        }
-        Ok(())
+        self.check_groups(
+            prefixes(tasks, depth).len(),
+            format_args!(
+                "for {tasks} tasks (shards split the orderings by their first {depth} tasks)"
+            ),
+        )
     }
 }
 
@@ -111,23 +102,6 @@ fn prefixes(tasks: usize, depth: usize) -> Vec<Vec<usize>> {
         .collect();
     out.dedup();
     out
-}
-
-impl FromStr for Shard {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, String> {
-        let bad = || format!("{s:?}: expected i/n with 0 <= i < n, e.g. 0/4");
-        let (i, n) = s.split_once('/').ok_or_else(bad)?;
-        let (index, count) = (
-            i.trim().parse().map_err(|_| bad())?,
-            n.trim().parse().map_err(|_| bad())?,
-        );
-        if count == 0 || index >= count {
-            return Err(bad());
-        }
-        Ok(Shard { index, count })
-    }
 }
 
 #[cfg(test)]
