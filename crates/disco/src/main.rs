@@ -85,6 +85,11 @@ enum Command {
         args: disco::eval::EvalArgs,
         #[command(flatten)]
         encoder: disco::eval::GuideEncoderArgs,
+        /// This shard's cells only: `i/n` takes the i-th, (i+n)-th, … cell of the sweep
+        /// (task-major, then early-stop rule, then seed); `disco report` over --out merges
+        /// the shards.
+        #[arg(long)]
+        shard: Option<disco::shard::Shard>,
     },
     /// Everything end to end: play data, base policy, dynamics model, teachers, students,
     /// evaluation and the report (default: the built-in quick configuration).
@@ -276,7 +281,11 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train {
             what: TrainCommand::Dynamics { args, modality },
         } => disco::dynamics::run_train_dynamics_with(args, &modality)?,
-        Command::Eval { args, encoder } => disco::eval::run_eval_with(&args, &encoder)?,
+        Command::Eval {
+            args,
+            encoder,
+            shard,
+        } => disco::eval::run_eval_shard(&args, &encoder, shard)?,
         Command::Pipeline(args) => {
             disco::pipeline::run_pipeline(&args)?;
         }

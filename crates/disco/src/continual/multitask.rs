@@ -14,6 +14,11 @@
 //! was not trained on, each beside its shuffled-condition control: the research's
 //! conditioning controls.
 //!
+//! `--shard i/n` takes every n-th student (seed-major, in the order below: the pipeline's
+//! single-task students, then every set's merged ones), its training and its cells, so no two
+//! shards train or evaluate the same student; no shard writes the report, which an unsharded
+//! rerun writes once every shard is done (finding every student and cell done).
+//!
 //! Layout of `--out` (default `PIPELINE/multitask`):
 //!
 //! ```text
@@ -22,17 +27,18 @@
 //! report/                  the transfer matrix: a row per training set, a column per task
 //! ```
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 use disco_sim::{EarlyStop, Task};
 
 use super::{names, open_pipeline, teacher_dataset};
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
-use crate::pipeline::{train_student, StudentRun};
+use crate::pipeline::{train_student, Layout, StudentRun};
 use crate::policy::cli::{AdapterArgs, ConditionArgs};
 use crate::policy::TaskConditionKind;
 use crate::report::{run_report, write_matrix, Metric, ReportArgs, DEFAULT_KEEP};
+use crate::shard::{owns, Shard};
 
 /// Arguments of `disco multitask`.
 #[derive(Clone, Debug, clap::Args)]
@@ -57,6 +63,10 @@ pub struct MultitaskArgs {
     /// for four tasks): the reference a continual run is measured against.
     #[arg(long)]
     pub whole_set_only: bool,
+    /// This shard's students only: `i/n` takes the i-th, (i+n)-th, … (seed-major, single-task
+    /// students first), with their cells; the report is left to an unsharded rerun.
+    #[arg(long)]
+    pub shard: Option<Shard>,
     /// Output directory (default: PIPELINE/multitask).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -88,8 +98,8 @@ pub fn task_sets(n: usize) -> Vec<Vec<usize>> {
     sets
 }
 
-/// Runs `disco multitask`; returns the report's markdown file.
-pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
+/// Runs `disco multitask`; returns the report's markdown file (none for a shard).
+pub fn run_multitask(args: &MultitaskArgs) -> Result<Option<PathBuf>> {
     let (config, layout, tasks) = open_pipeline(&args.pipeline, &args.tasks, "merge")?;
     if args.episodes == 0 || args.seed.is_empty() {
         bail!("--episodes must be at least 1 and --seed must name a seed");
@@ -100,98 +110,77 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
         .unwrap_or_else(|| args.pipeline.join("multitask"));
     let stage = &config.student;
     let e = &config.eval;
+    let mut work = Vec::new();
     for &seed in &args.seed {
         let teachers = tasks
             .iter()
             .map(|&t| teacher_dataset(&layout, t, seed))
             .collect::<Result<Vec<_>>>()?;
         let dir = out.join(format!("seed{seed}"));
-        let mut students: Vec<Student> = (0..tasks.len())
-            .map(|i| Student {
-                name: names(&tasks, &[i]),
-                set: vec![i],
-                run: layout.student(tasks[i], seed),
-                condition: None,
-            })
-            .collect();
-        let sets = if args.whole_set_only {
-            vec![(0..tasks.len()).collect()]
-        } else {
-            task_sets(tasks.len())
-        };
-        for set in sets {
-            let name = names(&tasks, &set);
-            let mut variants = vec![(name.clone(), None)];
-            for &kind in &args.task_condition {
-                for shuffled in [false, true] {
-                    let tag = format!(
-                        "{name}@{}{}",
-                        kind_name(kind),
-                        if shuffled { "-shuffled" } else { "" }
-                    );
-                    let condition = ConditionArgs {
-                        task_condition: Some(kind),
-                        // Every task, so each student can be told a task it was not trained on.
-                        condition_tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
-                        shuffled_condition: shuffled,
-                        examples: Some(layout.play()),
-                    };
-                    variants.push((tag, Some(condition)));
-                }
-            }
-            for (name, condition) in variants {
-                students.push(Student {
-                    run: dir.join("runs").join(&name),
-                    name,
-                    set: set.clone(),
-                    condition,
-                });
-            }
+        for student in students(args, &layout, &tasks, seed, &dir) {
+            work.push((seed, teachers.clone(), dir.clone(), student));
         }
-        for Student {
+    }
+    if let Some(s) = args.shard {
+        let per_seed = work.len() / args.seed.len();
+        s.check_groups(
+            work.len(),
+            format_args!(
+                "for {per_seed} students × {} seeds (a shard is one student)",
+                args.seed.len()
+            ),
+        )?;
+    }
+    for (k, (seed, teachers, dir, student)) in work.into_iter().enumerate() {
+        if !owns(args.shard, k) {
+            continue;
+        }
+        let Student {
             name,
             set,
             run,
             condition,
-        } in students
-        {
-            if set.len() > 1 {
-                crate::say!("== merged student {name} (seed {seed})");
-                train_student(
-                    StudentRun {
-                        data: set.iter().map(|&i| teachers[i].clone()).collect(),
-                        run: run.clone(),
-                        init: stage.from_base.then(|| layout.base()),
-                        steps: stage.steps * set.len() as u64,
-                        seed,
-                        condition: condition.unwrap_or_default(),
-                        train_only: Vec::new(),
-                        adapters: AdapterArgs::default(),
-                    },
-                    &config,
-                )?;
-            } else if crate::policy::checkpoint::list(&run)?.is_empty() {
-                bail!(
-                    "{}: the pipeline's {name} student of seed {seed} is not trained yet",
-                    run.display()
-                );
-            }
-            run_eval(&EvalArgs {
-                policy: run,
-                task: tasks.clone(),
-                episodes: args.episodes,
-                early_stop: vec![EarlyStop::None],
-                seed: vec![seed + e.seed_offset],
-                horizon: e.horizon,
-                parallel_envs: e.parallel_envs,
-                executed_steps: None,
-                label: Some(name.clone()),
-                out: dir.join("eval").join(&name),
-                overwrite: false,
-                record: None,
-                guide: GuideArgs::default(),
-            })?;
+        } = student;
+        if set.len() > 1 {
+            crate::say!("== merged student {name} (seed {seed})");
+            train_student(
+                StudentRun {
+                    data: set.iter().map(|&i| teachers[i].clone()).collect(),
+                    run: run.clone(),
+                    init: stage.from_base.then(|| layout.base()),
+                    steps: stage.steps * set.len() as u64,
+                    seed,
+                    condition: condition.unwrap_or_default(),
+                    train_only: Vec::new(),
+                    adapters: AdapterArgs::default(),
+                },
+                &config,
+            )?;
+        } else if crate::policy::checkpoint::list(&run)?.is_empty() {
+            bail!(
+                "{}: the pipeline's {name} student of seed {seed} is not trained yet",
+                run.display()
+            );
         }
+        run_eval(&EvalArgs {
+            policy: run,
+            task: tasks.clone(),
+            episodes: args.episodes,
+            early_stop: vec![EarlyStop::None],
+            seed: vec![seed + e.seed_offset],
+            horizon: e.horizon,
+            parallel_envs: e.parallel_envs,
+            executed_steps: None,
+            label: Some(name.clone()),
+            out: dir.join("eval").join(&name),
+            overwrite: false,
+            record: None,
+            guide: GuideArgs::default(),
+        })?;
+    }
+    if let Some(s) = args.shard {
+        crate::say!("shard {s} done: once every shard is, rerun without --shard for the report");
+        return Ok(None);
     }
     let report = run_report(&ReportArgs {
         inputs: args
@@ -220,7 +209,62 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<PathBuf> {
         crate::say!("transfer matrix: {}", png.display());
     }
     crate::say!("report: {}", report.markdown.display());
-    Ok(report.markdown)
+    Ok(Some(report.markdown))
+}
+
+/// The students of `seed`, in their fixed order (a shard's index into it): the pipeline's
+/// single-task students, then per set of tasks its merged student and its conditioned
+/// variants (trained in `dir/runs`).
+fn students(
+    args: &MultitaskArgs,
+    layout: &Layout,
+    tasks: &[Task],
+    seed: u64,
+    dir: &Path,
+) -> Vec<Student> {
+    let mut students: Vec<Student> = (0..tasks.len())
+        .map(|i| Student {
+            name: names(tasks, &[i]),
+            set: vec![i],
+            run: layout.student(tasks[i], seed),
+            condition: None,
+        })
+        .collect();
+    let sets = if args.whole_set_only {
+        vec![(0..tasks.len()).collect()]
+    } else {
+        task_sets(tasks.len())
+    };
+    for set in sets {
+        let name = names(tasks, &set);
+        let mut variants = vec![(name.clone(), None)];
+        for &kind in &args.task_condition {
+            for shuffled in [false, true] {
+                let tag = format!(
+                    "{name}@{}{}",
+                    kind_name(kind),
+                    if shuffled { "-shuffled" } else { "" }
+                );
+                let condition = ConditionArgs {
+                    task_condition: Some(kind),
+                    // Every task, so each student can be told a task it was not trained on.
+                    condition_tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
+                    shuffled_condition: shuffled,
+                    examples: Some(layout.play()),
+                };
+                variants.push((tag, Some(condition)));
+            }
+        }
+        for (name, condition) in variants {
+            students.push(Student {
+                run: dir.join("runs").join(&name),
+                name,
+                set: set.clone(),
+                condition,
+            });
+        }
+    }
+    students
 }
 
 #[cfg(test)]

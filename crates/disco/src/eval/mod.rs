@@ -26,6 +26,7 @@ use crate::rollout::{
     run_rollouts, write_recorded, CellSummary, ChunkPolicy, EpisodeOutcome, RecordedEpisode,
     RolloutConfig, TimedPolicy,
 };
+use crate::shard::Shard;
 
 /// Arguments of `disco eval`.
 #[derive(Clone, Debug, clap::Args)]
@@ -181,8 +182,27 @@ pub fn run_eval(args: &EvalArgs) -> Result<()> {
 
 /// [`run_eval`], an image-modality guide's DINOv2 weights taken from `encoder`.
 pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> {
+    run_eval_shard(args, encoder, None)
+}
+
+/// [`run_eval_with`], only the cells `shard` takes (`disco eval --shard i/n`): cell `k` of
+/// the sweep (task-major, then early-stop rule, then seed) is shard `k mod n`'s. Each cell is
+/// its own file, so shards run side by side into one `--out`, and `disco report` over it
+/// merges them.
+pub fn run_eval_shard(
+    args: &EvalArgs,
+    encoder: &GuideEncoderArgs,
+    shard: Option<Shard>,
+) -> Result<()> {
     if args.episodes == 0 || args.parallel_envs == 0 || args.horizon == 0 {
         bail!("--episodes, --parallel-envs and --horizon must be at least 1");
+    }
+    let cells = args.cells();
+    if let Some(s) = shard {
+        s.check_groups(
+            cells.len(),
+            format_args!("for {} cells (a shard is one cell)", cells.len()),
+        )?;
     }
     let mut actor = SweepActor::load_with(
         &args.policy,
@@ -192,10 +212,14 @@ pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> 
         encoder.dinov2.as_deref(),
     )?;
     let label = args.label.clone().unwrap_or_else(|| actor.default_label());
-    let cells = args.cells();
     let paths = args.cell_paths(&cells)?;
     args.prepare_out(&paths)?;
-    for (spec, path) in cells.iter().zip(&paths) {
+    let mine = cells
+        .iter()
+        .zip(&paths)
+        .enumerate()
+        .filter(|(k, _)| crate::shard::owns(shard, *k));
+    for (_, (spec, path)) in mine {
         let planned = actor.planned(spec.task)?;
         if let Some(done) = args.finished(spec, path, actor.key(), &planned)? {
             crate::say!(

@@ -28,8 +28,13 @@
 //! eval/base/ eval/dynaguide/ eval/student/TASK_seedS/ eval/student-rR/… eval/student-nm/…   cells
 //! report/                       report.md + charts (mean ± std over seeds, a dot per seed)
 //! ```
+//!
+//! On a cluster the run splits into its shared stages (`--stage play|base|dynamics|shared`),
+//! shards of its tasks and seeds (`--shard i/n`) and the report (`--stage report`), as
+//! [`parts`] describes; `scripts/slurm/` wires them into job arrays.
 
 mod config;
+mod parts;
 
 use std::path::{Path, PathBuf};
 
@@ -41,6 +46,7 @@ pub use config::{
     BaseStage, DynamicsStage, EvalStage, NoiseMatchingStage, PipelineConfig, PlayStage, Resolved,
     StudentStage, TeacherStage,
 };
+pub use parts::{units, Stage, Unit};
 
 use crate::dynamics::{ModalityArgs, TrainDynamicsArgs};
 use crate::eval::{run_eval, EvalArgs, GuideArgs};
@@ -52,6 +58,7 @@ use crate::policy::cli::{
 };
 use crate::recording::PlayCamera;
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs, DEFAULT_KEEP};
+use crate::shard::Shard;
 use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
 use crate::training::{checkpoint, ScheduleArgs};
 
@@ -74,6 +81,16 @@ pub struct PipelineArgs {
     /// Print the resolved configuration and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// This shard's tasks and seeds only: `i/n` takes the i-th, (i+n)-th, … of the
+    /// configuration's (task, seed) pairs, task-major, with their teachers, students and
+    /// cells. Shard 0 also builds the shared stages; the others need them finished. No
+    /// shard writes the report (see --stage report).
+    #[arg(long, conflicts_with = "stage")]
+    pub shard: Option<Shard>,
+    /// Run one stage alone: `play`, `base` or `dynamics` (both need the play data),
+    /// `shared` (those three), or `report` (once every task and seed is evaluated).
+    #[arg(long, value_enum)]
+    pub stage: Option<Stage>,
 }
 
 /// Where each stage writes inside the pipeline directory (also what later experiments built
@@ -150,45 +167,94 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
     let layout = Layout {
         root: args.out.clone(),
     };
-    stage("play data");
-    play(&config.play, &resolved.play_cameras, &layout.play())?;
-    check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
-    stage("base policy");
-    base(&config.base, &layout)?;
-    stage("dynamics model");
-    dynamics(&config.dynamics, &layout)?;
-    for &task in &resolved.tasks {
-        for &seed in &config.seeds {
-            for round in 1..=config.teacher.rounds {
-                let what = match round {
-                    1 => String::new(),
-                    r => format!(", round {r}"),
-                };
-                stage(&format!(
-                    "teacher and student: {} seed {seed}{what}",
-                    task.name()
-                ));
-                teacher(&config, &resolved, &layout, task, seed, round)?;
-                student(&config, &layout, task, seed, round)?;
-            }
-            if let Some(stage) = &config.noise_matching {
-                noise_matching(stage, &config, &layout, task, seed)?;
-            }
+    let units = parts::owned(units(&config, &resolved), args.shard, resolved.tasks.len())?;
+    match args.stage {
+        Some(Stage::Report) => {
+            parts::require_evaluated(&sweeps(&config, &resolved, &layout, &units))?;
+            return report(&config, &resolved, &layout).map(Some);
+        }
+        Some(only) => {
+            shared(&config, &resolved, &layout, only)?;
+            return Ok(None);
+        }
+        None => {}
+    }
+    match args.shard {
+        Some(s) if s.index != 0 => {
+            parts::require_shared(&config, &layout, s)?;
+            check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
+        }
+        _ => shared(&config, &resolved, &layout, Stage::Shared)?,
+    }
+    for &Unit { task, seed } in &units {
+        for round in 1..=config.teacher.rounds {
+            let what = match round {
+                1 => String::new(),
+                r => format!(", round {r}"),
+            };
+            stage(&format!(
+                "teacher and student: {} seed {seed}{what}",
+                task.name()
+            ));
+            teacher(&config, &resolved, &layout, task, seed, round)?;
+            student(&config, &layout, task, seed, round)?;
+        }
+        if let Some(stage) = &config.noise_matching {
+            noise_matching(stage, &config, &layout, task, seed)?;
         }
     }
     stage("evaluation");
-    evaluate(&config, &resolved, &layout)?;
+    for sweep in sweeps(&config, &resolved, &layout, &units) {
+        run_eval(&sweep)?;
+    }
+    if let Some(s) = args.shard {
+        crate::say!(
+            "shard {s} done: once every shard is, write the report with `disco pipeline --stage report`"
+        );
+        return Ok(None);
+    }
+    report(&config, &resolved, &layout).map(Some)
+}
+
+/// The shared stages `which` asks for (`Stage::Shared`: all three), each skipped when done;
+/// the goal examples are checked once the play data is there.
+fn shared(
+    config: &PipelineConfig,
+    resolved: &Resolved,
+    layout: &Layout,
+    which: Stage,
+) -> Result<()> {
+    let all = which == Stage::Shared;
+    if all || which == Stage::Play {
+        stage("play data");
+        play(&config.play, &resolved.play_cameras, &layout.play())?;
+    }
+    parts::require_play(layout, "the base and the dynamics model")?;
+    check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
+    if all || which == Stage::Base {
+        stage("base policy");
+        base(&config.base, layout)?;
+    }
+    if all || which == Stage::Dynamics {
+        stage("dynamics model");
+        dynamics(&config.dynamics, layout)?;
+    }
+    Ok(())
+}
+
+/// The report over every cell in `eval/`, with the headline table.
+fn report(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Result<Report> {
     stage("report");
     let report = run_report(&ReportArgs {
         inputs: vec![layout.root.join("eval")],
         out: layout.root.join("report"),
         title: Some("DiSCo pipeline".into()),
-        headline: headline(&config, &resolved),
+        headline: headline(config, resolved),
         reference: None,
         keep: DEFAULT_KEEP,
     })?;
     crate::say!("report: {}", report.markdown.display());
-    Ok(Some(report))
+    Ok(report)
 }
 
 /// The research's Table 1 layout: base and base + DynaGuide as strict (full episodes) and
@@ -578,15 +644,21 @@ fn noise_matching(
     Ok(())
 }
 
-/// Base and base + DynaGuide on every task, each student on its own task, over the seeds
-/// (offset from the teachers' so no policy is judged on the resets its teacher saw).
-fn evaluate(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Result<()> {
+/// The evaluation sweeps of `units`: base and base + DynaGuide on each unit's task and seed
+/// (one sweep per task over its seeds, so a shard's cells are those of its units alone), then
+/// each unit's students on their task. Seeds are offset from the teachers' so no policy is
+/// judged on the resets its teacher saw.
+fn sweeps(
+    config: &PipelineConfig,
+    resolved: &Resolved,
+    layout: &Layout,
+    units: &[Unit],
+) -> Vec<EvalArgs> {
     let e = &config.eval;
-    let seeds: Vec<u64> = config.seeds.iter().map(|s| s + e.seed_offset).collect();
     let cells =
-        |policy: PathBuf, tasks: Vec<Task>, seeds: Vec<u64>, label: &str, out: PathBuf| EvalArgs {
+        |policy: PathBuf, task: Task, seeds: Vec<u64>, label: &str, out: PathBuf| EvalArgs {
             policy,
-            task: tasks,
+            task: vec![task],
             episodes: e.episodes,
             early_stop: resolved.eval_early_stop.clone(),
             seed: seeds,
@@ -599,45 +671,50 @@ fn evaluate(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Re
             record: None,
             guide: GuideArgs::default(),
         };
-    let base = cells(
-        layout.base(),
-        resolved.tasks.clone(),
-        seeds.clone(),
-        "base",
-        layout.eval("base"),
-    );
-    run_eval(&base)?;
-    run_eval(&EvalArgs {
+    let base: Vec<EvalArgs> = resolved
+        .tasks
+        .iter()
+        .filter_map(|&task| {
+            let seeds: Vec<u64> = units
+                .iter()
+                .filter(|u| u.task == task)
+                .map(|u| u.seed + e.seed_offset)
+                .collect();
+            (!seeds.is_empty())
+                .then(|| cells(layout.base(), task, seeds, "base", layout.eval("base")))
+        })
+        .collect();
+    let guided = base.iter().map(|b| EvalArgs {
         label: Some("base+dynaguide".into()),
         out: layout.eval("dynaguide"),
         guide: guide(config, layout),
-        ..base.clone()
-    })?;
-    for &task in &resolved.tasks {
-        for (&seed, &eval_seed) in config.seeds.iter().zip(&seeds) {
-            for round in 1..=config.teacher.rounds {
-                let label = round_label("student", round);
-                run_eval(&cells(
-                    layout.student_round(task, seed, round),
-                    vec![task],
-                    vec![eval_seed],
-                    &label,
-                    layout.eval(&format!("{label}/{}_seed{seed}", task.name())),
-                ))?;
-            }
-            if config.noise_matching.is_some() {
-                run_eval(&cells(
-                    layout.noise_matching(task, seed),
-                    vec![task],
-                    vec![eval_seed],
-                    NOISE_MATCHING_LABEL,
-                    layout.eval(&format!(
-                        "{NOISE_MATCHING_LABEL}/{}_seed{seed}",
-                        task.name()
-                    )),
-                ))?;
-            }
+        ..b.clone()
+    });
+    let mut sweeps: Vec<EvalArgs> = base.iter().cloned().chain(guided).collect();
+    for &Unit { task, seed } in units {
+        let eval_seed = seed + e.seed_offset;
+        for round in 1..=config.teacher.rounds {
+            let label = round_label("student", round);
+            sweeps.push(cells(
+                layout.student_round(task, seed, round),
+                task,
+                vec![eval_seed],
+                &label,
+                layout.eval(&format!("{label}/{}_seed{seed}", task.name())),
+            ));
+        }
+        if config.noise_matching.is_some() {
+            sweeps.push(cells(
+                layout.noise_matching(task, seed),
+                task,
+                vec![eval_seed],
+                NOISE_MATCHING_LABEL,
+                layout.eval(&format!(
+                    "{NOISE_MATCHING_LABEL}/{}_seed{seed}",
+                    task.name()
+                )),
+            ));
         }
     }
-    Ok(())
+    sweeps
 }

@@ -16,7 +16,15 @@ fn ci_config() -> PathBuf {
 /// (calibration, tested elsewhere, would dominate a test that guides many policies), plus
 /// `teacher_extra` lines in `[teacher]`.
 fn fixed_scale_ci_config(teacher_extra: &str) -> String {
-    let text = std::fs::read_to_string(ci_config()).unwrap();
+    fixed_scale(
+        &std::fs::read_to_string(ci_config()).unwrap(),
+        teacher_extra,
+    )
+}
+
+/// The configuration `text` (CI's layout of tables) without its noise-matching students and
+/// with guidance scale 300, plus `teacher_extra` lines in `[teacher]`.
+pub(crate) fn fixed_scale(text: &str, teacher_extra: &str) -> String {
     let text = text.split("[noise_matching]").next().unwrap().to_string()
         + "[eval]"
         + text.split("[eval]").nth(1).unwrap();
@@ -27,7 +35,7 @@ fn fixed_scale_ci_config(teacher_extra: &str) -> String {
 }
 
 /// Every file under `dir` with its modification time.
-fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
+pub(crate) fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
@@ -53,6 +61,8 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
         config: Some(ci_config()),
         out: out.clone(),
         print_config: false,
+        shard: None,
+        stage: None,
     };
     let report = run_pipeline(&args).unwrap().expect("a report");
     assert!(out.join(CONFIG_FILE).exists());
@@ -154,6 +164,8 @@ fn a_second_round_steers_the_first_rounds_student_and_reports_its_own_student() 
         config: Some(config),
         out: out.clone(),
         print_config: false,
+        shard: None,
+        stage: None,
     })
     .unwrap()
     .expect("a report");
@@ -198,6 +210,8 @@ fn a_task_without_goal_examples_stops_the_pipeline_before_any_training() {
         config: Some(config),
         out: out.clone(),
         print_config: false,
+        shard: None,
+        stage: None,
     })
     .unwrap_err();
     let err = format!("{err:#}");
@@ -224,6 +238,8 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         config: Some(config),
         out: pipeline.clone(),
         print_config: false,
+        shard: None,
+        stage: None,
     })
     .unwrap();
     let args = ContinualArgs {
@@ -406,9 +422,11 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         episodes: 2,
         task_condition: vec![disco::policy::TaskConditionKind::TaskId],
         whole_set_only: false,
+        shard: None,
         out: None,
     })
-    .unwrap();
+    .unwrap()
+    .expect("an unsharded run's report");
     let mt = pipeline.join("multitask/seed0");
     for run in [
         "drawer_open+button_on@task-id",

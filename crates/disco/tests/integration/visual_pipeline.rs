@@ -290,6 +290,8 @@ fn a_tiny_visual_pipeline_runs_every_stage_in_the_image_modality() {
         config: Some(config),
         out: out.clone(),
         print_config: false,
+        shard: None,
+        stage: None,
     };
     let report = run_pipeline(&args).unwrap().expect("a report");
     assert!(report.markdown.exists());
@@ -333,6 +335,8 @@ fn a_visual_pipeline_without_its_dinov2_weights_stops_before_any_stage() {
         config: Some(config),
         out: out.clone(),
         print_config: false,
+        shard: None,
+        stage: None,
     })
     .unwrap_err();
     let msg = format!("{err:#}");
