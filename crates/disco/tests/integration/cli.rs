@@ -32,6 +32,35 @@ fn unwritable_outputs_fail_before_any_work() {
 }
 
 #[test]
+fn bad_shards_fail_in_one_line_naming_the_value() {
+    let sweeps: [&[&str]; 4] = [
+        &["pipeline"],
+        &["continual", "--pipeline", "p"],
+        &["multitask", "--pipeline", "p"],
+        &[
+            "eval",
+            "--policy",
+            "p",
+            "--task",
+            "drawer_open",
+            "--out",
+            "o",
+        ],
+    ];
+    for (command, bad) in sweeps.iter().zip(["0/0", "5/4", "1/0", "a/2"]) {
+        let args = [command, &["--shard", bad][..]].concat();
+        let (ok, _, err) = disco(&args);
+        assert!(!ok, "{args:?}");
+        let errors: Vec<&str> = err.lines().filter(|l| l.starts_with("error")).collect();
+        assert_eq!(errors.len(), 1, "{err}");
+        assert!(
+            errors[0].contains(&format!("'{bad}'")) && errors[0].contains("expected i/n"),
+            "{err}"
+        );
+    }
+}
+
+#[test]
 fn unknown_task_lists_the_valid_ones() {
     let (ok, _, err) = disco(&["render", "--task", "open_fridge", "--out", "/tmp/never.png"]);
     assert!(!ok);

@@ -16,5 +16,6 @@ mod policy_training;
 mod report;
 mod rollout;
 mod rollout_policy;
+mod sharding;
 mod visual;
 mod visual_pipeline;
