@@ -23,12 +23,12 @@ set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 logs=${DISCO_SLURM_LOGS:-.}
 mkdir -p "$logs"
-shards=4 cpus=2 after="" gpu=()
+shards=4 cpus=2 after="" gpu=() device=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --shards) shards=$2; shift 2 ;;
     --cpus) cpus=$2; shift 2 ;;
-    --gpu) gpu=(--gres=gpu:1 --export=ALL,DISCO_DEVICE=cuda); shift ;;
+    --gpu) gpu=(--gres=gpu:1); device=,DISCO_DEVICE=cuda; shift ;;
     --after) after=$2; shift 2 ;;
     -*) echo "submit.sh: unknown option $1" >&2; exit 2 ;;
     *) break ;;
@@ -55,16 +55,19 @@ job() {
 }
 first=()
 [ -z "$after" ] || first=(--dependency="afterok:$after")
-array=(--array="0-$((shards - 1))")
+# The shard count travels with the array (a resubmitted task keeps it); --gpu jobs get the
+# device, the report job does not.
+single=("${gpu[@]}" --export="ALL$device")
+array=("${gpu[@]}" --array="0-$((shards - 1))" --export="ALL,DISCO_SHARDS=$shards$device")
 
 case "$sweep" in
   pipeline)
-    shared=$(job shared "${gpu[@]}" "${first[@]}" -- pipeline "$@" --stage shared)
-    shards_job=$(job shards "${gpu[@]}" "${array[@]}" --dependency="afterok:$shared" -- pipeline "$@")
+    shared=$(job shared "${single[@]}" "${first[@]}" -- pipeline "$@" --stage shared)
+    shards_job=$(job shards "${array[@]}" --dependency="afterok:$shared" -- pipeline "$@")
     last=$(job report --dependency="afterok:$shards_job" -- pipeline "$@" --stage report)
     ;;
   continual | multitask)
-    shards_job=$(job shards "${gpu[@]}" "${array[@]}" "${first[@]}" -- "$sweep" "$@")
+    shards_job=$(job shards "${array[@]}" "${first[@]}" -- "$sweep" "$@")
     last=$(job report --dependency="afterok:$shards_job" -- "$sweep" "$@")
     ;;
   eval)
@@ -76,7 +79,7 @@ case "$sweep" in
       esac
     done
     [ -n "$out" ] || { echo "submit.sh: eval needs --out DIR (the shards' cells, then the report)" >&2; exit 2; }
-    shards_job=$(job shards "${gpu[@]}" "${array[@]}" "${first[@]}" -- eval "$@")
+    shards_job=$(job shards "${array[@]}" "${first[@]}" -- eval "$@")
     last=$(job report --dependency="afterok:$shards_job" -- report "$out" --out "$out/report")
     ;;
   *) echo "submit.sh: unknown sweep $sweep (pipeline, continual, multitask or eval)" >&2; exit 2 ;;
