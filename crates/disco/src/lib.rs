@@ -88,6 +88,7 @@ pub mod progress;
 pub mod recording;
 pub mod report;
 pub mod rollout;
+pub mod shard;
 pub mod teacher;
 pub mod training;
 pub mod visual;
