@@ -71,6 +71,7 @@
 //! ```
 
 pub mod bench;
+pub mod cli;
 pub mod continual;
 pub mod digest;
 pub mod dynamics;
@@ -89,6 +90,7 @@ pub mod recording;
 pub mod report;
 pub mod rollout;
 pub mod shard;
+pub mod spec;
 pub mod teacher;
 pub mod training;
 pub mod visual;

@@ -82,9 +82,7 @@ enum Command {
     /// (task, early-stop rule, seed) cell.
     Eval {
         #[command(flatten)]
-        args: disco::eval::EvalArgs,
-        #[command(flatten)]
-        encoder: disco::eval::GuideEncoderArgs,
+        args: disco::cli::EvalArgs,
         /// This shard's cells only: `i/n` takes the i-th, (i+n)-th, … cell of the sweep
         /// (task-major, then early-stop rule, then seed); `disco report` over --out merges
         /// the shards.
@@ -109,7 +107,7 @@ enum Command {
     Multitask(disco::continual::MultitaskArgs),
     /// DynaGuide as a teacher: full-episode guided rollouts of one task, the completion-quality
     /// ones kept as a dataset for the student.
-    Collect(disco::teacher::CollectArgs),
+    Collect(disco::cli::CollectArgs),
     /// Check the guidance score without a policy: per behaviour and segment phase, the AUC
     /// of G at held-out chunks of that behaviour against all others.
     GuidanceAuc(disco::guidance::discrimination::GuidanceAucArgs),
@@ -281,11 +279,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train {
             what: TrainCommand::Dynamics { args, modality },
         } => disco::dynamics::run_train_dynamics_with(args, &modality)?,
-        Command::Eval {
-            args,
-            encoder,
-            shard,
-        } => disco::eval::run_eval_shard(&args, &encoder, shard)?,
+        Command::Eval { args, shard } => disco::eval::run_eval_shard(&args.spec()?, shard)?,
         Command::Pipeline(args) => {
             disco::pipeline::run_pipeline(&args)?;
         }
@@ -301,7 +295,7 @@ fn run(cli: Cli) -> Result<()> {
             disco::say!("student: {}", checkpoint.display());
         }
         Command::Collect(args) => {
-            disco::teacher::run_collect(&args)?;
+            disco::teacher::run_collect(&args.spec()?)?;
         }
         Command::GuidanceAuc(args) => disco::guidance::discrimination::run_guidance_auc(&args)?,
         Command::GuidanceChoice(args) => disco::guidance::choice::run_guidance_choice(&args)?,

@@ -75,13 +75,14 @@ use disco_sim::{EarlyStop, Task};
 pub use multitask::{run_multitask, task_sets, MultitaskArgs};
 pub use orderings::{balanced_orderings, orderings, Shard};
 
-use crate::eval::{cells_done, run_eval, EvalArgs, GuideArgs};
+use crate::eval::{cells_done, run_eval, EvalSpec};
 use crate::pipeline::{
     guide, pending, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE,
 };
 use crate::policy::checkpoint;
 use crate::policy::cli::{AdapterArgs, ConditionArgs};
 use crate::report::{run_forgetting, run_report, ForgettingArgs, ReportArgs, DEFAULT_KEEP};
+use crate::rollout::RolloutSpec;
 
 /// How a stage's training data is made.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -242,7 +243,7 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
                     vec![plan.train(method, ordering)?; tasks.len()]
                 }
             };
-            for cell in plan.sweeps(method, *index, ordering, &policies, args) {
+            for cell in plan.sweeps(method, *index, ordering, &policies, args)? {
                 run_eval(&cell)?;
             }
         }
@@ -480,7 +481,7 @@ impl Plan<'_> {
         args: &ContinualArgs,
     ) -> Result<bool> {
         let finals = self.final_checkpoints(method, ordering);
-        for sweep in self.sweeps(method, index, ordering, &finals, args) {
+        for sweep in self.sweeps(method, index, ordering, &finals, args)? {
             if !cells_done(&sweep, &sweep.policy)? {
                 return Ok(false);
             }
@@ -498,7 +499,7 @@ impl Plan<'_> {
         ordering: &[usize],
         policies: &[PathBuf],
         args: &ContinualArgs,
-    ) -> Vec<EvalArgs> {
+    ) -> Result<Vec<EvalSpec>> {
         let e = &self.config.eval;
         let dir = self
             .out
@@ -507,25 +508,20 @@ impl Plan<'_> {
             .join(names(self.tasks, ordering));
         let mut sweeps = Vec::new();
         for (&task, policy) in self.tasks.iter().zip(policies) {
-            let unguided = EvalArgs {
-                policy: policy.clone(),
-                task: vec![task],
-                episodes: args.episodes,
-                early_stop: vec![EarlyStop::None],
-                seed: vec![EVAL_SEED_BASE + 100 * self.seed + index as u64],
-                horizon: e.horizon,
-                parallel_envs: e.parallel_envs,
-                executed_steps: None,
+            let unguided = EvalSpec {
+                early_stops: vec![EarlyStop::None],
+                seeds: vec![EVAL_SEED_BASE + 100 * self.seed + index as u64],
+                rollouts: RolloutSpec {
+                    episodes: args.episodes,
+                    ..e.rollouts()
+                },
                 label: Some(method.name().to_string()),
-                out: dir.join("unguided"),
-                overwrite: false,
-                record: None,
-                guide: GuideArgs::default(),
+                ..EvalSpec::new(policy, vec![task], dir.join("unguided"))
             };
-            let guided = EvalArgs {
+            let guided = EvalSpec {
                 label: Some(format!("{}+dynaguide", method.name())),
                 out: dir.join("dynaguide"),
-                guide: guide(self.config, self.layout),
+                steering: guide(self.config, self.layout)?,
                 ..unguided.clone()
             };
             sweeps.push(unguided);
@@ -533,7 +529,7 @@ impl Plan<'_> {
                 sweeps.push(guided);
             }
         }
-        sweeps
+        Ok(sweeps)
     }
 }
 

@@ -33,11 +33,12 @@ use anyhow::{bail, Result};
 use disco_sim::{EarlyStop, Task};
 
 use super::{names, open_pipeline, teacher_dataset};
-use crate::eval::{run_eval, EvalArgs, GuideArgs};
+use crate::eval::{run_eval, EvalSpec};
 use crate::pipeline::{train_student, Layout, StudentRun};
 use crate::policy::cli::{AdapterArgs, ConditionArgs};
 use crate::policy::TaskConditionKind;
 use crate::report::{run_report, write_matrix, Metric, ReportArgs, DEFAULT_KEEP};
+use crate::rollout::RolloutSpec;
 use crate::shard::{owns, Shard};
 
 /// Arguments of `disco multitask`.
@@ -162,20 +163,15 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<Option<PathBuf>> {
                 run.display()
             );
         }
-        run_eval(&EvalArgs {
-            policy: run,
-            task: tasks.clone(),
-            episodes: args.episodes,
-            early_stop: vec![EarlyStop::None],
-            seed: vec![seed + e.seed_offset],
-            horizon: e.horizon,
-            parallel_envs: e.parallel_envs,
-            executed_steps: None,
+        run_eval(&EvalSpec {
+            early_stops: vec![EarlyStop::None],
+            seeds: vec![seed + e.seed_offset],
+            rollouts: RolloutSpec {
+                episodes: args.episodes,
+                ..e.rollouts()
+            },
             label: Some(name.clone()),
-            out: dir.join("eval").join(&name),
-            overwrite: false,
-            record: None,
-            guide: GuideArgs::default(),
+            ..EvalSpec::new(run, tasks.clone(), dir.join("eval").join(&name))
         })?;
     }
     if let Some(s) = args.shard {

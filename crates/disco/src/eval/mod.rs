@@ -17,71 +17,91 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
+use serde::{Deserialize, Serialize};
 
 pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, PolicyKey, CELL_FORMAT};
-pub use steering::{planned_guidance, GuideArgs, GuideEncoderArgs, SweepActor};
+pub use steering::{planned_guidance, SweepActor};
 
+use crate::guidance::{SpecError, Steering};
 use crate::output::{git_revision, write_file_atomic};
 use crate::rollout::{
     run_rollouts, write_recorded, CellSummary, EpisodeOutcome, Policy, RecordedEpisode,
-    RolloutConfig, TimedPolicy,
+    RolloutConfig, RolloutSpec, TimedPolicy,
 };
 use crate::shard::Shard;
 
-/// Arguments of `disco eval`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct EvalArgs {
+/// What `disco eval` rolls out: a sweep of cells, every task × early-stop rule × seed, each
+/// [`RolloutSpec::episodes`] rollouts of one checkpoint, steered or not.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalSpec {
     /// Policy run directory (its newest checkpoint) or a checkpoint sidecar `step-N.json`.
-    #[arg(long)]
     pub policy: PathBuf,
-    /// Task(s) to evaluate, comma-separated (e.g. drawer_open,door_left).
-    #[arg(long, value_delimiter = ',', required = true)]
-    pub task: Vec<Task>,
-    /// Rollouts per cell.
-    #[arg(long, default_value_t = 50)]
-    pub episodes: u64,
-    /// Early-stop rule(s): first-motion (DynaGuide's protocol) or none (full episodes).
-    #[arg(long, value_delimiter = ',', default_value = "first-motion")]
-    pub early_stop: Vec<EarlyStop>,
-    /// Seed(s) of the resets and the policy noise; each seed is its own cell.
-    #[arg(long, value_delimiter = ',', default_value = "0")]
-    pub seed: Vec<u64>,
-    /// Control steps per episode.
-    #[arg(long, default_value_t = 400)]
-    pub horizon: usize,
-    /// Environments stepped side by side (the policy's batch).
-    #[arg(long, default_value_t = 50)]
-    pub parallel_envs: usize,
-    /// Actions executed per chunk (default: the policy's n_action_steps; with --guide 14, the
-    /// reference's guided path).
-    #[arg(long)]
-    pub executed_steps: Option<usize>,
+    pub tasks: Vec<Task>,
+    /// DynaGuide's first-motion protocol, full episodes, or both (each its own cell).
+    pub early_stops: Vec<EarlyStop>,
+    /// Seeds of the resets and the policy noise; each seed is its own cell.
+    pub seeds: Vec<u64>,
+    pub rollouts: RolloutSpec,
     /// The policy's name in reports (default: the run directory's name).
-    #[arg(long)]
     pub label: Option<String>,
     /// A `.json` file for a single cell, or a directory that receives one file per cell;
     /// cells already there with the same settings are skipped.
-    #[arg(long)]
     pub out: PathBuf,
     /// Recompute cells whose files already exist.
-    #[arg(long)]
     pub overwrite: bool,
     /// Also record every rollout: one dataset per cell under this directory, named as the
-    /// cell's file without `.json` (play-data layout plus the chunk each action came from,
-    /// and an image policy's camera frames).
-    #[arg(long)]
+    /// cell's file without `.json` (play-data layout plus the chunk each action came from, and
+    /// an image policy's camera frames).
     pub record: Option<PathBuf>,
-    /// DynaGuide steering (none by default).
-    #[command(flatten)]
-    pub guide: GuideArgs,
+    pub steering: Steering,
+    /// An image-modality guide's DINOv2 weights, instead of the file its checkpoint records
+    /// (they must be the same weights).
+    pub dinov2: Option<PathBuf>,
 }
 
-impl EvalArgs {
+impl EvalSpec {
+    /// `disco eval`'s defaults: the first-motion protocol, seed 0, 50 rollouts of 400 steps,
+    /// 50 side by side, unguided, nothing recorded.
+    pub fn new(policy: impl Into<PathBuf>, tasks: Vec<Task>, out: impl Into<PathBuf>) -> Self {
+        Self {
+            policy: policy.into(),
+            tasks,
+            early_stops: vec![EarlyStop::FirstMotion],
+            seeds: vec![0],
+            rollouts: RolloutSpec {
+                episodes: 50,
+                horizon: 400,
+                parallel_envs: 50,
+                executed_steps: None,
+            },
+            label: None,
+            out: out.into(),
+            overwrite: false,
+            record: None,
+            steering: Steering::None,
+            dinov2: None,
+        }
+    }
+
+    /// Checks what can be checked without files: some task, rule and seed, and the rollouts.
+    pub fn check(&self) -> Result<(), SpecError> {
+        for (field, n) in [
+            ("tasks", self.tasks.len()),
+            ("early_stops", self.early_stops.len()),
+            ("seeds", self.seeds.len()),
+        ] {
+            if n == 0 {
+                return Err(SpecError::new(field, "[]", "must name at least one"));
+            }
+        }
+        self.rollouts.check().map(|_| ())
+    }
+
     fn cells(&self) -> Vec<CellSpec> {
         let mut cells = Vec::new();
-        for &task in &self.task {
-            for &early_stop in &self.early_stop {
-                for &seed in &self.seed {
+        for &task in &self.tasks {
+            for &early_stop in &self.early_stops {
+                for &seed in &self.seeds {
                     cells.push(CellSpec {
                         task,
                         early_stop,
@@ -141,8 +161,13 @@ impl EvalArgs {
         }
         let existing = EvalCell::read(path)?;
         let dir = path.parent().unwrap_or(Path::new(""));
-        if existing.matches(spec, dir, policy, self.episodes, self.horizon)
-            && same_guidance(&existing.guidance, planned)
+        if existing.matches(
+            spec,
+            dir,
+            policy,
+            self.rollouts.episodes,
+            self.rollouts.horizon,
+        ) && same_guidance(&existing.guidance, planned)
         {
             return Ok(Some(existing));
         }
@@ -158,13 +183,13 @@ impl EvalArgs {
 /// dynamics model and goal examples only), so a caller that would have to retrain a lost
 /// checkpoint before evaluating it (`disco continual` on a fresh machine, its cells kept)
 /// can skip both. An error when a cell holds other settings, as [`run_eval`] would give.
-pub fn cells_done(args: &EvalArgs, sidecar: &Path) -> Result<bool> {
+pub fn cells_done(args: &EvalSpec, sidecar: &Path) -> Result<bool> {
     let cells = args.cells();
-    let planned = planned_guidance(&args.guide.steering()?, &args.task)?;
+    let planned = planned_guidance(&args.steering, &args.tasks)?;
     let policy = PolicyKey::of(sidecar)?;
     for (spec, path) in cells.iter().zip(args.cell_paths(&cells)?) {
         let guidance = planned.as_ref().map(|p| {
-            let i = args.task.iter().position(|&t| t == spec.task);
+            let i = args.tasks.iter().position(|&t| t == spec.task);
             p[i.expect("a cell's task is one of the sweep's")].clone()
         });
         if args.finished(spec, &path, &policy, &guidance)?.is_none() {
@@ -174,29 +199,18 @@ pub fn cells_done(args: &EvalArgs, sidecar: &Path) -> Result<bool> {
     Ok(true)
 }
 
-/// Runs `disco eval`, guided when `--guide` is given. Everything is checked (checkpoints,
-/// shapes, goal examples, output paths) before the first rollout.
-pub fn run_eval(args: &EvalArgs) -> Result<()> {
-    run_eval_with(args, &GuideEncoderArgs::default())
+/// Runs `disco eval`, guided when its steering is DynaGuide. Everything is checked
+/// (checkpoints, shapes, goal examples, output paths) before the first rollout.
+pub fn run_eval(args: &EvalSpec) -> Result<()> {
+    run_eval_shard(args, None)
 }
 
-/// [`run_eval`], an image-modality guide's DINOv2 weights taken from `encoder`.
-pub fn run_eval_with(args: &EvalArgs, encoder: &GuideEncoderArgs) -> Result<()> {
-    run_eval_shard(args, encoder, None)
-}
-
-/// [`run_eval_with`], only the cells `shard` takes (`disco eval --shard i/n`): cell `k` of
-/// the sweep (task-major, then early-stop rule, then seed) is shard `k mod n`'s. Each cell is
-/// its own file, so shards run side by side into one `--out`, and `disco report` over it
-/// merges them.
-pub fn run_eval_shard(
-    args: &EvalArgs,
-    encoder: &GuideEncoderArgs,
-    shard: Option<Shard>,
-) -> Result<()> {
-    if args.episodes == 0 || args.parallel_envs == 0 || args.horizon == 0 {
-        bail!("--episodes, --parallel-envs and --horizon must be at least 1");
-    }
+/// [`run_eval`], only the cells `shard` takes (`disco eval --shard i/n`): cell `k` of the
+/// sweep (task-major, then early-stop rule, then seed) is shard `k mod n`'s. Each cell is its
+/// own file, so shards run side by side into one `--out`, and `disco report` over it merges
+/// them.
+pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<()> {
+    args.check().map_err(|e| e.as_flag())?;
     let cells = args.cells();
     if let Some(s) = shard {
         s.check_groups(
@@ -206,10 +220,10 @@ pub fn run_eval_shard(
     }
     let mut actor = SweepActor::load_with(
         &args.policy,
-        &args.guide.steering()?,
-        &args.task,
-        args.executed_steps,
-        encoder.dinov2.as_deref(),
+        &args.steering,
+        &args.tasks,
+        args.rollouts.executed_steps,
+        args.dinov2.as_deref(),
     )?;
     let label = args.label.clone().unwrap_or_else(|| actor.default_label());
     let paths = args.cell_paths(&cells)?;
@@ -230,10 +244,7 @@ pub fn run_eval_shard(
             continue;
         }
         let guidance = actor.retarget(spec.task)?;
-        let mut cfg = RolloutConfig::new(spec.task, args.episodes, spec.seed);
-        cfg.horizon = args.horizon;
-        cfg.early_stop = spec.early_stop;
-        cfg.parallel_envs = args.parallel_envs;
+        let mut cfg = args.rollouts.cell(spec.task, spec.seed, spec.early_stop);
         cfg.record = args.record.is_some();
         let (cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance)?;
         if let Some(root) = &args.record {

@@ -10,14 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{DynaGuideConfig, DEFAULT_MAX_EXAMPLES};
 
-/// A steering setting that cannot be used: which field, its value, and why.
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
-#[error("{field} = {value}: {reason}")]
-pub struct SpecError {
-    pub field: &'static str,
-    pub value: String,
-    pub reason: &'static str,
-}
+pub use crate::spec::SpecError;
 
 /// How a policy is steered.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -82,17 +75,23 @@ impl TryFrom<Unchecked> for GuideSpec {
     type Error = SpecError;
 
     fn try_from(u: Unchecked) -> Result<Self, SpecError> {
-        let spec = GuideSpec::new(u.dynamics, u.examples)
+        GuideSpec::new(u.dynamics, u.examples)
             .with_strength(u.strength)?
             .with_negatives(u.negatives)
-            .with_max_examples(u.max_examples)?;
-        let spec = match u.alpha {
-            Some(a) => spec.with_alpha(a)?,
-            None => spec,
-        };
-        match u.repeats {
-            Some(m) => spec.with_repeats(m),
-            None => Ok(spec),
+            .with_max_examples(u.max_examples)?
+            .with_overrides(u.alpha, u.repeats)
+    }
+}
+
+impl Strength {
+    /// A fixed `scale` when given, else a `target_rms` to calibrate to, else each task's
+    /// preset: how the command line's `--scale` / `--target-rms` and a pipeline's `[teacher]`
+    /// keys read.
+    pub fn from_options(scale: Option<f32>, target_rms: Option<f32>) -> Self {
+        match (scale, target_rms) {
+            (Some(s), _) => Strength::Scale(s),
+            (None, Some(r)) => Strength::TargetRms(r),
+            (None, None) => Strength::Preset,
         }
     }
 }
@@ -110,6 +109,23 @@ impl GuideSpec {
             repeats: None,
             negatives: Negatives::Listed(Vec::new()),
             max_examples: DEFAULT_MAX_EXAMPLES,
+        }
+    }
+
+    /// [`with_alpha`](Self::with_alpha) and [`with_repeats`](Self::with_repeats) for those
+    /// given; the others keep the task's preset.
+    pub fn with_overrides(
+        self,
+        alpha: Option<f32>,
+        repeats: Option<usize>,
+    ) -> Result<Self, SpecError> {
+        let spec = match alpha {
+            Some(a) => self.with_alpha(a)?,
+            None => self,
+        };
+        match repeats {
+            Some(m) => spec.with_repeats(m),
+            None => Ok(spec),
         }
     }
 
@@ -204,11 +220,7 @@ impl GuideSpec {
 }
 
 fn bad(field: &'static str, value: impl std::fmt::Display, reason: &'static str) -> SpecError {
-    SpecError {
-        field,
-        value: value.to_string(),
-        reason,
-    }
+    SpecError::new(field, value, reason)
 }
 
 #[cfg(test)]

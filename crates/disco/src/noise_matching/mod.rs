@@ -43,7 +43,8 @@ use serde::{Deserialize, Serialize};
 
 use self::actor::MatchingActor;
 use self::visits::Visits;
-use crate::eval::{GuidanceRecord, GuideArgs, SweepActor};
+use crate::cli::GuideArgs;
+use crate::eval::{GuidanceRecord, SweepActor};
 use crate::goals::load_goal_examples;
 use crate::guidance::{GuideSpec, GuidedActor, Negatives, Steering, Strength};
 use crate::output::write_file_atomic;

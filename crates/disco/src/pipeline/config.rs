@@ -12,6 +12,7 @@ use crate::noise_matching::VisitSelection;
 use crate::policy::cli::policy_cameras;
 use crate::policy::Preset;
 use crate::recording::{parse_camera_request, resolve_cameras, CameraKind, PlayCamera};
+use crate::rollout::RolloutSpec;
 use crate::teacher::Selection;
 
 /// Everything `disco pipeline` does, stage by stage.
@@ -189,6 +190,19 @@ pub struct EvalStage {
     /// Offset added to each pipeline seed for the evaluation resets, so students are never
     /// judged on their teacher's own resets.
     pub seed_offset: u64,
+}
+
+impl EvalStage {
+    /// The rollouts every evaluation cell (and, with the teacher's episodes, every teacher)
+    /// of the pipeline runs.
+    pub fn rollouts(&self) -> RolloutSpec {
+        RolloutSpec {
+            episodes: self.episodes,
+            horizon: self.horizon,
+            parallel_envs: self.parallel_envs,
+            executed_steps: None,
+        }
+    }
 }
 
 impl Default for PipelineConfig {

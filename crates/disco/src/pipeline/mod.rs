@@ -48,8 +48,10 @@ pub use config::{
 };
 pub use parts::{units, Stage, Unit};
 
+use crate::cli::GuideArgs;
 use crate::dynamics::{ModalityArgs, TrainDynamicsArgs};
-use crate::eval::{run_eval, EvalArgs, GuideArgs};
+use crate::eval::{run_eval, EvalSpec};
+use crate::guidance::{GuideSpec, Negatives, Steering, Strength};
 use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
 use crate::play_data::{write_play_dataset_with_cameras, PlayArgs};
 use crate::policy::cli::{
@@ -58,8 +60,9 @@ use crate::policy::cli::{
 };
 use crate::recording::PlayCamera;
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs, DEFAULT_KEEP};
+use crate::rollout::RolloutSpec;
 use crate::shard::Shard;
-use crate::teacher::{run_collect, CollectArgs, TeacherSummary};
+use crate::teacher::{run_collect, CollectSpec, TeacherSummary};
 use crate::training::{checkpoint, ScheduleArgs};
 
 /// What reports and the layout call the noise-matching students.
@@ -170,7 +173,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
     let units = parts::owned(units(&config, &resolved), args.shard, resolved.tasks.len())?;
     match args.stage {
         Some(Stage::Report) => {
-            parts::require_evaluated(&sweeps(&config, &resolved, &layout, &units))?;
+            parts::require_evaluated(&sweeps(&config, &resolved, &layout, &units)?)?;
             return report(&config, &resolved, &layout).map(Some);
         }
         Some(only) => {
@@ -204,7 +207,7 @@ pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
         }
     }
     stage("evaluation");
-    for sweep in sweeps(&config, &resolved, &layout, &units) {
+    for sweep in sweeps(&config, &resolved, &layout, &units)? {
         run_eval(&sweep)?;
     }
     if let Some(s) = args.shard {
@@ -460,19 +463,36 @@ fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
     crate::dynamics::run_train_dynamics_with(args, &modality)
 }
 
-/// DynaGuide towards the task through the pipeline's dynamics model and goal examples, with
-/// the teacher's settings.
-pub fn guide(config: &PipelineConfig, layout: &Layout) -> GuideArgs {
+/// The teacher's DynaGuide settings as `disco match-noise` flags (noise matching still takes
+/// its command's arguments).
+fn teacher_guide_args(config: &PipelineConfig, layout: &Layout) -> GuideArgs {
+    let t = &config.teacher;
     GuideArgs {
         guide: Some(layout.dynamics()),
         examples: Some(layout.play()),
-        scale: config.teacher.scale,
-        target_rms: config.teacher.target_rms,
-        alpha: config.teacher.alpha,
-        repeats: config.teacher.repeats,
-        other_negatives: config.teacher.other_negatives,
+        scale: t.scale,
+        target_rms: t.target_rms,
+        alpha: t.alpha,
+        repeats: t.repeats,
+        other_negatives: t.other_negatives,
         ..GuideArgs::default()
     }
+}
+
+/// DynaGuide towards the task through the pipeline's dynamics model and goal examples, with
+/// the teacher's settings.
+pub fn guide(config: &PipelineConfig, layout: &Layout) -> Result<Steering> {
+    let t = &config.teacher;
+    let negatives = if t.other_negatives {
+        Negatives::AllOthers
+    } else {
+        Negatives::Listed(Vec::new())
+    };
+    let spec = GuideSpec::new(layout.dynamics(), layout.play())
+        .with_strength(Strength::from_options(t.scale, t.target_rms))?
+        .with_negatives(negatives)
+        .with_overrides(t.alpha, t.repeats)?;
+    Ok(Steering::DynaGuide(spec))
 }
 
 fn teacher(
@@ -488,25 +508,22 @@ fn teacher(
         1 => layout.base(),
         r => layout.student_round(task, seed, r - 1),
     };
-    run_collect(&CollectArgs {
-        policy,
-        task,
-        out: layout.teacher_round(task, seed, round),
-        episodes: t.episodes,
+    run_collect(&CollectSpec {
         seed,
-        horizon: config.eval.horizon,
-        parallel_envs: config.eval.parallel_envs,
-        executed_steps: None,
+        rollouts: RolloutSpec {
+            episodes: t.episodes,
+            ..config.eval.rollouts()
+        },
         early_stop: resolved.teacher_early_stop,
         selection: t.select,
         top_k: t.top_k,
         after_success: t.after_success,
-        overwrite: false,
-        guide: if t.guided {
-            guide(config, layout)
+        steering: if t.guided {
+            guide(config, layout)?
         } else {
-            GuideArgs::default()
+            Steering::None
         },
+        ..CollectSpec::new(policy, task, layout.teacher_round(task, seed, round))
     })
 }
 
@@ -637,7 +654,7 @@ fn noise_matching(
         } else {
             GuideArgs {
                 repeats: Some(1),
-                ..guide(config, layout)
+                ..teacher_guide_args(config, layout)
             }
         },
     })?;
@@ -653,25 +670,17 @@ fn sweeps(
     resolved: &Resolved,
     layout: &Layout,
     units: &[Unit],
-) -> Vec<EvalArgs> {
+) -> Result<Vec<EvalSpec>> {
     let e = &config.eval;
     let cells =
-        |policy: PathBuf, task: Task, seeds: Vec<u64>, label: &str, out: PathBuf| EvalArgs {
-            policy,
-            task: vec![task],
-            episodes: e.episodes,
-            early_stop: resolved.eval_early_stop.clone(),
-            seed: seeds,
-            horizon: e.horizon,
-            parallel_envs: e.parallel_envs,
-            executed_steps: None,
+        |policy: PathBuf, task: Task, seeds: Vec<u64>, label: &str, out: PathBuf| EvalSpec {
+            early_stops: resolved.eval_early_stop.clone(),
+            seeds,
+            rollouts: e.rollouts(),
             label: Some(label.into()),
-            out,
-            overwrite: false,
-            record: None,
-            guide: GuideArgs::default(),
+            ..EvalSpec::new(policy, vec![task], out)
         };
-    let base: Vec<EvalArgs> = resolved
+    let base: Vec<EvalSpec> = resolved
         .tasks
         .iter()
         .filter_map(|&task| {
@@ -684,13 +693,14 @@ fn sweeps(
                 .then(|| cells(layout.base(), task, seeds, "base", layout.eval("base")))
         })
         .collect();
-    let guided = base.iter().map(|b| EvalArgs {
+    let steering = guide(config, layout)?;
+    let guided = base.iter().map(|b| EvalSpec {
         label: Some("base+dynaguide".into()),
         out: layout.eval("dynaguide"),
-        guide: guide(config, layout),
+        steering: steering.clone(),
         ..b.clone()
     });
-    let mut sweeps: Vec<EvalArgs> = base.iter().cloned().chain(guided).collect();
+    let mut sweeps: Vec<EvalSpec> = base.iter().cloned().chain(guided).collect();
     for &Unit { task, seed } in units {
         let eval_seed = seed + e.seed_offset;
         for round in 1..=config.teacher.rounds {
@@ -716,5 +726,5 @@ fn sweeps(
             ));
         }
     }
-    sweeps
+    Ok(sweeps)
 }

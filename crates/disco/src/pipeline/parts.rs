@@ -15,7 +15,7 @@ use anyhow::{bail, Result};
 use disco_sim::Task;
 
 use super::{pending, Layout, PipelineConfig, Resolved};
-use crate::eval::{cells_done, EvalArgs};
+use crate::eval::{cells_done, EvalSpec};
 use crate::shard::Shard;
 
 /// A stage `disco pipeline --stage` runs alone.
@@ -103,7 +103,7 @@ pub fn require_shared(config: &PipelineConfig, layout: &Layout, shard: Shard) ->
 
 /// Fails unless every cell of `sweeps` is on disk for its policy's newest checkpoint: the
 /// report of a sharded run waits for all its shards rather than reporting part of them.
-pub fn require_evaluated(sweeps: &[EvalArgs]) -> Result<()> {
+pub fn require_evaluated(sweeps: &[EvalSpec]) -> Result<()> {
     for sweep in sweeps {
         let done = match crate::policy::checkpoint::resolve(&sweep.policy) {
             Ok(sidecar) => cells_done(sweep, &sidecar)?,
@@ -121,9 +121,9 @@ pub fn require_evaluated(sweeps: &[EvalArgs]) -> Result<()> {
 }
 
 /// `label on task,… seeds …`, naming a sweep in an error.
-fn sweep_name(sweep: &EvalArgs) -> String {
-    let tasks: Vec<&str> = sweep.task.iter().map(|t| t.name()).collect();
-    let seeds: Vec<String> = sweep.seed.iter().map(u64::to_string).collect();
+fn sweep_name(sweep: &EvalSpec) -> String {
+    let tasks: Vec<&str> = sweep.tasks.iter().map(|t| t.name()).collect();
+    let seeds: Vec<String> = sweep.seeds.iter().map(u64::to_string).collect();
     format!(
         "{} on {} seed {}",
         sweep.label.as_deref().unwrap_or("policy"),

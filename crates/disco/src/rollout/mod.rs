@@ -13,6 +13,7 @@ mod engine;
 mod outcome;
 mod policy;
 mod record;
+mod spec;
 mod timed;
 
 pub use actor::DiffusionActor;
@@ -20,4 +21,5 @@ pub use engine::{episode_reset, run_rollouts, RolloutConfig};
 pub use outcome::{CellSummary, EpisodeOutcome, FirstEvent, RecordedEpisode, StopReason};
 pub use policy::{CameraFrames, ImageHistories, ObsBatch, Policy, PolicyIo};
 pub use record::{write_recorded, CHUNK_FEATURE};
+pub use spec::RolloutSpec;
 pub use timed::{PolicyTiming, TimedPolicy};

@@ -12,9 +12,10 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 use super::select::{cut, select, Kept, Selection};
-use crate::eval::{run_cell, same_guidance, EvalCell, GuidanceRecord, GuideArgs, SweepActor};
+use crate::eval::{run_cell, same_guidance, EvalCell, GuidanceRecord, SweepActor};
+use crate::guidance::{SpecError, Steering};
 use crate::output::{recorded_path, resolved_path, write_file_atomic};
-use crate::rollout::{write_recorded, RolloutConfig};
+use crate::rollout::{write_recorded, RolloutSpec};
 
 /// The teacher summary inside a teacher dataset; written last, so its presence marks a
 /// finished collection.
@@ -22,53 +23,65 @@ pub const TEACHER_FILE: &str = "meta/disco_teacher.json";
 /// Format tag of [`TEACHER_FILE`].
 pub const TEACHER_FORMAT: &str = "disco-teacher/1";
 
-/// Arguments of `disco collect`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct CollectArgs {
+/// What `disco collect` gathers: full-episode rollouts of one task by the base policy,
+/// steered (DynaGuide, the teacher) or not (success-filtered self-imitation, a control), and
+/// which of them are kept.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CollectSpec {
     /// Base policy run directory (its newest checkpoint) or checkpoint sidecar.
-    #[arg(long)]
     pub policy: PathBuf,
     /// The task the teacher is steered towards and judged on.
-    #[arg(long)]
     pub task: Task,
     /// Teacher dataset directory (written as a whole, or not at all).
-    #[arg(long)]
     pub out: PathBuf,
-    /// Teacher rollouts.
-    #[arg(long, default_value_t = 100)]
-    pub episodes: u64,
     /// Seed of the resets and the policy noise.
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Control steps per episode.
-    #[arg(long, default_value_t = 400)]
-    pub horizon: usize,
-    /// Environments stepped side by side (the policy's batch).
-    #[arg(long, default_value_t = 50)]
-    pub parallel_envs: usize,
-    /// Actions executed per chunk (default: 14 guided, the policy's own unguided).
-    #[arg(long)]
-    pub executed_steps: Option<usize>,
-    /// none: full episodes (DiSCo's teacher); first-motion: the prefix-only teacher that
-    /// stops at the first interaction (the research's failed variant).
-    #[arg(long, default_value = "none")]
+    pub rollouts: RolloutSpec,
+    /// None: full episodes (DiSCo's teacher); first-motion: the prefix-only teacher that stops
+    /// at the first interaction (the research's failed variant).
     pub early_stop: EarlyStop,
-    /// Which rollouts are kept.
-    #[arg(long = "select", value_enum, default_value_t = Selection::Strict)]
     pub selection: Selection,
-    /// Keep at most this many (the best, for --select progress).
-    #[arg(long)]
+    /// Keep at most this many (the best, for [`Selection::Progress`]).
     pub top_k: Option<usize>,
-    /// Control steps kept after success (after the best frame, for --select progress).
-    #[arg(long, default_value_t = 8)]
+    /// Control steps kept after success (after the best frame, for progress selection).
     pub after_success: usize,
-    /// Replace a teacher dataset at --out that was collected with other settings.
-    #[arg(long)]
+    /// Replace a teacher dataset at `out` that was collected with other settings.
     pub overwrite: bool,
-    /// The steering: --guide and --examples make it DynaGuide; without them the teacher is
-    /// the base policy itself (success-filtered self-imitation, a control).
-    #[command(flatten)]
-    pub guide: GuideArgs,
+    pub steering: Steering,
+}
+
+impl CollectSpec {
+    /// `disco collect`'s defaults: seed 0, 100 full episodes of 400 steps, 50 side by side,
+    /// strict selection with 8 steps after success, unguided.
+    pub fn new(policy: impl Into<PathBuf>, task: Task, out: impl Into<PathBuf>) -> Self {
+        Self {
+            policy: policy.into(),
+            task,
+            out: out.into(),
+            seed: 0,
+            rollouts: RolloutSpec {
+                episodes: 100,
+                horizon: 400,
+                parallel_envs: 50,
+                executed_steps: None,
+            },
+            early_stop: EarlyStop::None,
+            selection: Selection::Strict,
+            top_k: None,
+            after_success: 8,
+            overwrite: false,
+            steering: Steering::None,
+        }
+    }
+
+    /// Checks what can be checked without files: the rollouts, and a `top_k` that keeps some.
+    pub fn check(&self) -> Result<(), SpecError> {
+        self.rollouts.check()?;
+        if self.top_k == Some(0) {
+            return Err(SpecError::new("top_k", 0, "keeps nothing: give at least 1"));
+        }
+        Ok(())
+    }
 }
 
 /// What a collection was asked to do; a rerun with equal settings is skipped.
@@ -158,24 +171,23 @@ impl TeacherSummary {
 
 /// Runs `disco collect` and returns the summary (also at `--out`/[`TEACHER_FILE`]). A teacher
 /// dataset already at `--out` with the same settings is kept as it is.
-pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
-    if args.episodes == 0 || args.parallel_envs == 0 || args.horizon == 0 {
-        bail!("--episodes, --parallel-envs and --horizon must be at least 1");
-    }
-    if args.top_k == Some(0) {
-        bail!("--top-k 0 keeps nothing: give at least 1");
-    }
+pub fn run_collect(args: &CollectSpec) -> Result<TeacherSummary> {
+    args.check().map_err(|e| e.as_flag())?;
     let tasks = [args.task];
-    let steering = args.guide.steering()?;
-    let mut actor = SweepActor::load(&args.policy, &steering, &tasks, args.executed_steps)?;
+    let mut actor = SweepActor::load(
+        &args.policy,
+        &args.steering,
+        &tasks,
+        args.rollouts.executed_steps,
+    )?;
     // Checked against the steering as planned, so a finished teacher costs no calibration.
     let mut settings = TeacherSettings {
         policy: actor.sidecar().to_path_buf(),
         policy_digest: actor.key().digest.clone(),
         task: args.task.name().to_string(),
-        episodes: args.episodes,
+        episodes: args.rollouts.episodes,
         seed: args.seed,
-        horizon: args.horizon,
+        horizon: args.rollouts.horizon,
         early_stop: args.early_stop.name().to_string(),
         executed_steps: actor.chunk_policy().io().executed_steps,
         selection: args.selection,
@@ -217,10 +229,7 @@ pub fn run_collect(args: &CollectArgs) -> Result<TeacherSummary> {
         .with_context(|| format!("cannot write {}", args.out.display()))?;
     let guidance = actor.retarget(args.task)?;
     settings.guidance = guidance.clone();
-    let mut cfg = RolloutConfig::new(args.task, args.episodes, args.seed);
-    cfg.horizon = args.horizon;
-    cfg.early_stop = args.early_stop;
-    cfg.parallel_envs = args.parallel_envs;
+    let mut cfg = args.rollouts.cell(args.task, args.seed, args.early_stop);
     cfg.steps_after_success = args.after_success;
     cfg.record = true;
     let label = format!("{}-teacher", actor.default_label());

@@ -5,6 +5,6 @@ mod collect;
 mod select;
 
 pub use collect::{
-    run_collect, CollectArgs, TeacherSettings, TeacherSummary, TEACHER_FILE, TEACHER_FORMAT,
+    run_collect, CollectSpec, TeacherSettings, TeacherSummary, TEACHER_FILE, TEACHER_FORMAT,
 };
 pub use select::{cut, select, Kept, Selection};

@@ -8,15 +8,17 @@ use crate::tiny;
 
 use std::path::{Path, PathBuf};
 
+use disco::cli::GuideArgs;
 use disco::dynamics::TrainedDynamics;
 use disco::env::{Environment, Playtable};
-use disco::eval::{run_eval, EvalArgs, EvalCell, GuideArgs};
+use disco::eval::{run_eval, EvalCell, EvalSpec};
 use disco::goals::load_goal_examples;
 use disco::guidance::{
     DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, GUIDED_EXECUTED_STEPS,
 };
 use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::{DiffusionPolicy, Guidance, PolicyConfig, TrainConfig, Trainer};
+use disco::rollout::RolloutSpec;
 use disco_data::Dataset;
 use disco_nn::burn::module::Module;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
@@ -111,22 +113,24 @@ fn example_task(f: &Fixture) -> Task {
 }
 
 /// Two full 16-step episodes per cell on two environments: the evaluation the tests run.
-fn small_eval(policy: PathBuf, task: Vec<Task>, seed: u64, out: PathBuf) -> EvalArgs {
-    EvalArgs {
-        policy,
-        task,
-        episodes: 2,
-        early_stop: vec![EarlyStop::None],
-        seed: vec![seed],
-        horizon: 16,
-        parallel_envs: 2,
-        executed_steps: None,
-        label: None,
-        out,
-        overwrite: false,
-        record: None,
-        guide: GuideArgs::default(),
+fn small_eval(policy: PathBuf, task: Vec<Task>, seed: u64, out: PathBuf) -> EvalSpec {
+    EvalSpec {
+        early_stops: vec![EarlyStop::None],
+        seeds: vec![seed],
+        rollouts: RolloutSpec::new(2, 16, 2).unwrap(),
+        ..EvalSpec::new(policy, task, out)
     }
+}
+
+/// DynaGuide through `dynamics` towards `examples`, the other settings as `with` gives them.
+fn dynaguide(dynamics: &Path, examples: &Path, with: GuideArgs) -> disco::guidance::Steering {
+    GuideArgs {
+        guide: Some(dynamics.to_path_buf()),
+        examples: Some(examples.to_path_buf()),
+        ..with
+    }
+    .steering()
+    .unwrap()
 }
 
 fn random_chunks(batch: usize, seed: u64) -> Vec<f32> {
@@ -484,13 +488,13 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
 
     let out = f.tmp.path().join("eval");
     let eval = small_eval(f.policy_run.clone(), vec![task], 3, out.clone());
-    let guided = EvalArgs {
-        guide: GuideArgs {
-            guide: Some(f.dynamics_run.clone()),
-            examples: Some(f.data_dir.join("goal_examples.json")),
-            repeats: Some(2),
-            ..GuideArgs::default()
-        },
+    let two_repeats = GuideArgs {
+        repeats: Some(2),
+        ..GuideArgs::default()
+    };
+    let examples = f.data_dir.join("goal_examples.json");
+    let guided = EvalSpec {
+        steering: dynaguide(&f.dynamics_run, &examples, two_repeats.clone()),
         ..eval.clone()
     };
     run_eval(&guided).unwrap();
@@ -521,12 +525,9 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
     std::fs::create_dir(&linked).unwrap();
     std::os::unix::fs::symlink(&f.policy_run, linked.join("policy")).unwrap();
     std::os::unix::fs::symlink(&f.dynamics_run, linked.join("dynamics")).unwrap();
-    run_eval(&EvalArgs {
+    run_eval(&EvalSpec {
         policy: linked.join("policy"),
-        guide: GuideArgs {
-            guide: Some(linked.join("dynamics")),
-            ..guided.guide.clone()
-        },
+        steering: dynaguide(&linked.join("dynamics"), &examples, two_repeats),
         ..guided.clone()
     })
     .unwrap();
@@ -542,7 +543,7 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
 
     // An unguided cell has no guidance record and the run's own label.
     let plain_out = f.tmp.path().join("plain.json");
-    run_eval(&EvalArgs {
+    run_eval(&EvalSpec {
         out: plain_out.clone(),
         ..eval
     })
@@ -611,32 +612,25 @@ fn discrimination_scores_every_heldout_segment_frame_once_per_phase() {
 fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on() {
     use disco::policy::cli::{run_distill, DistillArgs, ScheduleArgs};
     use disco::policy::{checkpoint, read_train_episodes};
-    use disco::teacher::{run_collect, CollectArgs, Selection, TeacherSummary};
+    use disco::teacher::{run_collect, CollectSpec, Selection, TeacherSummary};
 
     let f = fixture();
     let task = example_task(&f);
     let out = f.tmp.path().join("teacher");
-    let args = CollectArgs {
-        policy: f.policy_run.clone(),
-        task,
-        out: out.clone(),
-        episodes: 3,
+    let one_repeat = || GuideArgs {
+        repeats: Some(1),
+        ..GuideArgs::default()
+    };
+    let args = CollectSpec {
         seed: 2,
-        horizon: 20,
-        parallel_envs: 2,
-        executed_steps: None,
+        rollouts: RolloutSpec::new(3, 20, 2).unwrap(),
         early_stop: EarlyStop::None,
         selection: Selection::Progress,
         top_k: Some(2),
         // Enough frames for a 16-step training window after the (early) best frame.
         after_success: 16,
-        overwrite: false,
-        guide: GuideArgs {
-            guide: Some(f.dynamics_run.clone()),
-            examples: Some(f.data_dir.clone()),
-            repeats: Some(1),
-            ..GuideArgs::default()
-        },
+        steering: dynaguide(&f.dynamics_run, &f.data_dir, one_repeat()),
+        ..CollectSpec::new(f.policy_run.clone(), task, out.clone())
     };
     let summary = run_collect(&args).unwrap();
     assert_eq!((summary.collected, summary.kept), (3, 2));
@@ -678,13 +672,9 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
     ] {
         std::os::unix::fs::symlink(from, linked.join(name)).unwrap();
     }
-    run_collect(&CollectArgs {
+    run_collect(&CollectSpec {
         policy: linked.join("base"),
-        guide: GuideArgs {
-            guide: Some(linked.join("dynamics")),
-            examples: Some(linked.join("play")),
-            ..args.guide.clone()
-        },
+        steering: dynaguide(&linked.join("dynamics"), &linked.join("play"), one_repeat()),
         ..args.clone()
     })
     .unwrap();
@@ -693,7 +683,7 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
         .modified()
         .unwrap();
     assert_eq!(again, written);
-    let other = CollectArgs {
+    let other = CollectSpec {
         top_k: Some(1),
         ..args.clone()
     };
@@ -705,7 +695,7 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
 
     // A teacher that keeps nothing stops with its rates and writes nothing.
     let none_out = f.tmp.path().join("none");
-    let err = run_collect(&CollectArgs {
+    let err = run_collect(&CollectSpec {
         out: none_out.clone(),
         selection: Selection::Strict,
         top_k: None,
@@ -855,7 +845,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
 fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     use disco::policy::cli::{run_distill, ConditionArgs, DistillArgs, ScheduleArgs};
     use disco::policy::TaskConditionKind;
-    use disco::teacher::{run_collect, CollectArgs, Selection};
+    use disco::teacher::{run_collect, CollectSpec, Selection};
 
     let f = fixture();
     let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
@@ -870,21 +860,13 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
         .iter()
         .map(|&task| {
             let out = f.tmp.path().join(format!("teacher-{}", task.name()));
-            run_collect(&CollectArgs {
-                policy: f.policy_run.clone(),
-                task,
-                out: out.clone(),
-                episodes: 2,
+            run_collect(&CollectSpec {
                 seed: 2,
-                horizon: 20,
-                parallel_envs: 2,
-                executed_steps: None,
-                early_stop: EarlyStop::None,
+                rollouts: RolloutSpec::new(2, 20, 2).unwrap(),
                 selection: Selection::Progress,
                 top_k: Some(1),
                 after_success: 16,
-                overwrite: false,
-                guide: GuideArgs::default(),
+                ..CollectSpec::new(f.policy_run.clone(), task, out.clone())
             })
             .unwrap();
             out
@@ -1049,37 +1031,29 @@ fn a_calibrated_scale_gives_the_target_guidance_rms_at_the_tasks_resets() {
 
     // Through an evaluation: the cell records the calibrated scale and its target.
     let out = f.tmp.path().join("calibrated.json");
-    run_eval(&EvalArgs {
-        guide: GuideArgs {
-            guide: Some(f.dynamics_run.clone()),
-            examples: Some(f.data_dir.clone()),
-            target_rms: Some(0.05),
-            repeats: Some(1),
-            ..GuideArgs::default()
-        },
+    let calibrated = |target_rms| EvalSpec {
+        steering: dynaguide(
+            &f.dynamics_run,
+            &f.data_dir,
+            GuideArgs {
+                target_rms: Some(target_rms),
+                repeats: Some(1),
+                ..GuideArgs::default()
+            },
+        ),
         ..small_eval(f.policy_run.clone(), vec![task], 0, out.clone())
-    })
-    .unwrap();
+    };
+    run_eval(&calibrated(0.05)).unwrap();
     let g = EvalCell::read(&out).unwrap().guidance.unwrap();
     assert_eq!(g.target_rms, Some(0.05));
     assert!(g.scale > 0.0 && g.scale != DynaGuideConfig::preset(task).scale);
 
     // The finished cell is found without a policy or a calibration; another RMS is not it.
-    let calibrated = |target_rms| EvalArgs {
-        guide: GuideArgs {
-            guide: Some(f.dynamics_run.clone()),
-            examples: Some(f.data_dir.clone()),
-            target_rms: Some(target_rms),
-            repeats: Some(1),
-            ..GuideArgs::default()
-        },
-        ..small_eval(f.policy_run.clone(), vec![task], 0, out.clone())
-    };
     let sidecar = EvalCell::read(&out).unwrap().policy;
     assert!(disco::eval::cells_done(&calibrated(0.05), &sidecar).unwrap());
     let err = disco::eval::cells_done(&calibrated(0.1), &sidecar).unwrap_err();
     assert!(err.to_string().contains("other settings"), "{err}");
-    let elsewhere = EvalArgs {
+    let elsewhere = EvalSpec {
         out: f.tmp.path().join("not-yet.json"),
         ..calibrated(0.05)
     };

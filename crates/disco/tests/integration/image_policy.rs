@@ -9,8 +9,9 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::Result;
+use disco::cli::GuideArgs;
 use disco::env::{Environment, Playtable};
-use disco::eval::{run_cell, GuideArgs, SweepActor};
+use disco::eval::{run_cell, SweepActor};
 use disco::guidance::Steering;
 use disco::modality::ModalityChoice;
 use disco::policy::checkpoint::{self, Sidecar};

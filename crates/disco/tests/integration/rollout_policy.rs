@@ -4,10 +4,10 @@
 use std::path::{Path, PathBuf};
 
 use disco::env::{Environment, Playtable};
-use disco::eval::{run_eval, EvalArgs, EvalCell, GuideArgs};
+use disco::eval::{run_eval, EvalCell, EvalSpec};
 use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::{DiffusionPolicy, PolicyConfig, TrainConfig, Trainer};
-use disco::rollout::{run_rollouts, CellSummary, DiffusionActor, RolloutConfig};
+use disco::rollout::{run_rollouts, CellSummary, DiffusionActor, RolloutConfig, RolloutSpec};
 use disco_data::Dataset;
 use disco_nn::ConditionalUnet1DConfig;
 use disco_sim::play::PlayConfig;
@@ -108,20 +108,12 @@ fn eval_writes_one_cell_per_task_rule_and_seed_and_skips_finished_cells() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tiny_policy(tmp.path(), 32);
     let out = tmp.path().join("eval");
-    let mut args = EvalArgs {
-        policy: run.clone(),
-        task: vec![Task::DrawerOpen, Task::ButtonOn],
-        episodes: 2,
-        early_stop: vec![EarlyStop::None],
-        seed: vec![3],
-        horizon: 12,
-        parallel_envs: 2,
-        executed_steps: None,
-        label: None,
-        out: out.clone(),
-        overwrite: false,
+    let mut args = EvalSpec {
+        early_stops: vec![EarlyStop::None],
+        seeds: vec![3],
+        rollouts: RolloutSpec::new(2, 12, 2).unwrap(),
         record: Some(tmp.path().join("rollouts")),
-        guide: GuideArgs::default(),
+        ..EvalSpec::new(&run, vec![Task::DrawerOpen, Task::ButtonOn], &out)
     };
     run_eval(&args).unwrap();
     let file = out.join("drawer_open__none__seed3.json");
@@ -147,7 +139,7 @@ fn eval_writes_one_cell_per_task_rule_and_seed_and_skips_finished_cells() {
     );
 
     // Other settings on the same files must be asked for explicitly.
-    args.episodes = 3;
+    args.rollouts.episodes = 3;
     args.record = None;
     let err = run_eval(&args).unwrap_err().to_string();
     assert!(

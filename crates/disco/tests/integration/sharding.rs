@@ -7,8 +7,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use disco::continual::{run_multitask, MultitaskArgs};
-use disco::eval::{run_eval, run_eval_shard, EvalArgs, GuideArgs, GuideEncoderArgs};
+use disco::eval::{run_eval, run_eval_shard, EvalSpec};
 use disco::pipeline::{run_pipeline, PipelineArgs, Stage};
+use disco::rollout::RolloutSpec;
 use disco::shard::Shard;
 use disco_sim::{EarlyStop, Task};
 use serde_json::Value;
@@ -166,32 +167,26 @@ fn three_shards_give_the_unsharded_cells_and_report() {
     assert_eq!(tables(&md), tables(&merged));
 
     // `disco eval`: 2 tasks × 2 rules × 1 seed, three shards into one directory.
-    let sweep = EvalArgs {
-        policy: whole.out.join("base"),
-        task: vec![Task::DrawerOpen, Task::ButtonOn],
-        episodes: 2,
-        early_stop: vec![EarlyStop::None, EarlyStop::FirstMotion],
-        seed: vec![7],
-        horizon: 20,
-        parallel_envs: 3,
-        executed_steps: None,
-        label: None,
-        out: tmp.path().join("eval-whole"),
-        overwrite: false,
-        record: None,
-        guide: GuideArgs::default(),
+    let sweep = EvalSpec {
+        early_stops: vec![EarlyStop::None, EarlyStop::FirstMotion],
+        seeds: vec![7],
+        rollouts: RolloutSpec::new(2, 20, 3).unwrap(),
+        ..EvalSpec::new(
+            whole.out.join("base"),
+            vec![Task::DrawerOpen, Task::ButtonOn],
+            tmp.path().join("eval-whole"),
+        )
     };
     run_eval(&sweep).unwrap();
-    let parts = EvalArgs {
+    let parts = EvalSpec {
         out: tmp.path().join("eval-sharded"),
         ..sweep.clone()
     };
-    let encoder = GuideEncoderArgs::default();
     for s in ["0/3", "1/3", "2/3"] {
-        run_eval_shard(&parts, &encoder, shard(s)).unwrap();
+        run_eval_shard(&parts, shard(s)).unwrap();
     }
     assert_same_cells(&sweep.out, &parts.out, 4);
-    let err = run_eval_shard(&parts, &encoder, shard("0/5"))
+    let err = run_eval_shard(&parts, shard("0/5"))
         .unwrap_err()
         .to_string();
     assert_eq!(

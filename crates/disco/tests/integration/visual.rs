@@ -10,11 +10,12 @@ use crate::tiny;
 
 use std::path::{Path, PathBuf};
 
+use disco::cli::GuideArgs;
 use disco::dynamics::{
     run_train_dynamics_with, DynamicsTrainer, ModalityArgs, TrainDynamicsArgs, TrainedDynamics,
 };
 use disco::eval::SweepActor;
-use disco::eval::{run_cell, run_eval_with, EvalArgs, EvalCell, GuideArgs, GuideEncoderArgs};
+use disco::eval::{run_cell, run_eval, EvalCell, EvalSpec};
 use disco::goals::load_goal_examples;
 use disco::guidance::{
     calibrated_scale, DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, CALIBRATION_STATES,
@@ -23,7 +24,7 @@ use disco::modality::ModalityChoice;
 use disco::play_data::{write_play_dataset_with_cameras, PlayArgs};
 use disco::policy::{PolicyConfig, TrainConfig, Trainer};
 use disco::recording::{CameraKind, PlayCamera};
-use disco::rollout::RolloutConfig;
+use disco::rollout::{RolloutConfig, RolloutSpec};
 use disco::visual::{PatchEncoder, TokenCache, STATIC_CAMERA};
 use disco_data::Dataset;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
@@ -493,38 +494,25 @@ fn a_guided_eval_cell_with_an_image_model_renders_and_encodes_each_observation_o
 
     // The command's path: disco eval --guide IMAGE_RUN --examples DIR --dinov2 WEIGHTS.
     let out = f.tmp.path().join("cell.json");
-    let args = EvalArgs {
-        policy: policy.clone(),
-        task: vec![Task::DoorLeft],
-        episodes: 2,
-        early_stop: vec![EarlyStop::None],
-        seed: vec![0],
-        horizon: 16,
-        parallel_envs: 2,
-        executed_steps: None,
-        label: None,
-        out: out.clone(),
-        overwrite: false,
-        record: None,
-        guide: guide.clone(),
-    };
-    let encoder = GuideEncoderArgs {
+    let args = EvalSpec {
+        early_stops: vec![EarlyStop::None],
+        rollouts: RolloutSpec::new(2, 16, 2).unwrap(),
+        steering: guide.steering().unwrap(),
         dinov2: Some(f.dinov2.clone()),
+        ..EvalSpec::new(&policy, vec![Task::DoorLeft], &out)
     };
-    run_eval_with(&args, &encoder).unwrap();
+    run_eval(&args).unwrap();
     let written = EvalCell::read(&out).unwrap();
     assert_eq!(written.guidance.unwrap().repeats, 2);
     assert_eq!(written.outcomes, cell.outcomes, "the same rollouts");
 
     // Missing weights: the loader's message, naming the file and where to put it.
-    let missing = GuideEncoderArgs {
-        dinov2: Some(f.tmp.path().join("nowhere/dinov2_vits14.safetensors")),
-    };
-    let args = EvalArgs {
+    let args = EvalSpec {
         out: f.tmp.path().join("other.json"),
+        dinov2: Some(f.tmp.path().join("nowhere/dinov2_vits14.safetensors")),
         ..args
     };
-    let msg = format!("{:#}", run_eval_with(&args, &missing).unwrap_err());
+    let msg = format!("{:#}", run_eval(&args).unwrap_err());
     assert!(
         msg.contains("DINOv2 weights not found at")
             && msg.contains("nowhere/dinov2_vits14.safetensors"),

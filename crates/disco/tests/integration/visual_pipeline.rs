@@ -18,12 +18,13 @@ use disco::policy::cli::{
 use disco::policy::Modality;
 use disco::recording::PlayCamera;
 use disco::rollout::{
-    episode_reset, write_recorded, EpisodeOutcome, RecordedEpisode, RolloutConfig, StopReason,
+    episode_reset, write_recorded, EpisodeOutcome, RecordedEpisode, RolloutConfig, RolloutSpec,
+    StopReason,
 };
-use disco::teacher::{run_collect, CollectArgs, Selection, TeacherSummary};
+use disco::teacher::{run_collect, CollectSpec, Selection, TeacherSummary};
 use disco_data::{Dataset, ACTION};
 use disco_sim::render::{Camera, Renderer};
-use disco_sim::{EarlyStop, PlayTable, Task, ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
+use disco_sim::{PlayTable, Task, ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
 
 /// Side of both cameras' frames.
 const IMAGE: usize = 40;
@@ -114,21 +115,13 @@ fn an_image_teacher_stores_its_cameras_frames_and_students_train_on_them() {
     let base = image_policy(tmp.path());
     let (task, seed) = (Task::DoorLeft, 5);
     let teacher = tmp.path().join("teacher");
-    let summary = run_collect(&CollectArgs {
-        policy: base.clone(),
-        task,
-        out: teacher.clone(),
-        episodes: 3,
+    let summary = run_collect(&CollectSpec {
         seed,
-        horizon: 16,
-        parallel_envs: 3,
-        executed_steps: None,
-        early_stop: EarlyStop::None,
+        rollouts: RolloutSpec::new(3, 16, 3).unwrap(),
         selection: Selection::Progress,
         top_k: Some(2),
         after_success: 16,
-        overwrite: false,
-        guide: Default::default(),
+        ..CollectSpec::new(&base, task, &teacher)
     })
     .unwrap();
     assert_eq!(summary.kept, 2);
