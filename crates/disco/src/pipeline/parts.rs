@@ -138,9 +138,11 @@ mod tests {
 
     #[test]
     fn units_are_task_major_and_shards_take_every_nth() {
-        let mut config = PipelineConfig::default();
-        config.tasks = vec!["drawer_open".into(), "button_on".into()];
-        config.seeds = vec![0, 1];
+        let config = PipelineConfig {
+            tasks: vec!["drawer_open".into(), "button_on".into()],
+            seeds: vec![0, 1],
+            ..PipelineConfig::default()
+        };
         let resolved = config.resolve().unwrap();
         let all = units(&config, &resolved);
         let unit = |task, seed| Unit { task, seed };
