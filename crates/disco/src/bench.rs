@@ -29,23 +29,19 @@ use crate::guidance::{
 use crate::policy::{epsilon_mse, DiffusionPolicy, Normalizers, PolicyConfig, Preset};
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
 
-pub use image_policy::{run_image_policy_bench, ImagePolicyBenchArgs};
-pub use visual::{run_visual_bench, VisualBenchArgs};
+pub use image_policy::{run_image_policy_bench, ImagePolicyBenchSpec};
+pub use visual::{run_visual_bench, VisualBenchSpec};
 
-/// Arguments of `disco bench policy`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct PolicyBenchArgs {
+/// What `disco bench` measures (PolicyBenchSpec).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PolicyBenchSpec {
     /// Network sizes to time.
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Preset::Cpu, Preset::Paper])]
     pub preset: Vec<Preset>,
     /// Batch sizes of the DDIM-10 chunk timing.
-    #[arg(long, value_delimiter = ',', default_values_t = [1, 64])]
     pub batch: Vec<usize>,
     /// Batch size of the training-throughput timing (0 skips it).
-    #[arg(long, default_value_t = 256)]
     pub train_batch: usize,
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
-    #[arg(long, default_value_t = 5)]
     pub repeats: usize,
 }
 
@@ -66,7 +62,7 @@ fn build_profile() -> &'static str {
 }
 
 /// Runs `disco bench policy`, printing one markdown row per cell as it is measured.
-pub fn run_policy_bench(args: &PolicyBenchArgs) -> Result<()> {
+pub fn run_policy_bench(args: &PolicyBenchSpec) -> Result<()> {
     if args.repeats == 0 {
         bail!("--repeats must be at least 1");
     }
@@ -235,28 +231,24 @@ impl TrainingUpdate {
     }
 }
 
-/// Arguments of `disco bench image-encoder`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct ImageEncoderBenchArgs {
+/// What `disco bench` measures (ImageEncoderBenchSpec).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImageEncoderBenchSpec {
     /// Square image sides in pixels (84: CALVIN's gripper camera; 200: its static camera).
-    #[arg(long, value_delimiter = ',', default_values_t = [84, 200])]
     pub size: Vec<usize>,
     /// Batch sizes of the forward (inference) timing.
-    #[arg(long, value_delimiter = ',', default_values_t = [1, 50])]
     pub batch: Vec<usize>,
     /// Batch size of the forward + backward timing, the encoder's share of a training update
     /// (16: the reference's training batch; 0 skips it).
-    #[arg(long, default_value_t = 16)]
     pub train_batch: usize,
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
-    #[arg(long, default_value_t = 3)]
     pub repeats: usize,
 }
 
 /// Runs `disco bench image-encoder`: milliseconds per image of the policy's ResNet18 +
 /// SpatialSoftmax encoder (freshly initialised: the cost does not depend on the weights), per
 /// image size and batch, printing one markdown row per cell as it is measured.
-pub fn run_image_encoder_bench(args: &ImageEncoderBenchArgs) -> Result<()> {
+pub fn run_image_encoder_bench(args: &ImageEncoderBenchSpec) -> Result<()> {
     if args.repeats == 0 {
         bail!("--repeats must be at least 1");
     }
@@ -314,34 +306,27 @@ fn random_images(batch: usize, side: usize, device: &Device) -> Tensor<4> {
     rgb_to_unit(&refs, side, side, device)
 }
 
-/// Arguments of `disco bench rollouts`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct RolloutBenchArgs {
+/// What `disco bench` measures (RolloutBenchSpec).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RolloutBenchSpec {
     /// A trained policy run (default: freshly initialised `--preset` weights, which cost the
     /// same per call but move the robot differently).
-    #[arg(long)]
     pub policy: Option<PathBuf>,
     /// Network size when no --policy is given.
-    #[arg(long, value_enum, default_value_t = Preset::Cpu)]
     pub preset: Preset,
     /// Parallel environment counts to time.
-    #[arg(long, value_delimiter = ',', default_values_t = [1, 8, 50])]
     pub envs: Vec<usize>,
     /// Episodes per environment in each timing.
-    #[arg(long, default_value_t = 1)]
     pub episodes_per_env: u64,
-    #[arg(long, default_value_t = 400)]
     pub horizon: usize,
     /// `none` runs full episodes (the steady state); `first-motion` ends them early.
-    #[arg(long, default_value = "none")]
     pub early_stop: EarlyStop,
-    #[arg(long, default_value = "drawer_open")]
     pub task: Task,
 }
 
 /// Runs `disco bench rollouts`: environment steps per second and the policy's share of the
 /// time, per parallel environment count.
-pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
+pub fn run_rollout_bench(args: &RolloutBenchSpec) -> Result<()> {
     if args.envs.contains(&0) || args.episodes_per_env == 0 || args.horizon == 0 {
         bail!("--envs, --episodes-per-env and --horizon must be at least 1");
     }
@@ -394,40 +379,31 @@ pub fn run_rollout_bench(args: &RolloutBenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// Arguments of `disco bench guidance`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct GuidanceBenchArgs {
+/// What `disco bench` measures (GuidanceBenchSpec).
+#[derive(Clone, Debug, PartialEq)]
+pub struct GuidanceBenchSpec {
     /// Policy run directory (its newest checkpoint) or checkpoint sidecar.
-    #[arg(long)]
     pub policy: PathBuf,
     /// Dynamics run directory (its newest checkpoint) or checkpoint sidecar.
-    #[arg(long)]
     pub guide: PathBuf,
     /// Goal examples: a play dataset directory (its goal_examples.json) or such a file.
-    #[arg(long)]
     pub examples: PathBuf,
     /// The task steered towards (its goal examples, the reference's preset scale and α).
-    #[arg(long, default_value = "door_left")]
     pub task: Task,
     /// Batch sizes (environments per policy call).
-    #[arg(long, value_delimiter = ',', default_values_t = [1, 50])]
     pub batch: Vec<usize>,
     /// DDIM updates per timestep M of the guided chunks.
-    #[arg(long, value_delimiter = ',', default_values_t = [1, 4])]
     pub repeats: Vec<usize>,
     /// The other articulated behaviours' goals as negative targets (as the quick pipeline's
     /// teacher).
-    #[arg(long)]
     pub other_negatives: bool,
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
-    #[arg(long, default_value_t = 5)]
     pub timing_repeats: usize,
     /// Seed of the reset states the batch starts from.
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
 
-impl GuidanceBenchArgs {
+impl GuidanceBenchSpec {
     /// Rejects empty or zero batch sizes and repeat counts before anything is loaded.
     pub fn validate(&self) -> Result<()> {
         batch_and_repeats(&self.batch, &self.repeats)?;
@@ -464,7 +440,7 @@ struct GuidanceTimes {
 /// Runs `disco bench guidance`: DynaGuide's latency per action chunk against the unguided
 /// sampler, and the guided chunk's parts (U-Net, dynamics forward, backward), each timed on
 /// its own at the same batch.
-pub fn run_guidance_bench(args: &GuidanceBenchArgs) -> Result<()> {
+pub fn run_guidance_bench(args: &GuidanceBenchSpec) -> Result<()> {
     args.validate()?;
     let policy = DiffusionPolicy::load(&args.policy)?;
     let dynamics = TrainedDynamics::load(&args.guide)?;
@@ -535,7 +511,7 @@ fn batch_rngs(batch: usize) -> Vec<ChaCha8Rng> {
 
 fn time_guidance(
     actor: &mut GuidedActor,
-    args: &GuidanceBenchArgs,
+    args: &GuidanceBenchSpec,
     batch: usize,
 ) -> Result<GuidanceTimes> {
     let n = args.timing_repeats;
@@ -719,35 +695,4 @@ fn guidance_tables(all: &[GuidanceTimes], steps: usize) -> String {
         }
     }
     s
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: GuidanceBenchArgs,
-    }
-
-    fn parse(extra: &[&str]) -> GuidanceBenchArgs {
-        let base = ["bench", "--policy", "p", "--guide", "g", "--examples", "e"];
-        Cli::try_parse_from(base.iter().chain(extra)).unwrap().args
-    }
-
-    #[test]
-    fn guidance_bench_arguments_parse_and_reject_zero_batches() {
-        let a = parse(&[]);
-        assert_eq!((&a.batch[..], &a.repeats[..]), (&[1, 50][..], &[1, 4][..]));
-        assert_eq!((a.task, a.timing_repeats), (Task::DoorLeft, 5));
-        let a = parse(&["--batch", "2,8", "--repeats", "4", "--task", "drawer_open"]);
-        assert_eq!((&a.batch[..], &a.repeats[..]), (&[2, 8][..], &[4][..]));
-        assert!(a.validate().is_ok());
-        let err = parse(&["--batch", "1,0"]).validate().unwrap_err();
-        assert!(err.to_string().contains("--batch"), "{err}");
-        let err = parse(&["--repeats", "0"]).validate().unwrap_err();
-        assert!(err.to_string().contains("--repeats"), "{err}");
-    }
 }

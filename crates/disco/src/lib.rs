@@ -4,11 +4,13 @@
 //! networks (`disco-nn`) meet. The `disco` binary is a thin command-line layer over it.
 //!
 //! ```text
-//! disco (binary)   clap commands, tracing subscriber (report lines to stdout), exit codes
-//!   └─ disco       stages: play_data · policy · dynamics · guidance · rollout · eval ·
-//!                  teacher · noise_matching · pipeline · continual · report
-//!                  over env (the Environment trait; the playtable is one) and
-//!                  rollout::Policy (what every acting policy answers)
+//! disco (binary)   main.rs: the command enum, tracing subscriber (report lines to stdout),
+//!                  exit codes
+//!   └─ disco       cli: every command's flags (clap) made into a typed spec
+//!                  stages, each a function of its spec: play_data · policy · dynamics ·
+//!                  guidance · rollout · eval · teacher · noise_matching · pipeline ·
+//!                  continual · report · bench
+//!                  over env::Environment (the playtable is one) and rollout::Policy
 //!        ├─ disco-sim    the playtable: physics, tasks, resets, skills, rendering
 //!        ├─ disco-data   LeRobot v3 datasets, splits, goal examples
 //!        ├─ disco-nn     burn networks, DDPM/DDIM, normalizer, EMA, AdamW

@@ -91,35 +91,35 @@ enum Command {
     },
     /// Everything end to end: play data, base policy, dynamics model, teachers, students,
     /// evaluation and the report (default: the built-in quick configuration).
-    Pipeline(disco::pipeline::PipelineArgs),
+    Pipeline(disco::cli::PipelineArgs),
     /// Train a student policy on teacher data (diffusion BC; several datasets are merged),
     /// from the base policy (--init) or from scratch.
-    Distill(disco::policy::cli::DistillArgs),
+    Distill(disco::cli::DistillArgs),
     /// On-policy noise matching (Phase 1.1): the student (from the base) acts, and the
     /// DynaGuide teacher's ε' at every noisy chunk its sampler visits is its regression target.
-    MatchNoise(disco::noise_matching::MatchNoiseArgs),
+    MatchNoise(disco::cli::MatchNoiseArgs),
     /// Continual consolidation on a finished pipeline: every ordering of its tasks fine-tuned
     /// one after another (sequential, or with balanced replay), the final checkpoints
     /// evaluated on every task, unguided and with DynaGuide reapplied.
-    Continual(disco::continual::ContinualArgs),
+    Continual(disco::cli::ContinualArgs),
     /// Merged consolidation on a finished pipeline: a student per set of tasks (every pair,
     /// all) on their merged teachers, and the transfer matrix of every student on every task.
-    Multitask(disco::continual::MultitaskArgs),
+    Multitask(disco::cli::MultitaskArgs),
     /// DynaGuide as a teacher: full-episode guided rollouts of one task, the completion-quality
     /// ones kept as a dataset for the student.
     Collect(disco::cli::CollectArgs),
     /// Check the guidance score without a policy: per behaviour and segment phase, the AUC
     /// of G at held-out chunks of that behaviour against all others.
-    GuidanceAuc(disco::guidance::discrimination::GuidanceAucArgs),
+    GuidanceAuc(disco::cli::GuidanceAucArgs),
     /// Check the guidance score at fixed states: from sampled resets, does G against a
     /// behaviour's goals prefer that behaviour's scripted chunk over the other feasible ones?
-    GuidanceChoice(disco::guidance::choice::GuidanceChoiceArgs),
+    GuidanceChoice(disco::cli::GuidanceChoiceArgs),
     /// Turn evaluation cells (JSON files or directories of them) into a markdown report and
     /// PNG bar charts, mean ± std over seeds.
-    Report(disco::report::ReportArgs),
+    Report(disco::cli::ReportArgs),
     /// A continual run's cells by where each task came in its ordering (1st trained … last,
     /// every earlier task, every cell): the forgetting curve, mean ± std over orderings.
-    Forgetting(disco::report::ForgettingArgs),
+    Forgetting(disco::cli::ForgettingArgs),
     /// Time the policy and the rollouts (figures for results/).
     Bench {
         #[command(subcommand)]
@@ -147,37 +147,37 @@ enum Command {
 enum TrainCommand {
     /// The diffusion policy: proprio + scene state (or, with --modality image, camera images
     /// beside the proprio state) -> 16-step action chunks.
-    Policy(disco::policy::cli::TrainPolicyArgs),
+    Policy(disco::cli::TrainPolicyArgs),
     /// DynaGuide's latent dynamics model h(s, a): the end-of-segment scene state (or, with
     /// --modality image, the static camera's DINOv2 patch tokens) from the current ones and an
     /// action chunk.
     Dynamics {
         #[command(flatten)]
-        args: disco::dynamics::TrainDynamicsArgs,
+        args: disco::cli::TrainDynamicsArgs,
         #[command(flatten)]
-        modality: disco::dynamics::ModalityArgs,
+        modality: disco::cli::ModalityArgs,
     },
 }
 
 #[derive(Subcommand)]
 enum BenchCommand {
     /// DDIM-10 chunk latency per batch size and training throughput, per preset.
-    Policy(disco::bench::PolicyBenchArgs),
+    Policy(disco::cli::bench::PolicyBenchArgs),
     /// Rollout throughput for 1, 8, 50 parallel environments; policy vs physics time.
-    Rollouts(disco::bench::RolloutBenchArgs),
+    Rollouts(disco::cli::bench::RolloutBenchArgs),
     /// DynaGuide's latency per action chunk (M = 1, 4) against the unguided sampler, and the
     /// guided chunk's parts: U-Net, dynamics forward, backward.
-    Guidance(disco::bench::GuidanceBenchArgs),
+    Guidance(disco::cli::bench::GuidanceBenchArgs),
     /// The policy's image encoder (ResNet18 + SpatialSoftmax): ms per image for 84 and 200 px
     /// at batch 1 and 50, and forward + backward at the training batch.
-    ImageEncoder(disco::bench::ImageEncoderBenchArgs),
+    ImageEncoder(disco::cli::bench::ImageEncoderBenchArgs),
     /// DynaGuide on the static camera: rendering, the DINOv2 encoding (once per call) and the
     /// guided chunk with a patch-token dynamics model at batch 1 and 8, M = 1 and 4; rollout
     /// throughput with rendering on and off.
-    Visual(disco::bench::VisualBenchArgs),
+    Visual(disco::cli::bench::VisualBenchArgs),
     /// The image-conditioned policy (static camera + proprio): ms per training update at
     /// batch 16 and 64, and one policy call for 8 environments.
-    ImagePolicy(disco::bench::ImagePolicyBenchArgs),
+    ImagePolicy(disco::cli::bench::ImagePolicyBenchArgs),
 }
 
 /// `render --camera`: the simulator's [`CameraKind`], each value with its help line.
@@ -275,32 +275,39 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Train {
             what: TrainCommand::Policy(args),
-        } => disco::policy::cli::run_train_policy(args)?,
+        } => disco::policy::stage::run_train_policy((&args).into())?,
         Command::Train {
             what: TrainCommand::Dynamics { args, modality },
-        } => disco::dynamics::run_train_dynamics_with(args, &modality)?,
+        } => disco::dynamics::run_train_dynamics_with((&args).into(), &(&modality).into())?,
         Command::Eval { args, shard } => disco::eval::run_eval_shard(&args.spec()?, shard)?,
-        Command::Pipeline(args) => {
-            disco::pipeline::run_pipeline(&args)?;
+        Command::Pipeline(args) if args.print_config => {
+            disco::say!("{}", disco::pipeline::checked_toml(&args.config()?)?);
         }
-        Command::Distill(args) => disco::policy::cli::run_distill(args)?,
+        Command::Pipeline(args) => {
+            disco::pipeline::run_pipeline(&args.spec()?)?;
+        }
+        Command::Distill(args) => disco::policy::stage::run_distill((&args).into())?,
         Command::Continual(args) => {
-            disco::continual::run_continual(&args)?;
+            disco::continual::run_continual(&(&args).into())?;
         }
         Command::Multitask(args) => {
-            disco::continual::run_multitask(&args)?;
+            disco::continual::run_multitask(&(&args).into())?;
         }
         Command::MatchNoise(args) => {
-            let checkpoint = disco::noise_matching::run_match_noise(&args)?;
+            let checkpoint = disco::noise_matching::run_match_noise(&args.spec()?)?;
             disco::say!("student: {}", checkpoint.display());
         }
         Command::Collect(args) => {
             disco::teacher::run_collect(&args.spec()?)?;
         }
-        Command::GuidanceAuc(args) => disco::guidance::discrimination::run_guidance_auc(&args)?,
-        Command::GuidanceChoice(args) => disco::guidance::choice::run_guidance_choice(&args)?,
+        Command::GuidanceAuc(args) => {
+            disco::guidance::discrimination::run_guidance_auc(&(&args).into())?
+        }
+        Command::GuidanceChoice(args) => {
+            disco::guidance::choice::run_guidance_choice(&(&args).into())?
+        }
         Command::Report(args) => {
-            let report = disco::report::run_report(&args)?;
+            let report = disco::report::run_report(&(&args).into())?;
             disco::say!(
                 "wrote {} ({} rows)",
                 args.out.join(disco::report::MARKDOWN_FILE).display(),
@@ -308,27 +315,27 @@ fn run(cli: Cli) -> Result<()> {
             );
         }
         Command::Forgetting(args) => {
-            let report = disco::report::run_forgetting(&args)?;
+            let report = disco::report::run_forgetting(&(&args).into())?;
             disco::say!("wrote {}", report.markdown.display());
         }
         Command::Bench {
             what: BenchCommand::Policy(args),
-        } => disco::bench::run_policy_bench(&args)?,
+        } => disco::bench::run_policy_bench(&(&args).into())?,
         Command::Bench {
             what: BenchCommand::Rollouts(args),
-        } => disco::bench::run_rollout_bench(&args)?,
+        } => disco::bench::run_rollout_bench(&(&args).into())?,
         Command::Bench {
             what: BenchCommand::Guidance(args),
-        } => disco::bench::run_guidance_bench(&args)?,
+        } => disco::bench::run_guidance_bench(&(&args).into())?,
         Command::Bench {
             what: BenchCommand::ImageEncoder(args),
-        } => disco::bench::run_image_encoder_bench(&args)?,
+        } => disco::bench::run_image_encoder_bench(&(&args).into())?,
         Command::Bench {
             what: BenchCommand::Visual(args),
-        } => disco::bench::run_visual_bench(&args)?,
+        } => disco::bench::run_visual_bench(&(&args).into())?,
         Command::Bench {
             what: BenchCommand::ImagePolicy(args),
-        } => disco::bench::run_image_policy_bench(&args)?,
+        } => disco::bench::run_image_policy_bench(&(&args).into())?,
         Command::Render {
             reset_seed,
             task,

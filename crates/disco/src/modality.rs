@@ -3,17 +3,7 @@
 //! what `image` means for its network.
 
 /// The observation modality a command or a pipeline stage asks for.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    clap::ValueEnum,
-    serde::Serialize,
-    serde::Deserialize,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ModalityChoice {
     /// The simulator's state vectors (the reference's lowdim networks).

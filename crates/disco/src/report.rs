@@ -18,7 +18,7 @@ mod markdown;
 mod matrix;
 
 pub use forgetting::{
-    position_name, run_forgetting, ForgettingArgs, EARLIER, FORGETTING_FILE, POOLED,
+    position_name, run_forgetting, ForgettingSpec, EARLIER, FORGETTING_FILE, POOLED,
 };
 pub use matrix::write_matrix;
 
@@ -32,30 +32,24 @@ use crate::eval::EvalCell;
 use crate::output::write_file_atomic;
 use crate::rollout::PolicyTiming;
 
-/// Arguments of `disco report`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct ReportArgs {
+/// What `disco report` writes: the tables and charts of a set of evaluation cells.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReportSpec {
     /// Cell files of `disco eval`, or directories searched recursively for `*.json` cells.
-    #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// Directory that receives `report.md` and the charts (created if needed).
-    #[arg(long)]
     pub out: PathBuf,
     /// Heading of the report and caption prefix of the charts.
-    #[arg(long)]
     pub title: Option<String>,
     /// A summary table first, one column per LABEL:RULE:METRIC (METRIC strict or
     /// target-first), e.g. `base:none:strict,student:none:strict`: the research's Table 1
     /// layout for `disco pipeline`.
-    #[arg(long, value_delimiter = ',')]
     pub headline: Vec<HeadlineColumn>,
     /// Measure every other label against LABEL (say, the merged multitask student): a table
     /// of each label's strict success as a share of LABEL's, per task, and whether it keeps at
     /// least `--keep` of it on every task (issue 8's bar for a continual method).
-    #[arg(long, value_name = "LABEL")]
     pub reference: Option<String>,
     /// The share of `--reference`'s strict success a label must keep on every task.
-    #[arg(long, default_value_t = DEFAULT_KEEP, requires = "reference")]
     pub keep: f64,
 }
 
@@ -209,7 +203,7 @@ struct LoadedCell {
 /// Runs `disco report`: reads every cell, checks the set (no duplicates), then writes the
 /// markdown and the charts into `--out`. Inputs and the chart font are checked before anything
 /// is written.
-pub fn run_report(args: &ReportArgs) -> Result<Report> {
+pub fn run_report(args: &ReportSpec) -> Result<Report> {
     let files = cell_files(&args.inputs)?;
     let cells = read_cells(&files)?;
     let rows = aggregate(&cells)?;

@@ -19,25 +19,21 @@ use crate::policy::{
 };
 use crate::recording::CameraKind;
 
-/// Arguments of `disco bench image-policy`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct ImagePolicyBenchArgs {
+/// What `disco bench` measures (ImagePolicyBenchSpec).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImagePolicyBenchSpec {
     /// Side of the static camera's square frames, the policy's only camera.
-    #[arg(long, default_value_t = 84)]
     pub size: usize,
     /// Batch sizes of the training-update timing (16: the reference's).
-    #[arg(long, value_delimiter = ',', default_values_t = [16, 64])]
     pub train_batch: Vec<usize>,
     /// Environments in the timed policy call (0 skips it).
-    #[arg(long, default_value_t = 8)]
     pub envs: usize,
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
-    #[arg(long, default_value_t = 3)]
     pub repeats: usize,
 }
 
 /// Runs `disco bench image-policy`, printing one markdown row per cell as it is measured.
-pub fn run_image_policy_bench(args: &ImagePolicyBenchArgs) -> Result<()> {
+pub fn run_image_policy_bench(args: &ImagePolicyBenchSpec) -> Result<()> {
     if args.repeats == 0 || args.size == 0 || args.train_batch.contains(&0) {
         bail!("--repeats, --size and --train-batch must be at least 1");
     }

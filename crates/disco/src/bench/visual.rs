@@ -29,43 +29,33 @@ use crate::rollout::{
 };
 use crate::visual::{PatchEncoder, STATIC_CAMERA};
 
-/// Arguments of `disco bench visual`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct VisualBenchArgs {
+/// What `disco bench` measures (VisualBenchSpec).
+#[derive(Clone, Debug, PartialEq)]
+pub struct VisualBenchSpec {
     /// DINOv2 ViT-S/14 weights (default: random ones in a temporary file).
-    #[arg(long)]
     pub dinov2: Option<PathBuf>,
     /// Sizes of the patch-token dynamics model (cpu: width 128 with a 384 → 128 projection;
     /// paper: the reference's width 384, no projection).
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Preset::Cpu, Preset::Paper])]
     pub preset: Vec<Preset>,
     /// Batch sizes (environments per policy call).
-    #[arg(long, value_delimiter = ',', default_values_t = [1, 8])]
     pub batch: Vec<usize>,
     /// DDIM updates per timestep M of the guided chunks.
-    #[arg(long, value_delimiter = ',', default_values_t = [1, 4])]
     pub repeats: Vec<usize>,
     /// Side of the static camera's frames (CALVIN's 200).
-    #[arg(long, default_value_t = 200)]
     pub image_size: usize,
     /// Positive goal targets (the reference's 20 examples per behaviour).
-    #[arg(long, default_value_t = 20)]
     pub targets: usize,
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
-    #[arg(long, default_value_t = 3)]
     pub timing_repeats: usize,
     /// Environments of the rollout-throughput timing (0 skips it).
-    #[arg(long, default_value_t = 8)]
     pub rollout_envs: usize,
     /// Control steps per episode of the rollout-throughput timing.
-    #[arg(long, default_value_t = 400)]
     pub rollout_horizon: usize,
     /// The task whose resets the states come from.
-    #[arg(long, default_value = "door_left")]
     pub task: Task,
 }
 
-impl VisualBenchArgs {
+impl VisualBenchSpec {
     /// Rejects empty or zero sizes before anything is built.
     pub fn validate(&self) -> Result<()> {
         super::batch_and_repeats(&self.batch, &self.repeats)?;
@@ -165,7 +155,7 @@ fn render_all(envs: &[PlayTable], renderers: &mut [Renderer], camera: &Camera, r
 }
 
 fn time_batch(
-    args: &VisualBenchArgs,
+    args: &VisualBenchSpec,
     preset: Preset,
     policy: &DiffusionPolicy,
     guide: &mut DynaGuide,
@@ -248,7 +238,7 @@ fn time_batch(
 }
 
 /// Runs `disco bench visual`, printing markdown tables.
-pub fn run_visual_bench(args: &VisualBenchArgs) -> Result<()> {
+pub fn run_visual_bench(args: &VisualBenchSpec) -> Result<()> {
     args.validate()?;
     let temp = match &args.dinov2 {
         Some(_) => None,
@@ -387,7 +377,7 @@ impl Policy for Rendering<'_> {
 
 /// Full episodes of the unguided policy on `rollout_envs` environments, with and without the
 /// static camera rendered at every policy call.
-fn rollout_table(args: &VisualBenchArgs, policy: DiffusionPolicy) -> Result<()> {
+fn rollout_table(args: &VisualBenchSpec, policy: DiffusionPolicy) -> Result<()> {
     let mut actor = DiffusionActor::new(policy, &Playtable::SPEC)?;
     crate::say!(
         "Rollout throughput: {} environments × 1 episode of {} steps, {} (no early stop), unguided policy executing {} actions per call\n",
@@ -430,26 +420,4 @@ fn rollout_table(args: &VisualBenchArgs, policy: DiffusionPolicy) -> Result<()> 
         );
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        args: VisualBenchArgs,
-    }
-
-    #[test]
-    fn visual_bench_arguments_default_to_the_brief_and_reject_zeros() {
-        let a = Cli::try_parse_from(["bench"]).unwrap().args;
-        assert_eq!((&a.batch[..], &a.repeats[..]), (&[1, 8][..], &[1, 4][..]));
-        assert_eq!((a.image_size, a.targets, a.rollout_envs), (200, 20, 8));
-        assert!(a.validate().is_ok());
-        let a = Cli::try_parse_from(["bench", "--batch", "0"]).unwrap().args;
-        assert!(a.validate().unwrap_err().to_string().contains("--batch"));
-    }
 }

@@ -6,7 +6,6 @@ use anyhow::Result;
 use disco_sim::{EarlyStop, Task};
 
 use super::guide::GuideArgs;
-use crate::rollout::RolloutSpec;
 use crate::teacher::{CollectSpec, Selection};
 
 /// Arguments of `disco collect`.
@@ -61,9 +60,12 @@ pub struct CollectArgs {
 impl CollectArgs {
     /// The collection these flags ask for, a bad value named by its flag.
     pub fn spec(&self) -> Result<CollectSpec> {
-        let rollouts = RolloutSpec::new(self.episodes, self.horizon, self.parallel_envs)
-            .and_then(|r| r.with_executed_steps(self.executed_steps))
-            .map_err(|e| e.as_flag())?;
+        let rollouts = super::rollout_spec(
+            self.episodes,
+            self.horizon,
+            self.parallel_envs,
+            self.executed_steps,
+        )?;
         let spec = CollectSpec {
             seed: self.seed,
             rollouts,

@@ -7,7 +7,6 @@ use disco_sim::{EarlyStop, Task};
 
 use super::guide::{GuideArgs, GuideEncoderArgs};
 use crate::eval::EvalSpec;
-use crate::rollout::RolloutSpec;
 
 /// Arguments of `disco eval`.
 #[derive(Clone, Debug, clap::Args)]
@@ -62,9 +61,12 @@ pub struct EvalArgs {
 impl EvalArgs {
     /// The sweep these flags ask for, a bad value named by its flag.
     pub fn spec(&self) -> Result<EvalSpec> {
-        let rollouts = RolloutSpec::new(self.episodes, self.horizon, self.parallel_envs)
-            .and_then(|r| r.with_executed_steps(self.executed_steps))
-            .map_err(|e| e.as_flag())?;
+        let rollouts = super::rollout_spec(
+            self.episodes,
+            self.horizon,
+            self.parallel_envs,
+            self.executed_steps,
+        )?;
         Ok(EvalSpec {
             early_stops: self.early_stop.clone(),
             seeds: self.seed.clone(),

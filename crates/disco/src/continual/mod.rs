@@ -72,7 +72,7 @@ use disco_data::Dataset;
 use disco_nn::lora::LoraConfig;
 use disco_sim::{EarlyStop, Task};
 
-pub use multitask::{run_multitask, task_sets, MultitaskArgs};
+pub use multitask::{run_multitask, task_sets, MultitaskSpec};
 pub use orderings::{balanced_orderings, orderings, Shard};
 
 use crate::eval::{cells_done, run_eval, EvalSpec};
@@ -80,12 +80,12 @@ use crate::pipeline::{
     guide, pending, train_student, Layout, PipelineConfig, StudentRun, CONFIG_FILE,
 };
 use crate::policy::checkpoint;
-use crate::policy::cli::{AdapterArgs, ConditionArgs};
-use crate::report::{run_forgetting, run_report, ForgettingArgs, ReportArgs, DEFAULT_KEEP};
+use crate::policy::stage::{Adapters, Condition};
+use crate::report::{run_forgetting, run_report, ForgettingSpec, ReportSpec, DEFAULT_KEEP};
 use crate::rollout::RolloutSpec;
 
 /// How a stage's training data is made.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Method {
     /// The stage's task alone.
     Sequential,
@@ -121,42 +121,32 @@ impl Method {
     }
 }
 
-/// Arguments of `disco continual`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct ContinualArgs {
+/// What `disco continual` runs: sequential consolidation over task orderings, and its controls.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ContinualSpec {
     /// A finished `disco pipeline` directory (base, dynamics model, teachers of --seed).
-    #[arg(long)]
     pub pipeline: PathBuf,
     /// Whose teacher datasets (teacher/TASK/seedS) the stages train on.
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Tasks to order, comma-separated (default: the pipeline's).
-    #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<Task>,
     /// Anti-forgetting methods, comma-separated.
-    #[arg(long, value_enum, value_delimiter = ',', default_value = "sequential")]
     pub method: Vec<Method>,
     /// Only the first N orderings (lexicographic in the task list's order).
-    #[arg(long, conflicts_with = "balanced")]
     pub orderings: Option<usize>,
     /// Only a balanced subset of the orderings (a Williams design): every task at every
     /// position, and directly after every other task, equally often (4 of the 24 for four
     /// tasks). Each keeps its index, so its evaluation seed, among all.
-    #[arg(long)]
     pub balanced: bool,
     /// This shard's orderings only: `i/n` takes the i-th, (i+n)-th, … group of orderings
     /// sharing their first two tasks (0-based, lexicographic; n at most 12 for four tasks),
     /// or their first task when the first stages are not the pipeline's students.
-    #[arg(long)]
     pub shard: Option<Shard>,
     /// Rollouts per evaluation cell (full episodes).
-    #[arg(long, default_value_t = 50)]
     pub episodes: u64,
     /// Skip the evaluation with DynaGuide reapplied.
-    #[arg(long)]
     pub unguided_only: bool,
     /// Output directory (default: PIPELINE/continual/seedS).
-    #[arg(long)]
     pub out: Option<PathBuf>,
 }
 
@@ -164,7 +154,7 @@ pub struct ContinualArgs {
 pub const EVAL_SEED_BASE: u64 = 2000;
 
 /// Runs `disco continual`; returns the report's markdown file.
-pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
+pub fn run_continual(args: &ContinualSpec) -> Result<PathBuf> {
     let (config, layout, tasks) = open_pipeline(&args.pipeline, &args.tasks, "order")?;
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
@@ -254,7 +244,7 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
         .map(|m| out.join(m.name()).join("eval"))
         .filter(|d| d.exists())
         .collect();
-    let report = run_report(&ReportArgs {
+    let report = run_report(&ReportSpec {
         inputs: inputs.clone(),
         out: out.join("report"),
         title: Some(format!(
@@ -266,7 +256,7 @@ pub fn run_continual(args: &ContinualArgs) -> Result<PathBuf> {
         reference: None,
         keep: DEFAULT_KEEP,
     })?;
-    let forgetting = run_forgetting(&ForgettingArgs {
+    let forgetting = run_forgetting(&ForgettingSpec {
         inputs,
         out: out.join("report"),
         title: Some(format!(
@@ -353,9 +343,9 @@ impl Plan<'_> {
                     init: Some(previous.clone()),
                     steps: stage.steps,
                     seed: self.seed,
-                    condition: ConditionArgs::default(),
+                    condition: Condition::default(),
                     train_only: Vec::new(),
-                    adapters: AdapterArgs::default(),
+                    adapters: Adapters::default(),
                 },
                 self.config,
             )?;
@@ -389,11 +379,8 @@ impl Plan<'_> {
     fn per_task(&self, method: Method, ordering: &[usize]) -> Result<Vec<PathBuf>> {
         let stage = &self.config.student;
         let (train_only, adapters) = match method {
-            Method::Heads => (
-                HEAD_PARTS.map(String::from).to_vec(),
-                AdapterArgs::default(),
-            ),
-            Method::Adapters => (Vec::new(), AdapterArgs::of(&LoraConfig::new(ADAPTER_RANK))),
+            Method::Heads => (HEAD_PARTS.map(String::from).to_vec(), Adapters::default()),
+            Method::Adapters => (Vec::new(), Adapters::of(&LoraConfig::new(ADAPTER_RANK))),
             Method::Sequential | Method::Replay => {
                 unreachable!("{} trains in stages (Plan::train)", method.name())
             }
@@ -412,7 +399,7 @@ impl Plan<'_> {
                     init: Some(self.layout.base()),
                     steps: stage.steps,
                     seed: self.seed,
-                    condition: ConditionArgs::default(),
+                    condition: Condition::default(),
                     train_only: train_only.clone(),
                     adapters: adapters.clone(),
                 },
@@ -478,7 +465,7 @@ impl Plan<'_> {
         method: Method,
         index: usize,
         ordering: &[usize],
-        args: &ContinualArgs,
+        args: &ContinualSpec,
     ) -> Result<bool> {
         let finals = self.final_checkpoints(method, ordering);
         for sweep in self.sweeps(method, index, ordering, &finals, args)? {
@@ -498,7 +485,7 @@ impl Plan<'_> {
         index: usize,
         ordering: &[usize],
         policies: &[PathBuf],
-        args: &ContinualArgs,
+        args: &ContinualSpec,
     ) -> Result<Vec<EvalSpec>> {
         let e = &self.config.eval;
         let dir = self

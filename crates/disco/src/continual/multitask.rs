@@ -35,41 +35,33 @@ use disco_sim::{EarlyStop, Task};
 use super::{names, open_pipeline, teacher_dataset};
 use crate::eval::{run_eval, EvalSpec};
 use crate::pipeline::{train_student, Layout, StudentRun};
-use crate::policy::cli::{AdapterArgs, ConditionArgs};
+use crate::policy::stage::{Adapters, Condition};
 use crate::policy::TaskConditionKind;
-use crate::report::{run_report, write_matrix, Metric, ReportArgs, DEFAULT_KEEP};
+use crate::report::{run_report, write_matrix, Metric, ReportSpec, DEFAULT_KEEP};
 use crate::rollout::RolloutSpec;
 use crate::shard::{owns, Shard};
 
-/// Arguments of `disco multitask`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct MultitaskArgs {
+/// What `disco multitask` trains and evaluates: merged multitask students.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MultitaskSpec {
     /// A finished `disco pipeline` directory (base, students and teachers of --seed).
-    #[arg(long)]
     pub pipeline: PathBuf,
     /// Pipeline seeds whose teachers are merged, comma-separated; each is its own cell.
-    #[arg(long, value_delimiter = ',', default_value = "0")]
     pub seed: Vec<u64>,
     /// Tasks, comma-separated (default: the pipeline's).
-    #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<Task>,
     /// Rollouts per evaluation cell (full episodes).
-    #[arg(long, default_value_t = 50)]
     pub episodes: u64,
     /// Also train every merged student conditioned on its task (issue 8's controls), each
     /// beside its shuffled-condition control (`SET@KIND`, `SET@KIND-shuffled`), comma-separated.
-    #[arg(long, value_enum, value_delimiter = ',')]
     pub task_condition: Vec<TaskConditionKind>,
     /// Train only the merged student of all the tasks, not every set of two or more (11
     /// for four tasks): the reference a continual run is measured against.
-    #[arg(long)]
     pub whole_set_only: bool,
     /// This shard's students only: `i/n` takes the i-th, (i+n)-th, … (seed-major, single-task
     /// students first), with their cells; the report is left to an unsharded rerun.
-    #[arg(long)]
     pub shard: Option<Shard>,
     /// Output directory (default: PIPELINE/multitask).
-    #[arg(long)]
     pub out: Option<PathBuf>,
 }
 
@@ -78,7 +70,7 @@ struct Student {
     name: String,
     set: Vec<usize>,
     run: PathBuf,
-    condition: Option<ConditionArgs>,
+    condition: Option<Condition>,
 }
 
 fn kind_name(kind: TaskConditionKind) -> &'static str {
@@ -100,7 +92,7 @@ pub fn task_sets(n: usize) -> Vec<Vec<usize>> {
 }
 
 /// Runs `disco multitask`; returns the report's markdown file (none for a shard).
-pub fn run_multitask(args: &MultitaskArgs) -> Result<Option<PathBuf>> {
+pub fn run_multitask(args: &MultitaskSpec) -> Result<Option<PathBuf>> {
     let (config, layout, tasks) = open_pipeline(&args.pipeline, &args.tasks, "merge")?;
     if args.episodes == 0 || args.seed.is_empty() {
         bail!("--episodes must be at least 1 and --seed must name a seed");
@@ -153,7 +145,7 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<Option<PathBuf>> {
                     seed,
                     condition: condition.unwrap_or_default(),
                     train_only: Vec::new(),
-                    adapters: AdapterArgs::default(),
+                    adapters: Adapters::default(),
                 },
                 &config,
             )?;
@@ -178,7 +170,7 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<Option<PathBuf>> {
         crate::say!("shard {s} done: once every shard is, rerun without --shard for the report");
         return Ok(None);
     }
-    let report = run_report(&ReportArgs {
+    let report = run_report(&ReportSpec {
         inputs: args
             .seed
             .iter()
@@ -212,7 +204,7 @@ pub fn run_multitask(args: &MultitaskArgs) -> Result<Option<PathBuf>> {
 /// single-task students, then per set of tasks its merged student and its conditioned
 /// variants (trained in `dir/runs`).
 fn students(
-    args: &MultitaskArgs,
+    args: &MultitaskSpec,
     layout: &Layout,
     tasks: &[Task],
     seed: u64,
@@ -241,7 +233,7 @@ fn students(
                     kind_name(kind),
                     if shuffled { "-shuffled" } else { "" }
                 );
-                let condition = ConditionArgs {
+                let condition = Condition {
                     task_condition: Some(kind),
                     // Every task, so each student can be told a task it was not trained on.
                     condition_tasks: tasks.iter().map(|t| t.name().to_string()).collect(),

@@ -26,14 +26,13 @@
 //! - [`run_train_dynamics_with`]: `disco train dynamics [--modality image --dinov2 W]`.
 
 pub mod checkpoint;
-pub mod cli;
 mod config;
 mod data;
 mod eval;
 mod model;
+pub mod stage;
 mod train;
 
-pub use cli::{run_train_dynamics, run_train_dynamics_with, ModalityArgs, TrainDynamicsArgs};
 pub use config::{preset_model, preset_training, DynamicsTrainConfig, NoiseAugmentation};
 pub use data::{
     DynamicsData, DynamicsNormalizers, HostBatch, Split, ACTION_FEATURE, PROPRIO_FEATURE,
@@ -41,4 +40,5 @@ pub use data::{
 };
 pub use eval::{evaluate, EntityError, ErrorPair, HeldoutReport, CHANGE_THRESHOLD};
 pub use model::{ActionMap, TrainedDynamics};
+pub use stage::{run_train_dynamics, run_train_dynamics_with, DynamicsModality, TrainDynamicsSpec};
 pub use train::{DynamicsMetricsLine, DynamicsTrainSummary, DynamicsTrainer, HELDOUT_FILE};

@@ -13,7 +13,6 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use clap::Args;
 use disco_data::{Dataset, GoalExamples};
 use disco_sim::skills::{plan, Extent};
 use disco_sim::{rng_for, sample_reset, PlayTable, Task, ACTION_DIM};
@@ -21,35 +20,28 @@ use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
 use super::discrimination::auc;
-use super::targets::{other_behaviours, GoalTargets, DEFAULT_MAX_EXAMPLES};
+use super::targets::{other_behaviours, GoalTargets};
 use crate::dynamics::TrainedDynamics;
 use crate::goals::load_goal_examples;
 use crate::output::{check_writable_file, write_file_atomic};
 
 /// `disco guidance-choice`.
-#[derive(Args, Debug, Clone)]
-pub struct GuidanceChoiceArgs {
+#[derive(Clone, Debug, PartialEq)]
+pub struct GuidanceChoiceSpec {
     /// Dynamics run (its newest checkpoint) or checkpoint sidecar.
-    #[arg(long)]
     pub guide: PathBuf,
     /// Goal examples: a play dataset directory (its goal_examples.json) or such a file.
-    #[arg(long)]
     pub examples: PathBuf,
     /// Reset states sampled (each compares the chunks of the behaviours feasible there).
-    #[arg(long, default_value_t = 200)]
     pub states: usize,
     /// Seed of the reset states and the scripts' noise.
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Goal examples per behaviour.
-    #[arg(long, default_value_t = DEFAULT_MAX_EXAMPLES)]
     pub max_examples: usize,
     /// Score each behaviour with the goal examples of all other articulated behaviours as
     /// negative targets (the score's second log-sum-exp).
-    #[arg(long)]
     pub other_negatives: bool,
     /// Also write the results as JSON here.
-    #[arg(long)]
     pub out: Option<PathBuf>,
 }
 
@@ -71,7 +63,7 @@ pub struct Choice {
 }
 
 /// Prints the table (and writes the JSON when asked).
-pub fn run_guidance_choice(args: &GuidanceChoiceArgs) -> Result<()> {
+pub fn run_guidance_choice(args: &GuidanceChoiceSpec) -> Result<()> {
     if let Some(out) = &args.out {
         check_writable_file(out)?;
     }
@@ -136,7 +128,7 @@ fn scripted_chunk(
     Ok(Some(chunk))
 }
 
-fn sample_states(args: &GuidanceChoiceArgs, horizon: usize) -> Result<Vec<Candidates>> {
+fn sample_states(args: &GuidanceChoiceSpec, horizon: usize) -> Result<Vec<Candidates>> {
     let mut out = Vec::with_capacity(args.states);
     for i in 0..args.states as u64 {
         let mut rng = rng_for(args.seed, i);
@@ -168,7 +160,7 @@ pub fn choice(
     dynamics: &TrainedDynamics,
     dataset: &Dataset,
     examples: &GoalExamples,
-    args: &GuidanceChoiceArgs,
+    args: &GuidanceChoiceSpec,
 ) -> Result<Vec<Choice>> {
     let horizon = dynamics.config().tokens.horizon;
     let states = sample_states(args, horizon)?;

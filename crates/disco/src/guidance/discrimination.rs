@@ -12,50 +12,38 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use clap::Args;
 use disco_data::{Dataset, GoalExamples};
 use disco_sim::Task;
 use serde::{Deserialize, Serialize};
 
 use super::config::DynaGuideConfig;
-use super::targets::{GoalTargets, DEFAULT_MAX_EXAMPLES};
+use super::targets::GoalTargets;
 use crate::dynamics::{Split, TrainedDynamics, ACTION_FEATURE, PROPRIO_FEATURE, SCENE_FEATURE};
 use crate::goals::load_goal_examples;
 use crate::output::{check_writable_file, write_file_atomic};
 
 /// `disco guidance-auc`.
-#[derive(Args, Debug, Clone)]
-pub struct GuidanceAucArgs {
+#[derive(Clone, Debug, PartialEq)]
+pub struct GuidanceAucSpec {
     /// Dynamics run (its newest checkpoint) or checkpoint sidecar.
-    #[arg(long)]
     pub guide: PathBuf,
     /// Goal examples: a play dataset directory (its goal_examples.json) or such a file. The
     /// frames scored are that dataset's held-out episodes.
-    #[arg(long)]
     pub examples: PathBuf,
     /// Behaviours to score, comma-separated.
-    #[arg(
-        long,
-        value_delimiter = ',',
-        default_value = "button_on,button_off,switch_on,switch_off,drawer_open,drawer_close,door_left,door_right"
-    )]
     pub task: Vec<Task>,
     /// Equal phases each segment is split into.
-    #[arg(long, default_value_t = 3)]
     pub phases: usize,
     /// Score every n-th frame.
-    #[arg(long, default_value_t = 4)]
     pub stride: usize,
     /// Goal examples per behaviour.
-    #[arg(long, default_value_t = DEFAULT_MAX_EXAMPLES)]
     pub max_examples: usize,
     /// Also write the results as JSON here.
-    #[arg(long)]
     pub out: Option<PathBuf>,
 }
 
 /// Prints the table (and writes the JSON when asked).
-pub fn run_guidance_auc(args: &GuidanceAucArgs) -> Result<()> {
+pub fn run_guidance_auc(args: &GuidanceAucSpec) -> Result<()> {
     if let Some(out) = &args.out {
         check_writable_file(out)?;
     }

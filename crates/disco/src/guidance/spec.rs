@@ -200,6 +200,11 @@ impl GuideSpec {
         &self.negatives
     }
 
+    /// DDIM updates per timestep M, when set (else the task's preset).
+    pub fn repeats(&self) -> Option<usize> {
+        self.repeats
+    }
+
     pub fn max_examples(&self) -> usize {
         self.max_examples
     }

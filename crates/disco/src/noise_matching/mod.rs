@@ -43,7 +43,6 @@ use serde::{Deserialize, Serialize};
 
 use self::actor::MatchingActor;
 use self::visits::Visits;
-use crate::cli::GuideArgs;
 use crate::eval::{GuidanceRecord, SweepActor};
 use crate::goals::load_goal_examples;
 use crate::guidance::{GuideSpec, GuidedActor, Negatives, Steering, Strength};
@@ -88,7 +87,7 @@ pub struct NoiseMatchingSpec {
 }
 
 /// Which of a round's student rollouts label its training states.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum VisitSelection {
     /// Every rollout's (plain on-policy noise matching).
@@ -139,59 +138,46 @@ impl NoiseMatchingSpec {
     }
 }
 
-/// Arguments of `disco match-noise`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct MatchNoiseArgs {
+/// What `disco match-noise` trains: a student by on-policy noise matching against its guided teacher, or a run resumed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MatchNoiseSpec {
     /// The base policy (run directory or checkpoint sidecar): the student's initial weights
     /// and, steered by --guide, the teacher.
-    #[arg(long, required_unless_present = "resume")]
     pub policy: Option<PathBuf>,
     /// The task the teacher steers towards and the student is rolled out on.
-    #[arg(long, required_unless_present = "resume")]
     pub task: Option<Task>,
     /// The student's run directory.
-    #[arg(long)]
     pub out: PathBuf,
     /// Rounds of (rollouts, updates); on --resume, extends the run to this many.
-    #[arg(long)]
     pub rounds: Option<u64>,
     /// Student rollouts per round.
-    #[arg(long, default_value_t = 50, conflicts_with = "resume")]
     pub episodes_per_round: u64,
     /// Optimiser updates per round.
-    #[arg(long, default_value_t = 250, conflicts_with = "resume")]
     pub updates_per_round: u64,
     /// Control steps per rollout.
-    #[arg(long, default_value_t = 400, conflicts_with = "resume")]
     pub horizon: usize,
     /// Environments stepped side by side (the policies' batch).
-    #[arg(long, default_value_t = 50, conflicts_with = "resume")]
     pub parallel_envs: usize,
     /// Visited states per update.
-    #[arg(long, default_value_t = 64, conflicts_with = "resume")]
     pub batch_size: usize,
     /// Peak learning rate (cosine schedule over the whole run, the student's warmup).
-    #[arg(long, default_value_t = 1e-4, conflicts_with = "resume")]
     pub lr: f64,
     /// Which rollouts' states a round learns from.
-    #[arg(long, value_enum, default_value_t = VisitSelection::All, conflicts_with = "resume")]
     pub visits: VisitSelection,
     /// Seed of the rounds' rollouts and of the update order.
-    #[arg(long, default_value_t = 0, conflicts_with = "resume")]
     pub seed: u64,
     /// Continue the run in --out from its newest checkpoint.
-    #[arg(long)]
     pub resume: bool,
-    /// The teacher's DynaGuide steering (--guide and --examples are required for a new run).
-    #[command(flatten)]
-    pub guide: GuideArgs,
+    /// The teacher's DynaGuide steering (required for a new run; its repeats M must be 1 or
+    /// unset: a visited state is labelled with one teacher ε').
+    pub steering: Steering,
 }
 
 /// Rounds of a new run unless --rounds says otherwise.
 pub const DEFAULT_ROUNDS: u64 = 8;
 
 /// Runs `disco match-noise` to its last round and returns the final checkpoint's sidecar.
-pub fn run_match_noise(args: &MatchNoiseArgs) -> Result<PathBuf> {
+pub fn run_match_noise(args: &MatchNoiseSpec) -> Result<PathBuf> {
     let mut matcher = if args.resume {
         NoiseMatcher::resume(&args.out, args.rounds)?
     } else {
@@ -244,14 +230,14 @@ impl training::Purpose for Purpose {
 }
 
 impl NoiseMatcher {
-    fn new(args: &MatchNoiseArgs) -> Result<Self> {
+    fn new(args: &MatchNoiseSpec) -> Result<Self> {
         let (Some(base), Some(task)) = (&args.policy, args.task) else {
             bail!("a new run needs --policy and --task");
         };
-        if args.guide.guide.is_none() {
+        let Steering::DynaGuide(guide) = &args.steering else {
             bail!("a new run needs the teacher's --guide DYNAMICS_RUN and --examples DIR");
-        }
-        if args.guide.repeats.is_some_and(|m| m != 1) {
+        };
+        if guide.repeats().is_some_and(|m| m != 1) {
             bail!("--repeats must be 1: a visited state is labelled with one teacher ε'");
         }
         if args.episodes_per_round == 0 || args.updates_per_round == 0 || args.parallel_envs == 0 {
@@ -259,11 +245,7 @@ impl NoiseMatcher {
                 "--episodes-per-round, --updates-per-round and --parallel-envs must be at least 1"
             );
         }
-        let steering = GuideArgs {
-            repeats: Some(1),
-            ..args.guide.clone()
-        }
-        .steering()?;
+        let steering = Steering::DynaGuide(guide.clone().with_repeats(1)?);
         let base = checkpoint::resolve(base)?;
         let (teacher, guidance) = teacher(&base, &steering, task)?;
         let spec = NoiseMatchingSpec {
@@ -271,7 +253,7 @@ impl NoiseMatcher {
             base: base.clone(),
             task: task.name().to_string(),
             guidance,
-            max_examples: args.guide.max_examples,
+            max_examples: guide.max_examples(),
             episodes_per_round: args.episodes_per_round,
             updates_per_round: args.updates_per_round,
             horizon: args.horizon,

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::modality::ModalityChoice;
 use crate::noise_matching::VisitSelection;
-use crate::policy::cli::policy_cameras;
+use crate::policy::stage::policy_cameras;
 use crate::policy::Preset;
 use crate::recording::{parse_camera_request, resolve_cameras, CameraKind, PlayCamera};
 use crate::rollout::RolloutSpec;

@@ -48,22 +48,20 @@ pub use config::{
 };
 pub use parts::{units, Stage, Unit};
 
-use crate::cli::GuideArgs;
-use crate::dynamics::{ModalityArgs, TrainDynamicsArgs};
+use crate::dynamics::{DynamicsModality, TrainDynamicsSpec};
 use crate::eval::{run_eval, EvalSpec};
 use crate::guidance::{GuideSpec, Negatives, Steering, Strength};
-use crate::noise_matching::{run_match_noise, MatchNoiseArgs};
+use crate::noise_matching::{run_match_noise, MatchNoiseSpec};
 use crate::play_data::{write_play_dataset_with_cameras, PlayArgs};
-use crate::policy::cli::{
-    run_distill, run_train_policy, AdapterArgs, ConditionArgs, DistillArgs, ObservationArgs,
-    TrainPolicyArgs,
+use crate::policy::stage::{
+    run_distill, run_train_policy, Adapters, Condition, DistillSpec, Observation, TrainPolicySpec,
 };
 use crate::recording::PlayCamera;
-use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportArgs, DEFAULT_KEEP};
+use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportSpec, DEFAULT_KEEP};
 use crate::rollout::RolloutSpec;
 use crate::shard::Shard;
 use crate::teacher::{run_collect, CollectSpec, TeacherSummary};
-use crate::training::{checkpoint, ScheduleArgs};
+use crate::training::{checkpoint, ScheduleOverrides};
 
 /// What reports and the layout call the noise-matching students.
 pub const NOISE_MATCHING_LABEL: &str = "student-nm";
@@ -71,29 +69,32 @@ pub const NOISE_MATCHING_LABEL: &str = "student-nm";
 /// The configuration file a pipeline directory keeps.
 pub const CONFIG_FILE: &str = "pipeline.toml";
 
-/// Arguments of `disco pipeline`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct PipelineArgs {
-    /// TOML configuration (default: the built-in quick configuration; `configs/paper.toml`
-    /// is the research's).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+/// What `disco pipeline` runs: a configuration into a run directory, whole, one shard of its
+/// per-task work, or one stage alone.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PipelineSpec {
+    pub config: PipelineConfig,
     /// Directory of the whole run (see the layout in `disco::pipeline`).
-    #[arg(long, default_value = "runs/pipeline")]
     pub out: PathBuf,
-    /// Print the resolved configuration and exit.
-    #[arg(long)]
-    pub print_config: bool,
     /// This shard's tasks and seeds only: `i/n` takes the i-th, (i+n)-th, … of the
     /// configuration's (task, seed) pairs, task-major, with their teachers, students and
-    /// cells. Shard 0 also builds the shared stages; the others need them finished. No
-    /// shard writes the report (see --stage report).
-    #[arg(long, conflicts_with = "stage")]
+    /// cells. Shard 0 also builds the shared stages; the others need them finished. No shard
+    /// writes the report (see [`Stage::Report`]).
     pub shard: Option<Shard>,
-    /// Run one stage alone: `play`, `base` or `dynamics` (both need the play data),
-    /// `shared` (those three), or `report` (once every task and seed is evaluated).
-    #[arg(long, value_enum)]
+    /// One stage alone instead of the whole run.
     pub stage: Option<Stage>,
+}
+
+impl PipelineSpec {
+    /// The whole run of `config` into `out`.
+    pub fn new(config: PipelineConfig, out: impl Into<PathBuf>) -> Self {
+        Self {
+            config,
+            out: out.into(),
+            shard: None,
+            stage: None,
+        }
+    }
 }
 
 /// Where each stage writes inside the pipeline directory (also what later experiments built
@@ -145,18 +146,18 @@ impl Layout {
     }
 }
 
-/// Runs `disco pipeline` and returns the report it ends with.
-pub fn run_pipeline(args: &PipelineArgs) -> Result<Option<Report>> {
-    let config = match &args.config {
-        Some(path) => PipelineConfig::load(path)?,
-        None => PipelineConfig::default(),
-    };
-    // Checked before it is printed too: a printed configuration is one that runs.
+/// The configuration as `disco pipeline --print-config` shows it, checked as a run would check
+/// it first: a printed configuration is one that runs.
+pub fn checked_toml(config: &PipelineConfig) -> Result<String> {
+    config.resolve()?;
+    Ok(config.to_toml().trim_end().to_string())
+}
+
+/// Runs a pipeline (`disco pipeline`) and returns the report it ends with (none for a shard
+/// or a stage other than the report).
+pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
+    let config = &args.config;
     let resolved = config.resolve()?;
-    if args.print_config {
-        crate::say!("{}", config.to_toml().trim_end());
-        return Ok(None);
-    }
     if let Some(weights) = &config.dynamics.dinov2 {
         // Hours of play data and training would come first: fail before them.
         if !weights.exists() {
@@ -248,7 +249,7 @@ fn shared(
 /// The report over every cell in `eval/`, with the headline table.
 fn report(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Result<Report> {
     stage("report");
-    let report = run_report(&ReportArgs {
+    let report = run_report(&ReportSpec {
         inputs: vec![layout.root.join("eval")],
         out: layout.root.join("report"),
         title: Some("DiSCo pipeline".into()),
@@ -392,12 +393,12 @@ fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
     let Some(resume) = pending(&run, stage.steps) else {
         return Ok(());
     };
-    run_train_policy(TrainPolicyArgs {
+    run_train_policy(TrainPolicySpec {
         data: layout.play(),
         out: run,
         preset: stage.preset,
         n_obs_steps: stage.n_obs_steps,
-        observe: ObservationArgs {
+        observe: Observation {
             modality: stage.modality,
             cameras: stage.cameras.clone(),
         },
@@ -421,14 +422,14 @@ fn schedule(
     lr: Option<f64>,
     seed: u64,
     checkpoint_every: u64,
-) -> ScheduleArgs {
+) -> ScheduleOverrides {
     if resume {
-        return ScheduleArgs {
+        return ScheduleOverrides {
             steps: Some(steps),
             ..Default::default()
         };
     }
-    ScheduleArgs {
+    ScheduleOverrides {
         steps: Some(steps),
         batch_size: Some(batch_size),
         lr,
@@ -442,7 +443,7 @@ fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
     let Some(resume) = pending(&run, stage.steps) else {
         return Ok(());
     };
-    let args = TrainDynamicsArgs {
+    let args = TrainDynamicsSpec {
         data: layout.play(),
         out: run,
         preset: stage.preset,
@@ -456,27 +457,11 @@ fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
             stage.checkpoint_every,
         ),
     };
-    let modality = ModalityArgs {
+    let modality = DynamicsModality {
         modality: stage.modality,
         dinov2: stage.dinov2.clone(),
     };
     crate::dynamics::run_train_dynamics_with(args, &modality)
-}
-
-/// The teacher's DynaGuide settings as `disco match-noise` flags (noise matching still takes
-/// its command's arguments).
-fn teacher_guide_args(config: &PipelineConfig, layout: &Layout) -> GuideArgs {
-    let t = &config.teacher;
-    GuideArgs {
-        guide: Some(layout.dynamics()),
-        examples: Some(layout.play()),
-        scale: t.scale,
-        target_rms: t.target_rms,
-        alpha: t.alpha,
-        repeats: t.repeats,
-        other_negatives: t.other_negatives,
-        ..GuideArgs::default()
-    }
 }
 
 /// DynaGuide towards the task through the pipeline's dynamics model and goal examples, with
@@ -541,9 +526,9 @@ fn student(
             init: config.student.from_base.then(|| layout.base()),
             steps: config.student.steps,
             seed,
-            condition: ConditionArgs::default(),
+            condition: Condition::default(),
             train_only: Vec::new(),
-            adapters: AdapterArgs::default(),
+            adapters: Adapters::default(),
         },
         config,
     )
@@ -560,9 +545,9 @@ pub(crate) struct StudentRun {
     pub init: Option<PathBuf>,
     pub steps: u64,
     pub seed: u64,
-    pub condition: ConditionArgs,
+    pub condition: Condition,
     pub train_only: Vec<String>,
-    pub adapters: AdapterArgs,
+    pub adapters: Adapters,
 }
 
 /// Trains `student` unless its run is at its last step already; an interrupted run resumes
@@ -579,13 +564,13 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
     // From scratch, the student observes what the base does; from the base (or resumed) it
     // observes what that policy does already.
     let observe = match init {
-        None if fresh => ObservationArgs {
+        None if fresh => Observation {
             modality: base.modality,
             cameras: base.cameras.clone(),
         },
-        _ => ObservationArgs::default(),
+        _ => Observation::default(),
     };
-    let args = DistillArgs {
+    let args = DistillSpec {
         data: student.data,
         out: student.run.clone(),
         init,
@@ -597,7 +582,7 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
         condition: if fresh {
             student.condition
         } else {
-            ConditionArgs::default()
+            Condition::default()
         },
         train_only: if fresh {
             student.train_only
@@ -607,7 +592,7 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
         adapters: if fresh {
             student.adapters
         } else {
-            AdapterArgs::default()
+            Adapters::default()
         },
         resume,
         schedule: schedule(
@@ -635,7 +620,12 @@ fn noise_matching(
     let Some(resume) = pending(&run, stage.rounds * stage.updates_per_round) else {
         return Ok(());
     };
-    run_match_noise(&MatchNoiseArgs {
+    let steering = match guide(config, layout)? {
+        // One teacher ε' labels a visited state: M = 1, whatever the teacher's.
+        Steering::DynaGuide(g) if !resume => Steering::DynaGuide(g.with_repeats(1)?),
+        _ => Steering::None,
+    };
+    run_match_noise(&MatchNoiseSpec {
         policy: (!resume).then(|| layout.base()),
         task: Some(task),
         out: run,
@@ -649,14 +639,7 @@ fn noise_matching(
         visits: stage.visits,
         seed,
         resume,
-        guide: if resume {
-            GuideArgs::default()
-        } else {
-            GuideArgs {
-                repeats: Some(1),
-                ..teacher_guide_args(config, layout)
-            }
-        },
+        steering,
     })?;
     Ok(())
 }

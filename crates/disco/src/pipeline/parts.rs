@@ -19,7 +19,7 @@ use crate::eval::{cells_done, EvalSpec};
 use crate::shard::Shard;
 
 /// A stage `disco pipeline --stage` runs alone.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {
     /// The play dataset and its goal examples.
     Play,

@@ -146,7 +146,7 @@ pub struct TaskCondition {
 }
 
 /// Where a [`TaskCondition`]'s vectors come from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum TaskConditionKind {
     /// A one-hot task ID.
@@ -400,7 +400,7 @@ impl TrainConfig {
 }
 
 /// Named architecture + training settings.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
     /// Small networks that train on a 2-core CPU: U-Net down_dims [64, 128, 256]; dynamics

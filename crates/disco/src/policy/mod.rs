@@ -19,11 +19,11 @@
 //! 14 from the same slot (slots 1..15): see [`ActionChunks::executed`].
 
 pub mod checkpoint;
-pub mod cli;
 mod config;
 mod data;
 mod obs_encoder;
 mod sample;
+pub mod stage;
 mod train;
 
 pub use config::{

@@ -23,18 +23,15 @@ use super::markdown::{success_table, table_header, table_line};
 use super::{LoadedCell, MeanStd, Metric, Report, ReportRow, DEFAULT_TITLE};
 use crate::output::write_file_atomic;
 
-/// Arguments of `disco forgetting`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct ForgettingArgs {
+/// What `disco forgetting` writes: the forgetting tables of continual cells.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ForgettingSpec {
     /// Cell files of `disco continual`, or directories searched recursively for them; each
     /// must sit in an `ORDERING/MODE/` directory (ORDERING: the tasks joined by `+`).
-    #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// Directory that receives `forgetting.md` and its charts (created if needed).
-    #[arg(long)]
     pub out: PathBuf,
     /// Heading of the report and caption prefix of the charts.
-    #[arg(long)]
     pub title: Option<String>,
 }
 
@@ -74,7 +71,7 @@ struct Placed {
 /// label has one cell per task, then writes the markdown and the charts into `--out`. The
 /// report's rows are per (rule, label) a row per position and pool, each row's "task" the
 /// column's name ([`position_name`], [`EARLIER`], [`POOLED`]) and its seeds the orderings'.
-pub fn run_forgetting(args: &ForgettingArgs) -> Result<Report> {
+pub fn run_forgetting(args: &ForgettingSpec) -> Result<Report> {
     let cells = read_cells(&cell_files(&args.inputs)?)?;
     let placed = cells.into_iter().map(place).collect::<Result<Vec<_>>>()?;
     let orderings = group(&placed)?;

@@ -10,7 +10,7 @@ pub(super) fn render_markdown(
     title: &str,
     rows: &[ReportRow],
     cells: &[LoadedCell],
-    args: &ReportArgs,
+    args: &ReportSpec,
 ) -> String {
     let mut md = format!("# {title}\n\n");
     let seeds: usize = rows.iter().map(|r| r.seeds.len()).sum();

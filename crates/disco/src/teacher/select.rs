@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use crate::rollout::{EpisodeOutcome, RecordedEpisode};
 
 /// How teacher rollouts are selected.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Selection {
     /// Rollouts that reached strict success, whole (they end shortly after it).

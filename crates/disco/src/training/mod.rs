@@ -17,7 +17,7 @@ pub mod checkpoint;
 mod metrics;
 mod rng;
 mod run;
-mod schedule_args;
+mod schedule;
 
 pub use metrics::METRICS_FILE;
 pub(crate) use metrics::{MetricsEntry, MetricsLog};
@@ -29,4 +29,4 @@ pub use run::{
     is_noise_matching_run, ResumeOptions, Schedule, TrainError, TrainSummary,
     NOISE_MATCHING_SPEC_FILE,
 };
-pub use schedule_args::{ScheduleArgs, ScheduleFields};
+pub use schedule::{ScheduleFields, ScheduleOverrides};

@@ -10,7 +10,7 @@ use disco::dynamics::checkpoint::DynamicsSidecar;
 use disco::dynamics::{
     run_train_dynamics, DynamicsData, DynamicsMetricsLine, DynamicsNormalizers,
     DynamicsTrainConfig, DynamicsTrainSummary, DynamicsTrainer, HeldoutReport, HostBatch, Split,
-    TrainDynamicsArgs, TrainedDynamics, HELDOUT_FILE,
+    TrainDynamicsSpec, TrainedDynamics, HELDOUT_FILE,
 };
 use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::Preset;
@@ -398,12 +398,12 @@ fn cli_trains_on_the_split_and_resumes() {
     play_dataset(&data_dir, 3);
     let split = Split::read(&data_dir).unwrap();
     let out = tmp.path().join("run");
-    let args = |extra: &[&str]| -> TrainDynamicsArgs {
+    let args = |extra: &[&str]| -> TrainDynamicsSpec {
         use clap::Parser;
         #[derive(Parser)]
         struct Cli {
             #[command(flatten)]
-            args: TrainDynamicsArgs,
+            args: disco::cli::TrainDynamicsArgs,
         }
         let base = [
             "disco",
@@ -412,7 +412,7 @@ fn cli_trains_on_the_split_and_resumes() {
             "--out",
             out.to_str().unwrap(),
         ];
-        Cli::try_parse_from(base.iter().chain(extra)).unwrap().args
+        (&Cli::try_parse_from(base.iter().chain(extra)).unwrap().args).into()
     };
     run_train_dynamics(args(&["--steps", "2", "--batch-size", "4", "--seed", "5"])).unwrap();
     let err = run_train_dynamics(args(&["--steps", "2"]))

@@ -610,7 +610,7 @@ fn discrimination_scores_every_heldout_segment_frame_once_per_phase() {
 
 #[test]
 fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on() {
-    use disco::policy::cli::{run_distill, DistillArgs, ScheduleArgs};
+    use disco::policy::stage::{run_distill, DistillSpec, ScheduleOverrides};
     use disco::policy::{checkpoint, read_train_episodes};
     use disco::teacher::{run_collect, CollectSpec, Selection, TeacherSummary};
 
@@ -711,14 +711,14 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
 
     // The student trains on it from the base policy.
     let student = f.tmp.path().join("student");
-    run_distill(DistillArgs {
+    run_distill(DistillSpec {
         init: Some(f.policy_run.clone()),
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(1),
             batch_size: Some(2),
             ..Default::default()
         },
-        ..DistillArgs::new(vec![out], student.clone())
+        ..DistillSpec::new(vec![out], student.clone())
     })
     .unwrap();
     let student = DiffusionPolicy::load(checkpoint::resolve(&student).unwrap()).unwrap();
@@ -728,12 +728,12 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
 
 #[test]
 fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resumes_exactly() {
-    use disco::noise_matching::{run_match_noise, MatchNoiseArgs, VisitSelection, SPEC_FILE};
-    use disco::policy::cli::{run_distill, DistillArgs};
+    use disco::noise_matching::{run_match_noise, MatchNoiseSpec, VisitSelection, SPEC_FILE};
+    use disco::policy::stage::{run_distill, DistillSpec};
 
     let f = fixture();
     let task = example_task(&f);
-    let args = |out: &str, rounds: u64, scale: f32| MatchNoiseArgs {
+    let args = |out: &str, rounds: u64, scale: f32| MatchNoiseSpec {
         policy: Some(f.policy_run.clone()),
         task: Some(task),
         out: f.tmp.path().join(out),
@@ -747,12 +747,14 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
         visits: VisitSelection::All,
         seed: 3,
         resume: false,
-        guide: GuideArgs {
-            guide: Some(f.dynamics_run.clone()),
-            examples: Some(f.data_dir.clone()),
-            scale: Some(scale),
-            ..GuideArgs::default()
-        },
+        steering: dynaguide(
+            &f.dynamics_run,
+            &f.data_dir,
+            GuideArgs {
+                scale: Some(scale),
+                ..GuideArgs::default()
+            },
+        ),
     };
     let lines = |out: &str| -> Vec<serde_json::Value> {
         std::fs::read_to_string(f.tmp.path().join(out).join("metrics.jsonl"))
@@ -773,7 +775,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
     assert_eq!(unguided[0]["round_visits"].as_u64(), Some(40));
     // Completion-aware: only successful rollouts' states, or, when none succeeded (the tiny
     // policy never does), all of them.
-    run_match_noise(&MatchNoiseArgs {
+    run_match_noise(&MatchNoiseSpec {
         visits: VisitSelection::Successful,
         ..args("successful", 1, 0.0)
     })
@@ -804,11 +806,11 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
         err.contains("already has checkpoints") || err.contains("resume"),
         "{err}"
     );
-    run_match_noise(&MatchNoiseArgs {
+    run_match_noise(&MatchNoiseSpec {
         policy: None,
         task: None,
         resume: true,
-        guide: GuideArgs::default(),
+        steering: disco::guidance::Steering::None,
         ..args("resumed", 2, 50.0)
     })
     .unwrap();
@@ -832,9 +834,9 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
     // It is a policy run for evaluation, but BC does not resume it.
     let student = DiffusionPolicy::load(f.tmp.path().join("whole")).unwrap();
     assert_eq!(student.step(), 4);
-    let err = run_distill(DistillArgs {
+    let err = run_distill(DistillSpec {
         resume: true,
-        ..DistillArgs::new(vec![f.data_dir.clone()], f.tmp.path().join("whole"))
+        ..DistillSpec::new(vec![f.data_dir.clone()], f.tmp.path().join("whole"))
     })
     .unwrap_err()
     .to_string();
@@ -843,7 +845,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
 
 #[test]
 fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
-    use disco::policy::cli::{run_distill, ConditionArgs, DistillArgs, ScheduleArgs};
+    use disco::policy::stage::{run_distill, Condition, DistillSpec, ScheduleOverrides};
     use disco::policy::TaskConditionKind;
     use disco::teacher::{run_collect, CollectSpec, Selection};
 
@@ -874,20 +876,20 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
         .collect();
     let distill = |name: &str, kind: TaskConditionKind| {
         let out = f.tmp.path().join(name);
-        run_distill(DistillArgs {
+        run_distill(DistillSpec {
             init: Some(f.policy_run.clone()),
-            condition: ConditionArgs {
+            condition: Condition {
                 task_condition: Some(kind),
                 examples: Some(f.data_dir.clone()),
-                ..ConditionArgs::default()
+                ..Condition::default()
             },
             // One update at the warmup's rate 0: the weights stay the base's.
-            schedule: ScheduleArgs {
+            schedule: ScheduleOverrides {
                 steps: Some(1),
                 batch_size: Some(2),
                 ..Default::default()
             },
-            ..DistillArgs::new(teachers.clone(), out.clone())
+            ..DistillSpec::new(teachers.clone(), out.clone())
         })
         .unwrap();
         DiffusionPolicy::load(&out).unwrap()
@@ -951,16 +953,16 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
 
     // A frozen-backbone head: only the final block and convolution move.
     let head = f.tmp.path().join("head");
-    run_distill(DistillArgs {
+    run_distill(DistillSpec {
         init: Some(f.policy_run.clone()),
         train_only: vec!["final_block".into(), "final_conv".into()],
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(3),
             batch_size: Some(2),
             lr: Some(10.0),
             ..Default::default()
         },
-        ..DistillArgs::new(teachers.clone(), head.clone())
+        ..DistillSpec::new(teachers.clone(), head.clone())
     })
     .unwrap();
     let weights = |p: &DiffusionPolicy| p.unet().to_tensors("");

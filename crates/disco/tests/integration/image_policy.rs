@@ -15,7 +15,7 @@ use disco::eval::{run_cell, SweepActor};
 use disco::guidance::Steering;
 use disco::modality::ModalityChoice;
 use disco::policy::checkpoint::{self, Sidecar};
-use disco::policy::cli::{run_train_policy, ObservationArgs, ScheduleArgs, TrainPolicyArgs};
+use disco::policy::stage::{run_train_policy, Observation, ScheduleOverrides, TrainPolicySpec};
 use disco::policy::{DiffusionPolicy, MetricsLine, Modality, METRICS_FILE, OBS_ENCODER_PREFIX};
 use disco::rollout::{run_rollouts, DiffusionActor, ObsBatch, Policy, PolicyIo, RolloutConfig};
 use disco_nn::{keyed_tensors, TensorMap};
@@ -42,18 +42,18 @@ fn write_play_data(root: &Path) -> PathBuf {
     tiny::write_two_episode_play(&root.join("play"), &tiny::both_cameras(IMAGE))
 }
 
-fn train_args(data: &Path, out: &Path, steps: u64) -> TrainPolicyArgs {
-    TrainPolicyArgs {
+fn train_args(data: &Path, out: &Path, steps: u64) -> TrainPolicySpec {
+    TrainPolicySpec {
         data: data.to_path_buf(),
         out: out.to_path_buf(),
         preset: disco::policy::Preset::Cpu,
         n_obs_steps: 2,
-        observe: ObservationArgs {
+        observe: Observation {
             modality: ModalityChoice::Image,
             cameras: vec!["static".into(), "gripper".into()],
         },
         resume: false,
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(steps),
             batch_size: Some(2),
             seed: Some(4),
@@ -94,9 +94,9 @@ fn an_image_policy_trains_end_to_end_checkpoints_its_encoders_and_resumes() {
     }
 
     // Resumed to 4 updates: the mean loss of updates 3–4 is finite and differs from 1–2's.
-    run_train_policy(TrainPolicyArgs {
+    run_train_policy(TrainPolicySpec {
         resume: true,
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(4),
             ..Default::default()
         },
@@ -114,9 +114,9 @@ fn an_image_policy_trains_end_to_end_checkpoints_its_encoders_and_resumes() {
     assert_ne!(weights.get(key), after.get(key), "the trunk did not train");
 
     // A dataset without the camera fails in one line naming it and the feature.
-    let err = run_train_policy(TrainPolicyArgs {
+    let err = run_train_policy(TrainPolicySpec {
         out: tmp.path().join("nope"),
-        observe: ObservationArgs {
+        observe: Observation {
             cameras: vec!["static".into(), "side".into()],
             ..args.observe.clone()
         },

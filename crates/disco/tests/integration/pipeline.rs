@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
 use disco::eval::EvalCell;
-use disco::pipeline::{run_pipeline, PipelineArgs, PipelineConfig, CONFIG_FILE};
+use disco::pipeline::{run_pipeline, PipelineConfig, PipelineSpec, CONFIG_FILE};
 use disco::teacher::TeacherSummary;
 
 fn ci_config() -> PathBuf {
@@ -57,13 +57,7 @@ pub(crate) fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
 fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
-    let args = PipelineArgs {
-        config: Some(ci_config()),
-        out: out.clone(),
-        print_config: false,
-        shard: None,
-        stage: None,
-    };
+    let args = PipelineSpec::new(PipelineConfig::load(&ci_config()).unwrap(), out.clone());
     let report = run_pipeline(&args).unwrap().expect("a report");
     assert!(out.join(CONFIG_FILE).exists());
     let teacher = TeacherSummary::read(&out.join("teacher/drawer_open/seed0"))
@@ -120,8 +114,8 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     let other = tmp.path().join("other.toml");
     let text = std::fs::read_to_string(ci_config()).unwrap() + "\n";
     std::fs::write(&other, text.replace("episodes = 3", "episodes = 4")).unwrap();
-    let err = run_pipeline(&PipelineArgs {
-        config: Some(other),
+    let err = run_pipeline(&PipelineSpec {
+        config: PipelineConfig::load(&other).unwrap(),
         ..args.clone()
     })
     .unwrap_err()
@@ -134,8 +128,8 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     std::fs::write(&more, text.replace("seeds = [0]", "seeds = [0, 1]")).unwrap();
     let teacher0 = out.join("teacher/drawer_open/seed0/meta/disco_teacher.json");
     let before = std::fs::metadata(&teacher0).unwrap().modified().unwrap();
-    run_pipeline(&PipelineArgs {
-        config: Some(more),
+    run_pipeline(&PipelineSpec {
+        config: PipelineConfig::load(&more).unwrap(),
         ..args
     })
     .unwrap();
@@ -160,13 +154,10 @@ fn a_second_round_steers_the_first_rounds_student_and_reports_its_own_student() 
     let config = tmp.path().join("two-rounds.toml");
     std::fs::write(&config, fixed_scale_ci_config("rounds = 2\n")).unwrap();
     let out = tmp.path().join("run");
-    let report = run_pipeline(&PipelineArgs {
-        config: Some(config),
-        out: out.clone(),
-        print_config: false,
-        shard: None,
-        stage: None,
-    })
+    let report = run_pipeline(&PipelineSpec::new(
+        PipelineConfig::load(&config).unwrap(),
+        out.clone(),
+    ))
     .unwrap()
     .expect("a report");
     let round1 =
@@ -206,13 +197,10 @@ fn a_task_without_goal_examples_stops_the_pipeline_before_any_training() {
     )
     .unwrap();
     let out = tmp.path().join("run");
-    let err = run_pipeline(&PipelineArgs {
-        config: Some(config),
-        out: out.clone(),
-        print_config: false,
-        shard: None,
-        stage: None,
-    })
+    let err = run_pipeline(&PipelineSpec::new(
+        PipelineConfig::load(&config).unwrap(),
+        out.clone(),
+    ))
     .unwrap_err();
     let err = format!("{err:#}");
     assert!(
@@ -224,7 +212,7 @@ fn a_task_without_goal_examples_stops_the_pipeline_before_any_training() {
 
 #[test]
 fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_checkpoints() {
-    use disco::continual::{run_continual, ContinualArgs, Method};
+    use disco::continual::{run_continual, ContinualSpec, Method};
 
     let tmp = tempfile::tempdir().unwrap();
     let config = tmp.path().join("two.toml");
@@ -234,15 +222,12 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     );
     std::fs::write(&config, text).unwrap();
     let pipeline = tmp.path().join("run");
-    run_pipeline(&PipelineArgs {
-        config: Some(config),
-        out: pipeline.clone(),
-        print_config: false,
-        shard: None,
-        stage: None,
-    })
+    run_pipeline(&PipelineSpec::new(
+        PipelineConfig::load(&config).unwrap(),
+        pipeline.clone(),
+    ))
     .unwrap();
-    let args = ContinualArgs {
+    let args = ContinualSpec {
         pipeline: pipeline.clone(),
         seed: 0,
         tasks: Vec::new(),
@@ -359,7 +344,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
 
     // A rerun trains and evaluates nothing again; a shard takes only its group's orderings.
     let before = mtimes(&out.join("sequential"));
-    run_continual(&ContinualArgs {
+    run_continual(&ContinualSpec {
         shard: Some("1/2".parse().unwrap()),
         ..args.clone()
     })
@@ -367,7 +352,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     assert_eq!(mtimes(&out.join("sequential")), before);
     // On a fresh machine with only the cells kept, an ordering whose cells are all there is
     // not trained again; one with a cell missing is, and only that cell is rolled out.
-    let sequential = ContinualArgs {
+    let sequential = ContinualSpec {
         method: vec![Method::Sequential],
         ..args.clone()
     };
@@ -389,7 +374,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     for ((path, then), (_, now)) in cells.iter().zip(&after) {
         assert_eq!(then == now, path != &lost, "{}", path.display());
     }
-    let err = run_continual(&ContinualArgs {
+    let err = run_continual(&ContinualSpec {
         shard: Some("0/3".parse().unwrap()),
         ..args
     })
@@ -400,7 +385,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     let away = tmp.path().join("button_on-student");
     std::fs::rename(&student, &away).unwrap();
     let shard = |s: &str| {
-        run_continual(&ContinualArgs {
+        run_continual(&ContinualSpec {
             shard: Some(s.parse().unwrap()),
             ..sequential.clone()
         })
@@ -415,7 +400,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
 
     // The merged student of both tasks, for twice the student's updates, and the transfer
     // matrix: it and each single-task student on both tasks.
-    let md = disco::continual::run_multitask(&disco::continual::MultitaskArgs {
+    let md = disco::continual::run_multitask(&disco::continual::MultitaskSpec {
         pipeline: pipeline.clone(),
         seed: vec![0],
         tasks: Vec::new(),

@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use disco::modality::ModalityChoice;
 use disco::play_data::SPLIT_FILE;
 use disco::policy::checkpoint::{self, Sidecar};
-use disco::policy::cli::{
-    run_distill, run_train_policy, DistillArgs, ObservationArgs, ScheduleArgs, TrainPolicyArgs,
+use disco::policy::stage::{
+    run_distill, run_train_policy, DistillSpec, Observation, ScheduleOverrides, TrainPolicySpec,
 };
 use disco::policy::{
     ActionChunks, DiffusionPolicy, Guidance, MetricsLine, PolicyConfig, Preset, ResumeOptions,
@@ -409,17 +409,17 @@ fn cli_trains_on_the_train_split_and_resumes() {
     play_dataset(&data_dir, &[20, 20, 20]);
     write_split(&data_dir, &[0, 2], &[1]);
     let run = tmp.path().join("run");
-    let args = TrainPolicyArgs {
+    let args = TrainPolicySpec {
         data: data_dir.clone(),
         out: run.clone(),
         preset: Preset::Cpu,
         n_obs_steps: 2,
-        observe: ObservationArgs {
+        observe: Observation {
             modality: ModalityChoice::State,
             cameras: Vec::new(),
         },
         resume: false,
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(1),
             batch_size: Some(2),
             seed: Some(5),
@@ -429,9 +429,9 @@ fn cli_trains_on_the_train_split_and_resumes() {
     run_train_policy(args.clone()).unwrap();
     let err = run_train_policy(args.clone()).unwrap_err().to_string();
     assert!(err.contains("already has checkpoints"), "{err}");
-    run_train_policy(TrainPolicyArgs {
+    run_train_policy(TrainPolicySpec {
         resume: true,
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(2),
             ..Default::default()
         },
@@ -447,7 +447,7 @@ fn cli_trains_on_the_train_split_and_resumes() {
     // A longer history widens the condition; one that leaves no room for the executed
     // actions in the chunk is refused before any training.
     let long = tmp.path().join("long");
-    run_train_policy(TrainPolicyArgs {
+    run_train_policy(TrainPolicySpec {
         out: long.clone(),
         n_obs_steps: 4,
         ..args.clone()
@@ -456,7 +456,7 @@ fn cli_trains_on_the_train_split_and_resumes() {
     let sidecar = Sidecar::read(&checkpoint::resolve(&long).unwrap()).unwrap();
     assert_eq!(sidecar.policy.n_obs_steps, 4);
     assert_eq!(sidecar.policy.unet.global_cond_dim, 4 * OBS_DIM);
-    let err = run_train_policy(TrainPolicyArgs {
+    let err = run_train_policy(TrainPolicySpec {
         out: tmp.path().join("too_long"),
         n_obs_steps: 10,
         ..args
@@ -474,17 +474,17 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
     play_dataset(&play, &[20, 20]);
     write_split(&play, &[0, 1], &[]);
     let base = tmp.path().join("base");
-    run_train_policy(TrainPolicyArgs {
+    run_train_policy(TrainPolicySpec {
         data: play.clone(),
         out: base.clone(),
         preset: Preset::Cpu,
         n_obs_steps: 3,
-        observe: ObservationArgs {
+        observe: Observation {
             modality: ModalityChoice::State,
             cameras: Vec::new(),
         },
         resume: false,
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(2),
             batch_size: Some(2),
             ..Default::default()
@@ -499,14 +499,14 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
     play_dataset_scaled(&t2, &[17, 19], 3.0);
     write_split(&t2, &[0, 1], &[]);
     let student = tmp.path().join("student");
-    let args = DistillArgs {
+    let args = DistillSpec {
         init: Some(base.clone()),
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(1),
             batch_size: Some(2),
             ..Default::default()
         },
-        ..DistillArgs::new(vec![t1.clone(), t2.clone()], student.clone())
+        ..DistillSpec::new(vec![t1.clone(), t2.clone()], student.clone())
     };
     run_distill(args.clone()).unwrap();
     let s = Sidecar::read(&checkpoint::resolve(&student).unwrap()).unwrap();
@@ -518,10 +518,10 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
     assert_eq!(s.training.dataset_frames, 18 + 17 + 19);
     assert_eq!(s.training.train_episodes, vec![0, 1, 2]);
     // It resumes on the merged data it wrote.
-    run_distill(DistillArgs {
+    run_distill(DistillSpec {
         init: None,
         resume: true,
-        schedule: ScheduleArgs {
+        schedule: ScheduleOverrides {
             steps: Some(2),
             ..Default::default()
         },
@@ -532,7 +532,7 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
     assert_eq!((s.step, s.training.init.is_some()), (2, true));
     // From scratch: its own normalizers and the preset's architecture.
     let scratch = tmp.path().join("scratch");
-    run_distill(DistillArgs {
+    run_distill(DistillSpec {
         data: vec![t1.clone()],
         out: scratch.clone(),
         init: None,

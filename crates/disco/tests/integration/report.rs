@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use disco::eval::{EvalCell, CELL_FORMAT};
-use disco::report::{chart_size, run_report, Report, ReportArgs, DEFAULT_KEEP};
+use disco::report::{chart_size, run_report, Report, ReportSpec, DEFAULT_KEEP};
 use disco::rollout::{CellSummary, EpisodeOutcome, FirstEvent, PolicyTiming, StopReason};
 use disco_sim::{Event, Task};
 
@@ -74,8 +74,8 @@ fn write(dir: &Path, name: &str, cell: &EvalCell) -> PathBuf {
     path
 }
 
-fn args(inputs: Vec<PathBuf>, out: PathBuf) -> ReportArgs {
-    ReportArgs {
+fn args(inputs: Vec<PathBuf>, out: PathBuf) -> ReportSpec {
+    ReportSpec {
         inputs,
         out,
         title: Some("Test sweep".into()),
@@ -397,7 +397,7 @@ fn bad_inputs_fail_in_one_line_naming_the_path() {
 
 #[test]
 fn forgetting_places_each_cell_by_its_ordering_and_averages_over_orderings() {
-    use disco::report::{run_forgetting, ForgettingArgs, EARLIER, POOLED};
+    use disco::report::{run_forgetting, ForgettingSpec, EARLIER, POOLED};
 
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("sequential/eval");
@@ -418,7 +418,7 @@ fn forgetting_places_each_cell_by_its_ordering_and_averages_over_orderings() {
         }
     }
     let out = tmp.path().join("report");
-    let args = ForgettingArgs {
+    let args = ForgettingSpec {
         inputs: vec![root.clone()],
         out: out.clone(),
         title: Some("Test run".into()),
@@ -474,7 +474,7 @@ fn forgetting_places_each_cell_by_its_ordering_and_averages_over_orderings() {
         "button_on.json",
         &cell("sequential", "button_on", 7, 1, 1),
     );
-    let err = run_forgetting(&ForgettingArgs {
+    let err = run_forgetting(&ForgettingSpec {
         inputs: vec![file],
         ..args
     })

@@ -6,9 +6,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use disco::continual::{run_multitask, MultitaskArgs};
+use disco::continual::{run_multitask, MultitaskSpec};
 use disco::eval::{run_eval, run_eval_shard, EvalSpec};
-use disco::pipeline::{run_pipeline, PipelineArgs, Stage};
+use disco::pipeline::{run_pipeline, PipelineConfig, PipelineSpec, Stage};
 use disco::rollout::RolloutSpec;
 use disco::shard::Shard;
 use disco_sim::{EarlyStop, Task};
@@ -97,18 +97,15 @@ fn three_shards_give_the_unsharded_cells_and_report() {
     )
     .unwrap();
     std::fs::write(&config, fixed_scale(&text, "")).unwrap();
-    let whole = PipelineArgs {
-        config: Some(config),
-        out: tmp.path().join("whole"),
-        print_config: false,
-        shard: None,
-        stage: None,
-    };
+    let whole = PipelineSpec::new(
+        PipelineConfig::load(&config).unwrap(),
+        tmp.path().join("whole"),
+    );
     let report = run_pipeline(&whole).unwrap().expect("a report");
 
     let sharded = tmp.path().join("sharded");
     let part = |shard, stage| {
-        run_pipeline(&PipelineArgs {
+        run_pipeline(&PipelineSpec {
             out: sharded.clone(),
             shard,
             stage,
@@ -141,7 +138,7 @@ fn three_shards_give_the_unsharded_cells_and_report() {
 
     // Multitask on seed 0: the two pipeline students and the merged one, a shard each.
     let multitask = |pipeline: &Path, shard| {
-        run_multitask(&MultitaskArgs {
+        run_multitask(&MultitaskSpec {
             pipeline: pipeline.to_path_buf(),
             seed: vec![0],
             tasks: Vec::new(),

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use disco::cli::GuideArgs;
 use disco::dynamics::{
-    run_train_dynamics_with, DynamicsTrainer, ModalityArgs, TrainDynamicsArgs, TrainedDynamics,
+    run_train_dynamics_with, DynamicsModality, DynamicsTrainer, TrainDynamicsSpec, TrainedDynamics,
 };
 use disco::eval::SweepActor;
 use disco::eval::{run_cell, run_eval, EvalCell, EvalSpec};
@@ -524,14 +524,14 @@ fn a_guided_eval_cell_with_an_image_model_renders_and_encodes_each_observation_o
 #[test]
 fn train_dynamics_image_needs_the_dinov2_weights_and_names_a_missing_file() {
     let f = fixture();
-    let args = TrainDynamicsArgs {
+    let args = TrainDynamicsSpec {
         data: f.data_dir.clone(),
         out: f.tmp.path().join("run"),
         preset: disco::policy::Preset::Cpu,
         resume: false,
         schedule: Default::default(),
     };
-    let image = |dinov2: Option<PathBuf>| ModalityArgs {
+    let image = |dinov2: Option<PathBuf>| DynamicsModality {
         modality: ModalityChoice::Image,
         dinov2,
     };

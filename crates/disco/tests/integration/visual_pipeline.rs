@@ -10,10 +10,10 @@ use std::path::{Path, PathBuf};
 
 use disco::env::CameraView;
 use disco::modality::ModalityChoice;
-use disco::pipeline::{run_pipeline, PipelineArgs, CONFIG_FILE};
+use disco::pipeline::{run_pipeline, PipelineConfig, PipelineSpec, CONFIG_FILE};
 use disco::policy::checkpoint::{self, Sidecar};
-use disco::policy::cli::{
-    run_distill, run_train_policy, DistillArgs, ObservationArgs, ScheduleArgs, TrainPolicyArgs,
+use disco::policy::stage::{
+    run_distill, run_train_policy, DistillSpec, Observation, ScheduleOverrides, TrainPolicySpec,
 };
 use disco::policy::Modality;
 use disco::recording::PlayCamera;
@@ -30,8 +30,8 @@ use disco_sim::{PlayTable, Task, ACTION_DIM, PROPRIO_DIM, SCENE_DIM};
 const IMAGE: usize = 40;
 const CAMERAS: [&str; 2] = ["static", "gripper"];
 
-fn schedule(steps: u64) -> ScheduleArgs {
-    ScheduleArgs {
+fn schedule(steps: u64) -> ScheduleOverrides {
+    ScheduleOverrides {
         steps: Some(steps),
         batch_size: Some(2),
         seed: Some(4),
@@ -44,12 +44,12 @@ fn schedule(steps: u64) -> ScheduleArgs {
 fn image_policy(root: &Path) -> PathBuf {
     let play = tiny::write_two_episode_play(&root.join("play"), &tiny::both_cameras(IMAGE));
     let run = root.join("base");
-    run_train_policy(TrainPolicyArgs {
+    run_train_policy(TrainPolicySpec {
         data: play,
         out: run.clone(),
         preset: disco::policy::Preset::Cpu,
         n_obs_steps: 2,
-        observe: ObservationArgs {
+        observe: Observation {
             modality: ModalityChoice::Image,
             cameras: CAMERAS.map(String::from).to_vec(),
         },
@@ -132,19 +132,19 @@ fn an_image_teacher_stores_its_cameras_frames_and_students_train_on_them() {
 
     // A student from the base observes what the base does, on these frames (the pipeline
     // test below trains one from scratch in the base's modality).
-    let from_base = DistillArgs {
+    let from_base = DistillSpec {
         init: Some(base.clone()),
         schedule: schedule(1),
-        ..DistillArgs::new(vec![teacher.clone()], tmp.path().join("from-base"))
+        ..DistillSpec::new(vec![teacher.clone()], tmp.path().join("from-base"))
     };
     run_distill(from_base.clone()).unwrap();
     assert_eq!(observed(&tmp.path().join("from-base")), observed(&base));
 
     // `disco distill --modality image --cameras …` is for a student from scratch: with
     // --init it is refused rather than ignored.
-    let err = run_distill(DistillArgs {
+    let err = run_distill(DistillSpec {
         out: tmp.path().join("refused"),
-        observe: ObservationArgs {
+        observe: Observation {
             modality: ModalityChoice::Image,
             cameras: CAMERAS.map(String::from).to_vec(),
         },
@@ -278,13 +278,7 @@ fn a_tiny_visual_pipeline_runs_every_stage_in_the_image_modality() {
     let config = tmp.path().join("visual.toml");
     std::fs::write(&config, TINY_VISUAL).unwrap();
     let out = tmp.path().join("run");
-    let args = PipelineArgs {
-        config: Some(config),
-        out: out.clone(),
-        print_config: false,
-        shard: None,
-        stage: None,
-    };
+    let args = PipelineSpec::new(PipelineConfig::load(&config).unwrap(), out.clone());
     let report = run_pipeline(&args).unwrap().expect("a report");
     assert!(report.markdown.exists());
     let stored = std::fs::read_to_string(out.join(CONFIG_FILE)).unwrap();
@@ -323,13 +317,10 @@ fn a_visual_pipeline_without_its_dinov2_weights_stops_before_any_stage() {
     let config = tmp.path().join("visual.toml");
     std::fs::write(&config, text).unwrap();
     let out = tmp.path().join("run");
-    let err = run_pipeline(&PipelineArgs {
-        config: Some(config),
-        out: out.clone(),
-        print_config: false,
-        shard: None,
-        stage: None,
-    })
+    let err = run_pipeline(&PipelineSpec::new(
+        PipelineConfig::load(&config).unwrap(),
+        out.clone(),
+    ))
     .unwrap_err();
     let msg = format!("{err:#}");
     assert!(

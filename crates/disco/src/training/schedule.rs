@@ -1,29 +1,28 @@
-//! The schedule flags every `disco` training command takes; with `--resume` only `--steps`
-//! and `--lr` may change (the rest is the run's and lives in its checkpoint).
+//! The schedule every training stage takes as changes to its preset's; resuming, only the
+//! steps and the learning rate may change (the rest is the run's and lives in its
+//! checkpoint).
+
+use serde::{Deserialize, Serialize};
 
 use super::ResumeOptions;
 
-/// Schedule flags of a training run (each `None` keeps the preset's value).
-#[derive(Clone, Debug, Default, clap::Args)]
-pub struct ScheduleArgs {
-    /// Total optimiser updates (default: the preset's). With --resume: extends the run.
-    #[arg(long)]
+/// Changes to a training preset's schedule (each `None` keeps the preset's value); a resumed
+/// run takes only `steps` and `lr` (the rest is the run's and lives in its checkpoint).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ScheduleOverrides {
+    /// Total optimiser updates. Resuming: extends the run to this many.
     pub steps: Option<u64>,
-    /// Training items per update (default: the preset's).
-    #[arg(long, conflicts_with = "resume")]
+    /// Training items per update.
     pub batch_size: Option<usize>,
-    /// Peak learning rate (default 1e-4).
-    #[arg(long)]
+    /// Peak learning rate.
     pub lr: Option<f64>,
     /// Seed of the initial weights, item order and noise.
-    #[arg(long, conflicts_with = "resume")]
     pub seed: Option<u64>,
-    /// Checkpoint every N updates (default: the preset's).
-    #[arg(long, conflicts_with = "resume")]
+    /// Checkpoint every N updates.
     pub checkpoint_every: Option<u64>,
 }
 
-/// The fields of a training configuration the flags set.
+/// The fields of a training configuration a [`ScheduleOverrides`] sets.
 pub struct ScheduleFields<'a> {
     pub steps: &'a mut u64,
     pub batch_size: &'a mut usize,
@@ -32,8 +31,8 @@ pub struct ScheduleFields<'a> {
     pub checkpoint_every: &'a mut u64,
 }
 
-impl ScheduleArgs {
-    /// Overwrites the fields whose flags were given.
+impl ScheduleOverrides {
+    /// Overwrites the fields that are given.
     pub fn apply(&self, fields: ScheduleFields<'_>) {
         if let Some(v) = self.steps {
             *fields.steps = v;

@@ -1,4 +1,7 @@
-//! `disco train policy` and `disco distill`: the command-line faces of [`Trainer`].
+//! The policy's training stages as typed jobs: a base policy on play data
+//! ([`TrainPolicySpec`], `disco train policy`) and a student on teacher data
+//! ([`DistillSpec`], `disco distill`), each run by [`Trainer`]. Their flags are
+//! [`crate::cli::TrainPolicyArgs`] and [`crate::cli::DistillArgs`].
 
 use std::path::{Path, PathBuf};
 
@@ -6,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use disco_data::{Dataset, OBS_STATE};
 use disco_nn::lora::LoraConfig;
 use disco_nn::ImageEncoderConfig;
+use serde::{Deserialize, Serialize};
 
 use super::data::feature_rows;
 use super::{
@@ -13,11 +17,11 @@ use super::{
     TaskConditionKind, TrainConfig, Trainer, ACTION_FEATURE, OBS_FEATURES,
 };
 use crate::modality::ModalityChoice;
-pub use crate::training::ScheduleArgs;
 use crate::training::ScheduleFields;
+pub use crate::training::ScheduleOverrides;
 
-/// `train` with the flags given applied.
-fn with_schedule(args: &ScheduleArgs, mut train: TrainConfig) -> TrainConfig {
+/// `train` with the schedule's changes applied.
+fn with_schedule(args: &ScheduleOverrides, mut train: TrainConfig) -> TrainConfig {
     args.apply(ScheduleFields {
         steps: &mut train.steps,
         batch_size: &mut train.batch_size,
@@ -28,46 +32,37 @@ fn with_schedule(args: &ScheduleArgs, mut train: TrainConfig) -> TrainConfig {
     train
 }
 
-/// Arguments of `disco train policy`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct TrainPolicyArgs {
+/// What `disco train policy` trains: a base policy on a play dataset's training episodes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainPolicySpec {
     /// Play dataset (from `disco play`); trains on the episodes its split marks "train".
-    #[arg(long)]
     pub data: PathBuf,
     /// Run directory: checkpoints/, metrics.jsonl.
-    #[arg(long)]
     pub out: PathBuf,
     /// Network size and default schedule.
-    #[arg(long, value_enum, default_value_t = Preset::Cpu, conflicts_with = "resume")]
     pub preset: Preset,
     /// Observation frames the policy is conditioned on (To; the reference's 2). The chunk
     /// starts at the oldest, so To − 1 + 8 executed actions must fit its 16 slots.
-    #[arg(long, default_value_t = 2, conflicts_with = "resume")]
     pub n_obs_steps: usize,
-    #[command(flatten)]
-    pub observe: ObservationArgs,
-    /// Continue the run in --out from its newest checkpoint, with its settings.
-    #[arg(long)]
+    pub observe: Observation,
+    /// Continue the run in `out` from its newest checkpoint, with its settings.
     pub resume: bool,
-    #[command(flatten)]
-    pub schedule: ScheduleArgs,
+    pub schedule: ScheduleOverrides,
 }
 
 /// What a new policy observes (`disco train policy`, and `disco distill` from scratch); a
-/// resumed run, or a student from `--init`, observes what that policy does.
-#[derive(Clone, Debug, Default, clap::Args)]
-pub struct ObservationArgs {
+/// resumed run, or a student from `init`, observes what that policy does.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
     /// What the policy observes: the state (proprio + scene), or camera images (each through
     /// its own ResNet18 encoder, trained with the U-Net) beside the proprio state.
-    #[arg(long, value_enum, default_value_t = ModalityChoice::State, conflicts_with = "resume")]
     pub modality: ModalityChoice,
-    /// The cameras of `--modality image`, comma-separated (static, gripper), each at the size
+    /// The cameras of the image modality (static, gripper), each at the size
     /// the dataset stores it (default: static).
-    #[arg(long, value_delimiter = ',', conflicts_with = "resume")]
     pub cameras: Vec<String>,
 }
 
-impl ObservationArgs {
+impl Observation {
     /// Whether anything other than the default (the state) was asked for.
     fn is_default(&self) -> bool {
         self.modality == ModalityChoice::State && self.cameras.is_empty()
@@ -155,7 +150,7 @@ fn open(path: &Path) -> Result<Dataset> {
 }
 
 /// Runs `disco train policy`.
-pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
+pub fn run_train_policy(args: TrainPolicySpec) -> Result<()> {
     let dataset = open(&args.data)?;
     let trainer = if args.resume {
         Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
@@ -169,50 +164,39 @@ pub fn run_train_policy(args: TrainPolicyArgs) -> Result<()> {
     train(trainer, &args.data, &args.out)
 }
 
-/// Arguments of `disco distill`.
-#[derive(Clone, Debug, clap::Args)]
-pub struct DistillArgs {
-    /// Teacher dataset(s) from `disco collect`, comma-separated; several are merged into
+/// What `disco distill` trains: a student, by ordinary diffusion BC on teacher data.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DistillSpec {
+    /// Teacher dataset(s) from `disco collect`; several are merged into
     /// one (a multitask student) at RUN/data.
-    #[arg(long, value_delimiter = ',', required = true)]
     pub data: Vec<PathBuf>,
     /// The student's run directory.
-    #[arg(long)]
     pub out: PathBuf,
     /// Start from this policy (the base policy: its weights, configuration and normalizers);
-    /// without it the student starts from random weights of --preset.
-    #[arg(long, conflicts_with = "resume")]
+    /// without it the student starts from random weights of `preset`.
     pub init: Option<PathBuf>,
     /// Network size of a student from scratch.
-    #[arg(long, value_enum, default_value_t = Preset::Cpu, conflicts_with_all = ["resume", "init"])]
     pub preset: Preset,
     /// Observation frames of a student from scratch.
-    #[arg(long, default_value_t = 2, conflicts_with_all = ["resume", "init"])]
     pub n_obs_steps: usize,
     /// What a student from scratch observes (the state by default).
-    #[command(flatten)]
-    pub observe: ObservationArgs,
-    /// Continue the run in --out from its newest checkpoint, with its settings.
-    #[arg(long)]
+    pub observe: Observation,
+    /// Continue the run in `out` from its newest checkpoint, with its settings.
     pub resume: bool,
     /// Task conditioning (none by default).
-    #[command(flatten)]
-    pub condition: ConditionArgs,
-    /// Train only these top-level parts of the network, the rest frozen at --init's weights
-    /// (a frozen-backbone task head: final_block,final_conv); comma-separated.
-    #[arg(long, value_delimiter = ',', requires = "init")]
+    pub condition: Condition,
+    /// Train only these top-level parts of the network, the rest frozen at `init`'s weights
+    /// (a frozen-backbone task head: final_block, final_conv).
     pub train_only: Vec<String>,
-    /// Low-rank adapters on --init's frozen network instead (none by default).
-    #[command(flatten)]
-    pub adapters: AdapterArgs,
+    /// Low-rank adapters on `init`'s frozen network instead (none by default).
+    pub adapters: Adapters,
     /// Schedule (default: [`TrainConfig::student`]: 2,000 updates of 64 windows).
-    #[command(flatten)]
-    pub schedule: ScheduleArgs,
+    pub schedule: ScheduleOverrides,
 }
 
-impl DistillArgs {
-    /// `disco distill --data DATA --out OUT`: a student from scratch with every other flag at
-    /// its command-line default; callers set what differs with struct update syntax.
+impl DistillSpec {
+    /// A student from scratch on `data` into `out` with every other setting at `disco
+    /// distill`'s default; callers set what differs with struct update syntax.
     pub fn new(data: Vec<PathBuf>, out: PathBuf) -> Self {
         Self {
             data,
@@ -220,53 +204,42 @@ impl DistillArgs {
             init: None,
             preset: Preset::Cpu,
             n_obs_steps: 2,
-            observe: ObservationArgs::default(),
+            observe: Observation::default(),
             resume: false,
-            condition: ConditionArgs::default(),
+            condition: Condition::default(),
             train_only: Vec::new(),
-            adapters: AdapterArgs::default(),
-            schedule: ScheduleArgs::default(),
+            adapters: Adapters::default(),
+            schedule: ScheduleOverrides::default(),
         }
     }
 }
 
 /// How `disco distill` conditions the student on its task (issue 8's controls).
-#[derive(Clone, Debug, Default, clap::Args)]
-pub struct ConditionArgs {
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Condition {
     /// Condition the student on its task: a one-hot task ID, or an embedding of the task's
-    /// goal examples (goal-demo: needs --init and --examples).
-    #[arg(long, value_enum, conflicts_with = "resume")]
+    /// goal examples (goal-demo: needs `init` and `examples`).
     pub task_condition: Option<TaskConditionKind>,
-    /// The tasks the condition knows, comma-separated (default: the data's).
-    #[arg(long, value_delimiter = ',', requires = "task_condition")]
+    /// The tasks the condition knows (default: the data's).
     pub condition_tasks: Vec<String>,
     /// The shuffled-condition control: every episode trains with a random task's vector.
-    #[arg(long, requires = "task_condition")]
     pub shuffled_condition: bool,
-    /// Goal examples for --task-condition goal-demo: a play dataset directory or its
+    /// Goal examples for the goal-demo condition: a play dataset directory or its
     /// goal_examples.json.
-    #[arg(long, requires = "task_condition")]
     pub examples: Option<PathBuf>,
 }
 
 /// How `disco distill` trains per-task low-rank adapters on a frozen network (issue 8).
-#[derive(Clone, Debug, Default, clap::Args)]
-pub struct AdapterArgs {
-    /// Train rank-RANK adapters ΔW = (α/r)·B·A on every convolution of --init's network, all
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Adapters {
+    /// Train rank-RANK adapters ΔW = (α/r)·B·A on every convolution of `init`'s network, all
     /// of its own weights frozen; the checkpoint carries them and loads as an adapted policy.
-    #[arg(
-        long = "adapters",
-        value_name = "RANK",
-        requires = "init",
-        conflicts_with_all = ["train_only", "resume"]
-    )]
     pub rank: Option<usize>,
     /// The adapters' α (default: the rank, a scale α/r of 1).
-    #[arg(long = "adapter-alpha", value_name = "ALPHA", requires = "rank")]
     pub alpha: Option<f64>,
 }
 
-impl AdapterArgs {
+impl Adapters {
     /// Rank-`config.rank` adapters with its α, as the flags give them.
     pub fn of(config: &LoraConfig) -> Self {
         Self {
@@ -289,7 +262,7 @@ impl AdapterArgs {
 pub const MERGED_DATA_DIR: &str = "data";
 
 /// Runs `disco distill`: ordinary diffusion BC of a student policy on teacher data.
-pub fn run_distill(args: DistillArgs) -> Result<()> {
+pub fn run_distill(args: DistillSpec) -> Result<()> {
     if args.init.is_some() && !args.observe.is_default() {
         bail!(
             "--modality and --cameras are for a student from scratch: one from --init observes what that policy does"
@@ -334,7 +307,7 @@ pub fn run_distill(args: DistillArgs) -> Result<()> {
 /// data's tasks, one-hot IDs or goal-example embeddings (the mean normalised observation at
 /// the final frames of each task's goal segments, in the --init policy's units).
 fn task_condition(
-    args: &DistillArgs,
+    args: &DistillSpec,
     data: &Dataset,
     kind: TaskConditionKind,
 ) -> Result<TaskCondition> {
@@ -421,129 +394,4 @@ fn train(mut trainer: Trainer, data: &Path, out: &Path) -> Result<()> {
         s.checkpoint.display()
     );
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use clap::Parser;
-
-    use super::*;
-
-    #[derive(Parser)]
-    struct TrainCli {
-        #[command(flatten)]
-        args: TrainPolicyArgs,
-    }
-
-    #[derive(Parser)]
-    struct DistillCli {
-        #[command(flatten)]
-        args: DistillArgs,
-    }
-
-    fn parse(extra: &[&str]) -> Result<TrainPolicyArgs, clap::Error> {
-        let base = ["disco", "--data", "d", "--out", "r"];
-        TrainCli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
-    }
-
-    #[test]
-    fn resume_takes_only_the_schedule_flags() {
-        let a = parse(&["--preset", "paper", "--steps", "50", "--batch-size", "4"]).unwrap();
-        assert_eq!(
-            (a.preset, a.schedule.steps, a.schedule.batch_size),
-            (Preset::Paper, Some(50), Some(4))
-        );
-        let a = parse(&["--resume", "--steps", "80", "--lr", "1e-5"]).unwrap();
-        assert!(a.resume && a.schedule.steps == Some(80) && a.schedule.lr == Some(1e-5));
-        for flag in [["--batch-size", "4"], ["--seed", "1"], ["--preset", "cpu"]] {
-            let err = parse(&[&["--resume"], &flag[..]].concat()).unwrap_err();
-            assert_eq!(
-                err.kind(),
-                clap::error::ErrorKind::ArgumentConflict,
-                "{flag:?}"
-            );
-        }
-    }
-
-    #[test]
-    fn distill_merges_data_lists_and_an_init_fixes_the_architecture() {
-        let parse = |extra: &[&str]| {
-            let base = ["disco", "--out", "s"];
-            DistillCli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
-        };
-        let a = parse(&["--data", "t1,t2", "--init", "base", "--steps", "30"]).unwrap();
-        assert_eq!(a.data, vec![PathBuf::from("t1"), PathBuf::from("t2")]);
-        assert_eq!(with_schedule(&a.schedule, TrainConfig::student()).steps, 30);
-        for flags in [
-            &["--init", "b", "--preset", "paper"][..],
-            &["--init", "b", "--n-obs-steps", "8"],
-            &["--init", "b", "--resume"],
-        ] {
-            let err = parse(&[&["--data", "t"], flags].concat()).unwrap_err();
-            assert_eq!(
-                err.kind(),
-                clap::error::ErrorKind::ArgumentConflict,
-                "{flags:?}"
-            );
-        }
-        assert!(parse(&["--init", "b"]).is_err(), "--data is required");
-        // `DistillArgs::new` is the command line with only --data and --out.
-        assert_eq!(
-            format!("{:?}", parse(&["--data", "t"]).unwrap()),
-            format!("{:?}", DistillArgs::new(vec!["t".into()], "s".into()))
-        );
-    }
-
-    #[test]
-    fn adapters_need_an_init_and_exclude_train_only_and_resume() {
-        let parse = |extra: &[&str]| {
-            let base = ["disco", "--out", "s", "--data", "t"];
-            DistillCli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
-        };
-        let a = parse(&["--init", "b", "--adapters", "8"]).unwrap();
-        assert_eq!(a.adapters.config(), Some(LoraConfig::new(8)));
-        assert_eq!(a.adapters.config().unwrap().alpha, 8.0);
-        let a = parse(&["--init", "b", "--adapters", "4", "--adapter-alpha", "16"]).unwrap();
-        assert_eq!(a.adapters.config().unwrap().scale(), 4.0);
-        assert_eq!(
-            AdapterArgs::of(&LoraConfig::new(4).with_alpha(16.0)).config(),
-            a.adapters.config()
-        );
-        assert_eq!(parse(&["--init", "b"]).unwrap().adapters.config(), None);
-        for (flags, kind) in [
-            (
-                &["--adapters", "8"][..],
-                clap::error::ErrorKind::MissingRequiredArgument,
-            ),
-            (
-                &["--init", "b", "--adapter-alpha", "2"],
-                clap::error::ErrorKind::MissingRequiredArgument,
-            ),
-            (
-                &[
-                    "--init",
-                    "b",
-                    "--adapters",
-                    "8",
-                    "--train-only",
-                    "final_conv",
-                ],
-                clap::error::ErrorKind::ArgumentConflict,
-            ),
-            (
-                &["--adapters", "8", "--resume"],
-                clap::error::ErrorKind::ArgumentConflict,
-            ),
-        ] {
-            assert_eq!(parse(flags).unwrap_err().kind(), kind, "{flags:?}");
-        }
-        // A rank of 0 parses but does not validate.
-        let train = TrainConfig::student().with_adapters(
-            parse(&["--init", "b", "--adapters", "0"])
-                .unwrap()
-                .adapters
-                .config(),
-        );
-        assert!(train.validate().unwrap_err().contains("rank"));
-    }
 }
