@@ -72,6 +72,7 @@
 //! # }
 //! ```
 
+#[cfg(feature = "bench")]
 pub mod bench;
 pub mod cli;
 pub mod continual;

@@ -121,6 +121,7 @@ enum Command {
     /// every earlier task, every cell): the forgetting curve, mean ± std over orderings.
     Forgetting(disco::cli::ForgettingArgs),
     /// Time the policy and the rollouts (figures for results/).
+    #[cfg(feature = "bench")]
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
@@ -159,6 +160,7 @@ enum TrainCommand {
     },
 }
 
+#[cfg(feature = "bench")]
 #[derive(Subcommand)]
 enum BenchCommand {
     /// DDIM-10 chunk latency per batch size and training throughput, per preset.
@@ -178,6 +180,20 @@ enum BenchCommand {
     /// The image-conditioned policy (static camera + proprio): ms per training update at
     /// batch 16 and 64, and one policy call for 8 environments.
     ImagePolicy(disco::cli::bench::ImagePolicyBenchArgs),
+}
+
+/// Runs one `disco bench` command.
+#[cfg(feature = "bench")]
+fn run_bench(what: BenchCommand) -> Result<()> {
+    use disco::bench;
+    match what {
+        BenchCommand::Policy(args) => bench::run_policy_bench(&(&args).into()),
+        BenchCommand::Rollouts(args) => bench::run_rollout_bench(&(&args).into()),
+        BenchCommand::Guidance(args) => bench::run_guidance_bench(&(&args).into()),
+        BenchCommand::ImageEncoder(args) => bench::run_image_encoder_bench(&(&args).into()),
+        BenchCommand::Visual(args) => bench::run_visual_bench(&(&args).into()),
+        BenchCommand::ImagePolicy(args) => bench::run_image_policy_bench(&(&args).into()),
+    }
 }
 
 /// `render --camera`: the simulator's [`CameraKind`], each value with its help line.
@@ -318,24 +334,8 @@ fn run(cli: Cli) -> Result<()> {
             let report = disco::report::run_forgetting(&(&args).into())?;
             disco::say!("wrote {}", report.markdown.display());
         }
-        Command::Bench {
-            what: BenchCommand::Policy(args),
-        } => disco::bench::run_policy_bench(&(&args).into())?,
-        Command::Bench {
-            what: BenchCommand::Rollouts(args),
-        } => disco::bench::run_rollout_bench(&(&args).into())?,
-        Command::Bench {
-            what: BenchCommand::Guidance(args),
-        } => disco::bench::run_guidance_bench(&(&args).into())?,
-        Command::Bench {
-            what: BenchCommand::ImageEncoder(args),
-        } => disco::bench::run_image_encoder_bench(&(&args).into())?,
-        Command::Bench {
-            what: BenchCommand::Visual(args),
-        } => disco::bench::run_visual_bench(&(&args).into())?,
-        Command::Bench {
-            what: BenchCommand::ImagePolicy(args),
-        } => disco::bench::run_image_policy_bench(&(&args).into())?,
+        #[cfg(feature = "bench")]
+        Command::Bench { what } => run_bench(what)?,
         Command::Render {
             reset_seed,
             task,

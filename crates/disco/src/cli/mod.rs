@@ -3,6 +3,7 @@
 //! take the specs, so code (tests, the Python package, a policy server) calls them with no
 //! command line at all.
 
+#[cfg(feature = "bench")]
 pub mod bench;
 pub mod collect;
 pub mod continual;

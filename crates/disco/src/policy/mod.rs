@@ -31,6 +31,8 @@ pub use config::{
     ACTION_FEATURE, OBS_FEATURES,
 };
 pub use data::{feature_dim, read_train_episodes, Normalizers};
+/// For the image-policy benchmark, which times the encoder on its own inputs.
+#[cfg(feature = "bench")]
 pub(crate) use obs_encoder::{image_tensor, push_unit_chw};
 pub use obs_encoder::{ObsEncoder, OBS_ENCODER_PREFIX};
 pub use sample::{ActionChunks, DiffusionPolicy, Guidance};
