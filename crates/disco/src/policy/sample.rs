@@ -268,7 +268,7 @@ impl DiffusionPolicy {
     /// Samples one chunk per observation history.
     ///
     /// `obs` is `[B, n_obs_steps, obs_dim]` row-major in dataset units, oldest frame first
-    /// (each row proprio then scene for the playtable; `&[ObsFrame]::as_flattened()` fits).
+    /// (each row proprio then scene for the playtable; an [`crate::rollout::ObsBatch`]'s `frames`).
     /// Chunk `b`'s initial noise is drawn from `rngs[b]` alone, so a chunk depends on its own
     /// history and generator, not on the rest of the batch, and seeded generators repeat it.
     ///
