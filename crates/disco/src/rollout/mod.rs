@@ -13,6 +13,7 @@ mod engine;
 mod outcome;
 mod policy;
 mod record;
+mod select;
 mod spec;
 mod timed;
 
@@ -21,5 +22,6 @@ pub use engine::{episode_reset, run_rollouts, RolloutConfig};
 pub use outcome::{CellSummary, EpisodeOutcome, FirstEvent, RecordedEpisode, StopReason};
 pub use policy::{CameraFrames, ImageHistories, ObsBatch, Policy, PolicyIo};
 pub use record::{write_recorded, CHUNK_FEATURE};
+pub use select::ActionSelector;
 pub use spec::RolloutSpec;
 pub use timed::{PolicyTiming, TimedPolicy};

@@ -1,8 +1,10 @@
 //! The rollout engine: metrics semantics, early stop, batching independence, recording.
 
 use anyhow::Result;
+use disco::env::{Environment, Playtable};
 use disco::rollout::{
-    run_rollouts, CellSummary, ObsBatch, Policy, PolicyIo, RolloutConfig, StopReason,
+    run_rollouts, ActionSelector, CellSummary, ObsBatch, Policy, PolicyIo, RolloutConfig,
+    StopReason,
 };
 use disco_sim::{EarlyStop, Event, Task, ACTION_DIM};
 use rand::Rng;
@@ -160,4 +162,73 @@ fn recording_keeps_every_step_with_its_chunk() {
             (0..o.steps as u32).map(|t| t / 4).collect::<Vec<_>>()
         );
     }
+}
+
+/// Steps `episodes` playtable episodes of `cfg` by hand through an [`ActionSelector`] (each
+/// row its episode's reset and policy-noise streams, as the engine derives them) and checks
+/// every action against the engine's recording of the same episodes.
+fn select_action_replays_the_engine(policy: impl Policy + Clone, cfg: &RolloutConfig) {
+    let (outcomes, recorded) = run_rollouts(&mut policy.clone(), cfg, |_| {}).unwrap();
+    let d = Playtable::SPEC.obs_dim();
+    let episodes = cfg.episodes;
+    let mut selector = ActionSelector::new(policy, d, ACTION_DIM).unwrap();
+    let rngs = (0..episodes)
+        .map(|e| disco_sim::rng_for(cfg.seed, 2 * e + 1))
+        .collect();
+    selector.reset(rngs, 0);
+    let mut envs: Vec<Playtable> = (0..episodes)
+        .map(|e| Playtable::reset(cfg.task, &mut disco_sim::rng_for(cfg.seed, 2 * e)))
+        .collect();
+    let steps = outcomes.iter().map(|o| o.steps).min().unwrap();
+    let (mut obs, mut actions) = (vec![0.0; episodes as usize * d], Vec::new());
+    for t in 0..steps {
+        for (env, frame) in envs.iter().zip(obs.chunks_exact_mut(d)) {
+            env.observe(frame);
+        }
+        actions.clear();
+        selector.select_action(&obs, &mut actions).unwrap();
+        for ((env, action), rec) in envs
+            .iter_mut()
+            .zip(actions.chunks_exact(ACTION_DIM))
+            .zip(&recorded)
+        {
+            assert_eq!(action, rec.action(t), "episode {} step {t}", rec.episode);
+            env.step(action).unwrap();
+        }
+    }
+}
+
+#[derive(Clone)]
+struct Seeded;
+
+impl Policy for Seeded {
+    fn io(&self) -> PolicyIo {
+        PolicyIo::state(2, 5)
+    }
+    /// Each row's actions: its noise plus its newest tool position (history-dependent).
+    fn predict_action_chunk(
+        &mut self,
+        obs: &ObsBatch<'_>,
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<f32>,
+    ) -> Result<()> {
+        for (rng, now) in rngs.iter_mut().zip(obs.newest()) {
+            out.extend((0..5 * ACTION_DIM).map(|i| rng.random_range(-0.5f32..0.5) + now[i % 3]));
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn select_action_steps_a_policy_as_the_rollout_engine_does() {
+    let mut cfg = RolloutConfig::new(Task::DrawerOpen, 3, 4);
+    cfg.horizon = 23;
+    cfg.early_stop = EarlyStop::None;
+    cfg.record = true;
+    select_action_replays_the_engine(Seeded, &cfg);
+    let mut selector = ActionSelector::new(Seeded, 32, ACTION_DIM).unwrap();
+    let err = selector
+        .select_action(&[0.0; 32], &mut Vec::new())
+        .unwrap_err();
+    assert!(err.to_string().contains("call reset first"), "{err}");
 }
