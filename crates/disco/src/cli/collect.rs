@@ -6,6 +6,7 @@ use anyhow::Result;
 use disco_sim::{EarlyStop, Task};
 
 use super::guide::GuideArgs;
+use crate::rollout::RolloutSpec;
 use crate::teacher::{CollectSpec, Selection};
 
 /// Arguments of `disco collect`.
@@ -21,16 +22,16 @@ pub struct CollectArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Teacher rollouts.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = RolloutSpec::TEACHER.episodes)]
     pub episodes: u64,
     /// Seed of the resets and the policy noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Control steps per episode.
-    #[arg(long, default_value_t = 400)]
+    #[arg(long, default_value_t = RolloutSpec::TEACHER.horizon)]
     pub horizon: usize,
     /// Environments stepped side by side (the policy's batch).
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = RolloutSpec::TEACHER.parallel_envs)]
     pub parallel_envs: usize,
     /// Actions executed per chunk (default: 14 guided, the policy's own unguided).
     #[arg(long)]

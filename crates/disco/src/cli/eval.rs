@@ -7,6 +7,7 @@ use disco_sim::{EarlyStop, Task};
 
 use super::guide::{GuideArgs, GuideEncoderArgs};
 use crate::eval::EvalSpec;
+use crate::rollout::RolloutSpec;
 
 /// Arguments of `disco eval`.
 #[derive(Clone, Debug, clap::Args)]
@@ -18,7 +19,7 @@ pub struct EvalArgs {
     #[arg(long, value_delimiter = ',', required = true)]
     pub task: Vec<Task>,
     /// Rollouts per cell.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = RolloutSpec::EVAL.episodes)]
     pub episodes: u64,
     /// Early-stop rule(s): first-motion (DynaGuide's protocol) or none (full episodes).
     #[arg(long, value_delimiter = ',', default_value = "first-motion")]
@@ -27,10 +28,10 @@ pub struct EvalArgs {
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub seed: Vec<u64>,
     /// Control steps per episode.
-    #[arg(long, default_value_t = 400)]
+    #[arg(long, default_value_t = RolloutSpec::EVAL.horizon)]
     pub horizon: usize,
     /// Environments stepped side by side (the policy's batch).
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = RolloutSpec::EVAL.parallel_envs)]
     pub parallel_envs: usize,
     /// Actions executed per chunk (default: the policy's n_action_steps; with --guide 14, the
     /// reference's guided path).

@@ -68,12 +68,7 @@ impl EvalSpec {
             tasks,
             early_stops: vec![EarlyStop::FirstMotion],
             seeds: vec![0],
-            rollouts: RolloutSpec {
-                episodes: 50,
-                horizon: 400,
-                parallel_envs: 50,
-                executed_steps: None,
-            },
+            rollouts: RolloutSpec::EVAL,
             label: None,
             out: out.into(),
             overwrite: false,

@@ -24,6 +24,21 @@ pub struct RolloutSpec {
 }
 
 impl RolloutSpec {
+    /// `disco eval`'s defaults: 50 episodes of 400 steps (DynaGuide's horizon), 50 side by
+    /// side, the policy's own executed steps.
+    pub const EVAL: Self = Self {
+        episodes: 50,
+        horizon: 400,
+        parallel_envs: 50,
+        executed_steps: None,
+    };
+
+    /// `disco collect`'s defaults: [`Self::EVAL`] with 100 teacher rollouts.
+    pub const TEACHER: Self = Self {
+        episodes: 100,
+        ..Self::EVAL
+    };
+
     /// `episodes` of `horizon` steps, `parallel_envs` side by side, each checked to be at
     /// least 1.
     pub fn new(episodes: u64, horizon: usize, parallel_envs: usize) -> Result<Self, SpecError> {

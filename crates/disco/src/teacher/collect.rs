@@ -59,12 +59,7 @@ impl CollectSpec {
             task,
             out: out.into(),
             seed: 0,
-            rollouts: RolloutSpec {
-                episodes: 100,
-                horizon: 400,
-                parallel_envs: 50,
-                executed_steps: None,
-            },
+            rollouts: RolloutSpec::TEACHER,
             early_stop: EarlyStop::None,
             selection: Selection::Strict,
             top_k: None,
