@@ -83,7 +83,8 @@ pub struct DistillArgs {
     /// Low-rank adapters on --init's frozen network instead (none by default).
     #[command(flatten)]
     pub adapters: AdapterArgs,
-    /// Schedule (default: [`TrainConfig::student`]: 2,000 updates of 64 windows).
+    /// Schedule (default: [`crate::policy::TrainConfig::student`]: 2,000 updates of 64
+    /// windows).
     #[command(flatten)]
     pub schedule: ScheduleArgs,
 }

@@ -54,7 +54,7 @@ pub struct DynamicsNormalizers {
 
 impl DynamicsNormalizers {
     /// Fits them on the frames of `episodes` for a model of `modality`; the playtable's scene
-    /// gets its natural ranges as a floor ([`scene_floor`]).
+    /// gets its natural ranges as a floor (a 24-D scene of a playtable dataset).
     pub fn fit(dataset: &Dataset, episodes: &[usize], modality: Modality) -> Result<Self> {
         let rows = |name: &str| -> Result<(Vec<f32>, usize)> {
             let view = dataset.require_f32(name)?;

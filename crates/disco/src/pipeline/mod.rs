@@ -31,7 +31,7 @@
 //!
 //! On a cluster the run splits into its shared stages (`--stage play|base|dynamics|shared`),
 //! shards of its tasks and seeds (`--shard i/n`) and the report (`--stage report`), as
-//! [`parts`] describes; `scripts/slurm/` wires them into job arrays.
+//! [`Stage`] and [`Unit`] describe; `scripts/slurm/` wires them into job arrays.
 
 mod config;
 mod parts;
