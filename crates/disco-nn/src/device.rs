@@ -1,23 +1,16 @@
-//! Which device the models compute on: the one place that says it.
+//! Which device the models compute on, as a value.
 //!
-//! A run computes on one device, chosen once per process before any model is built
-//! ([`ComputeDevice::select`], from the `disco` command's `--device`), and every place that
-//! builds or loads a model for the run asks [`compute_device`] for it. The choice is
-//! process-wide rather than passed down on purpose: it is a property of the run, like rayon's
-//! thread pool, never differs between two models of one run (a policy and the student trained
-//! from it must share a device), and passing it explicitly would add a parameter to every
-//! constructor between the command line and the models (policy loading, training, resumption,
-//! the dynamics model, the samplers, the pipeline's stages) and to every test calling them, for
-//! a value that is always the same. Nothing selects it in tests, so they compute on the CPU
-//! (Flex) device as before; a second, different selection is an error rather than a silent
-//! switch, since models built before it would stay on the old device.
+//! A job says where it runs ([`ComputeDevice`]: `cpu`, `cuda`, `cuda:N`, in its spec and on
+//! the command line's `--device`), resolves it once ([`ComputeDevice::device`]) and hands the
+//! burn [`Device`] to everything it builds or loads: there is no process-wide choice, so two
+//! jobs of one program (a notebook, a policy server) may compute on different devices, and a
+//! model is always on the device its caller gave it. [`cpu_device`] is the default.
 //!
 //! The CPU device is burn's Flex backend, where the crate's fused CPU kernels run;
 //! a CUDA device (the `cuda` cargo feature) takes the burn-op composition of the same layers.
 
 use std::fmt;
 use std::str::FromStr;
-use std::sync::OnceLock;
 
 use burn::tensor::Device;
 
@@ -52,14 +45,6 @@ pub enum DeviceError {
         /// CUDA devices the driver reports.
         found: usize,
     },
-    /// The process chose another device already.
-    #[error("the compute device is `{current}` already; `{requested}` cannot replace it")]
-    AlreadySelected {
-        /// The device chosen first.
-        current: ComputeDevice,
-        /// The later, different choice.
-        requested: ComputeDevice,
-    },
 }
 
 impl fmt::Display for ComputeDevice {
@@ -93,56 +78,43 @@ impl FromStr for ComputeDevice {
     }
 }
 
-/// The device chosen by [`ComputeDevice::select`], with the burn device it resolved to.
-static SELECTED: OnceLock<(ComputeDevice, Device)> = OnceLock::new();
-
 impl ComputeDevice {
     /// The burn device (without autodiff: training adds `.autodiff()`), checking that this
     /// build and machine have it: a CUDA device needs the `cuda` feature and a GPU of that
     /// index.
     pub fn device(self) -> Result<Device, DeviceError> {
         match self {
-            Self::Cpu => Ok(Device::flex()),
+            Self::Cpu => Ok(cpu_device()),
             Self::Cuda(index) => cuda(self, index),
         }
     }
 
-    /// Makes this the device of every model the process builds from now on
-    /// ([`compute_device`]). Selecting the same device again is a no-op; another one fails,
-    /// as does a device this build or machine lacks.
-    pub fn select(self) -> Result<(), DeviceError> {
-        let device = self.device()?;
-        let (current, _) = SELECTED.get_or_init(|| (self, device));
-        if *current == self {
-            Ok(())
-        } else {
-            Err(DeviceError::AlreadySelected {
-                current: *current,
-                requested: self,
-            })
+    /// This device as a timing should name it: `cpu (Flex)`, or `cuda:N (<the GPU's name>)`
+    /// for `device`, what it resolved to.
+    pub fn label(self, device: &Device) -> String {
+        match self {
+            Self::Cpu => "cpu (Flex)".to_string(),
+            gpu @ Self::Cuda(_) => format!("{gpu} ({})", gpu_name(device)),
         }
     }
+}
 
-    /// The device selected for this process, [`ComputeDevice::Cpu`] when none was.
-    pub fn selected() -> Self {
-        SELECTED.get().map_or(Self::Cpu, |(d, _)| *d)
+/// The CPU device (burn's Flex backend): where every job computes unless it says otherwise.
+pub fn cpu_device() -> Device {
+    Device::flex()
+}
+
+/// Written as its name (`cpu`, `cuda:1`), as the command line and configs spell it.
+impl serde::Serialize for ComputeDevice {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
     }
 }
 
-/// The device models compute on: the one [`ComputeDevice::select`]ed, else the CPU (Flex).
-/// Without autodiff; training adds `.autodiff()`.
-pub fn compute_device() -> Device {
-    SELECTED
-        .get()
-        .map_or_else(Device::flex, |(_, device)| device.clone())
-}
-
-/// The selected device as a timing should name it: `cpu (Flex)`, or `cuda:N (<the GPU's
-/// name>)`.
-pub fn compute_device_name() -> String {
-    match ComputeDevice::selected() {
-        ComputeDevice::Cpu => "cpu (Flex)".to_string(),
-        gpu @ ComputeDevice::Cuda(_) => format!("{gpu} ({})", gpu_name(&compute_device())),
+impl<'de> serde::Deserialize<'de> for ComputeDevice {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        name.parse().map_err(serde::de::Error::custom)
     }
 }
 
@@ -153,7 +125,7 @@ fn gpu_name(device: &Device) -> String {
         .map_or_else(|| "unnamed GPU".to_string(), |identity| identity.name)
 }
 
-// Unreachable: a CUDA device is selected only in a `cuda` build.
+// Unreachable: a CUDA device resolves only in a `cuda` build.
 #[cfg(not(feature = "cuda"))]
 fn gpu_name(_device: &Device) -> String {
     "no CUDA support".to_string()
@@ -213,13 +185,17 @@ mod tests {
         assert_eq!(ComputeDevice::Cpu.device(), Ok(Device::flex()));
     }
 
-    /// Nothing in the tests selects a device (a selection would hold for the whole test
-    /// binary), so models built in tests compute on Flex.
     #[test]
-    fn unselected_process_computes_on_flex() {
-        assert_eq!(ComputeDevice::selected(), ComputeDevice::Cpu);
-        assert_eq!(compute_device(), Device::flex());
-        assert_eq!(compute_device_name(), "cpu (Flex)");
+    fn names_itself_in_timings_and_in_files() {
+        assert_eq!(ComputeDevice::Cpu.label(&cpu_device()), "cpu (Flex)");
+        let json = serde_json::to_string(&ComputeDevice::Cuda(2)).unwrap();
+        assert_eq!(json, "\"cuda:2\"");
+        assert_eq!(
+            serde_json::from_str::<ComputeDevice>(&json).unwrap(),
+            ComputeDevice::Cuda(2)
+        );
+        let err = serde_json::from_str::<ComputeDevice>("\"gpu\"").unwrap_err();
+        assert!(err.to_string().contains("unknown device `gpu`"), "{err}");
     }
 
     #[cfg(not(feature = "cuda"))]
@@ -228,7 +204,6 @@ mod tests {
         for d in [ComputeDevice::Cuda(0), ComputeDevice::Cuda(1)] {
             let err = d.device().unwrap_err();
             assert_eq!(err, DeviceError::NoCudaFeature(d));
-            assert_eq!(d.select(), Err(DeviceError::NoCudaFeature(d)));
             let message = err.to_string();
             assert!(message.contains(&format!("device `{d}`")), "{message}");
             assert!(
@@ -238,7 +213,5 @@ mod tests {
             );
             assert!(!message.contains('\n'), "one line: {message}");
         }
-        // A failed selection selects nothing.
-        assert_eq!(ComputeDevice::selected(), ComputeDevice::Cpu);
     }
 }

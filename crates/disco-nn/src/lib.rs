@@ -12,7 +12,7 @@
 //!   PyTorch-equivalent post-norm [`PostNormEncoder`].
 //! - [`Dinov2`]: DINOv2 ViT-S/14 as DynaGuide's frozen image encoder (patch tokens), loaded
 //!   from torch-hub or Hugging Face safetensors.
-//! - [`ComputeDevice`], [`compute_device`]: the one place that says which device computes
+//! - [`ComputeDevice`], [`cpu_device`]: which device a job computes on, as a value
 //!   (the CPU's Flex backend by default, a CUDA GPU with the `cuda` feature).
 //!
 //! Shapes follow the reference: samples are `[batch, horizon, channels]`.
@@ -49,7 +49,7 @@ mod unet;
 pub use conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
 pub use ddim::{DdimConfig, DdimScheduler};
 pub use ddpm::{DdpmConfig, DdpmScheduler};
-pub use device::{compute_device, compute_device_name, ComputeDevice, DeviceError};
+pub use device::{cpu_device, ComputeDevice, DeviceError};
 pub use dinov2::{
     interpolate_pos_embed, preprocess as dinov2_preprocess, resize_bilinear, Dinov2, Dinov2Config,
     Dinov2LoadError, Dinov2Naming, IMAGENET_MEAN_255, IMAGENET_STD_255, INTERPOLATE_OFFSET,

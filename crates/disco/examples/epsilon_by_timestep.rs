@@ -16,14 +16,15 @@ use rand_distr::StandardNormal;
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let sidecar = std::path::PathBuf::from(&args[1]);
-    let policy = DiffusionPolicy::load(&sidecar)?;
+    let dev = Device::flex();
+    let policy = DiffusionPolicy::load(&sidecar, &dev)?;
     let train_file = sidecar.with_extension("train.safetensors");
     let online = ConditionalUnet1D::from_tensors(
         &policy.config().unet,
         &TensorMap::read(&train_file)?,
         "model.",
         KeyNaming::Original,
-        &Device::flex(),
+        &dev,
     )?;
     let ds = Dataset::open(&args[2])?;
     let eps = read_train_episodes(ds.root())?;
@@ -51,7 +52,6 @@ fn main() -> Result<()> {
             actions.extend(a);
         }
     }
-    let dev = Device::flex();
     let schedule = NoiseSchedule::squaredcos_cap_v2(100);
     for t in [0usize, 2, 5, 10, 20, 40, 60, 80, 99] {
         let noise: Vec<f32> = (0..actions.len())

@@ -51,7 +51,7 @@ fn main() -> Result<()> {
         "| behaviour | scale / α | RMS at noise | RMS at data chunks |\n| --- | --- | --- | --- |"
     );
     for task in disco_sim::Task::ARTICULATED {
-        let dynamics = TrainedDynamics::load(run)?;
+        let dynamics = TrainedDynamics::load(run, &Device::flex())?;
         let targets = GoalTargets::from_examples(&dynamics, &ds, &examples, task.name(), &[], 20)?;
         let action = dynamics.normalizers().action.clone();
         let mut data = a.clone();

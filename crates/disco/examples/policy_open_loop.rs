@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let policy = DiffusionPolicy::load(&args[1])?;
+    let policy = DiffusionPolicy::load(&args[1], &disco_nn::cpu_device())?;
     let ds = Dataset::open(&args[2])?;
     let split: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(
         ds.root().join("meta/disco_split.json"),

@@ -9,10 +9,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{
-    compute_device, compute_device_name, rgb_to_unit, AdamW, ImageEncoderConfig, LinearNormalizer,
-    NoiseSchedule,
-};
+use disco_nn::ComputeDevice;
+use disco_nn::{rgb_to_unit, AdamW, ImageEncoderConfig, LinearNormalizer, NoiseSchedule};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -43,13 +41,15 @@ pub struct PolicyBenchSpec {
     pub train_batch: usize,
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
     pub repeats: usize,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// Every bench's first lines, so a pasted table keeps where it was measured: the machine
 /// and the compute device.
-fn print_machine() {
+fn print_machine(device: ComputeDevice, resolved: &Device) {
     crate::say!("machine: {}", crate::output::machine());
-    crate::say!("device: {}", compute_device_name());
+    crate::say!("device: {}", device.label(resolved));
 }
 
 /// The cargo profile this binary was built with (timings from a debug build mean little).
@@ -69,7 +69,8 @@ pub fn run_policy_bench(args: &PolicyBenchSpec) -> Result<()> {
     if args.batch.contains(&0) {
         bail!("--batch sizes must be at least 1");
     }
-    print_machine();
+    let device = args.device.device()?;
+    print_machine(args.device, &device);
     crate::say!("build: {}", build_profile());
     crate::say!("");
     crate::say!("| preset | down_dims | what | batch | median | min | per sample |");
@@ -78,7 +79,7 @@ pub fn run_policy_bench(args: &PolicyBenchSpec) -> Result<()> {
         // The playtable's shapes: 32-D observation rows, 7-D actions.
         let config = preset.policy(32, 7);
         let dims = format!("{:?}", config.unet.down_dims);
-        let policy = random_policy(&config)?;
+        let policy = random_policy(&config, &device)?;
         for &batch in &args.batch {
             let t = time_median(args.repeats, || {
                 chunk_call(&policy, batch);
@@ -92,7 +93,7 @@ pub fn run_policy_bench(args: &PolicyBenchSpec) -> Result<()> {
             );
         }
         if args.train_batch > 0 {
-            let mut update = TrainingUpdate::new(&config, preset, args.train_batch);
+            let mut update = TrainingUpdate::new(&config, preset, args.train_batch, &device);
             let t = time_median(args.repeats, || update.run());
             let per_s = args.train_batch as f64 / t.0.as_secs_f64();
             crate::say!(
@@ -134,9 +135,9 @@ fn time_median(repeats: usize, mut f: impl FnMut()) -> (Duration, Duration) {
 
 /// A freshly initialised policy with normalizers over [-1, 1] (timing does not depend on the
 /// weights' values).
-fn random_policy(config: &PolicyConfig) -> Result<DiffusionPolicy> {
+fn random_policy(config: &PolicyConfig, device: &Device) -> Result<DiffusionPolicy> {
     let normalizers = unit_normalizers(config.obs_dim(), config.action_dim());
-    let unet = config.unet.init(&compute_device());
+    let unet = config.unet.init(device);
     DiffusionPolicy::new(config.clone(), normalizers, unet, 0)
 }
 
@@ -183,9 +184,9 @@ struct TrainingUpdate {
 }
 
 impl TrainingUpdate {
-    fn new(config: &PolicyConfig, preset: Preset, batch: usize) -> Self {
+    fn new(config: &PolicyConfig, preset: Preset, batch: usize, device: &Device) -> Self {
         let train = preset.training();
-        let device = compute_device().autodiff();
+        let device = device.clone().autodiff();
         let model = config.unet.init(&device);
         Self {
             optim: AdamW::new(train.optimizer.clone(), &model),
@@ -243,6 +244,8 @@ pub struct ImageEncoderBenchSpec {
     pub train_batch: usize,
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
     pub repeats: usize,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// Runs `disco bench image-encoder`: milliseconds per image of the policy's ResNet18 +
@@ -255,7 +258,8 @@ pub fn run_image_encoder_bench(args: &ImageEncoderBenchSpec) -> Result<()> {
     if args.batch.contains(&0) || args.size.contains(&0) {
         bail!("--batch and --size must be at least 1");
     }
-    print_machine();
+    let resolved = args.device.device()?;
+    print_machine(args.device, &resolved);
     crate::say!("build: {}", build_profile());
     crate::say!("");
     crate::say!("| image | keypoint grid | what | batch | median | min | per image |");
@@ -271,7 +275,7 @@ pub fn run_image_encoder_bench(args: &ImageEncoderBenchSpec) -> Result<()> {
                 ms(t.0) / batch as f64
             );
         };
-        let device = compute_device();
+        let device = resolved.clone();
         let encoder = config.init(&device);
         for &batch in &args.batch {
             let images = random_images(batch, side, &device);
@@ -283,7 +287,7 @@ pub fn run_image_encoder_bench(args: &ImageEncoderBenchSpec) -> Result<()> {
             row("forward", batch, t);
         }
         if args.train_batch > 0 {
-            let device = compute_device().autodiff();
+            let device = resolved.clone().autodiff();
             let encoder = config.init(&device);
             let images = random_images(args.train_batch, side, &device);
             let t = time_median(args.repeats, || {
@@ -322,6 +326,8 @@ pub struct RolloutBenchSpec {
     /// `none` runs full episodes (the steady state); `first-motion` ends them early.
     pub early_stop: EarlyStop,
     pub task: Task,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// Runs `disco bench rollouts`: environment steps per second and the policy's share of the
@@ -330,9 +336,13 @@ pub fn run_rollout_bench(args: &RolloutBenchSpec) -> Result<()> {
     if args.envs.contains(&0) || args.episodes_per_env == 0 || args.horizon == 0 {
         bail!("--envs, --episodes-per-env and --horizon must be at least 1");
     }
+    let device = args.device.device()?;
     let policy = match &args.policy {
-        Some(run) => DiffusionPolicy::load(run)?,
-        None => random_policy(&args.preset.policy(Playtable::SPEC.obs_dim(), ACTION_DIM))?,
+        Some(run) => DiffusionPolicy::load(run, &device)?,
+        None => random_policy(
+            &args.preset.policy(Playtable::SPEC.obs_dim(), ACTION_DIM),
+            &device,
+        )?,
     };
     let source = args
         .policy
@@ -340,7 +350,7 @@ pub fn run_rollout_bench(args: &RolloutBenchSpec) -> Result<()> {
         .map_or(format!("random {:?} weights", args.preset), |p| {
             p.display().to_string()
         });
-    print_machine();
+    print_machine(args.device, &device);
     crate::say!(
         "policy: {source}, down_dims {:?}, DDIM-{}; task {}, early stop {}, horizon {}",
         policy.config().unet.down_dims,
@@ -401,6 +411,8 @@ pub struct GuidanceBenchSpec {
     pub timing_repeats: usize,
     /// Seed of the reset states the batch starts from.
     pub seed: u64,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 impl GuidanceBenchSpec {
@@ -442,8 +454,9 @@ struct GuidanceTimes {
 /// its own at the same batch.
 pub fn run_guidance_bench(args: &GuidanceBenchSpec) -> Result<()> {
     args.validate()?;
-    let policy = DiffusionPolicy::load(&args.policy)?;
-    let dynamics = TrainedDynamics::load(&args.guide)?;
+    let device = args.device.device()?;
+    let policy = DiffusionPolicy::load(&args.policy, &device)?;
+    let dynamics = TrainedDynamics::load(&args.guide, &device)?;
     let (examples, dataset, _) = load_goal_examples(&args.examples)?;
     let negatives = if args.other_negatives {
         other_behaviours(args.task, &examples)
@@ -466,7 +479,7 @@ pub fn run_guidance_bench(args: &GuidanceBenchSpec) -> Result<()> {
     let mut actor = GuidedActor::new(policy, guide, &Playtable::SPEC)?;
 
     let c = actor.policy().config().clone();
-    print_machine();
+    print_machine(args.device, &device);
     crate::say!(
         "policy: {} (step {}), down_dims {:?}, {} obs frames, DDIM-{}",
         args.policy.display(),

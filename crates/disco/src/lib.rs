@@ -56,10 +56,11 @@
 //!     .with_kernel_size(3);
 //! let run = tmp.path().join("policy");
 //! let train = TrainConfig::new().with_steps(2).with_batch_size(4);
-//! Trainer::new(&data, vec![0], PolicyConfig::new(unet), train, &run)?.run()?;
+//! let cpu = disco_nn::cpu_device();
+//! Trainer::new(&data, vec![0], PolicyConfig::new(unet), train, &run, &cpu)?.run()?;
 //!
 //! // Four seeded drawer_open episodes, two environments side by side.
-//! let mut actor = DiffusionActor::new(DiffusionPolicy::load(&run)?, &Playtable::SPEC)?;
+//! let mut actor = DiffusionActor::new(DiffusionPolicy::load(&run, &cpu)?, &Playtable::SPEC)?;
 //! let mut cell = RolloutConfig::new(Task::DrawerOpen, 4, 0);
 //! cell.horizon = 16;
 //! cell.early_stop = EarlyStop::None;

@@ -184,15 +184,15 @@ enum BenchCommand {
 
 /// Runs one `disco bench` command.
 #[cfg(feature = "bench")]
-fn run_bench(what: BenchCommand) -> Result<()> {
+fn run_bench(what: BenchCommand, device: ComputeDevice) -> Result<()> {
     use disco::bench;
     match what {
-        BenchCommand::Policy(args) => bench::run_policy_bench(&(&args).into()),
-        BenchCommand::Rollouts(args) => bench::run_rollout_bench(&(&args).into()),
-        BenchCommand::Guidance(args) => bench::run_guidance_bench(&(&args).into()),
-        BenchCommand::ImageEncoder(args) => bench::run_image_encoder_bench(&(&args).into()),
-        BenchCommand::Visual(args) => bench::run_visual_bench(&(&args).into()),
-        BenchCommand::ImagePolicy(args) => bench::run_image_policy_bench(&(&args).into()),
+        BenchCommand::Policy(args) => bench::run_policy_bench(&args.spec(device)),
+        BenchCommand::Rollouts(args) => bench::run_rollout_bench(&args.spec(device)),
+        BenchCommand::Guidance(args) => bench::run_guidance_bench(&args.spec(device)),
+        BenchCommand::ImageEncoder(args) => bench::run_image_encoder_bench(&args.spec(device)),
+        BenchCommand::Visual(args) => bench::run_visual_bench(&args.spec(device)),
+        BenchCommand::ImagePolicy(args) => bench::run_image_policy_bench(&args.spec(device)),
     }
 }
 
@@ -210,8 +210,9 @@ fn camera_kind() -> impl clap::builder::TypedValueParser<Value = CameraKind> {
 }
 
 fn run(cli: Cli) -> Result<()> {
-    // Before anything builds a model: every model of the run is built on this device.
-    cli.device.select()?;
+    // Checked before any work; every spec of the command carries it to its stage.
+    let device = cli.device;
+    device.device()?;
     match cli.command {
         Command::Play {
             out,
@@ -291,36 +292,36 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Train {
             what: TrainCommand::Policy(args),
-        } => disco::policy::stage::run_train_policy((&args).into())?,
+        } => disco::policy::stage::run_train_policy(args.spec(device))?,
         Command::Train {
             what: TrainCommand::Dynamics { args, modality },
-        } => disco::dynamics::run_train_dynamics_with((&args).into(), &(&modality).into())?,
-        Command::Eval { args, shard } => disco::eval::run_eval_shard(&args.spec()?, shard)?,
+        } => disco::dynamics::run_train_dynamics_with(args.spec(device), &(&modality).into())?,
+        Command::Eval { args, shard } => disco::eval::run_eval_shard(&args.spec(device)?, shard)?,
         Command::Pipeline(args) if args.print_config => {
             disco::say!("{}", disco::pipeline::checked_toml(&args.config()?)?);
         }
         Command::Pipeline(args) => {
-            disco::pipeline::run_pipeline(&args.spec()?)?;
+            disco::pipeline::run_pipeline(&args.spec(device)?)?;
         }
-        Command::Distill(args) => disco::policy::stage::run_distill((&args).into())?,
+        Command::Distill(args) => disco::policy::stage::run_distill(args.spec(device))?,
         Command::Continual(args) => {
-            disco::continual::run_continual(&(&args).into())?;
+            disco::continual::run_continual(&args.spec(device))?;
         }
         Command::Multitask(args) => {
-            disco::continual::run_multitask(&(&args).into())?;
+            disco::continual::run_multitask(&args.spec(device))?;
         }
         Command::MatchNoise(args) => {
-            let checkpoint = disco::noise_matching::run_match_noise(&args.spec()?)?;
+            let checkpoint = disco::noise_matching::run_match_noise(&args.spec(device)?)?;
             disco::say!("student: {}", checkpoint.display());
         }
         Command::Collect(args) => {
-            disco::teacher::run_collect(&args.spec()?)?;
+            disco::teacher::run_collect(&args.spec(device)?)?;
         }
         Command::GuidanceAuc(args) => {
-            disco::guidance::discrimination::run_guidance_auc(&(&args).into())?
+            disco::guidance::discrimination::run_guidance_auc(&args.spec(device))?
         }
         Command::GuidanceChoice(args) => {
-            disco::guidance::choice::run_guidance_choice(&(&args).into())?
+            disco::guidance::choice::run_guidance_choice(&args.spec(device))?
         }
         Command::Report(args) => {
             let report = disco::report::run_report(&(&args).into())?;
@@ -335,7 +336,7 @@ fn run(cli: Cli) -> Result<()> {
             disco::say!("wrote {}", report.markdown.display());
         }
         #[cfg(feature = "bench")]
-        Command::Bench { what } => run_bench(what)?,
+        Command::Bench { what } => run_bench(what, device)?,
         Command::Render {
             reset_seed,
             task,

@@ -5,8 +5,9 @@
 
 use anyhow::{bail, Result};
 use disco_data::OBS_STATE;
-use disco_nn::burn::tensor::{Tensor, TensorData};
-use disco_nn::{compute_device, ImageEncoderConfig, NoiseSchedule};
+use disco_nn::burn::tensor::{Device, Tensor, TensorData};
+use disco_nn::ComputeDevice;
+use disco_nn::{ImageEncoderConfig, NoiseSchedule};
 use disco_sim::{ACTION_DIM, PROPRIO_DIM};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -30,6 +31,8 @@ pub struct ImagePolicyBenchSpec {
     pub envs: usize,
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
     pub repeats: usize,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// Runs `disco bench image-policy`, printing one markdown row per cell as it is measured.
@@ -48,7 +51,8 @@ pub fn run_image_policy_bench(args: &ImagePolicyBenchSpec) -> Result<()> {
     };
     let features = vec![OBS_STATE.to_string()];
     let config = Preset::Cpu.policy_with_modality(features, PROPRIO_DIM, ACTION_DIM, 2, modality);
-    print_machine();
+    let device = args.device.device()?;
+    print_machine(args.device, &device);
     crate::say!(
         "build: {}; policy: cpu preset, To 2, static camera {s}×{s} + proprio",
         build_profile()
@@ -58,7 +62,10 @@ pub fn run_image_policy_bench(args: &ImagePolicyBenchSpec) -> Result<()> {
     crate::say!("| --- | ---: | ---: | ---: |");
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     for &batch in &args.train_batch {
-        let t = time_median(args.repeats, training_update(&config, batch, &mut rng));
+        let t = time_median(
+            args.repeats,
+            training_update(&config, batch, &mut rng, &device),
+        );
         crate::say!(
             "| training update (forward, backward, AdamW, EMA) | {batch} | {:.0} ms | {:.0} ms |",
             ms(t.0),
@@ -66,7 +73,7 @@ pub fn run_image_policy_bench(args: &ImagePolicyBenchSpec) -> Result<()> {
         );
     }
     if args.envs > 0 {
-        let policy = random_image_policy(&config)?;
+        let policy = random_image_policy(&config, &device)?;
         let frames = random_frames(&mut rng, args.envs * config.n_obs_steps, s);
         let lowdim = vec![0.0; args.envs * config.n_obs_steps * PROPRIO_DIM];
         let mut rngs: Vec<ChaCha8Rng> = (0..args.envs as u64)
@@ -94,8 +101,9 @@ fn training_update<'a>(
     config: &'a PolicyConfig,
     batch: usize,
     rng: &mut ChaCha8Rng,
+    device: &Device,
 ) -> impl FnMut() + 'a {
-    let device = compute_device().autodiff();
+    let device = device.clone().autodiff();
     let train = TrainConfig::new();
     let encoder = ObsEncoder::init(config.modality.cameras(), &device);
     let mut learner = Learner::fresh(config.unet.init(&device), Some(encoder), &train);
@@ -144,8 +152,8 @@ fn training_update<'a>(
 }
 
 /// A freshly initialised image policy with normalizers over [-1, 1].
-fn random_image_policy(config: &PolicyConfig) -> Result<DiffusionPolicy> {
-    let device = compute_device();
+fn random_image_policy(config: &PolicyConfig, device: &Device) -> Result<DiffusionPolicy> {
+    let device = device.clone();
     let unet = config.unet.init(&device);
     let encoder = ObsEncoder::init(config.modality.cameras(), &device);
     let normalizers = unit_normalizers(config.lowdim_dim(), config.action_dim());

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
+use disco_nn::ComputeDevice;
 use disco_nn::{Dinov2Config, Dinov2Naming, LinearNormalizer, TokenLayout};
 use disco_sim::render::{Camera, CameraKind, Renderer};
 use disco_sim::{rng_for, sample_reset, EarlyStop, PlayTable, Task, ACTION_DIM, PROPRIO_DIM};
@@ -53,6 +54,8 @@ pub struct VisualBenchSpec {
     pub rollout_horizon: usize,
     /// The task whose resets the states come from.
     pub task: Task,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 impl VisualBenchSpec {
@@ -107,9 +110,10 @@ fn image_guide(
     weights: &Path,
     image_size: usize,
     targets: usize,
+    device: &Device,
     policy: &DiffusionPolicy,
 ) -> Result<DynaGuide> {
-    let encoder = PatchEncoder::load(weights)?;
+    let encoder = PatchEncoder::load(weights, device)?;
     let record = encoder.record(STATIC_CAMERA, image_size);
     let layout = TokenLayout::playtable_image(encoder.patches(), encoder.width());
     let config = preset_model(preset).with_tokens(layout);
@@ -119,7 +123,8 @@ fn image_guide(
         action: unit(ACTION_DIM),
     };
     let dim = config.tokens.prediction_dim();
-    let dynamics = TrainedDynamics::untrained(&config, normalizers, Some((encoder, record)))?;
+    let dynamics =
+        TrainedDynamics::untrained(&config, normalizers, Some((encoder, record)), device)?;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let positives = (0..targets * dim)
         .map(|_| rng.sample::<f32, _>(StandardNormal))
@@ -248,9 +253,13 @@ pub fn run_visual_bench(args: &VisualBenchSpec) -> Result<()> {
         .dinov2
         .clone()
         .unwrap_or_else(|| temp.as_ref().expect("written").0.clone());
-    let policy = random_policy(&Preset::Cpu.policy(Playtable::SPEC.obs_dim(), ACTION_DIM))?;
+    let device = args.device.device()?;
+    let policy = random_policy(
+        &Preset::Cpu.policy(Playtable::SPEC.obs_dim(), ACTION_DIM),
+        &device,
+    )?;
     let c = policy.config().clone();
-    print_machine();
+    print_machine(args.device, &device);
     crate::say!("build: {}", build_profile());
     crate::say!(
         "policy: random cpu-preset weights, down_dims {:?}, {} obs frames, DDIM-{}; DINOv2 ViT-S/14 at 224 px ({}); static camera {s}×{s}; {} goal targets; states: {} resets",
@@ -271,7 +280,14 @@ pub fn run_visual_bench(args: &VisualBenchSpec) -> Result<()> {
     );
     let mut all = Vec::new();
     for &preset in &args.preset {
-        let mut guide = image_guide(preset, &weights, args.image_size, args.targets, &policy)?;
+        let mut guide = image_guide(
+            preset,
+            &weights,
+            args.image_size,
+            args.targets,
+            &device,
+            &policy,
+        )?;
         let m = guide.dynamics().config().clone();
         crate::say!(
             "dynamics {preset:?}: width {}, {} layers, {} heads, feed-forward {}, {} tokens ({} parameters)",

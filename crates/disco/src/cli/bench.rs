@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use disco_sim::{EarlyStop, Task};
 
+use disco_nn::ComputeDevice;
+
 use crate::bench::{
     GuidanceBenchSpec, ImageEncoderBenchSpec, ImagePolicyBenchSpec, PolicyBenchSpec,
     RolloutBenchSpec, VisualBenchSpec,
@@ -27,9 +29,12 @@ pub struct PolicyBenchArgs {
     pub repeats: usize,
 }
 
-impl From<&PolicyBenchArgs> for PolicyBenchSpec {
-    fn from(a: &PolicyBenchArgs) -> Self {
+impl PolicyBenchArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> PolicyBenchSpec {
+        let a = self;
         PolicyBenchSpec {
+            device,
             preset: a.preset.clone(),
             batch: a.batch.clone(),
             train_batch: a.train_batch,
@@ -56,9 +61,12 @@ pub struct ImageEncoderBenchArgs {
     pub repeats: usize,
 }
 
-impl From<&ImageEncoderBenchArgs> for ImageEncoderBenchSpec {
-    fn from(a: &ImageEncoderBenchArgs) -> Self {
+impl ImageEncoderBenchArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> ImageEncoderBenchSpec {
+        let a = self;
         ImageEncoderBenchSpec {
+            device,
             size: a.size.clone(),
             batch: a.batch.clone(),
             train_batch: a.train_batch,
@@ -92,9 +100,12 @@ pub struct RolloutBenchArgs {
     pub task: Task,
 }
 
-impl From<&RolloutBenchArgs> for RolloutBenchSpec {
-    fn from(a: &RolloutBenchArgs) -> Self {
+impl RolloutBenchArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> RolloutBenchSpec {
+        let a = self;
         RolloutBenchSpec {
+            device,
             policy: a.policy.clone(),
             preset: a.preset,
             envs: a.envs.clone(),
@@ -139,9 +150,12 @@ pub struct GuidanceBenchArgs {
     pub seed: u64,
 }
 
-impl From<&GuidanceBenchArgs> for GuidanceBenchSpec {
-    fn from(a: &GuidanceBenchArgs) -> Self {
+impl GuidanceBenchArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> GuidanceBenchSpec {
+        let a = self;
         GuidanceBenchSpec {
+            device,
             policy: a.policy.clone(),
             guide: a.guide.clone(),
             examples: a.examples.clone(),
@@ -172,9 +186,12 @@ pub struct ImagePolicyBenchArgs {
     pub repeats: usize,
 }
 
-impl From<&ImagePolicyBenchArgs> for ImagePolicyBenchSpec {
-    fn from(a: &ImagePolicyBenchArgs) -> Self {
+impl ImagePolicyBenchArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> ImagePolicyBenchSpec {
+        let a = self;
         ImagePolicyBenchSpec {
+            device,
             size: a.size,
             train_batch: a.train_batch.clone(),
             envs: a.envs,
@@ -219,9 +236,12 @@ pub struct VisualBenchArgs {
     pub task: Task,
 }
 
-impl From<&VisualBenchArgs> for VisualBenchSpec {
-    fn from(a: &VisualBenchArgs) -> Self {
+impl VisualBenchArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> VisualBenchSpec {
+        let a = self;
         VisualBenchSpec {
+            device,
             dinov2: a.dinov2.clone(),
             preset: a.preset.clone(),
             batch: a.batch.clone(),
@@ -249,7 +269,8 @@ mod tests {
 
     fn parse(extra: &[&str]) -> GuidanceBenchSpec {
         let base = ["bench", "--policy", "p", "--guide", "g", "--examples", "e"];
-        (&Cli::try_parse_from(base.iter().chain(extra)).unwrap().args).into()
+        let cli = Cli::try_parse_from(base.iter().chain(extra)).unwrap();
+        cli.args.spec(ComputeDevice::Cpu)
     }
 
     #[test]
@@ -274,15 +295,17 @@ mod tests {
 
     #[test]
     fn visual_bench_arguments_default_to_the_brief_and_reject_zeros() {
-        let a = VisualBenchSpec::from(&VisualCli::try_parse_from(["bench"]).unwrap().args);
+        let parse = |args: &[&str]| {
+            VisualCli::try_parse_from(args)
+                .unwrap()
+                .args
+                .spec(ComputeDevice::Cpu)
+        };
+        let a = parse(&["bench"]);
         assert_eq!((&a.batch[..], &a.repeats[..]), (&[1, 8][..], &[1, 4][..]));
         assert_eq!((a.image_size, a.targets, a.rollout_envs), (200, 20, 8));
         assert!(a.validate().is_ok());
-        let a = VisualBenchSpec::from(
-            &VisualCli::try_parse_from(["bench", "--batch", "0"])
-                .unwrap()
-                .args,
-        );
+        let a = parse(&["bench", "--batch", "0"]);
         assert!(a.validate().unwrap_err().to_string().contains("--batch"));
     }
 }

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use disco_nn::ComputeDevice;
 use disco_sim::{EarlyStop, Task};
 
 use super::guide::GuideArgs;
@@ -60,7 +61,7 @@ pub struct CollectArgs {
 
 impl CollectArgs {
     /// The collection these flags ask for, a bad value named by its flag.
-    pub fn spec(&self) -> Result<CollectSpec> {
+    pub fn spec(&self, device: ComputeDevice) -> Result<CollectSpec> {
         let rollouts = super::rollout_spec(
             self.episodes,
             self.horizon,
@@ -68,6 +69,7 @@ impl CollectArgs {
             self.executed_steps,
         )?;
         let spec = CollectSpec {
+            device,
             seed: self.seed,
             rollouts,
             early_stop: self.early_stop,

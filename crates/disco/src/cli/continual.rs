@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use disco_sim::Task;
 
+use disco_nn::ComputeDevice;
+
 use crate::continual::{ContinualSpec, Method};
 use crate::shard::Shard;
 
@@ -46,9 +48,12 @@ pub struct ContinualArgs {
     pub out: Option<PathBuf>,
 }
 
-impl From<&ContinualArgs> for ContinualSpec {
-    fn from(a: &ContinualArgs) -> Self {
+impl ContinualArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> ContinualSpec {
+        let a = self;
         ContinualSpec {
+            device,
             pipeline: a.pipeline.clone(),
             seed: a.seed,
             tasks: a.tasks.clone(),

@@ -3,6 +3,8 @@
 use std::path::PathBuf;
 
 use super::train::ScheduleArgs;
+use disco_nn::ComputeDevice;
+
 use crate::dynamics::{DynamicsModality, TrainDynamicsSpec};
 use crate::modality::ModalityChoice;
 use crate::policy::Preset;
@@ -41,9 +43,12 @@ pub struct ModalityArgs {
     pub dinov2: Option<PathBuf>,
 }
 
-impl From<&TrainDynamicsArgs> for TrainDynamicsSpec {
-    fn from(a: &TrainDynamicsArgs) -> Self {
+impl TrainDynamicsArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> TrainDynamicsSpec {
+        let a = self;
         TrainDynamicsSpec {
+            device,
             data: a.data.clone(),
             out: a.out.clone(),
             preset: a.preset,

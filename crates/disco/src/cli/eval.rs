@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use disco_nn::ComputeDevice;
 use disco_sim::{EarlyStop, Task};
 
 use super::guide::{GuideArgs, GuideEncoderArgs};
@@ -61,7 +62,7 @@ pub struct EvalArgs {
 
 impl EvalArgs {
     /// The sweep these flags ask for, a bad value named by its flag.
-    pub fn spec(&self) -> Result<EvalSpec> {
+    pub fn spec(&self, device: ComputeDevice) -> Result<EvalSpec> {
         let rollouts = super::rollout_spec(
             self.episodes,
             self.horizon,
@@ -69,6 +70,7 @@ impl EvalArgs {
             self.executed_steps,
         )?;
         Ok(EvalSpec {
+            device,
             early_stops: self.early_stop.clone(),
             seeds: self.seed.clone(),
             rollouts,

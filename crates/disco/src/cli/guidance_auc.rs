@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use disco_sim::Task;
 
+use disco_nn::ComputeDevice;
+
 use crate::guidance::discrimination::GuidanceAucSpec;
 use crate::guidance::DEFAULT_MAX_EXAMPLES;
 
@@ -38,9 +40,12 @@ pub struct GuidanceAucArgs {
     pub out: Option<PathBuf>,
 }
 
-impl From<&GuidanceAucArgs> for GuidanceAucSpec {
-    fn from(a: &GuidanceAucArgs) -> Self {
+impl GuidanceAucArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> GuidanceAucSpec {
+        let a = self;
         GuidanceAucSpec {
+            device,
             guide: a.guide.clone(),
             examples: a.examples.clone(),
             task: a.task.clone(),

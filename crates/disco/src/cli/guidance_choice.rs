@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use disco_nn::ComputeDevice;
+
 use crate::guidance::choice::GuidanceChoiceSpec;
 use crate::guidance::DEFAULT_MAX_EXAMPLES;
 
@@ -32,9 +34,12 @@ pub struct GuidanceChoiceArgs {
     pub out: Option<PathBuf>,
 }
 
-impl From<&GuidanceChoiceArgs> for GuidanceChoiceSpec {
-    fn from(a: &GuidanceChoiceArgs) -> Self {
+impl GuidanceChoiceArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> GuidanceChoiceSpec {
+        let a = self;
         GuidanceChoiceSpec {
+            device,
             guide: a.guide.clone(),
             examples: a.examples.clone(),
             states: a.states,

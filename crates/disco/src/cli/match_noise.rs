@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use disco_nn::ComputeDevice;
 use disco_sim::Task;
 
 use super::guide::GuideArgs;
@@ -57,10 +58,12 @@ pub struct MatchNoiseArgs {
 }
 
 impl MatchNoiseArgs {
-    /// The run these flags ask for, a bad steering value named by its flag.
-    pub fn spec(&self) -> Result<MatchNoiseSpec> {
+    /// The run these flags ask for, computing on `device`; a bad steering value is named by
+    /// its flag.
+    pub fn spec(&self, device: ComputeDevice) -> Result<MatchNoiseSpec> {
         let a = self;
         Ok(MatchNoiseSpec {
+            device,
             policy: a.policy.clone(),
             task: a.task,
             out: a.out.clone(),

@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use disco_sim::Task;
 
+use disco_nn::ComputeDevice;
+
 use crate::continual::MultitaskSpec;
 use crate::policy::TaskConditionKind;
 use crate::shard::Shard;
@@ -40,9 +42,12 @@ pub struct MultitaskArgs {
     pub out: Option<PathBuf>,
 }
 
-impl From<&MultitaskArgs> for MultitaskSpec {
-    fn from(a: &MultitaskArgs) -> Self {
+impl MultitaskArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> MultitaskSpec {
+        let a = self;
         MultitaskSpec {
+            device,
             pipeline: a.pipeline.clone(),
             seed: a.seed.clone(),
             tasks: a.tasks.clone(),

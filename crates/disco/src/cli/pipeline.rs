@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use disco_nn::ComputeDevice;
 
 use crate::pipeline::{PipelineConfig, PipelineSpec, Stage};
 use crate::shard::Shard;
@@ -42,8 +43,9 @@ impl PipelineArgs {
     }
 
     /// The run these flags ask for (`--print-config` aside, which is the binary's to print).
-    pub fn spec(&self) -> Result<PipelineSpec> {
+    pub fn spec(&self, device: ComputeDevice) -> Result<PipelineSpec> {
         Ok(PipelineSpec {
+            device,
             shard: self.shard,
             stage: self.stage,
             ..PipelineSpec::new(self.config()?, &self.out)

@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+use disco_nn::ComputeDevice;
+
 use crate::modality::ModalityChoice;
 use crate::policy::stage::{Adapters, Condition, DistillSpec, Observation, TrainPolicySpec};
 use crate::policy::{Preset, TaskConditionKind};
@@ -167,9 +169,12 @@ impl From<&ObservationArgs> for Observation {
     }
 }
 
-impl From<&TrainPolicyArgs> for TrainPolicySpec {
-    fn from(a: &TrainPolicyArgs) -> Self {
+impl TrainPolicyArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> TrainPolicySpec {
+        let a = self;
         TrainPolicySpec {
+            device,
             data: a.data.clone(),
             out: a.out.clone(),
             preset: a.preset,
@@ -181,10 +186,13 @@ impl From<&TrainPolicyArgs> for TrainPolicySpec {
     }
 }
 
-impl From<&DistillArgs> for DistillSpec {
-    fn from(a: &DistillArgs) -> Self {
+impl DistillArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> DistillSpec {
+        let a = self;
         let c = &a.condition;
         DistillSpec {
+            device,
             data: a.data.clone(),
             out: a.out.clone(),
             init: a.init.clone(),
@@ -276,7 +284,7 @@ mod tests {
         assert!(parse(&["--init", "b"]).is_err(), "--data is required");
         // `DistillSpec::new` is the command line with only --data and --out.
         assert_eq!(
-            DistillSpec::from(&parse(&["--data", "t"]).unwrap()),
+            parse(&["--data", "t"]).unwrap().spec(ComputeDevice::Cpu),
             DistillSpec::new(vec!["t".into()], "s".into())
         );
     }
@@ -287,7 +295,7 @@ mod tests {
             let base = ["disco", "--out", "s", "--data", "t"];
             DistillCli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
         };
-        let adapters = |flags: &[&str]| DistillSpec::from(&parse(flags).unwrap()).adapters;
+        let adapters = |flags: &[&str]| parse(flags).unwrap().spec(ComputeDevice::Cpu).adapters;
         let a = adapters(&["--init", "b", "--adapters", "8"]);
         assert_eq!(a.config(), Some(LoraConfig::new(8)));
         assert_eq!(a.config().unwrap().alpha, 8.0);

@@ -70,6 +70,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use disco_data::Dataset;
 use disco_nn::lora::LoraConfig;
+use disco_nn::ComputeDevice;
 use disco_sim::{EarlyStop, Task};
 
 pub use multitask::{run_multitask, task_sets, MultitaskSpec};
@@ -148,6 +149,8 @@ pub struct ContinualSpec {
     pub unguided_only: bool,
     /// Output directory (default: PIPELINE/continual/seedS).
     pub out: Option<PathBuf>,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// First evaluation seed of the orderings (see the module documentation).
@@ -215,6 +218,7 @@ pub fn run_continual(args: &ContinualSpec) -> Result<PathBuf> {
         teachers: &teachers,
         seed: args.seed,
         out: &out,
+        device: args.device,
     };
     for &method in &args.method {
         for (index, ordering) in &chosen {
@@ -326,6 +330,7 @@ struct Plan<'a> {
     teachers: &'a [PathBuf],
     seed: u64,
     out: &'a Path,
+    device: ComputeDevice,
 }
 
 impl Plan<'_> {
@@ -344,6 +349,7 @@ impl Plan<'_> {
                     steps: stage.steps,
                     seed: self.seed,
                     condition: Condition::default(),
+                    device: self.device,
                     train_only: Vec::new(),
                     adapters: Adapters::default(),
                 },
@@ -402,6 +408,7 @@ impl Plan<'_> {
                     condition: Condition::default(),
                     train_only: train_only.clone(),
                     adapters: adapters.clone(),
+                    device: self.device,
                 },
                 self.config,
             )?;
@@ -496,6 +503,7 @@ impl Plan<'_> {
         let mut sweeps = Vec::new();
         for (&task, policy) in self.tasks.iter().zip(policies) {
             let unguided = EvalSpec {
+                device: self.device,
                 early_stops: vec![EarlyStop::None],
                 seeds: vec![EVAL_SEED_BASE + 100 * self.seed + index as u64],
                 rollouts: RolloutSpec {
@@ -547,6 +555,7 @@ mod tests {
                 teachers: &[],
                 seed: 3,
                 out: &out,
+                device: ComputeDevice::Cpu,
             };
             let first = plan.stage_run(Method::Sequential, &[1]);
             assert_eq!(first, plan.stage_run(Method::Replay, &[1]));

@@ -30,6 +30,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
+use disco_nn::ComputeDevice;
 use disco_sim::{EarlyStop, Task};
 
 use super::{names, open_pipeline, teacher_dataset};
@@ -63,6 +64,8 @@ pub struct MultitaskSpec {
     pub shard: Option<Shard>,
     /// Output directory (default: PIPELINE/multitask).
     pub out: Option<PathBuf>,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// One row of the matrix: a policy and the tasks it was trained on.
@@ -144,6 +147,7 @@ pub fn run_multitask(args: &MultitaskSpec) -> Result<Option<PathBuf>> {
                     steps: stage.steps * set.len() as u64,
                     seed,
                     condition: condition.unwrap_or_default(),
+                    device: args.device,
                     train_only: Vec::new(),
                     adapters: Adapters::default(),
                 },
@@ -156,6 +160,7 @@ pub fn run_multitask(args: &MultitaskSpec) -> Result<Option<PathBuf>> {
             );
         }
         run_eval(&EvalSpec {
+            device: args.device,
             early_stops: vec![EarlyStop::None],
             seeds: vec![seed + e.seed_offset],
             rollouts: RolloutSpec {

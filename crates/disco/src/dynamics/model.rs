@@ -6,15 +6,15 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
-use disco_nn::{compute_device, DynamicsModel, DynamicsModelConfig, LinearNormalizer, Modality};
+use disco_nn::{DynamicsModel, DynamicsModelConfig, LinearNormalizer, Modality};
 
 use super::checkpoint::{DynamicsSidecar, MODEL_PREFIX};
 use super::data::DynamicsNormalizers;
 use crate::training::checkpoint::{read_weights, resolve};
 use crate::visual::{EncoderRecord, PatchEncoder};
 
-/// A dynamics checkpoint loaded for inference: the weights on the run's compute device
-/// ([`disco_nn::compute_device`]) without autodiff, the normalizers stored with them, and for
+/// A dynamics checkpoint loaded for inference: the weights on the device it was loaded onto,
+/// without autodiff, the normalizers stored with them, and for
 /// an image model its frozen DINOv2.
 ///
 /// For guidance, give [`DynamicsModel::predict`] (via [`model`](Self::model)) the noisy chunk
@@ -36,14 +36,18 @@ impl TrainedDynamics {
     /// Loads the newest checkpoint of a run directory, or the checkpoint whose sidecar
     /// (`checkpoints/step-N.json`) `path` names; an image model's DINOv2 from the weights file
     /// its checkpoint records.
-    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
-        Self::load_with(path, None)
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
+        Self::load_with(path, None, device)
     }
 
     /// [`load`](Self::load), an image model's DINOv2 from `dinov2` when given (it must be the
     /// weights the model was trained with, e.g. at another path). A missing weights file fails
     /// with [`disco_nn::Dinov2LoadError::NotFound`]'s message: where to put it.
-    pub fn load_with(path: impl AsRef<Path>, dinov2: Option<&Path>) -> Result<Self> {
+    pub fn load_with(
+        path: impl AsRef<Path>,
+        dinov2: Option<&Path>,
+        device: &Device,
+    ) -> Result<Self> {
         let sidecar_file = resolve(path.as_ref())?;
         let (sidecar, weights) = read_weights::<DynamicsSidecar>(&sidecar_file)?;
         sidecar
@@ -74,7 +78,7 @@ impl TrainedDynamics {
                 },
                 Some(record),
             ) => {
-                let encoder = PatchEncoder::from_record(record, dinov2, &sidecar_file)?;
+                let encoder = PatchEncoder::from_record(record, dinov2, &sidecar_file, device)?;
                 if (encoder.patches(), encoder.width()) != (patches, patch_width) {
                     bail!(
                         "{}: the encoder gives {} × {} tokens, the model takes {patches} × {patch_width}",
@@ -90,7 +94,7 @@ impl TrainedDynamics {
                 sidecar_file.display()
             ),
         };
-        let device = compute_device();
+        let device = device.clone();
         let model = DynamicsModel::from_tensors(&sidecar.model, &weights, MODEL_PREFIX, &device)
             .with_context(|| format!("loading {}", sidecar_file.display()))?;
         Ok(Self {
@@ -109,13 +113,14 @@ impl TrainedDynamics {
         config: &DynamicsModelConfig,
         normalizers: DynamicsNormalizers,
         encoder: Option<(PatchEncoder, EncoderRecord)>,
+        device: &Device,
     ) -> Result<Self> {
         config.validate().map_err(anyhow::Error::msg)?;
         let image = matches!(config.tokens.modality, Modality::Image { .. });
         if image != encoder.is_some() || image == normalizers.scene.is_some() {
             bail!("an image model needs an encoder and no scene normalizer, a state model the reverse");
         }
-        let device = compute_device();
+        let device = device.clone();
         Ok(Self {
             model: config.init(&device, 0),
             normalizers,

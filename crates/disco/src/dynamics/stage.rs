@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use disco_data::Dataset;
+use disco_nn::ComputeDevice;
 use disco_nn::TokenLayout;
 use serde::{Deserialize, Serialize};
 
@@ -27,6 +28,9 @@ pub struct TrainDynamicsSpec {
     /// Continue the run in --out from its newest checkpoint, with its settings.
     pub resume: bool,
     pub schedule: ScheduleOverrides,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    #[serde(default)]
+    pub device: ComputeDevice,
 }
 
 /// What the dynamics model reads, beside [`TrainDynamicsSpec`] so that a state model's spec
@@ -52,8 +56,10 @@ pub fn run_train_dynamics_with(args: TrainDynamicsSpec, modality: &DynamicsModal
     let dataset = Dataset::open(&args.data)
         .with_context(|| format!("cannot open the dataset {}", args.data.display()))?;
     let dinov2 = modality.dinov2.as_deref();
+    let device = args.device.device()?;
     let mut trainer = if args.resume {
-        DynamicsTrainer::resume(&dataset, &args.out, args.schedule.resume_options(), dinov2)?
+        let options = args.schedule.resume_options();
+        DynamicsTrainer::resume(&dataset, &args.out, options, dinov2, &device)?
     } else {
         let split = Split::read(&args.data)?;
         let model = preset_model(args.preset);
@@ -67,7 +73,7 @@ pub fn run_train_dynamics_with(args: TrainDynamicsSpec, modality: &DynamicsModal
         });
         match (modality.modality, dinov2) {
             (ModalityChoice::State, None) => {
-                DynamicsTrainer::new(&dataset, split, model, train, &args.out)?
+                DynamicsTrainer::new(&dataset, split, model, train, &args.out, &device)?
             }
             (ModalityChoice::State, Some(_)) => {
                 bail!("--dinov2 is for --modality image (a state model reads no images)")
@@ -76,10 +82,12 @@ pub fn run_train_dynamics_with(args: TrainDynamicsSpec, modality: &DynamicsModal
                 "--modality image needs --dinov2 WEIGHTS.safetensors (DINOv2 ViT-S/14, torch-hub or Hugging Face naming)"
             ),
             (ModalityChoice::Image, Some(weights)) => {
-                let encoder = PatchEncoder::load(weights)?;
+                let encoder = PatchEncoder::load(weights, &device)?;
                 let layout = TokenLayout::playtable_image(encoder.patches(), encoder.width());
                 let model = model.with_tokens(layout);
-                DynamicsTrainer::new_image(&dataset, split, model, train, &args.out, &encoder)?
+                DynamicsTrainer::new_image(
+                    &dataset, split, model, train, &args.out, &encoder, &device,
+                )?
             }
         }
     };

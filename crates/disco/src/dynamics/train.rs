@@ -23,8 +23,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use disco_data::Dataset;
 use disco_nn::burn;
 use disco_nn::{
-    compute_device, DropoutMasks, DynamicsModel, DynamicsModelConfig, Modality, NoiseSchedule,
-    TensorMap,
+    DropoutMasks, DynamicsModel, DynamicsModelConfig, Modality, NoiseSchedule, TensorMap,
 };
 use rand::Rng;
 use rand_distr::{Distribution, Geometric, StandardNormal};
@@ -112,8 +111,9 @@ impl DynamicsTrainer {
         model_config: DynamicsModelConfig,
         train: DynamicsTrainConfig,
         run_dir: &Path,
+        device: &Device,
     ) -> Result<Self> {
-        Self::create(dataset, split, model_config, train, run_dir, None)
+        Self::create(dataset, split, model_config, train, run_dir, None, device)
     }
 
     /// [`new`](Self::new) for an image-modality model: it trains on `encoder`'s patch tokens of
@@ -126,8 +126,17 @@ impl DynamicsTrainer {
         train: DynamicsTrainConfig,
         run_dir: &Path,
         encoder: &PatchEncoder,
+        device: &Device,
     ) -> Result<Self> {
-        Self::create(dataset, split, model_config, train, run_dir, Some(encoder))
+        Self::create(
+            dataset,
+            split,
+            model_config,
+            train,
+            run_dir,
+            Some(encoder),
+            device,
+        )
     }
 
     fn create(
@@ -137,6 +146,7 @@ impl DynamicsTrainer {
         train: DynamicsTrainConfig,
         run_dir: &Path,
         encoder: Option<&PatchEncoder>,
+        device: &Device,
     ) -> Result<Self> {
         model_config.validate().map_err(anyhow::Error::msg)?;
         train.validate().map_err(anyhow::Error::msg)?;
@@ -159,7 +169,7 @@ impl DynamicsTrainer {
         let normalizers = DynamicsNormalizers::fit(dataset, &split.train, modality)?;
         let (data, heldout) = load_data(dataset, &split, &normalizers, &model_config, cache)?;
         create_run_dir::<DynamicsMetricsLine>(run_dir)?;
-        let device = compute_device().autodiff();
+        let device = device.clone().autodiff();
         let model = model_config.init(&device, train.seed);
         Ok(Self {
             order: EpochOrder::new(train.seed, data.len()),
@@ -190,6 +200,7 @@ impl DynamicsTrainer {
         run_dir: &Path,
         options: ResumeOptions,
         dinov2: Option<&Path>,
+        device: &Device,
     ) -> Result<Self> {
         let sidecar_file = training::checkpoint::resolve(run_dir)?;
         let (sidecar, weights) = training::checkpoint::read_weights(&sidecar_file)?;
@@ -217,7 +228,8 @@ impl DynamicsTrainer {
                 let cache = match TokenCache::open(dataset, &record.camera, &record.fingerprint)? {
                     Some(cache) => cache,
                     None => {
-                        let encoder = PatchEncoder::from_record(record, dinov2, &sidecar_file)?;
+                        let encoder =
+                            PatchEncoder::from_record(record, dinov2, &sidecar_file, device)?;
                         TokenCache::open_or_build(dataset, &record.camera, &encoder)?
                     }
                 };
@@ -226,7 +238,7 @@ impl DynamicsTrainer {
         };
         let (data, heldout) = load_data(dataset, &split, &normalizers, &model_config, cache)?;
         let context = || format!("resuming from {}", sidecar_file.display());
-        let device = compute_device().autodiff();
+        let device = device.clone().autodiff();
         let model = DynamicsModel::from_tensors(&model_config, &weights, MODEL_PREFIX, &device)
             .with_context(context)?;
         let moments = TensorMap::read(sidecar_file.with_file_name(&training.optimizer))?;

@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use disco_nn::ComputeDevice;
 use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
@@ -57,6 +58,9 @@ pub struct EvalSpec {
     /// An image-modality guide's DINOv2 weights, instead of the file its checkpoint records
     /// (they must be the same weights).
     pub dinov2: Option<PathBuf>,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    #[serde(default)]
+    pub device: ComputeDevice,
 }
 
 impl EvalSpec {
@@ -75,6 +79,7 @@ impl EvalSpec {
             record: None,
             steering: Steering::None,
             dinov2: None,
+            device: ComputeDevice::Cpu,
         }
     }
 
@@ -180,7 +185,7 @@ impl EvalSpec {
 /// can skip both. An error when a cell holds other settings, as [`run_eval`] would give.
 pub fn cells_done(args: &EvalSpec, sidecar: &Path) -> Result<bool> {
     let cells = args.cells();
-    let planned = planned_guidance(&args.steering, &args.tasks)?;
+    let planned = planned_guidance(&args.steering, &args.tasks, &args.device.device()?)?;
     let policy = PolicyKey::of(sidecar)?;
     for (spec, path) in cells.iter().zip(args.cell_paths(&cells)?) {
         let guidance = planned.as_ref().map(|p| {
@@ -219,6 +224,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<()> {
         &args.tasks,
         args.rollouts.executed_steps,
         args.dinov2.as_deref(),
+        &args.device.device()?,
     )?;
     let label = args.label.clone().unwrap_or_else(|| actor.default_label());
     let paths = args.cell_paths(&cells)?;

@@ -5,6 +5,7 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use disco_nn::burn::tensor::Device;
 use disco_sim::Task;
 
 use super::cell::{GuidanceRecord, PolicyKey};
@@ -86,14 +87,15 @@ impl SweepActor {
     /// `steering` is DynaGuide, the dynamics model and every task's goal targets, so a missing
     /// label or a shape mismatch fails before the first rollout. `executed_steps` overrides
     /// the actions executed per chunk. An image guide's DINOv2 is the file its checkpoint
-    /// records.
+    /// records. Everything computes on `device`.
     pub fn load(
         policy: &Path,
         steering: &Steering,
         tasks: &[Task],
         executed_steps: Option<usize>,
+        device: &Device,
     ) -> Result<Self> {
-        Self::load_with(policy, steering, tasks, executed_steps, None)
+        Self::load_with(policy, steering, tasks, executed_steps, None, device)
     }
 
     /// [`load`](Self::load), an image guide's DINOv2 from `dinov2` when given.
@@ -103,9 +105,10 @@ impl SweepActor {
         tasks: &[Task],
         executed_steps: Option<usize>,
         dinov2: Option<&Path>,
+        device: &Device,
     ) -> Result<Self> {
         let sidecar = checkpoint::resolve(policy)?;
-        let policy = DiffusionPolicy::load(&sidecar)?;
+        let policy = DiffusionPolicy::load(&sidecar, device)?;
         let (mut actor, plan) = match steering {
             Steering::None => {
                 let actor = DiffusionActor::of_any_modality(policy, &Playtable::SPEC)
@@ -113,7 +116,7 @@ impl SweepActor {
                 (Actor::Plain(Box::new(actor)), None)
             }
             Steering::DynaGuide(guide) => {
-                let dynamics = TrainedDynamics::load_with(guide.dynamics(), dinov2)?;
+                let dynamics = TrainedDynamics::load_with(guide.dynamics(), dinov2, device)?;
                 let plan = guidance_plan(guide, tasks, &dynamics)?;
                 let first = plan[0].clone();
                 let steer = DynaGuide::new(
@@ -235,11 +238,12 @@ fn planned_index(plan: &[PlannedTask], task: Task) -> Result<usize> {
 pub fn planned_guidance(
     steering: &Steering,
     tasks: &[Task],
+    device: &Device,
 ) -> Result<Option<Vec<GuidanceRecord>>> {
     let Steering::DynaGuide(guide) = steering else {
         return Ok(None);
     };
-    let dynamics = TrainedDynamics::load_with(guide.dynamics(), None)?;
+    let dynamics = TrainedDynamics::load_with(guide.dynamics(), None, device)?;
     let plan = guidance_plan(guide, tasks, &dynamics)?;
     tasks
         .iter()

@@ -14,6 +14,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use disco_data::{Dataset, GoalExamples};
+use disco_nn::ComputeDevice;
 use disco_sim::skills::{plan, Extent};
 use disco_sim::{rng_for, sample_reset, PlayTable, Task, ACTION_DIM};
 use serde::{Deserialize, Serialize};
@@ -43,6 +44,8 @@ pub struct GuidanceChoiceSpec {
     pub other_negatives: bool,
     /// Also write the results as JSON here.
     pub out: Option<PathBuf>,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// One behaviour's result over the states where it was feasible with at least one other.
@@ -70,7 +73,7 @@ pub fn run_guidance_choice(args: &GuidanceChoiceSpec) -> Result<()> {
     if args.states == 0 {
         bail!("--states must be at least 1");
     }
-    let dynamics = TrainedDynamics::load(&args.guide)?;
+    let dynamics = TrainedDynamics::load(&args.guide, &args.device.device()?)?;
     let (examples, dataset, _) = load_goal_examples(&args.examples)?;
     let results = choice(&dynamics, &dataset, &examples, args)?;
     crate::say!(

@@ -13,6 +13,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use disco_data::{Dataset, GoalExamples};
+use disco_nn::ComputeDevice;
 use disco_sim::Task;
 use serde::{Deserialize, Serialize};
 
@@ -40,6 +41,8 @@ pub struct GuidanceAucSpec {
     pub max_examples: usize,
     /// Also write the results as JSON here.
     pub out: Option<PathBuf>,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// Prints the table (and writes the JSON when asked).
@@ -47,7 +50,7 @@ pub fn run_guidance_auc(args: &GuidanceAucSpec) -> Result<()> {
     if let Some(out) = &args.out {
         check_writable_file(out)?;
     }
-    let dynamics = TrainedDynamics::load(&args.guide)?;
+    let dynamics = TrainedDynamics::load(&args.guide, &args.device.device()?)?;
     let (examples, dataset, _) = load_goal_examples(&args.examples)?;
     let split = Split::read(dataset.root())?;
     let results = discrimination(

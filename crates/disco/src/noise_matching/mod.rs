@@ -36,7 +36,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use disco_data::Dataset;
-use disco_nn::burn::tensor::Tensor;
+use disco_nn::burn::tensor::{Device, Tensor};
+use disco_nn::ComputeDevice;
 use disco_sim::{EarlyStop, Task};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
@@ -171,6 +172,8 @@ pub struct MatchNoiseSpec {
     /// The teacher's DynaGuide steering (required for a new run; its repeats M must be 1 or
     /// unset: a visited state is labelled with one teacher ε').
     pub steering: Steering,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 /// Rounds of a new run unless --rounds says otherwise.
@@ -179,7 +182,7 @@ pub const DEFAULT_ROUNDS: u64 = 8;
 /// Runs `disco match-noise` to its last round and returns the final checkpoint's sidecar.
 pub fn run_match_noise(args: &MatchNoiseSpec) -> Result<PathBuf> {
     let mut matcher = if args.resume {
-        NoiseMatcher::resume(&args.out, args.rounds)?
+        NoiseMatcher::resume(&args.out, args.rounds, &args.device.device()?)?
     } else {
         NoiseMatcher::new(args)?
     };
@@ -247,7 +250,8 @@ impl NoiseMatcher {
         }
         let steering = Steering::DynaGuide(guide.clone().with_repeats(1)?);
         let base = checkpoint::resolve(base)?;
-        let (teacher, guidance) = teacher(&base, &steering, task)?;
+        let device = args.device.device()?;
+        let (teacher, guidance) = teacher(&base, &steering, task, &device)?;
         let spec = NoiseMatchingSpec {
             format: SPEC_FORMAT.to_string(),
             base: base.clone(),
@@ -269,7 +273,7 @@ impl NoiseMatcher {
             .with_checkpoint_every(args.updates_per_round);
         train.validate().map_err(anyhow::Error::msg)?;
         training::checkpoint::ensure_none(&args.out)?;
-        let (learner, sidecar) = Learner::init_from(&base, &train, None)?;
+        let (learner, sidecar) = Learner::init_from(&base, &train, None, &device)?;
         let examples = examples_dataset(&spec)?;
         create_run_dir::<Line>(&args.out)?;
         write_file_atomic(
@@ -286,7 +290,7 @@ impl NoiseMatcher {
         ))
     }
 
-    fn resume(run_dir: &Path, rounds: Option<u64>) -> Result<Self> {
+    fn resume(run_dir: &Path, rounds: Option<u64>, device: &Device) -> Result<Self> {
         let spec = NoiseMatchingSpec::read(run_dir)?;
         let sidecar_file = checkpoint::resolve(run_dir)?;
         let (sidecar, policy_weights) =
@@ -296,8 +300,8 @@ impl NoiseMatcher {
             train.steps = r * spec.updates_per_round;
         }
         train.validate().map_err(anyhow::Error::msg)?;
-        let learner = Learner::resume(&sidecar_file, &sidecar, &policy_weights, &train)?;
-        let (teacher, mut guidance) = teacher(&spec.base, &spec.steering()?, spec.task()?)?;
+        let learner = Learner::resume(&sidecar_file, &sidecar, &policy_weights, &train, device)?;
+        let (teacher, mut guidance) = teacher(&spec.base, &spec.steering()?, spec.task()?, device)?;
         guidance.target_rms = spec.guidance.target_rms;
         if guidance != spec.guidance {
             bail!(
@@ -428,8 +432,13 @@ impl NoiseMatcher {
 }
 
 /// The base policy steered towards `task` as `steering` says, and how.
-fn teacher(base: &Path, steering: &Steering, task: Task) -> Result<(GuidedActor, GuidanceRecord)> {
-    let mut sweep = SweepActor::load(base, steering, &[task], None)?;
+fn teacher(
+    base: &Path,
+    steering: &Steering,
+    task: Task,
+    device: &Device,
+) -> Result<(GuidedActor, GuidanceRecord)> {
+    let mut sweep = SweepActor::load(base, steering, &[task], None, device)?;
     let record = sweep
         .retarget(task)?
         .context("the teacher needs --guide and --examples")?;

@@ -39,6 +39,7 @@ mod parts;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use disco_nn::ComputeDevice;
 use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task};
 
@@ -83,6 +84,8 @@ pub struct PipelineSpec {
     pub shard: Option<Shard>,
     /// One stage alone instead of the whole run.
     pub stage: Option<Stage>,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    pub device: ComputeDevice,
 }
 
 impl PipelineSpec {
@@ -93,6 +96,7 @@ impl PipelineSpec {
             out: out.into(),
             shard: None,
             stage: None,
+            device: ComputeDevice::Cpu,
         }
     }
 }
@@ -156,7 +160,7 @@ pub fn checked_toml(config: &PipelineConfig) -> Result<String> {
 /// Runs a pipeline (`disco pipeline`) and returns the report it ends with (none for a shard
 /// or a stage other than the report).
 pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
-    let config = &args.config;
+    let (config, device) = (&args.config, args.device);
     let resolved = config.resolve()?;
     if let Some(weights) = &config.dynamics.dinov2 {
         // Hours of play data and training would come first: fail before them.
@@ -174,11 +178,11 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
     let units = parts::owned(units(&config, &resolved), args.shard, resolved.tasks.len())?;
     match args.stage {
         Some(Stage::Report) => {
-            parts::require_evaluated(&sweeps(&config, &resolved, &layout, &units)?)?;
+            parts::require_evaluated(&sweeps(&config, &resolved, &layout, &units, device)?)?;
             return report(&config, &resolved, &layout).map(Some);
         }
         Some(only) => {
-            shared(&config, &resolved, &layout, only)?;
+            shared(&config, &resolved, &layout, only, device)?;
             return Ok(None);
         }
         None => {}
@@ -188,7 +192,7 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
             parts::require_shared(&config, &layout, s)?;
             check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
         }
-        _ => shared(&config, &resolved, &layout, Stage::Shared)?,
+        _ => shared(&config, &resolved, &layout, Stage::Shared, device)?,
     }
     for &Unit { task, seed } in &units {
         for round in 1..=config.teacher.rounds {
@@ -200,15 +204,15 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
                 "teacher and student: {} seed {seed}{what}",
                 task.name()
             ));
-            teacher(&config, &resolved, &layout, task, seed, round)?;
-            student(&config, &layout, task, seed, round)?;
+            teacher(&config, &resolved, &layout, (task, seed, round), device)?;
+            student(&config, &layout, (task, seed, round), device)?;
         }
         if let Some(stage) = &config.noise_matching {
-            noise_matching(stage, &config, &layout, task, seed)?;
+            noise_matching(stage, &config, &layout, (task, seed), device)?;
         }
     }
     stage("evaluation");
-    for sweep in sweeps(&config, &resolved, &layout, &units)? {
+    for sweep in sweeps(&config, &resolved, &layout, &units, device)? {
         run_eval(&sweep)?;
     }
     if let Some(s) = args.shard {
@@ -227,6 +231,7 @@ fn shared(
     resolved: &Resolved,
     layout: &Layout,
     which: Stage,
+    device: ComputeDevice,
 ) -> Result<()> {
     let all = which == Stage::Shared;
     if all || which == Stage::Play {
@@ -237,11 +242,11 @@ fn shared(
     check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
     if all || which == Stage::Base {
         stage("base policy");
-        base(&config.base, layout)?;
+        base(&config.base, layout, device)?;
     }
     if all || which == Stage::Dynamics {
         stage("dynamics model");
-        dynamics(&config.dynamics, layout)?;
+        dynamics(&config.dynamics, layout, device)?;
     }
     Ok(())
 }
@@ -388,12 +393,13 @@ pub(crate) fn pending(run: &Path, steps: u64) -> Option<bool> {
     }
 }
 
-fn base(stage: &BaseStage, layout: &Layout) -> Result<()> {
+fn base(stage: &BaseStage, layout: &Layout, device: ComputeDevice) -> Result<()> {
     let run = layout.base();
     let Some(resume) = pending(&run, stage.steps) else {
         return Ok(());
     };
     run_train_policy(TrainPolicySpec {
+        device,
         data: layout.play(),
         out: run,
         preset: stage.preset,
@@ -438,12 +444,13 @@ fn schedule(
     }
 }
 
-fn dynamics(stage: &DynamicsStage, layout: &Layout) -> Result<()> {
+fn dynamics(stage: &DynamicsStage, layout: &Layout, device: ComputeDevice) -> Result<()> {
     let run = layout.dynamics();
     let Some(resume) = pending(&run, stage.steps) else {
         return Ok(());
     };
     let args = TrainDynamicsSpec {
+        device,
         data: layout.play(),
         out: run,
         preset: stage.preset,
@@ -484,9 +491,8 @@ fn teacher(
     config: &PipelineConfig,
     resolved: &Resolved,
     layout: &Layout,
-    task: Task,
-    seed: u64,
-    round: u32,
+    (task, seed, round): (Task, u64, u32),
+    device: ComputeDevice,
 ) -> Result<TeacherSummary> {
     let t = &config.teacher;
     let policy = match round {
@@ -495,6 +501,7 @@ fn teacher(
     };
     run_collect(&CollectSpec {
         seed,
+        device,
         rollouts: RolloutSpec {
             episodes: t.episodes,
             ..config.eval.rollouts()
@@ -515,9 +522,8 @@ fn teacher(
 fn student(
     config: &PipelineConfig,
     layout: &Layout,
-    task: Task,
-    seed: u64,
-    round: u32,
+    (task, seed, round): (Task, u64, u32),
+    device: ComputeDevice,
 ) -> Result<()> {
     train_student(
         StudentRun {
@@ -529,6 +535,7 @@ fn student(
             condition: Condition::default(),
             train_only: Vec::new(),
             adapters: Adapters::default(),
+            device,
         },
         config,
     )
@@ -548,6 +555,7 @@ pub(crate) struct StudentRun {
     pub condition: Condition,
     pub train_only: Vec<String>,
     pub adapters: Adapters,
+    pub device: ComputeDevice,
 }
 
 /// Trains `student` unless its run is at its last step already; an interrupted run resumes
@@ -571,6 +579,7 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
         _ => Observation::default(),
     };
     let args = DistillSpec {
+        device: student.device,
         data: student.data,
         out: student.run.clone(),
         init,
@@ -613,8 +622,8 @@ fn noise_matching(
     stage: &NoiseMatchingStage,
     config: &PipelineConfig,
     layout: &Layout,
-    task: Task,
-    seed: u64,
+    (task, seed): (Task, u64),
+    device: ComputeDevice,
 ) -> Result<()> {
     let run = layout.noise_matching(task, seed);
     let Some(resume) = pending(&run, stage.rounds * stage.updates_per_round) else {
@@ -626,6 +635,7 @@ fn noise_matching(
         _ => Steering::None,
     };
     run_match_noise(&MatchNoiseSpec {
+        device,
         policy: (!resume).then(|| layout.base()),
         task: Some(task),
         out: run,
@@ -653,12 +663,14 @@ fn sweeps(
     resolved: &Resolved,
     layout: &Layout,
     units: &[Unit],
+    device: ComputeDevice,
 ) -> Result<Vec<EvalSpec>> {
     let e = &config.eval;
     let cells =
         |policy: PathBuf, task: Task, seeds: Vec<u64>, label: &str, out: PathBuf| EvalSpec {
             early_stops: resolved.eval_early_stop.clone(),
             seeds,
+            device,
             rollouts: e.rollouts(),
             label: Some(label.into()),
             ..EvalSpec::new(policy, vec![task], out)

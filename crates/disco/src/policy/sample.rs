@@ -8,7 +8,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
 use disco_nn::lora::{adapters, merge_adapters};
-use disco_nn::{compute_device, ConditionalUnet1D, DdimScheduler};
+use disco_nn::{ConditionalUnet1D, DdimScheduler};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
@@ -106,8 +106,7 @@ impl ActionChunks {
 }
 
 /// A trained low-dim diffusion policy, ready to sample: EMA weights without autodiff (on the
-/// run's compute device, [`disco_nn::compute_device`], when loaded), its normalizers and a DDIM
-/// scheduler.
+/// device it was loaded onto), its normalizers and a DDIM scheduler.
 #[derive(Debug)]
 pub struct DiffusionPolicy {
     config: PolicyConfig,
@@ -124,9 +123,9 @@ pub struct DiffusionPolicy {
 
 impl DiffusionPolicy {
     /// Loads the newest checkpoint of a run directory, or the checkpoint whose sidecar
-    /// (`checkpoints/step-N.json`) `path` names, onto the run's compute device. The
-    /// normalizers come from the checkpoint.
-    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+    /// (`checkpoints/step-N.json`) `path` names, onto `device`. The normalizers come from the
+    /// checkpoint.
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
         let sidecar_file = checkpoint::resolve(path.as_ref())?;
         let Loaded {
             sidecar,
@@ -134,7 +133,7 @@ impl DiffusionPolicy {
         } = checkpoint::read_policy(&sidecar_file)?;
         let invalid = |e: String| anyhow::anyhow!("{}: {e}", sidecar_file.display());
         sidecar.policy.validate().map_err(invalid)?;
-        let device = compute_device();
+        let device = device.clone();
         let unet = checkpoint::network(
             &sidecar.policy,
             &policy_weights,

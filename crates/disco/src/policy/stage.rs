@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use disco_data::{Dataset, OBS_STATE};
 use disco_nn::lora::LoraConfig;
+use disco_nn::ComputeDevice;
 use disco_nn::ImageEncoderConfig;
 use serde::{Deserialize, Serialize};
 
@@ -48,6 +49,9 @@ pub struct TrainPolicySpec {
     /// Continue the run in `out` from its newest checkpoint, with its settings.
     pub resume: bool,
     pub schedule: ScheduleOverrides,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    #[serde(default)]
+    pub device: ComputeDevice,
 }
 
 /// What a new policy observes (`disco train policy`, and `disco distill` from scratch); a
@@ -152,14 +156,15 @@ fn open(path: &Path) -> Result<Dataset> {
 /// Runs `disco train policy`.
 pub fn run_train_policy(args: TrainPolicySpec) -> Result<()> {
     let dataset = open(&args.data)?;
+    let device = args.device.device()?;
     let trainer = if args.resume {
-        Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
+        Trainer::resume(&dataset, &args.out, args.schedule.resume_options(), &device)?
     } else {
         let episodes = read_train_episodes(&args.data)?;
         let modality = args.observe.modality(&dataset)?;
         let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
         let train = with_schedule(&args.schedule, args.preset.training());
-        Trainer::new(&dataset, episodes, policy, train, &args.out)?
+        Trainer::new(&dataset, episodes, policy, train, &args.out, &device)?
     };
     train(trainer, &args.data, &args.out)
 }
@@ -192,6 +197,9 @@ pub struct DistillSpec {
     pub adapters: Adapters,
     /// Schedule (default: [`TrainConfig::student`]: 2,000 updates of 64 windows).
     pub schedule: ScheduleOverrides,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    #[serde(default)]
+    pub device: ComputeDevice,
 }
 
 impl DistillSpec {
@@ -210,6 +218,7 @@ impl DistillSpec {
             train_only: Vec::new(),
             adapters: Adapters::default(),
             schedule: ScheduleOverrides::default(),
+            device: ComputeDevice::Cpu,
         }
     }
 }
@@ -273,8 +282,9 @@ pub fn run_distill(args: DistillSpec) -> Result<()> {
         many => merged_data(many, &args.out)?,
     };
     let dataset = open(&data)?;
+    let device = args.device.device()?;
     let trainer = if args.resume {
-        Trainer::resume(&dataset, &args.out, args.schedule.resume_options())?
+        Trainer::resume(&dataset, &args.out, args.schedule.resume_options(), &device)?
     } else {
         let episodes = read_train_episodes(&data)?;
         let mut train = with_schedule(&args.schedule, TrainConfig::student());
@@ -287,16 +297,16 @@ pub fn run_distill(args: DistillSpec) -> Result<()> {
             Some(kind) => Some(task_condition(&args, &dataset, kind)?),
         };
         match &args.init {
-            Some(init) => {
-                Trainer::from_init(&dataset, episodes, init, condition, train, &args.out)?
-            }
+            Some(init) => Trainer::from_init(
+                &dataset, episodes, init, condition, train, &args.out, &device,
+            )?,
             None => {
                 let modality = args.observe.modality(&dataset)?;
                 let mut policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
                 if let Some(c) = condition {
                     policy = policy.conditioned_on(c);
                 }
-                Trainer::new(&dataset, episodes, policy, train, &args.out)?
+                Trainer::new(&dataset, episodes, policy, train, &args.out, &device)?
             }
         }
     };

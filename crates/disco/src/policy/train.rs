@@ -21,8 +21,8 @@ use disco_data::Dataset;
 use disco_nn::burn;
 use disco_nn::lora::{adapters, merge_adapters, set_adapters, with_adapters, Adapters};
 use disco_nn::{
-    compute_device, keyed_tensors, ConditionalUnet1D, EmaModel, HostTensor, KeyNaming, KeyedModule,
-    NoiseSchedule, TensorMap, WeightsError,
+    keyed_tensors, ConditionalUnet1D, EmaModel, HostTensor, KeyNaming, KeyedModule, NoiseSchedule,
+    TensorMap, WeightsError,
 };
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -210,6 +210,7 @@ impl Learner {
         init: &Path,
         train: &TrainConfig,
         condition: Option<TaskCondition>,
+        device: &Device,
     ) -> Result<(Self, Sidecar)> {
         let Loaded {
             mut sidecar,
@@ -222,7 +223,7 @@ impl Learner {
             widen_conditioning(&mut policy_weights, c.width());
             sidecar.policy = sidecar.policy.conditioned_on(c);
         }
-        let device = compute_device().autodiff();
+        let device = device.clone().autodiff();
         let context = || format!("starting from {}", init.display());
         let model = checkpoint::network(
             &sidecar.policy,
@@ -249,6 +250,7 @@ impl Learner {
         sidecar: &Sidecar,
         policy_weights: &TensorMap,
         train: &TrainConfig,
+        device: &Device,
     ) -> Result<Self> {
         let train_file = sidecar_file.with_file_name(&sidecar.training.weights);
         let train_weights = TensorMap::read(&train_file)?;
@@ -261,7 +263,7 @@ impl Learner {
                 sidecar.policy.adapters
             );
         }
-        let device = compute_device().autodiff();
+        let device = device.clone().autodiff();
         let policy = &sidecar.policy;
         let model = checkpoint::network(
             policy,
@@ -444,13 +446,14 @@ impl Trainer {
     /// A fresh run into `run_dir` (created if needed) on `episodes` of `dataset`, with the
     /// normalizers fitted on them. Fails if `run_dir` already has checkpoints: resume it or
     /// choose another directory. A metrics log left by a run that never checkpointed is
-    /// cleared.
+    /// cleared. The run computes on `device`.
     pub fn new(
         dataset: &Dataset,
         episodes: Vec<usize>,
         policy: PolicyConfig,
         train: TrainConfig,
         run_dir: &Path,
+        device: &Device,
     ) -> Result<Self> {
         policy.validate().map_err(anyhow::Error::msg)?;
         train.validate().map_err(anyhow::Error::msg)?;
@@ -460,7 +463,7 @@ impl Trainer {
         training::checkpoint::ensure_none(run_dir)?;
         let (data, normalizers) = TrainingData::new(dataset, &episodes, &policy, None)?;
         create_run_dir::<MetricsLine>(run_dir)?;
-        let device = compute_device().autodiff();
+        let device = device.clone().autodiff();
         let (model, encoder) = init_seeded(&policy, &device, train.seed);
         let learner = Learner::fresh(model, encoder, &train);
         Ok(Self::fresh(
@@ -487,11 +490,12 @@ impl Trainer {
         condition: Option<TaskCondition>,
         train: TrainConfig,
         run_dir: &Path,
+        device: &Device,
     ) -> Result<Self> {
         train.validate().map_err(anyhow::Error::msg)?;
         training::checkpoint::ensure_none(run_dir)?;
         let init = checkpoint::resolve(init)?;
-        let (learner, sidecar) = Learner::init_from(&init, &train, condition)?;
+        let (learner, sidecar) = Learner::init_from(&init, &train, condition, device)?;
         let policy = sidecar.policy;
         let (data, normalizers) =
             TrainingData::new(dataset, &episodes, &policy, Some(sidecar.normalizer))
@@ -539,7 +543,12 @@ impl Trainer {
     /// `dataset` (which must have the frame count recorded there) with the checkpoint's
     /// settings and normalizers, except what `options` changes. Metrics logged after that
     /// checkpoint are dropped from the log.
-    pub fn resume(dataset: &Dataset, run_dir: &Path, options: ResumeOptions) -> Result<Self> {
+    pub fn resume(
+        dataset: &Dataset,
+        run_dir: &Path,
+        options: ResumeOptions,
+        device: &Device,
+    ) -> Result<Self> {
         if crate::training::is_noise_matching_run(run_dir) {
             bail!(
                 "{} is a noise-matching run: resume it with `disco match-noise --out {0} --resume`",
@@ -556,7 +565,7 @@ impl Trainer {
         train.validate().map_err(anyhow::Error::msg)?;
         let training = &sidecar.training;
         check_same_dataset(dataset, &training.dataset, training.dataset_frames)?;
-        let learner = Learner::resume(&sidecar_file, &sidecar, &policy_weights, &train)?;
+        let learner = Learner::resume(&sidecar_file, &sidecar, &policy_weights, &train, device)?;
         let Sidecar {
             step,
             policy,

@@ -8,6 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use disco_nn::ComputeDevice;
 use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
@@ -48,6 +49,9 @@ pub struct CollectSpec {
     /// Replace a teacher dataset at `out` that was collected with other settings.
     pub overwrite: bool,
     pub steering: Steering,
+    /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
+    #[serde(default)]
+    pub device: ComputeDevice,
 }
 
 impl CollectSpec {
@@ -66,6 +70,7 @@ impl CollectSpec {
             after_success: 8,
             overwrite: false,
             steering: Steering::None,
+            device: ComputeDevice::Cpu,
         }
     }
 
@@ -174,6 +179,7 @@ pub fn run_collect(args: &CollectSpec) -> Result<TeacherSummary> {
         &args.steering,
         &tasks,
         args.rollouts.executed_steps,
+        &args.device.device()?,
     )?;
     // Checked against the steering as planned, so a finished teacher costs no calibration.
     let mut settings = TeacherSettings {

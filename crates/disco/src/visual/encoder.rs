@@ -4,8 +4,8 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{bail, Context, Result};
-use burn::tensor::Tensor;
-use disco_nn::{burn, compute_device, Dinov2, Dinov2Config};
+use burn::tensor::{Device, Tensor};
+use disco_nn::{burn, Dinov2, Dinov2Config};
 use serde::{Deserialize, Serialize};
 
 /// A 64-bit FNV-1a digest of `bytes`, as `fnv1a64:` and 16 hex digits.
@@ -60,14 +60,14 @@ pub struct PatchEncoder {
 impl PatchEncoder {
     /// ViT-S/14 at 224 px (DynaGuide's `dinov2_vits14`) from `path`, in torch-hub or Hugging
     /// Face naming. A missing file is [`disco_nn::Dinov2LoadError::NotFound`]'s error, which
-    /// says where to put it.
-    pub fn load(path: &Path) -> Result<Self> {
-        Self::load_with(path, &Dinov2Config::vit_small())
+    /// says where to put it. The encoder computes on `device`.
+    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+        Self::load_with(path, &Dinov2Config::vit_small(), device)
     }
 
     /// [`load`](Self::load) for an encoder of shape `config` (tests use tiny ones).
-    pub fn load_with(path: &Path, config: &Dinov2Config) -> Result<Self> {
-        let dinov2 = Dinov2::load_with(path, config, None, &compute_device())?;
+    pub fn load_with(path: &Path, config: &Dinov2Config, device: &Device) -> Result<Self> {
+        let dinov2 = Dinov2::load_with(path, config, None, device)?;
         let bytes =
             std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
         let weights = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
@@ -85,9 +85,10 @@ impl PatchEncoder {
         record: &EncoderRecord,
         weights: Option<&Path>,
         checkpoint: &Path,
+        device: &Device,
     ) -> Result<Self> {
         let path = weights.unwrap_or(&record.weights);
-        let encoder = Self::load_with(path, &record.config)
+        let encoder = Self::load_with(path, &record.config, device)
             .with_context(|| format!("the DINOv2 encoder of {}", checkpoint.display()))?;
         if encoder.fingerprint != record.fingerprint {
             bail!(

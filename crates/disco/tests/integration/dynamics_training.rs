@@ -19,7 +19,7 @@ use disco::training::checkpoint::list;
 use disco::training::ResumeOptions;
 use disco_data::{Dataset, DatasetWriter};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{DynamicsModelConfig, Modality, TensorMap, TokenLayout};
+use disco_nn::{cpu_device, DynamicsModelConfig, Modality, TensorMap, TokenLayout};
 use disco_sim::play::PlayConfig;
 
 /// A scripted play dataset of `episodes` episodes in `dir` (a third held out).
@@ -64,7 +64,7 @@ fn train(
     run: &Path,
     config: DynamicsTrainConfig,
 ) -> DynamicsTrainSummary {
-    DynamicsTrainer::new(data, split, tiny_model(), config, run)
+    DynamicsTrainer::new(data, split, tiny_model(), config, run, &cpu_device())
         .unwrap()
         .run()
         .unwrap()
@@ -230,7 +230,7 @@ fn loss_falls_and_heldout_error_is_reported_against_the_copy_baseline() {
     );
 
     // The loaded model reproduces the checkpoint's evaluation and gives action gradients.
-    let trained = TrainedDynamics::load(&run).unwrap();
+    let trained = TrainedDynamics::load(&run, &cpu_device()).unwrap();
     assert_eq!(trained.step(), 300);
     let reeval = disco::dynamics::evaluate(
         trained.model(),
@@ -314,8 +314,14 @@ fn resume_repeats_the_uninterrupted_run_exactly() {
     let (w2, o2) = files_of(two);
     common::interrupted_copy(&straight, &resumed, &[two, &w2, &o2], 3);
 
-    let mut trainer =
-        DynamicsTrainer::resume(&data, &resumed, ResumeOptions::default(), None).unwrap();
+    let mut trainer = DynamicsTrainer::resume(
+        &data,
+        &resumed,
+        ResumeOptions::default(),
+        None,
+        &cpu_device(),
+    )
+    .unwrap();
     assert_eq!(trainer.step(), 2);
     let summary = trainer.run().unwrap();
     assert_eq!((summary.run.start_step, summary.run.steps), (2, 4));
@@ -351,7 +357,7 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         steps: Some(6),
         lr: Some(f64::NAN),
     };
-    let err = DynamicsTrainer::resume(&data, &run, options, None)
+    let err = DynamicsTrainer::resume(&data, &run, options, None, &cpu_device())
         .err()
         .expect("a NaN rate is refused up front");
     assert!(err.to_string().contains("lr NaN"), "{err}");
@@ -362,7 +368,7 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         steps: Some(6),
         lr: Some(1e300),
     };
-    let err = DynamicsTrainer::resume(&data, &run, options, None)
+    let err = DynamicsTrainer::resume(&data, &run, options, None, &cpu_device())
         .unwrap()
         .run()
         .unwrap_err();
@@ -380,7 +386,7 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         steps: Some(6),
         lr: None,
     };
-    let err = DynamicsTrainer::resume(&data, &run, options, None)
+    let err = DynamicsTrainer::resume(&data, &run, options, None, &cpu_device())
         .err()
         .expect("NaN weights are refused at load")
         .to_string();
@@ -412,7 +418,10 @@ fn cli_trains_on_the_split_and_resumes() {
             "--out",
             out.to_str().unwrap(),
         ];
-        (&Cli::try_parse_from(base.iter().chain(extra)).unwrap().args).into()
+        Cli::try_parse_from(base.iter().chain(extra))
+            .unwrap()
+            .args
+            .spec(disco_nn::ComputeDevice::Cpu)
     };
     run_train_dynamics(args(&["--steps", "2", "--batch-size", "4", "--seed", "5"])).unwrap();
     let err = run_train_dynamics(args(&["--steps", "2"]))

@@ -22,7 +22,7 @@ use disco::rollout::RolloutSpec;
 use disco_data::Dataset;
 use disco_nn::burn::module::Module;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::{compute_device, ConditionalUnet1DConfig};
+use disco_nn::{cpu_device, ComputeDevice, ConditionalUnet1DConfig};
 use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task, PROPRIO_DIM, SCENE_DIM};
 use rand::{Rng, SeedableRng};
@@ -69,10 +69,17 @@ fn fixture() -> Fixture {
         .with_steps(2)
         .with_batch_size(4)
         .with_seed(1);
-    Trainer::new(&data, vec![0], PolicyConfig::new(unet), train, &policy_run)
-        .unwrap()
-        .run()
-        .unwrap();
+    Trainer::new(
+        &data,
+        vec![0],
+        PolicyConfig::new(unet),
+        train,
+        &policy_run,
+        &cpu_device(),
+    )
+    .unwrap()
+    .run()
+    .unwrap();
 
     let dynamics_run = tiny::train_dynamics(&data, &tmp.path().join("dynamics"));
     Fixture {
@@ -170,8 +177,8 @@ fn prediction_targets(dynamics: &TrainedDynamics, data: &Dataset) -> GoalTargets
 }
 
 fn guide_for(f: &Fixture, config: DynaGuideConfig) -> (DiffusionPolicy, DynaGuide) {
-    let policy = DiffusionPolicy::load(&f.policy_run).unwrap();
-    let dynamics = TrainedDynamics::load(&f.dynamics_run).unwrap();
+    let policy = DiffusionPolicy::load(&f.policy_run, &cpu_device()).unwrap();
+    let dynamics = TrainedDynamics::load(&f.dynamics_run, &cpu_device()).unwrap();
     let targets = prediction_targets(&dynamics, &f.data);
     let guide = DynaGuide::new(dynamics, &policy.normalizers().action, targets, config).unwrap();
     assert!(
@@ -309,7 +316,7 @@ fn gradient_matches_central_finite_differences() {
 fn the_dynamics_model_and_its_gradient_are_on_the_compute_device() {
     let f = fixture();
     let (policy, mut guide) = guide_for(&f, DynaGuideConfig::default());
-    let device = compute_device();
+    let device = cpu_device();
     let dynamics = guide.dynamics();
     assert_eq!(dynamics.device(), &device);
     assert!(!dynamics.device().is_autodiff());
@@ -449,7 +456,7 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
         .expect("a goal label that is a task");
 
     // The targets are the model's predictions at the examples' last frames, last action × 16.
-    let dynamics = TrainedDynamics::load(&f.dynamics_run).unwrap();
+    let dynamics = TrainedDynamics::load(&f.dynamics_run, &cpu_device()).unwrap();
     let targets =
         GoalTargets::from_examples(&dynamics, &f.data, &examples, task.name(), &[], 20).unwrap();
     let last = examples.get(task.name()).unwrap()[0].final_frame();
@@ -470,7 +477,7 @@ fn guided_eval_records_its_settings_and_keeps_guided_and_unguided_cells_apart() 
     );
 
     // The guided actor executes 14 actions per chunk by default.
-    let policy = DiffusionPolicy::load(&f.policy_run).unwrap();
+    let policy = DiffusionPolicy::load(&f.policy_run, &cpu_device()).unwrap();
     let guide = DynaGuide::new(
         dynamics,
         &policy.normalizers().action,
@@ -561,7 +568,7 @@ fn discrimination_scores_every_heldout_segment_frame_once_per_phase() {
     use disco::guidance::discrimination::{discrimination, table, AucSettings};
     let f = fixture();
     let (examples, _, _) = load_goal_examples(&f.data_dir).unwrap();
-    let dynamics = TrainedDynamics::load(&f.dynamics_run).unwrap();
+    let dynamics = TrainedDynamics::load(&f.dynamics_run, &cpu_device()).unwrap();
     let tasks: Vec<Task> = examples
         .labels
         .iter()
@@ -721,8 +728,9 @@ fn collect_keeps_the_selected_guided_rollouts_as_a_dataset_a_student_trains_on()
         ..DistillSpec::new(vec![out], student.clone())
     })
     .unwrap();
-    let student = DiffusionPolicy::load(checkpoint::resolve(&student).unwrap()).unwrap();
-    let base = DiffusionPolicy::load(&f.policy_run).unwrap();
+    let student =
+        DiffusionPolicy::load(checkpoint::resolve(&student).unwrap(), &cpu_device()).unwrap();
+    let base = DiffusionPolicy::load(&f.policy_run, &cpu_device()).unwrap();
     assert_eq!(student.config(), base.config());
 }
 
@@ -734,6 +742,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
     let f = fixture();
     let task = example_task(&f);
     let args = |out: &str, rounds: u64, scale: f32| MatchNoiseSpec {
+        device: ComputeDevice::Cpu,
         policy: Some(f.policy_run.clone()),
         task: Some(task),
         out: f.tmp.path().join(out),
@@ -832,7 +841,7 @@ fn noise_matching_regresses_the_student_on_the_guided_teachers_epsilon_and_resum
     assert!(f.tmp.path().join("resumed").join(SPEC_FILE).exists());
 
     // It is a policy run for evaluation, but BC does not resume it.
-    let student = DiffusionPolicy::load(f.tmp.path().join("whole")).unwrap();
+    let student = DiffusionPolicy::load(f.tmp.path().join("whole"), &cpu_device()).unwrap();
     assert_eq!(student.step(), 4);
     let err = run_distill(DistillSpec {
         resume: true,
@@ -892,9 +901,9 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
             ..DistillSpec::new(teachers.clone(), out.clone())
         })
         .unwrap();
-        DiffusionPolicy::load(&out).unwrap()
+        DiffusionPolicy::load(&out, &cpu_device()).unwrap()
     };
-    let base = DiffusionPolicy::load(&f.policy_run).unwrap();
+    let base = DiffusionPolicy::load(&f.policy_run, &cpu_device()).unwrap();
     let obs = histories(&f.data, &[5, 9]);
     let sample = |p: &DiffusionPolicy| {
         let mut rngs: Vec<ChaCha8Rng> = (0..2).map(ChaCha8Rng::seed_from_u64).collect();
@@ -968,7 +977,7 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     let weights = |p: &DiffusionPolicy| p.unet().to_tensors("");
     let (before, after) = (
         weights(&base),
-        weights(&DiffusionPolicy::load(&head).unwrap()),
+        weights(&DiffusionPolicy::load(&head, &cpu_device()).unwrap()),
     );
     // (The EMA of a frozen weight w is d·w + (1 − d)·w: w up to rounding.)
     let mut moved = Vec::new();

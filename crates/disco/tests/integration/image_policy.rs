@@ -18,7 +18,7 @@ use disco::policy::checkpoint::{self, Sidecar};
 use disco::policy::stage::{run_train_policy, Observation, ScheduleOverrides, TrainPolicySpec};
 use disco::policy::{DiffusionPolicy, MetricsLine, Modality, METRICS_FILE, OBS_ENCODER_PREFIX};
 use disco::rollout::{run_rollouts, DiffusionActor, ObsBatch, Policy, PolicyIo, RolloutConfig};
-use disco_nn::{keyed_tensors, TensorMap};
+use disco_nn::{cpu_device, keyed_tensors, ComputeDevice, TensorMap};
 use disco_sim::{EarlyStop, Task};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -44,6 +44,7 @@ fn write_play_data(root: &Path) -> PathBuf {
 
 fn train_args(data: &Path, out: &Path, steps: u64) -> TrainPolicySpec {
     TrainPolicySpec {
+        device: ComputeDevice::Cpu,
         data: data.to_path_buf(),
         out: out.to_path_buf(),
         preset: disco::policy::Preset::Cpu,
@@ -169,7 +170,7 @@ fn a_loaded_image_policy_has_the_saved_weights_and_samples_the_same_chunks() {
     let sidecar_file = checkpoint::resolve(&run).unwrap();
     let sidecar = Sidecar::read(&sidecar_file).unwrap();
     let on_disk = TensorMap::read(sidecar_file.with_file_name(&sidecar.policy_weights)).unwrap();
-    let policy = DiffusionPolicy::load(&run).unwrap();
+    let policy = DiffusionPolicy::load(&run, &cpu_device()).unwrap();
     let mut loaded = policy.unet().to_tensors("model.");
     loaded.extend(keyed_tensors(
         policy.obs_encoder().unwrap(),
@@ -179,7 +180,7 @@ fn a_loaded_image_policy_has_the_saved_weights_and_samples_the_same_chunks() {
 
     let (lowdim, images) = inputs(2, 2, 40);
     let chunks = sample(&policy, &lowdim, &images);
-    let again = DiffusionPolicy::load(&run).unwrap();
+    let again = DiffusionPolicy::load(&run, &cpu_device()).unwrap();
     assert_eq!(sample(&again, &lowdim, &images), chunks);
     let (_, brighter) = inputs(2, 2, 200);
     assert_ne!(
@@ -221,9 +222,11 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
     cfg.early_stop = EarlyStop::None;
     cfg.parallel_envs = 2;
 
-    let actor =
-        DiffusionActor::of_any_modality(DiffusionPolicy::load(&run).unwrap(), &Playtable::SPEC)
-            .unwrap();
+    let actor = DiffusionActor::of_any_modality(
+        DiffusionPolicy::load(&run, &cpu_device()).unwrap(),
+        &Playtable::SPEC,
+    )
+    .unwrap();
     let cameras: Vec<&str> = actor.io().cameras.iter().map(|c| c.kind().name()).collect();
     assert_eq!(cameras, ["static", "gripper"]);
     let mut counting = Counting {
@@ -235,13 +238,23 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
     // Step 0: the reset frame, rendered once for both history slots; step 8: steps 7 and 8.
     // Steps 15 and 16 feed no call and are not rendered.
     assert_eq!(counting.calls, [(2, 2), (2, 4)]);
-    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap(), &Playtable::SPEC)
-        .err()
-        .unwrap();
+    let err = DiffusionActor::new(
+        DiffusionPolicy::load(&run, &cpu_device()).unwrap(),
+        &Playtable::SPEC,
+    )
+    .err()
+    .unwrap();
     assert!(err.to_string().contains("image policy"), "{err}");
 
     // `disco eval --policy RUN` takes the image policy as it takes a state one.
-    let mut sweep = SweepActor::load(&run, &Steering::None, &[Task::DoorLeft], None).unwrap();
+    let mut sweep = SweepActor::load(
+        &run,
+        &Steering::None,
+        &[Task::DoorLeft],
+        None,
+        &cpu_device(),
+    )
+    .unwrap();
     let (cell, _) = run_cell(&mut sweep, &cfg, "image", None).unwrap();
     let timing = cell.policy_timing.unwrap();
     assert_eq!((timing.calls, timing.chunks), (2, 4));
@@ -270,7 +283,14 @@ fn dynaguide_steers_an_image_policy_through_its_camera_histories() {
         ..GuideArgs::default()
     };
     // Calibration samples from the cameras' reset frames, so it runs through the image path.
-    let mut sweep = SweepActor::load(&run, &guide.steering().unwrap(), &[task], None).unwrap();
+    let mut sweep = SweepActor::load(
+        &run,
+        &guide.steering().unwrap(),
+        &[task],
+        None,
+        &cpu_device(),
+    )
+    .unwrap();
     assert_eq!(sweep.default_label(), "run+dynaguide");
     let record = sweep.retarget(task).unwrap().expect("a guided sweep");
     assert!(record.scale.is_finite() && record.scale > 0.0, "{record:?}");

@@ -1,6 +1,7 @@
 //! `disco pipeline` end to end on CI's tiny configuration: every stage writes what the layout
 //! promises, a rerun redoes nothing, and another configuration is refused in the same place.
 
+use disco_nn::{cpu_device, ComputeDevice};
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
@@ -228,6 +229,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     ))
     .unwrap();
     let args = ContinualSpec {
+        device: ComputeDevice::Cpu,
         pipeline: pipeline.clone(),
         seed: 0,
         tasks: Vec::new(),
@@ -401,6 +403,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
     // The merged student of both tasks, for twice the student's updates, and the transfer
     // matrix: it and each single-task student on both tasks.
     let md = disco::continual::run_multitask(&disco::continual::MultitaskSpec {
+        device: ComputeDevice::Cpu,
         pipeline: pipeline.clone(),
         seed: vec![0],
         tasks: Vec::new(),
@@ -417,7 +420,8 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         "drawer_open+button_on@task-id",
         "drawer_open+button_on@task-id-shuffled",
     ] {
-        let policy = disco::policy::DiffusionPolicy::load(mt.join("runs").join(run)).unwrap();
+        let policy =
+            disco::policy::DiffusionPolicy::load(mt.join("runs").join(run), &cpu_device()).unwrap();
         let c = policy.config().task_condition.clone().expect(run);
         assert_eq!((c.tasks.len(), c.shuffled), (2, run.ends_with("shuffled")));
     }

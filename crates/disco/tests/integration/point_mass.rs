@@ -22,7 +22,9 @@ use disco_data::{
     Dataset, DatasetSpec, DatasetWriter, EpisodeBuffer, EpisodeSplit, FeatureSpec, GoalExamples,
     WriteOptions, ACTION, OBS_ENV_STATE, OBS_STATE,
 };
-use disco_nn::{ConditionalUnet1DConfig, DynamicsModelConfig, SceneEntity, TokenLayout};
+use disco_nn::{
+    cpu_device, ConditionalUnet1DConfig, DynamicsModelConfig, SceneEntity, TokenLayout,
+};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -189,11 +191,11 @@ fn train_policy(data: &Dataset, episodes: Vec<usize>, run: &Path) -> DiffusionPo
         .with_lr(1e-3)
         .with_warmup_steps(20)
         .with_checkpoint_every(500);
-    Trainer::new(data, episodes, policy_config(), train, run)
+    Trainer::new(data, episodes, policy_config(), train, run, &cpu_device())
         .unwrap()
         .run()
         .unwrap();
-    DiffusionPolicy::load(run).unwrap()
+    DiffusionPolicy::load(run, &cpu_device()).unwrap()
 }
 
 /// `episodes` of reaching goal 0 (no early stop, 60 steps), recorded.
@@ -239,11 +241,11 @@ fn the_whole_method_runs_on_a_point_mass_and_the_student_beats_its_base() {
         .with_batch_size(64)
         .with_checkpoint_every(300);
     let dyn_run = tmp.path().join("dynamics");
-    DynamicsTrainer::new(&data, split, model, train, &dyn_run)
+    DynamicsTrainer::new(&data, split, model, train, &dyn_run, &cpu_device())
         .unwrap()
         .run()
         .unwrap();
-    let dynamics = TrainedDynamics::load(&dyn_run).unwrap();
+    let dynamics = TrainedDynamics::load(&dyn_run, &cpu_device()).unwrap();
 
     // DynaGuide toward goal 0's example, as a full-episode teacher.
     let examples = GoalExamples::load_from(data.root()).unwrap();

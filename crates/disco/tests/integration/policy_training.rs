@@ -19,7 +19,9 @@ use disco::policy::{
 use disco::recording::state_spec;
 use disco_data::{Dataset, DatasetSpec, DatasetWriter, FeatureSpec};
 use disco_nn::burn::tensor::Tensor;
-use disco_nn::{ConditionalUnet1DConfig, HostTensor, LinearNormalizer, TensorMap};
+use disco_nn::{
+    cpu_device, ComputeDevice, ConditionalUnet1DConfig, HostTensor, LinearNormalizer, TensorMap,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -148,7 +150,7 @@ fn all_episodes(data: &Dataset) -> Vec<usize> {
 }
 
 fn train(data: &Dataset, policy: PolicyConfig, run: &Path, train: TrainConfig) -> TrainSummary {
-    Trainer::new(data, all_episodes(data), policy, train, run)
+    Trainer::new(data, all_episodes(data), policy, train, run, &cpu_device())
         .unwrap()
         .run()
         .unwrap()
@@ -208,7 +210,7 @@ fn checkpoints_reload_bit_for_bit_without_the_dataset() {
     drop(data);
     std::fs::remove_dir_all(&data_dir).unwrap();
 
-    let policy = DiffusionPolicy::load(&run).unwrap();
+    let policy = DiffusionPolicy::load(&run, &cpu_device()).unwrap();
     assert_eq!(policy.step(), 3);
     assert_eq!(policy.normalizers().obs, expected_obs);
     assert_eq!(policy.normalizers().action, expected_action);
@@ -220,7 +222,8 @@ fn checkpoints_reload_bit_for_bit_without_the_dataset() {
         "EMA weights bit for bit"
     );
     // An explicit sidecar selects an older checkpoint.
-    let older = DiffusionPolicy::load(&checkpoint::list(&run).unwrap()[0].1).unwrap();
+    let older =
+        DiffusionPolicy::load(&checkpoint::list(&run).unwrap()[0].1, &cpu_device()).unwrap();
     assert_eq!(older.step(), 2);
     assert_ne!(older.unet().to_tensors("model."), on_disk);
 }
@@ -253,7 +256,10 @@ fn missing_or_misshaped_tensors_are_named_with_their_shapes() {
         vec![32, 32, 3]
     );
     bad.write(&policy_file, None).unwrap();
-    let err = format!("{:#}", DiffusionPolicy::load(&run).unwrap_err());
+    let err = format!(
+        "{:#}",
+        DiffusionPolicy::load(&run, &cpu_device()).unwrap_err()
+    );
     assert!(
         err.contains("missing tensor `model.final_conv.1.bias`"),
         "{err}"
@@ -287,7 +293,7 @@ fn two_mode_data_gives_both_modes_and_not_their_average() {
         .with_log_every(100)
         .with_checkpoint_every(1000);
     train(&data, policy, &run, config);
-    let policy = DiffusionPolicy::load(&run).unwrap();
+    let policy = DiffusionPolicy::load(&run, &cpu_device()).unwrap();
     let n = 64;
     let obs = state.repeat(2 * n);
     let chunks = sample(&policy, &obs, &mut seeded_rngs(n, 11));
@@ -353,12 +359,12 @@ fn a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint() {
         steps: Some(6),
         lr: Some(1e300),
     };
-    let err = Trainer::resume(&data, &run, options)
+    let err = Trainer::resume(&data, &run, options, &cpu_device())
         .unwrap()
         .run()
         .unwrap_err();
     common::assert_nan_stop(err, &run, 3, &good);
-    let policy = DiffusionPolicy::load(&run).unwrap();
+    let policy = DiffusionPolicy::load(&run, &cpu_device()).unwrap();
     assert_eq!(policy.step(), 2);
     let chunks = sample(&policy, &vec![0.0; 2 * OBS_DIM], &mut seeded_rngs(1, 0));
     assert!(chunks.values().iter().all(|v| v.is_finite()));
@@ -383,7 +389,8 @@ fn resume_repeats_the_uninterrupted_run_exactly() {
     let (p2, t2) = weight_files(two);
     common::interrupted_copy(&straight, &resumed, &[two, &p2, &t2], 3);
 
-    let mut trainer = Trainer::resume(&data, &resumed, ResumeOptions::default()).unwrap();
+    let mut trainer =
+        Trainer::resume(&data, &resumed, ResumeOptions::default(), &cpu_device()).unwrap();
     assert_eq!(trainer.step(), 2);
     let summary = trainer.run().unwrap();
     assert_eq!((summary.start_step, summary.steps), (2, 4));
@@ -410,6 +417,7 @@ fn cli_trains_on_the_train_split_and_resumes() {
     write_split(&data_dir, &[0, 2], &[1]);
     let run = tmp.path().join("run");
     let args = TrainPolicySpec {
+        device: ComputeDevice::Cpu,
         data: data_dir.clone(),
         out: run.clone(),
         preset: Preset::Cpu,
@@ -475,6 +483,7 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
     write_split(&play, &[0, 1], &[]);
     let base = tmp.path().join("base");
     run_train_policy(TrainPolicySpec {
+        device: ComputeDevice::Cpu,
         data: play.clone(),
         out: base.clone(),
         preset: Preset::Cpu,
@@ -558,16 +567,24 @@ fn a_resumed_head_run_keeps_its_backbone_frozen() {
         .with_keep_checkpoints(5)
         .with_trainable(Some(vec!["final_block".into(), "final_conv".into()]));
     let straight = tmp.path().join("straight");
-    Trainer::from_init(&data, all_episodes(&data), &base, None, config, &straight)
-        .unwrap()
-        .run()
-        .unwrap();
+    Trainer::from_init(
+        &data,
+        all_episodes(&data),
+        &base,
+        None,
+        config,
+        &straight,
+        &cpu_device(),
+    )
+    .unwrap()
+    .run()
+    .unwrap();
     let ckpts = checkpoint::list(&straight).unwrap();
     let (one, two) = (&ckpts[0].1, &ckpts[1].1);
     let resumed = tmp.path().join("resumed");
     let (p1, t1) = weight_files(one);
     common::interrupted_copy(&straight, &resumed, &[one, &p1, &t1], 1);
-    let summary = Trainer::resume(&data, &resumed, ResumeOptions::default())
+    let summary = Trainer::resume(&data, &resumed, ResumeOptions::default(), &cpu_device())
         .unwrap()
         .run()
         .unwrap();
@@ -602,10 +619,18 @@ fn adapters_train_alone_on_the_frozen_base_resume_exactly_and_load_as_a_policy()
         .with_keep_checkpoints(5)
         .with_adapters(Some(lora.clone()));
     let straight = tmp.path().join("straight");
-    Trainer::from_init(&data, all_episodes(&data), &base, None, config, &straight)
-        .unwrap()
-        .run()
-        .unwrap();
+    Trainer::from_init(
+        &data,
+        all_episodes(&data),
+        &base,
+        None,
+        config,
+        &straight,
+        &cpu_device(),
+    )
+    .unwrap()
+    .run()
+    .unwrap();
     let ckpts = checkpoint::list(&straight).unwrap();
     let (two, four) = (&ckpts[0].1, &ckpts[1].1);
     let s = Sidecar::read(four).unwrap();
@@ -645,7 +670,7 @@ fn adapters_train_alone_on_the_frozen_base_resume_exactly_and_load_as_a_policy()
     let resumed = tmp.path().join("resumed");
     let (p2, t2) = weight_files(two);
     common::interrupted_copy(&straight, &resumed, &[two, &p2, &t2], 2);
-    let summary = Trainer::resume(&data, &resumed, ResumeOptions::default())
+    let summary = Trainer::resume(&data, &resumed, ResumeOptions::default(), &cpu_device())
         .unwrap()
         .run()
         .unwrap();
@@ -655,7 +680,7 @@ fn adapters_train_alone_on_the_frozen_base_resume_exactly_and_load_as_a_policy()
     common::assert_same_tensors(&rt4, &t4, "weights + AdamW");
 
     // A policy loads it with the adapters folded in: the adapted network's outputs, plain keys.
-    let policy = DiffusionPolicy::load(&straight).unwrap();
+    let policy = DiffusionPolicy::load(&straight, &cpu_device()).unwrap();
     let merged = policy.unet().to_tensors("model.");
     assert!(merged.keys().all(|k| !is_adapter(k)));
     assert_ne!(merged, base_weights, "the adapters change the function");
@@ -698,13 +723,14 @@ fn adapters_train_alone_on_the_frozen_base_resume_exactly_and_load_as_a_policy()
         None,
         tiny_training(2, 4).with_lr(1e-2).with_warmup_steps(1),
         &plain,
+        &cpu_device(),
     )
     .unwrap()
     .run()
     .unwrap();
     let s = Sidecar::read(&checkpoint::resolve(&plain).unwrap()).unwrap();
     assert_eq!(s.policy.adapters, None);
-    let tuned = DiffusionPolicy::load(&plain)
+    let tuned = DiffusionPolicy::load(&plain, &cpu_device())
         .unwrap()
         .unet()
         .to_tensors("model.");
@@ -751,7 +777,7 @@ fn sampling_is_seeded_per_chunk_and_guidance_steers_every_step() {
     let data = play_dataset(&tmp.path().join("data"), &[30, 30]);
     let run = tmp.path().join("run");
     train(&data, play_policy(), &run, tiny_training(2, 8));
-    let policy = DiffusionPolicy::load(&run).unwrap();
+    let policy = DiffusionPolicy::load(&run, &cpu_device()).unwrap();
     let history: Vec<f32> = (0..2)
         .flat_map(|t| {
             let (p, s, _) = smooth_frame(0, t);

@@ -9,7 +9,7 @@ use disco::play_data::{write_play_dataset, PlayArgs};
 use disco::policy::{DiffusionPolicy, PolicyConfig, TrainConfig, Trainer};
 use disco::rollout::{run_rollouts, CellSummary, DiffusionActor, RolloutConfig, RolloutSpec};
 use disco_data::Dataset;
-use disco_nn::ConditionalUnet1DConfig;
+use disco_nn::{cpu_device, ConditionalUnet1DConfig};
 use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task};
 
@@ -50,7 +50,7 @@ fn tiny_policy(tmp: &Path, obs_dim: usize) -> PathBuf {
     } else {
         policy.with_obs_features(vec!["observation.state".to_string()])
     };
-    Trainer::new(&data, vec![0, 1], policy, train, &run)
+    Trainer::new(&data, vec![0, 1], policy, train, &run, &cpu_device())
         .unwrap()
         .run()
         .unwrap();
@@ -67,8 +67,11 @@ fn a_trained_policy_rolls_out_reproducibly() {
     cfg.early_stop = EarlyStop::None;
     cfg.parallel_envs = 3;
     cfg.record = true;
-    let mut actor =
-        DiffusionActor::new(DiffusionPolicy::load(&run).unwrap(), &Playtable::SPEC).unwrap();
+    let mut actor = DiffusionActor::new(
+        DiffusionPolicy::load(&run, &cpu_device()).unwrap(),
+        &Playtable::SPEC,
+    )
+    .unwrap();
     assert_eq!(actor.executed_steps, 8);
     let (a, rec_a) = run_rollouts(&mut actor, &cfg, |_| {}).unwrap();
     for (o, r) in a.iter().zip(&rec_a) {
@@ -93,9 +96,12 @@ fn a_trained_policy_rolls_out_reproducibly() {
 fn a_policy_of_the_wrong_shape_fails_before_any_rollout_naming_both() {
     let tmp = tempfile::tempdir().unwrap();
     let run = tiny_policy(tmp.path(), 8);
-    let err = DiffusionActor::new(DiffusionPolicy::load(&run).unwrap(), &Playtable::SPEC)
-        .err()
-        .expect("8-D observations do not fit");
+    let err = DiffusionActor::new(
+        DiffusionPolicy::load(&run, &cpu_device()).unwrap(),
+        &Playtable::SPEC,
+    )
+    .err()
+    .expect("8-D observations do not fit");
     let msg = err.to_string();
     assert!(
         msg.contains("8-D observations") && msg.contains("32-D observations"),

@@ -3,6 +3,7 @@
 //! `disco eval` split into three shards give the cells an unsharded run gives (outcomes,
 //! summaries, weights digests, guidance settings and statistics), and the same report tables.
 
+use disco_nn::ComputeDevice;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -139,6 +140,7 @@ fn three_shards_give_the_unsharded_cells_and_report() {
     // Multitask on seed 0: the two pipeline students and the merged one, a shard each.
     let multitask = |pipeline: &Path, shard| {
         run_multitask(&MultitaskSpec {
+            device: ComputeDevice::Cpu,
             pipeline: pipeline.to_path_buf(),
             seed: vec![0],
             tasks: Vec::new(),

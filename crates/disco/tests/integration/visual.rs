@@ -29,8 +29,8 @@ use disco::visual::{PatchEncoder, TokenCache, STATIC_CAMERA};
 use disco_data::Dataset;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::{
-    ConditionalUnet1DConfig, Dinov2Config, Dinov2Naming, DynamicsModelConfig, TensorMap,
-    TokenLayout,
+    cpu_device, ComputeDevice, ConditionalUnet1DConfig, Dinov2Config, Dinov2Naming,
+    DynamicsModelConfig, TensorMap, TokenLayout,
 };
 use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task};
@@ -74,7 +74,7 @@ impl Fixture {
     }
 
     fn encoder(&self) -> PatchEncoder {
-        PatchEncoder::load_with(&self.dinov2, &tiny_dinov2()).unwrap()
+        PatchEncoder::load_with(&self.dinov2, &tiny_dinov2(), &cpu_device()).unwrap()
     }
 }
 
@@ -126,10 +126,18 @@ fn tiny_image_model(encoder: &PatchEncoder) -> DynamicsModelConfig {
 fn train_image_model(f: &Fixture, encoder: &PatchEncoder, run: &Path) {
     let model = tiny_image_model(encoder);
     let (split, training) = (tiny::two_episode_split(), tiny::dynamics_training());
-    DynamicsTrainer::new_image(&f.data(), split, model, training, run, encoder)
-        .unwrap()
-        .run()
-        .unwrap();
+    DynamicsTrainer::new_image(
+        &f.data(),
+        split,
+        model,
+        training,
+        run,
+        encoder,
+        &cpu_device(),
+    )
+    .unwrap()
+    .run()
+    .unwrap();
 }
 
 fn rgb_of(data: &Dataset, frames: &[usize]) -> Vec<Vec<u8>> {
@@ -256,7 +264,7 @@ fn a_stale_cache_is_refused_in_one_line() {
     // Other weights: refused, not rebuilt, and the encoder is never run.
     let other_weights = f.tmp.path().join("dinov2_other.safetensors");
     write_dinov2(&other_weights, 2);
-    let other = PatchEncoder::load_with(&other_weights, &tiny_dinov2()).unwrap();
+    let other = PatchEncoder::load_with(&other_weights, &tiny_dinov2(), &cpu_device()).unwrap();
     let err = TokenCache::open_or_build(&data, STATIC_CAMERA, &other).unwrap_err();
     let msg = format!("{err:#}");
     assert!(!msg.contains('\n'), "{msg}");
@@ -321,7 +329,7 @@ fn image_dynamics_predict_patch_tokens_and_the_guidance_gradient_matches_finite_
     train_image_model(&f, &encoder, &run);
     assert_eq!(encoder.images_encoded(), data.num_frames() as u64);
 
-    let dynamics = TrainedDynamics::load(&run).unwrap();
+    let dynamics = TrainedDynamics::load(&run, &cpu_device()).unwrap();
     let record = dynamics.encoder_record().unwrap();
     assert_eq!(
         (record.camera.as_str(), record.image_size),
@@ -434,10 +442,17 @@ fn tiny_policy(f: &Fixture) -> PathBuf {
         .with_steps(2)
         .with_batch_size(4)
         .with_seed(1);
-    Trainer::new(&f.data(), vec![0], PolicyConfig::new(unet), train, &run)
-        .unwrap()
-        .run()
-        .unwrap();
+    Trainer::new(
+        &f.data(),
+        vec![0],
+        PolicyConfig::new(unet),
+        train,
+        &run,
+        &cpu_device(),
+    )
+    .unwrap()
+    .run()
+    .unwrap();
     run
 }
 
@@ -461,6 +476,7 @@ fn a_guided_eval_cell_with_an_image_model_renders_and_encodes_each_observation_o
         &[Task::DoorLeft],
         None,
         Some(&f.dinov2),
+        &cpu_device(),
     )
     .unwrap();
     let record = actor.retarget(Task::DoorLeft).unwrap();
@@ -525,6 +541,7 @@ fn a_guided_eval_cell_with_an_image_model_renders_and_encodes_each_observation_o
 fn train_dynamics_image_needs_the_dinov2_weights_and_names_a_missing_file() {
     let f = fixture();
     let args = TrainDynamicsSpec {
+        device: ComputeDevice::Cpu,
         data: f.data_dir.clone(),
         out: f.tmp.path().join("run"),
         preset: disco::policy::Preset::Cpu,

@@ -5,6 +5,7 @@
 //! pipeline runs every stage. Cameras are 40 px, the smallest side the ResNet takes.
 
 use crate::tiny;
+use disco_nn::ComputeDevice;
 
 use std::path::{Path, PathBuf};
 
@@ -45,6 +46,7 @@ fn image_policy(root: &Path) -> PathBuf {
     let play = tiny::write_two_episode_play(&root.join("play"), &tiny::both_cameras(IMAGE));
     let run = root.join("base");
     run_train_policy(TrainPolicySpec {
+        device: ComputeDevice::Cpu,
         data: play,
         out: run.clone(),
         preset: disco::policy::Preset::Cpu,

@@ -7,7 +7,7 @@ use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split};
 use disco::play_data::{write_play_dataset_with_cameras, PlayArgs};
 use disco::recording::{CameraKind, PlayCamera};
 use disco_data::Dataset;
-use disco_nn::DynamicsModelConfig;
+use disco_nn::{cpu_device, DynamicsModelConfig};
 use disco_sim::play::PlayConfig;
 
 /// Both cameras at side `size`.
@@ -70,6 +70,7 @@ pub fn train_dynamics(data: &Dataset, run: &Path) -> PathBuf {
         dynamics_model(),
         dynamics_training(),
         run,
+        &cpu_device(),
     )
     .unwrap()
     .run()
