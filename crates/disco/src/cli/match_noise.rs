@@ -74,7 +74,7 @@ impl MatchNoiseArgs {
             parallel_envs: a.parallel_envs,
             batch_size: a.batch_size,
             lr: a.lr,
-            visits: a.visits.clone(),
+            visits: a.visits,
             seed: a.seed,
             resume: a.resume,
             steering: a.guide.steering()?,

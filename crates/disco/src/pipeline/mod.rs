@@ -171,28 +171,28 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
             .context("`dynamics.dinov2`");
         }
     }
-    adopt_directory(&args.out, &config)?;
+    adopt_directory(&args.out, config)?;
     let layout = Layout {
         root: args.out.clone(),
     };
-    let units = parts::owned(units(&config, &resolved), args.shard, resolved.tasks.len())?;
+    let units = parts::owned(units(config, &resolved), args.shard, resolved.tasks.len())?;
     match args.stage {
         Some(Stage::Report) => {
-            parts::require_evaluated(&sweeps(&config, &resolved, &layout, &units, device)?)?;
-            return report(&config, &resolved, &layout).map(Some);
+            parts::require_evaluated(&sweeps(config, &resolved, &layout, &units, device)?)?;
+            return report(config, &resolved, &layout).map(Some);
         }
         Some(only) => {
-            shared(&config, &resolved, &layout, only, device)?;
+            shared(config, &resolved, &layout, only, device)?;
             return Ok(None);
         }
         None => {}
     }
     match args.shard {
         Some(s) if s.index != 0 => {
-            parts::require_shared(&config, &layout, s)?;
+            parts::require_shared(config, &layout, s)?;
             check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
         }
-        _ => shared(&config, &resolved, &layout, Stage::Shared, device)?,
+        _ => shared(config, &resolved, &layout, Stage::Shared, device)?,
     }
     for &Unit { task, seed } in &units {
         for round in 1..=config.teacher.rounds {
@@ -204,15 +204,15 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
                 "teacher and student: {} seed {seed}{what}",
                 task.name()
             ));
-            teacher(&config, &resolved, &layout, (task, seed, round), device)?;
-            student(&config, &layout, (task, seed, round), device)?;
+            teacher(config, &resolved, &layout, (task, seed, round), device)?;
+            student(config, &layout, (task, seed, round), device)?;
         }
         if let Some(stage) = &config.noise_matching {
-            noise_matching(stage, &config, &layout, (task, seed), device)?;
+            noise_matching(stage, config, &layout, (task, seed), device)?;
         }
     }
     stage("evaluation");
-    for sweep in sweeps(&config, &resolved, &layout, &units, device)? {
+    for sweep in sweeps(config, &resolved, &layout, &units, device)? {
         run_eval(&sweep)?;
     }
     if let Some(s) = args.shard {
@@ -221,7 +221,7 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
         );
         return Ok(None);
     }
-    report(&config, &resolved, &layout).map(Some)
+    report(config, &resolved, &layout).map(Some)
 }
 
 /// The shared stages `which` asks for (`Stage::Shared`: all three), each skipped when done;
