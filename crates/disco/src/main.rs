@@ -38,15 +38,15 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Number of play episodes (7 skill attempts each by default).
-        #[arg(long, default_value_t = 400)]
+        #[arg(long, default_value_t = PlayArgs::new("").episodes)]
         episodes: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Fraction of episodes held out for goal examples.
-        #[arg(long, default_value_t = 0.2)]
+        #[arg(long, default_value_t = PlayArgs::new("").heldout)]
         heldout: f64,
         /// Goal examples (success segments) per behaviour, from the held-out episodes.
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = PlayArgs::new("").goal_examples)]
         goal_examples: usize,
         /// Skill attempts per episode.
         #[arg(long, default_value_t = PlayConfig::default().skills_per_episode)]
@@ -296,7 +296,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train {
             what: TrainCommand::Dynamics { args, modality },
         } => disco::dynamics::run_train_dynamics_with(args.spec(device), &(&modality).into())?,
-        Command::Eval { args, shard } => disco::eval::run_eval_shard(&args.spec(device)?, shard)?,
+        Command::Eval { args, shard } => {
+            disco::eval::run_eval_shard(&args.spec(device)?, shard)?;
+        }
         Command::Pipeline(args) if args.print_config => {
             disco::say!("{}", disco::pipeline::checked_toml(&args.config()?)?);
         }

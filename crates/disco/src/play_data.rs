@@ -46,6 +46,22 @@ pub struct PlayArgs {
     pub config: PlayConfig,
 }
 
+impl PlayArgs {
+    /// `disco play`'s defaults: 400 episodes of the default skills, seed 0, a fifth held out,
+    /// 20 goal examples per behaviour.
+    pub fn new(out: impl Into<PathBuf>) -> Self {
+        Self {
+            out: out.into(),
+            episodes: 400,
+            seed: 0,
+            heldout: 0.2,
+            goal_examples: 20,
+            overwrite: false,
+            config: PlayConfig::default(),
+        }
+    }
+}
+
 /// What `disco play` wrote.
 #[derive(Debug)]
 pub struct PlaySummary {

@@ -103,6 +103,13 @@ mod tests {
         assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
     }
 
+    /// The library's constructor holds the command line's defaults.
+    #[test]
+    fn the_specs_constructor_is_the_flags_defaults() {
+        let spec = parse(&[]).unwrap().spec(ComputeDevice::Cpu);
+        assert_eq!(spec, TrainDynamicsSpec::new("d", "r"));
+    }
+
     #[test]
     fn resume_takes_only_the_schedule_flags() {
         let a = parse(&["--preset", "paper", "--steps", "50", "--batch-size", "4"]).unwrap();

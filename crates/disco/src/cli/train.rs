@@ -241,6 +241,22 @@ mod tests {
         TrainCli::try_parse_from(base.iter().chain(extra)).map(|c| c.args)
     }
 
+    /// The library's constructors hold the command line's defaults (what Python and the
+    /// policy server start from).
+    #[test]
+    fn the_specs_constructors_are_the_flags_defaults() {
+        let cpu = ComputeDevice::Cpu;
+        assert_eq!(
+            parse(&[]).unwrap().spec(cpu),
+            TrainPolicySpec::new("d", "r")
+        );
+        let distill = DistillCli::try_parse_from(["disco", "--data", "t", "--out", "s"]).unwrap();
+        assert_eq!(
+            distill.args.spec(cpu),
+            DistillSpec::new(vec!["t".into()], "s".into())
+        );
+    }
+
     #[test]
     fn resume_takes_only_the_schedule_flags() {
         let a = parse(&["--preset", "paper", "--steps", "50", "--batch-size", "4"]).unwrap();

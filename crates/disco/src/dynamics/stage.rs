@@ -33,6 +33,21 @@ pub struct TrainDynamicsSpec {
     pub device: ComputeDevice,
 }
 
+impl TrainDynamicsSpec {
+    /// A dynamics model on `data` into `out` with every other setting at `disco train
+    /// dynamics`' default (the cpu preset, its schedule).
+    pub fn new(data: impl Into<PathBuf>, out: impl Into<PathBuf>) -> Self {
+        Self {
+            data: data.into(),
+            out: out.into(),
+            preset: Preset::Cpu,
+            resume: false,
+            schedule: ScheduleOverrides::default(),
+            device: ComputeDevice::Cpu,
+        }
+    }
+}
+
 /// What the dynamics model reads, beside [`TrainDynamicsSpec`] so that a state model's spec
 /// needs none of it.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

@@ -200,8 +200,9 @@ pub fn cells_done(args: &EvalSpec, sidecar: &Path) -> Result<bool> {
 }
 
 /// Runs `disco eval`, guided when its steering is DynaGuide. Everything is checked
-/// (checkpoints, shapes, goal examples, output paths) before the first rollout.
-pub fn run_eval(args: &EvalSpec) -> Result<()> {
+/// (checkpoints, shapes, goal examples, output paths) before the first rollout. Returns every
+/// cell of the sweep, those done already and those rolled out now, in sweep order.
+pub fn run_eval(args: &EvalSpec) -> Result<Vec<EvalCell>> {
     run_eval_shard(args, None)
 }
 
@@ -209,7 +210,7 @@ pub fn run_eval(args: &EvalSpec) -> Result<()> {
 /// sweep (task-major, then early-stop rule, then seed) is shard `k mod n`'s. Each cell is its
 /// own file, so shards run side by side into one `--out`, and `disco report` over it merges
 /// them.
-pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<()> {
+pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalCell>> {
     args.check().map_err(|e| e.as_flag())?;
     let cells = args.cells();
     if let Some(s) = shard {
@@ -234,6 +235,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<()> {
         .zip(&paths)
         .enumerate()
         .filter(|(k, _)| crate::shard::owns(shard, *k));
+    let mut swept = Vec::new();
     for (_, (spec, path)) in mine {
         let planned = actor.planned(spec.task)?;
         if let Some(done) = args.finished(spec, path, actor.key(), &planned)? {
@@ -242,6 +244,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<()> {
                 path.display(),
                 done.summary.strict_success
             );
+            swept.push(done);
             continue;
         }
         let guidance = actor.retarget(spec.task)?;
@@ -263,8 +266,9 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<()> {
         }
         write_file_atomic(path, &serde_json::to_vec_pretty(&cell)?)?;
         crate::say!("{}: {}", path.display(), cell.describe());
+        swept.push(cell);
     }
-    Ok(())
+    Ok(swept)
 }
 
 /// Rolls out the cell `cfg` with `actor` (already pointed at `cfg.task`, steered as

@@ -17,7 +17,8 @@ use crate::guidance::{
     GuideSpec, GuidedActor, Negatives, Steering, CALIBRATION_STATES,
 };
 use crate::policy::{checkpoint, DiffusionPolicy};
-use crate::rollout::{DiffusionActor, Policy};
+use crate::rollout::{DiffusionActor, ObsBatch, Policy, PolicyIo};
+use rand_chacha::ChaCha8Rng;
 
 /// The label of a policy path: its run directory's name.
 fn run_name(sidecar: &Path) -> String {
@@ -222,6 +223,26 @@ impl SweepActor {
             Actor::Plain(a) => a.as_mut(),
             Actor::Guided(a) => a.as_mut(),
         }
+    }
+}
+
+/// The sweep's policy as it stands (pointed at the task of the last
+/// [`retarget`](SweepActor::retarget)): what the Python package and a policy server step.
+impl Policy for SweepActor {
+    fn io(&self) -> PolicyIo {
+        match &self.actor {
+            Actor::Plain(a) => a.io(),
+            Actor::Guided(a) => a.io(),
+        }
+    }
+
+    fn predict_action_chunk(
+        &mut self,
+        obs: &ObsBatch<'_>,
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<f32>,
+    ) -> Result<()> {
+        self.chunk_policy().predict_action_chunk(obs, rngs, out)
     }
 }
 

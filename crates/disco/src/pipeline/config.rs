@@ -344,11 +344,13 @@ impl PipelineConfig {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read {}", path.display()))?;
-        let config =
-            Self::parse(&text).with_context(|| format!("{}: bad configuration", path.display()))?;
-        config
-            .resolve()
-            .with_context(|| format!("{}: bad configuration", path.display()))?;
+        Self::from_toml(&text).with_context(|| format!("{}: bad configuration", path.display()))
+    }
+
+    /// A configuration from TOML text, checked as [`load`](Self::load) checks a file.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let config = Self::parse(text)?;
+        config.resolve()?;
         Ok(config)
     }
 

@@ -54,6 +54,24 @@ pub struct TrainPolicySpec {
     pub device: ComputeDevice,
 }
 
+impl TrainPolicySpec {
+    /// A base policy on `data` into `out` with every other setting at `disco train policy`'s
+    /// default (the cpu preset, two observation frames, the state); callers set what differs
+    /// with struct update syntax.
+    pub fn new(data: impl Into<PathBuf>, out: impl Into<PathBuf>) -> Self {
+        Self {
+            data: data.into(),
+            out: out.into(),
+            preset: Preset::Cpu,
+            n_obs_steps: 2,
+            observe: Observation::default(),
+            resume: false,
+            schedule: ScheduleOverrides::default(),
+            device: ComputeDevice::Cpu,
+        }
+    }
+}
+
 /// What a new policy observes (`disco train policy`, and `disco distill` from scratch); a
 /// resumed run, or a student from `init`, observes what that policy does.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

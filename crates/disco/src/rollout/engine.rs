@@ -5,7 +5,8 @@ use disco_sim::{rng_for, EarlyStop, Task};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::outcome::{EpisodeOutcome, FirstEvent, RecordedEpisode, StopReason};
+use super::episode::{EpisodeTrack, StopRule};
+use super::outcome::{EpisodeOutcome, RecordedEpisode};
 use super::policy::{CameraFrames, ImageHistories, ObsBatch, Policy};
 use crate::env::{CameraView, EnvTask, Environment};
 
@@ -47,11 +48,22 @@ impl<T: EnvTask> RolloutConfig<T> {
     pub fn episode_start(&self, episode: u64) -> T::Env {
         T::Env::reset(self.task, &mut episode_rngs(self.seed, episode).0)
     }
+
+    /// When this cell's episodes stop.
+    pub fn stop_rule(&self) -> StopRule {
+        StopRule {
+            horizon: self.horizon,
+            early_stop: self.early_stop,
+            steps_after_success: self.steps_after_success,
+        }
+    }
 }
 
-/// RNG streams of an episode: resets use stream (seed, 2·episode), policy noise
-/// (seed, 2·episode + 1), so the two never overlap.
-fn episode_rngs(seed: u64, episode: u64) -> (ChaCha8Rng, ChaCha8Rng) {
+/// RNG streams of episode `episode` of a cell seeded `seed`, (reset, policy noise): resets
+/// use stream (seed, 2·episode), policy noise (seed, 2·episode + 1), so the two never
+/// overlap. A caller that steps its own environments (the Python package) reproduces a
+/// cell's episodes from them.
+pub fn episode_rngs(seed: u64, episode: u64) -> (ChaCha8Rng, ChaCha8Rng) {
     (rng_for(seed, 2 * episode), rng_for(seed, 2 * episode + 1))
 }
 
@@ -156,10 +168,7 @@ struct Slot<E: Environment> {
     queue: Vec<f32>,
     next: usize,
     chunks: u32,
-    first_event: Option<FirstEvent>,
-    success_step: Option<usize>,
-    steps: usize,
-    stop: Option<StopReason>,
+    track: EpisodeTrack,
     record: Option<RecordedEpisode>,
     /// The camera histories of an image policy.
     images: Option<SlotImages<E::Renderer>>,
@@ -195,10 +204,7 @@ impl<E: Environment> Slot<E> {
             queue: Vec::new(),
             next: 0,
             chunks: 0,
-            first_event: None,
-            success_step: None,
-            steps: 0,
-            stop: None,
+            track: EpisodeTrack::default(),
             record: cfg
                 .record
                 .then(|| RecordedEpisode::new(episode, obs_dim, action_dim)),
@@ -207,7 +213,7 @@ impl<E: Environment> Slot<E> {
     }
 
     fn needs_chunk(&self) -> bool {
-        self.stop.is_none() && self.next >= self.queue.len()
+        self.track.stop.is_none() && self.next >= self.queue.len()
     }
 
     /// One control step: act, observe, update metrics and the stop condition; for an image
@@ -223,45 +229,18 @@ impl<E: Environment> Slot<E> {
             rec.chunk.push(self.chunks - 1);
         }
         self.env.step(action)?;
-        self.steps += 1;
-        if self.first_event.is_none() {
-            if let Some(event) = self.env.event() {
-                self.first_event = Some(FirstEvent {
-                    event: event.into(),
-                    step: self.steps,
-                });
-                if let Some(rec) = &mut self.record {
-                    rec.events.push((self.steps - 1, event));
-                }
-            }
-        }
-        if self.success_step.is_none() && self.env.success() {
-            self.success_step = Some(self.steps);
+        let first = self.track.record_step(&self.env, &cfg.stop_rule());
+        if let (Some(event), Some(rec)) = (first, &mut self.record) {
+            rec.events.push((self.track.steps - 1, event));
         }
         self.history.copy_within(obs_dim.., 0);
         let newest = self.history.len() - obs_dim;
         self.env.observe(&mut self.history[newest..]);
-        let stopped_early = || match cfg.early_stop {
-            EarlyStop::FirstMotion => self.env.interacted(),
-            EarlyStop::None => false,
-        };
-        self.stop = if self
-            .success_step
-            .is_some_and(|s| self.steps >= s + cfg.steps_after_success)
-        {
-            Some(StopReason::Success)
-        } else if self.success_step.is_none() && stopped_early() {
-            Some(StopReason::EarlyStop)
-        } else if self.steps >= cfg.horizon {
-            Some(StopReason::Horizon)
-        } else {
-            None
-        };
         if let Some(images) = &mut self.images {
             let left = (self.queue.len() - self.next) / action_dim;
-            let next_call = self.steps + left;
+            let next_call = self.track.steps + left;
             let horizon = self.history.len() / obs_dim;
-            if self.stop.is_none() && left < horizon && next_call < cfg.horizon {
+            if self.track.stop.is_none() && left < horizon && next_call < cfg.horizon {
                 images.push(&self.env, cameras);
             }
         }
@@ -269,16 +248,7 @@ impl<E: Environment> Slot<E> {
     }
 
     fn outcome(&self, task: E::Task) -> EpisodeOutcome {
-        let first = self.first_event.clone();
-        EpisodeOutcome {
-            episode: self.episode,
-            success: self.success_step.is_some(),
-            steps_to_success: self.success_step,
-            target_first: first.as_ref().is_some_and(|f| f.event == task.event()),
-            first_event: first,
-            steps: self.steps,
-            stop: self.stop.unwrap_or(StopReason::Horizon),
-        }
+        self.track.outcome(self.episode, task)
     }
 }
 
@@ -382,7 +352,7 @@ pub fn run_rollouts<T: EnvTask>(
             .par_iter_mut()
             .try_for_each(|s| s.step(cfg, &cameras))?;
         for i in (0..slots.len()).rev() {
-            if slots[i].stop.is_none() {
+            if slots[i].track.stop.is_none() {
                 continue;
             }
             let done = if next_episode < cfg.episodes {

@@ -10,6 +10,7 @@
 
 mod actor;
 mod engine;
+mod episode;
 mod outcome;
 mod policy;
 mod record;
@@ -18,7 +19,8 @@ mod spec;
 mod timed;
 
 pub use actor::DiffusionActor;
-pub use engine::{episode_reset, run_rollouts, RolloutConfig};
+pub use engine::{episode_reset, episode_rngs, run_rollouts, RolloutConfig};
+pub use episode::{EpisodeTrack, StopRule};
 pub use outcome::{CellSummary, EpisodeOutcome, FirstEvent, RecordedEpisode, StopReason};
 pub use policy::{CameraFrames, ImageHistories, ObsBatch, Policy, PolicyIo};
 pub use record::{write_recorded, CHUNK_FEATURE};

@@ -17,6 +17,17 @@ pub enum StopReason {
     Success,
 }
 
+impl StopReason {
+    /// The reason as cells spell it (`horizon`, `early_stop`, `success`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            StopReason::Horizon => "horizon",
+            StopReason::EarlyStop => "early_stop",
+            StopReason::Success => "success",
+        }
+    }
+}
+
 /// The first event of an episode ([`crate::env::Environment::event`]) and the step it
 /// appeared at.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]

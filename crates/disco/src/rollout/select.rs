@@ -33,6 +33,19 @@ struct Row {
     episode: u64,
 }
 
+impl Row {
+    /// Episode `episode`'s row before its first observation.
+    fn new(rng: ChaCha8Rng, episode: u64) -> Self {
+        Self {
+            history: Vec::new(),
+            queue: Vec::new(),
+            next: 0,
+            rng,
+            episode,
+        }
+    }
+}
+
 impl<P: Policy> ActionSelector<P> {
     /// `policy` for observations of `obs_dim` values and actions of `action_dim`. A policy
     /// that observes cameras needs the rollout engine, which renders them: refused here.
@@ -62,14 +75,21 @@ impl<P: Policy> ActionSelector<P> {
         self.rows = rngs
             .into_iter()
             .zip(first_episode..)
-            .map(|(rng, episode)| Row {
-                history: Vec::new(),
-                queue: Vec::new(),
-                next: 0,
-                rng,
-                episode,
-            })
+            .map(|(rng, episode)| Row::new(rng, episode))
             .collect();
+    }
+
+    /// Starts a new episode in row `row` alone (a vector environment's autoreset): its
+    /// history and queue are emptied and it draws from `rng` as episode `episode`; the other
+    /// rows go on as they were.
+    pub fn reset_row(&mut self, row: usize, rng: ChaCha8Rng, episode: u64) -> Result<()> {
+        let rows = self.rows.len();
+        let r = self
+            .rows
+            .get_mut(row)
+            .ok_or_else(|| anyhow::anyhow!("row {row} is out of range for {rows} rows"))?;
+        *r = Row::new(rng, episode);
+        Ok(())
     }
 
     /// The action each row executes now, given each row's current observation (`obs`: one
@@ -141,8 +161,33 @@ impl<P: Policy> ActionSelector<P> {
         Ok(())
     }
 
+    /// One chunk per row for the observation histories `histories` (`rows × obs_horizon ×
+    /// obs_dim` values, oldest frame first, one history per row of the last reset), each from
+    /// its row's noise stream; appends the executed actions of every row to `out`. The rows'
+    /// own histories and queues are left as they are (LeRobot's `predict_action_chunk`).
+    pub fn predict_action_chunk(&mut self, histories: &[f32], out: &mut Vec<f32>) -> Result<()> {
+        let per_row = self.io.obs_horizon * self.obs_dim;
+        ensure!(
+            !self.rows.is_empty() && histories.len() == self.rows.len() * per_row,
+            "predict_action_chunk got {} values for {} rows of {} frames × {} (call reset first)",
+            histories.len(),
+            self.rows.len(),
+            self.io.obs_horizon,
+            self.obs_dim
+        );
+        let episodes: Vec<u64> = self.rows.iter().map(|r| r.episode).collect();
+        let batch = ObsBatch::state(histories, self.io.obs_horizon, self.obs_dim, &episodes);
+        let mut rngs: Vec<&mut ChaCha8Rng> = self.rows.iter_mut().map(|r| &mut r.rng).collect();
+        self.policy.predict_action_chunk(&batch, &mut rngs, out)
+    }
+
     /// The policy being stepped.
     pub fn policy(&self) -> &P {
         &self.policy
+    }
+
+    /// The policy being stepped, to change what it steers towards between episodes.
+    pub fn policy_mut(&mut self) -> &mut P {
+        &mut self.policy
     }
 }

@@ -232,3 +232,37 @@ fn select_action_steps_a_policy_as_the_rollout_engine_does() {
         .unwrap_err();
     assert!(err.to_string().contains("call reset first"), "{err}");
 }
+
+#[test]
+fn reset_row_restarts_one_row_as_a_fresh_selector_would() {
+    let frame = |t: usize| {
+        (0..32)
+            .map(|i| (t * 32 + i) as f32 * 0.01)
+            .collect::<Vec<f32>>()
+    };
+    let rng = |e: u64| disco_sim::rng_for(9, 2 * e + 1);
+    // Two rows run 3 steps; row 1 then restarts as episode 5 and runs 7 more beside row 0.
+    let mut pair = ActionSelector::new(Seeded, 32, ACTION_DIM).unwrap();
+    pair.reset(vec![rng(0), rng(1)], 0);
+    let mut out = Vec::new();
+    for t in 0..3 {
+        pair.select_action(&[frame(t), frame(t + 50)].concat(), &mut out)
+            .unwrap();
+    }
+    pair.reset_row(1, rng(5), 5).unwrap();
+    let mut alone = ActionSelector::new(Seeded, 32, ACTION_DIM).unwrap();
+    alone.reset(vec![rng(5)], 5);
+    for t in 3..10 {
+        out.clear();
+        pair.select_action(&[frame(t), frame(t + 90)].concat(), &mut out)
+            .unwrap();
+        let mut single = Vec::new();
+        alone.select_action(&frame(t + 90), &mut single).unwrap();
+        assert_eq!(&out[ACTION_DIM..], &single[..], "step {t}");
+    }
+    let err = pair.reset_row(2, rng(6), 6).unwrap_err();
+    assert!(
+        err.to_string().contains("row 2 is out of range for 2 rows"),
+        "{err}"
+    );
+}
