@@ -9,7 +9,8 @@ A Python face over the Rust library:
   LeRobot's ``reset`` / ``select_action`` / ``predict_action_chunk``;
 * :func:`play`, :func:`train_policy`, :func:`train_dynamics`, :func:`collect`,
   :func:`distill`, :func:`evaluate`, :func:`pipeline`: the stages of ``disco``'s command line;
-* :class:`Dataset`: a LeRobot v3 dataset read into numpy arrays.
+* :class:`Dataset`: a LeRobot v3 dataset read into numpy arrays; :func:`write_dataset`
+  writes one from arrays (another environment's play data).
 
 Errors from Rust carry the command line's one-line messages: bad arguments raise
 ``ValueError``, failed stages and bad files :class:`DiscoError`.
@@ -21,7 +22,7 @@ import gymnasium as _gym
 
 from . import _disco
 from ._disco import DiscoError, __version__
-from .dataset import Dataset
+from .dataset import Dataset, write_dataset
 from .envs import PlaytableEnv, PlaytableVectorEnv
 from .policy import DynaGuide, Policy
 from .stages import collect, distill, evaluate, pipeline, play, train_dynamics, train_policy
@@ -56,4 +57,5 @@ __all__ = [
     "tasks",
     "train_dynamics",
     "train_policy",
+    "write_dataset",
 ]

@@ -54,6 +54,8 @@ class PolicyCore:
         guide: Optional[dict] = None,
         executed_steps: Optional[int] = None,
         device: str = "cpu",
+        playtable: bool = True,
+        proprio_dim: Optional[int] = None,
     ) -> None: ...
     def reset(self, seed: int, first_episode: int, rows: int) -> None: ...
     def reset_row(self, row: int, seed: int, episode: int) -> None: ...
@@ -79,6 +81,21 @@ class PolicyCore:
     def digest(self) -> str: ...
     @property
     def guided(self) -> bool: ...
+    @property
+    def obs_dim(self) -> int: ...
+    @property
+    def action_dim(self) -> int: ...
+
+def write_dataset(
+    path: str,
+    episodes: Sequence[dict],
+    fps: int = 30,
+    robot_type: Optional[str] = None,
+    heldout: Optional[Sequence[int]] = None,
+    goal_examples: int = 0,
+    seed: int = 0,
+    overwrite: bool = False,
+) -> int: ...
 
 class DatasetCore:
     def __init__(self, path: str) -> None: ...

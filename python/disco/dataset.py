@@ -72,3 +72,37 @@ class Dataset:
 
     def __repr__(self) -> str:
         return f"Dataset({self._core.root!r}: {self.num_episodes} episodes, {len(self)} frames)"
+
+
+def write_dataset(
+    path: str | os.PathLike,
+    episodes: list[dict],
+    *,
+    fps: int = 30,
+    robot_type: str | None = None,
+    heldout: list[int] | None = None,
+    goal_examples: int = 0,
+    seed: int = 0,
+    overwrite: bool = False,
+) -> Dataset:
+    """Writes ``episodes`` as a LeRobot v3 dataset at ``path``, all or nothing, and returns it.
+
+    Each episode is a dict of ``frames × dim`` arrays by feature name (for a policy:
+    ``observation.state``, ``observation.environment_state`` and ``action``), with
+    optionally ``task`` (its task string) and ``segments`` (``[(label, first_frame), ...]``
+    from frame 0: the labelled behaviours goal examples are drawn from). ``heldout`` episodes
+    are held out in the split file (``disco train`` trains on the rest), and ``goal_examples``
+    per segment label are drawn from them for DynaGuide.
+    """
+    rows = []
+    for e, ep in enumerate(episodes):
+        ep = dict(ep)
+        task = str(ep.pop("task", "play"))
+        segments = [(str(label), int(start)) for label, start in ep.pop("segments", [])]
+        features = [(name, np.ascontiguousarray(values, dtype=np.float32)) for name, values in ep.items()]
+        for name, values in features:
+            if values.ndim != 2:
+                raise ValueError(f"episode {e}: {name} has shape {values.shape}; give frames × dim")
+        rows.append({"features": features, "task": task, "segments": segments})
+    _disco.write_dataset(os.fspath(path), rows, fps, robot_type, heldout, goal_examples, seed, overwrite)
+    return Dataset(path)

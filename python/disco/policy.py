@@ -38,13 +38,18 @@ class Policy:
         run_dir: str | os.PathLike,
         *,
         task: str | None = None,
+        env: Any = None,
         n_action_steps: int | None = None,
         device: str = "cpu",
     ) -> "Policy":
         """The newest checkpoint of the run directory ``run_dir`` (or a checkpoint sidecar
-        ``step-N.json``). ``task`` is told to a task-conditioned policy; ``n_action_steps``
-        overrides the actions executed per chunk; ``device`` is ``cpu`` or ``cuda:N``."""
-        return cls(_disco.PolicyCore(os.fspath(run_dir), task, None, n_action_steps, device))
+        ``step-N.json``), for the playtable or, given ``env`` (a gymnasium environment or
+        vector environment of another world), for that environment's observations.
+        ``task`` is told to a task-conditioned policy; ``n_action_steps`` overrides the
+        actions executed per chunk; ``device`` is ``cpu`` or ``cuda:N``."""
+        playtable, proprio = _target(env)
+        core = _disco.PolicyCore(os.fspath(run_dir), task, None, n_action_steps, device, playtable, proprio)
+        return cls(core)
 
     # LeRobot's interface -------------------------------------------------------------------
 
@@ -63,7 +68,7 @@ class Policy:
     def select_action(self, obs: Any) -> np.ndarray:
         """The action to execute now: ``(7,)`` for one observation, ``(N, 7)`` for a batch.
         A new chunk is sampled when the queued actions run out, for every row at once."""
-        frames, single = to_frames(obs)
+        frames, single = to_frames(obs, self._core.obs_dim)
         self._start(frames.shape[0])
         actions = self._core.select_action(frames)
         return actions[0] if single else actions
@@ -77,7 +82,7 @@ class Policy:
         if history is not None and history.ndim == 3:
             rows, single = history.shape[0], False
         else:
-            frames, single = to_frames(obs)
+            frames, single = to_frames(obs, self._core.obs_dim)
             rows = frames.shape[0]
             history = np.repeat(frames[:, None, :], self.n_obs_steps, axis=1)
         self._start(rows)
@@ -128,6 +133,16 @@ class Policy:
     def guided(self) -> bool:
         return self._core.guided
 
+    @property
+    def obs_dim(self) -> int:
+        """Values of one observation frame (``observation.state`` then
+        ``observation.environment_state``)."""
+        return self._core.obs_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self._core.action_dim
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.label!r}, step {self.step})"
 
@@ -141,6 +156,23 @@ class Policy:
             self._core.reset(self._seed, self._next_episode, rows)
             self._next_episode += rows
             self._pending = False
+
+
+def _target(env: Any) -> tuple[bool, int | None]:
+    """Whether ``env`` is the playtable (None is), and otherwise the width of its
+    ``agent_pos`` (``observation.state``) when its observations are a dict that says."""
+    if env is None:
+        return True, None
+    from .envs import PlaytableEnv, PlaytableVectorEnv
+
+    unwrapped = getattr(env, "unwrapped", env)
+    if isinstance(unwrapped, (PlaytableEnv, PlaytableVectorEnv)):
+        return True, None
+    space = getattr(env, "single_observation_space", None) or env.observation_space
+    for key in ("agent_pos", "observation.state"):
+        if hasattr(space, "spaces") and key in space.spaces:
+            return False, int(np.prod(space.spaces[key].shape))
+    return False, None
 
 
 def guide_settings(
@@ -178,6 +210,9 @@ class DynaGuide(Policy):
     ``scale`` (1.5) or a ``target_rms`` per-step size instead, the log-sum-exp sharpness
     ``alpha`` (30), ``repeats`` M (4), behaviours steered away from (``negatives``, or
     ``all_other_negatives``) and ``max_examples`` goal examples.
+
+    For another environment (``env``), ``task`` is the label of the goal examples to steer
+    towards, and settings left None take DynaGuide's defaults (scale 1.5, α 30, M 4).
     """
 
     def __init__(
@@ -187,6 +222,7 @@ class DynaGuide(Policy):
         examples: str | os.PathLike,
         *,
         task: str,
+        env: Any = None,
         scale: float | None = None,
         target_rms: float | None = None,
         alpha: float | None = None,
@@ -209,4 +245,5 @@ class DynaGuide(Policy):
             all_other_negatives=all_other_negatives,
             max_examples=max_examples,
         )
-        super().__init__(_disco.PolicyCore(path, task, guide, n_action_steps, device))
+        playtable, proprio = _target(env)
+        super().__init__(_disco.PolicyCore(path, task, guide, n_action_steps, device, playtable, proprio))

@@ -140,3 +140,14 @@ def test_bad_input_names_the_value(runs, tmp_path):
                           "examples": str(runs["play"]), "scale": None, "target_rms": None,
                           "alpha": None, "repeats": None, "negatives": [],
                           "all_other_negatives": False, "max_examples": None}, None, "cpu")
+
+
+def test_the_readme_example_runs(runs, capsys):
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    block = readme.split("```python\n", 1)[1].split("```", 1)[0]
+    code = block.replace('"runs/pipeline/student/door_left/seed0"', repr(str(runs["policy"])))
+    assert code != block, "the README's example loads a policy from another path"
+    exec(compile(code, "README.md", "exec"), {})
+    assert "success:" in capsys.readouterr().out

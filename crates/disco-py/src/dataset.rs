@@ -2,12 +2,17 @@
 //!
 //! Vector features come whole as `frames × dim` arrays; images are decoded on request, one
 //! frame range at a time, since a play dataset's PNGs decoded at once would not fit in memory.
+//! [`write_dataset`] writes one from numpy arrays (an environment's play data or teacher
+//! rollouts recorded in Python).
 
 use std::path::PathBuf;
 
-use disco_data::{Dataset, Dtype};
+use disco_data::{
+    Dataset, DatasetSpec, DatasetWriter, Dtype, EpisodeBuffer, EpisodeSplit, FeatureSpec,
+    GoalExamples, WriteOptions,
+};
 use numpy::ndarray::{Array1, Array2, Array4};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray4};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray4, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyAny;
 
@@ -171,4 +176,147 @@ impl DatasetCore {
     fn root(&self) -> String {
         self.dataset.root().display().to_string()
     }
+}
+
+/// One episode as Python gives it: each feature's `frames × dim` values, its task string, and
+/// where each labelled segment starts (`(label, first frame)`, the first at frame 0).
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+pub struct EpisodeArgs<'py> {
+    features: Vec<(String, PyReadonlyArray2<'py, f32>)>,
+    task: String,
+    segments: Vec<(String, usize)>,
+}
+
+/// One episode's checked values: each feature's `len × dim` values in feature order.
+struct Checked<'a> {
+    columns: Vec<Vec<f32>>,
+    len: usize,
+    task: &'a str,
+    segments: &'a [(String, usize)],
+}
+
+/// Writes `episodes` as a LeRobot v3 dataset at `path` (atomically: all or nothing), each
+/// feature a float32 vector of the width its arrays have, in the order of the first episode.
+/// With `heldout`, those episodes are held out in the split file (the rest train) and, with
+/// `goal_examples` > 0, that many goal examples per segment label are drawn from them.
+/// Returns the dataset's frame count.
+#[pyfunction]
+#[pyo3(signature = (path, episodes, fps = 30, robot_type = None, heldout = None, goal_examples = 0, seed = 0, overwrite = false))]
+#[allow(clippy::too_many_arguments)]
+pub fn write_dataset(
+    py: Python<'_>,
+    path: PathBuf,
+    episodes: Vec<EpisodeArgs<'_>>,
+    fps: u32,
+    robot_type: Option<String>,
+    heldout: Option<Vec<usize>>,
+    goal_examples: usize,
+    seed: u64,
+    overwrite: bool,
+) -> PyResult<usize> {
+    let first = episodes
+        .first()
+        .ok_or_else(|| bad_value(format!("{}: no episodes to write", path.display())))?;
+    let names: Vec<String> = first.features.iter().map(|(n, _)| n.clone()).collect();
+    let mut labels: Vec<String> = Vec::new();
+    let mut frames: Vec<Checked<'_>> = Vec::new();
+    let mut dims: Vec<usize> = first.features.iter().map(|(_, a)| a.shape()[1]).collect();
+    for (e, ep) in episodes.iter().enumerate() {
+        let these: Vec<&String> = ep.features.iter().map(|(n, _)| n).collect();
+        if these != names.iter().collect::<Vec<_>>() {
+            return Err(bad_value(format!(
+                "episode {e} has features {these:?}; episode 0 has {names:?}"
+            )));
+        }
+        let len = ep.features[0].1.shape()[0];
+        let mut columns = Vec::new();
+        for ((name, a), dim) in ep.features.iter().zip(&mut dims) {
+            let shape = a.shape();
+            if shape[0] != len || shape[1] != *dim {
+                return Err(bad_value(format!(
+                    "episode {e}: {name} has shape {shape:?}; expected [{len}, {dim}]"
+                )));
+            }
+            let values: Vec<f32> = a.as_array().iter().copied().collect();
+            crate::errors::check_finite(&format!("episode {e}'s {name}"), &values, *dim)?;
+            columns.push(values);
+        }
+        if ep.segments.first().is_some_and(|s| s.1 != 0)
+            || ep.segments.windows(2).any(|w| w[0].1 >= w[1].1)
+            || ep.segments.last().is_some_and(|s| s.1 >= len.max(1))
+        {
+            return Err(bad_value(format!(
+                "episode {e}: segments {:?} must start at frame 0 and increase within its {len} frames",
+                ep.segments
+            )));
+        }
+        for (label, _) in &ep.segments {
+            if !labels.contains(label) {
+                labels.push(label.clone());
+            }
+        }
+        frames.push(Checked {
+            columns,
+            len,
+            task: &ep.task,
+            segments: &ep.segments,
+        });
+    }
+    let mut spec = DatasetSpec::new(fps);
+    if let Some(r) = &robot_type {
+        spec = spec.with_robot_type(r.clone());
+    }
+    for (name, dim) in names.iter().zip(&dims) {
+        spec = spec.with_feature(FeatureSpec::float32(name.clone(), *dim));
+    }
+    if !labels.is_empty() {
+        spec = spec.with_segment_labels(labels.clone());
+    }
+    let count = episodes.len();
+    py.detach(|| -> anyhow::Result<usize> {
+        let options = WriteOptions { overwrite };
+        let mut writer = DatasetWriter::create_with(&path, spec.clone(), options)?;
+        for Checked {
+            columns,
+            len,
+            task,
+            segments,
+        } in &frames
+        {
+            let mut buf = EpisodeBuffer::with_capacity(&spec, *task, *len);
+            let mut next = segments.iter().peekable();
+            for t in 0..*len {
+                if let Some((label, _)) = next.next_if(|s| s.1 == t) {
+                    buf.begin_segment(label)?;
+                }
+                let row: Vec<&[f32]> = columns
+                    .iter()
+                    .zip(&dims)
+                    .map(|(c, d)| &c[t * d..(t + 1) * d])
+                    .collect();
+                buf.push_frame(&row)?;
+            }
+            writer.add_episode(&buf)?;
+        }
+        let summary = writer.finish()?;
+        if let Some(heldout) = &heldout {
+            if let Some(bad) = heldout.iter().find(|&&e| e >= count) {
+                anyhow::bail!("held-out episode {bad} is not among the {count} episodes");
+            }
+            let split = EpisodeSplit {
+                train: (0..count).filter(|e| !heldout.contains(e)).collect(),
+                heldout: heldout.clone(),
+            };
+            split.write(&path)?;
+            if goal_examples > 0 {
+                let data = Dataset::open(&path)?;
+                let names: Vec<&str> = labels.iter().map(String::as_str).collect();
+                GoalExamples::select(&data, heldout, &names, goal_examples, seed)?
+                    .save_in(&path)?;
+            }
+        }
+        Ok(summary.total_frames)
+    })
+    .map_err(failed)
 }

@@ -8,6 +8,7 @@
 //! `disco.DiscoError`). The Python side (gymnasium environments, observation dictionaries,
 //! progress bars) lives in `python/disco/`.
 
+mod actors;
 mod dataset;
 mod errors;
 mod playtables;
@@ -27,6 +28,7 @@ fn _disco(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Playtables>()?;
     m.add_class::<PolicyCore>()?;
     m.add_class::<dataset::DatasetCore>()?;
+    m.add_function(wrap_pyfunction!(dataset::write_dataset, m)?)?;
     m.add_function(wrap_pyfunction!(stages::run_stage, m)?)?;
     m.add_function(wrap_pyfunction!(stages::default_spec, m)?)?;
     m.add_function(wrap_pyfunction!(progress::set_observer, m)?)?;

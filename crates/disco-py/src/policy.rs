@@ -1,18 +1,19 @@
 //! A loaded policy, steered by DynaGuide or not, as `disco.Policy` and `disco.DynaGuide`
 //! answer LeRobot's `reset` / `select_action` / `predict_action_chunk`.
 //!
-//! It is the policy `disco eval` rolls out ([`SweepActor`], pointed at the task) under
-//! [`ActionSelector`], which keeps each row's observation history and action queue as LeRobot's
-//! policies do. Row `i` after `reset(seed, first_episode, rows)` draws its noise from the
-//! stream the rollout engine gives episode `first_episode + i` of the cell seeded `seed`, so
-//! a gymnasium loop over the same resets reproduces `disco eval`'s cell bit for bit.
+//! On the playtable it is the policy `disco eval` rolls out (`disco::eval::SweepActor`, pointed at the
+//! task, with the task's guidance presets); for another environment (a gymnasium environment
+//! from Python) it is the plain or guided actor over that environment's frame, DynaGuide
+//! aiming at the goal examples labelled with the task. Either runs under [`ActionSelector`],
+//! which keeps each row's observation history and action queue as LeRobot's policies do. Row
+//! `i` after `reset(seed, first_episode, rows)` draws its noise from the stream the rollout
+//! engine gives episode `first_episode + i` of the cell seeded `seed`, so a gymnasium loop
+//! over the same resets reproduces `disco eval`'s cell bit for bit.
 
 use std::path::PathBuf;
 
-use disco::env::{Environment, Playtable};
-use disco::eval::SweepActor;
 use disco::guidance::{GuideSpec, Negatives, Steering, Strength};
-use disco::rollout::{episode_rngs, ActionSelector, Policy as _};
+use disco::rollout::{episode_rngs, ActionSelector, Policy};
 use disco_nn::ComputeDevice;
 use disco_sim::Task;
 use numpy::ndarray::{Array2, Array3};
@@ -21,6 +22,7 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
+use crate::actors::{self, Meta, Target};
 use crate::errors::{bad_value, check_finite, failed};
 
 /// DynaGuide's settings as `disco.DynaGuide` passes them; what is None takes the task's
@@ -78,9 +80,9 @@ pub fn steering_spec(guide: GuideArgs) -> PyResult<String> {
 /// One loaded policy stepped for a batch of environments.
 #[pyclass(module = "disco._disco")]
 pub struct PolicyCore {
-    selector: ActionSelector<SweepActor>,
-    task: Option<Task>,
-    label: String,
+    selector: ActionSelector<Box<dyn Policy + Send + Sync>>,
+    meta: Meta,
+    task: Option<String>,
     /// Rows of the current episode batch (0 before the first reset).
     rows: usize,
 }
@@ -88,52 +90,57 @@ pub struct PolicyCore {
 #[pymethods]
 impl PolicyCore {
     /// Loads the policy at `path` (a run directory or a checkpoint sidecar), steered by
-    /// DynaGuide towards `task` when `guide` is given. A task-conditioned policy is told
-    /// `task` too.
+    /// DynaGuide towards `task` when `guide` is given. On the playtable (`playtable`) a
+    /// task-conditioned policy is told `task` too; elsewhere `task` is the goal examples'
+    /// label and `proprio_dim` the width of `observation.state` in the frame.
     #[new]
-    #[pyo3(signature = (path, task = None, guide = None, executed_steps = None, device = "cpu"))]
+    #[pyo3(signature = (path, task = None, guide = None, executed_steps = None, device = "cpu", playtable = true, proprio_dim = None))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
         path: PathBuf,
-        task: Option<&str>,
+        task: Option<String>,
         guide: Option<GuideArgs>,
         executed_steps: Option<usize>,
         device: &str,
+        playtable: bool,
+        proprio_dim: Option<usize>,
     ) -> PyResult<Self> {
-        let task = task
-            .map(|t| t.parse::<Task>().map_err(|e| bad_value(e.to_string())))
-            .transpose()?;
+        let target = if playtable {
+            let task = task
+                .as_deref()
+                .map(|t| t.parse::<Task>().map_err(|e| bad_value(e.to_string())))
+                .transpose()?;
+            Target::Playtable(task)
+        } else {
+            Target::Other {
+                task: task.clone(),
+                proprio_dim,
+            }
+        };
         let steering = match &guide {
             None => Steering::None,
-            Some(g) => g.steering()?,
-        };
-        let tasks: Vec<Task> = match (&guide, task) {
-            (Some(_), None) => {
+            Some(_) if task.is_none() => {
                 return Err(bad_value("DynaGuide steers towards a task: give task="))
             }
-            (_, Some(t)) => vec![t],
-            (None, None) => Vec::new(),
+            Some(g) => g.steering()?,
         };
         let device: ComputeDevice = device
             .parse()
             .map_err(|e: disco_nn::DeviceError| bad_value(e.to_string()))?;
-        let selector = py
+        let (selector, meta) = py
             .detach(|| -> anyhow::Result<_> {
                 let device = device.device()?;
-                let mut actor =
-                    SweepActor::load(&path, &steering, &tasks, executed_steps, &device)?;
-                if let Some(t) = task {
-                    actor.retarget(t)?;
-                }
-                let spec = Playtable::SPEC;
-                ActionSelector::new(actor, spec.obs_dim(), spec.action_dim)
+                let loaded = actors::load(&path, &target, &steering, executed_steps, &device)?;
+                let m = &loaded.meta;
+                let selector = ActionSelector::new(loaded.policy, m.obs_dim, m.action_dim)?;
+                Ok((selector, loaded.meta))
             })
             .map_err(failed)?;
-        let label = selector.policy().default_label();
         Ok(Self {
             selector,
+            meta,
             task,
-            label,
             rows: 0,
         })
     }
@@ -180,7 +187,7 @@ impl PolicyCore {
             obs.shape(),
             2,
         )?;
-        let action_dim = Playtable::SPEC.action_dim;
+        let action_dim = self.meta.action_dim;
         let selector = &mut self.selector;
         let actions = py
             .detach(|| {
@@ -204,7 +211,7 @@ impl PolicyCore {
     ) -> PyResult<Bound<'py, PyArray3<f32>>> {
         let io = self.selector.policy().io();
         let shape = histories.shape().to_vec();
-        let obs_dim = Playtable::SPEC.obs_dim();
+        let obs_dim = self.meta.obs_dim;
         if shape[1] != io.obs_horizon || shape[2] != obs_dim {
             return Err(bad_value(format!(
                 "observation histories have shape {shape:?}; expected [{}, {}, {obs_dim}] (rows × n_obs_steps × observation)",
@@ -226,7 +233,7 @@ impl PolicyCore {
                     .map(|_| out)
             })
             .map_err(failed)?;
-        let action_dim = Playtable::SPEC.action_dim;
+        let action_dim = self.meta.action_dim;
         let chunk = Array3::from_shape_vec((self.rows, io.executed_steps, action_dim), actions)
             .expect("n_action_steps actions per row");
         Ok(chunk.into_pyarray(py))
@@ -247,7 +254,7 @@ impl PolicyCore {
     /// Steps of each sampled chunk (LeRobot's `horizon`).
     #[getter]
     fn horizon(&self) -> usize {
-        self.selector.policy().policy().config().horizon
+        self.meta.horizon
     }
 
     #[getter]
@@ -256,37 +263,49 @@ impl PolicyCore {
     }
 
     #[getter]
-    fn task(&self) -> Option<&'static str> {
-        self.task.map(|t| t.name())
+    fn task(&self) -> Option<&str> {
+        self.task.as_deref()
     }
 
     /// The policy's name in reports (`RUN` or `RUN+dynaguide`).
     #[getter]
     fn label(&self) -> &str {
-        &self.label
+        &self.meta.label
     }
 
     /// The checkpoint sidecar loaded.
     #[getter]
     fn checkpoint(&self) -> PathBuf {
-        self.selector.policy().sidecar().to_path_buf()
+        self.meta.key.sidecar.clone()
     }
 
     /// The training step of the checkpoint.
     #[getter]
     fn step(&self) -> u64 {
-        self.selector.policy().policy().step()
+        self.meta.step
     }
 
     /// SHA-256 of the policy's inference tensors (what evaluation cells record).
     #[getter]
     fn digest(&self) -> Option<String> {
-        self.selector.policy().key().digest.clone()
+        self.meta.key.digest.clone()
     }
 
     #[getter]
     fn guided(&self) -> bool {
-        self.label.ends_with("+dynaguide")
+        self.meta.label.ends_with("+dynaguide")
+    }
+
+    /// Values of one observation frame.
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.meta.obs_dim
+    }
+
+    /// Values of one action.
+    #[getter]
+    fn action_dim(&self) -> usize {
+        self.meta.action_dim
     }
 }
 
@@ -300,7 +319,7 @@ impl PolicyCore {
         shape: &[usize],
         rank: usize,
     ) -> PyResult<Vec<f32>> {
-        let obs_dim = Playtable::SPEC.obs_dim();
+        let obs_dim = self.meta.obs_dim;
         if self.rows == 0 {
             return Err(bad_value("the policy was never reset: call reset first"));
         }

@@ -4,9 +4,9 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use disco_data::Dataset;
+use disco_data::{Dataset, ACTION, OBS_ENV_STATE, OBS_STATE};
 use disco_nn::ComputeDevice;
-use disco_nn::TokenLayout;
+use disco_nn::{SceneEntity, TokenLayout};
 use serde::{Deserialize, Serialize};
 
 use super::{preset_model, preset_training, DynamicsTrainer, Split};
@@ -61,6 +61,38 @@ pub struct DynamicsModality {
     pub dinov2: Option<PathBuf>,
 }
 
+/// The state tokens for `dataset`: the playtable's (one per part and block) when it has the
+/// playtable's widths, otherwise one scene token for the whole environment state: an
+/// environment whose parts the model is not told (a gymnasium environment from Python).
+fn state_layout(dataset: &Dataset) -> Result<TokenLayout> {
+    let playtable = TokenLayout::playtable();
+    let dim = |name: &str| {
+        dataset
+            .spec()
+            .features
+            .iter()
+            .find(|f| f.name == name)
+            .map(|f| f.dim)
+            .with_context(|| format!("{} has no {name} feature", dataset.root().display()))
+    };
+    let (proprio, scene, action) = (dim(OBS_STATE)?, dim(OBS_ENV_STATE)?, dim(ACTION)?);
+    if (proprio, scene, action)
+        == (
+            playtable.proprio_dim,
+            playtable.scene_dim(),
+            playtable.action_dim,
+        )
+    {
+        return Ok(playtable);
+    }
+    Ok(TokenLayout {
+        entities: vec![SceneEntity::new("scene", scene)],
+        proprio_dim: proprio,
+        action_dim: action,
+        ..playtable
+    })
+}
+
 /// Runs `disco train dynamics` for a state model.
 pub fn run_train_dynamics(args: TrainDynamicsSpec) -> Result<()> {
     run_train_dynamics_with(args, &DynamicsModality::default())
@@ -88,6 +120,7 @@ pub fn run_train_dynamics_with(args: TrainDynamicsSpec, modality: &DynamicsModal
         });
         match (modality.modality, dinov2) {
             (ModalityChoice::State, None) => {
+                let model = model.with_tokens(state_layout(&dataset)?);
                 DynamicsTrainer::new(&dataset, split, model, train, &args.out, &device)?
             }
             (ModalityChoice::State, Some(_)) => {

@@ -212,7 +212,13 @@ impl GuideSpec {
     /// The settings for `task`: its preset, overridden by what is set. (A target RMS leaves
     /// the preset scale until the task is calibrated.)
     pub fn config(&self, task: Task) -> DynaGuideConfig {
-        let preset = DynaGuideConfig::preset(task);
+        self.config_over(DynaGuideConfig::preset(task))
+    }
+
+    /// `preset` overridden by what is set: for a task of another environment, which has no
+    /// playtable preset (DynaGuide's defaults, [`DynaGuideConfig::default`], are the usual
+    /// choice).
+    pub fn config_over(&self, preset: DynaGuideConfig) -> DynaGuideConfig {
         DynaGuideConfig {
             scale: match self.strength {
                 Strength::Scale(s) => s,

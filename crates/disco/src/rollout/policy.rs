@@ -135,3 +135,20 @@ pub trait Policy {
         out: &mut Vec<f32>,
     ) -> Result<()>;
 }
+
+/// A boxed policy is one, so a caller can hold any of several kinds behind one type (the
+/// Python package's loaded policies).
+impl<P: Policy + ?Sized> Policy for Box<P> {
+    fn io(&self) -> PolicyIo {
+        (**self).io()
+    }
+
+    fn predict_action_chunk(
+        &mut self,
+        obs: &ObsBatch<'_>,
+        rngs: &mut [&mut ChaCha8Rng],
+        out: &mut Vec<f32>,
+    ) -> Result<()> {
+        (**self).predict_action_chunk(obs, rngs, out)
+    }
+}
