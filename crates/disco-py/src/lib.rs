@@ -34,6 +34,7 @@ fn _disco(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(progress::set_observer, m)?)?;
     m.add_function(wrap_pyfunction!(playtables::tasks, m)?)?;
     m.add_function(wrap_pyfunction!(policy::steering_spec, m)?)?;
+    m.add_function(wrap_pyfunction!(policy::sample_from_noise, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -333,3 +333,43 @@ impl PolicyCore {
         Ok(values)
     }
 }
+
+/// The whole chunks (`B × horizon × action_dim`) the state policy at `path` samples for the
+/// observation histories `histories` (`B × n_obs_steps × obs_dim`, oldest first) from the
+/// initial noise `noise` (`B × horizon × action_dim`): for comparing it with another
+/// implementation given the same noise (`scripts/lerobot_roundtrip.py`).
+#[pyfunction]
+pub fn sample_from_noise<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+    histories: PyReadonlyArray3<'py, f32>,
+    noise: PyReadonlyArray3<'py, f32>,
+) -> PyResult<Bound<'py, PyArray3<f32>>> {
+    let (h, n) = (histories.shape().to_vec(), noise.shape().to_vec());
+    let obs: Vec<f32> = histories.as_array().iter().copied().collect();
+    let noise: Vec<f32> = noise.as_array().iter().copied().collect();
+    let chunks = py
+        .detach(|| -> anyhow::Result<Vec<f32>> {
+            let sidecar = disco::policy::checkpoint::resolve(&path)?;
+            let policy = disco::policy::DiffusionPolicy::load(&sidecar, &disco_nn::cpu_device())?;
+            let c = policy.config();
+            anyhow::ensure!(
+                h[0] == n[0]
+                    && h[1..] == [c.n_obs_steps, c.obs_dim()]
+                    && n[1..] == [c.horizon, c.action_dim()],
+                "histories {h:?} and noise {n:?}: the policy takes [B, {}, {}] and [B, {}, {}]",
+                c.n_obs_steps,
+                c.obs_dim(),
+                c.horizon,
+                c.action_dim()
+            );
+            Ok(policy
+                .sample_chunks_from_noise(&obs, noise)
+                .values()
+                .to_vec())
+        })
+        .map_err(failed)?;
+    Ok(Array3::from_shape_vec((n[0], n[1], n[2]), chunks)
+        .expect("one chunk per history")
+        .into_pyarray(py))
+}

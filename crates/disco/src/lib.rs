@@ -83,6 +83,7 @@ pub mod env;
 pub mod eval;
 pub mod goals;
 pub mod guidance;
+pub mod interop;
 pub mod modality;
 pub mod noise_matching;
 pub mod output;

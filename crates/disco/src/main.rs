@@ -120,6 +120,11 @@ enum Command {
     /// A continual run's cells by where each task came in its ordering (1st trained … last,
     /// every earlier task, every cell): the forgetting curve, mean ± std over orderings.
     Forgetting(disco::cli::ForgettingArgs),
+    /// Write a policy in another project's format (`disco export lerobot RUN OUT`).
+    Export {
+        #[command(subcommand)]
+        what: disco::cli::ExportCommand,
+    },
     /// Time the policy and the rollouts (figures for results/).
     #[cfg(feature = "bench")]
     Bench {
@@ -331,6 +336,15 @@ fn run(cli: Cli) -> Result<()> {
                 "wrote {} ({} rows)",
                 args.out.join(disco::report::MARKDOWN_FILE).display(),
                 report.rows.len()
+            );
+        }
+        Command::Export {
+            what: disco::cli::ExportCommand::Lerobot(args),
+        } => {
+            let out = disco::interop::export_lerobot(&args.run, &args.out, args.state_dim)?;
+            disco::say!(
+                "wrote the LeRobot DiffusionPolicy directory {}",
+                out.display()
             );
         }
         Command::Forgetting(args) => {

@@ -379,12 +379,44 @@ impl DiffusionPolicy {
                 "sample_chunks_with_images is for image policies, the other samplers for state ones"
             ),
         };
-        let shape = [batch, c.horizon, c.action_dim()];
         let per_chunk = c.horizon * c.action_dim();
         let mut noise = Vec::with_capacity(batch * per_chunk);
         for rng in rngs.iter_mut() {
             noise.extend((0..per_chunk).map(|_| rng.sample::<f32, _>(StandardNormal)));
         }
+        self.denoise_noise(cond, noise, steps)
+    }
+
+    /// The chunks a state policy samples for the histories `obs` (as in
+    /// [`sample_chunks`](Self::sample_chunks)) from the given initial noise (`[B, horizon,
+    /// action_dim]`, normalised action space) instead of noise it draws: how another
+    /// implementation of the same network (LeRobot's) is compared with this one.
+    ///
+    /// # Panics
+    /// For an image policy, or if `obs` and `noise` are not histories and chunks of one batch.
+    pub fn sample_chunks_from_noise(&self, obs: &[f32], noise: Vec<f32>) -> ActionChunks {
+        let c = &self.config;
+        let batch = noise.len() / (c.horizon * c.action_dim());
+        assert!(
+            self.encoder.is_none() && obs.len() == batch * c.n_obs_steps * c.lowdim_dim(),
+            "sample_chunks_from_noise: a state policy's {batch} histories and chunks"
+        );
+        let mut cond = obs.to_vec();
+        self.normalizers.obs.normalize_in_place(&mut cond);
+        let cond = self.state_condition(cond, batch);
+        self.denoise_noise(cond, noise, Denoising::default())
+    }
+
+    /// Denoises the initial chunks `noise` under the condition `cond` and unnormalises them.
+    fn denoise_noise(
+        &self,
+        cond: Tensor<2>,
+        noise: Vec<f32>,
+        steps: Denoising<'_>,
+    ) -> ActionChunks {
+        let c = &self.config;
+        let batch = noise.len() / (c.horizon * c.action_dim());
+        let shape = [batch, c.horizon, c.action_dim()];
         let x = Tensor::<3>::from_data(TensorData::new(noise, shape), &self.device);
         let x = self.denoise(x, cond, steps);
         let mut values = x

@@ -11,6 +11,7 @@ mod dynamics_training;
 mod faults;
 mod guidance;
 mod image_policy;
+mod interop;
 mod pipeline;
 mod point_mass;
 mod policy_training;
