@@ -125,14 +125,7 @@ fn other(
     let c = policy.config();
     let (obs_dim, action_dim, horizon, step) =
         (c.obs_dim(), c.action_dim(), c.horizon, policy.step());
-    let run = sidecar
-        .parent()
-        .and_then(Path::parent)
-        .and_then(Path::file_name)
-        .map_or_else(
-            || sidecar.display().to_string(),
-            |n| n.to_string_lossy().into_owned(),
-        );
+    let run = disco::eval::run_name(&sidecar);
     let (actor, label): (Box<dyn Policy + Send + Sync>, String) = match steering {
         Steering::None => {
             let spec = frame_spec(proprio_dim.unwrap_or(obs_dim), obs_dim, action_dim)?;

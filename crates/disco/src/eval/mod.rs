@@ -21,7 +21,7 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, PolicyKey, CELL_FORMAT};
-pub use steering::{planned_guidance, SweepActor};
+pub use steering::{planned_guidance, run_name, SweepActor};
 
 use crate::guidance::{SpecError, Steering};
 use crate::output::{git_revision, write_file_atomic};

@@ -20,17 +20,23 @@ use crate::policy::{checkpoint, DiffusionPolicy};
 use crate::rollout::{DiffusionActor, ObsBatch, Policy, PolicyIo};
 use rand_chacha::ChaCha8Rng;
 
-/// The label of a policy path: its run directory's name.
-fn run_name(sidecar: &Path) -> String {
-    // .../RUN/checkpoints/step-N.json
-    sidecar
-        .parent()
-        .and_then(Path::parent)
-        .and_then(Path::file_name)
-        .map_or_else(
-            || "policy".to_string(),
-            |n| n.to_string_lossy().into_owned(),
-        )
+/// The name reports give the policy whose checkpoint sidecar is `sidecar`: its run
+/// directory's (`.../RUN/checkpoints/step-N.json`), or a LeRobot directory's
+/// (`.../DIR/config.json`).
+pub fn run_name(sidecar: &Path) -> String {
+    let dir = sidecar.parent();
+    let run = if sidecar
+        .file_name()
+        .is_some_and(|n| n == crate::interop::LEROBOT_CONFIG)
+    {
+        dir
+    } else {
+        dir.and_then(Path::parent)
+    };
+    run.and_then(Path::file_name).map_or_else(
+        || "policy".to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
 }
 
 /// The actor of a sweep.

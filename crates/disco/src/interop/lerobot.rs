@@ -1,4 +1,6 @@
-//! A disco state policy as a LeRobot `DiffusionPolicy` pretrained directory, the files
+//! LeRobot `DiffusionPolicy` directories both ways: a LeRobot state policy loads wherever a
+//! disco policy does ([`sidecar_of`]: `--policy LEROBOT_DIR`, `disco.Policy.load`), and
+//! [`export_lerobot`] writes a disco state policy as such a directory, the files
 //! `save_pretrained` writes (lerobot 0.4): `config.json`, `model.safetensors` (the U-Net under
 //! `diffusion.unet.` in LeRobot's key names) and the pre/post-processor pipelines with their
 //! normalisation statistics, so that `DiffusionPolicy.from_pretrained` and
@@ -18,10 +20,14 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use disco_data::{ACTION, OBS_ENV_STATE, OBS_STATE};
-use disco_nn::{cpu_device, keyed_tensors, HostTensor, KeyNaming, LinearNormalizer, TensorMap};
+use disco_nn::{
+    cpu_device, keyed_tensors, ConditionalUnet1DConfig, DdimConfig, HostTensor, InputStats,
+    KeyNaming, LinearNormalizer, TensorMap,
+};
 use serde_json::{json, Value};
 
-use crate::policy::{checkpoint, DiffusionPolicy, Modality};
+use crate::policy::checkpoint::{Sidecar, TrainingState};
+use crate::policy::{checkpoint, DiffusionPolicy, Modality, Normalizers, PolicyConfig};
 
 /// Where LeRobot's `DiffusionModel` keeps the U-Net's parameters.
 pub const LEROBOT_MODEL_PREFIX: &str = "diffusion.unet.";
@@ -218,4 +224,224 @@ fn insert_stats(
             HostTensor::new(vec![n], values),
         );
     }
+}
+
+/// The file a LeRobot `DiffusionPolicy` directory is read through: its `config.json`.
+pub const LEROBOT_CONFIG: &str = "config.json";
+const LEROBOT_WEIGHTS: &str = "model.safetensors";
+const LEROBOT_PREPROCESSOR: &str = "policy_preprocessor.json";
+/// LeRobot's MIN_MAX denominator for a constant dimension.
+const LEROBOT_EPS: f64 = 1e-8;
+
+/// Whether `dir` is a LeRobot policy directory (`config.json` beside `model.safetensors`,
+/// no disco checkpoints).
+pub fn is_lerobot_dir(dir: &Path) -> bool {
+    dir.join(LEROBOT_CONFIG).is_file()
+        && dir.join(LEROBOT_WEIGHTS).is_file()
+        && !dir
+            .join(crate::training::checkpoint::CHECKPOINT_DIR)
+            .exists()
+}
+
+/// A LeRobot `DiffusionPolicy` directory's `config.json` read as a disco checkpoint sidecar:
+/// the U-Net of `model.safetensors` (LeRobot's key names under `diffusion.unet.`), its
+/// configuration, and the normalisers of its preprocessor's statistics, as LeRobot applies
+/// them (MIN_MAX with its 1e-8 for a constant dimension, MEAN_STD, or IDENTITY for a feature
+/// type its `norm_map` does not name, as LeRobot leaves `ENV` by default). State policies
+/// only. A policy trained with LeRobot's default DDPM sampler is sampled here with DDIM over
+/// the same 100-step schedule (`num_inference_steps`, 10 when the config leaves it unset): the
+/// same trained network, the project's deterministic sampler. The result has no training
+/// state: it evaluates, steers and distils, it does not resume.
+pub(crate) fn sidecar_of(config_file: &Path) -> Result<Sidecar> {
+    let dir = config_file.parent().unwrap_or(Path::new("."));
+    let read = |name: &str| -> Result<Value> {
+        let path = dir.join(name);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))
+    };
+    let c = read(LEROBOT_CONFIG)?;
+    let bad = |what: String| anyhow::anyhow!("{}: {what}", config_file.display());
+    if c["type"] != "diffusion" {
+        return Err(bad(format!(
+            "type {}, expected \"diffusion\" (a LeRobot DiffusionPolicy)",
+            c["type"]
+        )));
+    }
+    let features = c["input_features"]
+        .as_object()
+        .ok_or_else(|| bad("no input_features".into()))?;
+    let dim_of = |f: &Value| f["shape"][0].as_u64().map(|d| d as usize);
+    let mut obs_features = Vec::new();
+    let mut dims = Vec::new();
+    for name in [OBS_STATE, OBS_ENV_STATE] {
+        if let Some(f) = features.get(name) {
+            obs_features.push(name.to_string());
+            dims.push(dim_of(f).ok_or_else(|| bad(format!("{name} has no shape")))?);
+        }
+    }
+    if let Some(other) = features.keys().find(|k| !obs_features.contains(k)) {
+        return Err(bad(format!(
+            "input feature {other:?}: only state policies ({OBS_STATE}, {OBS_ENV_STATE}) load, not image ones"
+        )));
+    }
+    if obs_features.first().map(String::as_str) != Some(OBS_STATE) {
+        return Err(bad(format!("no {OBS_STATE} input feature")));
+    }
+    let action_dim = dim_of(&c["output_features"][ACTION])
+        .ok_or_else(|| bad("no action output feature".into()))?;
+    for (key, want) in [
+        ("beta_schedule", "squaredcos_cap_v2"),
+        ("prediction_type", "epsilon"),
+    ] {
+        if c[key] != want {
+            return Err(bad(format!("{key} {}: only {want:?} is supported", c[key])));
+        }
+    }
+    if c["clip_sample_range"].as_f64().is_some_and(|r| r != 1.0) {
+        return Err(bad(format!(
+            "clip_sample_range {}: only 1.0 is supported",
+            c["clip_sample_range"]
+        )));
+    }
+    let usize_of = |key: &str| -> Result<usize> {
+        c[key]
+            .as_u64()
+            .map(|v| v as usize)
+            .ok_or_else(|| bad(format!("{key} is missing or not a count")))
+    };
+    let (n_obs_steps, horizon) = (usize_of("n_obs_steps")?, usize_of("horizon")?);
+    let obs_dim: usize = dims.iter().sum();
+    let down_dims: Vec<usize> = serde_json::from_value(c["down_dims"].clone())
+        .map_err(|e| bad(format!("down_dims: {e}")))?;
+    let unet = ConditionalUnet1DConfig::new(action_dim, n_obs_steps * obs_dim)
+        .with_down_dims(down_dims)
+        .with_kernel_size(usize_of("kernel_size")?)
+        .with_n_groups(usize_of("n_groups")?)
+        .with_diffusion_step_embed_dim(usize_of("diffusion_step_embed_dim")?)
+        .with_cond_predict_scale(c["use_film_scale_modulation"].as_bool().unwrap_or(true));
+    let ddim = DdimConfig::new()
+        .with_num_train_timesteps(usize_of("num_train_timesteps")?)
+        .with_clip_sample(c["clip_sample"].as_bool().unwrap_or(true));
+    let policy = PolicyConfig::new(unet)
+        .with_obs_features(obs_features.clone())
+        .with_n_obs_steps(n_obs_steps)
+        .with_horizon(horizon)
+        .with_n_action_steps(usize_of("n_action_steps")?)
+        .with_num_inference_steps(c["num_inference_steps"].as_u64().map_or(10, |n| n as usize))
+        .with_ddim(ddim);
+    policy.validate().map_err(|e| bad(e.to_string()))?;
+
+    let pre = read(LEROBOT_PREPROCESSOR)?;
+    let step = pre["steps"]
+        .as_array()
+        .and_then(|steps| {
+            steps
+                .iter()
+                .find(|s| s["registry_name"] == "normalizer_processor")
+        })
+        .ok_or_else(|| {
+            bad(format!(
+                "{LEROBOT_PREPROCESSOR} has no normalizer_processor step"
+            ))
+        })?;
+    let state_file = step["state_file"]
+        .as_str()
+        .ok_or_else(|| bad("the normaliser has no state_file".into()))?;
+    let stats = TensorMap::read(dir.join(state_file))?;
+    let modes = &step["config"]["norm_map"];
+    let types = &step["config"]["features"];
+    let normalizer = |names: &[String]| -> Result<LinearNormalizer> {
+        let mut parts = Vec::new();
+        for name in names {
+            let kind = types[name.as_str()]["type"].as_str().unwrap_or("");
+            let mode = modes[kind].as_str().unwrap_or("IDENTITY");
+            parts.push(
+                lerobot_normalizer(&stats, name, mode).map_err(|e| bad(format!("{name}: {e}")))?,
+            );
+        }
+        Ok(concat_normalizers(parts))
+    };
+    let normalizers = Normalizers {
+        obs: normalizer(&obs_features)?,
+        action: normalizer(&[ACTION.to_string()])?,
+    };
+    Ok(Sidecar {
+        format: checkpoint::SIDECAR_FORMAT.to_string(),
+        step: 0,
+        policy_weights: LEROBOT_WEIGHTS.to_string(),
+        unet_prefix: LEROBOT_MODEL_PREFIX.to_string(),
+        key_naming: KeyNaming::Lerobot,
+        policy,
+        normalizer: normalizers,
+        training: TrainingState::none(),
+        git_revision: None,
+        created_unix_s: 0,
+    })
+}
+
+/// The normaliser LeRobot applies to `feature` in `mode`, from its statistics in `stats`.
+fn lerobot_normalizer(stats: &TensorMap, feature: &str, mode: &str) -> Result<LinearNormalizer> {
+    let stat = |s: &str| -> Result<Vec<f32>> {
+        Ok(stats
+            .get(&format!("{feature}.{s}"))
+            .with_context(|| format!("no {feature}.{s} statistic"))?
+            .data
+            .clone())
+    };
+    let (min, max, mean, std) = (stat("min")?, stat("max")?, stat("mean")?, stat("std")?);
+    let (scale, offset): (Vec<f32>, Vec<f32>) = match mode {
+        "MIN_MAX" => min
+            .iter()
+            .zip(&max)
+            .map(|(&lo, &hi)| {
+                let denom = f64::from(hi) - f64::from(lo);
+                let scale = 2.0 / if denom == 0.0 { LEROBOT_EPS } else { denom };
+                (scale as f32, (-1.0 - scale * f64::from(lo)) as f32)
+            })
+            .unzip(),
+        "MEAN_STD" => mean
+            .iter()
+            .zip(&std)
+            .map(|(&m, &s)| {
+                let scale = 1.0 / (f64::from(s) + LEROBOT_EPS);
+                (scale as f32, (-f64::from(m) * scale) as f32)
+            })
+            .unzip(),
+        "IDENTITY" => (vec![1.0; min.len()], vec![0.0; min.len()]),
+        other => bail!("normalisation mode {other} is not supported (MIN_MAX, MEAN_STD, IDENTITY)"),
+    };
+    Ok(LinearNormalizer {
+        scale,
+        offset,
+        input_stats: InputStats {
+            min,
+            max,
+            mean,
+            std,
+        },
+    })
+}
+
+/// One normaliser over `parts`' dimensions side by side.
+fn concat_normalizers(parts: Vec<LinearNormalizer>) -> LinearNormalizer {
+    let mut all = LinearNormalizer {
+        scale: Vec::new(),
+        offset: Vec::new(),
+        input_stats: InputStats {
+            min: Vec::new(),
+            max: Vec::new(),
+            mean: Vec::new(),
+            std: Vec::new(),
+        },
+    };
+    for p in parts {
+        all.scale.extend(p.scale);
+        all.offset.extend(p.offset);
+        all.input_stats.min.extend(p.input_stats.min);
+        all.input_stats.max.extend(p.input_stats.max);
+        all.input_stats.mean.extend(p.input_stats.mean);
+        all.input_stats.std.extend(p.input_stats.std);
+    }
+    all
 }

@@ -83,9 +83,34 @@ pub struct TrainingState {
     pub init: Option<PathBuf>,
 }
 
+impl TrainingState {
+    /// The state of a policy that was not trained here (a LeRobot import): nothing to resume
+    /// from.
+    pub(crate) fn none() -> Self {
+        Self {
+            weights: String::new(),
+            config: TrainConfig::new(),
+            loss: f32::NAN,
+            ema_updates: 0,
+            optimizer_steps: 0,
+            dataset: PathBuf::new(),
+            dataset_frames: 0,
+            train_episodes: Vec::new(),
+            init: None,
+        }
+    }
+}
+
 impl Sidecar {
-    /// Reads and checks a sidecar.
+    /// Reads and checks a sidecar; a LeRobot directory's `config.json` reads as one
+    /// ([`crate::interop::lerobot`]).
     pub fn read(path: &Path) -> Result<Self> {
+        if path
+            .file_name()
+            .is_some_and(|n| n == crate::interop::LEROBOT_CONFIG)
+        {
+            return crate::interop::lerobot::sidecar_of(path);
+        }
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("cannot read checkpoint {}", path.display()))?;
         let sidecar: Sidecar = serde_json::from_str(&text)

@@ -43,11 +43,14 @@ pub(crate) trait CheckpointSidecar: Serialize + Sized {
     fn set_tensor_files(&mut self, names: [String; 2]);
 }
 
-/// The sidecar of the checkpoint at `path`: the newest one of a run directory, or `path`
-/// itself when it names a sidecar file.
+/// The sidecar of the checkpoint at `path`: the newest one of a run directory, `path`
+/// itself when it names a sidecar file, or a LeRobot policy directory's `config.json`.
 pub fn resolve(path: &Path) -> Result<PathBuf> {
     if path.is_file() {
         return Ok(path.to_path_buf());
+    }
+    if crate::interop::is_lerobot_dir(path) {
+        return Ok(path.join(crate::interop::LEROBOT_CONFIG));
     }
     match list(path)?.pop() {
         Some((_, sidecar)) => Ok(sidecar),

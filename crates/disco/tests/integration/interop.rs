@@ -90,6 +90,35 @@ fn an_exported_policy_is_a_lerobot_directory_with_disco_s_normalisation() {
         assert_eq!((amin[j], amax[j]), (value, value));
     }
 
+    // The export loads back as a disco policy (a LeRobot directory is a `--policy`), and
+    // samples the original's chunks from the same noise, to f32 rounding of the statistics.
+    let imported = DiffusionPolicy::load(&out, &cpu_device()).unwrap();
+    assert_eq!(imported.config().unet, policy.config().unet);
+    assert_eq!(imported.step(), 0);
+    let c = policy.config();
+    let history: Vec<f32> = (0..c.n_obs_steps)
+        .flat_map(|t| {
+            let f = |name| data.f32_feature(name).unwrap().row(3 + t).to_vec();
+            [f("observation.state"), f("observation.environment_state")].concat()
+        })
+        .collect();
+    let noise: Vec<f32> = (0..c.horizon * c.action_dim())
+        .map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0)
+        .collect();
+    let a = policy.sample_chunks_from_noise(&history, noise.clone());
+    let b = imported.sample_chunks_from_noise(&history, noise);
+    let diff = a
+        .values()
+        .iter()
+        .zip(b.values())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(diff < 1e-3, "imported chunk differs by {diff}");
+    assert_eq!(
+        disco::eval::run_name(&disco::policy::checkpoint::resolve(&out).unwrap()),
+        "lerobot"
+    );
+
     let err = export_lerobot(&run, &out, None).unwrap_err();
     assert!(err.to_string().contains("exists"), "{err}");
     let err = export_lerobot(&run, &tmp.path().join("x"), Some(32)).unwrap_err();
