@@ -112,6 +112,13 @@ class _Batch:
         }
 
 
+def _check_rendering(render_mode: str | None, render_camera: str) -> None:
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode {render_mode!r}: the playtable renders 'rgb_array'")
+    if render_camera not in CAMERAS:
+        raise ValueError(f"unknown camera {render_camera!r}; give one of {', '.join(CAMERAS)}")
+
+
 def _at(obs: Any, i: int) -> Any:
     if isinstance(obs, dict):
         return {k: _at(v, i) for k, v in obs.items()}
@@ -146,10 +153,7 @@ class PlaytableEnv(gym.Env):
         render_size: int = 256,
         render_camera: str = "static",
     ):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode {render_mode!r}: the playtable renders 'rgb_array'")
-        if render_camera not in CAMERAS:
-            raise ValueError(f"unknown camera {render_camera!r}; give one of {', '.join(CAMERAS)}")
+        _check_rendering(render_mode, render_camera)
         self._batch = _Batch(1, task, obs_type, early_stop, horizon, observation_size)
         self.render_mode = render_mode
         self.render_size = render_size
@@ -212,8 +216,7 @@ class PlaytableVectorEnv(VectorEnv):
         render_size: int = 256,
         render_camera: str = "static",
     ):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode {render_mode!r}: the playtable renders 'rgb_array'")
+        _check_rendering(render_mode, render_camera)
         self._batch = _Batch(num_envs, task, obs_type, early_stop, horizon, observation_size)
         self.num_envs = num_envs
         self.render_mode = render_mode

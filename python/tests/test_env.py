@@ -61,6 +61,8 @@ def test_bad_input_raises_naming_the_value():
         disco.PlaytableEnv(obs_type="voxels")
     with pytest.raises(ValueError, match="early-stop"):
         disco.PlaytableEnv(early_stop="sometimes")
+    with pytest.raises(ValueError, match="unknown camera 'top'"):
+        disco.PlaytableVectorEnv(num_envs=2, render_camera="top")
     env = disco.PlaytableEnv()
     env.reset(seed=0)
     with pytest.raises(ValueError, match="7"):
