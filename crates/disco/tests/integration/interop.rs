@@ -3,9 +3,9 @@
 //! torch; `results/interop.md` records it.)
 
 use disco::interop::{export_lerobot, LEROBOT_MODEL_PREFIX};
-use disco::policy::{DiffusionPolicy, PolicyConfig, TrainConfig, Trainer};
+use disco::policy::DiffusionPolicy;
 use disco_data::Dataset;
-use disco_nn::{cpu_device, ConditionalUnet1DConfig, TensorMap};
+use disco_nn::{cpu_device, TensorMap};
 
 use crate::tiny::write_two_episode_play;
 
@@ -13,24 +13,7 @@ use crate::tiny::write_two_episode_play;
 fn an_exported_policy_is_a_lerobot_directory_with_disco_s_normalisation() {
     let tmp = tempfile::tempdir().unwrap();
     let data = Dataset::open(write_two_episode_play(&tmp.path().join("play"), &[])).unwrap();
-    let unet = ConditionalUnet1DConfig::new(7, 2 * 32)
-        .with_down_dims(vec![16, 32])
-        .with_diffusion_step_embed_dim(32)
-        .with_kernel_size(3)
-        .with_cond_predict_scale(true);
-    let run = tmp.path().join("run");
-    let train = TrainConfig::new().with_steps(2).with_batch_size(4);
-    Trainer::new(
-        &data,
-        vec![0],
-        PolicyConfig::new(unet),
-        train,
-        &run,
-        &cpu_device(),
-    )
-    .unwrap()
-    .run()
-    .unwrap();
+    let run = crate::tiny::train_policy(&data, &tmp.path().join("run"));
     let out = tmp.path().join("lerobot");
     export_lerobot(&run, &out, None).unwrap();
 

@@ -22,15 +22,14 @@ use disco::guidance::{
 };
 use disco::modality::ModalityChoice;
 use disco::play_data::{write_play_dataset_with_cameras, PlayArgs};
-use disco::policy::{PolicyConfig, TrainConfig, Trainer};
 use disco::recording::{CameraKind, PlayCamera};
 use disco::rollout::{RolloutConfig, RolloutSpec};
 use disco::visual::{PatchEncoder, TokenCache, STATIC_CAMERA};
 use disco_data::Dataset;
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::{
-    cpu_device, ComputeDevice, ConditionalUnet1DConfig, Dinov2Config, Dinov2Naming,
-    DynamicsModelConfig, TensorMap, TokenLayout,
+    cpu_device, ComputeDevice, Dinov2Config, Dinov2Naming, DynamicsModelConfig, TensorMap,
+    TokenLayout,
 };
 use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task};
@@ -432,28 +431,7 @@ fn image_dynamics_predict_patch_tokens_and_the_guidance_gradient_matches_finite_
 
 /// A two-update policy on episode 0.
 fn tiny_policy(f: &Fixture) -> PathBuf {
-    let unet = ConditionalUnet1DConfig::new(7, 64)
-        .with_down_dims(vec![16, 32])
-        .with_diffusion_step_embed_dim(32)
-        .with_kernel_size(3)
-        .with_cond_predict_scale(true);
-    let run = f.tmp.path().join("policy");
-    let train = TrainConfig::new()
-        .with_steps(2)
-        .with_batch_size(4)
-        .with_seed(1);
-    Trainer::new(
-        &f.data(),
-        vec![0],
-        PolicyConfig::new(unet),
-        train,
-        &run,
-        &cpu_device(),
-    )
-    .unwrap()
-    .run()
-    .unwrap();
-    run
+    crate::tiny::train_policy(&f.data(), &f.tmp.path().join("policy"))
 }
 
 #[test]

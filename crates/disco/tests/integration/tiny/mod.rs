@@ -1,13 +1,14 @@
 //! The tiny fixtures several test files build alike: a two-episode play dataset (optionally
-//! with both cameras), and a three-update dynamics model on it.
+//! with both cameras), a three-update dynamics model and a two-update state policy on it.
 
 use std::path::{Path, PathBuf};
 
 use disco::dynamics::{DynamicsTrainConfig, DynamicsTrainer, Split};
 use disco::play_data::{write_play_dataset_with_cameras, PlayArgs};
+use disco::policy::{PolicyConfig, TrainConfig, Trainer};
 use disco::recording::{CameraKind, PlayCamera};
 use disco_data::Dataset;
-use disco_nn::{cpu_device, DynamicsModelConfig};
+use disco_nn::{cpu_device, ConditionalUnet1DConfig, DynamicsModelConfig};
 use disco_sim::play::PlayConfig;
 
 /// Both cameras at side `size`.
@@ -69,6 +70,32 @@ pub fn train_dynamics(data: &Dataset, run: &Path) -> PathBuf {
         two_episode_split(),
         dynamics_model(),
         dynamics_training(),
+        run,
+        &cpu_device(),
+    )
+    .unwrap()
+    .run()
+    .unwrap();
+    run.to_path_buf()
+}
+
+/// A two-update state policy (U-Net down_dims [16, 32], kernel 3, FiLM, 2 frames of the
+/// playtable's 32 values) on `data`'s episode 0, into `run`.
+pub fn train_policy(data: &Dataset, run: &Path) -> PathBuf {
+    let unet = ConditionalUnet1DConfig::new(7, 64)
+        .with_down_dims(vec![16, 32])
+        .with_diffusion_step_embed_dim(32)
+        .with_kernel_size(3)
+        .with_cond_predict_scale(true);
+    let train = TrainConfig::new()
+        .with_steps(2)
+        .with_batch_size(4)
+        .with_seed(1);
+    Trainer::new(
+        data,
+        vec![0],
+        PolicyConfig::new(unet),
+        train,
         run,
         &cpu_device(),
     )
