@@ -71,7 +71,7 @@ def test_the_whole_loop_runs_from_python_and_the_student_beats_its_base(tmp_path
     data = disco.write_dataset(play, play_episodes(40, np.random.default_rng(7)), fps=10,
                                robot_type="point_mass", heldout=list(range(32, 40)), goal_examples=1)
     assert data.num_episodes == 40 and data.segment_labels == NAMES
-    fast = {"batch_size": 32, "lr": 1e-3, "progress": False}
+    fast = {"batch_size": 32, "lr": 1e-3, "down_dims": [32, 64], "progress": False}
     disco.train_policy(play, tmp_path / "base", steps=500, **fast)
     disco.train_dynamics(play, tmp_path / "dyn", steps=300, batch_size=64, progress=False)
 

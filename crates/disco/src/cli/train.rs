@@ -22,6 +22,10 @@ pub struct TrainPolicyArgs {
     /// Network size and default schedule.
     #[arg(long, value_enum, default_value_t = Preset::Cpu, conflicts_with = "resume")]
     pub preset: Preset,
+    /// U-Net widths per level instead of the preset's, comma-separated (e.g. 32,64: a
+    /// smaller network for a small world).
+    #[arg(long, value_delimiter = ',', conflicts_with = "resume")]
+    pub down_dims: Vec<usize>,
     /// Observation frames the policy is conditioned on (To; the reference's 2). The chunk
     /// starts at the oldest, so To − 1 + 8 executed actions must fit its 16 slots.
     #[arg(long, default_value_t = 2, conflicts_with = "resume")]
@@ -66,6 +70,9 @@ pub struct DistillArgs {
     /// Network size of a student from scratch.
     #[arg(long, value_enum, default_value_t = Preset::Cpu, conflicts_with_all = ["resume", "init"])]
     pub preset: Preset,
+    /// U-Net widths per level of a student from scratch, instead of the preset's.
+    #[arg(long, value_delimiter = ',', conflicts_with_all = ["resume", "init"])]
+    pub down_dims: Vec<usize>,
     /// Observation frames of a student from scratch.
     #[arg(long, default_value_t = 2, conflicts_with_all = ["resume", "init"])]
     pub n_obs_steps: usize,
@@ -178,6 +185,7 @@ impl TrainPolicyArgs {
             data: a.data.clone(),
             out: a.out.clone(),
             preset: a.preset,
+            down_dims: a.down_dims.clone(),
             n_obs_steps: a.n_obs_steps,
             observe: (&a.observe).into(),
             resume: a.resume,
@@ -197,6 +205,7 @@ impl DistillArgs {
             out: a.out.clone(),
             init: a.init.clone(),
             preset: a.preset,
+            down_dims: a.down_dims.clone(),
             n_obs_steps: a.n_obs_steps,
             observe: (&a.observe).into(),
             resume: a.resume,
@@ -255,6 +264,14 @@ mod tests {
             distill.args.spec(cpu),
             DistillSpec::new(vec!["t".into()], "s".into())
         );
+    }
+
+    #[test]
+    fn down_dims_size_a_fresh_network_only() {
+        let a = parse(&["--down-dims", "32,64"]).unwrap();
+        assert_eq!(a.spec(ComputeDevice::Cpu).down_dims, vec![32, 64]);
+        let err = parse(&["--resume", "--down-dims", "32,64"]).unwrap_err();
+        assert_eq!(err.kind(), clap::error::ErrorKind::ArgumentConflict);
     }
 
     #[test]

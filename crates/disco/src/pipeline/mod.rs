@@ -403,6 +403,7 @@ fn base(stage: &BaseStage, layout: &Layout, device: ComputeDevice) -> Result<()>
         data: layout.play(),
         out: run,
         preset: stage.preset,
+        down_dims: Vec::new(),
         n_obs_steps: stage.n_obs_steps,
         observe: Observation {
             modality: stage.modality,
@@ -587,6 +588,7 @@ pub(crate) fn train_student(student: StudentRun, config: &PipelineConfig) -> Res
         // From scratch, the student gets the base's architecture and inputs (a fair
         // comparison; from the base it has them already).
         preset: base.preset,
+        down_dims: Vec::new(),
         n_obs_steps: base.n_obs_steps,
         condition: if fresh {
             student.condition

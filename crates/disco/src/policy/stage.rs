@@ -42,6 +42,9 @@ pub struct TrainPolicySpec {
     pub out: PathBuf,
     /// Network size and default schedule.
     pub preset: Preset,
+    /// U-Net widths per level instead of the preset's (empty: the preset's).
+    #[serde(default)]
+    pub down_dims: Vec<usize>,
     /// Observation frames the policy is conditioned on (To; the reference's 2). The chunk
     /// starts at the oldest, so To − 1 + 8 executed actions must fit its 16 slots.
     pub n_obs_steps: usize,
@@ -63,6 +66,7 @@ impl TrainPolicySpec {
             data: data.into(),
             out: out.into(),
             preset: Preset::Cpu,
+            down_dims: Vec::new(),
             n_obs_steps: 2,
             observe: Observation::default(),
             resume: false,
@@ -146,6 +150,7 @@ pub fn image_modality<S: AsRef<str>>(dataset: &Dataset, cameras: &[S]) -> Result
 fn fresh_policy(
     dataset: &Dataset,
     preset: Preset,
+    down_dims: &[usize],
     n_obs_steps: usize,
     modality: Modality,
 ) -> Result<super::PolicyConfig> {
@@ -161,9 +166,13 @@ fn fresh_policy(
             preset.policy_with_modality(features, lowdim, action_dim, n_obs_steps, image)
         }
     };
-    policy
-        .validate()
-        .map_err(|e| anyhow::anyhow!("--n-obs-steps {n_obs_steps}: {e}"))?;
+    let mut policy = policy;
+    if !down_dims.is_empty() {
+        policy.unet.down_dims = down_dims.to_vec();
+    }
+    policy.validate().map_err(|e| {
+        anyhow::anyhow!("--n-obs-steps {n_obs_steps}, --down-dims {down_dims:?}: {e}")
+    })?;
     Ok(policy)
 }
 
@@ -180,7 +189,13 @@ pub fn run_train_policy(args: TrainPolicySpec) -> Result<()> {
     } else {
         let episodes = read_train_episodes(&args.data)?;
         let modality = args.observe.modality(&dataset)?;
-        let policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
+        let policy = fresh_policy(
+            &dataset,
+            args.preset,
+            &args.down_dims,
+            args.n_obs_steps,
+            modality,
+        )?;
         let train = with_schedule(&args.schedule, args.preset.training());
         Trainer::new(&dataset, episodes, policy, train, &args.out, &device)?
     };
@@ -200,6 +215,10 @@ pub struct DistillSpec {
     pub init: Option<PathBuf>,
     /// Network size of a student from scratch.
     pub preset: Preset,
+    /// U-Net widths per level of a student from scratch instead of the preset's (empty: the
+    /// preset's).
+    #[serde(default)]
+    pub down_dims: Vec<usize>,
     /// Observation frames of a student from scratch.
     pub n_obs_steps: usize,
     /// What a student from scratch observes (the state by default).
@@ -229,6 +248,7 @@ impl DistillSpec {
             out,
             init: None,
             preset: Preset::Cpu,
+            down_dims: Vec::new(),
             n_obs_steps: 2,
             observe: Observation::default(),
             resume: false,
@@ -320,7 +340,13 @@ pub fn run_distill(args: DistillSpec) -> Result<()> {
             )?,
             None => {
                 let modality = args.observe.modality(&dataset)?;
-                let mut policy = fresh_policy(&dataset, args.preset, args.n_obs_steps, modality)?;
+                let mut policy = fresh_policy(
+                    &dataset,
+                    args.preset,
+                    &args.down_dims,
+                    args.n_obs_steps,
+                    modality,
+                )?;
                 if let Some(c) = condition {
                     policy = policy.conditioned_on(c);
                 }

@@ -48,6 +48,7 @@ fn train_args(data: &Path, out: &Path, steps: u64) -> TrainPolicySpec {
         data: data.to_path_buf(),
         out: out.to_path_buf(),
         preset: disco::policy::Preset::Cpu,
+        down_dims: Vec::new(),
         n_obs_steps: 2,
         observe: Observation {
             modality: ModalityChoice::Image,

@@ -421,6 +421,7 @@ fn cli_trains_on_the_train_split_and_resumes() {
         data: data_dir.clone(),
         out: run.clone(),
         preset: Preset::Cpu,
+        down_dims: Vec::new(),
         n_obs_steps: 2,
         observe: Observation {
             modality: ModalityChoice::State,
@@ -487,6 +488,7 @@ fn distill_starts_from_the_base_policy_and_merges_teacher_data() {
         data: play.clone(),
         out: base.clone(),
         preset: Preset::Cpu,
+        down_dims: Vec::new(),
         n_obs_steps: 3,
         observe: Observation {
             modality: ModalityChoice::State,

@@ -50,6 +50,7 @@ fn image_policy(root: &Path) -> PathBuf {
         data: play,
         out: run.clone(),
         preset: disco::policy::Preset::Cpu,
+        down_dims: Vec::new(),
         n_obs_steps: 2,
         observe: Observation {
             modality: ModalityChoice::Image,
