@@ -132,7 +132,11 @@ fn other(
             let mut actor =
                 DiffusionActor::new(policy, spec).with_context(|| sidecar.display().to_string())?;
             if let Some(n) = executed_steps {
-                actor.executed_steps = checked_steps(n, horizon, actor.policy.config().now_slot())?;
+                actor.executed_steps = actor
+                    .policy
+                    .config()
+                    .checked_executed_steps(n)
+                    .map_err(anyhow::Error::msg)?;
             }
             (Box::new(actor), run)
         }
@@ -153,8 +157,11 @@ fn other(
             let mut actor = GuidedActor::new(policy, steer, spec)
                 .with_context(|| sidecar.display().to_string())?;
             if let Some(n) = executed_steps {
-                actor.base.executed_steps =
-                    checked_steps(n, horizon, actor.policy().config().now_slot())?;
+                actor.base.executed_steps = actor
+                    .policy()
+                    .config()
+                    .checked_executed_steps(n)
+                    .map_err(anyhow::Error::msg)?;
             }
             (Box::new(actor), format!("{run}+dynaguide"))
         }
@@ -168,17 +175,6 @@ fn other(
         action_dim,
     };
     Ok((actor, meta))
-}
-
-/// `n` actions per chunk, checked against the chunk's steps from its now slot.
-fn checked_steps(n: usize, horizon: usize, now_slot: usize) -> Result<usize> {
-    if n == 0 || now_slot + n > horizon {
-        bail!(
-            "executed_steps {n}: the chunk has {} steps from the now slot {now_slot}",
-            horizon - now_slot
-        );
-    }
-    Ok(n)
 }
 
 /// DynaGuide towards the goal examples labelled `label`, with DynaGuide's default settings

@@ -38,16 +38,19 @@ fn json<T: Serialize>(spec: &T) -> String {
 #[pyfunction]
 pub fn default_spec(stage: &str) -> PyResult<String> {
     Ok(match stage {
-        "play" => serde_json::json!({
-            "out": "",
-            "episodes": PlayArgs::new("").episodes,
-            "seed": PlayArgs::new("").seed,
-            "heldout": PlayArgs::new("").heldout,
-            "goal_examples": PlayArgs::new("").goal_examples,
-            "overwrite": false,
-            "skills_per_episode": PlayArgs::new("").config.skills_per_episode,
-        })
-        .to_string(),
+        "play" => {
+            let d = PlayArgs::new("");
+            serde_json::json!({
+                "out": "",
+                "episodes": d.episodes,
+                "seed": d.seed,
+                "heldout": d.heldout,
+                "goal_examples": d.goal_examples,
+                "overwrite": d.overwrite,
+                "skills_per_episode": d.config.skills_per_episode,
+            })
+            .to_string()
+        }
         "train_policy" => json(&TrainPolicySpec::new("", "")),
         "train_dynamics" => json(&disco::dynamics::TrainDynamicsSpec::new("", "")),
         "collect" => json(&CollectSpec::new("", Task::ALL[0], "")),

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use disco_nn::burn::tensor::Device;
 use disco_sim::Task;
 
@@ -138,14 +138,11 @@ impl SweepActor {
             }
         };
         if let Some(n) = executed_steps {
-            let c = actor.policy().config();
-            if n == 0 || c.now_slot() + n > c.horizon {
-                bail!(
-                    "--executed-steps {n}: the chunk has {} steps from the now slot {}",
-                    c.horizon - c.now_slot(),
-                    c.now_slot()
-                );
-            }
+            let n = actor
+                .policy()
+                .config()
+                .checked_executed_steps(n)
+                .map_err(anyhow::Error::msg)?;
             *actor.executed_steps_mut() = n;
         }
         Ok(Self {

@@ -47,20 +47,20 @@ pub fn export_lerobot(run: &Path, out: &Path, state_dim: Option<usize>) -> Resul
     let sidecar = checkpoint::resolve(run)?;
     let policy = DiffusionPolicy::load(&sidecar, &cpu_device())?;
     let c = policy.config();
-    let refuse = |what: &str| -> Result<()> {
+    let unsupported = if c.modality != Modality::State {
+        Some("an image policy (the encoders differ)")
+    } else if c.task_condition.is_some() {
+        Some("a task-conditioned policy")
+    } else if c.adapters.is_some() {
+        Some("a policy with low-rank adapters")
+    } else {
+        None
+    };
+    if let Some(what) = unsupported {
         bail!(
             "{}: {what} has no LeRobot DiffusionPolicy equivalent",
             sidecar.display()
-        )
-    };
-    if c.modality != Modality::State {
-        refuse("an image policy (the encoders differ)")?;
-    }
-    if c.task_condition.is_some() {
-        refuse("a task-conditioned policy")?;
-    }
-    if c.adapters.is_some() {
-        refuse("a policy with low-rank adapters")?;
+        );
     }
     if c.obs_features != [OBS_STATE, OBS_ENV_STATE] || c.action_feature != ACTION {
         bail!(

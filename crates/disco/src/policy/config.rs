@@ -228,6 +228,19 @@ impl PolicyConfig {
         self.unet.input_dim
     }
 
+    /// `n` actions executed per chunk, checked to fit in the chunk from its now slot (the
+    /// command line's `--executed-steps`, Python's `n_action_steps`).
+    pub fn checked_executed_steps(&self, n: usize) -> Result<usize, String> {
+        if n == 0 || self.now_slot() + n > self.horizon {
+            return Err(format!(
+                "--executed-steps {n}: the chunk has {} steps from the now slot {}",
+                self.horizon - self.now_slot(),
+                self.now_slot()
+            ));
+        }
+        Ok(n)
+    }
+
     /// The chunk slot of the current time step (`n_obs_steps − 1`).
     pub fn now_slot(&self) -> usize {
         self.n_obs_steps - 1
