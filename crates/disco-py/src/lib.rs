@@ -8,7 +8,6 @@
 //! `disco.DiscoError`). The Python side (gymnasium environments, observation dictionaries,
 //! progress bars) lives in `python/disco/`.
 
-mod actors;
 mod dataset;
 mod errors;
 mod playtables;

@@ -22,8 +22,8 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
-use crate::actors::{self, Meta, Target};
 use crate::errors::{bad_value, check_finite, failed};
+use disco::deploy::{self, Meta, Target};
 
 /// DynaGuide's settings as `disco.DynaGuide` passes them; what is None takes the task's
 /// preset, exactly as the command line's flags left out do.
@@ -131,7 +131,7 @@ impl PolicyCore {
         let (selector, meta) = py
             .detach(|| -> anyhow::Result<_> {
                 let device = device.device()?;
-                let loaded = actors::load(&path, &target, &steering, executed_steps, &device)?;
+                let loaded = deploy::load(&path, &target, &steering, executed_steps, &device)?;
                 let m = &loaded.meta;
                 let selector = ActionSelector::new(loaded.policy, m.obs_dim, m.action_dim)?;
                 Ok((selector, loaded.meta))

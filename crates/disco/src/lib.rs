@@ -77,6 +77,7 @@
 pub mod bench;
 pub mod cli;
 pub mod continual;
+pub mod deploy;
 pub mod digest;
 pub mod dynamics;
 pub mod env;
@@ -94,6 +95,7 @@ pub mod progress;
 pub mod recording;
 pub mod report;
 pub mod rollout;
+pub mod serve;
 pub mod shard;
 pub mod spec;
 pub mod teacher;

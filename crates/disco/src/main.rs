@@ -120,6 +120,9 @@ enum Command {
     /// A continual run's cells by where each task came in its ordering (1st trained … last,
     /// every earlier task, every cell): the forgetting curve, mean ± std over orderings.
     Forgetting(disco::cli::ForgettingArgs),
+    /// Serve a policy over gRPC (disco.serve.v1) to robots and other clients: batched across
+    /// clients, with health, metrics, bearer tokens and TLS.
+    Serve(disco::cli::ServeArgs),
     /// Write a policy in another project's format (`disco export lerobot RUN OUT`).
     Export {
         #[command(subcommand)]
@@ -338,6 +341,7 @@ fn run(cli: Cli) -> Result<()> {
                 report.rows.len()
             );
         }
+        Command::Serve(args) => disco::serve::run_serve(&args.spec()?, &device.device()?)?,
         Command::Export {
             what: disco::cli::ExportCommand::Lerobot(args),
         } => {

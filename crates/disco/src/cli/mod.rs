@@ -18,6 +18,7 @@ pub mod match_noise;
 pub mod multitask;
 pub mod pipeline;
 pub mod report;
+pub mod serve;
 pub mod train;
 mod values;
 
@@ -34,6 +35,7 @@ pub use match_noise::MatchNoiseArgs;
 pub use multitask::MultitaskArgs;
 pub use pipeline::PipelineArgs;
 pub use report::ReportArgs;
+pub use serve::ServeArgs;
 pub use train::{
     AdapterArgs, ConditionArgs, DistillArgs, ObservationArgs, ScheduleArgs, TrainPolicyArgs,
 };

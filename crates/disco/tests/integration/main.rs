@@ -18,6 +18,7 @@ mod policy_training;
 mod report;
 mod rollout;
 mod rollout_policy;
+mod serve;
 mod sharding;
 mod visual;
 mod visual_pipeline;

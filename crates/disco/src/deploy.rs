@@ -1,24 +1,25 @@
-//! Loading a policy for Python: the playtable's [`SweepActor`] (the task's guidance presets,
-//! exactly what `disco eval` rolls out), or for any other environment the plain or guided
-//! actor over that environment's frame.
+//! A policy loaded to be stepped from outside the rollout engine (the Python package, the
+//! policy server): the playtable's [`SweepActor`] (the task's guidance presets, exactly what
+//! `disco eval` rolls out), or for any other environment the plain or guided actor over that
+//! environment's frame.
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
-use disco::dynamics::TrainedDynamics;
-use disco::env::{EnvSpec, Environment, ObsFeature, Playtable};
-use disco::eval::{PolicyKey, SweepActor};
-use disco::goals::load_goal_examples;
-use disco::guidance::{
+use crate::dynamics::TrainedDynamics;
+use crate::env::{EnvSpec, Environment, ObsFeature, Playtable};
+use crate::eval::{PolicyKey, SweepActor};
+use crate::goals::load_goal_examples;
+use crate::guidance::{
     DynaGuide, DynaGuideConfig, GoalTargets, GuideSpec, GuidedActor, Negatives, Steering,
 };
-use disco::policy::{checkpoint, DiffusionPolicy};
-use disco::rollout::{DiffusionActor, Policy};
+use crate::policy::{checkpoint, DiffusionPolicy};
+use crate::rollout::{DiffusionActor, Policy};
+use anyhow::{bail, Context, Result};
 use disco_data::{OBS_ENV_STATE, OBS_STATE};
 use disco_nn::burn::tensor::Device;
 use disco_sim::Task;
 
-/// What a loaded policy is, for its Python getters.
+/// What a loaded policy is (what the Python getters and the server's `Describe` report).
 pub struct Meta {
     /// The name reports give it (`RUN` or `RUN+dynaguide`).
     pub label: String,
@@ -28,6 +29,8 @@ pub struct Meta {
     pub horizon: usize,
     pub obs_dim: usize,
     pub action_dim: usize,
+    /// What an observation frame holds, feature by feature in frame order.
+    pub features: &'static [ObsFeature],
 }
 
 /// A loaded policy and what it is.
@@ -39,6 +42,7 @@ pub struct Loaded {
 /// Where a policy runs: the playtable, or another environment whose frame is
 /// `observation.state` (`proprio_dim` values, the whole frame when None) followed by
 /// `observation.environment_state`.
+#[derive(Clone, Debug)]
 pub enum Target {
     Playtable(Option<Task>),
     Other {
@@ -72,6 +76,7 @@ pub fn load(
                 horizon: c.horizon,
                 obs_dim: spec.obs_dim(),
                 action_dim: spec.action_dim,
+                features: spec.features,
             };
             (Box::new(actor), meta)
         }
@@ -125,8 +130,8 @@ fn other(
     let c = policy.config();
     let (obs_dim, action_dim, horizon, step) =
         (c.obs_dim(), c.action_dim(), c.horizon, policy.step());
-    let run = disco::eval::run_name(&sidecar);
-    let (actor, label): (Box<dyn Policy + Send + Sync>, String) = match steering {
+    let run = crate::eval::run_name(&sidecar);
+    let (actor, label, features): (Box<dyn Policy + Send + Sync>, String, _) = match steering {
         Steering::None => {
             let spec = frame_spec(proprio_dim.unwrap_or(obs_dim), obs_dim, action_dim)?;
             let mut actor =
@@ -138,7 +143,7 @@ fn other(
                     .checked_executed_steps(n)
                     .map_err(anyhow::Error::msg)?;
             }
-            (Box::new(actor), run)
+            (Box::new(actor), run, spec.features)
         }
         Steering::DynaGuide(guide) => {
             let task = task.context(
@@ -163,7 +168,7 @@ fn other(
                     .checked_executed_steps(n)
                     .map_err(anyhow::Error::msg)?;
             }
-            (Box::new(actor), format!("{run}+dynaguide"))
+            (Box::new(actor), format!("{run}+dynaguide"), spec.features)
         }
     };
     let meta = Meta {
@@ -173,6 +178,7 @@ fn other(
         horizon,
         obs_dim,
         action_dim,
+        features,
     };
     Ok((actor, meta))
 }

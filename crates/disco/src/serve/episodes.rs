@@ -1,0 +1,264 @@
+//! The server's episodes: per client-named episode, the last `obs_horizon` observation frames
+//! (the first one after a reset fills every slot, as LeRobot's policies and
+//! [`crate::rollout::ActionSelector`] do) and the episode's noise stream.
+//!
+//! A chunk request takes the episode's history as it is when the request arrives and lends
+//! the noise stream to the policy worker, which gives it back when the chunk is drawn; while
+//! it is lent the episode cannot ask for another chunk. A reset starts a new generation, so a
+//! stream given back for an episode reset meanwhile is dropped.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use rand_chacha::ChaCha8Rng;
+use tonic::Status;
+
+use crate::rollout::episode_rngs;
+
+/// One episode's state.
+struct Episode {
+    generation: u64,
+    /// The episode number its noise stream is drawn for (what policies see as the row's
+    /// episode).
+    number: u64,
+    /// None while lent to the worker.
+    rng: Option<ChaCha8Rng>,
+    /// `obs_horizon × obs_dim` values, oldest frame first; empty before the first observation.
+    history: Vec<f32>,
+    last_timestep: Option<u64>,
+    touched: Instant,
+}
+
+/// What a chunk request takes from its episode.
+pub struct Lent {
+    pub generation: u64,
+    pub number: u64,
+    pub rng: ChaCha8Rng,
+    pub history: Vec<f32>,
+}
+
+/// Every live episode, by the client's id.
+pub struct Episodes {
+    obs_horizon: usize,
+    obs_dim: usize,
+    capacity: usize,
+    idle: Duration,
+    table: Mutex<HashMap<String, Episode>>,
+    generations: std::sync::atomic::AtomicU64,
+}
+
+impl Episodes {
+    /// At most `capacity` episodes at once; one untouched for `idle` may be dropped to make
+    /// room for a new one.
+    pub fn new(obs_horizon: usize, obs_dim: usize, capacity: usize, idle: Duration) -> Self {
+        Self {
+            obs_horizon,
+            obs_dim,
+            capacity,
+            idle,
+            table: Mutex::new(HashMap::new()),
+            generations: Default::default(),
+        }
+    }
+
+    /// Episodes held now.
+    pub fn len(&self) -> usize {
+        self.lock().len()
+    }
+
+    /// Starts (or restarts) episode `id` with the noise stream of episode `episode` of a cell
+    /// seeded `seed`.
+    pub fn reset(&self, id: &str, seed: u64, episode: u64) -> Result<(), Status> {
+        check_id(id)?;
+        let mut table = self.lock();
+        if !table.contains_key(id) && table.len() >= self.capacity {
+            let now = Instant::now();
+            table.retain(|_, e| now.duration_since(e.touched) < self.idle);
+            if table.len() >= self.capacity {
+                return Err(Status::resource_exhausted(format!(
+                    "{} episodes are open (the server's --max-episodes); end one first",
+                    table.len()
+                )));
+            }
+        }
+        let generation = self
+            .generations
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        table.insert(
+            id.to_string(),
+            Episode {
+                generation,
+                number: episode,
+                rng: Some(episode_rngs(seed, episode).1),
+                history: Vec::new(),
+                last_timestep: None,
+                touched: Instant::now(),
+            },
+        );
+        Ok(())
+    }
+
+    /// Forgets episode `id`.
+    pub fn end(&self, id: &str) -> Result<(), Status> {
+        self.lock()
+            .remove(id)
+            .map(drop)
+            .ok_or_else(|| never_reset(id))
+    }
+
+    /// Records `frame` (already checked: `obs_dim` finite values) as episode `id`'s
+    /// observation at `timestep`.
+    pub fn record(&self, id: &str, timestep: u64, frame: &[f32]) -> Result<(), Status> {
+        let mut table = self.lock();
+        let episode = table.get_mut(id).ok_or_else(|| never_reset(id))?;
+        self.push(episode, timestep, frame)
+    }
+
+    /// Records `frame` as [`record`](Self::record) does and lends the episode's history and
+    /// noise stream for one chunk.
+    pub fn record_and_lend(&self, id: &str, timestep: u64, frame: &[f32]) -> Result<Lent, Status> {
+        let mut table = self.lock();
+        let episode = table.get_mut(id).ok_or_else(|| never_reset(id))?;
+        if episode.rng.is_none() {
+            return Err(Status::failed_precondition(format!(
+                "episode_id {id:?} already has a chunk being drawn; wait for it before asking again"
+            )));
+        }
+        self.push(episode, timestep, frame)?;
+        Ok(Lent {
+            generation: episode.generation,
+            number: episode.number,
+            rng: episode.rng.take().expect("checked above"),
+            history: episode.history.clone(),
+        })
+    }
+
+    /// Gives back episode `id`'s noise stream after a chunk (or a failed attempt), unless the
+    /// episode was reset or ended meanwhile.
+    pub fn give_back(&self, id: &str, generation: u64, rng: ChaCha8Rng) {
+        if let Some(episode) = self.lock().get_mut(id) {
+            if episode.generation == generation {
+                episode.rng = Some(rng);
+            }
+        }
+    }
+
+    fn push(&self, episode: &mut Episode, timestep: u64, frame: &[f32]) -> Result<(), Status> {
+        if let Some(last) = episode.last_timestep {
+            if timestep <= last {
+                return Err(Status::invalid_argument(format!(
+                    "timestep {timestep} is not after the episode's last observation ({last})"
+                )));
+            }
+        }
+        debug_assert_eq!(frame.len(), self.obs_dim);
+        let d = self.obs_dim;
+        if episode.history.is_empty() {
+            episode.history = frame.repeat(self.obs_horizon);
+        } else {
+            episode.history.copy_within(d.., 0);
+            let newest = episode.history.len() - d;
+            episode.history[newest..].copy_from_slice(frame);
+        }
+        episode.last_timestep = Some(timestep);
+        episode.touched = Instant::now();
+        Ok(())
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Episode>> {
+        // A panic never happens while the table is locked (no policy code runs under it);
+        // a poisoned lock would still hold consistent episodes.
+        self.table.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+fn check_id(id: &str) -> Result<(), Status> {
+    if id.is_empty() {
+        return Err(Status::invalid_argument("episode_id is empty"));
+    }
+    if id.len() > 256 {
+        return Err(Status::invalid_argument(format!(
+            "episode_id has {} bytes; at most 256",
+            id.len()
+        )));
+    }
+    Ok(())
+}
+
+fn never_reset(id: &str) -> Status {
+    if id.is_empty() {
+        return Status::invalid_argument("episode_id is empty");
+    }
+    Status::invalid_argument(format!(
+        "episode_id {id:?} was never reset (call Reset first) or has ended"
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episodes() -> Episodes {
+        Episodes::new(2, 3, 2, Duration::from_secs(3600))
+    }
+
+    #[test]
+    fn the_first_frame_fills_the_history_then_frames_shift_in() {
+        let e = episodes();
+        e.reset("a", 0, 0).unwrap();
+        e.record("a", 0, &[1.0, 2.0, 3.0]).unwrap();
+        let lent = e.record_and_lend("a", 1, &[4.0, 5.0, 6.0]).unwrap();
+        assert_eq!(lent.history, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        e.reset("b", 0, 0).unwrap();
+        let first = e.record_and_lend("b", 7, &[1.0, 2.0, 3.0]).unwrap();
+        assert_eq!(first.history, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn a_lent_stream_blocks_a_second_chunk_until_given_back() {
+        let e = episodes();
+        e.reset("a", 5, 3).unwrap();
+        let lent = e.record_and_lend("a", 0, &[0.0; 3]).unwrap();
+        assert_eq!(lent.number, 3);
+        let busy = e.record_and_lend("a", 1, &[0.0; 3]).err().unwrap();
+        assert_eq!(busy.code(), tonic::Code::FailedPrecondition);
+        e.give_back("a", lent.generation, lent.rng);
+        assert!(e.record_and_lend("a", 2, &[0.0; 3]).is_ok());
+    }
+
+    #[test]
+    fn a_stream_given_back_after_a_reset_is_dropped() {
+        let e = episodes();
+        e.reset("a", 0, 0).unwrap();
+        let old = e.record_and_lend("a", 0, &[0.0; 3]).unwrap();
+        e.reset("a", 0, 1).unwrap();
+        e.give_back("a", old.generation, old.rng);
+        let new = e.record_and_lend("a", 0, &[0.0; 3]).unwrap();
+        assert_eq!(new.number, 1);
+        assert_ne!(new.generation, old.generation);
+    }
+
+    #[test]
+    fn bad_ids_timesteps_and_capacity_are_refused_by_name() {
+        let e = episodes();
+        let never = e.record("x", 0, &[0.0; 3]).unwrap_err();
+        assert_eq!(never.code(), tonic::Code::InvalidArgument);
+        assert!(never.message().contains("episode_id \"x\" was never reset"));
+        assert!(e
+            .reset("", 0, 0)
+            .unwrap_err()
+            .message()
+            .contains("episode_id is empty"));
+        e.reset("a", 0, 0).unwrap();
+        e.record("a", 4, &[0.0; 3]).unwrap();
+        let back = e.record("a", 4, &[0.0; 3]).unwrap_err();
+        assert!(back.message().contains("timestep 4 is not after"), "{back}");
+        e.reset("b", 0, 0).unwrap();
+        let full = e.reset("c", 0, 0).unwrap_err();
+        assert_eq!(full.code(), tonic::Code::ResourceExhausted);
+        e.end("a").unwrap();
+        e.reset("c", 0, 0).unwrap();
+        assert_eq!(e.len(), 2);
+    }
+}

@@ -1,0 +1,340 @@
+//! The `disco.serve.v1.PolicyService` methods over the episode table and the policy worker.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use disco_data::{OBS_ENV_STATE, OBS_STATE};
+use disco_rpc::v1::policy_service_server::PolicyService;
+use disco_rpc::v1::session_request::Kind;
+use disco_rpc::v1::{
+    image, ActionChunk, DescribeRequest, EndReply, EndRequest, Observation, ObserveReply,
+    PolicyInfo, ResetReply, ResetRequest, SessionRequest,
+};
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio_stream::Stream;
+use tonic::metadata::MetadataMap;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::batcher::{Drawn, Job, Worker};
+use super::episodes::Episodes;
+use super::metrics::Metrics;
+use crate::env::ObsFeature;
+
+/// What every call shares.
+pub struct Shared {
+    pub info: PolicyInfo,
+    pub features: &'static [ObsFeature],
+    pub obs_dim: usize,
+    /// The largest camera frame accepted, in pixels per side.
+    pub max_image_side: u32,
+    pub episodes: Arc<Episodes>,
+    pub worker: Worker,
+    pub metrics: Arc<Metrics>,
+    /// Turns true when the server starts shutting down: sessions end.
+    pub shutdown: watch::Receiver<bool>,
+}
+
+/// The service tonic serves.
+#[derive(Clone)]
+pub struct PolicyServer(pub Arc<Shared>);
+
+impl Shared {
+    /// The policy frame of `obs`, every feature checked and a bad one named.
+    fn frame(&self, obs: &Observation) -> Result<Vec<f32>, Status> {
+        let mut frame = Vec::with_capacity(self.obs_dim);
+        let mut env_state_observed = false;
+        for feature in self.features {
+            let (field, values) = match feature.name {
+                OBS_STATE => ("state", &obs.state),
+                OBS_ENV_STATE => {
+                    env_state_observed = true;
+                    ("environment_state", &obs.environment_state)
+                }
+                other => {
+                    return Err(Status::internal(format!(
+                        "the policy observes {other}, which the protocol cannot carry"
+                    )))
+                }
+            };
+            if values.len() != feature.dim {
+                return Err(Status::invalid_argument(format!(
+                    "{field} has {} values; the policy observes {} ({})",
+                    values.len(),
+                    feature.dim,
+                    feature.name
+                )));
+            }
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                return Err(Status::invalid_argument(format!(
+                    "{field}[{i}] is {}; observations must be finite",
+                    values[i]
+                )));
+            }
+            frame.extend_from_slice(values);
+        }
+        if !env_state_observed && !obs.environment_state.is_empty() {
+            return Err(Status::invalid_argument(format!(
+                "environment_state has {} values; the policy observes none",
+                obs.environment_state.len()
+            )));
+        }
+        self.check_images(obs)?;
+        Ok(frame)
+    }
+
+    /// Camera frames: each within the size limit, of a camera the policy observes.
+    fn check_images(&self, obs: &Observation) -> Result<(), Status> {
+        for (i, img) in obs.images.iter().enumerate() {
+            let field = format!("images[{i}]");
+            let side = self.max_image_side;
+            match &img.data {
+                None => return Err(Status::invalid_argument(format!("{field} has no data"))),
+                Some(image::Data::Raw(raw)) => {
+                    if raw.height > side || raw.width > side {
+                        return Err(Status::invalid_argument(format!(
+                            "{field}.raw is {}×{}; at most {side}×{side}",
+                            raw.height, raw.width
+                        )));
+                    }
+                    let want = raw.height as usize * raw.width as usize * 3;
+                    if raw.rgb.len() != want {
+                        return Err(Status::invalid_argument(format!(
+                            "{field}.raw.rgb has {} bytes; {}×{}×3 is {want}",
+                            raw.rgb.len(),
+                            raw.height,
+                            raw.width
+                        )));
+                    }
+                }
+                Some(image::Data::Png(bytes) | image::Data::Jpeg(bytes)) => {
+                    let most = side as usize * side as usize * 3;
+                    if bytes.len() > most {
+                        return Err(Status::invalid_argument(format!(
+                            "{field} has {} encoded bytes; a {side}×{side} frame needs at most {most}",
+                            bytes.len()
+                        )));
+                    }
+                }
+            }
+            let known: Vec<&str> = self.info.cameras.iter().map(|c| c.name.as_str()).collect();
+            if !known.contains(&img.camera.as_str()) {
+                let observed = if known.is_empty() {
+                    "no camera".to_string()
+                } else {
+                    known.join(", ")
+                };
+                return Err(Status::invalid_argument(format!(
+                    "{field}.camera {:?} is not a camera the policy observes (it observes {observed})",
+                    img.camera
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    fn observe(&self, obs: &Observation) -> Result<ObserveReply, Status> {
+        let frame = self.frame(obs)?;
+        self.episodes
+            .record(&obs.episode_id, obs.timestep, &frame)?;
+        Ok(ObserveReply {
+            timestep: obs.timestep,
+        })
+    }
+
+    /// Records `obs` and queues its chunk; the receiver gets the drawn chunk.
+    fn submit(
+        &self,
+        obs: &Observation,
+        deadline: Option<Instant>,
+    ) -> Result<oneshot::Receiver<Result<Drawn, Status>>, Status> {
+        let frame = self.frame(obs)?;
+        let lent = self
+            .episodes
+            .record_and_lend(&obs.episode_id, obs.timestep, &frame)?;
+        let (reply, drawn) = oneshot::channel();
+        let generation = lent.generation;
+        let job = Job {
+            episode: obs.episode_id.clone(),
+            lent,
+            deadline,
+            reply,
+        };
+        if let Err((status, job)) = self.worker.submit(job) {
+            self.episodes
+                .give_back(&job.episode, generation, job.lent.rng);
+            return Err(status);
+        }
+        Ok(drawn)
+    }
+
+    /// The chunk for `obs`, answered by `deadline` or `DEADLINE_EXCEEDED`.
+    async fn predict(
+        &self,
+        obs: Observation,
+        received: Instant,
+        deadline: Option<Instant>,
+    ) -> Result<ActionChunk, Status> {
+        let drawn = self.submit(&obs, deadline)?;
+        let drawn = match deadline {
+            Some(d) => tokio::time::timeout_at(d.into(), drawn)
+                .await
+                .map_err(|_| {
+                    Status::deadline_exceeded("the chunk was not ready by the deadline")
+                })?,
+            None => drawn.await,
+        }
+        .map_err(|_| Status::unavailable("the policy worker stopped"))??;
+        Ok(self.chunk(obs, drawn, received))
+    }
+
+    /// The reply for `obs`'s drawn chunk; its latency is counted from `received`.
+    fn chunk(&self, obs: Observation, drawn: Drawn, received: Instant) -> ActionChunk {
+        let latency = received.elapsed();
+        self.metrics.observe_chunk(latency);
+        ActionChunk {
+            episode_id: obs.episode_id,
+            timestep: obs.timestep,
+            action_dim: self.info.action_dim,
+            actions: drawn.actions,
+            timestamp: obs.timestamp,
+            server_latency_us: latency.as_micros() as u64,
+            batch_size: drawn.batch_size as u32,
+        }
+    }
+
+    /// Counts a call's outcome and passes it on.
+    fn counted<T>(&self, method: &str, result: Result<T, Status>) -> Result<Response<T>, Status> {
+        let code = result
+            .as_ref()
+            .map_or_else(Status::code, |_| tonic::Code::Ok);
+        self.metrics.count(method, code);
+        result.map(Response::new)
+    }
+}
+
+/// The deadline a call's `grpc-timeout` header sets, from `now`.
+pub fn deadline(metadata: &MetadataMap, now: Instant) -> Option<Instant> {
+    let value = metadata.get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    let timeout = match unit {
+        "H" => Duration::from_secs(n * 3600),
+        "M" => Duration::from_secs(n * 60),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    };
+    Some(now + timeout)
+}
+
+type ChunkStream = Pin<Box<dyn Stream<Item = Result<ActionChunk, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl PolicyService for PolicyServer {
+    async fn describe(&self, _: Request<DescribeRequest>) -> Result<Response<PolicyInfo>, Status> {
+        self.0.counted("Describe", Ok(self.0.info.clone()))
+    }
+
+    async fn reset(&self, request: Request<ResetRequest>) -> Result<Response<ResetReply>, Status> {
+        let r = request.into_inner();
+        let result = self.0.episodes.reset(&r.episode_id, r.seed, r.episode);
+        self.0.counted("Reset", result.map(|()| ResetReply {}))
+    }
+
+    async fn observe(
+        &self,
+        request: Request<Observation>,
+    ) -> Result<Response<ObserveReply>, Status> {
+        let result = self.0.observe(request.get_ref());
+        self.0.counted("Observe", result)
+    }
+
+    async fn predict_chunk(
+        &self,
+        request: Request<Observation>,
+    ) -> Result<Response<ActionChunk>, Status> {
+        let received = Instant::now();
+        let deadline = deadline(request.metadata(), received);
+        let result = self
+            .0
+            .predict(request.into_inner(), received, deadline)
+            .await;
+        self.0.counted("PredictChunk", result)
+    }
+
+    type SessionStream = ChunkStream;
+
+    async fn session(
+        &self,
+        request: Request<Streaming<SessionRequest>>,
+    ) -> Result<Response<ChunkStream>, Status> {
+        let mut inbound = request.into_inner();
+        let (chunks, out) = mpsc::channel(64);
+        let shared = self.0.clone();
+        tokio::spawn(async move {
+            let mut shutdown = shared.shutdown.clone();
+            loop {
+                let message = tokio::select! {
+                    m = inbound.message() => m,
+                    _ = async { shutdown.wait_for(|stopping| *stopping).await.map(drop) } => {
+                        let bye = Status::unavailable("the server is shutting down");
+                        let _ = chunks.send(Err(bye)).await;
+                        break;
+                    }
+                };
+                // The client closed its side, or went away: in-flight chunks still answer.
+                let Ok(Some(message)) = message else { break };
+                if let Err(status) = session_step(&shared, message, &chunks) {
+                    shared.metrics.count("Session", status.code());
+                    let _ = chunks.send(Err(status)).await;
+                    break;
+                }
+            }
+        });
+        self.0.metrics.count("Session", tonic::Code::Ok);
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(out),
+        )))
+    }
+
+    async fn end_episode(
+        &self,
+        request: Request<EndRequest>,
+    ) -> Result<Response<EndReply>, Status> {
+        let result = self.0.episodes.end(&request.get_ref().episode_id);
+        self.0.counted("EndEpisode", result.map(|()| EndReply {}))
+    }
+}
+
+/// One message of a session, applied in order; a chunk request is answered when drawn.
+fn session_step(
+    shared: &Arc<Shared>,
+    message: SessionRequest,
+    chunks: &mpsc::Sender<Result<ActionChunk, Status>>,
+) -> Result<(), Status> {
+    match message.kind {
+        None => Err(Status::invalid_argument(
+            "kind is not set (reset, observe or predict)",
+        )),
+        Some(Kind::Reset(r)) => shared.episodes.reset(&r.episode_id, r.seed, r.episode),
+        Some(Kind::Observe(obs)) => shared.observe(&obs).map(drop),
+        Some(Kind::Predict(obs)) => {
+            let received = Instant::now();
+            // Checked and recorded now, in stream order; drawn in the background.
+            let pending = shared.submit(&obs, None)?;
+            let (shared, chunks) = (shared.clone(), chunks.clone());
+            tokio::spawn(async move {
+                let result = match pending.await {
+                    Ok(Ok(drawn)) => Ok(shared.chunk(obs, drawn, received)),
+                    Ok(Err(status)) => Err(status),
+                    Err(_) => Err(Status::unavailable("the policy worker stopped")),
+                };
+                let _ = chunks.send(result).await;
+            });
+            Ok(())
+        }
+    }
+}
