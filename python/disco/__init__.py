@@ -9,6 +9,8 @@ A Python face over the Rust library:
   LeRobot's ``reset`` / ``select_action`` / ``predict_action_chunk``;
 * :func:`play`, :func:`train_policy`, :func:`train_dynamics`, :func:`collect`,
   :func:`distill`, :func:`evaluate`, :func:`pipeline`: the stages of ``disco``'s command line;
+* :func:`serve`, :class:`RemotePolicy`, :class:`RobotClient`: a policy behind ``disco serve``'s
+  gRPC server, stepped synchronously or by an asynchronous robot client;
 * :class:`Dataset`: a LeRobot v3 dataset read into numpy arrays; :func:`write_dataset`
   writes one from arrays (another environment's play data).
 
@@ -21,10 +23,11 @@ from __future__ import annotations
 import gymnasium as _gym
 
 from . import _disco
-from ._disco import DiscoError, __version__
+from ._disco import DiscoError, RemoteError, __version__
 from .dataset import Dataset, write_dataset
 from .envs import PlaytableEnv, PlaytableVectorEnv
 from .policy import DynaGuide, Policy
+from .remote import RemotePolicy, RobotClient, Server, serve
 from .stages import collect, distill, evaluate, pipeline, play, train_dynamics, train_policy
 
 
@@ -48,12 +51,17 @@ __all__ = [
     "PlaytableEnv",
     "PlaytableVectorEnv",
     "Policy",
+    "RemoteError",
+    "RemotePolicy",
+    "RobotClient",
+    "Server",
     "__version__",
     "collect",
     "distill",
     "evaluate",
     "pipeline",
     "play",
+    "serve",
     "tasks",
     "train_dynamics",
     "train_policy",

@@ -43,7 +43,7 @@ pub struct GuideArgs {
 }
 
 impl GuideArgs {
-    fn steering(&self) -> PyResult<Steering> {
+    pub fn steering(&self) -> PyResult<Steering> {
         if self.scale.is_some() && self.target_rms.is_some() {
             return Err(bad_value("give scale or target_rms, not both"));
         }

@@ -2,7 +2,7 @@
 //! in the background on the client's runtime, and [`Client::predict_chunks`] sends several
 //! episodes' observations at once so the server can batch them into one policy call.
 
-use std::sync::{mpsc, Arc};
+use std::sync::{mpsc, Arc, Mutex};
 use std::time::Duration;
 
 use tokio::runtime::Runtime;
@@ -211,7 +211,7 @@ impl Client {
         });
         Session {
             requests,
-            chunks,
+            chunks: Mutex::new(chunks),
             runtime: self.runtime.clone(),
         }
     }
@@ -228,7 +228,8 @@ impl Client {
 /// A streaming session (see [`Client::session`]); dropping it ends the stream.
 pub struct Session {
     requests: tokio::sync::mpsc::Sender<SessionRequest>,
-    chunks: mpsc::Receiver<Result<ActionChunk, Status>>,
+    /// Behind a lock so a session can be shared between threads (one receives at a time).
+    chunks: Mutex<mpsc::Receiver<Result<ActionChunk, Status>>>,
     runtime: Arc<Runtime>,
 }
 
@@ -244,7 +245,8 @@ impl Session {
     /// The next chunk (or the status that ended the stream), waiting up to `timeout`; None if
     /// nothing came in time.
     pub fn recv_timeout(&self, timeout: Duration) -> Option<Result<ActionChunk, Status>> {
-        match self.chunks.recv_timeout(timeout) {
+        let chunks = self.chunks.lock().unwrap_or_else(|p| p.into_inner());
+        match chunks.recv_timeout(timeout) {
             Ok(reply) => Some(reply),
             Err(mpsc::RecvTimeoutError::Timeout) => None,
             Err(mpsc::RecvTimeoutError::Disconnected) => {
