@@ -51,7 +51,13 @@ fn screaming(camel: &str) -> String {
 }
 
 /// A frame split into the server's `observation.state` and `observation.environment_state`.
-fn observation(id: &str, timestep: u64, timestamp: f64, frame: &[f32], state_dim: usize) -> Observation {
+fn observation(
+    id: &str,
+    timestep: u64,
+    timestamp: f64,
+    frame: &[f32],
+    state_dim: usize,
+) -> Observation {
     Observation {
         episode_id: id.to_string(),
         timestep,
@@ -101,7 +107,9 @@ impl RemoteCore {
             timeout,
             max_message_bytes: None,
         };
-        let client = py.detach(|| Client::connect(&addr, options)).map_err(remote)?;
+        let client = py
+            .detach(|| Client::connect(&addr, options))
+            .map_err(remote)?;
         let features = &client.info().features;
         let state_dim = features.first().map_or(0, |f| f.dim as usize);
         let obs_dim = features.iter().map(|f| f.dim as usize).sum();
@@ -135,7 +143,13 @@ impl RemoteCore {
 
     /// Starts episode `ids[i]` with the noise stream of episode `first_episode + i` of the cell
     /// seeded `seed`.
-    fn reset(&self, py: Python<'_>, ids: Vec<String>, seed: u64, first_episode: u64) -> PyResult<()> {
+    fn reset(
+        &self,
+        py: Python<'_>,
+        ids: Vec<String>,
+        seed: u64,
+        first_episode: u64,
+    ) -> PyResult<()> {
         py.detach(|| {
             ids.iter()
                 .zip(first_episode..)
@@ -153,11 +167,8 @@ impl RemoteCore {
         frames: PyReadonlyArray2<'_, f32>,
     ) -> PyResult<()> {
         let rows = self.rows(&ids, &timesteps, &frames)?;
-        py.detach(|| {
-            rows.into_iter()
-                .try_for_each(|o| self.client.observe(o))
-        })
-        .map_err(remote)
+        py.detach(|| rows.into_iter().try_for_each(|o| self.client.observe(o)))
+            .map_err(remote)
     }
 
     /// Records the rows as [`observe`](Self::observe) does and returns each one's chunk,
@@ -181,8 +192,11 @@ impl RemoteCore {
         for chunk in chunks {
             values.extend(chunk.map_err(remote)?.actions);
         }
-        let array = Array3::from_shape_vec((n, steps, dim), values)
-            .map_err(|e| failed(anyhow::anyhow!("the server's chunk has the wrong size: {e}")))?;
+        let array = Array3::from_shape_vec((n, steps, dim), values).map_err(|e| {
+            failed(anyhow::anyhow!(
+                "the server's chunk has the wrong size: {e}"
+            ))
+        })?;
         Ok(array.into_pyarray(py))
     }
 
@@ -270,7 +284,11 @@ impl SessionCore {
             )));
         }
         let obs = observation(&id, timestep, timestamp, frame, self.state_dim);
-        let kind = if predict { Kind::Predict(obs) } else { Kind::Observe(obs) };
+        let kind = if predict {
+            Kind::Predict(obs)
+        } else {
+            Kind::Observe(obs)
+        };
         py.detach(|| self.session.send(SessionRequest { kind: Some(kind) }))
             .map_err(remote)
     }
@@ -297,9 +315,18 @@ impl SessionCore {
             ..
         } = reply.map_err(remote)?;
         let dim = action_dim.max(1) as usize;
-        let array = Array2::from_shape_vec((actions.len() / dim, dim), actions)
-            .map_err(|e| failed(anyhow::anyhow!("the server's chunk has the wrong size: {e}")))?;
-        Ok(Some((episode_id, timestep, array.into_pyarray(py), server_latency_us, batch_size)))
+        let array = Array2::from_shape_vec((actions.len() / dim, dim), actions).map_err(|e| {
+            failed(anyhow::anyhow!(
+                "the server's chunk has the wrong size: {e}"
+            ))
+        })?;
+        Ok(Some((
+            episode_id,
+            timestep,
+            array.into_pyarray(py),
+            server_latency_us,
+            batch_size,
+        )))
     }
 }
 
@@ -354,10 +381,14 @@ impl ServerCore {
             Some(g) => g.steering()?,
         };
         if !(batch_window_ms.is_finite() && (0.0..=1000.0).contains(&batch_window_ms)) {
-            return Err(bad_value(format!("batch_window_ms={batch_window_ms}: between 0 and 1000")));
+            return Err(bad_value(format!(
+                "batch_window_ms={batch_window_ms}: between 0 and 1000"
+            )));
         }
         let spec = ServeSpec {
-            addr: addr.parse().map_err(|e| bad_value(format!("addr={addr:?}: {e}")))?,
+            addr: addr
+                .parse()
+                .map_err(|e| bad_value(format!("addr={addr:?}: {e}")))?,
             batching: Batching {
                 window: Duration::from_secs_f64(batch_window_ms / 1e3),
                 max_batch,

@@ -363,10 +363,7 @@ fn a_full_queue_refuses_and_a_passed_deadline_is_exceeded() {
     let late = hurried
         .predict_chunk(obs("late", 0, [0.0, 0.0], 0.0))
         .unwrap_err();
-    assert!(
-        matches!(late.code(), Code::DeadlineExceeded | Code::Cancelled),
-        "{late:?}"
-    );
+    assert!(late.code() == Code::DeadlineExceeded, "{late:?}");
 }
 
 /// One HTTP/1.1 GET of `path`: (status line, body).
@@ -501,4 +498,53 @@ fn the_binary_drains_in_flight_calls_on_sigterm_and_exits_0() {
         .unwrap();
     assert!(status.success(), "{status:?}: {stderr}");
     assert!(rest.contains("shutting down"), "{rest}");
+}
+
+#[test]
+fn tls_serves_a_client_that_trusts_the_certificate_and_refuses_plain_text() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+    let made = Command::new("openssl")
+        .args([
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+        ])
+        .args(["-nodes", "-days", "1", "-subj", "/CN=localhost"])
+        .args(["-addext", "subjectAltName=DNS:localhost"])
+        .args(["-addext", "basicConstraints=critical,CA:FALSE", "-keyout"])
+        .arg(&key)
+        .arg("-out")
+        .arg(&cert)
+        .stderr(Stdio::null())
+        .status()
+        .expect("openssl makes a test certificate");
+    assert!(made.success());
+    let spec = ServeSpec {
+        tls: Some(disco::serve::TlsFiles {
+            cert: cert.clone(),
+            key,
+        }),
+        ..ServeSpec::default()
+    };
+    let server = start(Duration::ZERO, spec);
+    let options = ConnectOptions {
+        ca_cert: Some(std::fs::read(&cert).unwrap()),
+        domain: Some("localhost".into()),
+        ..ConnectOptions::default()
+    };
+    let client = Client::connect(&server.addr.to_string(), options).unwrap();
+    client.reset("tls", 0, 0).unwrap();
+    assert_eq!(
+        client
+            .predict_chunk(obs("tls", 0, [0.0, 0.0], 0.0))
+            .unwrap()
+            .actions
+            .len(),
+        6
+    );
+    assert!(Client::connect(&server.addr.to_string(), ConnectOptions::default()).is_err());
 }
