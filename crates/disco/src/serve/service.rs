@@ -213,7 +213,9 @@ impl Shared {
     }
 }
 
-/// The deadline a call's `grpc-timeout` header sets, from `now`.
+/// The deadline a call's `grpc-timeout` header sets, from `now`, less a margin: tonic's own
+/// timer on the same header started a little earlier and answers `CANCELLED`; ours answers
+/// first, with the code gRPC specifies, `DEADLINE_EXCEEDED`.
 pub fn deadline(metadata: &MetadataMap, now: Instant) -> Option<Instant> {
     let value = metadata.get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
@@ -227,8 +229,11 @@ pub fn deadline(metadata: &MetadataMap, now: Instant) -> Option<Instant> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     };
-    Some(now + timeout)
+    Some(now + timeout.saturating_sub(DEADLINE_MARGIN))
 }
+
+/// How much earlier than the client's deadline a late call is answered.
+const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<ActionChunk, Status>> + Send>>;
 
