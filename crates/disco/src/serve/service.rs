@@ -213,9 +213,10 @@ impl Shared {
     }
 }
 
-/// The deadline a call's `grpc-timeout` header sets, from `now`, less a margin: tonic's own
-/// timer on the same header started a little earlier and answers `CANCELLED`; ours answers
-/// first, with the code gRPC specifies, `DEADLINE_EXCEEDED`.
+/// The deadline a call's `grpc-timeout` header sets, from `now`, less a margin (a tenth of
+/// the timeout, 2 to 50 ms): tonic's own timer on the same header started a little earlier and
+/// answers `CANCELLED`; ours answers first, with the code gRPC specifies, `DEADLINE_EXCEEDED`
+/// (unless the handler started later than the margin, on a loaded machine).
 pub fn deadline(metadata: &MetadataMap, now: Instant) -> Option<Instant> {
     let value = metadata.get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
@@ -229,11 +230,9 @@ pub fn deadline(metadata: &MetadataMap, now: Instant) -> Option<Instant> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     };
-    Some(now + timeout.saturating_sub(DEADLINE_MARGIN))
+    let margin = (timeout / 10).clamp(Duration::from_millis(2), Duration::from_millis(50));
+    Some(now + timeout.saturating_sub(margin))
 }
-
-/// How much earlier than the client's deadline a late call is answered.
-const DEADLINE_MARGIN: Duration = Duration::from_millis(2);
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<ActionChunk, Status>> + Send>>;
 

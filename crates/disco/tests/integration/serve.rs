@@ -363,7 +363,14 @@ fn a_full_queue_refuses_and_a_passed_deadline_is_exceeded() {
     let late = hurried
         .predict_chunk(obs("late", 0, [0.0, 0.0], 0.0))
         .unwrap_err();
-    assert!(late.code() == Code::DeadlineExceeded, "{late:?}");
+    // The server answers DEADLINE_EXCEEDED ahead of tonic's own timer on the header, which
+    // says CANCELLED "Timeout expired" when the handler started late (a loaded machine).
+    let expired = match late.code() {
+        Code::DeadlineExceeded => late.message().contains("deadline"),
+        Code::Cancelled => late.message().contains("Timeout expired"),
+        _ => false,
+    };
+    assert!(expired, "{late:?}");
 }
 
 /// One HTTP/1.1 GET of `path`: (status line, body).
