@@ -27,6 +27,7 @@ from ._disco import DiscoError, RemoteError, __version__
 from .dataset import Dataset, write_dataset
 from .envs import PlaytableEnv, PlaytableVectorEnv
 from .policy import DynaGuide, Policy
+from . import remote
 from .remote import RemotePolicy, RobotClient, Server, serve
 from .stages import collect, distill, evaluate, pipeline, play, train_dynamics, train_policy
 

@@ -194,6 +194,26 @@ class RemotePolicy:
         self._pending = False
 
 
+def drive(env: Any, robot: "RobotClient", *, hz: float = 30.0, seed: int | None = None,
+          options: dict | None = None) -> tuple[dict, dict]:
+    """Runs one episode of the gymnasium environment ``env`` with ``robot`` at ``hz`` control
+    steps per second of wall time, as a robot would (the policy's latency hides behind
+    execution or shows as late ticks). Returns the final ``info`` and the episode's stats
+    (``robot.stats`` plus ``late_ticks`` and ``wall_s``)."""
+    obs, info = env.reset(seed=seed, options=options)
+    robot.reset(seed=info.get("seed", 0 if seed is None else seed), episode=info.get("episode", 0))
+    period, late, done = 1.0 / hz, 0, False
+    start = tick = time.perf_counter()
+    while not done:
+        obs, _, terminated, truncated, info = env.step(robot.step(obs))
+        done = terminated or truncated
+        tick += period
+        pause = tick - time.perf_counter()
+        late += pause < 0
+        time.sleep(max(0.0, pause))
+    return info, {**robot.stats, "late_ticks": late, "wall_s": time.perf_counter() - start}
+
+
 #: How a new chunk's actions are merged with the queued ones for the same timesteps.
 AGGREGATES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
     "latest": lambda old, new: new,

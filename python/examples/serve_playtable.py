@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import time
 
 import disco
 
@@ -36,24 +35,16 @@ def main() -> None:
         robot = disco.RobotClient(addr, token=args.token, chunk_size_threshold=args.threshold,
                                   aggregate=args.aggregate)
         env = disco.PlaytableEnv(task=args.task, horizon=args.horizon)
-        successes, late = 0, 0
+        successes = 0
         for episode in range(args.episodes):
-            obs, info = env.reset(seed=args.seed) if episode == 0 else env.reset()
-            robot.reset(seed=args.seed, episode=info["episode"])
-            tick, done = time.perf_counter(), False
-            while not done:
-                obs, _, terminated, truncated, info = env.step(robot.step(obs))
-                done = terminated or truncated
-                tick += 1.0 / args.hz
-                pause = tick - time.perf_counter()
-                late += pause < 0
-                time.sleep(max(0.0, pause))
+            info, stats = disco.remote.drive(env, robot, hz=args.hz,
+                                             seed=args.seed if episode == 0 else None)
             successes += bool(info["is_success"])
-            lat = sorted(robot.stats["latency_us"])
+            lat = sorted(stats["latency_us"])
             print(f"episode {info['episode']}: {info['steps']} steps, success {info['is_success']}, "
-                  f"{robot.stats['chunks']} chunks, p50 server latency {lat[len(lat) // 2] / 1e3:.1f} ms, "
-                  f"{robot.stats['starved']} steps waited for a chunk")
-        print(f"strict success {successes}/{args.episodes} at {args.hz:g} Hz ({late} ticks late)")
+                  f"{stats['chunks']} chunks, p50 server latency {lat[len(lat) // 2] / 1e3:.1f} ms, "
+                  f"{stats['starved']} steps waited for a chunk, {stats['late_ticks']} ticks late")
+        print(f"strict success {successes}/{args.episodes} at {args.hz:g} Hz")
 
 
 if __name__ == "__main__":

@@ -54,22 +54,12 @@ def test_the_robot_client_drives_the_playtable_at_30_hz(runs, aggregate):
     env = disco.PlaytableEnv(task="drawer_open", horizon=45)
     with disco.serve(runs["policy"], task="drawer_open") as server:
         robot = disco.RobotClient(server.address, chunk_size_threshold=0.5, aggregate=aggregate)
-        obs, _ = env.reset(seed=SEED)
-        robot.reset(seed=SEED, episode=0)
-        period, steps, done = 1 / 30, 0, False
-        start = next_tick = __import__("time").perf_counter()
-        while not done:
-            action = robot.step(obs)
-            obs, _, terminated, truncated, _ = env.step(action)
-            done = terminated or truncated
-            steps += 1
-            next_tick += period
-            __import__("time").sleep(max(0.0, next_tick - __import__("time").perf_counter()))
-        elapsed = __import__("time").perf_counter() - start
-    assert robot.stats["chunks"] >= steps // robot.info["n_action_steps"]
+        info, stats = disco.remote.drive(env, robot, hz=30, seed=SEED)
+    steps = info["steps"]
+    assert stats["chunks"] >= steps // robot.info["n_action_steps"]
     # The chunk for the next actions is drawn while the robot executes the current ones.
-    assert robot.stats["starved"] <= 1, robot.stats
-    assert elapsed == pytest.approx(steps / 30, rel=0.25)
+    assert stats["starved"] <= 1, stats
+    assert stats["wall_s"] == pytest.approx(steps / 30, rel=0.25)
 
 
 def test_refusals_carry_the_status_code(runs, tmp_path):

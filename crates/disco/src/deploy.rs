@@ -31,6 +31,11 @@ pub struct Meta {
     pub action_dim: usize,
     /// What an observation frame holds, feature by feature in frame order.
     pub features: &'static [ObsFeature],
+    /// The features of the frame the policy reads: every one for a state policy, an image
+    /// policy's low-dim features alone (its cameras carry the rest).
+    pub observed: Vec<ObsFeature>,
+    /// The environment's camera names, which a [`crate::env::CameraView`]'s index points into.
+    pub camera_names: &'static [&'static str],
 }
 
 /// A loaded policy and what it is.
@@ -77,6 +82,13 @@ pub fn load(
                 obs_dim: spec.obs_dim(),
                 action_dim: spec.action_dim,
                 features: spec.features,
+                observed: spec
+                    .features
+                    .iter()
+                    .filter(|f| c.obs_features.iter().any(|n| n == f.name))
+                    .copied()
+                    .collect(),
+                camera_names: spec.cameras,
             };
             (Box::new(actor), meta)
         }
@@ -179,6 +191,8 @@ fn other(
         obs_dim,
         action_dim,
         features,
+        observed: features.to_vec(),
+        camera_names: &[],
     };
     Ok((actor, meta))
 }

@@ -188,6 +188,9 @@ enum BenchCommand {
     /// The image-conditioned policy (static camera + proprio): ms per training update at
     /// batch 16 and 64, and one policy call for 8 environments.
     ImagePolicy(disco::cli::bench::ImagePolicyBenchArgs),
+    /// N clients at a fixed control rate against a running `disco serve`: chunk latency
+    /// p50 / p99, achieved rate, batch sizes.
+    Serve(disco::cli::bench::ServeBenchArgs),
 }
 
 /// Runs one `disco bench` command.
@@ -201,6 +204,14 @@ fn run_bench(what: BenchCommand, device: ComputeDevice) -> Result<()> {
         BenchCommand::ImageEncoder(args) => bench::run_image_encoder_bench(&args.spec(device)),
         BenchCommand::Visual(args) => bench::run_visual_bench(&args.spec(device)),
         BenchCommand::ImagePolicy(args) => bench::run_image_policy_bench(&args.spec(device)),
+        BenchCommand::Serve(args) => {
+            let runs = bench::run_serve_bench(&args.spec()?)?;
+            if let Some(out) = &args.out {
+                let json = serde_json::to_string_pretty(&runs)? + "\n";
+                disco_io::write_atomic(out, json.as_bytes())?;
+            }
+            Ok(())
+        }
     }
 }
 

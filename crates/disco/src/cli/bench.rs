@@ -309,3 +309,63 @@ mod tests {
         assert!(a.validate().unwrap_err().to_string().contains("--batch"));
     }
 }
+
+/// Arguments of `disco bench serve`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct ServeBenchArgs {
+    /// The running `disco serve` to load (`host:port`).
+    #[arg(long)]
+    pub addr: String,
+    /// Client counts, comma-separated; each is one run.
+    #[arg(long, value_delimiter = ',', default_value = "1,8,32,64")]
+    pub clients: Vec<usize>,
+    /// Control steps per second of each client.
+    #[arg(long, default_value_t = 30.0)]
+    pub hz: f64,
+    /// Seconds per run.
+    #[arg(long, default_value_t = 8.0)]
+    pub seconds: f64,
+    /// A file holding the server's bearer token.
+    #[arg(long)]
+    pub token_file: Option<std::path::PathBuf>,
+    /// How each client steps: `sync` waits for a chunk when its queue runs dry
+    /// (`disco.RemotePolicy`); `async` asks ahead and keeps executing (`disco.RobotClient`).
+    #[arg(long, value_enum, default_value = "async")]
+    pub client: crate::bench::ClientMode,
+    /// With `--client async`: ask for the next chunk when at most this fraction of a chunk
+    /// is queued (LeRobot's chunk_size_threshold; 1: as soon as a chunk starts).
+    #[arg(long, default_value_t = 0.5)]
+    pub threshold: f64,
+    /// Also write the runs' figures here (JSON).
+    #[arg(long)]
+    pub out: Option<std::path::PathBuf>,
+}
+
+impl ServeBenchArgs {
+    pub fn spec(&self) -> anyhow::Result<crate::bench::ServeBenchSpec> {
+        if !(self.hz > 0.0 && self.seconds > 0.0) || self.clients.contains(&0) {
+            anyhow::bail!("--hz, --seconds and every --clients count must be above 0");
+        }
+        if !(0.0..=1.0).contains(&self.threshold) {
+            anyhow::bail!("--threshold {} must be between 0 and 1", self.threshold);
+        }
+        let token = match &self.token_file {
+            Some(path) => Some(
+                std::fs::read_to_string(path)
+                    .map_err(|e| anyhow::anyhow!("{}: {e} (--token-file)", path.display()))?
+                    .trim()
+                    .to_string(),
+            ),
+            None => None,
+        };
+        Ok(crate::bench::ServeBenchSpec {
+            addr: self.addr.clone(),
+            clients: self.clients.clone(),
+            hz: self.hz,
+            seconds: self.seconds,
+            token,
+            mode: self.client,
+            threshold: self.threshold,
+        })
+    }
+}

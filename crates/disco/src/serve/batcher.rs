@@ -20,7 +20,8 @@ use tonic::Status;
 
 use super::episodes::{Episodes, Lent};
 use super::metrics::Metrics;
-use crate::rollout::{ObsBatch, Policy};
+use crate::env::CameraView;
+use crate::rollout::{ImageHistories, ObsBatch, Policy};
 
 /// How requests are batched and queued.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -62,13 +63,15 @@ pub struct Job {
     pub reply: oneshot::Sender<Result<Drawn, Status>>,
 }
 
-/// The policy's shape, as the worker checks its answers against it.
-#[derive(Clone, Copy, Debug)]
+/// The policy's shape, as the worker batches its inputs and checks its answers.
+#[derive(Clone, Debug)]
 pub struct Shape {
     pub obs_horizon: usize,
     pub obs_dim: usize,
     pub action_dim: usize,
     pub executed_steps: usize,
+    /// The cameras it observes, in its order.
+    pub cameras: Vec<CameraView>,
 }
 
 /// The handle to the worker thread: submit requests; dropping it closes the queue, and the
@@ -91,17 +94,24 @@ impl Worker {
         let waiting = Arc::new(AtomicUsize::new(0));
         let state = Loop {
             policy,
-            shape,
             batching,
             episodes,
             metrics,
             waiting: waiting.clone(),
             frames: Vec::new(),
+            images: vec![Vec::new(); shape.cameras.len()],
             actions: Vec::new(),
+            shape,
         };
+        // The loop runs on a rayon worker, as the `disco` binary runs every command: each
+        // GEMM and fused op of the network splits its work with rayon, and from a plain
+        // thread every such hand-off would put the caller to sleep and wake it again.
         std::thread::Builder::new()
             .name("disco-policy".into())
-            .spawn(move || state.run(jobs))
+            .spawn(move || match rayon::ThreadPoolBuilder::new().build() {
+                Ok(pool) => pool.install(|| state.run(jobs)),
+                Err(_) => state.run(jobs),
+            })
             .expect("the policy thread starts");
         Self { queue, waiting }
     }
@@ -140,6 +150,8 @@ struct Loop {
     metrics: Arc<Metrics>,
     waiting: Arc<AtomicUsize>,
     frames: Vec<f32>,
+    /// Per camera, every row's history, row after row.
+    images: Vec<Vec<u8>>,
     actions: Vec<f32>,
 }
 
@@ -185,12 +197,23 @@ impl Loop {
         }
         let rows = live.len();
         self.frames.clear();
+        self.images.iter_mut().for_each(Vec::clear);
         for job in &live {
             self.frames.extend_from_slice(&job.lent.history);
+            for (all, history) in self.images.iter_mut().zip(&job.lent.images) {
+                all.extend_from_slice(history);
+            }
         }
         let episodes: Vec<u64> = live.iter().map(|j| j.lent.number).collect();
-        let s = self.shape;
-        let obs = ObsBatch::state(&self.frames, s.obs_horizon, s.obs_dim, &episodes);
+        let s = &self.shape;
+        let obs = ObsBatch {
+            images: ImageHistories {
+                cameras: &s.cameras,
+                rgb: &self.images,
+                renders: rows,
+            },
+            ..ObsBatch::state(&self.frames, s.obs_horizon, s.obs_dim, &episodes)
+        };
         let mut rngs: Vec<&mut ChaCha8Rng> = live.iter_mut().map(|j| &mut j.lent.rng).collect();
         self.actions.clear();
         let started = Instant::now();

@@ -1,6 +1,7 @@
 //! The server's episodes: per client-named episode, the last `obs_horizon` observation frames
-//! (the first one after a reset fills every slot, as LeRobot's policies and
-//! [`crate::rollout::ActionSelector`] do) and the episode's noise stream.
+//! and camera frames (the first observation after a reset fills every slot, as LeRobot's
+//! policies, [`crate::rollout::ActionSelector`] and the rollout engine do) and the episode's
+//! noise stream.
 //!
 //! A chunk request takes the episode's history as it is when the request arrives and lends
 //! the noise stream to the policy worker, which gives it back when the chunk is drawn; while
@@ -26,6 +27,8 @@ struct Episode {
     rng: Option<ChaCha8Rng>,
     /// `obs_horizon × obs_dim` values, oldest frame first; empty before the first observation.
     history: Vec<f32>,
+    /// Per camera, `obs_horizon` RGB frames, oldest first (empty before the first).
+    images: Vec<Vec<u8>>,
     last_timestep: Option<u64>,
     touched: Instant,
 }
@@ -36,12 +39,20 @@ pub struct Lent {
     pub number: u64,
     pub rng: ChaCha8Rng,
     pub history: Vec<f32>,
+    pub images: Vec<Vec<u8>>,
+}
+
+/// One observation, checked: its frame and one RGB frame per camera.
+pub struct Observed {
+    pub frame: Vec<f32>,
+    pub images: Vec<Vec<u8>>,
 }
 
 /// Every live episode, by the client's id.
 pub struct Episodes {
     obs_horizon: usize,
     obs_dim: usize,
+    cameras: usize,
     capacity: usize,
     idle: Duration,
     table: Mutex<HashMap<String, Episode>>,
@@ -49,12 +60,20 @@ pub struct Episodes {
 }
 
 impl Episodes {
-    /// At most `capacity` episodes at once; one untouched for `idle` may be dropped to make
+    /// Histories of `obs_horizon` frames of `obs_dim` values and of `cameras` camera frames;
+    /// at most `capacity` episodes at once, one untouched for `idle` may be dropped to make
     /// room for a new one.
-    pub fn new(obs_horizon: usize, obs_dim: usize, capacity: usize, idle: Duration) -> Self {
+    pub fn new(
+        obs_horizon: usize,
+        obs_dim: usize,
+        cameras: usize,
+        capacity: usize,
+        idle: Duration,
+    ) -> Self {
         Self {
             obs_horizon,
             obs_dim,
+            cameras,
             capacity,
             idle,
             table: Mutex::new(HashMap::new()),
@@ -92,6 +111,7 @@ impl Episodes {
                 number: episode,
                 rng: Some(episode_rngs(seed, episode).1),
                 history: Vec::new(),
+                images: vec![Vec::new(); self.cameras],
                 last_timestep: None,
                 touched: Instant::now(),
             },
@@ -107,17 +127,17 @@ impl Episodes {
             .ok_or_else(|| never_reset(id))
     }
 
-    /// Records `frame` (already checked: `obs_dim` finite values) as episode `id`'s
-    /// observation at `timestep`.
-    pub fn record(&self, id: &str, timestep: u64, frame: &[f32]) -> Result<(), Status> {
+    /// Records `obs` (already checked: `obs_dim` finite values, one frame per camera) as
+    /// episode `id`'s observation at `timestep`.
+    pub fn record(&self, id: &str, timestep: u64, obs: &Observed) -> Result<(), Status> {
         let mut table = self.lock();
         let episode = table.get_mut(id).ok_or_else(|| never_reset(id))?;
-        self.push(episode, timestep, frame)
+        self.push(episode, timestep, obs)
     }
 
-    /// Records `frame` as [`record`](Self::record) does and lends the episode's history and
+    /// Records `obs` as [`record`](Self::record) does and lends the episode's histories and
     /// noise stream for one chunk.
-    pub fn record_and_lend(&self, id: &str, timestep: u64, frame: &[f32]) -> Result<Lent, Status> {
+    pub fn record_and_lend(&self, id: &str, timestep: u64, obs: &Observed) -> Result<Lent, Status> {
         let mut table = self.lock();
         let episode = table.get_mut(id).ok_or_else(|| never_reset(id))?;
         if episode.rng.is_none() {
@@ -125,12 +145,13 @@ impl Episodes {
                 "episode_id {id:?} already has a chunk being drawn; wait for it before asking again"
             )));
         }
-        self.push(episode, timestep, frame)?;
+        self.push(episode, timestep, obs)?;
         Ok(Lent {
             generation: episode.generation,
             number: episode.number,
             rng: episode.rng.take().expect("checked above"),
             history: episode.history.clone(),
+            images: episode.images.clone(),
         })
     }
 
@@ -144,7 +165,7 @@ impl Episodes {
         }
     }
 
-    fn push(&self, episode: &mut Episode, timestep: u64, frame: &[f32]) -> Result<(), Status> {
+    fn push(&self, episode: &mut Episode, timestep: u64, obs: &Observed) -> Result<(), Status> {
         if let Some(last) = episode.last_timestep {
             if timestep <= last {
                 return Err(Status::invalid_argument(format!(
@@ -152,14 +173,11 @@ impl Episodes {
                 )));
             }
         }
-        debug_assert_eq!(frame.len(), self.obs_dim);
-        let d = self.obs_dim;
-        if episode.history.is_empty() {
-            episode.history = frame.repeat(self.obs_horizon);
-        } else {
-            episode.history.copy_within(d.., 0);
-            let newest = episode.history.len() - d;
-            episode.history[newest..].copy_from_slice(frame);
+        debug_assert_eq!(obs.frame.len(), self.obs_dim);
+        debug_assert_eq!(obs.images.len(), self.cameras);
+        push_frame(&mut episode.history, &obs.frame, self.obs_horizon);
+        for (history, frame) in episode.images.iter_mut().zip(&obs.images) {
+            push_frame(history, frame, self.obs_horizon);
         }
         episode.last_timestep = Some(timestep);
         episode.touched = Instant::now();
@@ -170,6 +188,18 @@ impl Episodes {
         // A panic never happens while the table is locked (no policy code runs under it);
         // a poisoned lock would still hold consistent episodes.
         self.table.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// Shifts `frame` into a history of `horizon` frames like it (the first fills every slot).
+fn push_frame<T: Copy>(history: &mut Vec<T>, frame: &[T], horizon: usize) {
+    let d = frame.len();
+    if history.is_empty() {
+        *history = frame.repeat(horizon);
+    } else {
+        history.copy_within(d.., 0);
+        let newest = history.len() - d;
+        history[newest..].copy_from_slice(frame);
     }
 }
 
@@ -200,18 +230,27 @@ mod tests {
     use super::*;
 
     fn episodes() -> Episodes {
-        Episodes::new(2, 3, 2, Duration::from_secs(3600))
+        Episodes::new(2, 3, 1, 2, Duration::from_secs(3600))
+    }
+
+    /// A frame of three values and a 1-pixel camera frame of its first value.
+    fn obs(frame: [f32; 3]) -> Observed {
+        Observed {
+            frame: frame.to_vec(),
+            images: vec![vec![frame[0] as u8; 3]],
+        }
     }
 
     #[test]
     fn the_first_frame_fills_the_history_then_frames_shift_in() {
         let e = episodes();
         e.reset("a", 0, 0).unwrap();
-        e.record("a", 0, &[1.0, 2.0, 3.0]).unwrap();
-        let lent = e.record_and_lend("a", 1, &[4.0, 5.0, 6.0]).unwrap();
+        e.record("a", 0, &obs([1.0, 2.0, 3.0])).unwrap();
+        let lent = e.record_and_lend("a", 1, &obs([4.0, 5.0, 6.0])).unwrap();
         assert_eq!(lent.history, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        assert_eq!(lent.images, [vec![1, 1, 1, 4, 4, 4]]);
         e.reset("b", 0, 0).unwrap();
-        let first = e.record_and_lend("b", 7, &[1.0, 2.0, 3.0]).unwrap();
+        let first = e.record_and_lend("b", 7, &obs([1.0, 2.0, 3.0])).unwrap();
         assert_eq!(first.history, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0]);
     }
 
@@ -219,22 +258,22 @@ mod tests {
     fn a_lent_stream_blocks_a_second_chunk_until_given_back() {
         let e = episodes();
         e.reset("a", 5, 3).unwrap();
-        let lent = e.record_and_lend("a", 0, &[0.0; 3]).unwrap();
+        let lent = e.record_and_lend("a", 0, &obs([0.0; 3])).unwrap();
         assert_eq!(lent.number, 3);
-        let busy = e.record_and_lend("a", 1, &[0.0; 3]).err().unwrap();
+        let busy = e.record_and_lend("a", 1, &obs([0.0; 3])).err().unwrap();
         assert_eq!(busy.code(), tonic::Code::FailedPrecondition);
         e.give_back("a", lent.generation, lent.rng);
-        assert!(e.record_and_lend("a", 2, &[0.0; 3]).is_ok());
+        assert!(e.record_and_lend("a", 2, &obs([0.0; 3])).is_ok());
     }
 
     #[test]
     fn a_stream_given_back_after_a_reset_is_dropped() {
         let e = episodes();
         e.reset("a", 0, 0).unwrap();
-        let old = e.record_and_lend("a", 0, &[0.0; 3]).unwrap();
+        let old = e.record_and_lend("a", 0, &obs([0.0; 3])).unwrap();
         e.reset("a", 0, 1).unwrap();
         e.give_back("a", old.generation, old.rng);
-        let new = e.record_and_lend("a", 0, &[0.0; 3]).unwrap();
+        let new = e.record_and_lend("a", 0, &obs([0.0; 3])).unwrap();
         assert_eq!(new.number, 1);
         assert_ne!(new.generation, old.generation);
     }
@@ -242,7 +281,7 @@ mod tests {
     #[test]
     fn bad_ids_timesteps_and_capacity_are_refused_by_name() {
         let e = episodes();
-        let never = e.record("x", 0, &[0.0; 3]).unwrap_err();
+        let never = e.record("x", 0, &obs([0.0; 3])).unwrap_err();
         assert_eq!(never.code(), tonic::Code::InvalidArgument);
         assert!(never.message().contains("episode_id \"x\" was never reset"));
         assert!(e
@@ -251,8 +290,8 @@ mod tests {
             .message()
             .contains("episode_id is empty"));
         e.reset("a", 0, 0).unwrap();
-        e.record("a", 4, &[0.0; 3]).unwrap();
-        let back = e.record("a", 4, &[0.0; 3]).unwrap_err();
+        e.record("a", 4, &obs([0.0; 3])).unwrap();
+        let back = e.record("a", 4, &obs([0.0; 3])).unwrap_err();
         assert!(back.message().contains("timestep 4 is not after"), "{back}");
         e.reset("b", 0, 0).unwrap();
         let full = e.reset("c", 0, 0).unwrap_err();

@@ -15,6 +15,7 @@
 mod auth;
 mod batcher;
 mod episodes;
+mod images;
 mod metrics;
 mod service;
 
@@ -26,7 +27,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use disco_rpc::v1::policy_service_server::PolicyServiceServer;
-use disco_rpc::v1::{Feature, PolicyInfo};
+use disco_rpc::v1::{Camera, Feature, PolicyInfo};
 use tokio::sync::watch;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Identity, ServerTlsConfig};
@@ -121,18 +122,26 @@ pub struct Server {
 }
 
 impl Server {
-    /// Binds `spec.addr` for `loaded` (a state policy: one that observes cameras is refused)
-    /// and starts its policy worker.
+    /// Binds `spec.addr` for `loaded` (a state or an image policy; a guide that renders its
+    /// own camera, an image-modality DynaGuide, is refused) and starts its policy worker.
     pub async fn bind(loaded: Loaded, spec: &ServeSpec) -> Result<Self> {
         spec.check()?;
         let Loaded { policy, meta } = loaded;
         let io = policy.io();
-        if !io.cameras.is_empty() || io.current_view.is_some() {
+        if io.current_view.is_some() {
             bail!(
-                "{}: disco serve serves state policies and state-modality guides; this one observes cameras",
+                "{}: an image-modality guide renders its own view of the scene at every call; disco serve serves state-modality guides",
                 meta.label
             );
         }
+        let cameras: Vec<(String, usize)> = io
+            .cameras
+            .iter()
+            .map(|c| {
+                let name = meta.camera_names.get(c.index).copied().unwrap_or("camera");
+                (name.to_string(), c.size)
+            })
+            .collect();
         let gate = Gate(match &spec.token_file {
             Some(path) => Some(Arc::new(Token::read(path)?)),
             None => None,
@@ -147,14 +156,21 @@ impl Server {
             checkpoint_step: meta.step,
             guided: meta.label.ends_with("+dynaguide"),
             features: meta
-                .features
+                .observed
                 .iter()
                 .map(|f| Feature {
                     name: f.name.to_string(),
                     dim: f.dim as u32,
                 })
                 .collect(),
-            cameras: Vec::new(),
+            cameras: cameras
+                .iter()
+                .map(|(name, side)| Camera {
+                    name: name.clone(),
+                    height: *side as u32,
+                    width: *side as u32,
+                })
+                .collect(),
             action_dim: meta.action_dim as u32,
             n_obs_steps: io.obs_horizon as u32,
             n_action_steps: io.executed_steps as u32,
@@ -164,6 +180,7 @@ impl Server {
         let episodes = Arc::new(Episodes::new(
             io.obs_horizon,
             meta.obs_dim,
+            cameras.len(),
             spec.max_episodes,
             spec.episode_idle,
         ));
@@ -173,6 +190,7 @@ impl Server {
             obs_dim: meta.obs_dim,
             action_dim: meta.action_dim,
             executed_steps: io.executed_steps,
+            cameras: io.cameras.clone(),
         };
         let worker = Worker::spawn(
             policy,
@@ -188,7 +206,9 @@ impl Server {
         let shared = Arc::new(Shared {
             info,
             features: meta.features,
+            reads: meta.observed.iter().map(|f| f.name).collect(),
             obs_dim: meta.obs_dim,
+            cameras,
             max_image_side: spec.max_image_side,
             episodes,
             worker,
@@ -266,7 +286,11 @@ impl Server {
                 .tls_config(ServerTlsConfig::new().identity(identity))
                 .context("TLS configuration (--tls-cert, --tls-key)")?;
         }
-        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+        // No Nagle delay: a chunk reply is one small write that must leave at once (with it, a
+        // round trip gains ~40 ms against the client's delayed ACK).
+        let incoming = tonic::transport::server::TcpIncoming::from(listener)
+            .with_nodelay(Some(true))
+            .with_keepalive(Some(Duration::from_secs(30)));
         let stop = async move {
             shutdown.await;
             crate::say!("shutting down: no new calls; sessions end; calls in flight are answered");

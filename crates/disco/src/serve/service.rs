@@ -8,8 +8,8 @@ use disco_data::{OBS_ENV_STATE, OBS_STATE};
 use disco_rpc::v1::policy_service_server::PolicyService;
 use disco_rpc::v1::session_request::Kind;
 use disco_rpc::v1::{
-    image, ActionChunk, DescribeRequest, EndReply, EndRequest, Observation, ObserveReply,
-    PolicyInfo, ResetReply, ResetRequest, SessionRequest,
+    ActionChunk, DescribeRequest, EndReply, EndRequest, Observation, ObserveReply, PolicyInfo,
+    ResetReply, ResetRequest, SessionRequest,
 };
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::Stream;
@@ -17,15 +17,21 @@ use tonic::metadata::MetadataMap;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::batcher::{Drawn, Job, Worker};
-use super::episodes::Episodes;
+use super::episodes::{Episodes, Observed};
+use super::images;
 use super::metrics::Metrics;
 use crate::env::ObsFeature;
 
 /// What every call shares.
 pub struct Shared {
     pub info: PolicyInfo,
+    /// The policy's frame, feature by feature, and the features it reads (one it does not
+    /// read may be left out of an observation: its values are zeros, never looked at).
     pub features: &'static [ObsFeature],
+    pub reads: Vec<&'static str>,
     pub obs_dim: usize,
+    /// The cameras it observes, in its order: name and side in pixels.
+    pub cameras: Vec<(String, usize)>,
     /// The largest camera frame accepted, in pixels per side.
     pub max_image_side: u32,
     pub episodes: Arc<Episodes>,
@@ -40,15 +46,15 @@ pub struct Shared {
 pub struct PolicyServer(pub Arc<Shared>);
 
 impl Shared {
-    /// The policy frame of `obs`, every feature checked and a bad one named.
-    fn frame(&self, obs: &Observation) -> Result<Vec<f32>, Status> {
+    /// `obs` as the policy's frame and camera frames, every part checked and a bad one named.
+    fn observed(&self, obs: &Observation) -> Result<Observed, Status> {
         let mut frame = Vec::with_capacity(self.obs_dim);
-        let mut env_state_observed = false;
+        let mut env_state_in_frame = false;
         for feature in self.features {
             let (field, values) = match feature.name {
                 OBS_STATE => ("state", &obs.state),
                 OBS_ENV_STATE => {
-                    env_state_observed = true;
+                    env_state_in_frame = true;
                     ("environment_state", &obs.environment_state)
                 }
                 other => {
@@ -57,6 +63,10 @@ impl Shared {
                     )))
                 }
             };
+            if values.is_empty() && !self.reads.contains(&feature.name) {
+                frame.resize(frame.len() + feature.dim, 0.0);
+                continue;
+            }
             if values.len() != feature.dim {
                 return Err(Status::invalid_argument(format!(
                     "{field} has {} values; the policy observes {} ({})",
@@ -73,70 +83,73 @@ impl Shared {
             }
             frame.extend_from_slice(values);
         }
-        if !env_state_observed && !obs.environment_state.is_empty() {
+        if !env_state_in_frame && !obs.environment_state.is_empty() {
             return Err(Status::invalid_argument(format!(
                 "environment_state has {} values; the policy observes none",
                 obs.environment_state.len()
             )));
         }
-        self.check_images(obs)?;
-        Ok(frame)
+        let images = self.camera_frames(obs)?;
+        Ok(Observed { frame, images })
     }
 
-    /// Camera frames: each within the size limit, of a camera the policy observes.
-    fn check_images(&self, obs: &Observation) -> Result<(), Status> {
+    /// One RGB frame per camera the policy observes, in its order: each image within the size
+    /// limit, decoded, of a camera the policy observes at its size, none missing or twice.
+    fn camera_frames(&self, obs: &Observation) -> Result<Vec<Vec<u8>>, Status> {
+        let mut frames: Vec<Option<Vec<u8>>> = vec![None; self.cameras.len()];
         for (i, img) in obs.images.iter().enumerate() {
             let field = format!("images[{i}]");
-            let side = self.max_image_side;
-            match &img.data {
-                None => return Err(Status::invalid_argument(format!("{field} has no data"))),
-                Some(image::Data::Raw(raw)) => {
-                    if raw.height > side || raw.width > side {
-                        return Err(Status::invalid_argument(format!(
-                            "{field}.raw is {}×{}; at most {side}×{side}",
-                            raw.height, raw.width
-                        )));
-                    }
-                    let want = raw.height as usize * raw.width as usize * 3;
-                    if raw.rgb.len() != want {
-                        return Err(Status::invalid_argument(format!(
-                            "{field}.raw.rgb has {} bytes; {}×{}×3 is {want}",
-                            raw.rgb.len(),
-                            raw.height,
-                            raw.width
-                        )));
-                    }
-                }
-                Some(image::Data::Png(bytes) | image::Data::Jpeg(bytes)) => {
-                    let most = side as usize * side as usize * 3;
-                    if bytes.len() > most {
-                        return Err(Status::invalid_argument(format!(
-                            "{field} has {} encoded bytes; a {side}×{side} frame needs at most {most}",
-                            bytes.len()
-                        )));
-                    }
-                }
-            }
-            let known: Vec<&str> = self.info.cameras.iter().map(|c| c.name.as_str()).collect();
-            if !known.contains(&img.camera.as_str()) {
-                let observed = if known.is_empty() {
+            let bad = |what: String| Status::invalid_argument(format!("{field}{what}"));
+            let (height, width, rgb) = images::decode(img, self.max_image_side).map_err(bad)?;
+            let Some(k) = self
+                .cameras
+                .iter()
+                .position(|(name, _)| *name == img.camera)
+            else {
+                let observed = if self.cameras.is_empty() {
                     "no camera".to_string()
                 } else {
-                    known.join(", ")
+                    let names: Vec<&str> = self.cameras.iter().map(|(n, _)| n.as_str()).collect();
+                    names.join(", ")
                 };
-                return Err(Status::invalid_argument(format!(
-                    "{field}.camera {:?} is not a camera the policy observes (it observes {observed})",
+                return Err(bad(format!(
+                    ".camera {:?} is not a camera the policy observes (it observes {observed})",
+                    img.camera
+                )));
+            };
+            let side = self.cameras[k].1;
+            if (height, width) != (side, side) {
+                return Err(bad(format!(
+                    " is {height}×{width}; the policy observes {} at {side}×{side}",
                     img.camera
                 )));
             }
+            if frames[k].replace(rgb).is_some() {
+                return Err(bad(format!(".camera {:?} appears twice", img.camera)));
+            }
         }
-        Ok(())
+        frames
+            .into_iter()
+            .zip(&self.cameras)
+            .map(|(f, (name, _))| {
+                f.ok_or_else(|| {
+                    Status::invalid_argument(format!(
+                        "images has no frame of camera {name:?} (the policy observes {})",
+                        self.cameras
+                            .iter()
+                            .map(|(n, _)| n.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ))
+                })
+            })
+            .collect()
     }
 
     fn observe(&self, obs: &Observation) -> Result<ObserveReply, Status> {
-        let frame = self.frame(obs)?;
+        let observed = self.observed(obs)?;
         self.episodes
-            .record(&obs.episode_id, obs.timestep, &frame)?;
+            .record(&obs.episode_id, obs.timestep, &observed)?;
         Ok(ObserveReply {
             timestep: obs.timestep,
         })
@@ -148,10 +161,10 @@ impl Shared {
         obs: &Observation,
         deadline: Option<Instant>,
     ) -> Result<oneshot::Receiver<Result<Drawn, Status>>, Status> {
-        let frame = self.frame(obs)?;
+        let observed = self.observed(obs)?;
         let lent = self
             .episodes
-            .record_and_lend(&obs.episode_id, obs.timestep, &frame)?;
+            .record_and_lend(&obs.episode_id, obs.timestep, &observed)?;
         let (reply, drawn) = oneshot::channel();
         let generation = lent.generation;
         let job = Job {

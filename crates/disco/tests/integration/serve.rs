@@ -78,6 +78,8 @@ fn loaded(delay: Duration) -> Loaded {
             obs_dim: 3,
             action_dim: 2,
             features: FEATURES,
+            observed: FEATURES.to_vec(),
+            camera_names: &[],
         },
     }
 }
@@ -97,6 +99,10 @@ impl Drop for Running {
 }
 
 fn start(delay: Duration, spec: ServeSpec) -> Running {
+    start_serving(loaded(delay), spec)
+}
+
+fn start_serving(policy: Loaded, spec: ServeSpec) -> Running {
     let (tx, rx) = std::sync::mpsc::channel();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let thread = std::thread::spawn(move || {
@@ -106,7 +112,7 @@ fn start(delay: Duration, spec: ServeSpec) -> Running {
                 addr: "127.0.0.1:0".parse().unwrap(),
                 ..spec
             };
-            let server = Server::bind(loaded(delay), &spec).await.unwrap();
+            let server = Server::bind(policy, &spec).await.unwrap();
             tx.send(server.local_addr()).unwrap();
             server
                 .run(async {
@@ -554,4 +560,193 @@ fn tls_serves_a_client_that_trusts_the_certificate_and_refuses_plain_text() {
         6
     );
     assert!(Client::connect(&server.addr.to_string(), ConnectOptions::default()).is_err());
+}
+
+/// A frame of `side`² RGB pixels, a pattern of `seed`.
+fn pattern(side: usize, seed: usize) -> Vec<u8> {
+    (0..side * side * 3)
+        .map(|i| ((i * 13 + seed * 71) % 256) as u8)
+        .collect()
+}
+
+fn camera_image(camera: &str, side: usize, rgb: &[u8], png: bool) -> Image {
+    let data = if png {
+        let img = disco_io::RgbImage {
+            width: side,
+            height: side,
+            rgb: rgb.to_vec(),
+        };
+        image::Data::Png(img.to_png(Default::default()).unwrap())
+    } else {
+        image::Data::Raw(RawImage {
+            rgb: rgb.to_vec(),
+            height: side as u32,
+            width: side as u32,
+        })
+    };
+    Image {
+        camera: camera.into(),
+        data: Some(data),
+    }
+}
+
+#[test]
+fn an_image_policy_is_served_from_raw_png_or_jpeg_frames_as_it_acts_locally() {
+    use disco::deploy::Target;
+    use disco::guidance::Steering;
+    use disco::modality::ModalityChoice;
+    use disco::policy::stage::{run_train_policy, ScheduleOverrides, TrainPolicySpec};
+    use disco::rollout::ImageHistories;
+    use disco_nn::{cpu_device, ComputeDevice};
+
+    const SIDE: usize = 40;
+    let tmp = tempfile::tempdir().unwrap();
+    let play = crate::tiny::write_two_episode_play(
+        &tmp.path().join("play"),
+        &crate::tiny::both_cameras(SIDE),
+    );
+    let run = tmp.path().join("run");
+    run_train_policy(TrainPolicySpec {
+        device: ComputeDevice::Cpu,
+        data: play,
+        out: run.clone(),
+        preset: disco::policy::Preset::Cpu,
+        down_dims: vec![16, 32],
+        n_obs_steps: 2,
+        observe: disco::policy::stage::Observation {
+            modality: ModalityChoice::Image,
+            cameras: vec!["static".into(), "gripper".into()],
+        },
+        resume: false,
+        schedule: ScheduleOverrides {
+            steps: Some(2),
+            batch_size: Some(2),
+            seed: Some(4),
+            ..Default::default()
+        },
+    })
+    .unwrap();
+    let load = || {
+        let target = Target::Playtable(Some(disco_sim::Task::DrawerOpen));
+        disco::deploy::load(&run, &target, &Steering::None, None, &cpu_device()).unwrap()
+    };
+    let server = start_serving(load(), ServeSpec::default());
+    let client = connect(server.addr);
+    let info = client.info().clone();
+    let cameras: Vec<(&str, u32)> = info
+        .cameras
+        .iter()
+        .map(|c| (c.name.as_str(), c.height))
+        .collect();
+    assert_eq!(cameras, [("static", 40), ("gripper", 40)]);
+    let features: Vec<(&str, u32)> = info
+        .features
+        .iter()
+        .map(|f| (f.name.as_str(), f.dim))
+        .collect();
+    assert_eq!(
+        features,
+        [("observation.state", 8)],
+        "an image policy reads the proprio state alone"
+    );
+
+    // Two steps of one episode: states and camera frames, sent raw or as PNG.
+    let states: Vec<Vec<f32>> = (0..2)
+        .map(|t| (0..8).map(|k| (k + t) as f32 * 0.1).collect())
+        .collect();
+    let frames: Vec<[Vec<u8>; 2]> = (0..2)
+        .map(|t| [pattern(SIDE, t), pattern(SIDE, t + 5)])
+        .collect();
+    let step = |id: &str, t: usize, png: bool| Observation {
+        episode_id: id.into(),
+        timestep: t as u64,
+        state: states[t].clone(),
+        images: vec![
+            camera_image("static", SIDE, &frames[t][0], png),
+            camera_image("gripper", SIDE, &frames[t][1], png),
+        ],
+        ..Observation::default()
+    };
+    let mut chunks = Vec::new();
+    for (id, png) in [("raw", false), ("png", true)] {
+        client.reset(id, 3, 0).unwrap();
+        client.observe(step(id, 0, png)).unwrap();
+        chunks.push(client.predict_chunk(step(id, 1, png)).unwrap().actions);
+    }
+    assert_eq!(chunks[0], chunks[1], "a PNG frame is its raw frame");
+
+    // The same histories through the loaded policy directly.
+    let mut local = load();
+    let io = local.policy.io();
+    let mut history = Vec::new();
+    for state in &states {
+        history.extend_from_slice(state);
+        history.extend(std::iter::repeat_n(0.0, 24));
+    }
+    let rgb: Vec<Vec<u8>> = (0..2)
+        .map(|c| [frames[0][c].clone(), frames[1][c].clone()].concat())
+        .collect();
+    let obs = ObsBatch {
+        images: ImageHistories {
+            cameras: &io.cameras,
+            rgb: &rgb,
+            renders: 2,
+        },
+        ..ObsBatch::state(&history, 2, 32, &[0])
+    };
+    let mut rng = episode_rngs(3, 0).1;
+    let mut expected = Vec::new();
+    local
+        .policy
+        .predict_action_chunk(&obs, &mut [&mut rng], &mut expected)
+        .unwrap();
+    assert_eq!(
+        chunks[0], expected,
+        "the server's chunk is the local policy's, bit for bit"
+    );
+
+    // Refusals name the image.
+    client.reset("bad", 0, 0).unwrap();
+    let mut missing = step("bad", 0, false);
+    missing.images.pop();
+    let small = Observation {
+        images: vec![
+            camera_image("static", 20, &pattern(20, 0), true),
+            camera_image("gripper", SIDE, &frames[0][1], false),
+        ],
+        ..step("bad", 0, false)
+    };
+    for (bad, says) in [
+        (missing, "images has no frame of camera \"gripper\""),
+        (
+            small,
+            "images[0] is 20×20; the policy observes static at 40×40",
+        ),
+    ] {
+        let status = client.observe(bad).unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument);
+        assert!(
+            status.message().contains(says),
+            "{says}: {}",
+            status.message()
+        );
+    }
+    // A JPEG frame (a 40 px fixture) decodes and is served.
+    let jpeg = std::fs::read(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/frame40.jpg"
+    ))
+    .unwrap();
+    let with_jpeg = Observation {
+        images: vec![
+            Image {
+                camera: "static".into(),
+                data: Some(image::Data::Jpeg(jpeg)),
+            },
+            camera_image("gripper", SIDE, &frames[0][1], false),
+        ],
+        ..step("bad", 0, false)
+    };
+    let chunk = client.predict_chunk(with_jpeg).unwrap();
+    assert!(chunk.actions.iter().all(|a| a.is_finite()) && !chunk.actions.is_empty());
 }
