@@ -54,6 +54,11 @@ def main() -> None:
     parser.add_argument("serve", nargs=argparse.REMAINDER)
     args = parser.parse_args()
     serve_args = [a for a in args.serve if a != "--"]
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                           text=True).stdout.strip()
+    cpu = next((l.split(":", 1)[1].strip() for l in Path("/proc/cpuinfo").read_text().splitlines()
+                if l.startswith("model name")), "unknown")
     args.out.mkdir(parents=True, exist_ok=True)
     for n in map(int, args.clients.split(",")):
         mode = args.client if args.client == "sync" else f"async{args.threshold:g}"
@@ -89,6 +94,7 @@ def main() -> None:
         policy_s = after["disco_serve_policy_seconds_sum"] - before["disco_serve_policy_seconds_sum"]
         record = {
             "label": args.label, "serve_args": serve_args, "server": line.strip(), **run,
+            "commit": commit + ("-dirty" if dirty else ""), "cpu": cpu, "cores": os.cpu_count(),
             "policy_calls": int(calls), "policy_ms_per_call": 1e3 * policy_s / max(calls, 1),
             "server_cpu_cores": (cpu1 - cpu0) / (wall1 - wall0),
             "clients_cpu_cores": clients_cpu / (wall1 - wall0),
