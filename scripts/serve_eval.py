@@ -4,7 +4,8 @@ at a fixed control rate, beside `disco eval`'s cell on the same seeds (results/s
     python scripts/serve_eval.py --policy RUN --task drawer_close --seed 0 --episodes 50 \
         --out results/serving/eval/student-drawer_close.json
 
-The cell is `disco eval` (the rollout engine, first-motion stop, --parallel-envs 1); the
+The cell is `disco eval` (the rollout engine, --early-stop as given, none by default: full
+episodes, the protocol of results/disco.md's students; --parallel-envs 1); the
 served run drives `disco/Playtable-v0` (the same resets) at --hz with `disco.RobotClient`
 against `disco serve` (both the binary at --binary), so the chunk for the next actions is drawn from an observation
 some steps old while the current ones execute: the comparison says what asynchronous
@@ -31,6 +32,7 @@ def main() -> None:
     p.add_argument("--task", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--early-stop", default="none", choices=["none", "first-motion"])
     p.add_argument("--hz", type=float, default=30.0)
     p.add_argument("--threshold", type=float, default=0.5)
     p.add_argument("--aggregate", default="latest")
@@ -43,10 +45,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "cell.json"
         subprocess.run([a.binary, "eval", "--policy", a.policy, "--task", a.task, "--seed", str(a.seed),
-                        "--episodes", str(a.episodes), "--parallel-envs", "1", "--out", str(out)],
+                        "--episodes", str(a.episodes), "--parallel-envs", "1", "--early-stop", a.early_stop,
+                        "--out", str(out)],
                        check=True, capture_output=True)
         cell = json.loads(out.read_text())
-    env = disco.PlaytableEnv(task=a.task)
+    env = disco.PlaytableEnv(task=a.task, early_stop=a.early_stop)
     served, stats = [], []
     server = subprocess.Popen([a.binary, "serve", "--policy", a.policy, "--task", a.task,
                                "--addr", "127.0.0.1:0"], stdout=subprocess.PIPE, text=True)
@@ -67,6 +70,7 @@ def main() -> None:
     eval_success = [o["success"] for o in cell["outcomes"]]
     record = {
         "policy": a.policy, "task": a.task, "seed": a.seed, "episodes": a.episodes, "hz": a.hz,
+        "early_stop": a.early_stop,
         "chunk_size_threshold": a.threshold, "aggregate": a.aggregate,
         "disco_eval": {"strict": float(np.mean(eval_success)), "outcomes": cell["outcomes"]},
         "served": {"strict": float(np.mean([o["success"] for o in served])), "outcomes": served,

@@ -16,7 +16,6 @@ Every payload is a protobuf message; nothing is pickled.
 from __future__ import annotations
 
 import os
-import threading
 import time
 import uuid
 from typing import Any, Callable
@@ -249,7 +248,6 @@ class RobotClient:
         self._threshold = chunk_size_threshold
         self._wait = wait_timeout
         self._name = uuid.uuid4().hex[:12]
-        self._lock = threading.Lock()
         self._episode_id = ""
         self.stats: dict[str, Any] = {}
 

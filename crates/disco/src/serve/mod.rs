@@ -4,7 +4,7 @@
 //!
 //! One worker thread owns the policy and draws chunks in batches across clients
 //! ([`Batching`]); the async side (tonic on tokio) checks each request, keeps every episode's
-//! observation history ([`episodes`]) and never runs policy code. Beside the policy service, on
+//! observation history and never runs policy code. Beside the policy service, on
 //! the same port: the standard `grpc.health.v1` health service and, over HTTP/1.1, Prometheus
 //! metrics at `GET /metrics`. It binds to loopback unless told otherwise; `--token-file`
 //! requires a bearer token on every policy call and metrics scrape (health stays open for
