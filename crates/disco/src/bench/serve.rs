@@ -221,7 +221,7 @@ async fn sync_client(
             environment_state: env_state.clone(),
             ..Observation::default()
         };
-        if t % k == 0 {
+        if t.is_multiple_of(k) {
             let sent = Instant::now();
             let chunk = service
                 .predict_chunk(request(obs, token))

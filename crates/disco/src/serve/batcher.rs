@@ -117,19 +117,19 @@ impl Worker {
     }
 
     /// Queues `job`, or refuses it (and hands it back) when the queue is full.
-    pub fn submit(&self, job: Job) -> Result<(), (Status, Job)> {
+    pub fn submit(&self, job: Job) -> Result<(), Box<(Status, Job)>> {
         self.waiting.fetch_add(1, Ordering::Relaxed);
         self.queue.try_send(job).map_err(|e| {
             let waiting = self.waiting.fetch_sub(1, Ordering::Relaxed) - 1;
             match e {
-                TrySendError::Full(job) => (
+                TrySendError::Full(job) => Box::new((
                     Status::resource_exhausted(format!(
                         "the request queue is full ({waiting} waiting); retry later or raise --queue"
                     )),
                     job,
-                ),
+                )),
                 TrySendError::Disconnected(job) => {
-                    (Status::unavailable("the policy worker stopped"), job)
+                    Box::new((Status::unavailable("the policy worker stopped"), job))
                 }
             }
         })

@@ -173,7 +173,8 @@ impl Shared {
             deadline,
             reply,
         };
-        if let Err((status, job)) = self.worker.submit(job) {
+        if let Err(refused) = self.worker.submit(job) {
+            let (status, job) = *refused;
             self.episodes
                 .give_back(&job.episode, generation, job.lent.rng);
             return Err(status);
