@@ -70,6 +70,41 @@ impl GuideArgs {
     }
 }
 
+/// Where a policy loaded from Python runs, how it is steered and on which device: the
+/// playtable (with `task` told to a task-conditioned policy) or another environment's frame
+/// (`task` the goal examples' label, `proprio_dim` its `observation.state` width), DynaGuide
+/// when `guide` is given (which needs a task).
+pub fn loading(
+    task: Option<&str>,
+    guide: Option<&GuideArgs>,
+    playtable: bool,
+    proprio_dim: Option<usize>,
+    device: &str,
+) -> PyResult<(Target, Steering, ComputeDevice)> {
+    let target = if playtable {
+        let task = task
+            .map(|t| t.parse::<Task>().map_err(|e| bad_value(e.to_string())))
+            .transpose()?;
+        Target::Playtable(task)
+    } else {
+        Target::Other {
+            task: task.map(str::to_string),
+            proprio_dim,
+        }
+    };
+    let steering = match guide {
+        None => Steering::None,
+        Some(_) if task.is_none() => {
+            return Err(bad_value("DynaGuide steers towards a task: give task="))
+        }
+        Some(g) => g.steering()?,
+    };
+    let device: ComputeDevice = device
+        .parse()
+        .map_err(|e: disco_nn::DeviceError| bad_value(e.to_string()))?;
+    Ok((target, steering, device))
+}
+
 /// DynaGuide's settings as the stages' `steering` field (JSON), checked as the command line
 /// checks its guidance flags.
 #[pyfunction]
@@ -106,28 +141,13 @@ impl PolicyCore {
         playtable: bool,
         proprio_dim: Option<usize>,
     ) -> PyResult<Self> {
-        let target = if playtable {
-            let task = task
-                .as_deref()
-                .map(|t| t.parse::<Task>().map_err(|e| bad_value(e.to_string())))
-                .transpose()?;
-            Target::Playtable(task)
-        } else {
-            Target::Other {
-                task: task.clone(),
-                proprio_dim,
-            }
-        };
-        let steering = match &guide {
-            None => Steering::None,
-            Some(_) if task.is_none() => {
-                return Err(bad_value("DynaGuide steers towards a task: give task="))
-            }
-            Some(g) => g.steering()?,
-        };
-        let device: ComputeDevice = device
-            .parse()
-            .map_err(|e: disco_nn::DeviceError| bad_value(e.to_string()))?;
+        let (target, steering, device) = loading(
+            task.as_deref(),
+            guide.as_ref(),
+            playtable,
+            proprio_dim,
+            device,
+        )?;
         let (selector, meta) = py
             .detach(|| -> anyhow::Result<_> {
                 let device = device.device()?;

@@ -5,20 +5,17 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use disco::deploy::{self, Target};
-use disco::guidance::Steering;
+use disco::deploy;
 use disco::serve::{Batching, ServeSpec, Server};
-use disco_nn::ComputeDevice;
 use disco_rpc::v1::{session_request::Kind, Observation, ResetRequest, SessionRequest};
 use disco_rpc::{ActionChunk, Client, ConnectOptions};
-use disco_sim::Task;
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::create_exception;
 use pyo3::prelude::*;
 
 use crate::errors::{bad_value, failed, DiscoError};
-use crate::policy::GuideArgs;
+use crate::policy::{loading, GuideArgs};
 
 create_exception!(
     _disco,
@@ -361,25 +358,13 @@ impl ServerCore {
         queue: usize,
         token_file: Option<PathBuf>,
     ) -> PyResult<Self> {
-        let target = if playtable {
-            let task = task
-                .as_deref()
-                .map(|t| t.parse::<Task>().map_err(|e| bad_value(e.to_string())))
-                .transpose()?;
-            Target::Playtable(task)
-        } else {
-            Target::Other {
-                task: task.clone(),
-                proprio_dim,
-            }
-        };
-        let steering = match &guide {
-            None => Steering::None,
-            Some(_) if task.is_none() => {
-                return Err(bad_value("DynaGuide steers towards a task: give task="))
-            }
-            Some(g) => g.steering()?,
-        };
+        let (target, steering, device) = loading(
+            task.as_deref(),
+            guide.as_ref(),
+            playtable,
+            proprio_dim,
+            device,
+        )?;
         if !(batch_window_ms.is_finite() && (0.0..=1000.0).contains(&batch_window_ms)) {
             return Err(bad_value(format!(
                 "batch_window_ms={batch_window_ms}: between 0 and 1000"
@@ -398,9 +383,6 @@ impl ServerCore {
             ..ServeSpec::default()
         };
         spec.check().map_err(|e| bad_value(e.to_string()))?;
-        let device: ComputeDevice = device
-            .parse()
-            .map_err(|e: disco_nn::DeviceError| bad_value(e.to_string()))?;
         let (bound, bound_rx) = std::sync::mpsc::channel();
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let thread = std::thread::spawn(move || -> anyhow::Result<()> {

@@ -68,6 +68,7 @@ pub struct ServeLoad {
 }
 
 /// One client's record.
+#[derive(Default)]
 struct Stepped {
     steps: usize,
     ticks: usize,
@@ -204,13 +205,7 @@ async fn sync_client(
     let (state, env_state) = frame(info, i);
     let mut ticks = ticker(spec.hz);
     let (start, k) = (Instant::now(), info.n_action_steps.max(1) as u64);
-    let mut stepped = Stepped {
-        steps: 0,
-        ticks: 0,
-        elapsed: 0.0,
-        latencies_ms: Vec::new(),
-        batches: Vec::new(),
-    };
+    let mut stepped = Stepped::default();
     let mut t = 0u64;
     while start.elapsed().as_secs_f64() < spec.seconds {
         ticks.tick().await;
@@ -271,13 +266,7 @@ async fn async_client(
     let (state, env_state) = frame(info, i);
     let mut ticks = ticker(spec.hz);
     let (start, k) = (Instant::now(), info.n_action_steps.max(1) as u64);
-    let mut stepped = Stepped {
-        steps: 0,
-        ticks: 0,
-        elapsed: 0.0,
-        latencies_ms: Vec::new(),
-        batches: Vec::new(),
-    };
+    let mut stepped = Stepped::default();
     // The robot is at timestep `t`, with actions queued for the timesteps before `covered`,
     // a chunk in flight since `asked`, and `t`'s observation sent or not. A tick executes
     // action `t` when it is queued; otherwise the robot waits (a starved tick) and its

@@ -157,11 +157,14 @@ impl OrderingCells<'_> {
     }
 }
 
+/// An ordering's cells by (rule, label index, task order), one slot per task.
+type CellsByOrdering<'a> = BTreeMap<(String, usize, &'a [String]), Vec<Option<&'a Placed>>>;
+
 /// Per (rule, label in first-seen order), its orderings in name order, each complete: one
 /// cell per task, all of one evaluation seed, every ordering of the same length.
 fn group(placed: &[Placed]) -> Result<BTreeMap<(String, usize), Vec<OrderingCells<'_>>>> {
     let mut labels: Vec<&str> = Vec::new();
-    let mut cells: BTreeMap<(String, usize, &[String]), Vec<Option<&Placed>>> = BTreeMap::new();
+    let mut cells: CellsByOrdering<'_> = BTreeMap::new();
     for p in placed {
         let c = &p.loaded.cell;
         let label = match labels.iter().position(|l| *l == c.label) {
