@@ -2,8 +2,8 @@
 //!
 //! A thin skin over the `disco` library: the playtable as a batch of episodes stepped in Rust
 //! ([`Playtables`]), a loaded policy, steered by DynaGuide or not, stepped one observation at a
-//! time ([`PolicyCore`]), a policy server and its clients ([`remote`]), and the stages, each
-//! called with its typed spec ([`stages`]). Every heavy call releases the GIL; every Rust
+//! time ([`PolicyCore`]), a policy server and its clients (`remote`), and the stages, each
+//! called with its typed spec (`stages`). Every heavy call releases the GIL; every Rust
 //! error becomes a Python exception carrying the same one-line message the command line
 //! prints (bad arguments a `ValueError`, everything else a `disco.DiscoError`). The Python
 //! side (gymnasium environments, observation dictionaries, progress bars) lives in

@@ -1,5 +1,5 @@
 //! LeRobot `DiffusionPolicy` directories both ways: a LeRobot state policy loads wherever a
-//! disco policy does ([`sidecar_of`]: `--policy LEROBOT_DIR`, `disco.Policy.load`), and
+//! disco policy does (`sidecar_of`: `--policy LEROBOT_DIR`, `disco.Policy.load`), and
 //! [`export_lerobot`] writes a disco state policy as such a directory, the files
 //! `save_pretrained` writes (lerobot 0.4): `config.json`, `model.safetensors` (the U-Net under
 //! `diffusion.unet.` in LeRobot's key names) and the pre/post-processor pipelines with their
