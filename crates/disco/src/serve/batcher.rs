@@ -253,8 +253,9 @@ impl Loop {
 
     /// Gives the episode its noise stream back and replies (the client may have gone).
     fn answer(&self, job: Job, result: Result<Drawn, Status>) {
+        let drawn = result.is_ok();
         self.episodes
-            .give_back(&job.episode, job.lent.generation, job.lent.rng);
+            .give_back(&job.episode, job.lent.generation, job.lent.rng, drawn);
         let _ = job.reply.send(result);
     }
 }

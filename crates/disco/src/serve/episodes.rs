@@ -30,6 +30,9 @@ struct Episode {
     /// Per camera, `obs_horizon` RGB frames, oldest first (empty before the first).
     images: Vec<Vec<u8>>,
     last_timestep: Option<u64>,
+    /// The newest observation's chunk was not drawn (refused, too late, failed): the client
+    /// may send that observation again, at the same timestep, to ask once more.
+    retry: bool,
     touched: Instant,
 }
 
@@ -113,6 +116,7 @@ impl Episodes {
                 history: Vec::new(),
                 images: vec![Vec::new(); self.cameras],
                 last_timestep: None,
+                retry: false,
                 touched: Instant::now(),
             },
         );
@@ -155,17 +159,31 @@ impl Episodes {
         })
     }
 
-    /// Gives back episode `id`'s noise stream after a chunk (or a failed attempt), unless the
-    /// episode was reset or ended meanwhile.
-    pub fn give_back(&self, id: &str, generation: u64, rng: ChaCha8Rng) {
+    /// Gives back episode `id`'s noise stream after its chunk was `drawn`, or not (the
+    /// request was refused, came too late or failed: then its observation may be sent again
+    /// at the same timestep), unless the episode was reset or ended meanwhile.
+    pub fn give_back(&self, id: &str, generation: u64, rng: ChaCha8Rng, drawn: bool) {
         if let Some(episode) = self.lock().get_mut(id) {
             if episode.generation == generation {
                 episode.rng = Some(rng);
+                episode.retry = !drawn;
             }
         }
     }
 
     fn push(&self, episode: &mut Episode, timestep: u64, obs: &Observed) -> Result<(), Status> {
+        debug_assert_eq!(obs.frame.len(), self.obs_dim);
+        debug_assert_eq!(obs.images.len(), self.cameras);
+        if episode.retry && episode.last_timestep == Some(timestep) {
+            // The same step again after an undrawn chunk: it replaces the newest frames.
+            replace_newest(&mut episode.history, &obs.frame);
+            for (history, frame) in episode.images.iter_mut().zip(&obs.images) {
+                replace_newest(history, frame);
+            }
+            episode.retry = false;
+            episode.touched = Instant::now();
+            return Ok(());
+        }
         if let Some(last) = episode.last_timestep {
             if timestep <= last {
                 return Err(Status::invalid_argument(format!(
@@ -173,13 +191,12 @@ impl Episodes {
                 )));
             }
         }
-        debug_assert_eq!(obs.frame.len(), self.obs_dim);
-        debug_assert_eq!(obs.images.len(), self.cameras);
         push_frame(&mut episode.history, &obs.frame, self.obs_horizon);
         for (history, frame) in episode.images.iter_mut().zip(&obs.images) {
             push_frame(history, frame, self.obs_horizon);
         }
         episode.last_timestep = Some(timestep);
+        episode.retry = false;
         episode.touched = Instant::now();
         Ok(())
     }
@@ -201,6 +218,12 @@ fn push_frame<T: Copy>(history: &mut Vec<T>, frame: &[T], horizon: usize) {
         let newest = history.len() - d;
         history[newest..].copy_from_slice(frame);
     }
+}
+
+/// Overwrites the newest frame of a history with `frame`.
+fn replace_newest<T: Copy>(history: &mut [T], frame: &[T]) {
+    let newest = history.len() - frame.len();
+    history[newest..].copy_from_slice(frame);
 }
 
 fn check_id(id: &str) -> Result<(), Status> {
@@ -262,8 +285,29 @@ mod tests {
         assert_eq!(lent.number, 3);
         let busy = e.record_and_lend("a", 1, &obs([0.0; 3])).err().unwrap();
         assert_eq!(busy.code(), tonic::Code::FailedPrecondition);
-        e.give_back("a", lent.generation, lent.rng);
+        e.give_back("a", lent.generation, lent.rng, true);
         assert!(e.record_and_lend("a", 2, &obs([0.0; 3])).is_ok());
+    }
+
+    #[test]
+    fn an_undrawn_chunk_lets_its_observation_be_sent_again_once() {
+        let e = episodes();
+        e.reset("a", 0, 0).unwrap();
+        e.record("a", 0, &obs([1.0, 1.0, 1.0])).unwrap();
+        let refused = e.record_and_lend("a", 1, &obs([2.0, 2.0, 2.0])).unwrap();
+        e.give_back("a", refused.generation, refused.rng, false);
+        let again = e.record_and_lend("a", 1, &obs([3.0, 3.0, 3.0])).unwrap();
+        assert_eq!(
+            again.history,
+            [1.0, 1.0, 1.0, 3.0, 3.0, 3.0],
+            "replaced, not shifted"
+        );
+        e.give_back("a", again.generation, again.rng, true);
+        let twice = e.record("a", 1, &obs([3.0, 3.0, 3.0])).unwrap_err();
+        assert!(
+            twice.message().contains("timestep 1 is not after"),
+            "{twice}"
+        );
     }
 
     #[test]
@@ -272,7 +316,7 @@ mod tests {
         e.reset("a", 0, 0).unwrap();
         let old = e.record_and_lend("a", 0, &obs([0.0; 3])).unwrap();
         e.reset("a", 0, 1).unwrap();
-        e.give_back("a", old.generation, old.rng);
+        e.give_back("a", old.generation, old.rng, true);
         let new = e.record_and_lend("a", 0, &obs([0.0; 3])).unwrap();
         assert_eq!(new.number, 1);
         assert_ne!(new.generation, old.generation);

@@ -176,7 +176,7 @@ impl Shared {
         if let Err(refused) = self.worker.submit(job) {
             let (status, job) = *refused;
             self.episodes
-                .give_back(&job.episode, generation, job.lent.rng);
+                .give_back(&job.episode, generation, job.lent.rng, false);
             return Err(status);
         }
         Ok(drawn)

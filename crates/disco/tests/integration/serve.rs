@@ -346,7 +346,13 @@ fn a_full_queue_refuses_and_a_passed_deadline_is_exceeded() {
                 let client = connect(addr);
                 let id = format!("q{e}");
                 client.reset(&id, 0, e).unwrap();
-                client.predict_chunk(obs(&id, 0, [0.0, 0.0], 0.0)).map(drop)
+                let first = client.predict_chunk(obs(&id, 0, [0.0, 0.0], 0.0)).map(drop);
+                if first.is_err() {
+                    // A refused observation is sent again, at the same timestep, later.
+                    std::thread::sleep(Duration::from_millis(1500));
+                    client.predict_chunk(obs(&id, 0, [0.0, 0.0], 0.0)).unwrap();
+                }
+                first
             })
         })
         .collect();
