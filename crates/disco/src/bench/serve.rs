@@ -170,14 +170,45 @@ async fn load(spec: &ServeBenchSpec, n: usize) -> Result<ServeLoad> {
     })
 }
 
-/// Client `i` of `n`'s frame: small distinct values (the policy's cost does not depend on
-/// them), split into the served features.
-fn frame(info: &disco_rpc::PolicyInfo, i: usize) -> (Vec<f32>, Vec<f32>) {
-    let dims: Vec<usize> = info.features.iter().map(|f| f.dim as usize).collect();
-    let value = |k: usize| ((i * 31 + k) % 17) as f32 * 0.01;
-    let state = (0..dims.first().copied().unwrap_or(0)).map(value).collect();
-    let env_state = (0..dims.get(1).copied().unwrap_or(0)).map(value).collect();
-    (state, env_state)
+/// Client `i` of `n`'s episode and the frame it sends at every tick: small distinct values
+/// (the policy's cost does not depend on them), split into the served features.
+struct Episode {
+    id: String,
+    number: u64,
+    state: Vec<f32>,
+    env_state: Vec<f32>,
+}
+
+impl Episode {
+    fn new(info: &disco_rpc::PolicyInfo, n: usize, i: usize) -> Self {
+        let dims: Vec<usize> = info.features.iter().map(|f| f.dim as usize).collect();
+        let value = |k: usize| ((i * 31 + k) % 17) as f32 * 0.01;
+        Self {
+            id: format!("bench-{n}-{i}"),
+            number: i as u64,
+            state: (0..dims.first().copied().unwrap_or(0)).map(value).collect(),
+            env_state: (0..dims.get(1).copied().unwrap_or(0)).map(value).collect(),
+        }
+    }
+
+    fn reset(&self) -> ResetRequest {
+        ResetRequest {
+            episode_id: self.id.clone(),
+            seed: 0,
+            episode: self.number,
+        }
+    }
+
+    /// Its observation at timestep `t`.
+    fn at(&self, t: u64) -> Observation {
+        Observation {
+            episode_id: self.id.clone(),
+            timestep: t,
+            state: self.state.clone(),
+            environment_state: self.env_state.clone(),
+            ..Observation::default()
+        }
+    }
 }
 
 fn ticker(hz: f64) -> tokio::time::Interval {
@@ -195,27 +226,15 @@ async fn sync_client(
 ) -> Result<Stepped> {
     let token = spec.token.as_deref();
     let mut service = connect(spec).await?;
-    let id = format!("bench-{n}-{i}");
-    let reset = ResetRequest {
-        episode_id: id.clone(),
-        seed: 0,
-        episode: i as u64,
-    };
-    service.reset(request(reset, token)).await?;
-    let (state, env_state) = frame(info, i);
+    let episode = Episode::new(info, n, i);
+    service.reset(request(episode.reset(), token)).await?;
     let mut ticks = ticker(spec.hz);
     let (start, k) = (Instant::now(), info.n_action_steps.max(1) as u64);
     let mut stepped = Stepped::default();
     let mut t = 0u64;
     while start.elapsed().as_secs_f64() < spec.seconds {
         ticks.tick().await;
-        let obs = Observation {
-            episode_id: id.clone(),
-            timestep: t,
-            state: state.clone(),
-            environment_state: env_state.clone(),
-            ..Observation::default()
-        };
+        let obs = episode.at(t);
         if t.is_multiple_of(k) {
             let sent = Instant::now();
             let chunk = service
@@ -250,20 +269,14 @@ async fn async_client(
     use disco_rpc::v1::{session_request::Kind, SessionRequest};
     let token = spec.token.as_deref();
     let mut service = connect(spec).await?;
-    let id = format!("bench-{n}-{i}");
+    let episode = Episode::new(info, n, i);
     let (send, outgoing) = tokio::sync::mpsc::channel(64);
     let stream = tokio_stream::wrappers::ReceiverStream::new(outgoing);
     let mut replies = service.session(request(stream, token)).await?.into_inner();
-    let reset = ResetRequest {
-        episode_id: id.clone(),
-        seed: 0,
-        episode: i as u64,
-    };
     send.send(SessionRequest {
-        kind: Some(Kind::Reset(reset)),
+        kind: Some(Kind::Reset(episode.reset())),
     })
     .await?;
-    let (state, env_state) = frame(info, i);
     let mut ticks = ticker(spec.hz);
     let (start, k) = (Instant::now(), info.n_action_steps.max(1) as u64);
     let mut stepped = Stepped::default();
@@ -279,13 +292,7 @@ async fn async_client(
                 if !observed {
                     let queued = covered.saturating_sub(t) as f64;
                     let predict = asked.is_none() && queued <= spec.threshold * k as f64;
-                    let obs = Observation {
-                        episode_id: id.clone(),
-                        timestep: t,
-                        state: state.clone(),
-                        environment_state: env_state.clone(),
-                        ..Observation::default()
-                    };
+                    let obs = episode.at(t);
                     let kind = if predict { Kind::Predict(obs) } else { Kind::Observe(obs) };
                     send.send(SessionRequest { kind: Some(kind) }).await?;
                     if predict {
