@@ -92,6 +92,7 @@ pub mod pipeline;
 pub mod play_data;
 pub mod policy;
 pub mod progress;
+pub mod progress_model;
 pub mod recording;
 pub mod report;
 pub mod rollout;

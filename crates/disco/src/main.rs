@@ -166,6 +166,10 @@ enum TrainCommand {
         #[command(flatten)]
         modality: disco::cli::ModalityArgs,
     },
+    /// The progress model: current state + the next actions -> how soon each task completes
+    /// (γ^steps), learned from play data; ranks a teacher's candidate chunks (`disco collect
+    /// --progress-model`).
+    Progress(disco::cli::TrainProgressArgs),
 }
 
 #[cfg(feature = "bench")]
@@ -315,6 +319,11 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train {
             what: TrainCommand::Dynamics { args, modality },
         } => disco::dynamics::run_train_dynamics_with(args.spec(device), &(&modality).into())?,
+        Command::Train {
+            what: TrainCommand::Progress(args),
+        } => {
+            disco::progress_model::run_train_progress(&args.spec(device))?;
+        }
         Command::Eval { args, shard } => {
             disco::eval::run_eval_shard(&args.spec(device)?, shard)?;
         }

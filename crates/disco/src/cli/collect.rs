@@ -8,7 +8,7 @@ use disco_sim::{EarlyStop, Task};
 
 use super::guide::GuideArgs;
 use crate::rollout::RolloutSpec;
-use crate::teacher::{CollectSpec, Selection};
+use crate::teacher::{ChunkRanking, CollectSpec, Selection};
 
 /// Arguments of `disco collect`.
 #[derive(Clone, Debug, clap::Args)]
@@ -57,6 +57,13 @@ pub struct CollectArgs {
     /// the base policy itself (success-filtered self-imitation, a control).
     #[command(flatten)]
     pub guide: GuideArgs,
+    /// Completion-aware chunk choice: a `disco train progress` run (or checkpoint) that ranks
+    /// --candidates chunks per decision; the best-ranked one is executed.
+    #[arg(long, requires = "candidates")]
+    pub progress_model: Option<PathBuf>,
+    /// Chunks drawn per decision for --progress-model to rank.
+    #[arg(long, requires = "progress_model")]
+    pub candidates: Option<usize>,
 }
 
 impl CollectArgs {
@@ -78,6 +85,10 @@ impl CollectArgs {
             after_success: self.after_success,
             overwrite: self.overwrite,
             steering: self.guide.steering()?,
+            ranking: self.progress_model.as_ref().map(|m| ChunkRanking {
+                progress_model: m.clone(),
+                candidates: self.candidates.unwrap_or(1),
+            }),
             ..CollectSpec::new(&self.policy, self.task, &self.out)
         };
         spec.check().map_err(|e| e.as_flag())?;

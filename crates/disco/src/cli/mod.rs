@@ -17,6 +17,7 @@ pub mod guide;
 pub mod match_noise;
 pub mod multitask;
 pub mod pipeline;
+pub mod progress;
 pub mod report;
 pub mod serve;
 pub mod train;
@@ -34,6 +35,7 @@ pub use guide::{GuideArgs, GuideEncoderArgs};
 pub use match_noise::MatchNoiseArgs;
 pub use multitask::MultitaskArgs;
 pub use pipeline::PipelineArgs;
+pub use progress::TrainProgressArgs;
 pub use report::ReportArgs;
 pub use serve::ServeArgs;
 pub use train::{

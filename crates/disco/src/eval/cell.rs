@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::guidance::GuidanceStats;
 use crate::output::{names_path, recorded_path, resolved_path};
+use crate::progress_model::RankingStats;
 use crate::rollout::{CellSummary, EpisodeOutcome, PolicyTiming};
 
 /// Format tag of a cell file.
@@ -53,6 +54,10 @@ pub struct EvalCell {
     /// from before it was measured.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy_timing: Option<PolicyTiming>,
+    /// How the executed chunks were chosen among candidates by a progress model (absent
+    /// when each call's one chunk was executed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk_ranking: Option<RankingStats>,
 }
 
 impl EvalCell {

@@ -23,8 +23,10 @@ use serde::{Deserialize, Serialize};
 pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, PolicyKey, CELL_FORMAT};
 pub use steering::{planned_guidance, run_name, SweepActor};
 
+use crate::env::{Environment, Playtable};
 use crate::guidance::{SpecError, Steering};
 use crate::output::{git_revision, write_file_atomic};
+use crate::progress_model::{ProgressModel, RankedPolicy};
 use crate::rollout::{
     run_rollouts, write_recorded, CellSummary, EpisodeOutcome, Policy, RecordedEpisode,
     RolloutConfig, RolloutSpec, TimedPolicy,
@@ -250,7 +252,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
         let guidance = actor.retarget(spec.task)?;
         let mut cfg = args.rollouts.cell(spec.task, spec.seed, spec.early_stop);
         cfg.record = args.record.is_some();
-        let (cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance)?;
+        let (cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance, None)?;
         if let Some(root) = &args.record {
             let name = spec.file_name();
             let dir = root.join(name.trim_end_matches(".json"));
@@ -271,19 +273,44 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
     Ok(swept)
 }
 
+/// Completion-aware chunk choice for a cell: `candidates` chunks per decision from the actor,
+/// the one `model` ranks best for the cell's task executed ([`RankedPolicy`]).
+pub struct ChunkChoice<'a> {
+    pub model: &'a mut ProgressModel,
+    pub candidates: usize,
+}
+
 /// Rolls out the cell `cfg` with `actor` (already pointed at `cfg.task`, steered as
-/// `guidance` records) and returns it as a cell labelled `label`, with the recordings when
-/// `cfg.record`.
+/// `guidance` records, its chunks chosen as `choice` says) and returns it as a cell labelled
+/// `label`, with the recordings when `cfg.record`.
 pub fn run_cell(
     actor: &mut SweepActor,
     cfg: &RolloutConfig,
     label: &str,
     guidance: Option<GuidanceRecord>,
+    choice: Option<ChunkChoice<'_>>,
 ) -> Result<(EvalCell, Vec<RecordedEpisode>)> {
     let t0 = Instant::now();
-    let mut timed = TimedPolicy::new(actor.chunk_policy());
-    let (outcomes, recorded) = evaluate(&mut timed, cfg)?;
-    let policy_timing = timed.timing();
+    let (outcomes, recorded, policy_timing, chunk_ranking) = match choice {
+        None => {
+            let mut timed = TimedPolicy::new(actor.chunk_policy());
+            let (outcomes, recorded) = evaluate(&mut timed, cfg)?;
+            (outcomes, recorded, timed.timing(), None)
+        }
+        Some(c) => {
+            let mut ranked = RankedPolicy::new(
+                actor.chunk_policy(),
+                c.model,
+                cfg.task,
+                c.candidates,
+                &Playtable::SPEC,
+            )?;
+            let mut timed = TimedPolicy::new(&mut ranked);
+            let (outcomes, recorded) = evaluate(&mut timed, cfg)?;
+            let timing = timed.timing();
+            (outcomes, recorded, timing, Some(ranked.stats()))
+        }
+    };
     let cell = EvalCell {
         format: CELL_FORMAT.to_string(),
         label: label.to_string(),
@@ -304,6 +331,7 @@ pub fn run_cell(
         guidance,
         guidance_stats: actor.take_stats(),
         policy_timing: Some(policy_timing),
+        chunk_ranking,
     };
     Ok((cell, recorded))
 }

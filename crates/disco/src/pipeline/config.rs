@@ -11,6 +11,7 @@ use crate::modality::ModalityChoice;
 use crate::noise_matching::VisitSelection;
 use crate::policy::stage::policy_cameras;
 use crate::policy::Preset;
+use crate::progress_model::{ProgressModelConfig, ProgressTrainConfig};
 use crate::recording::{parse_camera_request, resolve_cameras, CameraKind, PlayCamera};
 use crate::rollout::RolloutSpec;
 use crate::teacher::Selection;
@@ -27,6 +28,10 @@ pub struct PipelineConfig {
     pub play: PlayStage,
     pub base: BaseStage,
     pub dynamics: DynamicsStage,
+    /// The progress model that ranks the teacher's candidate chunks (`teacher.candidates`;
+    /// absent: none is trained).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub progress: Option<ProgressStage>,
     pub teacher: TeacherStage,
     pub student: StudentStage,
     /// On-policy noise-matching students beside the BC ones (absent: none).
@@ -93,6 +98,40 @@ pub struct DynamicsStage {
     pub dinov2: Option<PathBuf>,
 }
 
+/// The progress model (`disco train progress`) on the play data: one for every task and seed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProgressStage {
+    pub steps: u64,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub seed: u64,
+    pub checkpoint_every: u64,
+    /// Actions of the chunk it reads (at most the teacher's executed 14).
+    pub chunk: usize,
+    /// Per-step discount of its target.
+    pub discount: f32,
+}
+
+impl Default for ProgressStage {
+    /// `disco train progress`'s defaults.
+    fn default() -> Self {
+        let (model, train) = (
+            ProgressModelConfig::default(),
+            ProgressTrainConfig::default(),
+        );
+        ProgressStage {
+            steps: train.steps,
+            batch_size: train.batch_size,
+            lr: train.lr,
+            seed: train.seed,
+            checkpoint_every: train.checkpoint_every,
+            chunk: model.chunk,
+            discount: model.discount,
+        }
+    }
+}
+
 /// Whether `v` is its type's default: optional fields added after configurations were stored
 /// are left out of the stored file at their default, so older files read back equal.
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {
@@ -131,9 +170,17 @@ pub struct TeacherStage {
     /// student 0.72 against 0.55 (results/disco.md §5).
     #[serde(skip_serializing_if = "is_one")]
     pub rounds: u32,
+    /// Completion-aware teacher: chunks drawn per decision, the one `[progress]`'s model
+    /// ranks best executed (1: each call's one chunk, no progress model needed).
+    #[serde(skip_serializing_if = "is_one_usize")]
+    pub candidates: usize,
 }
 
 fn is_one(v: &u32) -> bool {
+    *v == 1
+}
+
+fn is_one_usize(v: &usize) -> bool {
     *v == 1
 }
 
@@ -215,6 +262,7 @@ impl Default for PipelineConfig {
             play: PlayStage::default(),
             base: BaseStage::default(),
             dynamics: DynamicsStage::default(),
+            progress: None,
             teacher: TeacherStage::default(),
             student: StudentStage::default(),
             noise_matching: None,
@@ -296,6 +344,7 @@ impl Default for TeacherStage {
             scale: None,
             other_negatives: true,
             rounds: 1,
+            candidates: 1,
         }
     }
 }
@@ -475,6 +524,7 @@ impl PipelineConfig {
             ("dynamics", "checkpoint_every", dynamics.checkpoint_every),
             ("teacher", "episodes", teacher.episodes),
             ("teacher", "rounds", u64::from(teacher.rounds)),
+            ("teacher", "candidates", teacher.candidates as u64),
             ("student", "steps", student.steps),
             ("student", "batch_size", student.batch_size as u64),
             ("student", "checkpoint_every", student.checkpoint_every),
@@ -497,6 +547,25 @@ impl PipelineConfig {
                 ("noise_matching", "batch_size", n.batch_size as u64),
             ]);
             rates.push(("noise_matching", "lr", n.lr));
+        }
+        match &self.progress {
+            Some(p) => {
+                counts.extend([
+                    ("progress", "steps", p.steps),
+                    ("progress", "batch_size", p.batch_size as u64),
+                    ("progress", "checkpoint_every", p.checkpoint_every),
+                    ("progress", "chunk", p.chunk as u64),
+                ]);
+                rates.push(("progress", "lr", p.lr));
+                if !(p.discount > 0.0 && p.discount <= 1.0) {
+                    bail!("`[progress] discount` = {} must be in (0, 1]", p.discount);
+                }
+            }
+            None if teacher.candidates > 1 => bail!(
+                "`[teacher] candidates` = {} ranks chunks with the progress model: add a `[progress]` table",
+                teacher.candidates
+            ),
+            None => {}
         }
         if let Some((section, key, _)) = counts.iter().find(|(_, _, v)| *v == 0) {
             bail!("`[{section}] {key}` must be at least 1");
@@ -665,6 +734,33 @@ mod tests {
             let err = format!("{err:#}");
             assert!(err.contains(needle), "{text:?}: {err}");
         }
+    }
+
+    #[test]
+    fn ranked_teachers_need_the_progress_stage() {
+        let err = PipelineConfig::parse("[teacher]\ncandidates = 4\n")
+            .and_then(|c| c.resolve().map(|_| ()))
+            .unwrap_err();
+        assert!(
+            format!("{err:#}").contains("add a `[progress]` table"),
+            "{err:#}"
+        );
+        let ranked = PipelineConfig::parse("[progress]\n[teacher]\ncandidates = 4\n").unwrap();
+        ranked.resolve().unwrap();
+        assert_eq!(ranked.progress, Some(ProgressStage::default()));
+        let err = PipelineConfig::parse("[progress]\ndiscount = 1.5\n")
+            .and_then(|c| c.resolve().map(|_| ()))
+            .unwrap_err();
+        assert!(
+            format!("{err:#}").contains("`[progress] discount` = 1.5"),
+            "{err:#}"
+        );
+        // Stored without the keys at their defaults, a file without them reads back equal.
+        let text = PipelineConfig::default().to_toml();
+        assert!(
+            !text.contains("candidates") && !text.contains("[progress]"),
+            "{text}"
+        );
     }
 
     #[test]

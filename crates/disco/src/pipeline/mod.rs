@@ -44,8 +44,8 @@ use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task};
 
 pub use config::{
-    BaseStage, DynamicsStage, EvalStage, NoiseMatchingStage, PipelineConfig, PlayStage, Resolved,
-    StudentStage, TeacherStage,
+    BaseStage, DynamicsStage, EvalStage, NoiseMatchingStage, PipelineConfig, PlayStage,
+    ProgressStage, Resolved, StudentStage, TeacherStage,
 };
 pub use parts::{units, Stage, Unit};
 
@@ -57,11 +57,12 @@ use crate::play_data::{write_play_dataset_with_cameras, PlayArgs};
 use crate::policy::stage::{
     run_distill, run_train_policy, Adapters, Condition, DistillSpec, Observation, TrainPolicySpec,
 };
+use crate::progress_model::{run_train_progress, ProgressModelConfig, TrainProgressSpec};
 use crate::recording::PlayCamera;
 use crate::report::{run_report, HeadlineColumn, Metric, Report, ReportSpec, DEFAULT_KEEP};
 use crate::rollout::RolloutSpec;
 use crate::shard::Shard;
-use crate::teacher::{run_collect, CollectSpec, TeacherSummary};
+use crate::teacher::{run_collect, ChunkRanking, CollectSpec, TeacherSummary};
 use crate::training::{checkpoint, ScheduleOverrides};
 
 /// What reports and the layout call the noise-matching students.
@@ -116,6 +117,11 @@ impl Layout {
     }
     pub fn dynamics(&self) -> PathBuf {
         self.root.join("dynamics")
+    }
+
+    /// The progress model's run (with a `[progress]` table).
+    pub fn progress(&self) -> PathBuf {
+        self.root.join("progress")
     }
     pub fn teacher(&self, task: Task, seed: u64) -> PathBuf {
         self.teacher_round(task, seed, 1)
@@ -247,6 +253,10 @@ fn shared(
     if all || which == Stage::Dynamics {
         stage("dynamics model");
         dynamics(&config.dynamics, layout, device)?;
+    }
+    if let Some(p) = config.progress.as_ref().filter(|_| all) {
+        stage("progress model");
+        progress(p, layout, device)?;
     }
     Ok(())
 }
@@ -472,6 +482,32 @@ fn dynamics(stage: &DynamicsStage, layout: &Layout, device: ComputeDevice) -> Re
     crate::dynamics::run_train_dynamics_with(args, &modality)
 }
 
+fn progress(stage: &ProgressStage, layout: &Layout, device: ComputeDevice) -> Result<()> {
+    let run = layout.progress();
+    let Some(resume) = pending(&run, stage.steps) else {
+        return Ok(());
+    };
+    let spec = TrainProgressSpec {
+        device,
+        model: ProgressModelConfig {
+            chunk: stage.chunk,
+            discount: stage.discount,
+            ..ProgressModelConfig::default()
+        },
+        resume,
+        schedule: schedule(
+            resume,
+            stage.steps,
+            stage.batch_size,
+            Some(stage.lr),
+            stage.seed,
+            stage.checkpoint_every,
+        ),
+        ..TrainProgressSpec::new(layout.play(), run)
+    };
+    run_train_progress(&spec).map(|_| ())
+}
+
 /// DynaGuide towards the task through the pipeline's dynamics model and goal examples, with
 /// the teacher's settings.
 pub fn guide(config: &PipelineConfig, layout: &Layout) -> Result<Steering> {
@@ -516,6 +552,10 @@ fn teacher(
         } else {
             Steering::None
         },
+        ranking: (t.candidates > 1).then(|| ChunkRanking {
+            progress_model: layout.progress(),
+            candidates: t.candidates,
+        }),
         ..CollectSpec::new(policy, task, layout.teacher_round(task, seed, round))
     })
 }

@@ -27,7 +27,7 @@ pub enum Stage {
     Base,
     /// The dynamics model (needs the play data).
     Dynamics,
-    /// Play data, base and dynamics model: what every shard needs.
+    /// Play data, base, dynamics model (and progress model): what every shard needs.
     Shared,
     /// The report, once every task and seed is evaluated (refused before).
     Report,
@@ -90,7 +90,11 @@ pub fn require_shared(config: &PipelineConfig, layout: &Layout, shard: Shard) ->
     let missing = match play_done(layout) {
         false => Some(layout.play()),
         true => unfinished(layout.base(), config.base.steps)
-            .or_else(|| unfinished(layout.dynamics(), config.dynamics.steps)),
+            .or_else(|| unfinished(layout.dynamics(), config.dynamics.steps))
+            .or_else(|| {
+                let p = config.progress.as_ref()?;
+                unfinished(layout.progress(), p.steps)
+            }),
     };
     if let Some(stage) = missing {
         bail!(

@@ -13,9 +13,10 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 use super::select::{cut, select, Kept, Selection};
-use crate::eval::{run_cell, same_guidance, EvalCell, GuidanceRecord, SweepActor};
+use crate::eval::{run_cell, same_guidance, ChunkChoice, EvalCell, GuidanceRecord, SweepActor};
 use crate::guidance::{SpecError, Steering};
 use crate::output::{recorded_path, resolved_path, write_file_atomic};
+use crate::progress_model::ProgressModel;
 use crate::rollout::{write_recorded, RolloutSpec};
 
 /// The teacher summary inside a teacher dataset; written last, so its presence marks a
@@ -49,6 +50,10 @@ pub struct CollectSpec {
     /// Replace a teacher dataset at `out` that was collected with other settings.
     pub overwrite: bool,
     pub steering: Steering,
+    /// Completion-aware chunk choice: candidates per decision, ranked by a progress model
+    /// (none: each call's one chunk runs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ranking: Option<ChunkRanking>,
     /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
     #[serde(default)]
     pub device: ComputeDevice,
@@ -70,6 +75,7 @@ impl CollectSpec {
             after_success: 8,
             overwrite: false,
             steering: Steering::None,
+            ranking: None,
             device: ComputeDevice::Cpu,
         }
     }
@@ -80,8 +86,25 @@ impl CollectSpec {
         if self.top_k == Some(0) {
             return Err(SpecError::new("top_k", 0, "keeps nothing: give at least 1"));
         }
+        if self.ranking.as_ref().is_some_and(|r| r.candidates == 0) {
+            return Err(SpecError::new(
+                "candidates",
+                0,
+                "draws no chunk: give at least 1",
+            ));
+        }
         Ok(())
     }
+}
+
+/// DynaGuide (or the unguided policy) draws `candidates` chunks per decision and the one the
+/// progress model at `progress_model` ranks best for the task runs ([`RankedPolicy`](crate::progress_model::RankedPolicy)).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ChunkRanking {
+    /// A `disco train progress` run directory (its newest checkpoint) or checkpoint sidecar;
+    /// in [`TeacherSettings`], the sidecar.
+    pub progress_model: PathBuf,
+    pub candidates: usize,
 }
 
 /// What a collection was asked to do; a rerun with equal settings is skipped.
@@ -102,6 +125,9 @@ pub struct TeacherSettings {
     pub top_k: Option<usize>,
     pub after_success: usize,
     pub guidance: Option<GuidanceRecord>,
+    /// Absent in teachers that executed every call's one chunk.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ranking: Option<ChunkRanking>,
 }
 
 impl TeacherSettings {
@@ -118,6 +144,10 @@ impl TeacherSettings {
             },
             policy_digest: s.policy_digest.clone().filter(|_| by_digest),
             guidance: None,
+            ranking: s.ranking.as_ref().map(|r| ChunkRanking {
+                progress_model: resolved_path(&r.progress_model),
+                ..r.clone()
+            }),
             ..s.clone()
         };
         resolved(self) == resolved(other) && same_guidance(&self.guidance, &other.guidance)
@@ -164,6 +194,9 @@ impl TeacherSummary {
         if let Some(g) = &mut settings.guidance {
             g.locate(dir);
         }
+        if let Some(r) = &mut settings.ranking {
+            r.progress_model = recorded_path(&r.progress_model, dir);
+        }
         summary.rollouts.locate(dir);
         Ok(Some(summary))
     }
@@ -195,6 +228,18 @@ pub fn run_collect(args: &CollectSpec) -> Result<TeacherSummary> {
         top_k: args.top_k,
         after_success: args.after_success,
         guidance: actor.planned(args.task)?,
+        ranking: None,
+    };
+    let mut progress = match &args.ranking {
+        None => None,
+        Some(r) => {
+            let model = ProgressModel::load(&r.progress_model, &args.device.device()?)?;
+            settings.ranking = Some(ChunkRanking {
+                progress_model: model.sidecar().to_path_buf(),
+                candidates: r.candidates,
+            });
+            Some((model, r.candidates))
+        }
     };
     let existing = TeacherSummary::read(&args.out)?;
     match &existing {
@@ -234,7 +279,11 @@ pub fn run_collect(args: &CollectSpec) -> Result<TeacherSummary> {
     cfg.steps_after_success = args.after_success;
     cfg.record = true;
     let label = format!("{}-teacher", actor.default_label());
-    let (cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance)?;
+    let choice = progress.as_mut().map(|(model, candidates)| ChunkChoice {
+        model,
+        candidates: *candidates,
+    });
+    let (cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance, choice)?;
     let kept = select(
         args.task,
         args.selection,

@@ -5,6 +5,7 @@ mod collect;
 mod select;
 
 pub use collect::{
-    run_collect, CollectSpec, TeacherSettings, TeacherSummary, TEACHER_FILE, TEACHER_FORMAT,
+    run_collect, ChunkRanking, CollectSpec, TeacherSettings, TeacherSummary, TEACHER_FILE,
+    TEACHER_FORMAT,
 };
 pub use select::{cut, select, Kept, Selection};

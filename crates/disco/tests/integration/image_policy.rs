@@ -256,7 +256,7 @@ fn image_policy_rollouts_render_each_observation_once_and_eval_runs_them() {
         &cpu_device(),
     )
     .unwrap();
-    let (cell, _) = run_cell(&mut sweep, &cfg, "image", None).unwrap();
+    let (cell, _) = run_cell(&mut sweep, &cfg, "image", None, None).unwrap();
     let timing = cell.policy_timing.unwrap();
     assert_eq!((timing.calls, timing.chunks), (2, 4));
     assert!(cell.outcomes.iter().all(|o| o.steps == 16));
@@ -301,7 +301,7 @@ fn dynaguide_steers_an_image_policy_through_its_camera_histories() {
     cfg.horizon = 16;
     cfg.early_stop = EarlyStop::None;
     cfg.parallel_envs = 2;
-    let (cell, _) = run_cell(&mut sweep, &cfg, "image+dynaguide", Some(record)).unwrap();
+    let (cell, _) = run_cell(&mut sweep, &cfg, "image+dynaguide", Some(record), None).unwrap();
     let stats = cell
         .guidance_stats
         .expect("the cell records the guidance strength");

@@ -66,6 +66,15 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
         .expect("a finished teacher");
     assert_eq!((teacher.collected, teacher.kept), (3, 2));
     assert!(teacher.rollouts.guidance.is_some());
+    // The progress model trained as a stage and chose each of the teacher's chunks of two.
+    let ranking = teacher.settings.ranking.as_ref().expect("a ranked teacher");
+    assert_eq!(ranking.candidates, 2);
+    assert!(ranking.progress_model.starts_with(out.join("progress")));
+    let stats = teacher.rollouts.chunk_ranking.expect("ranking statistics");
+    assert!(
+        stats.decisions > 0 && stats.mean_chosen >= stats.mean_candidate,
+        "{stats:?}"
+    );
     // Base, base + DynaGuide and both students, under both early-stop rules, one seed.
     let labels: Vec<(String, String)> = report
         .rows

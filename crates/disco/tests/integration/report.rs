@@ -65,6 +65,7 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
             chunks: 100,
             policy_s: if label == "base" { 0.5 } else { 2.0 },
         }),
+        chunk_ranking: None,
     }
 }
 

@@ -462,7 +462,7 @@ fn a_guided_eval_cell_with_an_image_model_renders_and_encodes_each_observation_o
     cfg.horizon = 16;
     cfg.early_stop = EarlyStop::None;
     cfg.parallel_envs = 2;
-    let (cell, _) = run_cell(&mut actor, &cfg, "image", record).unwrap();
+    let (cell, _) = run_cell(&mut actor, &cfg, "image", record, None).unwrap();
     let timing = cell.policy_timing.unwrap();
     assert_eq!((timing.calls, timing.chunks), (2, 4));
     assert!(cell.outcomes.iter().all(|o| o.steps == 16));
