@@ -15,16 +15,16 @@ use std::ops::Range;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{
+use arrow_array::builder::{ListBuilder, StringBuilder};
+use arrow_array::types::{ArrowPrimitiveType, Float32Type, Int64Type};
+use arrow_array::RecordBatch;
+use arrow_array::{
     Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, GenericListArray,
-    Int64Array, LargeBinaryArray, LargeListArray, LargeStringArray, ListArray, ListBuilder,
-    OffsetSizeTrait, PrimitiveArray, StringArray, StringBuilder, StructArray,
+    Int64Array, LargeBinaryArray, LargeListArray, LargeStringArray, ListArray, OffsetSizeTrait,
+    PrimitiveArray, StringArray, StructArray,
 };
-use arrow::buffer::{Buffer, NullBuffer, OffsetBuffer};
-use arrow::datatypes::{
-    ArrowPrimitiveType, DataType, Field, FieldRef, Fields, Float32Type, Int64Type,
-};
-use arrow::record_batch::RecordBatch;
+use arrow_buffer::{Buffer, NullBuffer, OffsetBuffer};
+use arrow_schema::{DataType, Field, FieldRef, Fields};
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection, RowSelector};
 use parquet::arrow::ProjectionMask;
 
@@ -181,7 +181,7 @@ pub(crate) fn f64_nested_list_column(rows: &[&[f64]], shape: &[usize]) -> ArrayR
 
 /// A `list<double>` column with one list per row (LeRobot's per-episode stats columns).
 pub(crate) fn f64_list_column(rows: &[&[f64]]) -> ArrayRef {
-    let mut b = ListBuilder::new(arrow::array::Float64Builder::new());
+    let mut b = ListBuilder::new(arrow_array::builder::Float64Builder::new());
     for r in rows {
         b.values().append_slice(r);
         b.append(true);
@@ -190,7 +190,7 @@ pub(crate) fn f64_list_column(rows: &[&[f64]]) -> ArrayRef {
 }
 
 pub(crate) fn i64_list_column(rows: &[&[i64]]) -> ArrayRef {
-    let mut b = ListBuilder::new(arrow::array::Int64Builder::new());
+    let mut b = ListBuilder::new(arrow_array::builder::Int64Builder::new());
     for r in rows {
         b.values().append_slice(r);
         b.append(true);
@@ -499,7 +499,7 @@ pub(crate) fn string_list_values(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use arrow::array::{Float32Builder, GenericListBuilder};
+    use arrow_array::builder::{Float32Builder, GenericListBuilder};
 
     fn list<O: OffsetSizeTrait>(rows: &[&[f32]]) -> ArrayRef {
         let mut b = GenericListBuilder::<O, _>::new(Float32Builder::new());

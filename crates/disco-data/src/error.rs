@@ -33,7 +33,7 @@ pub enum DataError {
     Arrow {
         path: PathBuf,
         #[source]
-        source: arrow::error::ArrowError,
+        source: arrow_schema::ArrowError,
     },
 
     /// A JSON file could not be parsed or does not have the expected structure.
@@ -106,7 +106,7 @@ impl DataError {
         }
     }
 
-    pub(crate) fn arrow(path: impl AsRef<Path>, source: arrow::error::ArrowError) -> Self {
+    pub(crate) fn arrow(path: impl AsRef<Path>, source: arrow_schema::ArrowError) -> Self {
         DataError::Arrow {
             path: path.as_ref().to_path_buf(),
             source,

@@ -407,7 +407,7 @@ impl Dataset {
 
     fn append_batch(
         &mut self,
-        batch: &arrow::record_batch::RecordBatch,
+        batch: &arrow_array::RecordBatch,
         path: &Path,
         seg_index: &mut Vec<i64>,
         seg_label: &mut Vec<i64>,

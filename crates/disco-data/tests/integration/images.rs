@@ -4,8 +4,8 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, BinaryArray, RecordBatch, StringArray, StructArray};
-use arrow::datatypes::{DataType, Field, Fields};
+use arrow_array::{Array, ArrayRef, BinaryArray, RecordBatch, StringArray, StructArray};
+use arrow_schema::{DataType, Field, Fields};
 use disco_data::{
     DataError, Dataset, DatasetSpec, DatasetWriter, EpisodeBuffer, FeatureSpec, ImageView,
     RgbImage, WriteOptions, ACTION, STATS_PATH,
