@@ -348,9 +348,21 @@ fn a_full_queue_refuses_and_a_passed_deadline_is_exceeded() {
                 client.reset(&id, 0, e).unwrap();
                 let first = client.predict_chunk(obs(&id, 0, [0.0, 0.0], 0.0)).map(drop);
                 if first.is_err() {
-                    // A refused observation is sent again, at the same timestep, later.
-                    std::thread::sleep(Duration::from_millis(1500));
-                    client.predict_chunk(obs(&id, 0, [0.0, 0.0], 0.0)).unwrap();
+                    // A refused observation is sent again, at the same timestep, until the
+                    // queue takes it (on a loaded machine the first wave may still be
+                    // drawing when the retries come).
+                    let mut again = first.clone();
+                    for _ in 0..40 {
+                        std::thread::sleep(Duration::from_millis(300));
+                        again = client.predict_chunk(obs(&id, 0, [0.0, 0.0], 0.0)).map(drop);
+                        if !again
+                            .as_ref()
+                            .is_err_and(|s| s.code() == Code::ResourceExhausted)
+                        {
+                            break;
+                        }
+                    }
+                    again.unwrap();
                 }
                 first
             })
