@@ -1,0 +1,42 @@
+#!/bin/bash
+# One goal-conditioned student for the eight articulated tasks (issue 30, item 2), teacher
+# seed S: each task's completion-aware teacher (scripts/goals/ranked_teacher.sh's settings,
+# K = 4, fastest half; collected here when missing), one student from the base on the union
+# of their kept rollouts conditioned on the goal-example embedding of each episode's task
+# (`disco distill --task-condition goal-demo`: the mean normalised final frame of the task's
+# goal segments, what DynaGuide's targets are made of), and the unconditioned merge of the
+# same data as the control; both evaluated unguided on every task (100 resets, seed 1000 + S;
+# the conditioned one is told the cell's task). Finished steps are skipped.
+#
+#   scripts/goals/goal_student.sh SEED [STEPS]
+set -euo pipefail
+seed=$1 steps=${2:-3000}
+repo=$(cd "$(dirname "$0")/../.." && pwd)
+B=${DISCO_BIN:-$repo/target/release/disco}
+runs=${DISCO_RUNS:-$repo/runs}/goals
+models=$repo/models/paper
+tasks="button_on button_off switch_on switch_off drawer_open drawer_close door_left door_right"
+cd "$runs"
+data=()
+for task in $tasks; do
+  t=teacher/${task}_s${seed}_k4_fastest-half
+  $B collect --policy "$models/base" --guide "$models/dynamics" --examples play --task "$task" \
+    --episodes 200 --seed "$seed" --horizon 400 --parallel-envs 50 --early-stop none \
+    --select fastest-half --after-success 8 --target-rms 0.12 --repeats 1 --other-negatives \
+    --progress-model progress --candidates 4 --out "$t"
+  data+=("$t")
+done
+list=$(IFS=,; echo "${data[*]}")
+all=$(echo $tasks | tr ' ' ',')
+train() {
+  local out=$1; shift
+  [ -f "$out/checkpoints/step-$(printf %08d "$steps").json" ] ||
+    $B distill --data "$list" --out "$out" --init "$models/base" --steps "$steps" --batch-size 64 \
+      --lr 1e-4 --checkpoint-every 500 --seed "$seed" "$@"
+}
+train "student/goal8_s$seed" --task-condition goal-demo --examples play
+train "student/merge8_s$seed"
+for s in goal8 merge8; do
+  $B eval --policy "student/${s}_s$seed" --task "$all" --early-stop none --seed $((1000 + seed)) \
+    --episodes 100 --horizon 400 --parallel-envs 50 --out "eval/${s}_s$seed"
+done
