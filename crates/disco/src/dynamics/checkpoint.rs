@@ -14,14 +14,14 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use disco_nn::DynamicsModelConfig;
 use serde::{Deserialize, Serialize};
 
 use super::config::DynamicsTrainConfig;
 use super::data::DynamicsNormalizers;
 use super::eval::HeldoutReport;
-use crate::training::checkpoint::CheckpointSidecar;
+use crate::training::checkpoint::{self, CheckpointSidecar};
 use crate::visual::EncoderRecord;
 
 /// The sidecar's `format` value.
@@ -78,19 +78,7 @@ impl DynamicsSidecar {
     /// Reads and checks a sidecar; a file of another kind (a policy checkpoint, say) is named
     /// as such.
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        let value: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-        match value.get("format").and_then(|f| f.as_str()) {
-            Some(SIDECAR_FORMAT) => {}
-            other => bail!(
-                "{}: format {other:?}, expected {SIDECAR_FORMAT:?} (a `disco train dynamics` checkpoint)",
-                path.display()
-            ),
-        }
-        serde_json::from_value(value)
-            .with_context(|| format!("{}: not a {SIDECAR_FORMAT} sidecar", path.display()))
+        checkpoint::read_sidecar_of(path, SIDECAR_FORMAT, "disco train dynamics")
     }
 }
 

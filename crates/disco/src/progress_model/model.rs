@@ -188,19 +188,7 @@ pub struct ProgressHeldout {
 impl ProgressSidecar {
     /// Reads and checks a sidecar; a file of another kind is named as such.
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        let value: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-        match value.get("format").and_then(|f| f.as_str()) {
-            Some(SIDECAR_FORMAT) => {}
-            other => bail!(
-                "{}: format {other:?}, expected {SIDECAR_FORMAT:?} (a `disco train progress` checkpoint)",
-                path.display()
-            ),
-        }
-        serde_json::from_value(value)
-            .with_context(|| format!("{}: not a {SIDECAR_FORMAT} sidecar", path.display()))
+        checkpoint::read_sidecar_of(path, SIDECAR_FORMAT, "disco train progress")
     }
 }
 

@@ -169,6 +169,28 @@ pub(super) fn prune<S: CheckpointSidecar>(run_dir: &Path, keep: usize) -> Result
     Ok(())
 }
 
+/// The sidecar of `format` at `path`: a file of another format (another model's checkpoint)
+/// is named as such, with `made_by`, the command that writes the expected one.
+pub(crate) fn read_sidecar_of<S: serde::de::DeserializeOwned>(
+    path: &Path,
+    format: &str,
+    made_by: &str,
+) -> Result<S> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    match value.get("format").and_then(|f| f.as_str()) {
+        Some(f) if f == format => {}
+        other => bail!(
+            "{}: format {other:?}, expected {format:?} (a `{made_by}` checkpoint)",
+            path.display()
+        ),
+    }
+    serde_json::from_value(value)
+        .with_context(|| format!("{}: not a {format} sidecar", path.display()))
+}
+
 /// A checkpoint's sidecar and the weights inference loads (not the resume-only file).
 pub(crate) fn read_weights<S: CheckpointSidecar>(sidecar_file: &Path) -> Result<(S, TensorMap)> {
     let sidecar = S::read_sidecar(sidecar_file)?;
