@@ -2,10 +2,11 @@
 """Issue 30, item 2's table from the committed cells: the goal-conditioned student of the eight
 articulated tasks and the unconditioned merge of the same data (results/goals/goal8/cells/
 {goal8,merge8}_sS/TASK__none__seedN.json), beside each task's single-task ranked student
-(results/goals/ranked/cells/TASK_seedS.json) where there is one.
+(results/goals/ranked/cells/TASK_seedS.json) and its unranked fastest-half one (results/disco.md §5)
+where there is one.
 
     scripts/goals/goal_student.sh 0 4000        # runs/goals
-    # copy: results/goals/goal8/cells/<run>/ <- runs/goals/eval/<run>/*.json (paths relative)
+    scripts/goals/collect.sh                    # copies the cells here
     python3 scripts/goals/goal_tables.py 0
 """
 import json
@@ -26,20 +27,23 @@ def strict(path):
 def main(seed):
     cells = ROOT / "results/goals/goal8/cells"
     fmt = lambda v: "–" if v is None else f"{v:.2f}"
-    print("| task | goal-conditioned student | unconditioned merge | single-task ranked student |")
-    print("| --- | ---: | ---: | ---: |")
+    print("| task | goal-conditioned student | unconditioned merge | single-task ranked student | "
+          "single-task unranked student (results/disco.md §5) |")
+    print("| --- | ---: | ---: | ---: | ---: |")
     sums = {"goal8": [], "merge8": []}
     for task in TASKS:
         cell = f"{task}__none__seed{1000 + seed}.json"
         g = strict(cells / f"goal8_s{seed}" / cell)
         m = strict(cells / f"merge8_s{seed}" / cell)
         single = strict(ROOT / "results/goals/ranked/cells" / f"{task}_seed{seed}.json")
+        unranked = strict(ROOT / "results/disco/fastest-half/paper/cells/student"
+                          / f"{task}_seed{seed}" / cell)
         for k, v in (("goal8", g), ("merge8", m)):
             if v is not None:
                 sums[k].append(v)
-        print(f"| {task} | {fmt(g)} | {fmt(m)} | {fmt(single)} |")
+        print(f"| {task} | {fmt(g)} | {fmt(m)} | {fmt(single)} | {fmt(unranked)} |")
     mean = lambda xs: f"{sum(xs) / len(xs):.3f} ({len(xs)} tasks)" if xs else "–"
-    print(f"| mean | {mean(sums['goal8'])} | {mean(sums['merge8'])} | |")
+    print(f"| mean | {mean(sums['goal8'])} | {mean(sums['merge8'])} | | |")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 and their students against the unranked fastest-half ones of results/disco.md §5 (same base,
 dynamics model, seeds, resets and rollout budget).
 
-    scripts/goals/collect_ranked.sh    # copies runs/goals/{teacher,eval} into results/goals/ranked
+    scripts/goals/collect.sh    # copies runs/goals/{teacher,eval} into results/goals/ranked
     python3 scripts/goals/ranked_tables.py > results/goals/ranked/tables.md
 """
 import json
@@ -13,7 +13,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 RANKED = ROOT / "results/goals/ranked"
 BASE = ROOT / "results/disco/fastest-half/paper"
-TASKS = ["switch_on", "drawer_close", "door_left", "button_on"]
+# The research's four first (the only ones with unranked teachers to compare), then the rest.
+TASKS = ["switch_on", "drawer_close", "door_left", "button_on",
+         "button_off", "switch_off", "drawer_open", "door_right"]
 SEEDS = [0, 1, 2, 3]
 
 
@@ -56,16 +58,20 @@ def main():
             us = uc["summary"]["strict_success"] if uc else None
             rf = rc["summary"]["target_first_motion"] if rc else None
             uf = uc["summary"]["target_first_motion"] if uc else None
-            fmt = lambda v: "–" if v is None else f"{v:.2f}"
-            print(f"| {task} | {s} | {rt['success_rate']:.3f} / {ut['success_rate']:.3f} | "
-                  f"{rt['kept']} / {ut['kept']} | {rt['target_first_motion']:.3f} | "
+            fmt = lambda v, d=2: "–" if v is None else f"{v:.{d}f}"
+            u_rate = ut["success_rate"] if ut else None
+            u_kept = ut["kept"] if ut else "–"
+            print(f"| {task} | {s} | {rt['success_rate']:.3f} / {fmt(u_rate, 3)} | "
+                  f"{rt['kept']} / {u_kept} | {rt['target_first_motion']:.3f} | "
                   f"{fmt(rs)} / {fmt(us)} | {fmt(rf)} / {fmt(uf)} |")
             cols["rt"].append(rt["success_rate"])
-            cols["ut"].append(ut["success_rate"])
             cols["rk"].append(rt["kept"] / rt["collected"])
-            cols["uk"].append(ut["kept"] / ut["collected"])
-            if rs is not None and us is not None:
+            if ut:
+                cols["ut"].append(ut["success_rate"])
+                cols["uk"].append(ut["kept"] / ut["collected"])
+            if rs is not None:
                 cols["rs"].append(rs)
+            if us is not None:
                 cols["us"].append(us)
         if got:
             summary.append((task, cols))
