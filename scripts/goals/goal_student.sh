@@ -8,9 +8,13 @@
 # same data as the control; both evaluated unguided on every task (100 resets, seed 1000 + S;
 # the conditioned one is told the cell's task). Finished steps are skipped.
 #
-#   scripts/goals/goal_student.sh SEED [STEPS]
+#   scripts/goals/goal_student.sh SEED [STEPS]     (MERGE=0: no merge control)
+#
+# Runs are named goal8_sS and merge8_sS at the default 4,000 updates, with `_uSTEPS` added
+# otherwise.
 set -euo pipefail
-seed=$1 steps=${2:-3000}
+seed=$1 steps=${2:-4000}
+suffix=$([ "$steps" = 4000 ] || echo "_u$steps")
 repo=$(cd "$(dirname "$0")/../.." && pwd)
 B=${DISCO_BIN:-$repo/target/release/disco}
 runs=${DISCO_RUNS:-$repo/runs}/goals
@@ -34,9 +38,14 @@ train() {
     $B distill --data "$list" --out "$out" --init "$models/base" --steps "$steps" --batch-size 64 \
       --lr 1e-4 --checkpoint-every 500 --seed "$seed" "$@"
 }
-train "student/goal8_s$seed" --task-condition goal-demo --examples play
-train "student/merge8_s$seed"
-for s in goal8 merge8; do
-  $B eval --policy "student/${s}_s$seed" --task "$all" --early-stop none --seed $((1000 + seed)) \
-    --episodes 100 --horizon 400 --parallel-envs 50 --out "eval/${s}_s$seed"
+runs_=(goal8)
+train "student/goal8_s$seed$suffix" --task-condition goal-demo --examples play
+if [ "${MERGE:-1}" != 0 ]; then
+  train "student/merge8_s$seed$suffix"
+  runs_+=(merge8)
+fi
+for s in "${runs_[@]}"; do
+  $B eval --policy "student/${s}_s$seed$suffix" --task "$all" --early-stop none \
+    --seed $((1000 + seed)) --episodes 100 --horizon 400 --parallel-envs 50 \
+    --out "eval/${s}_s$seed$suffix"
 done

@@ -27,23 +27,25 @@ def strict(path):
 def main(seed):
     cells = ROOT / "results/goals/goal8/cells"
     fmt = lambda v: "–" if v is None else f"{v:.2f}"
-    print("| task | goal-conditioned student | unconditioned merge | single-task ranked student | "
+    print("| task | goal-conditioned student, 4,000 updates | 16,000 updates | "
+          "unconditioned merge, 4,000 | single-task ranked student | "
           "single-task unranked student (results/disco.md §5) |")
-    print("| --- | ---: | ---: | ---: | ---: |")
-    sums = {"goal8": [], "merge8": []}
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    sums = {"goal8": [], "long": [], "merge8": []}
     for task in TASKS:
         cell = f"{task}__none__seed{1000 + seed}.json"
         g = strict(cells / f"goal8_s{seed}" / cell)
         m = strict(cells / f"merge8_s{seed}" / cell)
+        long = strict(cells / f"goal8_s{seed}_u16000" / cell)
         single = strict(ROOT / "results/goals/ranked/cells" / f"{task}_seed{seed}.json")
         unranked = strict(ROOT / "results/disco/fastest-half/paper/cells/student"
                           / f"{task}_seed{seed}" / cell)
-        for k, v in (("goal8", g), ("merge8", m)):
+        for k, v in (("goal8", g), ("long", long), ("merge8", m)):
             if v is not None:
                 sums[k].append(v)
-        print(f"| {task} | {fmt(g)} | {fmt(m)} | {fmt(single)} | {fmt(unranked)} |")
+        print(f"| {task} | {fmt(g)} | {fmt(long)} | {fmt(m)} | {fmt(single)} | {fmt(unranked)} |")
     mean = lambda xs: f"{sum(xs) / len(xs):.3f} ({len(xs)} tasks)" if xs else "–"
-    print(f"| mean | {mean(sums['goal8'])} | {mean(sums['merge8'])} | | |")
+    print(f"| mean | {mean(sums['goal8'])} | {mean(sums['long'])} | {mean(sums['merge8'])} | | |")
 
 
 if __name__ == "__main__":
