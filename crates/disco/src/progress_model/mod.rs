@@ -5,9 +5,10 @@
 //! The research's first open problem is a teacher that "chooses the right method and
 //! finishes the task": DynaGuide steers toward the goal examples' outcome, but a third of the
 //! switch_on teacher's successes detour and two thirds of its rollouts fail. The progress
-//! model is trained on play data ([`labels`]: per frame and task, γ^Δ for the Δ steps until
-//! the task's CALVIN predicate next holds), with the chunk as input, so it tells chunks that
-//! head for the task from those that do not and near completions from far ones. During
+//! model is trained on play data ([`completion_targets`]: per frame and task, γ^Δ for the Δ
+//! steps until the task's CALVIN predicate next holds), with the chunk as input, so it tells
+//! chunks that head for the task from those that do not and near completions from far ones.
+//! During
 //! collection (`disco collect --progress-model RUN --candidates K`, the pipeline's
 //! `teacher.candidates`) DynaGuide draws K chunks per decision and the best-ranked one runs.
 
