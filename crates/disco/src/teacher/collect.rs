@@ -98,7 +98,8 @@ impl CollectSpec {
 }
 
 /// DynaGuide (or the unguided policy) draws `candidates` chunks per decision and the one the
-/// progress model at `progress_model` ranks best for the task runs ([`RankedPolicy`](crate::progress_model::RankedPolicy)).
+/// progress model at `progress_model` ranks best for the task runs
+/// ([`RankedPolicy`](crate::progress_model::RankedPolicy)).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ChunkRanking {
     /// A `disco train progress` run directory (its newest checkpoint) or checkpoint sidecar;
