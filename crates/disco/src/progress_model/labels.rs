@@ -9,17 +9,7 @@
 //! discounted by how long it takes. Fast completions score higher, which is what the
 //! fastest-half selection found students need (`results/disco.md` §5).
 
-use anyhow::{bail, Result};
 use disco_sim::{SceneObs, Snapshot, Task, SCENE_DIM};
-
-/// Checks that `task`'s predicate reads the scene alone (the articulated tasks and the lights;
-/// a block task also reads contacts, which datasets do not record).
-pub fn check_scene_task(task: Task) -> Result<()> {
-    if task.block().is_some() {
-        bail!("{task}: its success also reads block contacts, which a dataset does not record; the progress model predicts the articulated tasks and the lights");
-    }
-    Ok(())
-}
 
 /// Appends the targets of every frame of one episode to `out`, frame after frame, one value
 /// per task of `tasks` in order: `scenes` holds the episode's scene states, `SCENE_DIM` values
@@ -94,12 +84,5 @@ mod tests {
         out.clear();
         completion_targets(&s, &tasks, 0.5, 2, &mut out);
         assert_eq!(&out[..3], [0.0, 0.25, 0.0]);
-    }
-
-    #[test]
-    fn block_tasks_are_refused() {
-        assert!(check_scene_task(Task::SwitchOn).is_ok());
-        let lift: Task = "red_lift".parse().unwrap();
-        assert!(check_scene_task(lift).is_err());
     }
 }

@@ -17,7 +17,7 @@ mod model;
 mod ranked;
 mod train;
 
-pub use labels::{check_scene_task, completion_targets};
+pub use labels::completion_targets;
 pub use model::{
     InputDims, ProgressHeldout, ProgressModel, ProgressModelConfig, ProgressSidecar, SIDECAR_FORMAT,
 };

@@ -344,3 +344,23 @@ impl ProgressModel {
             .expect("f32 outputs"))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn block_tasks_are_refused() {
+        let lift: Task = "red_lift".parse().unwrap();
+        let config = ProgressModelConfig {
+            tasks: vec![Task::SwitchOn, lift],
+            ..Default::default()
+        };
+        let err = config.validate().unwrap_err();
+        assert!(
+            err.contains("red_lift") && err.contains("contacts"),
+            "{err}"
+        );
+        assert!(ProgressModelConfig::default().validate().is_ok());
+    }
+}
