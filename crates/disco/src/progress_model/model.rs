@@ -223,8 +223,6 @@ pub struct ProgressModel {
     sidecar: PathBuf,
     step: u64,
     device: Device,
-    /// Input rows of the current call (reused).
-    inputs: Vec<f32>,
 }
 
 impl ProgressModel {
@@ -267,7 +265,6 @@ impl ProgressModel {
             sidecar,
             step,
             device: device.clone(),
-            inputs: Vec::new(),
         }
     }
 
@@ -297,7 +294,7 @@ impl ProgressModel {
     /// `scene` hold one frame's values per row (raw units), `actions` `actions_per_row` raw
     /// actions per row, of which the first [`ProgressModelConfig::chunk`] are read.
     pub fn predict(
-        &mut self,
+        &self,
         proprio: &[f32],
         scene: &[f32],
         actions: &[f32],
@@ -321,8 +318,8 @@ impl ProgressModel {
                 actions.len()
             );
         }
-        self.inputs.clear();
         let per_row = actions_per_row * a;
+        let mut inputs = Vec::with_capacity(rows * (p + s + self.config.chunk * a));
         for r in 0..rows {
             push_input(
                 &self.normalizers,
@@ -330,14 +327,11 @@ impl ProgressModel {
                 &scene[r * s..(r + 1) * s],
                 &actions[r * per_row..(r + 1) * per_row],
                 self.config.chunk,
-                &mut self.inputs,
+                &mut inputs,
             );
         }
-        let width = self.inputs.len() / rows.max(1);
-        let x = Tensor::<2>::from_data(
-            TensorData::new(self.inputs.clone(), [rows, width]),
-            &self.device,
-        );
+        let width = inputs.len() / rows.max(1);
+        let x = Tensor::<2>::from_data(TensorData::new(inputs, [rows, width]), &self.device);
         Ok(sigmoid(self.net.forward(x))
             .into_data()
             .try_into_vec_as()
