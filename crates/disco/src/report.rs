@@ -28,7 +28,7 @@ use charts::{chart_file, chart_png, ensure_font};
 pub use charts::{chart_size, FONT_ENV};
 use markdown::{check_reference, render_markdown};
 
-use crate::eval::EvalCell;
+use crate::eval::{EvalCell, ShownRecord};
 use crate::output::write_file_atomic;
 use crate::rollout::PolicyTiming;
 

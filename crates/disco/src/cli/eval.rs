@@ -7,7 +7,7 @@ use disco_nn::ComputeDevice;
 use disco_sim::{EarlyStop, Task};
 
 use super::guide::{GuideArgs, GuideEncoderArgs};
-use crate::eval::EvalSpec;
+use crate::eval::{EvalSpec, Shown};
 use crate::rollout::RolloutSpec;
 
 /// Arguments of `disco eval`.
@@ -53,6 +53,12 @@ pub struct EvalArgs {
     /// and an image policy's camera frames).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// What a task-conditioned policy is told in each task's cells, one entry per --task or one
+    /// for all: `own` (the cell's task), `none` (a zero condition: the no-goal control) or
+    /// another task (the shuffled-goal control: the cell also reports how often the shown
+    /// task was done, over the resets that leave it feasible).
+    #[arg(long, value_delimiter = ',', default_value = "own")]
+    pub shown: Vec<Shown>,
     /// DynaGuide steering (none by default).
     #[command(flatten)]
     pub guide: GuideArgs,
@@ -79,6 +85,11 @@ impl EvalArgs {
             record: self.record.clone(),
             steering: self.guide.steering()?,
             dinov2: self.encoder.dinov2.clone(),
+            shown: if self.shown == [Shown::Own] {
+                Vec::new()
+            } else {
+                self.shown.clone()
+            },
             ..EvalSpec::new(&self.policy, self.task.clone(), &self.out)
         })
     }

@@ -7,6 +7,7 @@ use anyhow::{bail, Context, Result};
 use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
+use super::shown::{Shown, ShownRecord};
 use crate::guidance::GuidanceStats;
 use crate::output::{names_path, recorded_path, resolved_path};
 use crate::progress_model::RankingStats;
@@ -58,6 +59,10 @@ pub struct EvalCell {
     /// when each call's one chunk was executed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chunk_ranking: Option<RankingStats>,
+    /// What a task-conditioned policy was told when it was not the cell's task, and how
+    /// often it did that instead (absent in every ordinary cell).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shown: Option<ShownRecord>,
 }
 
 impl EvalCell {
@@ -94,8 +99,19 @@ impl EvalCell {
             .guidance_stats
             .map(|g| format!(", guidance RMS {:.4}", g.gradient_rms))
             .unwrap_or_default();
+        let shown = match &self.shown {
+            None => String::new(),
+            Some(ShownRecord {
+                condition,
+                success: Some(s),
+            }) => format!(
+                " shown {condition}: its strict {:.3} of {} feasible;",
+                s.strict_success, s.feasible
+            ),
+            Some(r) => format!(" shown {}:", r.condition),
+        };
         format!(
-            "{} {} seed {}: strict {:.3}, target-first {:.3} ({} episodes, {:.0} s{strength})",
+            "{} {} seed {}:{shown} strict {:.3}, target-first {:.3} ({} episodes, {:.0} s{strength})",
             self.task,
             self.early_stop,
             self.seed,
@@ -124,6 +140,7 @@ impl EvalCell {
             _ => names_path(&self.policy, dir, &policy.sidecar),
         };
         self.task == spec.task.name()
+            && self.shown.as_ref().map_or(Shown::Own, |s| s.condition) == spec.shown
             && self.early_stop == spec.early_stop.name()
             && self.seed == spec.seed
             && same_policy
@@ -233,19 +250,25 @@ pub fn same_guidance(a: &Option<GuidanceRecord>, b: &Option<GuidanceRecord>) -> 
     }
 }
 
-/// Which cell: task, early-stop rule, seed.
+/// Which cell: task, early-stop rule, seed, and what a task-conditioned policy is shown.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct CellSpec {
     pub task: Task,
     pub early_stop: EarlyStop,
     pub seed: u64,
+    pub shown: Shown,
 }
 
 impl CellSpec {
-    /// The cell's file name inside an output directory.
+    /// The cell's file name inside an output directory (`…__shown-TASK` when it shows
+    /// another condition than its own task's).
     pub fn file_name(&self) -> String {
+        let shown = match self.shown {
+            Shown::Own => String::new(),
+            other => format!("__shown-{other}"),
+        };
         format!(
-            "{}__{}__seed{}.json",
+            "{}__{}__seed{}{shown}.json",
             self.task.name(),
             self.early_stop.name(),
             self.seed

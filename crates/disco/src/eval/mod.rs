@@ -10,6 +10,7 @@
 //! ([`GuidanceRecord`]), and a guided and an unguided cell never stand in for each other.
 
 mod cell;
+mod shown;
 mod steering;
 
 use std::path::{Path, PathBuf};
@@ -21,6 +22,7 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, PolicyKey, CELL_FORMAT};
+pub use shown::{Shown, ShownOutcome, ShownRecord, ShownSuccess};
 pub use steering::{planned_guidance, run_name, SweepActor};
 
 use crate::env::{Environment, Playtable};
@@ -63,6 +65,10 @@ pub struct EvalSpec {
     /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
     #[serde(default)]
     pub device: ComputeDevice,
+    /// What a task-conditioned policy is told in each task's cells ([`Shown`]): one entry
+    /// per task, or one for all; empty (the default) is every cell's own task.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub shown: Vec<Shown>,
 }
 
 impl EvalSpec {
@@ -82,6 +88,7 @@ impl EvalSpec {
             steering: Steering::None,
             dinov2: None,
             device: ComputeDevice::Cpu,
+            shown: Vec::new(),
         }
     }
 
@@ -96,18 +103,45 @@ impl EvalSpec {
                 return Err(SpecError::new(field, "[]", "must name at least one"));
             }
         }
+        if !matches!(self.shown.len(), 0 | 1) && self.shown.len() != self.tasks.len() {
+            let listed = self.shown.iter().map(Shown::name).collect::<Vec<_>>();
+            return Err(SpecError::new(
+                "shown",
+                listed.join(","),
+                "must give one entry per task or one for all",
+            ));
+        }
+        for (i, &task) in self.tasks.iter().enumerate() {
+            if self.shown_for(i) == Shown::Task(task) {
+                return Err(SpecError::new(
+                    "shown",
+                    task.name(),
+                    "is that cell's own task: say `own`",
+                ));
+            }
+        }
         self.rollouts.check().map(|_| ())
+    }
+
+    /// What the cells of the `i`-th task show the policy.
+    fn shown_for(&self, i: usize) -> Shown {
+        match self.shown.as_slice() {
+            [] => Shown::Own,
+            [all] => *all,
+            each => each[i],
+        }
     }
 
     fn cells(&self) -> Vec<CellSpec> {
         let mut cells = Vec::new();
-        for &task in &self.tasks {
+        for (i, &task) in self.tasks.iter().enumerate() {
             for &early_stop in &self.early_stops {
                 for &seed in &self.seeds {
                     cells.push(CellSpec {
                         task,
                         early_stop,
                         seed,
+                        shown: self.shown_for(i),
                     });
                 }
             }
@@ -250,10 +284,22 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
             continue;
         }
         let guidance = actor.retarget(spec.task)?;
+        actor.show(spec.shown)?;
         let mut cfg = args.rollouts.cell(spec.task, spec.seed, spec.early_stop);
-        cfg.record = args.record.is_some();
-        let (cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance, None)?;
-        if let Some(root) = &args.record {
+        cfg.record = args.record.is_some() || matches!(spec.shown, Shown::Task(_));
+        let label = spec.shown.label(&label);
+        let (mut cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance, None)?;
+        if spec.shown != Shown::Own {
+            let success = match spec.shown {
+                Shown::Task(task) => Some(ShownSuccess::judge(&cfg, task, &recorded)?),
+                _ => None,
+            };
+            cell.shown = Some(ShownRecord {
+                condition: spec.shown,
+                success,
+            });
+        }
+        if let Some(root) = args.record.as_ref() {
             let name = spec.file_name();
             let dir = root.join(name.trim_end_matches(".json"));
             let cameras = actor.chunk_policy().io().cameras;
@@ -332,6 +378,7 @@ pub fn run_cell(
         guidance_stats: actor.take_stats(),
         policy_timing: Some(policy_timing),
         chunk_ranking,
+        shown: None,
     };
     Ok((cell, recorded))
 }

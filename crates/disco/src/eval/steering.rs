@@ -4,11 +4,12 @@
 
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use disco_nn::burn::tensor::Device;
 use disco_sim::Task;
 
 use super::cell::{GuidanceRecord, PolicyKey};
+use super::shown::Shown;
 use crate::dynamics::TrainedDynamics;
 use crate::env::{Environment, Playtable};
 use crate::goals::load_goal_examples;
@@ -202,6 +203,28 @@ impl SweepActor {
         }
         a.guide.retarget(p.targets.clone(), p.config)?;
         Ok(Some(p.record.clone()))
+    }
+
+    /// Conditions a task-conditioned policy on what `shown` says instead of the task of the
+    /// last [`retarget`](Self::retarget) (nothing to do for [`Shown::Own`]); fails for a
+    /// policy without a task condition, which could not be shown anything else.
+    pub fn show(&mut self, shown: Shown) -> Result<()> {
+        let policy = self.actor.policy_mut();
+        let what = || format!("{}", self.key.sidecar.display());
+        match shown {
+            Shown::Own => Ok(()),
+            Shown::Nothing => policy.set_no_task().with_context(what),
+            Shown::Task(task) => {
+                if policy.config().task_condition.is_none() {
+                    bail!(
+                        "{}: the policy is not task-conditioned: it cannot be shown {}",
+                        what(),
+                        task.name()
+                    );
+                }
+                policy.set_task(task.name()).with_context(what)
+            }
+        }
     }
 
     /// The guidance strength since the last call (None when unguided).

@@ -236,6 +236,17 @@ impl DiffusionPolicy {
         Ok(())
     }
 
+    /// Conditions every following sampling call on a zero vector, no task at all: the
+    /// no-goal control (for goal-demo embeddings, the normalised mean observation). Fails for
+    /// a policy without a task condition.
+    pub fn set_no_task(&mut self) -> Result<()> {
+        let Some(c) = &self.config.task_condition else {
+            anyhow::bail!("the policy is not task-conditioned: it cannot be shown no task");
+        };
+        self.task = Some(vec![0.0; c.width()]);
+        Ok(())
+    }
+
     pub fn config(&self) -> &PolicyConfig {
         &self.config
     }

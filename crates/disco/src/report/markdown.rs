@@ -48,7 +48,67 @@ pub(super) fn render_markdown(
             );
         }
     }
-    md + &cost_table(cells) + &provenance(cells)
+    md + &shown_table(cells) + &cost_table(cells) + &provenance(cells)
+}
+
+/// The shuffled-goal control's two rates: per label, rule, cell task and shown task, the
+/// cell's own strict success (the task its resets pose) beside the shown task's (over the
+/// resets that left it feasible), each "mean ± std" over seeds. Empty when no cell showed
+/// another task.
+pub(super) fn shown_table(cells: &[LoadedCell]) -> String {
+    type Key<'a> = (&'a str, &'a str, &'a str, &'a str);
+    let mut groups: BTreeMap<Key<'_>, (Vec<f64>, Vec<f64>, usize)> = BTreeMap::new();
+    for c in cells {
+        let e = &c.cell;
+        let Some(ShownRecord {
+            condition,
+            success: Some(s),
+        }) = &e.shown
+        else {
+            continue;
+        };
+        let g = groups
+            .entry((&e.label, &e.early_stop, &e.task, condition.name()))
+            .or_default();
+        g.0.push(e.summary.strict_success);
+        g.1.push(s.strict_success);
+        g.2 += s.feasible;
+    }
+    if groups.is_empty() {
+        return String::new();
+    }
+    let columns = [
+        "early stop",
+        "cell task",
+        "shown",
+        "seeds",
+        "cell task strict",
+        "shown task strict",
+        "feasible episodes",
+    ];
+    let mut t = table_header("policy", &columns.map(String::from));
+    for ((label, rule, task, shown), (own, other, feasible)) in &groups {
+        let n = own.len();
+        t += &table_line(
+            &md_escape(label),
+            [
+                rule.to_string(),
+                task.to_string(),
+                shown.to_string(),
+                n.to_string(),
+                MeanStd::of(own).text(n, 3),
+                MeanStd::of(other).text(n, 3),
+                feasible.to_string(),
+            ]
+            .into_iter(),
+        );
+    }
+    format!(
+        "## Shown another task's condition\n\nEach cell's episodes are posed as its task (resets, \
+         predicate, stop rule) while the policy is conditioned on the shown task; the shown \
+         task's strict success counts the episodes whose reset left it feasible (summed over \
+         seeds in the last column). A policy that follows its condition does the shown task.\n\n{t}\n"
+    )
 }
 
 /// Deployment cost per label: policy time per action chunk inside the rollouts, summed over

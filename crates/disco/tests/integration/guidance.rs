@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use disco::cli::GuideArgs;
 use disco::dynamics::TrainedDynamics;
 use disco::env::{Environment, Playtable};
-use disco::eval::{run_eval, EvalCell, EvalSpec};
+use disco::eval::{run_eval, EvalCell, EvalSpec, Shown};
 use disco::goals::load_goal_examples;
 use disco::guidance::{
     DynaGuide, DynaGuideConfig, GoalTargets, GuidedActor, GUIDED_EXECUTED_STEPS,
@@ -959,6 +959,62 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     ))
     .unwrap();
     assert_eq!(std::fs::read_dir(&cell_dir).unwrap().count(), 2);
+    // The controls: the first task's cell shown the second task's goal, the second's no goal.
+    let shown = vec![Shown::Task(tasks[1]), Shown::Nothing];
+    let controls = run_eval(&EvalSpec {
+        shown: shown.clone(),
+        ..small_eval(
+            f.tmp.path().join("goal-demo"),
+            tasks.clone(),
+            0,
+            cell_dir.clone(),
+        )
+    })
+    .unwrap();
+    let shuffled = &controls[0];
+    assert_eq!(shuffled.label, "goal-demo+shuffled-goal");
+    let record = shuffled.shown.as_ref().expect("a shown record");
+    assert_eq!(record.condition, shown[0]);
+    let judged = record.success.as_ref().expect("the shown task judged");
+    assert_eq!(judged.outcomes.len(), 2);
+    assert!(judged.successes <= judged.feasible && judged.feasible <= 2);
+    let none = &controls[1];
+    assert_eq!(none.label, "goal-demo+no-goal");
+    assert_eq!(
+        none.shown
+            .as_ref()
+            .map(|r| (r.condition, r.success.is_none())),
+        Some((Shown::Nothing, true))
+    );
+    let names: Vec<String> = std::fs::read_dir(&cell_dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    for (task, shown) in tasks.iter().zip(&shown) {
+        let file = format!("{}__none__seed0__shown-{shown}.json", task.name());
+        assert!(names.contains(&file), "{file} in {names:?}");
+    }
+    // A policy without a condition cannot be shown another task; a cell its own by name.
+    let err = run_eval(&EvalSpec {
+        shown: vec![Shown::Nothing],
+        ..small_eval(f.policy_run.clone(), tasks.clone(), 0, cell_dir.clone())
+    })
+    .unwrap_err();
+    assert!(
+        format!("{err:#}").contains("not task-conditioned"),
+        "{err:#}"
+    );
+    let err = run_eval(&EvalSpec {
+        shown: vec![Shown::Task(tasks[0]), Shown::Own],
+        ..small_eval(
+            f.tmp.path().join("goal-demo"),
+            tasks.clone(),
+            0,
+            cell_dir.clone(),
+        )
+    })
+    .unwrap_err();
+    assert!(err.to_string().contains("own task"), "{err}");
 
     // A frozen-backbone head: only the final block and convolution move.
     let head = f.tmp.path().join("head");

@@ -66,6 +66,7 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
             policy_s: if label == "base" { 0.5 } else { 2.0 },
         }),
         chunk_ranking: None,
+        shown: None,
     }
 }
 
@@ -482,4 +483,51 @@ fn forgetting_places_each_cell_by_its_ordering_and_averages_over_orderings() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("not in an ORDERING/MODE/ directory"), "{err}");
+}
+
+#[test]
+fn shuffled_goal_cells_report_both_rates() {
+    use disco::eval::{Shown, ShownOutcome, ShownRecord, ShownSuccess};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("cells");
+    std::fs::create_dir_all(&dir).unwrap();
+    // Two seeds of drawer_open shown switch_on: 2 and 4 of 10 own successes; of the shown
+    // task 3 of 5 and 1 of 4 feasible episodes.
+    for (seed, strict, feasible, done) in [(0, 2, 5, 3), (1, 4, 4, 1)] {
+        let mut c = cell("goal+shuffled-goal", "drawer_open", seed, strict, strict);
+        let outcomes = (0..EPISODES)
+            .map(|k| ShownOutcome {
+                episode: k as u64,
+                feasible: k < feasible,
+                steps_to_success: (k < done).then_some(30),
+            })
+            .collect();
+        c.shown = Some(ShownRecord {
+            condition: Shown::Task(Task::SwitchOn),
+            success: Some(ShownSuccess {
+                feasible,
+                successes: done,
+                strict_success: done as f64 / feasible as f64,
+                outcomes,
+            }),
+        });
+        write(
+            &dir,
+            &format!("drawer_open__first-motion__seed{seed}__shown-switch_on.json"),
+            &c,
+        );
+    }
+    let report = run_report(&ReportSpec {
+        headline: Vec::new(),
+        ..args(vec![dir], tmp.path().join("report"))
+    })
+    .unwrap();
+    let md = std::fs::read_to_string(&report.markdown).unwrap();
+    let section = md
+        .split("## Shown another task's condition")
+        .nth(1)
+        .expect("a shown section");
+    // Own 0.2 and 0.4: 0.300 ± 0.141; shown 0.6 and 0.25: 0.425 ± 0.247; 9 feasible.
+    let row = "| goal+shuffled-goal | first-motion | drawer_open | switch_on | 2 | 0.300 ± 0.141 | 0.425 ± 0.247 | 9 |";
+    assert!(section.contains(row), "{section}");
 }
