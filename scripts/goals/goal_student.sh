@@ -6,12 +6,18 @@
 # (`disco distill --task-condition goal-demo`: the mean normalised final frame of the task's
 # goal segments, what DynaGuide's targets are made of), and the unconditioned merge of the
 # same data as the control; both evaluated unguided on every task (100 resets, seed 1000 + S;
-# the conditioned one is told the cell's task). Finished steps are skipped.
+# the conditioned one is told the cell's task), the conditioned one also with the controls
+# of `disco eval --shown`: no goal (a zero condition) and a shuffled goal (each cell shown
+# the task two places on in the list below, on another object, so both can be feasible).
+# Finished steps are skipped.
 #
 #   scripts/goals/goal_student.sh SEED [STEPS]     (MERGE=0: no merge control)
+#   HOLDOUT=TASK scripts/goals/goal_student.sh SEED [STEPS]
 #
 # Runs are named goal8_sS and merge8_sS at the default 4,000 updates, with `_uSTEPS` added
-# otherwise.
+# otherwise. With HOLDOUT, the student trains without TASK's teacher data but knows TASK's
+# goal embedding (`--condition-tasks` lists all eight), is evaluated on all eight, and is
+# named goal7-TASK_sS…; no merge.
 set -euo pipefail
 seed=$1 steps=${2:-4000}
 suffix=$([ "$steps" = 4000 ] || echo "_u$steps")
@@ -20,6 +26,8 @@ B=${DISCO_BIN:-$repo/target/release/disco}
 runs=${DISCO_RUNS:-$repo/runs}/goals
 models=$repo/models/paper
 tasks="button_on button_off switch_on switch_off drawer_open drawer_close door_left door_right"
+shown="switch_on,switch_off,drawer_open,drawer_close,door_left,door_right,button_on,button_off"
+holdout=${HOLDOUT:-}
 cd "$runs"
 data=()
 for task in $tasks; do
@@ -28,7 +36,7 @@ for task in $tasks; do
     --episodes 200 --seed "$seed" --horizon 400 --parallel-envs 50 --early-stop none \
     --select fastest-half --after-success 8 --target-rms 0.12 --repeats 1 --other-negatives \
     --progress-model progress --candidates 4 --out "$t"
-  data+=("$t")
+  [ "$task" = "$holdout" ] || data+=("$t")
 done
 list=$(IFS=,; echo "${data[*]}")
 all=$(echo $tasks | tr ' ' ',')
@@ -38,14 +46,23 @@ train() {
     $B distill --data "$list" --out "$out" --init "$models/base" --steps "$steps" --batch-size 64 \
       --lr 1e-4 --checkpoint-every 500 --seed "$seed" "$@"
 }
-runs_=(goal8)
-train "student/goal8_s$seed$suffix" --task-condition goal-demo --examples play
+evaluate() {
+  local run=$1; shift
+  $B eval --policy "student/$run" --task "$all" --early-stop none --seed $((1000 + seed)) \
+    --episodes 100 --horizon 400 --parallel-envs 50 --out "eval/$run" "$@"
+}
+if [ -n "$holdout" ]; then
+  goal=goal7-${holdout}_s$seed$suffix
+  train "student/$goal" --task-condition goal-demo --examples play --condition-tasks "$all"
+  evaluate "$goal"
+  exit
+fi
+goal=goal8_s$seed$suffix
+train "student/$goal" --task-condition goal-demo --examples play
+evaluate "$goal"
+evaluate "$goal" --shown none
+evaluate "$goal" --shown "$shown"
 if [ "${MERGE:-1}" != 0 ]; then
   train "student/merge8_s$seed$suffix"
-  runs_+=(merge8)
+  evaluate "merge8_s$seed$suffix"
 fi
-for s in "${runs_[@]}"; do
-  $B eval --policy "student/${s}_s$seed$suffix" --task "$all" --early-stop none \
-    --seed $((1000 + seed)) --episodes 100 --horizon 400 --parallel-envs 50 \
-    --out "eval/${s}_s$seed$suffix"
-done
