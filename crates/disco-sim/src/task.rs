@@ -144,6 +144,21 @@ impl Task {
         Task::ALL.map(|t| t.name()).join(", ")
     }
 
+    /// What the task moves (`button`, `switch`, `drawer`, `door`, or a block's colour): two
+    /// tasks of one object fix it at opposite ends in their resets ([`sample_reset`]), so only
+    /// tasks of different objects can both be feasible from one reset.
+    ///
+    /// [`sample_reset`]: crate::sample_reset
+    pub fn object(&self) -> &'static str {
+        match *self {
+            Task::ButtonOn | Task::ButtonOff => "button",
+            Task::SwitchOn | Task::SwitchOff => "switch",
+            Task::DrawerOpen | Task::DrawerClose => "drawer",
+            Task::DoorLeft | Task::DoorRight => "door",
+            Task::Lift(b) | Task::Push(b, _) => b.name(),
+        }
+    }
+
     /// The block a lift or push task is about.
     pub fn block(&self) -> Option<Block> {
         match *self {

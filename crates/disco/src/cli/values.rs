@@ -49,6 +49,7 @@ value_enum!(Stage {
     Base = "base": "The base policy (needs the play data)",
     Dynamics = "dynamics": "The dynamics model (needs the play data)",
     Shared = "shared": "Play data, base and dynamics model: what every shard needs",
+    Goals = "goals": "The goal-conditioned students ([goal_student]) and their cells, once every shard has collected its teachers (refused before)",
     Report = "report": "The report, once every task and seed is evaluated (refused before)",
 });
 

@@ -22,7 +22,7 @@ use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
 pub use cell::{same_guidance, CellSpec, EvalCell, GuidanceRecord, PolicyKey, CELL_FORMAT};
-pub use shown::{Shown, ShownOutcome, ShownRecord, ShownSuccess};
+pub use shown::{shuffled_goals, Shown, ShownOutcome, ShownRecord, ShownSuccess};
 pub use steering::{planned_guidance, run_name, SweepActor};
 
 use crate::env::{Environment, Playtable};

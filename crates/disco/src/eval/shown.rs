@@ -91,6 +91,22 @@ impl TryFrom<String> for Shown {
     }
 }
 
+/// The shuffled-goal control's pairing of `tasks`: each task's cells show the task `k` places
+/// on in the list (cyclically), for the smallest `k` that pairs every task with one of
+/// another object ([`Task::object`]), so both can be feasible in one reset and every task is
+/// shown exactly once. None when no rotation does (fewer than two objects).
+pub fn shuffled_goals(tasks: &[Task]) -> Option<Vec<Task>> {
+    let n = tasks.len();
+    (1..n).find_map(|k| {
+        let shown: Vec<Task> = (0..n).map(|i| tasks[(i + k) % n]).collect();
+        let apart = tasks
+            .iter()
+            .zip(&shown)
+            .all(|(a, b)| a.object() != b.object());
+        apart.then_some(shown)
+    })
+}
+
 /// A cell's record of what its policy was shown, when that was not its own task.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ShownRecord {
@@ -189,6 +205,31 @@ mod tests {
             serde_json::from_str::<Shown>(&json).unwrap(),
             Shown::Task(Task::SwitchOn)
         );
+    }
+
+    #[test]
+    fn shuffled_goals_rotate_onto_other_objects() {
+        use Task::*;
+        let eight = [
+            ButtonOn,
+            ButtonOff,
+            SwitchOn,
+            SwitchOff,
+            DrawerOpen,
+            DrawerClose,
+            DoorLeft,
+            DoorRight,
+        ];
+        // One place on pairs button_on with button_off: two places on is the first rotation.
+        let shown = shuffled_goals(&eight).unwrap();
+        assert_eq!(&shown[..3], [SwitchOn, SwitchOff, DrawerOpen]);
+        assert_eq!(&shown[6..], [ButtonOn, ButtonOff]);
+        assert_eq!(
+            shuffled_goals(&[DrawerOpen, SwitchOn]).unwrap(),
+            [SwitchOn, DrawerOpen]
+        );
+        assert_eq!(shuffled_goals(&[DrawerOpen, DrawerClose]), None);
+        assert_eq!(shuffled_goals(&[DrawerOpen]), None);
     }
 
     /// Episodes judged for another task: the predicate is the shown task's, from each

@@ -37,6 +37,9 @@ pub struct PipelineConfig {
     /// On-policy noise-matching students beside the BC ones (absent: none).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub noise_matching: Option<NoiseMatchingStage>,
+    /// One goal-conditioned student per seed for every task (absent: none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub goal_student: Option<GoalStudentStage>,
     pub eval: EvalStage,
 }
 
@@ -225,6 +228,38 @@ impl Default for NoiseMatchingStage {
     }
 }
 
+/// One student per seed that does whichever task it is shown (issue 30): from the base, on the
+/// union of that seed's round-1 teachers of every task, conditioned on each episode's
+/// goal-example embedding (`disco distill --task-condition goal-demo`: the goal examples
+/// DynaGuide steers towards), with the student stage's batch size, rate and checkpoints;
+/// evaluated unguided on every task, beside its controls.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GoalStudentStage {
+    /// Updates per task: the student trains `steps_per_task × tasks` (absent: the student
+    /// stage's steps, each task the budget of its single-task student).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub steps_per_task: Option<u64>,
+    /// Also the unconditioned merge of the same data and schedule.
+    pub merge: bool,
+    /// Also evaluate it shown no goal and shown another task's (`disco eval --shown`).
+    pub controls: bool,
+    /// Tasks held out one at a time: a student trained without the task's teacher data that
+    /// knows its goal embedding, `steps_per_task` × the other tasks, evaluated on every task.
+    pub heldout: Vec<String>,
+}
+
+impl Default for GoalStudentStage {
+    fn default() -> Self {
+        GoalStudentStage {
+            steps_per_task: None,
+            merge: true,
+            controls: true,
+            heldout: Vec::new(),
+        }
+    }
+}
+
 /// Evaluation of base, base + DynaGuide and students (`disco eval`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -266,6 +301,7 @@ impl Default for PipelineConfig {
             teacher: TeacherStage::default(),
             student: StudentStage::default(),
             noise_matching: None,
+            goal_student: None,
             eval: EvalStage::default(),
         }
     }
@@ -386,6 +422,8 @@ pub struct Resolved {
     pub play_cameras: Vec<PlayCamera>,
     pub teacher_early_stop: EarlyStop,
     pub eval_early_stop: Vec<EarlyStop>,
+    /// `goal_student.heldout`'s tasks.
+    pub goal_heldout: Vec<Task>,
 }
 
 impl PipelineConfig {
@@ -422,12 +460,13 @@ impl PipelineConfig {
         toml::to_string_pretty(self).expect("a configuration serializes")
     }
 
-    /// Whether this configuration is `earlier` with tasks, seeds, rounds of consolidation or
-    /// the noise-matching students added: every other stage's settings equal, every earlier
-    /// task, seed and round still there. (Round r reads only round r − 1's student, so the
-    /// finished rounds stay valid.)
+    /// Whether this configuration is `earlier` with tasks, seeds, rounds of consolidation,
+    /// the noise-matching students or the goal-conditioned students added: every other
+    /// stage's settings equal, every earlier task, seed and round still there. (Round r reads
+    /// only round r − 1's student, so the finished rounds stay valid.)
     pub fn extends(&self, earlier: &PipelineConfig) -> bool {
         let added_noise_matching = earlier.noise_matching.is_none();
+        let added_goal_student = earlier.goal_student.is_none();
         let same_stages = PipelineConfig {
             tasks: earlier.tasks.clone(),
             seeds: earlier.seeds.clone(),
@@ -439,6 +478,11 @@ impl PipelineConfig {
                 None
             } else {
                 self.noise_matching.clone()
+            },
+            goal_student: if added_goal_student {
+                None
+            } else {
+                self.goal_student.clone()
             },
             ..self.clone()
         } == *earlier;
@@ -474,13 +518,42 @@ impl PipelineConfig {
             bail!("`eval.early_stop` must name at least one rule");
         }
         let play_cameras = self.check_modalities()?;
+        let goal_heldout = match &self.goal_student {
+            Some(g) => check_goal_student(g, &tasks)?,
+            None => Vec::new(),
+        };
         Ok(Resolved {
             tasks,
             play_cameras,
             teacher_early_stop,
             eval_early_stop,
+            goal_heldout,
         })
     }
+}
+
+/// `[goal_student]` against the configured `tasks`: two at least (one student for one task is
+/// the single-task student), held-out tasks among them with another left to train on;
+/// returns the held-out tasks.
+fn check_goal_student(stage: &GoalStudentStage, tasks: &[Task]) -> Result<Vec<Task>> {
+    if tasks.len() < 2 {
+        bail!(
+            "`[goal_student]` needs at least two `tasks`: one student for one task is `[student]`"
+        );
+    }
+    if stage.steps_per_task == Some(0) {
+        bail!("`[goal_student] steps_per_task` must be at least 1");
+    }
+    let heldout = stage
+        .heldout
+        .iter()
+        .map(|name| match name.parse::<Task>() {
+            Ok(task) if tasks.contains(&task) => Ok(task),
+            Ok(_) => bail!("`[goal_student] heldout`: {name} is not one of `tasks`"),
+            Err(e) => Err(anyhow!("`[goal_student] heldout`: {e}")),
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(heldout)
 }
 
 /// A TOML error in one line: the line it is on, quoted (so the key is named), and what is
@@ -802,6 +875,12 @@ mod tests {
         changed.noise_matching.as_mut().unwrap().rounds += 1;
         assert!(!changed.extends(&matched), "but not changed once there");
         assert!(!more.extends(&matched), "nor dropped");
+        let mut goals = more.clone();
+        goals.goal_student = Some(GoalStudentStage::default());
+        assert!(goals.extends(&more), "goal students may be added");
+        let mut merged_only = goals.clone();
+        merged_only.goal_student.as_mut().unwrap().controls = false;
+        assert!(!merged_only.extends(&goals), "but not changed once there");
         let mut longer = more.clone();
         longer.teacher.rounds += 1;
         assert!(longer.extends(&more), "a round may be added");
@@ -848,6 +927,19 @@ mod tests {
             ("[play]\nheldout = 1.0\n", "`[play] heldout`"),
             ("[base]\nn_obs_steps = 20\n", "`[base] n_obs_steps` = 20"),
             ("seeds = []\n", "seeds"),
+            ("[goal_student]\n", "at least two `tasks`"),
+            (
+                "tasks = [\"door_left\", \"switch_on\"]\n[goal_student]\nsteps_per_task = 0\n",
+                "`[goal_student] steps_per_task`",
+            ),
+            (
+                "tasks = [\"door_left\", \"switch_on\"]\n[goal_student]\nheldout = [\"button_on\"]\n",
+                "button_on is not one of `tasks`",
+            ),
+            (
+                "tasks = [\"door_left\", \"switch_on\"]\n[goal_student]\nheldout = [\"switchon\"]\n",
+                "switchon",
+            ),
         ] {
             let p = write("bad.toml", text);
             let err = format!("{:#}", PipelineConfig::load(&p).unwrap_err());

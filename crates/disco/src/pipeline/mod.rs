@@ -25,15 +25,20 @@
 //! teacher-rR/ student-rR/       round R's teachers (steering round R − 1's student) and
 //!                               students (`teacher.rounds` ≥ R; round 1 is teacher/, student/)
 //! student-nm/TASK/seedS/        noise-matching student runs ([noise_matching] only)
-//! eval/base/ eval/dynaguide/ eval/student/TASK_seedS/ eval/student-rR/… eval/student-nm/…   cells
+//! goal-student/seedS/ merged-student/seedS/ goal-student-without-TASK/seedS/
+//!                               one student for every task per seed ([goal_student] only)
+//! eval/base/ eval/dynaguide/ eval/student/TASK_seedS/ eval/student-rR/… eval/student-nm/…
+//! eval/goal-student/seedS/ …    cells
 //! report/                       report.md + charts (mean ± std over seeds, a dot per seed)
 //! ```
 //!
 //! On a cluster the run splits into its shared stages (`--stage play|base|dynamics|shared`),
-//! shards of its tasks and seeds (`--shard i/n`) and the report (`--stage report`), as
-//! [`Stage`] and [`Unit`] describe; `scripts/slurm/` wires them into job arrays.
+//! shards of its tasks and seeds (`--shard i/n`), the goal-conditioned students once every
+//! shard is done (`--stage goals`) and the report (`--stage report`), as [`Stage`] and
+//! [`Unit`] describe; `scripts/slurm/` wires them into job arrays.
 
 mod config;
+mod goals;
 mod parts;
 
 use std::path::{Path, PathBuf};
@@ -44,9 +49,10 @@ use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task};
 
 pub use config::{
-    BaseStage, DynamicsStage, EvalStage, NoiseMatchingStage, PipelineConfig, PlayStage,
-    ProgressStage, Resolved, StudentStage, TeacherStage,
+    BaseStage, DynamicsStage, EvalStage, GoalStudentStage, NoiseMatchingStage, PipelineConfig,
+    PlayStage, ProgressStage, Resolved, StudentStage, TeacherStage,
 };
+pub use goals::{GOAL_STUDENT_LABEL, MERGED_STUDENT_LABEL};
 pub use parts::{units, Stage, Unit};
 
 use crate::dynamics::{DynamicsModality, TrainDynamicsSpec};
@@ -184,8 +190,25 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
     let units = parts::owned(units(config, &resolved), args.shard, resolved.tasks.len())?;
     match args.stage {
         Some(Stage::Report) => {
-            parts::require_evaluated(&sweeps(config, &resolved, &layout, &units, device)?)?;
+            let mut all = sweeps(config, &resolved, &layout, &units, device)?;
+            let template = eval_template(config, &resolved, device);
+            all.extend(goals::sweeps(config, &resolved, &layout, &template));
+            parts::require_evaluated(&all)?;
             return report(config, &resolved, &layout).map(Some);
+        }
+        Some(Stage::Goals) => {
+            goals::require_teachers(config, &resolved, &layout)?;
+            goals::train(config, &resolved, &layout, device)?;
+            stage("evaluation");
+            for sweep in goals::sweeps(
+                config,
+                &resolved,
+                &layout,
+                &eval_template(config, &resolved, device),
+            ) {
+                run_eval(&sweep)?;
+            }
+            return Ok(None);
         }
         Some(only) => {
             shared(config, &resolved, &layout, only, device)?;
@@ -217,9 +240,22 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
             noise_matching(stage, config, &layout, (task, seed), device)?;
         }
     }
+    if args.shard.is_none() {
+        goals::train(config, &resolved, &layout, device)?;
+    }
     stage("evaluation");
     for sweep in sweeps(config, &resolved, &layout, &units, device)? {
         run_eval(&sweep)?;
+    }
+    if args.shard.is_none() {
+        for sweep in goals::sweeps(
+            config,
+            &resolved,
+            &layout,
+            &eval_template(config, &resolved, device),
+        ) {
+            run_eval(&sweep)?;
+        }
     }
     if let Some(s) = args.shard {
         crate::say!(
@@ -296,6 +332,20 @@ fn headline(config: &PipelineConfig, resolved: &Resolved) -> Vec<HeadlineColumn>
             none,
             Metric::Strict,
         ));
+    }
+    if let Some(g) = &config.goal_student {
+        columns.push(HeadlineColumn::new(
+            GOAL_STUDENT_LABEL,
+            none,
+            Metric::Strict,
+        ));
+        if g.merge {
+            columns.push(HeadlineColumn::new(
+                MERGED_STUDENT_LABEL,
+                none,
+                Metric::Strict,
+            ));
+        }
     }
     let evaluated: Vec<&str> = resolved.eval_early_stop.iter().map(|r| r.name()).collect();
     columns.retain(|c| evaluated.contains(&c.early_stop.as_str()));
@@ -696,6 +746,17 @@ fn noise_matching(
     Ok(())
 }
 
+/// What every evaluation sweep of the pipeline shares: its rules, rollouts and device (the
+/// policy, tasks, seeds, label and cells' directory are each sweep's).
+fn eval_template(config: &PipelineConfig, resolved: &Resolved, device: ComputeDevice) -> EvalSpec {
+    EvalSpec {
+        early_stops: resolved.eval_early_stop.clone(),
+        device,
+        rollouts: config.eval.rollouts(),
+        ..EvalSpec::new(PathBuf::new(), Vec::new(), PathBuf::new())
+    }
+}
+
 /// The evaluation sweeps of `units`: base and base + DynaGuide on each unit's task and seed
 /// (one sweep per task over its seeds, so a shard's cells are those of its units alone), then
 /// each unit's students on their task. Seeds are offset from the teachers' so no policy is
@@ -708,14 +769,15 @@ fn sweeps(
     device: ComputeDevice,
 ) -> Result<Vec<EvalSpec>> {
     let e = &config.eval;
+    let template = eval_template(config, resolved, device);
     let cells =
         |policy: PathBuf, task: Task, seeds: Vec<u64>, label: &str, out: PathBuf| EvalSpec {
-            early_stops: resolved.eval_early_stop.clone(),
+            policy,
+            tasks: vec![task],
             seeds,
-            device,
-            rollouts: e.rollouts(),
             label: Some(label.into()),
-            ..EvalSpec::new(policy, vec![task], out)
+            out,
+            ..template.clone()
         };
     let base: Vec<EvalSpec> = resolved
         .tasks

@@ -29,6 +29,9 @@ pub enum Stage {
     Dynamics,
     /// Play data, base, dynamics model (and progress model): what every shard needs.
     Shared,
+    /// The goal-conditioned students (`[goal_student]`) and their cells, once every shard
+    /// has collected its teachers (refused before).
+    Goals,
     /// The report, once every task and seed is evaluated (refused before).
     Report,
 }

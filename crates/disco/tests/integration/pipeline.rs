@@ -220,6 +220,109 @@ fn a_task_without_goal_examples_stops_the_pipeline_before_any_training() {
     assert!(out.join("play").exists() && !out.join("base").exists());
 }
 
+/// `[goal_student]` end to end on two tasks: one goal-conditioned student per seed on both
+/// teachers, its merge, a student with button_on held out; every task evaluated for each, the
+/// conditioned one also shown no goal and the other task's goal; a rerun redoes nothing.
+#[test]
+fn goal_students_train_on_every_teacher_and_are_evaluated_with_their_controls() {
+    use disco::eval::Shown;
+    use disco::policy::{DiffusionPolicy, TaskConditionKind};
+    let tmp = tempfile::tempdir().unwrap();
+    let config = tmp.path().join("goals.toml");
+    let text = fixed_scale_ci_config("")
+        .replace(
+            "tasks = [\"drawer_open\"]",
+            "tasks = [\"drawer_open\", \"button_on\"]",
+        )
+        .replace(
+            "[eval]",
+            "[goal_student]\nheldout = [\"button_on\"]\n\n[eval]",
+        );
+    std::fs::write(&config, text).unwrap();
+    let out = tmp.path().join("run");
+    let config = PipelineConfig::load(&config).unwrap();
+
+    // Sharded, the goal students wait for every shard's teachers.
+    let err = run_pipeline(&PipelineSpec {
+        stage: Some(disco::pipeline::Stage::Goals),
+        ..PipelineSpec::new(config.clone(), out.clone())
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("teacher/drawer_open/seed0") && err.contains("every shard"),
+        "{err}"
+    );
+
+    let args = PipelineSpec::new(config, out.clone());
+    let report = run_pipeline(&args).unwrap().expect("a report");
+    let load =
+        |run: &str| DiffusionPolicy::load(out.join(run).join("seed0"), &cpu_device()).unwrap();
+    // The student's two updates per task, 2 × 2; held out, 2 × 1.
+    let (goal, merged, heldout) = (
+        load("goal-student"),
+        load("merged-student"),
+        load("goal-student-without-button_on"),
+    );
+    assert_eq!((goal.step(), merged.step(), heldout.step()), (4, 4, 2));
+    assert!(merged.config().task_condition.is_none());
+    for policy in [&goal, &heldout] {
+        let c = policy
+            .config()
+            .task_condition
+            .as_ref()
+            .expect("goal-conditioned");
+        assert_eq!(c.kind, TaskConditionKind::GoalDemo);
+        assert_eq!(
+            c.tasks,
+            ["drawer_open", "button_on"],
+            "held out, button_on's goal is known"
+        );
+    }
+    let cells = out.join("eval/goal-student/seed0");
+    let shuffled =
+        EvalCell::read(&cells.join("drawer_open__none__seed1000__shown-button_on.json")).unwrap();
+    assert_eq!(shuffled.label, "goal-student+shuffled-goal");
+    assert_eq!(
+        shuffled.shown.as_ref().map(|s| s.condition),
+        Some(Shown::Task(disco_sim::Task::ButtonOn))
+    );
+    for file in [
+        "button_on__first-motion__seed1000__shown-drawer_open.json",
+        "button_on__none__seed1000__shown-none.json",
+        "drawer_open__none__seed1000.json",
+    ] {
+        assert!(cells.join(file).exists(), "{file}");
+    }
+    assert!(out
+        .join("eval/goal-student-without-button_on/seed0/button_on__none__seed1000.json")
+        .exists());
+    let labels: Vec<&str> = report.rows.iter().map(|r| r.label.as_str()).collect();
+    for label in [
+        "goal-student",
+        "goal-student+no-goal",
+        "goal-student+shuffled-goal",
+        "merged-student",
+        "goal-student-without-button_on",
+    ] {
+        assert!(labels.contains(&label), "{label}: {labels:?}");
+    }
+    let md = std::fs::read_to_string(&report.markdown).unwrap();
+    assert!(md.contains("## Shown another task's condition"), "{md}");
+    assert!(md.contains("goal-student strict (none)"), "{md}");
+
+    let before = mtimes(&out);
+    run_pipeline(&args).unwrap();
+    let after = mtimes(&out);
+    let changed: Vec<_> = before
+        .iter()
+        .zip(&after)
+        .filter(|(a, b)| a != b && !a.0.starts_with(out.join("report")))
+        .map(|(a, _)| a.0.clone())
+        .collect();
+    assert!(changed.is_empty(), "rewritten on rerun: {changed:?}");
+}
+
 #[test]
 fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_checkpoints() {
     use disco::continual::{run_continual, ContinualSpec, Method};
