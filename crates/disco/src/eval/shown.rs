@@ -8,7 +8,8 @@
 //!   whose reset leaves the shown task feasible ([`Task::feasible`]): a policy that follows its
 //!   condition does the shown task, one that reads the task off the scene does the cell's.
 //! - [`Shown::Nothing`] (the no-goal control): a zero condition vector, which for goal-demo
-//!   embeddings is the normalised mean observation, for task IDs no task at all.
+//!   embeddings is an observation at the middle of every normalised range (the normalizer
+//!   maps each dimension's range onto [−1, 1]), for task IDs no task at all.
 
 use std::fmt;
 use std::str::FromStr;

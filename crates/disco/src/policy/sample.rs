@@ -237,8 +237,8 @@ impl DiffusionPolicy {
     }
 
     /// Conditions every following sampling call on a zero vector, no task at all: the
-    /// no-goal control (for goal-demo embeddings, the normalised mean observation). Fails for
-    /// a policy without a task condition.
+    /// no-goal control (for goal-demo embeddings, an observation at the middle of every
+    /// normalised range; for task IDs, none set). Fails for a policy without a task condition.
     pub fn set_no_task(&mut self) -> Result<()> {
         let Some(c) = &self.config.task_condition else {
             anyhow::bail!("the policy is not task-conditioned: it cannot be shown no task");
