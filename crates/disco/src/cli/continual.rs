@@ -43,7 +43,13 @@ pub struct ContinualArgs {
     /// Skip the evaluation with DynaGuide reapplied.
     #[arg(long)]
     pub unguided_only: bool,
-    /// Output directory (default: PIPELINE/continual/seedS).
+    /// Condition the sequential and replay students on the goal they are shown (every task's
+    /// goal-example embedding, from the first stage on): told which goal to reach, never a
+    /// task ID. Runs go to PIPELINE/continual/seedS-goal, labelled goal-sequential, goal-replay.
+    #[arg(long)]
+    pub goal_condition: bool,
+    /// Output directory (default: PIPELINE/continual/seedS, or seedS-goal with
+    /// --goal-condition).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -63,6 +69,7 @@ impl ContinualArgs {
             shard: a.shard,
             episodes: a.episodes,
             unguided_only: a.unguided_only,
+            goal_condition: a.goal_condition,
             out: a.out.clone(),
         }
     }

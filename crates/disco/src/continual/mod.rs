@@ -23,6 +23,13 @@
 //!   alone and used for it at test time (one adapter set per task, the same for every
 //!   ordering).
 //!
+//! With `--goal-condition` the sequential and replay students are told which goal to reach,
+//! never a task ID: the first stage starts from the base conditioned on the goal-example
+//! embedding of every task (`disco distill --task-condition goal-demo`, as `[goal_student]`),
+//! each later stage inherits the condition from the one before, and every cell shows the
+//! student its task's goal. Its runs go to `PIPELINE/continual/seedS-goal`, labelled
+//! `goal-sequential` and `goal-replay`; the first stages are its own (`first/T`).
+//!
 //! Heads and adapters train each task's run from the base on the task's teacher data with the
 //! pipeline's student schedule, the same data and updates as a sequential stage of that task.
 //!
@@ -147,7 +154,11 @@ pub struct ContinualSpec {
     pub episodes: u64,
     /// Skip the evaluation with DynaGuide reapplied.
     pub unguided_only: bool,
-    /// Output directory (default: PIPELINE/continual/seedS).
+    /// Condition the sequential and replay students on the goal they are shown (every
+    /// task's goal-example embedding from the first stage on) instead of nothing.
+    pub goal_condition: bool,
+    /// Output directory (default: PIPELINE/continual/seedS, or seedS-goal with
+    /// `goal_condition`).
     pub out: Option<PathBuf>,
     /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
     pub device: ComputeDevice,
@@ -166,14 +177,29 @@ pub fn run_continual(args: &ContinualSpec) -> Result<PathBuf> {
         .iter()
         .map(|&t| teacher_dataset(&layout, t, args.seed))
         .collect::<Result<Vec<_>>>()?;
+    if args.goal_condition {
+        if let Some(m) = args
+            .method
+            .iter()
+            .find(|m| matches!(m, Method::Heads | Method::Adapters))
+        {
+            bail!(
+                "--goal-condition is for sequential and replay: {} students are told their task by their own weights",
+                m.name()
+            );
+        }
+    }
     let out = args.out.clone().unwrap_or_else(|| {
+        let goal = if args.goal_condition { "-goal" } else { "" };
         args.pipeline
             .join("continual")
-            .join(format!("seed{}", args.seed))
+            .join(format!("seed{}{goal}", args.seed))
     });
-    // A first stage is the pipeline's student when those start from the base: trained
-    // already, so shards may share it, and the first stage a shard trains ends a prefix of two.
-    let shard_depth = match config.student.from_base {
+    // A first stage is the pipeline's student when those start from the base (and are not
+    // to be goal-conditioned): trained already, so shards may share it, and the first stage
+    // a shard trains ends a prefix of two.
+    let pipeline_firsts = config.student.from_base && !args.goal_condition;
+    let shard_depth = match pipeline_firsts {
         true => 2,
         false => 1,
     };
@@ -194,7 +220,7 @@ pub fn run_continual(args: &ContinualSpec) -> Result<PathBuf> {
                 .is_none_or(|s| s.takes(o, shard_depth, tasks.len()))
         })
         .collect();
-    if args.shard.is_some() && config.student.from_base {
+    if args.shard.is_some() && pipeline_firsts {
         // The students this shard's orderings start from must be trained (by the pipeline),
         // since its sibling shards share them; the other tasks' students are not needed.
         let mut firsts: Vec<usize> = chosen.iter().map(|(_, o)| o[0]).collect();
@@ -219,6 +245,9 @@ pub fn run_continual(args: &ContinualSpec) -> Result<PathBuf> {
         seed: args.seed,
         out: &out,
         device: args.device,
+        goal: args
+            .goal_condition
+            .then(|| crate::pipeline::goal_condition(&tasks, &layout)),
     };
     for &method in &args.method {
         for (index, ordering) in &chosen {
@@ -331,9 +360,19 @@ struct Plan<'a> {
     seed: u64,
     out: &'a Path,
     device: ComputeDevice,
+    /// The first stage's goal condition (`--goal-condition`), which later stages inherit.
+    goal: Option<Condition>,
 }
 
 impl Plan<'_> {
+    /// What reports call `method`'s students: `goal-METHOD` when goal-conditioned.
+    fn label(&self, method: Method) -> String {
+        match self.goal {
+            Some(_) => format!("goal-{}", method.name()),
+            None => method.name().to_string(),
+        }
+    }
+
     /// Trains (or finds) every stage of `ordering`; returns the final stage's run.
     fn train(&self, method: Method, ordering: &[usize]) -> Result<PathBuf> {
         let stage = &self.config.student;
@@ -348,7 +387,10 @@ impl Plan<'_> {
                     init: Some(previous.clone()),
                     steps: stage.steps,
                     seed: self.seed,
-                    condition: Condition::default(),
+                    condition: match k {
+                        1 => self.goal.clone().unwrap_or_default(),
+                        _ => Condition::default(),
+                    },
                     device: self.device,
                     train_only: Vec::new(),
                     adapters: Adapters::default(),
@@ -363,11 +405,12 @@ impl Plan<'_> {
     /// Where the stage that ends `prefix` trains. A first stage, from the base on its task's
     /// teacher data alone, is the same for both methods: the pipeline's student of that task
     /// and seed when the pipeline's students start from the base (the same data, initial
-    /// weights, updates and seed), else one run in `first/` that both share.
+    /// weights, updates and seed) and this run is not goal-conditioned, else one run in
+    /// `first/` that both share.
     fn stage_run(&self, method: Method, prefix: &[usize]) -> PathBuf {
         if let [task] = prefix {
             let task = self.tasks[*task];
-            return match self.config.student.from_base {
+            return match self.config.student.from_base && self.goal.is_none() {
                 true => self.layout.student(task, self.seed),
                 false => self.out.join("first").join(task.name()),
             };
@@ -510,11 +553,11 @@ impl Plan<'_> {
                     episodes: args.episodes,
                     ..e.rollouts()
                 },
-                label: Some(method.name().to_string()),
+                label: Some(self.label(method)),
                 ..EvalSpec::new(policy, vec![task], dir.join("unguided"))
             };
             let guided = EvalSpec {
-                label: Some(format!("{}+dynaguide", method.name())),
+                label: Some(format!("{}+dynaguide", self.label(method))),
                 out: dir.join("dynaguide"),
                 steering: guide(self.config, self.layout)?,
                 ..unguided.clone()
@@ -556,6 +599,7 @@ mod tests {
                 seed: 3,
                 out: &out,
                 device: ComputeDevice::Cpu,
+                goal: None,
             };
             let first = plan.stage_run(Method::Sequential, &[1]);
             assert_eq!(first, plan.stage_run(Method::Replay, &[1]));

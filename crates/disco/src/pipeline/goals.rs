@@ -34,6 +34,18 @@ struct GoalRun {
     controls: bool,
 }
 
+/// A student conditioned on the goal-example embedding of each episode's task (`disco distill
+/// --task-condition goal-demo` over the pipeline's goal examples), knowing every one of
+/// `tasks`, so it can be shown a task it was not trained on.
+pub(crate) fn goal_condition(tasks: &[Task], layout: &Layout) -> Condition {
+    Condition {
+        task_condition: Some(TaskConditionKind::GoalDemo),
+        condition_tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
+        examples: Some(layout.play()),
+        shuffled_condition: false,
+    }
+}
+
 /// The runs of `seed`: the goal-conditioned student, the merge (`merge`), one student per
 /// held-out task.
 fn runs(
@@ -50,12 +62,7 @@ fn runs(
         kept.map(|&t| layout.teacher(t, seed)).collect()
     };
     // Every task's goal embedding, held-out ones included: they are what it is shown.
-    let goal = || Condition {
-        task_condition: Some(TaskConditionKind::GoalDemo),
-        condition_tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
-        examples: Some(layout.play()),
-        shuffled_condition: false,
-    };
+    let goal = || goal_condition(tasks, layout);
     let all = tasks.len() as u64;
     let mut runs = vec![GoalRun {
         label: GOAL_STUDENT_LABEL.into(),

@@ -52,6 +52,7 @@ pub use config::{
     BaseStage, DynamicsStage, EvalStage, GoalStudentStage, NoiseMatchingStage, PipelineConfig,
     PlayStage, ProgressStage, Resolved, StudentStage, TeacherStage,
 };
+pub(crate) use goals::goal_condition;
 pub use goals::{GOAL_STUDENT_LABEL, MERGED_STUDENT_LABEL};
 pub use parts::{units, Stage, Unit};
 

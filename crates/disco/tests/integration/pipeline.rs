@@ -321,6 +321,55 @@ fn goal_students_train_on_every_teacher_and_are_evaluated_with_their_controls() 
         .map(|(a, _)| a.0.clone())
         .collect();
     assert!(changed.is_empty(), "rewritten on rerun: {changed:?}");
+
+    // Continual with goals: the first stage its own, from the base, goal-conditioned on both
+    // tasks; the second inherits the condition; every cell shows its task's goal.
+    use disco::continual::{run_continual, ContinualSpec, Method};
+    let continual = ContinualSpec {
+        device: ComputeDevice::Cpu,
+        pipeline: out.clone(),
+        seed: 0,
+        tasks: Vec::new(),
+        method: vec![Method::Sequential],
+        orderings: Some(1),
+        balanced: false,
+        shard: None,
+        episodes: 2,
+        unguided_only: true,
+        goal_condition: true,
+        out: None,
+    };
+    run_continual(&continual).unwrap();
+    let dir = out.join("continual/seed0-goal");
+    let first = DiffusionPolicy::load(dir.join("first/drawer_open"), &cpu_device()).unwrap();
+    let last = DiffusionPolicy::load(
+        dir.join("sequential/runs/drawer_open+button_on"),
+        &cpu_device(),
+    )
+    .unwrap();
+    for policy in [&first, &last] {
+        let c = policy
+            .config()
+            .task_condition
+            .as_ref()
+            .expect("goal-conditioned");
+        assert_eq!((c.kind, c.tasks.len()), (TaskConditionKind::GoalDemo, 2));
+    }
+    let cell = EvalCell::read(
+        &dir.join("sequential/eval/drawer_open+button_on/unguided/button_on__none__seed2000.json"),
+    )
+    .unwrap();
+    assert_eq!(cell.label, "goal-sequential");
+    let err = run_continual(&ContinualSpec {
+        method: vec![Method::Heads],
+        ..continual
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("--goal-condition is for sequential and replay"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -356,6 +405,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         shard: None,
         episodes: 2,
         unguided_only: false,
+        goal_condition: false,
         out: None,
     };
     let report = run_continual(&args).unwrap();
