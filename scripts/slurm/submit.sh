@@ -5,7 +5,8 @@
 #
 # SWEEP ARGS... is the disco command as it would run unsharded:
 #   pipeline ARGS     a job for the shared stages (--stage shared), an array of N shards after
-#                     it, and the report (--stage report) after every shard;
+#                     it, the goal-conditioned students (--stage goals) after every shard, and
+#                     the report (--stage report) after them;
 #   continual ARGS    an array of N shards, then an unsharded rerun that finds every ordering
 #   multitask ARGS    or student done and writes the report;
 #   eval ARGS         an array of N shards of the cells, then `disco report` over --out.
@@ -64,7 +65,10 @@ case "$sweep" in
   pipeline)
     shared=$(job shared "${single[@]}" "${first[@]}" -- pipeline "$@" --stage shared)
     shards_job=$(job shards "${array[@]}" --dependency="afterok:$shared" -- pipeline "$@")
-    last=$(job report --dependency="afterok:$shards_job" -- pipeline "$@" --stage report)
+    # The goal-conditioned students train on every shard's teachers (a no-op without
+    # [goal_student]).
+    goals=$(job goals "${single[@]}" --dependency="afterok:$shards_job" -- pipeline "$@" --stage goals)
+    last=$(job report --dependency="afterok:$goals" -- pipeline "$@" --stage report)
     ;;
   continual | multitask)
     shards_job=$(job shards "${array[@]}" "${first[@]}" -- "$sweep" "$@")
