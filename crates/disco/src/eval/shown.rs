@@ -211,16 +211,7 @@ mod tests {
     #[test]
     fn shuffled_goals_rotate_onto_other_objects() {
         use Task::*;
-        let eight = [
-            ButtonOn,
-            ButtonOff,
-            SwitchOn,
-            SwitchOff,
-            DrawerOpen,
-            DrawerClose,
-            DoorLeft,
-            DoorRight,
-        ];
+        let eight = Task::ARTICULATED;
         // One place on pairs button_on with button_off: two places on is the first rotation.
         let shown = shuffled_goals(&eight).unwrap();
         assert_eq!(&shown[..3], [SwitchOn, SwitchOff, DrawerOpen]);

@@ -153,6 +153,20 @@ pub(super) fn train(
     Ok(())
 }
 
+/// Runs every cell of [`sweeps`] not on disk yet.
+pub(super) fn evaluate(
+    config: &PipelineConfig,
+    resolved: &Resolved,
+    layout: &Layout,
+    device: ComputeDevice,
+) -> Result<()> {
+    let template = super::eval_template(config, resolved, device);
+    for sweep in sweeps(config, resolved, layout, &template) {
+        crate::eval::run_eval(&sweep)?;
+    }
+    Ok(())
+}
+
 /// The evaluation sweeps of every seed's `[goal_student]` runs: each on every task, unguided
 /// (`template`'s rollouts and rules); the goal-conditioned student also shown no goal and,
 /// when the tasks pair across objects, another task's goal ([`shuffled_goals`]).

@@ -201,14 +201,7 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
             goals::require_teachers(config, &resolved, &layout)?;
             goals::train(config, &resolved, &layout, device)?;
             stage("evaluation");
-            for sweep in goals::sweeps(
-                config,
-                &resolved,
-                &layout,
-                &eval_template(config, &resolved, device),
-            ) {
-                run_eval(&sweep)?;
-            }
+            goals::evaluate(config, &resolved, &layout, device)?;
             return Ok(None);
         }
         Some(only) => {
@@ -249,14 +242,7 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
         run_eval(&sweep)?;
     }
     if args.shard.is_none() {
-        for sweep in goals::sweeps(
-            config,
-            &resolved,
-            &layout,
-            &eval_template(config, &resolved, device),
-        ) {
-            run_eval(&sweep)?;
-        }
+        goals::evaluate(config, &resolved, &layout, device)?;
     }
     if let Some(s) = args.shard {
         crate::say!(

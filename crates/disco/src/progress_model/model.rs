@@ -47,18 +47,8 @@ impl Default for ProgressModelConfig {
     /// first 8 of a guided chunk's 14); γ = 0.99 per step (a completion 100 steps away is
     /// worth 0.37, 200 steps 0.13) over CALVIN's 400-step horizon; two hidden layers of 256.
     fn default() -> Self {
-        use Task::*;
         Self {
-            tasks: vec![
-                ButtonOn,
-                ButtonOff,
-                SwitchOn,
-                SwitchOff,
-                DrawerOpen,
-                DrawerClose,
-                DoorLeft,
-                DoorRight,
-            ],
+            tasks: Task::ARTICULATED.to_vec(),
             chunk: 8,
             discount: 0.99,
             horizon: 400,

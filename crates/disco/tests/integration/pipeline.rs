@@ -54,6 +54,23 @@ pub(crate) fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
     out
 }
 
+/// Runs `args` again and checks that it finds everything done: no file under its directory
+/// is added or rewritten but the report's.
+fn rerun_writes_only_the_report(args: &PipelineSpec) {
+    let out = &args.out;
+    let before = mtimes(out);
+    run_pipeline(args).unwrap();
+    let after = mtimes(out);
+    let changed: Vec<_> = before
+        .iter()
+        .zip(&after)
+        .filter(|(a, b)| a != b && !a.0.starts_with(out.join("report")))
+        .map(|(a, _)| a.0.clone())
+        .collect();
+    assert_eq!(before.len(), after.len());
+    assert!(changed.is_empty(), "rewritten on rerun: {changed:?}");
+}
+
 #[test]
 fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     let tmp = tempfile::tempdir().unwrap();
@@ -108,17 +125,7 @@ fn pipeline_runs_every_stage_once_and_refuses_another_configuration() {
     assert!(report.markdown.exists());
 
     // A rerun finds everything done and writes nothing but the report.
-    let before = mtimes(&out);
-    run_pipeline(&args).unwrap();
-    let after = mtimes(&out);
-    let changed: Vec<_> = before
-        .iter()
-        .zip(&after)
-        .filter(|(a, b)| a != b && !a.0.starts_with(out.join("report")))
-        .map(|(a, _)| a.0.clone())
-        .collect();
-    assert_eq!(before.len(), after.len());
-    assert!(changed.is_empty(), "rewritten on rerun: {changed:?}");
+    rerun_writes_only_the_report(&args);
 
     // Another configuration in the same directory is refused.
     let other = tmp.path().join("other.toml");
@@ -311,16 +318,7 @@ fn goal_students_train_on_every_teacher_and_are_evaluated_with_their_controls() 
     assert!(md.contains("## Shown another task's condition"), "{md}");
     assert!(md.contains("goal-student strict (none)"), "{md}");
 
-    let before = mtimes(&out);
-    run_pipeline(&args).unwrap();
-    let after = mtimes(&out);
-    let changed: Vec<_> = before
-        .iter()
-        .zip(&after)
-        .filter(|(a, b)| a != b && !a.0.starts_with(out.join("report")))
-        .map(|(a, _)| a.0.clone())
-        .collect();
-    assert!(changed.is_empty(), "rewritten on rerun: {changed:?}");
+    rerun_writes_only_the_report(&args);
 
     // Continual with goals: the first stage its own, from the base, goal-conditioned on both
     // tasks; the second inherits the condition; every cell shows its task's goal.
