@@ -322,7 +322,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
 /// Completion-aware chunk choice for a cell: `candidates` chunks per decision from the actor,
 /// the one `model` ranks best for the cell's task executed ([`RankedPolicy`]).
 pub struct ChunkChoice<'a> {
-    pub model: &'a mut ProgressModel,
+    pub model: &'a ProgressModel,
     pub candidates: usize,
 }
 

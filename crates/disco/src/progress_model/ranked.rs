@@ -49,7 +49,7 @@ impl RankingStats {
 /// progress model's prediction for one task.
 pub struct RankedPolicy<'a> {
     inner: &'a mut dyn Policy,
-    model: &'a mut ProgressModel,
+    model: &'a ProgressModel,
     task: usize,
     candidates: usize,
     proprio: Range<usize>,
@@ -69,6 +69,8 @@ struct Buffers {
     actions: Vec<f32>,
     proprio: Vec<f32>,
     scene: Vec<f32>,
+    /// One row's candidate scores.
+    row: Vec<f32>,
 }
 
 /// Appends each of `rows` equal blocks of `data` `k` times.
@@ -90,7 +92,7 @@ impl<'a> RankedPolicy<'a> {
     /// model reads (or has other widths).
     pub fn new(
         inner: &'a mut dyn Policy,
-        model: &'a mut ProgressModel,
+        model: &'a ProgressModel,
         task: Task,
         candidates: usize,
         env: &EnvSpec,
@@ -207,13 +209,13 @@ impl Policy for RankedPolicy<'_> {
         let scores = self
             .model
             .predict(&b.proprio, &b.scene, &b.actions, per_row / action_dim)?;
+        let row = &mut b.row;
         for r in 0..rows {
-            let row: Vec<f32> = (0..k)
-                .map(|j| scores[(r * k + j) * tasks + self.task])
-                .collect();
+            row.clear();
+            row.extend((0..k).map(|j| scores[(r * k + j) * tasks + self.task]));
             // The first of equal scores: the candidate drawn first.
             let best = (1..k).fold(0, |best, j| if row[j] > row[best] { j } else { best });
-            self.stats.add(&row, row[best]);
+            self.stats.add(row, row[best]);
             let c = r * k + best;
             out.extend_from_slice(&b.actions[c * per_row..(c + 1) * per_row]);
         }
@@ -305,16 +307,10 @@ mod tests {
     }
 
     fn chosen_x(sign: f32) -> (Vec<f32>, RankingStats) {
-        let mut model = model(sign);
+        let model = model(sign);
         let mut inner = TwoChunks;
-        let mut ranked = RankedPolicy::new(
-            &mut inner,
-            &mut model,
-            Task::DrawerOpen,
-            2,
-            &Playtable::SPEC,
-        )
-        .unwrap();
+        let mut ranked =
+            RankedPolicy::new(&mut inner, &model, Task::DrawerOpen, 2, &Playtable::SPEC).unwrap();
         let dim = Playtable::SPEC
             .features
             .iter()
@@ -351,9 +347,9 @@ mod tests {
 
     #[test]
     fn a_task_the_model_does_not_predict_is_refused() {
-        let mut model = model(1.0);
+        let model = model(1.0);
         let mut inner = TwoChunks;
-        let err = RankedPolicy::new(&mut inner, &mut model, Task::SwitchOn, 2, &Playtable::SPEC)
+        let err = RankedPolicy::new(&mut inner, &model, Task::SwitchOn, 2, &Playtable::SPEC)
             .err()
             .unwrap();
         assert!(

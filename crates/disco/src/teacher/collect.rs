@@ -231,7 +231,7 @@ pub fn run_collect(args: &CollectSpec) -> Result<TeacherSummary> {
         guidance: actor.planned(args.task)?,
         ranking: None,
     };
-    let mut progress = match &args.ranking {
+    let progress = match &args.ranking {
         None => None,
         Some(r) => {
             let model = ProgressModel::load(&r.progress_model, &args.device.device()?)?;
@@ -280,7 +280,7 @@ pub fn run_collect(args: &CollectSpec) -> Result<TeacherSummary> {
     cfg.steps_after_success = args.after_success;
     cfg.record = true;
     let label = format!("{}-teacher", actor.default_label());
-    let choice = progress.as_mut().map(|(model, candidates)| ChunkChoice {
+    let choice = progress.as_ref().map(|(model, candidates)| ChunkChoice {
         model,
         candidates: *candidates,
     });
