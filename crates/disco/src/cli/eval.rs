@@ -59,6 +59,10 @@ pub struct EvalArgs {
     /// task was done, over the resets that leave it feasible).
     #[arg(long, value_delimiter = ',', default_value = "own")]
     pub shown: Vec<Shown>,
+    /// Classifier-free guidance on a task-conditioned policy's condition: ε(no task) +
+    /// W·(ε(task) − ε(no task)), for a student trained with --condition-dropout (1: none).
+    #[arg(long, value_name = "W")]
+    pub goal_guidance: Option<f32>,
     /// DynaGuide steering (none by default).
     #[command(flatten)]
     pub guide: GuideArgs,
@@ -90,6 +94,7 @@ impl EvalArgs {
             } else {
                 self.shown.clone()
             },
+            goal_guidance: self.goal_guidance,
             ..EvalSpec::new(&self.policy, self.task.clone(), &self.out)
         })
     }

@@ -115,6 +115,11 @@ pub struct ConditionArgs {
     /// goal_examples.json.
     #[arg(long, requires = "task_condition")]
     pub examples: Option<PathBuf>,
+    /// The probability that a training sample's condition is zeroed (no task), so the student
+    /// also learns the unconditioned prediction: what `disco eval --shown none` shows it and
+    /// what `--goal-guidance` extrapolates away from (0.1–0.2 is usual).
+    #[arg(long, requires = "task_condition")]
+    pub condition_dropout: Option<f32>,
 }
 
 /// How `disco distill` trains per-task low-rank adapters on a frozen network (issue 8).
@@ -214,6 +219,7 @@ impl DistillArgs {
                 condition_tasks: c.condition_tasks.clone(),
                 shuffled_condition: c.shuffled_condition,
                 examples: c.examples.clone(),
+                dropout: c.condition_dropout.unwrap_or(0.0),
             },
             train_only: a.train_only.clone(),
             adapters: Adapters {

@@ -244,6 +244,7 @@ fn students(
                     condition_tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
                     shuffled_condition: shuffled,
                     examples: Some(layout.play()),
+                    ..Condition::default()
                 };
                 variants.push((tag, Some(condition)));
             }

@@ -63,6 +63,9 @@ pub struct EvalCell {
     /// often it did that instead (absent in every ordinary cell).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shown: Option<ShownRecord>,
+    /// The classifier-free goal guidance weight the policy sampled with (absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_guidance: Option<f32>,
 }
 
 impl EvalCell {

@@ -69,6 +69,11 @@ pub struct EvalSpec {
     /// per task, or one for all; empty (the default) is every cell's own task.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub shown: Vec<Shown>,
+    /// Classifier-free guidance on a task-conditioned policy's condition, this weight
+    /// ([`DiffusionPolicy::set_goal_guidance`](crate::policy::DiffusionPolicy::set_goal_guidance));
+    /// None: the conditioned prediction alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_guidance: Option<f32>,
 }
 
 impl EvalSpec {
@@ -89,6 +94,7 @@ impl EvalSpec {
             dinov2: None,
             device: ComputeDevice::Cpu,
             shown: Vec::new(),
+            goal_guidance: None,
         }
     }
 
@@ -203,12 +209,13 @@ impl EvalSpec {
             policy,
             self.rollouts.episodes,
             self.rollouts.horizon,
-        ) && same_guidance(&existing.guidance, planned)
+        ) && existing.goal_guidance == self.goal_guidance
+            && same_guidance(&existing.guidance, planned)
         {
             return Ok(Some(existing));
         }
         bail!(
-            "{} holds a cell with other settings (policy weights, episodes, horizon or guidance): pass --overwrite or another --out",
+            "{} holds a cell with other settings (policy weights, episodes, horizon, guidance or goal guidance): pass --overwrite or another --out",
             path.display()
         )
     }
@@ -263,6 +270,9 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
         args.dinov2.as_deref(),
         &args.device.device()?,
     )?;
+    if let Some(w) = args.goal_guidance {
+        actor.set_goal_guidance(w)?;
+    }
     let label = args.label.clone().unwrap_or_else(|| actor.default_label());
     let paths = args.cell_paths(&cells)?;
     args.prepare_out(&paths)?;
@@ -289,6 +299,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
         cfg.record = args.record.is_some() || matches!(spec.shown, Shown::Task(_));
         let label = spec.shown.label(&label);
         let (mut cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance, None)?;
+        cell.goal_guidance = args.goal_guidance;
         if spec.shown != Shown::Own {
             let success = match spec.shown {
                 Shown::Task(task) => Some(ShownSuccess::judge(&cfg, task, &recorded)?),
@@ -379,6 +390,7 @@ pub fn run_cell(
         policy_timing: Some(policy_timing),
         chunk_ranking,
         shown: None,
+        goal_guidance: None,
     };
     Ok((cell, recorded))
 }

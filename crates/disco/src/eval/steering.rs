@@ -227,6 +227,16 @@ impl SweepActor {
         }
     }
 
+    /// Samples with classifier-free guidance of this weight on the task condition from now
+    /// on ([`DiffusionPolicy::set_goal_guidance`]).
+    pub fn set_goal_guidance(&mut self, weight: f32) -> Result<()> {
+        let what = format!("{}", self.key.sidecar.display());
+        self.actor
+            .policy_mut()
+            .set_goal_guidance(weight)
+            .context(what)
+    }
+
     /// The guidance strength since the last call (None when unguided).
     pub fn take_stats(&mut self) -> Option<GuidanceStats> {
         match &mut self.actor {

@@ -42,7 +42,7 @@ pub(crate) fn goal_condition(tasks: &[Task], layout: &Layout) -> Condition {
         task_condition: Some(TaskConditionKind::GoalDemo),
         condition_tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
         examples: Some(layout.play()),
-        shuffled_condition: false,
+        ..Condition::default()
     }
 }
 

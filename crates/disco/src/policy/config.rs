@@ -143,6 +143,17 @@ pub struct TaskCondition {
     /// Training paired every episode with a task drawn at random for that episode (fixed per
     /// episode, independent of its task): the control that shows what the condition carries.
     pub shuffled: bool,
+    /// Per training sample, the probability that its condition is replaced by zeros (no
+    /// task), so the policy also learns the unconditioned prediction: what
+    /// [`DiffusionPolicy::set_no_task`](super::DiffusionPolicy::set_no_task) shows it and
+    /// what goal guidance extrapolates away from. 0 (and absent in older checkpoints): every
+    /// sample keeps its condition.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub dropout: f32,
+}
+
+fn is_zero(p: &f32) -> bool {
+    *p == 0.0
 }
 
 /// Where a [`TaskCondition`]'s vectors come from.
@@ -168,6 +179,7 @@ impl TaskCondition {
             tasks,
             vectors,
             shuffled,
+            dropout: 0.0,
         }
     }
 
@@ -194,6 +206,12 @@ impl TaskCondition {
         }
         if self.vectors.iter().any(|v| v.len() != w) {
             return Err("task_condition's vectors differ in width".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(format!(
+                "task_condition's dropout {} must be in [0, 1)",
+                self.dropout
+            ));
         }
         Ok(())
     }
@@ -483,6 +501,23 @@ impl Preset {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Checkpoints written before a setting existed keep loading: the shipped paper base's
+    /// policy has no task condition, and a condition without `dropout` reads as 0.
+    #[test]
+    fn a_condition_from_before_dropout_reads_as_none_and_bad_rates_are_refused() {
+        let mut c = TaskCondition::task_id(vec!["a".into(), "b".into()], false);
+        let mut json = serde_json::to_value(&c).unwrap();
+        assert!(json.get("dropout").is_none(), "0 is not written");
+        json.as_object_mut().unwrap().remove("dropout");
+        assert_eq!(serde_json::from_value::<TaskCondition>(json).unwrap(), c);
+        c.dropout = 1.0;
+        assert!(c.validate().unwrap_err().contains("dropout"));
+        c.dropout = 0.2;
+        let back: TaskCondition =
+            serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back.dropout, 0.2);
+    }
 
     #[test]
     fn cosine_schedule_matches_diffusers() {

@@ -117,6 +117,9 @@ pub struct DiffusionPolicy {
     step: u64,
     /// The current task's condition vector, for a task-conditioned policy ([`Self::set_task`]).
     task: Option<Vec<f32>>,
+    /// Classifier-free guidance on the task condition ([`Self::set_goal_guidance`]); None:
+    /// the conditioned prediction alone.
+    goal_guidance: Option<f32>,
     /// An image policy's camera encoders (EMA weights).
     encoder: Option<ObsEncoder>,
 }
@@ -216,6 +219,7 @@ impl DiffusionPolicy {
             device,
             step,
             task: None,
+            goal_guidance: None,
             encoder,
         })
     }
@@ -244,6 +248,25 @@ impl DiffusionPolicy {
             anyhow::bail!("the policy is not task-conditioned: it cannot be shown no task");
         };
         self.task = Some(vec![0.0; c.width()]);
+        Ok(())
+    }
+
+    /// Steers every following sampling call with classifier-free guidance on the task
+    /// condition: ε = ε(no task) + `weight` · (ε(task) − ε(no task)), the unconditioned
+    /// prediction from the zero condition ([`set_no_task`](Self::set_no_task)'s) in the same
+    /// batched U-Net call. 1 is the conditioned prediction alone (no extra cost), 0 the
+    /// unconditioned one, above 1 extrapolates towards the goal. Meaningful for a policy
+    /// trained with condition dropout (`TrainConfig::condition_dropout`), which has learned
+    /// the unconditioned prediction. Fails for a policy without a task condition or a weight
+    /// that is negative or not finite.
+    pub fn set_goal_guidance(&mut self, weight: f32) -> Result<()> {
+        if self.config.task_condition.is_none() {
+            bail!("the policy is not task-conditioned: goal guidance needs a task condition");
+        }
+        if !(weight.is_finite() && weight >= 0.0) {
+            bail!("goal guidance weight {weight} must be finite and not negative");
+        }
+        self.goal_guidance = (weight != 1.0).then_some(weight);
         Ok(())
     }
 
@@ -354,7 +377,10 @@ impl DiffusionPolicy {
         guidance: Option<&mut G>,
     ) -> Tensor<3> {
         let timestep = Tensor::<1>::from_data(TensorData::new(vec![t as f32], [1]), &self.device);
-        let eps = self.unet.forward(x.clone(), timestep, Some(cond.clone()));
+        let eps = match self.goal_guidance {
+            None => self.unet.forward(x.clone(), timestep, Some(cond.clone())),
+            Some(w) => self.goal_guided_epsilon(x, timestep, cond, w),
+        };
         match guidance {
             None => eps,
             Some(g) => {
@@ -362,6 +388,34 @@ impl DiffusionPolicy {
                 eps - g.gradient(x, t).mul_scalar(scale)
             }
         }
+    }
+
+    /// [`set_goal_guidance`](Self::set_goal_guidance)'s ε: the chunks under `cond` and under
+    /// `cond` with its task columns (the last ones) zeroed, stacked into one U-Net call.
+    fn goal_guided_epsilon(
+        &self,
+        x: &Tensor<3>,
+        timestep: Tensor<1>,
+        cond: &Tensor<2>,
+        weight: f32,
+    ) -> Tensor<3> {
+        let [batch, width] = cond.dims();
+        let task = self.config.condition_dim();
+        let none = Tensor::cat(
+            vec![
+                cond.clone().narrow(1, 0, width - task),
+                Tensor::zeros([batch, task], &self.device),
+            ],
+            1,
+        );
+        let both = self.unet.forward(
+            Tensor::cat(vec![x.clone(), x.clone()], 0),
+            timestep,
+            Some(Tensor::cat(vec![cond.clone(), none], 0)),
+        );
+        let conditioned = both.clone().narrow(0, 0, batch);
+        let unconditioned = both.narrow(0, batch, batch);
+        unconditioned.clone() + (conditioned - unconditioned).mul_scalar(weight)
     }
 
     fn sample<R: Rng + ?Sized>(
@@ -556,3 +610,76 @@ struct Denoising<'a> {
 
 /// Called with `(x, t, cond)` before each denoising step ([`DiffusionPolicy::sample_chunks_visited`]).
 pub type DenoisingVisitor<'a> = dyn FnMut(&Tensor<3>, usize, &Tensor<2>) + 'a;
+
+#[cfg(test)]
+mod tests {
+    use disco_nn::{cpu_device, LinearNormalizer};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+    use crate::policy::{Preset, TaskCondition};
+
+    /// A randomly initialised policy conditioned on two task IDs, its condition weights
+    /// random too (not the zeros a student from the base starts with).
+    fn conditioned() -> DiffusionPolicy {
+        let config = Preset::Cpu
+            .policy_with_history(4, 2, 2)
+            .conditioned_on(TaskCondition::task_id(vec!["a".into(), "b".into()], false));
+        let unit = |dim: usize| {
+            let rows: Vec<f32> = [-1.0f32, 1.0].iter().flat_map(|&v| vec![v; dim]).collect();
+            LinearNormalizer::fit_limits(&rows, dim)
+        };
+        let normalizers = Normalizers {
+            obs: unit(4),
+            action: unit(2),
+        };
+        let unet = config.unet.init(&cpu_device());
+        DiffusionPolicy::new(config, normalizers, unet, 0).unwrap()
+    }
+
+    fn sample(policy: &DiffusionPolicy) -> Vec<f32> {
+        let obs: Vec<f32> = (0..2 * 2 * 4).map(|i| (i as f32 * 0.37).sin()).collect();
+        let mut rngs: Vec<ChaCha8Rng> = (0..2).map(ChaCha8Rng::seed_from_u64).collect();
+        let mut refs: Vec<&mut ChaCha8Rng> = rngs.iter_mut().collect();
+        policy.sample_chunks(&obs, &mut refs).values().to_vec()
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn goal_guidance_interpolates_between_no_task_and_the_task() {
+        let mut policy = conditioned();
+        policy.set_task("a").unwrap();
+        let task = sample(&policy);
+        policy.set_no_task().unwrap();
+        let none = sample(&policy);
+        assert!(
+            max_diff(&task, &none) > 1e-3,
+            "the condition changes the chunks"
+        );
+        policy.set_task("a").unwrap();
+        policy.set_goal_guidance(1.0).unwrap();
+        assert_eq!(
+            sample(&policy),
+            task,
+            "weight 1 is the conditioned sampler itself"
+        );
+        policy.set_goal_guidance(0.0).unwrap();
+        assert!(
+            max_diff(&sample(&policy), &none) < 1e-4,
+            "weight 0 is the unconditioned one"
+        );
+        policy.set_goal_guidance(3.0).unwrap();
+        let pushed = sample(&policy);
+        assert!(max_diff(&pushed, &task) > 1e-3 && max_diff(&pushed, &none) > 1e-3);
+        for bad in [-1.0, f32::NAN] {
+            assert!(policy.set_goal_guidance(bad).is_err(), "{bad}");
+        }
+    }
+}

@@ -274,6 +274,10 @@ pub struct Condition {
     /// Goal examples for the goal-demo condition: a play dataset directory or its
     /// goal_examples.json.
     pub examples: Option<PathBuf>,
+    /// The probability that a training sample's condition is zeroed (no task), so the
+    /// student also learns the unconditioned prediction ([`TaskCondition::dropout`]).
+    #[serde(default)]
+    pub dropout: f32,
 }
 
 /// How `disco distill` trains per-task low-rank adapters on a frozen network (issue 8).
@@ -330,6 +334,12 @@ pub fn run_distill(args: DistillSpec) -> Result<()> {
             train.trainable = Some(args.train_only.clone());
         }
         train.adapters = args.adapters.config();
+        if args.condition.dropout > 0.0 && args.condition.task_condition.is_none() {
+            bail!(
+                "condition dropout {} needs a task condition (--task-condition)",
+                args.condition.dropout
+            );
+        }
         let condition = match args.condition.task_condition {
             None => None,
             Some(kind) => Some(task_condition(&args, &dataset, kind)?),
@@ -373,7 +383,10 @@ fn task_condition(
     };
     let shuffled = c.shuffled_condition;
     match kind {
-        TaskConditionKind::TaskId => Ok(TaskCondition::task_id(tasks, shuffled)),
+        TaskConditionKind::TaskId => Ok(TaskCondition {
+            dropout: c.dropout,
+            ..TaskCondition::task_id(tasks, shuffled)
+        }),
         TaskConditionKind::GoalDemo => {
             let (Some(init), Some(examples)) = (&args.init, &c.examples) else {
                 bail!("--task-condition goal-demo needs --init (whose normalizers embed the goals) and --examples");
@@ -400,6 +413,7 @@ fn task_condition(
                 tasks,
                 vectors,
                 shuffled,
+                dropout: c.dropout,
             })
         }
     }

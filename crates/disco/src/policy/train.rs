@@ -442,6 +442,17 @@ impl Learner {
     }
 }
 
+/// Zeroes the last `task` values (the task condition) of each of the `rows` equal rows of
+/// `cond` with probability `p`, one draw from `rng` per row.
+fn drop_conditions(cond: &mut [f32], rows: usize, task: usize, p: f32, rng: &mut impl Rng) {
+    let width = cond.len() / rows;
+    for sample in cond.chunks_exact_mut(width) {
+        if rng.random::<f32>() < p {
+            sample[width - task..].fill(0.0);
+        }
+    }
+}
+
 impl Trainer {
     /// A fresh run into `run_dir` (created if needed) on `episodes` of `dataset`, with the
     /// normalizers fitted on them. Fails if `run_dir` already has checkpoints: resume it or
@@ -643,6 +654,16 @@ impl Trainable for Trainer {
         batch
             .noise
             .extend((0..b * h * a).map(|_| rng.sample::<f32, _>(StandardNormal)));
+        // Drawn after the noise, and only when dropping, so runs without dropout keep their
+        // streams.
+        if let Some(c) = self
+            .policy
+            .task_condition
+            .as_ref()
+            .filter(|c| c.dropout > 0.0)
+        {
+            drop_conditions(&mut batch.cond, b, c.width(), c.dropout, &mut rng);
+        }
 
         let d = &self.learner.device;
         let actions = Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), [b, h, a]), d);
@@ -842,4 +863,33 @@ fn init_seeded(
         encoder
     });
     (model, encoder)
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    use super::drop_conditions;
+
+    #[test]
+    fn condition_dropout_zeroes_whole_conditions_of_about_p_of_the_rows() {
+        // 1,000 rows of 3 history values and a 2-wide condition, all ones.
+        let mut cond = vec![1.0f32; 1000 * 5];
+        drop_conditions(&mut cond, 1000, 2, 0.2, &mut ChaCha8Rng::seed_from_u64(0));
+        let rows: Vec<&[f32]> = cond.chunks_exact(5).collect();
+        assert!(
+            rows.iter().all(|r| r[..3] == [1.0; 3]),
+            "histories are kept"
+        );
+        assert!(
+            rows.iter().all(|r| r[3] == r[4]),
+            "a condition is dropped whole"
+        );
+        let dropped = rows.iter().filter(|r| r[3] == 0.0).count();
+        assert!(
+            (160..240).contains(&dropped),
+            "{dropped} of 1000 at p = 0.2"
+        );
+    }
 }

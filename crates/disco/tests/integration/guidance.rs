@@ -1016,6 +1016,58 @@ fn task_conditioned_students_start_as_their_base_and_are_told_their_task() {
     .unwrap_err();
     assert!(err.to_string().contains("own task"), "{err}");
 
+    // Condition dropout is recorded with the run and refused without a condition; a cell
+    // sampled with goal guidance records its weight and never stands in for a plain one.
+    let dropped = f.tmp.path().join("dropout");
+    let with_dropout = |condition: Condition, out: &Path| DistillSpec {
+        init: Some(f.policy_run.clone()),
+        condition,
+        schedule: ScheduleOverrides {
+            steps: Some(2),
+            batch_size: Some(2),
+            ..Default::default()
+        },
+        ..DistillSpec::new(teachers.clone(), out.to_path_buf())
+    };
+    run_distill(with_dropout(
+        Condition {
+            task_condition: Some(TaskConditionKind::GoalDemo),
+            examples: Some(f.data_dir.clone()),
+            dropout: 0.5,
+            ..Condition::default()
+        },
+        &dropped,
+    ))
+    .unwrap();
+    let sidecar = disco::policy::checkpoint::Sidecar::read(
+        &disco::policy::checkpoint::resolve(&dropped).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(sidecar.policy.task_condition.map(|c| c.dropout), Some(0.5));
+    let err = run_distill(with_dropout(
+        Condition {
+            dropout: 0.5,
+            ..Condition::default()
+        },
+        &f.tmp.path().join("dropout-alone"),
+    ))
+    .unwrap_err();
+    assert!(
+        format!("{err:#}").contains("needs a task condition"),
+        "{err:#}"
+    );
+    let guided_dir = f.tmp.path().join("eval-goal-guidance");
+    let guided = run_eval(&EvalSpec {
+        goal_guidance: Some(2.0),
+        ..small_eval(dropped.clone(), tasks.clone(), 0, guided_dir.clone())
+    })
+    .unwrap();
+    assert!(guided.iter().all(|c| c.goal_guidance == Some(2.0)));
+    let err = run_eval(&small_eval(dropped.clone(), tasks.clone(), 0, guided_dir))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("goal guidance"), "{err}");
+
     // A frozen-backbone head: only the final block and convolution move.
     let head = f.tmp.path().join("head");
     run_distill(DistillSpec {

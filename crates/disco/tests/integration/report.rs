@@ -67,6 +67,7 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
         }),
         chunk_ranking: None,
         shown: None,
+        goal_guidance: None,
     }
 }
 
