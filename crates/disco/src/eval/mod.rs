@@ -310,7 +310,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
                 success,
             });
         }
-        if let Some(root) = args.record.as_ref() {
+        if let Some(root) = &args.record {
             let name = spec.file_name();
             let dir = root.join(name.trim_end_matches(".json"));
             let cameras = actor.chunk_policy().io().cameras;

@@ -245,8 +245,12 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
         goals::evaluate(config, &resolved, &layout, device)?;
     }
     if let Some(s) = args.shard {
+        let goals = match config.goal_student {
+            Some(_) => "train the goal-conditioned students with `--stage goals`, then ",
+            None => "",
+        };
         crate::say!(
-            "shard {s} done: once every shard is, write the report with `disco pipeline --stage report`"
+            "shard {s} done: once every shard is, {goals}write the report with `disco pipeline --stage report`"
         );
         return Ok(None);
     }
