@@ -36,7 +36,7 @@ done
 for summary in "$repo"/results/disco/fastest-half/paper/teachers/*.json; do
   rollouts < "$summary" | label unranked-teacher > "$out/unranked_teacher_cells/$(basename "$summary")"
 done
-for run in "$runs"/eval/goal8_s* "$runs"/eval/goal7-* "$runs"/eval/merge8_s*; do
+for run in "$runs"/eval/goal8_s* "$runs"/eval/goal8-* "$runs"/eval/goal7-* "$runs"/eval/merge8_s*; do
   [ -d "$run" ] || continue
   mkdir -p "$repo/results/goals/goal8/cells/$(basename "$run")"
   for cell in "$run"/*.json; do

@@ -13,11 +13,15 @@
 #
 #   scripts/goals/goal_student.sh SEED [STEPS]     (MERGE=0: no merge control)
 #   HOLDOUT=TASK scripts/goals/goal_student.sh SEED [STEPS]
+#   DROPOUT=P GUIDANCE="W …" scripts/goals/goal_student.sh SEED [STEPS]
 #
 # Runs are named goal8_sS and merge8_sS at the default 4,000 updates, with `_uSTEPS` added
 # otherwise. With HOLDOUT, the student trains without TASK's teacher data but knows TASK's
 # goal embedding (`--condition-tasks` lists all eight), is evaluated on all eight, and is
-# named goal7-TASK_sS…; no merge.
+# named goal7-TASK_sS…; no merge. With DROPOUT, the goal-conditioned student trains with its
+# condition zeroed in a fraction P of the samples (`--condition-dropout`), is named
+# goal8-dP_sS…, and is also evaluated with classifier-free goal guidance at each weight of
+# GUIDANCE (`--goal-guidance W`, cells in eval/RUN-ggW); no merge (the plain run's is the same).
 set -euo pipefail
 seed=$1 steps=${2:-4000}
 suffix=$([ "$steps" = 4000 ] || echo "_u$steps")
@@ -57,11 +61,23 @@ if [ -n "$holdout" ]; then
   evaluate "$goal"
   exit
 fi
-goal=goal8_s$seed$suffix
-train "student/$goal" --task-condition goal-demo --examples play
+dropout=${DROPOUT:-}
+if [ -n "$dropout" ]; then
+  goal=goal8-d${dropout}_s$seed$suffix
+  train "student/$goal" --task-condition goal-demo --examples play --condition-dropout "$dropout"
+else
+  goal=goal8_s$seed$suffix
+  train "student/$goal" --task-condition goal-demo --examples play
+fi
 evaluate "$goal"
 evaluate "$goal" --shown none
 evaluate "$goal" --shown "$shown"
+for w in ${GUIDANCE:-}; do
+  $B eval --policy "student/$goal" --task "$all" --early-stop none --seed $((1000 + seed)) \
+    --episodes 100 --horizon 400 --parallel-envs 50 --goal-guidance "$w" \
+    --label "$goal+gg$w" --out "eval/$goal-gg$w"
+done
+[ -z "$dropout" ] || exit 0
 if [ "${MERGE:-1}" != 0 ]; then
   train "student/merge8_s$seed$suffix"
   evaluate "merge8_s$seed$suffix"
