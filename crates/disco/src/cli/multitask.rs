@@ -29,6 +29,9 @@ pub struct MultitaskArgs {
     /// beside its shuffled-condition control (`SET@KIND`, `SET@KIND-shuffled`), comma-separated.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub task_condition: Vec<TaskConditionKind>,
+    /// Leave out the shuffled-condition controls of the --task-condition students.
+    #[arg(long, requires = "task_condition")]
+    pub no_shuffled_controls: bool,
     /// Train only the merged student of all the tasks, not every set of two or more (11
     /// for four tasks): the reference a continual run is measured against.
     #[arg(long)]
@@ -53,6 +56,7 @@ impl MultitaskArgs {
             tasks: a.tasks.clone(),
             episodes: a.episodes,
             task_condition: a.task_condition.clone(),
+            no_shuffled_controls: a.no_shuffled_controls,
             whole_set_only: a.whole_set_only,
             shard: a.shard,
             out: a.out.clone(),

@@ -56,6 +56,9 @@ pub struct MultitaskSpec {
     /// Also train every merged student conditioned on its task (issue 8's controls), each
     /// beside its shuffled-condition control (`SET@KIND`, `SET@KIND-shuffled`), comma-separated.
     pub task_condition: Vec<TaskConditionKind>,
+    /// Leave out the shuffled-condition controls of the conditioned students (half their
+    /// training, when the conditioned students alone are wanted).
+    pub no_shuffled_controls: bool,
     /// Train only the merged student of all the tasks, not every set of two or more (11
     /// for four tasks): the reference a continual run is measured against.
     pub whole_set_only: bool,
@@ -231,8 +234,12 @@ fn students(
     for set in sets {
         let name = names(tasks, &set);
         let mut variants = vec![(name.clone(), None)];
+        let shuffles: &[bool] = match args.no_shuffled_controls {
+            true => &[false],
+            false => &[false, true],
+        };
         for &kind in &args.task_condition {
-            for shuffled in [false, true] {
+            for &shuffled in shuffles {
                 let tag = format!(
                     "{name}@{}{}",
                     kind_name(kind),
@@ -273,5 +280,43 @@ mod tests {
         );
         assert_eq!(task_sets(4).len(), 11);
         assert_eq!(task_sets(2), vec![vec![0, 1]]);
+    }
+
+    #[test]
+    fn conditioned_students_come_with_their_shuffled_controls_unless_left_out() {
+        let layout = Layout {
+            root: PathBuf::from("pipe"),
+        };
+        let tasks = [Task::DrawerOpen, Task::ButtonOn];
+        let mut args = MultitaskSpec {
+            pipeline: PathBuf::from("pipe"),
+            seed: vec![0],
+            tasks: tasks.to_vec(),
+            episodes: 2,
+            task_condition: vec![TaskConditionKind::GoalDemo],
+            no_shuffled_controls: false,
+            whole_set_only: false,
+            shard: None,
+            out: None,
+            device: ComputeDevice::Cpu,
+        };
+        let names = |args: &MultitaskSpec| -> Vec<String> {
+            let list = students(args, &layout, &tasks, 0, Path::new("mt"));
+            list.into_iter().map(|s| s.name).collect()
+        };
+        let pair = "drawer_open+button_on";
+        assert_eq!(
+            names(&args)[2..],
+            [
+                pair.to_string(),
+                format!("{pair}@goal-demo"),
+                format!("{pair}@goal-demo-shuffled")
+            ]
+        );
+        args.no_shuffled_controls = true;
+        assert_eq!(
+            names(&args)[2..],
+            [pair.to_string(), format!("{pair}@goal-demo")]
+        );
     }
 }

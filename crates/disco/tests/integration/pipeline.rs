@@ -569,6 +569,7 @@ fn continual_trains_every_ordering_once_per_prefix_and_evaluates_the_final_check
         tasks: Vec::new(),
         episodes: 2,
         task_condition: vec![disco::policy::TaskConditionKind::TaskId],
+        no_shuffled_controls: false,
         whole_set_only: false,
         shard: None,
         out: None,

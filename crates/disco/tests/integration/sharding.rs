@@ -146,6 +146,7 @@ fn three_shards_give_the_unsharded_cells_and_report() {
             tasks: Vec::new(),
             episodes: 2,
             task_condition: Vec::new(),
+            no_shuffled_controls: false,
             whole_set_only: false,
             shard,
             out: None,
