@@ -66,8 +66,8 @@ def main(seed):
           "student is shown another task's goal.")
     print()
     print("| cell task | shown goal | cell task strict | shown task strict | shown task feasible "
-          "| cell task strict when shown its own goal |")
-    print("| --- | --- | ---: | ---: | ---: | ---: |")
+          "| cell task strict, its own goal shown | shown task strict in its own cells |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
     own_rates, shown_rates = [], []
     for task in TASKS:
         for path in sorted((CELLS / f"goal8_s{seed}_u16000").glob(
@@ -80,12 +80,13 @@ def main(seed):
             own_rates.append(c["summary"]["strict_success"])
             shown_rates.append(success["strict_success"])
             own_goal = strict(CELLS / f"goal8_s{seed}_u16000" / cell(task))
+            shown_own = strict(CELLS / f"goal8_s{seed}_u16000" / cell(s["condition"]))
             print(f"| {task} | {s['condition']} | {c['summary']['strict_success']:.2f} | "
                   f"{success['strict_success']:.2f} ({success['successes']}/{success['feasible']}) | "
-                  f"{success['feasible']} | {fmt(own_goal)} |")
+                  f"{success['feasible']} | {fmt(own_goal)} | {fmt(shown_own)} |")
     if own_rates:
         print(f"| mean | | {sum(own_rates) / len(own_rates):.3f} | "
-              f"{sum(shown_rates) / len(shown_rates):.3f} | | |")
+              f"{sum(shown_rates) / len(shown_rates):.3f} | | | |")
 
 
 if __name__ == "__main__":
