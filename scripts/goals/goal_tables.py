@@ -47,6 +47,8 @@ def main(seed):
         "merge, 16,000": lambda t: strict(CELLS / f"merge8_s{seed}_u16000" / cell(t)),
         "no goal (16,000)": lambda t: strict(
             CELLS / f"goal8_s{seed}_u16000" / cell(t, "__shown-none")),
+        "goal guidance W = 2 (16,000, no dropout)": lambda t: strict(
+            CELLS / f"goal8_s{seed}_u16000-gg2" / cell(t)),
         "switch_on held out, 14,000": lambda t: strict(
             CELLS / f"goal7-switch_on_s{seed}_u14000" / cell(t)),
         "single-task ranked": lambda t: strict(
