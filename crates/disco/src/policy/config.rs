@@ -502,8 +502,8 @@ impl Preset {
 mod tests {
     use super::*;
 
-    /// Checkpoints written before a setting existed keep loading: the shipped paper base's
-    /// policy has no task condition, and a condition without `dropout` reads as 0.
+    /// Checkpoints written before condition dropout existed keep loading: a task condition
+    /// without `dropout` reads as 0, and 0 is not written.
     #[test]
     fn a_condition_from_before_dropout_reads_as_none_and_bad_rates_are_refused() {
         let mut c = TaskCondition::task_id(vec!["a".into(), "b".into()], false);
