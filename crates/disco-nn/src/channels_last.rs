@@ -19,7 +19,7 @@ use burn::nn::GroupNorm;
 use burn::nn::Initializer;
 use burn::tensor::{Device, Tensor};
 
-use crate::fused::{self, ConvGeometry, NormSettings};
+use crate::fused::{self, Activation, ConvGeometry, NormSettings};
 use crate::keys::{join_key, KeyMapper, KeyedModule, Layout};
 use crate::lora::{adapted_kernel, LoraDelta};
 use crate::mish::mish;
@@ -239,8 +239,9 @@ pub fn group_norm_mish(x: Tensor<3>, norm: &GroupNorm) -> Tensor<3> {
             let settings = NormSettings {
                 groups: norm.num_groups,
                 epsilon: norm.epsilon,
+                activation: Activation::Mish,
             };
-            fused::group_norm_mish(x, gamma.val(), beta.val(), settings)
+            fused::group_norm_activation(x, gamma.val(), beta.val(), settings)
         }
         _ => mish(group_norm(x, norm)),
     }

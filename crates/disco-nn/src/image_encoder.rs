@@ -247,7 +247,7 @@ mod tests {
             .weight
             .grad(&grads)
             .expect("conv1 grad");
-        assert_eq!(conv1.dims(), [64, 3, 7, 7]);
+        assert_eq!(conv1.dims(), [7, 7, 3, 64]);
         let gamma = encoder.backbone.bn1.gamma.as_ref().expect("affine");
         let bn1 = gamma.grad(&grads).expect("bn1 grad");
         (l2(values(conv1)), l2(values(bn1)))

@@ -31,6 +31,9 @@ pub enum Layout {
     /// `[K, C_in, C_out]` with the taps reversed, for PyTorch's `ConvTranspose1d`
     /// `[C_in, C_out, K]`.
     FlippedKernelMajor,
+    /// A 2-D convolution kernel stored `[Kh, Kw, C_in, C_out]` for PyTorch's `Conv2d`
+    /// `[C_out, C_in, Kh, Kw]`, so it is the GEMM operand `[Kh·Kw·C_in, C_out]` as a view.
+    ChannelsLast2d,
 }
 
 impl Layout {
@@ -40,6 +43,7 @@ impl Layout {
             Layout::Same => dims.to_vec(),
             Layout::Transposed | Layout::KernelMajor => dims.iter().rev().copied().collect(),
             Layout::FlippedKernelMajor => vec![dims[1], dims[2], dims[0]],
+            Layout::ChannelsLast2d => vec![dims[3], dims[2], dims[0], dims[1]],
         }
     }
 
@@ -65,6 +69,19 @@ impl Layout {
                             } else {
                                 (i * c_out + o) * k + (k - 1 - j) // torch [i][o][K-1-j]
                             });
+                        }
+                    }
+                }
+                index
+            }
+            Layout::ChannelsLast2d => {
+                let (kh, kw, c_in, c_out) = (dims[0], dims[1], dims[2], dims[3]);
+                let mut index = Vec::with_capacity(kh * kw * c_in * c_out);
+                for y in 0..kh {
+                    for x in 0..kw {
+                        for i in 0..c_in {
+                            // torch [o][i][y][x]
+                            index.extend((0..c_out).map(|o| ((o * c_in + i) * kh + y) * kw + x));
                         }
                     }
                 }

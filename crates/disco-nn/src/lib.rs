@@ -18,6 +18,7 @@
 //! Shapes follow the reference: samples are `[batch, horizon, channels]`.
 
 pub mod channels_last;
+mod channels_last_conv2d;
 mod conv1d_block;
 mod ddim;
 mod ddpm;
@@ -47,6 +48,7 @@ mod test_util;
 mod transformer;
 mod unet;
 
+pub use channels_last_conv2d::ChannelsLastConv2d;
 pub use conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
 pub use ddim::{DdimConfig, DdimScheduler};
 pub use ddpm::{DdpmConfig, DdpmScheduler};

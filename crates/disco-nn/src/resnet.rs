@@ -17,15 +17,23 @@
 //! statistics, so a GroupNorm ResNet's state dict is exactly these keys. Initialisation is
 //! torchvision's: convolutions `kaiming_normal_(mode="fan_out", nonlinearity="relu")`, norms
 //! γ = 1, β = 0, drawn from the device's RNG when first used (see `Device::seed`).
+//!
+//! **Layout.** The trunk takes and returns PyTorch's `[B, C, H, W]` but computes channels-last
+//! `[B, H, W, C]` inside: every convolution is one GEMM over the batch
+//! ([`ChannelsLastConv2d`]), each GroupNorm fused with the ReLU after it, the pool fused too
+//! (`crate::fused`, f32 on the Flex backend). [`ResNet18::forward_reference`] runs the same
+//! trunk on burn's own ops, which any backend runs and the tests compare against.
 
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
+use burn::nn::pool::MaxPool2dConfig;
 use burn::nn::{GroupNorm, GroupNormConfig, Initializer, PaddingConfig2d};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use crate::channels_last::group_norm;
+use crate::channels_last_conv2d::ChannelsLastConv2d;
+use crate::fused::{self, Activation, NormSettings, PoolSettings};
 use crate::keys::{join_key, KeyMapper, KeyedModule};
 
 /// Channels of the four stages.
@@ -40,21 +48,86 @@ fn kaiming_fan_out() -> Initializer {
 }
 
 /// A bias-free `k × k` convolution with torchvision's padding `k / 2` and initialisation.
-fn conv(channels_in: usize, channels_out: usize, k: usize, stride: usize, dev: &Device) -> Conv2d {
-    let p = k / 2;
-    Conv2dConfig::new([channels_in, channels_out], [k, k])
-        .with_stride([stride, stride])
-        .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
-        .with_bias(false)
-        .with_initializer(kaiming_fan_out())
-        .init(dev)
+fn conv(
+    channels_in: usize,
+    channels_out: usize,
+    k: usize,
+    stride: usize,
+    dev: &Device,
+) -> ChannelsLastConv2d {
+    ChannelsLastConv2d::new(
+        [channels_in, channels_out],
+        k,
+        stride,
+        k / 2,
+        &kaiming_fan_out(),
+        dev,
+    )
+}
+
+/// The trunk's max pool: 3×3, stride 2, padding 1.
+const POOL: PoolSettings = PoolSettings {
+    kernel: 3,
+    stride: 2,
+    padding: 1,
+};
+
+/// Which implementation every layer runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kernels {
+    /// The fused ops where the tensor allows them (f32 on Flex), burn's ops elsewhere.
+    Fused,
+    /// burn's ops everywhere.
+    Reference,
+}
+
+impl Kernels {
+    fn conv(self, layer: &ChannelsLastConv2d, x: Tensor<4>) -> Tensor<4> {
+        match self {
+            Kernels::Fused => layer.forward(x),
+            Kernels::Reference => layer.forward_reference(x),
+        }
+    }
+
+    /// `activation(norm(x))` over `[B, H, W, C]`.
+    fn norm(self, norm: &GroupNorm, x: Tensor<4>, activation: Activation) -> Tensor<4> {
+        if let (Kernels::Fused, Some(gamma), Some(beta), true) =
+            (self, &norm.gamma, &norm.beta, fused::supports(&x))
+        {
+            let settings = NormSettings {
+                groups: norm.num_groups,
+                epsilon: norm.epsilon,
+                activation,
+            };
+            return fused::group_norm_activation(x, gamma.val(), beta.val(), settings);
+        }
+        let [b, h, w, c] = x.dims();
+        let y = group_norm(x.reshape([b, h * w, c]), norm).reshape([b, h, w, c]);
+        match activation {
+            Activation::Relu => relu(y),
+            Activation::Identity => y,
+            Activation::Mish => unreachable!("the trunk has no Mish"),
+        }
+    }
+
+    fn pool(self, x: Tensor<4>) -> Tensor<4> {
+        if self == Kernels::Fused && fused::supports(&x) {
+            return fused::max_pool2d(x, POOL);
+        }
+        let (k, s, p) = (POOL.kernel, POOL.stride, POOL.padding);
+        let pool = MaxPool2dConfig::new([k, k])
+            .with_strides([s, s])
+            .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+            .init();
+        pool.forward(x.permute([0, 3, 1, 2])).permute([0, 2, 3, 1])
+    }
 }
 
 /// `GroupNorm(channels / features_per_group, channels)`, ε 1e-5, γ = 1, β = 0.
 ///
 /// # Panics
 /// If `features_per_group` does not divide `channels`.
-fn group_norm(channels: usize, features_per_group: usize, device: &Device) -> GroupNorm {
+fn norm_layer(channels: usize, features_per_group: usize, device: &Device) -> GroupNorm {
     assert!(
         features_per_group > 0 && channels.is_multiple_of(features_per_group),
         "GroupNorm: {channels} channels are not divisible into groups of {features_per_group}"
@@ -98,12 +171,12 @@ impl BasicBlockConfig {
         );
         BasicBlock {
             conv1: conv(cin, cout, 3, s, device),
-            bn1: group_norm(cout, g, device),
+            bn1: norm_layer(cout, g, device),
             conv2: conv(cout, cout, 3, 1, device),
-            bn2: group_norm(cout, g, device),
+            bn2: norm_layer(cout, g, device),
             downsample: (s != 1 || cin != cout).then(|| Downsample {
                 conv: conv(cin, cout, 1, s, device),
-                norm: group_norm(cout, g, device),
+                norm: norm_layer(cout, g, device),
             }),
         }
     }
@@ -112,7 +185,7 @@ impl BasicBlockConfig {
 /// The shortcut's projection: `downsample = Sequential(conv1x1(stride), norm)`.
 #[derive(Module, Debug)]
 struct Downsample {
-    conv: Conv2d,
+    conv: ChannelsLastConv2d,
     norm: GroupNorm,
 }
 
@@ -123,22 +196,34 @@ struct Downsample {
 /// `downsample.0.weight`, `downsample.1.{weight,bias}` when there is a downsample path.
 #[derive(Module, Debug)]
 pub struct BasicBlock {
-    conv1: Conv2d,
+    conv1: ChannelsLastConv2d,
     bn1: GroupNorm,
-    conv2: Conv2d,
+    conv2: ChannelsLastConv2d,
     bn2: GroupNorm,
     downsample: Option<Downsample>,
 }
 
 impl BasicBlock {
-    /// `[B, C_in, H, W]` → `[B, C_out, ⌈H / stride⌉, ⌈W / stride⌉]`.
+    /// Channels-last `[B, H, W, C_in]` → `[B, ⌈H / stride⌉, ⌈W / stride⌉, C_out]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.run(x, Kernels::Fused)
+    }
+
+    fn run(&self, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
         let shortcut = match &self.downsample {
-            Some(d) => d.norm.forward(d.conv.forward(x.clone())),
+            Some(d) => kernels.norm(
+                &d.norm,
+                kernels.conv(&d.conv, x.clone()),
+                Activation::Identity,
+            ),
             None => x.clone(),
         };
-        let y = relu(self.bn1.forward(self.conv1.forward(x)));
-        let y = self.bn2.forward(self.conv2.forward(y));
+        let y = kernels.norm(&self.bn1, kernels.conv(&self.conv1, x), Activation::Relu);
+        let y = kernels.norm(
+            &self.bn2,
+            kernels.conv(&self.conv2, y),
+            Activation::Identity,
+        );
         relu(y + shortcut)
     }
 
@@ -205,11 +290,7 @@ impl ResNet18Config {
             .collect();
         ResNet18 {
             conv1: conv(self.channels_in, RESNET18_STAGE_CHANNELS[0], 7, 2, device),
-            bn1: group_norm(RESNET18_STAGE_CHANNELS[0], g, device),
-            maxpool: MaxPool2dConfig::new([3, 3])
-                .with_strides([2, 2])
-                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-                .init(),
+            bn1: norm_layer(RESNET18_STAGE_CHANNELS[0], g, device),
             layers,
         }
     }
@@ -225,9 +306,8 @@ impl ResNet18Config {
 /// `[B, C, H, W]` → features `[B, 512, ⌈H/32⌉, ⌈W/32⌉]`. See the module docs (in its source).
 #[derive(Module, Debug)]
 pub struct ResNet18 {
-    pub(crate) conv1: Conv2d,
+    pub(crate) conv1: ChannelsLastConv2d,
     pub(crate) bn1: GroupNorm,
-    maxpool: MaxPool2d,
     /// `layer1` … `layer4`, two blocks each.
     layers: Vec<Vec<BasicBlock>>,
 }
@@ -235,12 +315,23 @@ pub struct ResNet18 {
 impl ResNet18 {
     /// The trunk's feature map `[B, 512, ⌈H/32⌉, ⌈W/32⌉]` of images `[B, C, H, W]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(self.bn1.forward(self.conv1.forward(x)));
-        let x = self.maxpool.forward(x);
-        self.layers
+        self.run(x, Kernels::Fused)
+    }
+
+    /// [`Self::forward`] on burn's own ops only: the reference of the fused path.
+    pub fn forward_reference(&self, x: Tensor<4>) -> Tensor<4> {
+        self.run(x, Kernels::Reference)
+    }
+
+    fn run(&self, x: Tensor<4>, kernels: Kernels) -> Tensor<4> {
+        let x = kernels.conv(&self.conv1, x.permute([0, 2, 3, 1]));
+        let x = kernels.pool(kernels.norm(&self.bn1, x, Activation::Relu));
+        let y = self
+            .layers
             .iter()
             .flatten()
-            .fold(x, |x, block| block.forward(x))
+            .fold(x, |x, block| block.run(x, kernels));
+        y.permute([0, 3, 1, 2])
     }
 
     /// Every GroupNorm as (torchvision key, channels, groups), in key order; the reference has
@@ -287,8 +378,11 @@ impl KeyedModule for ResNet18 {
 mod tests {
     use burn::tensor::Tensor;
 
+    use burn::tensor::Distribution;
+
     use super::*;
     use crate::keys::keyed_tensors;
+    use crate::test_util::{assert_close_to, keyed_gradients, project, values};
 
     #[test]
     fn resnet18_group_norms_have_channels_over_16_groups() {
@@ -355,6 +449,68 @@ mod tests {
             (var / expected - 1.0).abs() < 0.02,
             "variance {var} vs {expected}"
         );
+    }
+
+    /// The fused trunk (channels-last GEMM convolutions, fused norms and pool) gives the
+    /// features of the same trunk on burn's ops.
+    ///
+    /// Gradients are compared block by block (next test), not through the whole trunk: the
+    /// two paths sum in different orders, and a pre-activation within ~1e-6 of ReLU's kink
+    /// (one among the 60 k of this input, at layer4.1.bn1) then takes slope 1 on one side and
+    /// 0 on the other, which moves every gradient upstream of it by a few per cent.
+    #[test]
+    fn fused_trunk_gives_the_reference_features() {
+        let device = Device::flex();
+        device.seed(11);
+        let trunk = ResNet18Config::new().init(&device);
+        let x = Tensor::<4>::random([2, 3, 40, 36], Distribution::Normal(0.5, 0.3), &device);
+        let (fused, reference) = (trunk.forward(x.clone()), trunk.forward_reference(x));
+        assert_eq!(fused.dims(), [2, 512, 2, 2]);
+        assert_close_to("features", values(fused), values(reference), 1e-4);
+    }
+
+    /// A block (with and without its downsample path, at layer 4's 2 × 2 maps and layer 1's
+    /// width) on both paths: output, input gradient and every parameter's gradient.
+    #[test]
+    fn fused_block_equals_the_reference_forward_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(5);
+        for (c_in, c_out, stride, side) in [(512, 512, 1, 2), (256, 512, 2, 4), (64, 64, 1, 10)] {
+            let block = BasicBlockConfig::new(c_in, c_out)
+                .with_stride(stride)
+                .init(&device);
+            let x = Tensor::<4>::random(
+                [2, side, side, c_in],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            let x = relu(x).require_grad();
+            let (fused, reference) = (
+                block.run(x.clone(), Kernels::Fused),
+                block.run(x.clone(), Kernels::Reference),
+            );
+            assert_close_to(
+                "output",
+                values(fused.clone()),
+                values(reference.clone()),
+                1e-5,
+            );
+            let (g_fused, g_ref) = (project(fused).backward(), project(reference).backward());
+            assert_close_to(
+                "input gradient",
+                values(x.grad(&g_fused).unwrap()),
+                values(x.grad(&g_ref).unwrap()),
+                1e-5,
+            );
+            let (ours, theirs) = (
+                keyed_gradients(&block, &g_fused),
+                keyed_gradients(&block, &g_ref),
+            );
+            assert_eq!(ours.len(), if stride == 1 { 6 } else { 9 });
+            for ((key, a), (_, b)) in ours.into_iter().zip(theirs) {
+                assert_close_to(&format!("{key} gradient"), a, b, 5e-5);
+            }
+        }
     }
 
     #[test]

@@ -1,6 +1,9 @@
 //! Comparisons shared by the unit tests of the channels-last layers and the fused ops.
 
+use burn::module::Param;
 use burn::tensor::{Tensor, TensorData};
+
+use crate::keys::{KeyMapper, KeyedModule, Layout};
 
 pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().try_into_vec_as::<f32>().unwrap()
@@ -23,9 +26,40 @@ pub fn assert_close(what: &str, ours: Vec<f32>, reference: Vec<f32>) {
 }
 
 /// A fixed projection of `y` to a scalar, so every output element's gradient matters.
-pub fn project(y: Tensor<3>) -> Tensor<1> {
+pub fn project<const D: usize>(y: Tensor<D>) -> Tensor<1> {
     let n = y.shape().num_elements();
     let w: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) / 5.0).collect();
-    let w = Tensor::<3>::from_data(TensorData::new(w, y.dims()), &y.device());
+    let w = Tensor::<D>::from_data(TensorData::new(w, y.dims()), &y.device());
     (y * w).sum()
+}
+
+/// Every parameter's gradient in `grads`, with its key, in key order (parameters without one
+/// are left out).
+pub fn keyed_gradients<M: KeyedModule + Clone>(
+    module: &M,
+    grads: &burn::tensor::Gradients,
+) -> Vec<(String, Vec<f32>)> {
+    struct Collect<'a> {
+        grads: &'a burn::tensor::Gradients,
+        found: Vec<(String, Vec<f32>)>,
+    }
+    impl KeyMapper for Collect<'_> {
+        fn map<const D: usize>(
+            &mut self,
+            key: &str,
+            _: Layout,
+            param: Param<Tensor<D>>,
+        ) -> Param<Tensor<D>> {
+            if let Some(g) = param.val().grad(self.grads) {
+                self.found.push((key.to_string(), values(g)));
+            }
+            param
+        }
+    }
+    let mut collect = Collect {
+        grads,
+        found: Vec::new(),
+    };
+    let _ = module.clone().map_keys("", &mut collect);
+    collect.found
 }

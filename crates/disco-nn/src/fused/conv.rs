@@ -1,10 +1,16 @@
-//! The channels-last convolution: one im2col gather and one GEMM forward; two strided GEMMs
-//! (no transposed copies) and one scatter-add backward.
+//! The channels-last convolution, 1-D `[B, T, C]` and 2-D `[B, H, W, C]`: one im2col gather
+//! and one GEMM forward; two strided GEMMs (no transposed copies) and one scatter-add
+//! backward. A 1-D convolution is the 2-D one with a single input row.
 //!
 //! Built from burn ops ([`crate::channels_last::ChannelsLastConv1d::forward_reference`]) the
 //! gather cost two copies forward (`stack` unsqueezes each narrowed window, which copies it,
 //! then concatenates) and, backward, per-tap slices, re-layout copies, zero-padded
 //! `slice_assign`s and adds.
+//!
+//! Where the activations are large next to the kernel (the ResNet's early layers: a 50-image
+//! batch of 200 px images makes a 288 MB im2col matrix for a 147 KB kernel), the batch is cut
+//! into blocks of whole images, each gathered and multiplied by one thread on its own, so the
+//! matrix is never whole in memory and each block is still in cache when its GEMM reads it.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -16,14 +22,15 @@ use burn_flex::FlexTensor;
 use rayon::prelude::*;
 use std::borrow::Cow;
 use std::mem::MaybeUninit;
+use std::ops::Range;
 
-use super::gemm::{matmul, matmul_add, Strided};
+use super::gemm::{matmul, matmul_add, Strided, Threads};
 use super::panels::{self, MIN_PANEL_KERNEL, PANEL};
 use super::{contiguous, record_ternary, tensor, PARALLEL_ELEMENTS};
 
-/// Where the kernel taps read: a convolution of `kernel` taps and `stride` over the input with
-/// `input_dilation − 1` zero steps inserted between steps (a transposed convolution's
-/// equivalent) and `pad_left`/`pad_right` zero steps at the ends.
+/// Where the kernel taps read along one axis: a convolution of `kernel` taps and `stride`
+/// over the input with `input_dilation − 1` zero steps inserted between steps (a transposed
+/// convolution's equivalent) and `pad_left`/`pad_right` zero steps at the ends.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ConvGeometry {
     pub kernel: usize,
@@ -34,6 +41,20 @@ pub struct ConvGeometry {
 }
 
 impl ConvGeometry {
+    /// One tap, stride 1, no padding: the axis a 1-D convolution does not have.
+    pub const POINT: Self = Self::new(1, 1, 0);
+
+    /// `kernel` taps, `stride`, `padding` zeros on both ends (an ordinary convolution).
+    pub const fn new(kernel: usize, stride: usize, padding: usize) -> Self {
+        Self {
+            kernel,
+            stride,
+            pad_left: padding,
+            pad_right: padding,
+            input_dilation: 1,
+        }
+    }
+
     /// Steps of the zero-extended input the taps slide over.
     fn virtual_steps(&self, steps: usize) -> usize {
         (steps - 1) * self.input_dilation + 1 + self.pad_left + self.pad_right
@@ -53,21 +74,43 @@ impl ConvGeometry {
         (padded - self.kernel) / self.stride + 1
     }
 
-    /// The input step behind position `position` of the zero-extended input; `None` for a
-    /// padding or inserted zero.
-    fn source(&self, position: usize, steps: usize) -> Option<usize> {
-        let offset = position.checked_sub(self.pad_left)?;
+    /// The input step that tap `tap` of output step `out` reads; `None` for a padding or
+    /// inserted zero.
+    fn source(&self, out: usize, tap: usize, steps: usize) -> Option<usize> {
+        let offset = (self.stride * out + tap).checked_sub(self.pad_left)?;
         let d = self.input_dilation;
         (offset % d == 0 && offset / d < steps).then_some(offset / d)
+    }
+}
+
+/// A 2-D convolution's geometry: one [`ConvGeometry`] per spatial axis.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvGeometry2d {
+    pub height: ConvGeometry,
+    pub width: ConvGeometry,
+}
+
+impl ConvGeometry2d {
+    /// A 1-D convolution along the width of a one-row input.
+    pub const fn along_width(width: ConvGeometry) -> Self {
+        Self {
+            height: ConvGeometry::POINT,
+            width,
+        }
+    }
+
+    /// A square `kernel × kernel` ordinary convolution.
+    pub const fn square(kernel: usize, stride: usize, padding: usize) -> Self {
+        let axis = ConvGeometry::new(kernel, stride, padding);
+        Self {
+            height: axis,
+            width: axis,
+        }
     }
 
     /// A 1×1 convolution: the input itself is the im2col matrix.
     fn is_pointwise(&self) -> bool {
-        self.kernel == 1
-            && self.stride == 1
-            && self.pad_left == 0
-            && self.pad_right == 0
-            && self.input_dilation == 1
+        [self.height, self.width] == [ConvGeometry::POINT; 2]
     }
 }
 
@@ -76,7 +119,7 @@ pub(super) fn record<C: CheckpointStrategy>(
     x: FloatTensor<Autodiff<Flex, C>>,
     weight: FloatTensor<Autodiff<Flex, C>>,
     bias: FloatTensor<Autodiff<Flex, C>>,
-    geometry: ConvGeometry,
+    geometry: ConvGeometry2d,
 ) -> FloatTensor<Autodiff<Flex, C>> {
     record_ternary::<C, _, _>(
         ConvBackward,
@@ -96,7 +139,7 @@ pub(super) fn record<C: CheckpointStrategy>(
 struct ConvState {
     x: FlexTensor,
     weight: FlexTensor,
-    geometry: ConvGeometry,
+    geometry: ConvGeometry2d,
 }
 
 #[derive(Debug)]
@@ -128,113 +171,190 @@ impl Backward<Flex, 3> for ConvBackward {
     }
 }
 
-/// The shapes of one convolution.
+/// im2col matrices larger than this (32 MiB) are made block by block when the kernel is
+/// small next to them (see [`Problem::images_per_block`]); below, one matrix and one
+/// multi-threaded GEMM, as the U-Net's products are computed.
+const BLOCKED_MATRIX_BYTES: usize = 32 << 20;
+
+/// The im2col share of one block: 4 MiB, a few blocks per core in the shared L3 cache.
+const BLOCK_BYTES: usize = 4 << 20;
+
+/// The shapes of one convolution: a 1-D one as a 2-D one over a single input row.
 struct Problem {
     batch: usize,
-    steps: usize,
+    /// Input rows and columns (1 and T for a 1-D convolution).
+    input: [usize; 2],
+    /// Output rows and columns.
+    output: [usize; 2],
     c_in: usize,
     c_out: usize,
-    out_steps: usize,
-    geometry: ConvGeometry,
+    geometry: ConvGeometry2d,
+    /// The input's and kernel's own shapes, which their gradients take.
+    x_dims: Vec<usize>,
+    weight_dims: Vec<usize>,
 }
 
 impl Problem {
-    fn new(x: &FlexTensor, weight: &FlexTensor, geometry: ConvGeometry) -> Self {
-        let (xs, ws) = (x.layout().shape(), weight.layout().shape());
-        assert_eq!(xs.num_dims(), 3, "convolution input must be [B, T, C]");
-        assert_eq!(
-            ws.num_dims(),
-            3,
-            "convolution kernel must be [K, C_in, C_out]"
-        );
-        assert_eq!(ws[0], geometry.kernel, "kernel taps");
-        assert_eq!(xs[2], ws[1], "input channels against the kernel's");
+    /// `x` `[B, T, C_in]` with `weight` `[K, C_in, C_out]`, or `x` `[B, H, W, C_in]` with
+    /// `weight` `[Kh, Kw, C_in, C_out]`.
+    fn new(x: &FlexTensor, weight: &FlexTensor, geometry: ConvGeometry2d) -> Self {
+        let x_dims = x.layout().shape().to_vec();
+        let weight_dims = weight.layout().shape().to_vec();
+        let (batch, input, c_in) = match x_dims[..] {
+            [b, t, c] => (b, [1, t], c),
+            [b, h, w, c] => (b, [h, w], c),
+            _ => panic!("convolution input must be [B, T, C] or [B, H, W, C]"),
+        };
+        let (taps, c_w, c_out) = match weight_dims[..] {
+            [k, ci, co] => ([1, k], ci, co),
+            [kh, kw, ci, co] => ([kh, kw], ci, co),
+            _ => panic!("convolution kernel must be [K, C_in, C_out] or [Kh, Kw, C_in, C_out]"),
+        };
+        assert_eq!(x_dims.len(), weight_dims.len(), "input and kernel ranks");
+        let (gh, gw) = (geometry.height, geometry.width);
+        assert_eq!(taps, [gh.kernel, gw.kernel], "kernel taps");
+        assert_eq!(c_in, c_w, "input channels against the kernel's");
         Self {
-            batch: xs[0],
-            steps: xs[1],
-            c_in: xs[2],
-            c_out: ws[2],
-            out_steps: geometry.out_steps(xs[1]),
+            batch,
+            input,
+            output: [gh.out_steps(input[0]), gw.out_steps(input[1])],
+            c_in,
+            c_out,
             geometry,
+            x_dims,
+            weight_dims,
         }
     }
 
-    /// Rows of the im2col matrix (one per output step).
+    /// Input positions per image.
+    fn steps(&self) -> usize {
+        self.input[0] * self.input[1]
+    }
+
+    /// Output positions per image: the im2col rows of one image.
+    fn out_steps(&self) -> usize {
+        self.output[0] * self.output[1]
+    }
+
+    /// Rows of the im2col matrix (one per output position).
     fn rows(&self) -> usize {
-        self.batch * self.out_steps
+        self.batch * self.out_steps()
+    }
+
+    /// Kernel taps, row-major over (kernel row, kernel column).
+    fn taps(&self) -> usize {
+        self.geometry.height.kernel * self.geometry.width.kernel
     }
 
     /// Columns of the im2col matrix: tap-major, `j · C_in + c` (the kernel's row order).
     fn cols(&self) -> usize {
-        self.geometry.kernel * self.c_in
+        self.taps() * self.c_in
     }
 
-    /// Calls `f(output step, tap, input step)` for every im2col block of one batch element
+    /// The input position (within its image) that tap `j` of output position `t` reads;
+    /// `None` for padding or an inserted zero.
+    fn source(&self, t: usize, j: usize) -> Option<usize> {
+        let (g, kw) = (self.geometry, self.geometry.width.kernel);
+        let (ow, [ih, iw]) = (self.output[1], self.input);
+        let row = g.height.source(t / ow, j / kw, ih)?;
+        let col = g.width.source(t % ow, j % kw, iw)?;
+        Some(row * iw + col)
+    }
+
+    /// Calls `f(output position, tap, input position)` for every im2col block of one image
     /// that reads the input (the others are padding or inserted zeros).
     fn for_each_tap(&self, mut f: impl FnMut(usize, usize, usize)) {
-        let g = self.geometry;
-        for t in 0..self.out_steps {
-            for j in 0..g.kernel {
-                if let Some(q) = g.source(g.stride * t + j, self.steps) {
+        for t in 0..self.out_steps() {
+            for j in 0..self.taps() {
+                if let Some(q) = self.source(t, j) {
                     f(t, j, q);
                 }
             }
         }
     }
 
-    /// The im2col matrix `[rows, cols]` of `x`: `x` itself for a 1×1 convolution.
-    fn matrix<'a>(&self, x: &'a [f32]) -> Cow<'a, [f32]> {
+    /// Images per block when the product is cut over the batch, `None` to make it whole: cut
+    /// only with two or more threads, a matrix over [`BLOCKED_MATRIX_BYTES`], and more than
+    /// four im2col rows per kernel column (so the threads, each reading the whole kernel,
+    /// read far more activations than kernel). Blocks of about [`BLOCK_BYTES`], at least one
+    /// per thread.
+    fn images_per_block(&self) -> Option<usize> {
+        let threads = rayon::current_num_threads();
+        let per_image = self.out_steps() * self.cols() * size_of::<f32>();
+        let cut = threads >= 2
+            && self.batch >= 2
+            && per_image * self.batch > BLOCKED_MATRIX_BYTES
+            && self.rows() > 4 * self.c_out;
+        cut.then(|| (BLOCK_BYTES / per_image).clamp(1, self.batch.div_ceil(threads)))
+    }
+
+    /// The im2col matrix `[images · out_steps, cols]` of images `images` of `x`: `x` itself
+    /// for a 1×1 convolution.
+    fn matrix<'a>(&self, x: &'a [f32], images: Range<usize>) -> Cow<'a, [f32]> {
         if self.geometry.is_pointwise() {
-            Cow::Borrowed(x)
+            let per_image = self.steps() * self.c_in;
+            Cow::Borrowed(&x[images.start * per_image..images.end * per_image])
         } else {
-            Cow::Owned(self.im2col(x))
+            Cow::Owned(self.im2col(x, images))
         }
     }
 
-    /// The im2col matrix `[rows, cols]` of `x` (zeros where taps read padding).
-    fn im2col(&self, x: &[f32]) -> Vec<f32> {
-        let (c_in, cols, g) = (self.c_in, self.cols(), self.geometry);
-        let per_batch = self.out_steps * cols;
-        let len = self.rows() * cols;
+    /// The im2col matrix of images `images` of `x` (zeros where taps read padding).
+    fn im2col(&self, x: &[f32], images: Range<usize>) -> Vec<f32> {
+        let (c_in, cols) = (self.c_in, self.cols());
+        let per_image = self.out_steps() * cols;
+        let len = images.len() * per_image;
         // Every value is written below (a copy or a padding zero), so the buffer is not
         // zero-filled first: that memset was 5 % of a training update.
         let mut out: Vec<f32> = Vec::with_capacity(len);
-        let gather = |(b, block): (usize, &mut [MaybeUninit<f32>])| {
-            let x_b = &x[b * self.steps * c_in..(b + 1) * self.steps * c_in];
+        let gather = |(i, block): (usize, &mut [MaybeUninit<f32>])| {
+            let b = images.start + i;
+            let x_b = &x[b * self.steps() * c_in..(b + 1) * self.steps() * c_in];
             for (t, row) in block.chunks_exact_mut(cols).enumerate() {
-                for (j, dst) in row.chunks_exact_mut(c_in).enumerate() {
-                    match g.source(g.stride * t + j, self.steps) {
-                        Some(q) => {
-                            let src = &x_b[q * c_in..(q + 1) * c_in];
-                            dst.iter_mut().zip(src).for_each(|(d, s)| {
-                                d.write(*s);
-                            });
-                        }
-                        None => dst.iter_mut().for_each(|d| {
-                            d.write(0.0);
-                        }),
-                    }
-                }
+                self.gather_row(x_b, t, row);
             }
         };
         let spare = &mut out.spare_capacity_mut()[..len];
         if len >= PARALLEL_ELEMENTS {
-            spare.par_chunks_mut(per_batch).enumerate().for_each(gather);
+            spare.par_chunks_mut(per_image).enumerate().for_each(gather);
         } else {
-            spare.chunks_mut(per_batch).enumerate().for_each(gather);
+            spare.chunks_mut(per_image).enumerate().for_each(gather);
         }
-        // SAFETY: `gather` wrote all `len` values: every batch element's block, every output
-        // step's row, every tap's `c_in` values.
+        // SAFETY: `gather` wrote all `len` values: every image's block, every output
+        // position's row, every tap's `c_in` values.
         unsafe { out.set_len(len) };
         out
     }
 
-    /// The input gradient from the im2col matrix's: each block added back to the step it read.
-    fn col2im(&self, dcols: &[f32]) -> Vec<f32> {
+    /// Writes im2col row `t` of one image `x_b`: taps whose sources follow each other in
+    /// memory (the taps of one kernel row inside the image, channels last) are copied as one
+    /// run — a 7×7 kernel over 3 channels reads 21 values at a time, not 3.
+    fn gather_row(&self, x_b: &[f32], t: usize, row: &mut [MaybeUninit<f32>]) {
+        let (c_in, taps) = (self.c_in, self.taps());
+        let mut j = 0;
+        while j < taps {
+            let Some(q) = self.source(t, j) else {
+                row[j * c_in..(j + 1) * c_in].iter_mut().for_each(|v| {
+                    v.write(0.0);
+                });
+                j += 1;
+                continue;
+            };
+            let mut len = 1;
+            while j + len < taps && self.source(t, j + len) == Some(q + len) {
+                len += 1;
+            }
+            row[j * c_in..(j + len) * c_in].write_copy_of_slice(&x_b[q * c_in..(q + len) * c_in]);
+            j += len;
+        }
+    }
+
+    /// Adds the im2col-matrix gradient `dcols` of some images into their input gradient
+    /// `dx` (both starting at the first of those images): each block back to the position
+    /// it read.
+    fn col2im_add(&self, dcols: &[f32], dx: &mut [f32]) {
         let (c_in, cols) = (self.c_in, self.cols());
-        let mut dx = vec![0.0f32; self.batch * self.steps * c_in];
-        let scatter = |(b, dx_b): (usize, &mut [f32])| {
-            let block = &dcols[b * self.out_steps * cols..(b + 1) * self.out_steps * cols];
+        let scatter = |(block, dx_b): (&[f32], &mut [f32])| {
             self.for_each_tap(|t, j, q| {
                 let src = &block[t * cols + j * c_in..t * cols + (j + 1) * c_in];
                 for (d, s) in dx_b[q * c_in..(q + 1) * c_in].iter_mut().zip(src) {
@@ -242,16 +362,18 @@ impl Problem {
                 }
             });
         };
+        let (per_out, per_in) = (self.out_steps() * cols, self.steps() * c_in);
         if dcols.len() >= PARALLEL_ELEMENTS {
-            dx.par_chunks_mut(self.steps * c_in)
-                .enumerate()
+            dcols
+                .par_chunks(per_out)
+                .zip(dx.par_chunks_mut(per_in))
                 .for_each(scatter);
         } else {
-            dx.chunks_mut(self.steps * c_in)
-                .enumerate()
+            dcols
+                .chunks(per_out)
+                .zip(dx.chunks_mut(per_in))
                 .for_each(scatter);
         }
-        dx
     }
 
     /// `db = Σ_rows dy`.
@@ -265,34 +387,119 @@ impl Problem {
         tensor(db, &[self.c_out])
     }
 
-    /// `dW = colsᵀ · dy`, shaped `[K, C_in, C_out]`.
-    fn weight_grad(&self, x: &FlexTensor, dy: &[f32]) -> FlexTensor {
-        let x = contiguous(x);
-        let xs = x.as_slice::<f32>().expect("contiguous");
-        let cols = self.matrix(xs);
-        let (kc, c_out, rows) = (self.cols(), self.c_out, self.rows());
+    /// `colsᵀ · dy` over images `images` (`dy` their rows): `[cols, C_out]`, added to `dw`
+    /// when given.
+    fn weight_product(
+        &self,
+        dw: Option<&mut [f32]>,
+        x: &[f32],
+        dy: &[f32],
+        images: Range<usize>,
+        threads: Threads,
+    ) -> Option<Vec<f32>> {
+        let cols = self.matrix(x, images.clone());
+        let (kc, c_out) = (self.cols(), self.c_out);
+        let rows = images.len() * self.out_steps();
         // colsᵀ[i, r] = cols[r·kc + i]: row stride 1, column stride kc.
         let lhs = Strided::new(&cols, 1, kc as isize);
         let rhs = Strided::new(dy, c_out as isize, 1);
-        let dw = matmul(kc, c_out, rows, lhs, rhs);
-        tensor(dw, &[self.geometry.kernel, self.c_in, c_out])
+        match dw {
+            Some(dw) => {
+                matmul_add(dw, kc, c_out, rows, lhs, rhs, threads);
+                None
+            }
+            None => Some(matmul(kc, c_out, rows, lhs, rhs, threads)),
+        }
     }
 
-    /// `dx = col2im(dy · Wᵀ)`, shaped like the input.
-    fn input_grad(&self, weight: &FlexTensor, dy: &[f32]) -> FlexTensor {
-        let weight = contiguous(weight);
-        let w = weight.as_slice::<f32>().expect("contiguous");
-        let (kc, c_out, rows) = (self.cols(), self.c_out, self.rows());
+    /// `dW = colsᵀ · dy`, shaped like the kernel; by blocks, each thread summing its own.
+    fn weight_grad(&self, x: &FlexTensor, dy: &[f32]) -> FlexTensor {
+        let x = contiguous(x);
+        let xs = x.as_slice::<f32>().expect("contiguous");
+        let dw = match self.images_per_block() {
+            None => self
+                .weight_product(None, xs, dy, 0..self.batch, Threads::Shared)
+                .expect("a new product"),
+            Some(per_block) => {
+                let (size, rows) = (
+                    self.cols() * self.c_out,
+                    per_block * self.out_steps() * self.c_out,
+                );
+                dy.par_chunks(rows)
+                    .enumerate()
+                    .fold(
+                        || vec![0.0f32; size],
+                        |mut dw, (i, dy)| {
+                            let images = self.block(i, per_block);
+                            self.weight_product(Some(&mut dw), xs, dy, images, Threads::One);
+                            dw
+                        },
+                    )
+                    .reduce_with(|mut a, b| {
+                        a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                        a
+                    })
+                    .expect("at least one block")
+            }
+        };
+        tensor(dw, &self.weight_dims)
+    }
+
+    /// Images of block `i` of `per_block` images.
+    fn block(&self, i: usize, per_block: usize) -> Range<usize> {
+        i * per_block..((i + 1) * per_block).min(self.batch)
+    }
+
+    /// The im2col-matrix gradient `dy · Wᵀ` of the rows `dy` holds.
+    fn cols_grad(&self, w: &[f32], dy: &[f32], threads: Threads) -> Vec<f32> {
+        let (kc, c_out) = (self.cols(), self.c_out);
         // Wᵀ[r, i] = W[i·c_out + r]: row stride 1, column stride c_out.
         let lhs = Strided::new(dy, c_out as isize, 1);
         let rhs = Strided::new(w, 1, c_out as isize);
-        let dcols = matmul(rows, kc, c_out, lhs, rhs);
-        let dx = if self.geometry.is_pointwise() {
-            dcols
-        } else {
-            self.col2im(&dcols)
+        matmul(dy.len() / c_out, kc, c_out, lhs, rhs, threads)
+    }
+
+    /// `dx = col2im(dy · Wᵀ)`, shaped like the input; a 1×1 convolution's is `dy · Wᵀ`.
+    fn input_grad(&self, weight: &FlexTensor, dy: &[f32]) -> FlexTensor {
+        let weight = contiguous(weight);
+        let w = weight.as_slice::<f32>().expect("contiguous");
+        let pointwise = self.geometry.is_pointwise();
+        let zeros = || vec![0.0f32; self.batch * self.steps() * self.c_in];
+        let dx = match self.images_per_block() {
+            None if pointwise => self.cols_grad(w, dy, Threads::Shared),
+            None => {
+                let mut dx = zeros();
+                self.col2im_add(&self.cols_grad(w, dy, Threads::Shared), &mut dx);
+                dx
+            }
+            Some(per_block) => {
+                let mut dx = zeros();
+                let (out_rows, in_len) = (
+                    per_block * self.out_steps() * self.c_out,
+                    per_block * self.steps() * self.c_in,
+                );
+                dx.par_chunks_mut(in_len)
+                    .zip(dy.par_chunks(out_rows))
+                    .for_each(|(dx, dy)| {
+                        let dcols = self.cols_grad(w, dy, Threads::One);
+                        if pointwise {
+                            dx.copy_from_slice(&dcols);
+                        } else {
+                            self.col2im_add(&dcols, dx);
+                        }
+                    });
+                dx
+            }
         };
-        tensor(dx, &[self.batch, self.steps, self.c_in])
+        tensor(dx, &self.x_dims)
+    }
+
+    /// The output's shape: the input's with the output positions and channels.
+    fn y_dims(&self) -> Vec<usize> {
+        match self.x_dims.len() {
+            3 => vec![self.batch, self.output[1], self.c_out],
+            _ => vec![self.batch, self.output[0], self.output[1], self.c_out],
+        }
     }
 }
 
@@ -302,7 +509,7 @@ pub(super) fn forward(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: &FlexTensor,
-    geometry: ConvGeometry,
+    geometry: ConvGeometry2d,
     use_panels: bool,
 ) -> FlexTensor {
     let problem = Problem::new(x, weight, geometry);
@@ -312,10 +519,10 @@ pub(super) fn forward(
     let b = bias.as_slice::<f32>().expect("contiguous");
     let (kc, c_out, rows) = (problem.cols(), problem.c_out, problem.rows());
     assert_eq!(b.len(), c_out, "bias length against output channels");
-    let cols = problem.matrix(xs);
-    let dims = [problem.batch, problem.out_steps, c_out];
-    let lhs = Strided::new(&cols, kc as isize, 1);
+    let dims = problem.y_dims();
     if use_panels && rows <= FEW_ROWS && kc * c_out >= MIN_PANEL_KERNEL {
+        let cols = problem.matrix(xs, 0..problem.batch);
+        let lhs = Strided::new(&cols, kc as isize, 1);
         let panels = panels::panels(&weight, kc, c_out);
         return tensor(few_row_product(lhs, rows, kc, c_out, b, &panels), &dims);
     }
@@ -324,7 +531,18 @@ pub(super) fn forward(
         y.extend_from_slice(b);
     }
     let rhs = Strided::new(w, c_out as isize, 1);
-    matmul_add(&mut y, rows, c_out, kc, lhs, rhs);
+    let product = |y: &mut [f32], images: Range<usize>, threads| {
+        let cols = problem.matrix(xs, images);
+        let lhs = Strided::new(&cols, kc as isize, 1);
+        matmul_add(y, y.len() / c_out, c_out, kc, lhs, rhs, threads);
+    };
+    match problem.images_per_block() {
+        None => product(&mut y, 0..problem.batch, Threads::Shared),
+        Some(per_block) => y
+            .par_chunks_mut(per_block * problem.out_steps() * c_out)
+            .enumerate()
+            .for_each(|(i, y)| product(y, problem.block(i, per_block), Threads::One)),
+    }
     tensor(y, &dims)
 }
 
@@ -354,7 +572,7 @@ fn few_row_product(
                 out.extend_from_slice(&bias[start..start + width]);
             }
             let rhs = Strided::new(panel, width as isize, 1);
-            matmul_add(&mut out, rows, width, kc, lhs, rhs);
+            matmul_add(&mut out, rows, width, kc, lhs, rhs, Threads::Shared);
             out
         })
         .collect();

@@ -5,6 +5,15 @@
 /// split work as burn's matmul does.
 const PARALLEL_GEMM_OPS: usize = 192 * 192 * 192;
 
+/// Who computes one product.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Threads {
+    /// rayon's threads share it when it is large enough (burn's rule, [`PARALLEL_GEMM_OPS`]).
+    Shared,
+    /// The calling thread alone: the caller already runs independent products side by side.
+    One,
+}
+
 /// A matrix operand: storage and the strides between rows and between columns.
 #[derive(Clone, Copy)]
 pub(super) struct Strided<'a> {
@@ -30,7 +39,14 @@ impl<'a> Strided<'a> {
 }
 
 /// `lhs [m, k] · rhs [k, n]` as a new row-major `[m, n]` buffer.
-pub(super) fn matmul(m: usize, n: usize, k: usize, lhs: Strided, rhs: Strided) -> Vec<f32> {
+pub(super) fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs: Strided,
+    rhs: Strided,
+    threads: Threads,
+) -> Vec<f32> {
     let len = m * n;
     if k == 0 {
         return vec![0.0; len];
@@ -39,7 +55,7 @@ pub(super) fn matmul(m: usize, n: usize, k: usize, lhs: Strided, rhs: Strided) -
     // SAFETY: with `read_dst` false gemm writes all m·n destination values and reads none,
     // so the buffer needs no zero-fill before `set_len`.
     unsafe {
-        product(out.as_mut_ptr(), m, n, k, lhs, rhs, false);
+        product(out.as_mut_ptr(), [m, n, k], lhs, rhs, false, threads);
         out.set_len(len);
     }
     out
@@ -53,13 +69,14 @@ pub(super) fn matmul_add(
     k: usize,
     lhs: Strided,
     rhs: Strided,
+    threads: Threads,
 ) {
     assert_eq!(dst.len(), m * n, "matmul destination size");
     if k == 0 {
         return;
     }
     // SAFETY: `dst` holds m·n initialised values and is borrowed mutably (no aliasing).
-    unsafe { product(dst.as_mut_ptr(), m, n, k, lhs, rhs, true) }
+    unsafe { product(dst.as_mut_ptr(), [m, n, k], lhs, rhs, true, threads) }
 }
 
 /// `dst := [dst +] lhs · rhs` on gemm, `dst` row-major with row stride n.
@@ -68,12 +85,11 @@ pub(super) fn matmul_add(
 /// `dst` must be valid for m·n writes (and reads when `read_dst`) and alias neither operand.
 unsafe fn product(
     dst: *mut f32,
-    m: usize,
-    n: usize,
-    k: usize,
+    [m, n, k]: [usize; 3],
     lhs: Strided,
     rhs: Strided,
     read_dst: bool,
+    threads: Threads,
 ) {
     if m == 0 || n == 0 {
         return;
@@ -82,7 +98,9 @@ unsafe fn product(
         lhs.fits(m, k) && rhs.fits(k, n),
         "matmul operand out of bounds"
     );
-    let parallelism = if m.saturating_mul(n).saturating_mul(k) >= PARALLEL_GEMM_OPS {
+    let parallelism = if threads == Threads::Shared
+        && m.saturating_mul(n).saturating_mul(k) >= PARALLEL_GEMM_OPS
+    {
         gemm::Parallelism::Rayon(0)
     } else {
         gemm::Parallelism::None
@@ -146,13 +164,15 @@ mod tests {
             Strided::new(&b, n as isize, 1),
         );
         let expected = naive(m, n, k, |i, l| a[l * m + i], |l, j| b[l * n + j]);
-        for (got, want) in matmul(m, n, k, lhs, rhs).iter().zip(&expected) {
-            assert!((got - want).abs() < 1e-4, "{got} vs {want}");
-        }
-        let mut dst = vec![1.0; m * n];
-        matmul_add(&mut dst, m, n, k, lhs, rhs);
-        for (got, want) in dst.iter().zip(&expected) {
-            assert!((got - (want + 1.0)).abs() < 1e-4, "{got} vs {want} + 1");
+        for threads in [Threads::Shared, Threads::One] {
+            for (got, want) in matmul(m, n, k, lhs, rhs, threads).iter().zip(&expected) {
+                assert!((got - want).abs() < 1e-4, "{got} vs {want}");
+            }
+            let mut dst = vec![1.0; m * n];
+            matmul_add(&mut dst, m, n, k, lhs, rhs, threads);
+            for (got, want) in dst.iter().zip(&expected) {
+                assert!((got - (want + 1.0)).abs() < 1e-4, "{got} vs {want} + 1");
+            }
         }
     }
 }

@@ -1,4 +1,6 @@
-//! Fused operations on burn's Flex CPU backend, each with a hand-written backward pass.
+//! Fused operations on burn's Flex CPU backend, each with a hand-written backward pass: the
+//! channels-last convolution (1-D for the U-Net, 2-D for the ResNet trunk), GroupNorm with
+//! its activation, and max pooling.
 //!
 //! The U-Net built from burn tensor ops spends most of a training update outside its GEMMs:
 //! in re-layout copies, zero-filled allocations and one element-wise pass per op, forward and
@@ -15,11 +17,13 @@
 
 mod conv;
 mod gemm;
-mod group_norm_mish;
+mod group_norm;
+mod max_pool;
 mod panels;
 
-pub use conv::ConvGeometry;
-pub use group_norm_mish::NormSettings;
+pub use conv::{ConvGeometry, ConvGeometry2d};
+pub use group_norm::{Activation, NormSettings};
+pub use max_pool::PoolSettings;
 
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::ops::{Backward, OpsKind};
@@ -44,7 +48,26 @@ pub fn conv1d(
     bias: Tensor<1>,
     geometry: ConvGeometry,
 ) -> Tensor<3> {
-    Tensor::from_dispatch(<Dispatch as FusedBackend>::channels_last_conv1d(
+    Tensor::from_dispatch(<Dispatch as FusedBackend>::channels_last_conv(
+        x.into_dispatch(),
+        weight.into_dispatch(),
+        bias.into_dispatch(),
+        ConvGeometry2d::along_width(geometry),
+    ))
+}
+
+/// `x` `[B, H, W, C_in]` convolved with `weight` `[Kh, Kw, C_in, C_out]` plus `bias`
+/// `[C_out]`: `[B, H_out, W_out, C_out]`. The caller checks [`supports`].
+///
+/// # Panics
+/// If the shapes disagree with each other or with `geometry`.
+pub fn conv2d(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    geometry: ConvGeometry2d,
+) -> Tensor<4> {
+    Tensor::from_dispatch(<Dispatch as FusedBackend>::channels_last_conv(
         x.into_dispatch(),
         weight.into_dispatch(),
         bias.into_dispatch(),
@@ -52,18 +75,18 @@ pub fn conv1d(
     ))
 }
 
-/// `mish(GroupNorm(x)·γ + β)` over `x` `[B, T, C]` with `gamma`, `beta` `[C]`. The caller
-/// checks [`supports`].
+/// `activation(GroupNorm(x)·γ + β)` over `x` `[B, T, C]` or `[B, H, W, C]` with `gamma`,
+/// `beta` `[C]`. The caller checks [`supports`].
 ///
 /// # Panics
 /// If the shapes disagree or `settings.groups` does not divide C.
-pub fn group_norm_mish(
-    x: Tensor<3>,
+pub fn group_norm_activation<const D: usize>(
+    x: Tensor<D>,
     gamma: Tensor<1>,
     beta: Tensor<1>,
     settings: NormSettings,
-) -> Tensor<3> {
-    Tensor::from_dispatch(<Dispatch as FusedBackend>::group_norm_mish(
+) -> Tensor<D> {
+    Tensor::from_dispatch(<Dispatch as FusedBackend>::group_norm_activation(
         x.into_dispatch(),
         gamma.into_dispatch(),
         beta.into_dispatch(),
@@ -71,61 +94,82 @@ pub fn group_norm_mish(
     ))
 }
 
+/// Max pooling over `x` `[B, H, W, C]`. The caller checks [`supports`].
+///
+/// # Panics
+/// If `x` is not 4-D or a side is too short for the window.
+pub fn max_pool2d(x: Tensor<4>, settings: PoolSettings) -> Tensor<4> {
+    Tensor::from_dispatch(<Dispatch as FusedBackend>::channels_last_max_pool2d(
+        x.into_dispatch(),
+        settings,
+    ))
+}
+
 /// The fused ops as backend operations, so autodiff records each as one node.
 #[backend_extension(Flex, Autodiff)]
 pub trait FusedBackend: Backend {
-    fn channels_last_conv1d(
+    fn channels_last_conv(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
-        geometry: ConvGeometry,
+        geometry: ConvGeometry2d,
     ) -> FloatTensor<Self>;
 
-    fn group_norm_mish(
+    fn group_norm_activation(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         settings: NormSettings,
     ) -> FloatTensor<Self>;
+
+    fn channels_last_max_pool2d(x: FloatTensor<Self>, settings: PoolSettings) -> FloatTensor<Self>;
 }
 
 impl FusedBackend for Flex {
-    fn channels_last_conv1d(
+    fn channels_last_conv(
         x: FlexTensor,
         weight: FlexTensor,
         bias: FlexTensor,
-        geometry: ConvGeometry,
+        geometry: ConvGeometry2d,
     ) -> FlexTensor {
         conv::forward(&x, &weight, &bias, geometry, true)
     }
 
-    fn group_norm_mish(
+    fn group_norm_activation(
         x: FlexTensor,
         gamma: FlexTensor,
         beta: FlexTensor,
         settings: NormSettings,
     ) -> FlexTensor {
-        group_norm_mish::forward(&x, &gamma, &beta, settings)
+        group_norm::forward(&x, &gamma, &beta, settings)
+    }
+
+    fn channels_last_max_pool2d(x: FlexTensor, settings: PoolSettings) -> FlexTensor {
+        max_pool::forward(&x, settings)
     }
 }
 
 impl<C: CheckpointStrategy> FusedBackend for Autodiff<Flex, C> {
-    fn channels_last_conv1d(
+    fn channels_last_conv(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
-        geometry: ConvGeometry,
+        geometry: ConvGeometry2d,
     ) -> FloatTensor<Self> {
         conv::record::<C>(x, weight, bias, geometry)
     }
 
-    fn group_norm_mish(
+    fn group_norm_activation(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         settings: NormSettings,
     ) -> FloatTensor<Self> {
-        group_norm_mish::record::<C>(x, gamma, beta, settings)
+        group_norm::record::<C>(x, gamma, beta, settings)
+    }
+
+    fn channels_last_max_pool2d(x: FloatTensor<Self>, settings: PoolSettings) -> FloatTensor<Self> {
+        max_pool::record::<C>(x, settings)
     }
 }
 

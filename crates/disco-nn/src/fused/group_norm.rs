@@ -1,5 +1,6 @@
-//! GroupNorm (affine) followed by Mish, on channels-last `[B, T, C]`: one pass over the input
-//! for the statistics and one for the output forward, two backward.
+//! GroupNorm (affine) followed by an activation — Mish (the U-Net), ReLU or none (the ResNet)
+//! — on channels-last `[B, T, C]` or `[B, H, W, C]`: one pass over the input for the
+//! statistics and one for the output forward, two backward.
 //!
 //! As burn ops ([`crate::channels_last::group_norm`] then [`crate::mish::mish`]) the pair is
 //! about a dozen element-wise passes forward and as many again backward, each allocating its
@@ -19,11 +20,34 @@ use super::{contiguous, record_ternary, tensor, PARALLEL_ELEMENTS};
 use crate::mish::MISH_CLAMP;
 
 /// GroupNorm's settings: `groups` groups of consecutive channels, `epsilon` added to the
-/// variance.
+/// variance, and the activation applied to the normalised values.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct NormSettings {
     pub groups: usize,
     pub epsilon: f64,
+    pub activation: Activation,
+}
+
+/// What follows the normalisation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    Mish,
+    Relu,
+    /// The normalised values themselves.
+    Identity,
+}
+
+impl Activation {
+    /// The activation and its derivative at `z`.
+    #[inline]
+    fn value_and_slope(self, z: f32) -> (f32, f32) {
+        match self {
+            Activation::Mish => mish_and_slope(z),
+            Activation::Relu if z > 0.0 => (z, 1.0),
+            Activation::Relu => (0.0, 0.0),
+            Activation::Identity => (z, 1.0),
+        }
+    }
 }
 
 /// Mish and its derivative at `z`, with one exponential: `tanh(softplus z) = n / (n + 2)`,
@@ -54,12 +78,12 @@ struct Shape {
 impl Shape {
     fn new(x: &FlexTensor, gamma: &FlexTensor, settings: NormSettings) -> Self {
         let dims = x.layout().shape();
-        assert_eq!(
-            dims.num_dims(),
-            3,
-            "group_norm_mish input must be [B, T, C]"
+        let rank = dims.num_dims();
+        assert!(
+            (3..=4).contains(&rank),
+            "GroupNorm input must be [B, T, C] or [B, H, W, C]"
         );
-        let (channels, groups) = (dims[2], settings.groups);
+        let (channels, groups) = (dims[rank - 1], settings.groups);
         assert_eq!(
             gamma.layout().shape().num_elements(),
             channels,
@@ -71,7 +95,7 @@ impl Shape {
         );
         Self {
             batch: dims[0],
-            steps: dims[1],
+            steps: dims[1..rank - 1].iter().product(),
             channels,
             groups,
         }
@@ -92,15 +116,30 @@ impl Shape {
 }
 
 /// Mean and 1/√(var + ε) of each group of one batch element `x_b` `[T, C]` (two passes, as
-/// burn's mean-of-squared-deviations).
+/// burn's mean-of-squared-deviations). Each pass sums per channel down the steps, rows of C
+/// contiguous values the compiler vectorises, then adds a group's channels.
 fn group_stats(x_b: &[f32], shape: Shape, epsilon: f64) -> Vec<(f32, f32)> {
-    let (c, w) = (shape.channels, shape.group_width());
-    (0..shape.groups)
-        .map(|g| {
-            let group = || x_b.chunks_exact(c).flat_map(|row| &row[g * w..(g + 1) * w]);
-            let mean = group().sum::<f32>() / shape.group_size();
-            let var = group().map(|v| (v - mean) * (v - mean)).sum::<f32>() / shape.group_size();
-            (mean, 1.0 / (var + epsilon as f32).sqrt())
+    let (c, w, n) = (shape.channels, shape.group_width(), shape.group_size());
+    let mut sums = vec![0.0f32; c];
+    for row in x_b.chunks_exact(c) {
+        sums.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+    }
+    // Each channel's group mean, so the second pass runs down whole rows too.
+    let means: Vec<f32> = sums
+        .chunks_exact(w)
+        .flat_map(|group| std::iter::repeat_n(group.iter().sum::<f32>() / n, w))
+        .collect();
+    sums.fill(0.0);
+    for row in x_b.chunks_exact(c) {
+        for ((s, v), m) in sums.iter_mut().zip(row).zip(&means) {
+            *s += (v - m) * (v - m);
+        }
+    }
+    sums.chunks_exact(w)
+        .zip(means.chunks_exact(w))
+        .map(|(group, mean)| {
+            let var = group.iter().sum::<f32>() / n;
+            (mean[0], 1.0 / (var + epsilon as f32).sqrt())
         })
         .collect()
 }
@@ -127,7 +166,8 @@ fn for_each_batch<A: Send, B: Send>(
     }
 }
 
-/// `mish(GroupNorm(x)·γ + β)`, and the per-(batch, group) statistics the backward reuses.
+/// `activation(GroupNorm(x)·γ + β)`, and the per-(batch, group) statistics the backward
+/// reuses.
 fn forward_with_stats(
     x: &FlexTensor,
     gamma: &FlexTensor,
@@ -135,6 +175,7 @@ fn forward_with_stats(
     settings: NormSettings,
 ) -> (FlexTensor, Vec<(f32, f32)>) {
     let shape = Shape::new(x, gamma, settings);
+    let dims = x.layout().shape().to_vec();
     let (x, gamma, beta) = (contiguous(x), contiguous(gamma), contiguous(beta));
     let xs = x.as_slice::<f32>().expect("contiguous");
     let (gamma, beta) = (
@@ -153,17 +194,30 @@ fn forward_with_stats(
         |b, y_b, stats_b| {
             let x_b = &xs[b * shape.per_batch()..(b + 1) * shape.per_batch()];
             stats_b.copy_from_slice(&group_stats(x_b, shape, settings.epsilon));
+            // z = x·scale + shift per channel: (x − mean)·rstd·γ + β.
+            let (mut scale, mut shift) = (vec![0.0f32; c], vec![0.0f32; c]);
+            for ch in 0..c {
+                let (mean, rstd) = stats_b[ch / w];
+                scale[ch] = rstd * gamma[ch];
+                shift[ch] = beta[ch] - mean * scale[ch];
+            }
             for (row_x, row_y) in x_b.chunks_exact(c).zip(y_b.chunks_exact_mut(c)) {
-                for (g, &(mean, rstd)) in stats_b.iter().enumerate() {
-                    for ch in g * w..(g + 1) * w {
-                        let z = (row_x[ch] - mean) * rstd * gamma[ch] + beta[ch];
-                        row_y[ch] = mish_and_slope(z).0;
-                    }
+                let z = row_x
+                    .iter()
+                    .zip(&scale)
+                    .zip(&shift)
+                    .map(|((x, a), b)| x * a + b);
+                match settings.activation {
+                    Activation::Relu => row_y.iter_mut().zip(z).for_each(|(y, z)| *y = z.max(0.0)),
+                    Activation::Identity => row_y.iter_mut().zip(z).for_each(|(y, z)| *y = z),
+                    Activation::Mish => row_y
+                        .iter_mut()
+                        .zip(z)
+                        .for_each(|(y, z)| *y = mish_and_slope(z).0),
                 }
             }
         },
     );
-    let dims = [shape.batch, shape.steps, c];
     (tensor(y, &dims), stats)
 }
 
@@ -184,10 +238,10 @@ pub(super) fn record<C: CheckpointStrategy>(
     settings: NormSettings,
 ) -> FloatTensor<Autodiff<Flex, C>> {
     record_ternary::<C, _, _>(
-        NormMishBackward,
+        NormBackward,
         [x, gamma, beta],
         |x, gamma, beta| forward_with_stats(x, gamma, beta, settings),
-        |[x, gamma, beta], stats| NormMishState {
+        |[x, gamma, beta], stats| NormState {
             x,
             gamma,
             beta,
@@ -198,7 +252,7 @@ pub(super) fn record<C: CheckpointStrategy>(
 }
 
 #[derive(Clone, Debug)]
-struct NormMishState {
+struct NormState {
     x: FlexTensor,
     gamma: FlexTensor,
     beta: FlexTensor,
@@ -208,15 +262,15 @@ struct NormMishState {
 }
 
 #[derive(Debug)]
-struct NormMishBackward;
+struct NormBackward;
 
-impl Backward<Flex, 3> for NormMishBackward {
-    type State = NormMishState;
+impl Backward<Flex, 3> for NormBackward {
+    type State = NormState;
 
-    fn backward(self, ops: Ops<NormMishState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+    fn backward(self, ops: Ops<NormState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [x_node, gamma_node, beta_node] = ops.parents;
         let dy = grads.consume::<Flex>(&ops.node);
-        let NormMishState {
+        let NormState {
             x,
             gamma,
             beta,
@@ -224,6 +278,7 @@ impl Backward<Flex, 3> for NormMishBackward {
             settings,
         } = ops.state;
         let shape = Shape::new(&x, &gamma, settings);
+        let dims = x.layout().shape().to_vec();
         let (x, gamma, beta, dy) = (
             contiguous(&x),
             contiguous(&gamma),
@@ -262,7 +317,8 @@ impl Backward<Flex, 3> for NormMishBackward {
                         let (mut s1, mut s2) = sums[g];
                         for ch in g * w..(g + 1) * w {
                             let x_hat = (row_x[ch] - mean) * rstd;
-                            let slope = mish_and_slope(x_hat * gamma[ch] + beta[ch]).1;
+                            let z = x_hat * gamma[ch] + beta[ch];
+                            let slope = settings.activation.value_and_slope(z).1;
                             let dz = row_dy[ch] * slope;
                             d_gamma[ch] += dz * x_hat;
                             d_beta[ch] += dz;
@@ -298,7 +354,7 @@ impl Backward<Flex, 3> for NormMishBackward {
             grads.register::<Flex>(node.id, tensor(d_affine[c..].to_vec(), &[c]));
         }
         if let Some(node) = x_node {
-            grads.register::<Flex>(node.id, tensor(dx, &[shape.batch, shape.steps, c]));
+            grads.register::<Flex>(node.id, tensor(dx, &dims));
         }
     }
 }
@@ -311,10 +367,13 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution as _, Normal};
 
+    use super::{Activation, NormSettings};
     use crate::channels_last::{group_norm, group_norm_mish};
-    use crate::fused::supports;
+    use crate::fused::{group_norm_activation, supports};
     use crate::mish::mish;
     use crate::test_util::{assert_close_to, values};
+    use burn::nn::GroupNorm;
+    use burn::tensor::activation::relu;
 
     /// The bound of this op's comparisons (two implementations summing in different orders).
     fn assert_close(what: &str, fused: Vec<f32>, reference: Vec<f32>) {
@@ -335,52 +394,94 @@ mod tests {
         Tensor::from_data(TensorData::new(v, shape), device)
     }
 
+    /// The fused op with `activation` on `x` `[B, T, C]`, and the burn-op composition.
+    fn both(x: Tensor<3>, norm: &GroupNorm, activation: Activation) -> (Tensor<3>, Tensor<3>) {
+        let reference = group_norm(x.clone(), norm);
+        let (gamma, beta) = (norm.gamma.as_ref().unwrap(), norm.beta.as_ref().unwrap());
+        let settings = NormSettings {
+            groups: norm.num_groups,
+            epsilon: norm.epsilon,
+            activation,
+        };
+        let fused = match activation {
+            Activation::Mish => group_norm_mish(x, norm),
+            _ => group_norm_activation(x, gamma.val(), beta.val(), settings),
+        };
+        let reference = match activation {
+            Activation::Mish => mish(reference),
+            Activation::Relu => relu(reference),
+            Activation::Identity => reference,
+        };
+        (fused, reference)
+    }
+
     /// γ and β away from (1, 0) (wide enough to pass Mish's clamp at 20), an input with an
-    /// offset, on a transposed (non-contiguous) view, seeded. The tolerance allows for f32
-    /// rounding in the two implementations' different summation orders (5e-5 for γ and β,
-    /// whose gradients sum B·T products each). Every group holds ≥ 6 values: with 2, x̂ = ±1,
-    /// the true input gradient is 0 and both sides return rounding amplified by 1/σ.
+    /// offset, on a transposed (non-contiguous) view, seeded, for every activation. The
+    /// tolerance allows for f32 rounding in the two implementations' different summation
+    /// orders (5e-5 for γ and β, whose gradients sum B·T products each). Every group holds ≥ 6
+    /// values: with 2, x̂ = ±1, the true input gradient is 0 and both sides return rounding
+    /// amplified by 1/σ.
     #[test]
-    fn fused_equals_group_norm_then_mish_forward_and_gradients() {
+    fn fused_equals_group_norm_then_activation_forward_and_gradients() {
         let device = Device::flex().autodiff();
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        for (batch, steps, channels, groups) in
-            [(3, 8, 16, 8), (1, 16, 8, 4), (2, 4, 32, 8), (5, 3, 6, 3)]
-        {
-            let mut norm = GroupNormConfig::new(groups, channels).init(&device);
-            norm.gamma = norm
-                .gamma
-                .map(|g| g.map(|_| normal([channels], 1.0, 8.0, &mut rng, &device).require_grad()));
-            norm.beta = norm
-                .beta
-                .map(|b| b.map(|_| normal([channels], 0.0, 2.0, &mut rng, &device).require_grad()));
-            let x = normal([batch, channels, steps], 5.0, 4.0, &mut rng, &device)
-                .swap_dims(1, 2)
-                .require_grad();
-            assert!(supports(&x));
-            let fused = group_norm_mish(x.clone(), &norm);
-            let reference = mish(group_norm(x.clone(), &norm));
-            assert_close("output", values(fused.clone()), values(reference.clone()));
-            let weights = normal(fused.dims(), 0.0, 1.0, &mut rng, &device);
-            let g_fused = (fused * weights.clone()).sum().backward();
-            let g_ref = (reference * weights).sum().backward();
-            assert_close(
-                "input gradient",
-                values(x.grad(&g_fused).unwrap()),
-                values(x.grad(&g_ref).unwrap()),
-            );
-            for (what, p) in [
-                ("γ", norm.gamma.as_ref().unwrap()),
-                ("β", norm.beta.as_ref().unwrap()),
-            ] {
-                assert_close_to(
-                    &format!("{what} gradient"),
-                    values(p.val().grad(&g_fused).unwrap()),
-                    values(p.val().grad(&g_ref).unwrap()),
-                    5e-5,
+        for activation in [Activation::Mish, Activation::Relu, Activation::Identity] {
+            for (batch, steps, channels, groups) in
+                [(3, 8, 16, 8), (1, 16, 8, 4), (2, 4, 32, 8), (5, 3, 6, 3)]
+            {
+                let mut norm = GroupNormConfig::new(groups, channels).init(&device);
+                norm.gamma = norm.gamma.map(|g| {
+                    g.map(|_| normal([channels], 1.0, 8.0, &mut rng, &device).require_grad())
+                });
+                norm.beta = norm.beta.map(|b| {
+                    b.map(|_| normal([channels], 0.0, 2.0, &mut rng, &device).require_grad())
+                });
+                let x = normal([batch, channels, steps], 5.0, 4.0, &mut rng, &device)
+                    .swap_dims(1, 2)
+                    .require_grad();
+                assert!(supports(&x));
+                let (fused, reference) = both(x.clone(), &norm, activation);
+                assert_close("output", values(fused.clone()), values(reference.clone()));
+                let weights = normal(fused.dims(), 0.0, 1.0, &mut rng, &device);
+                let g_fused = (fused * weights.clone()).sum().backward();
+                let g_ref = (reference * weights).sum().backward();
+                assert_close(
+                    &format!("{activation:?} input gradient"),
+                    values(x.grad(&g_fused).unwrap()),
+                    values(x.grad(&g_ref).unwrap()),
                 );
+                for (what, p) in [
+                    ("γ", norm.gamma.as_ref().unwrap()),
+                    ("β", norm.beta.as_ref().unwrap()),
+                ] {
+                    assert_close_to(
+                        &format!("{activation:?} {what} gradient"),
+                        values(p.val().grad(&g_fused).unwrap()),
+                        values(p.val().grad(&g_ref).unwrap()),
+                        5e-5,
+                    );
+                }
             }
         }
+    }
+
+    /// A `[B, H, W, C]` input is normalised over both spatial axes, as `[B, H·W, C]`.
+    #[test]
+    fn four_dimensional_input_is_normalised_over_height_and_width() {
+        let device = Device::flex();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let norm = GroupNormConfig::new(4, 16).init(&device);
+        let x = normal([2, 5, 3, 16], 1.0, 3.0, &mut rng, &device);
+        let settings = NormSettings {
+            groups: 4,
+            epsilon: norm.epsilon,
+            activation: Activation::Relu,
+        };
+        let (gamma, beta) = (norm.gamma.as_ref().unwrap(), norm.beta.as_ref().unwrap());
+        let fused = group_norm_activation(x.clone(), gamma.val(), beta.val(), settings);
+        assert_eq!(fused.dims(), [2, 5, 3, 16]);
+        let flat = relu(group_norm(x.reshape([2, 15, 16]), &norm));
+        assert_close("output", values(fused), values(flat));
     }
 
     #[test]
