@@ -63,6 +63,7 @@ pub use dynamics::{
 };
 pub use ema::{EmaConfig, EmaModel};
 pub use error::{KeyProblem, WeightsError};
+pub use fused::{counted_flops, row_major_matmul};
 pub use image_encoder::{rgb_to_unit, ImageEncoder, ImageEncoderConfig};
 pub use keys::{keyed_tensors, load_keyed, KeyNaming, KeyedModule};
 pub use mlp::{Mlp, MlpConfig};

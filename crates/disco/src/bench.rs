@@ -2,6 +2,7 @@
 //! `results/` can be reproduced and compared across machines.
 
 mod image_policy;
+mod roofline;
 mod serve;
 mod visual;
 
@@ -29,6 +30,7 @@ use crate::policy::{epsilon_mse, DiffusionPolicy, Normalizers, PolicyConfig, Pre
 use crate::rollout::{run_rollouts, DiffusionActor, RolloutConfig, TimedPolicy};
 
 pub use image_policy::{run_image_policy_bench, ImagePolicyBenchSpec};
+pub use roofline::{run_roofline_bench, RooflineBenchSpec};
 pub use serve::{run_serve_bench, ClientMode, ServeBenchSpec, ServeLoad};
 pub use visual::{run_visual_bench, VisualBenchSpec};
 

@@ -195,6 +195,10 @@ enum BenchCommand {
     /// N clients at a fixed control rate against a running `disco serve`: chunk latency
     /// p50 / p99, achieved rate, batch sizes.
     Serve(disco::cli::bench::ServeBenchArgs),
+    /// The machine's memory read bandwidth and GEMM rate, and every network (U-Net, ResNet18
+    /// encoder, DINOv2, dynamics transformer) as a fraction of its floor; `--out` writes the
+    /// JSON that scripts/bench_table.py sets beside PyTorch's.
+    Roofline(disco::cli::bench::RooflineBenchArgs),
 }
 
 /// Runs one `disco bench` command.
@@ -208,6 +212,7 @@ fn run_bench(what: BenchCommand, device: ComputeDevice) -> Result<()> {
         BenchCommand::ImageEncoder(args) => bench::run_image_encoder_bench(&args.spec(device)),
         BenchCommand::Visual(args) => bench::run_visual_bench(&args.spec(device)),
         BenchCommand::ImagePolicy(args) => bench::run_image_policy_bench(&args.spec(device)),
+        BenchCommand::Roofline(args) => bench::run_roofline_bench(&args.spec(device)),
         BenchCommand::Serve(args) => {
             let runs = bench::run_serve_bench(&args.spec()?)?;
             if let Some(out) = &args.out {

@@ -1,6 +1,18 @@
 //! A row-major matrix product on the `gemm` crate, with operands given by strides so
 //! transposed views need no copy.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Floating-point operations (2·m·n·k per product) of every product computed here since the
+/// process started: how `disco bench roofline` counts the FLOPs of a network built on the
+/// fused ops (one relaxed add per product, nothing next to the product).
+static FLOPS: AtomicU64 = AtomicU64::new(0);
+
+/// The running count of [`FLOPS`].
+pub fn counted_flops() -> u64 {
+    FLOPS.load(Ordering::Relaxed)
+}
+
 /// burn Flex's threshold for a multi-threaded GEMM (m·n·k ≥ 192³), kept so the fused ops
 /// split work as burn's matmul does.
 const PARALLEL_GEMM_OPS: usize = 192 * 192 * 192;
@@ -98,6 +110,7 @@ unsafe fn product(
         lhs.fits(m, k) && rhs.fits(k, n),
         "matmul operand out of bounds"
     );
+    FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
     let parallelism = if threads == Threads::Shared
         && m.saturating_mul(n).saturating_mul(k) >= PARALLEL_GEMM_OPS
     {

@@ -22,6 +22,7 @@ mod max_pool;
 mod panels;
 
 pub use conv::{ConvGeometry, ConvGeometry2d};
+pub use gemm::counted_flops;
 pub use group_norm::{Activation, NormSettings};
 pub use max_pool::PoolSettings;
 
@@ -31,6 +32,23 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, DispatchDevice, Flex};
 use burn::tensor::{DType, Tensor, TensorData};
 use burn_flex::FlexTensor;
+
+/// `lhs [m, k] · rhs [k, n]`, both row-major, by the GEMM the fused ops call (all of rayon's
+/// threads): the matrix-product rate `disco bench roofline` measures the machine with.
+///
+/// # Panics
+/// If an operand does not hold its `m·k` or `k·n` values.
+pub fn row_major_matmul(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32]) -> Vec<f32> {
+    assert!(
+        lhs.len() == m * k && rhs.len() == k * n,
+        "matmul operand sizes"
+    );
+    let (lhs, rhs) = (
+        gemm::Strided::new(lhs, k as isize, 1),
+        gemm::Strided::new(rhs, n as isize, 1),
+    );
+    gemm::matmul(m, n, k, lhs, rhs, gemm::Threads::Shared)
+}
 
 /// Whether the fused ops can run on `x`'s device and dtype.
 pub fn supports<const D: usize>(x: &Tensor<D>) -> bool {

@@ -8,7 +8,7 @@ use disco_nn::ComputeDevice;
 
 use crate::bench::{
     GuidanceBenchSpec, ImageEncoderBenchSpec, ImagePolicyBenchSpec, PolicyBenchSpec,
-    RolloutBenchSpec, VisualBenchSpec,
+    RolloutBenchSpec, RooflineBenchSpec, VisualBenchSpec,
 };
 use crate::policy::Preset;
 
@@ -196,6 +196,32 @@ impl ImagePolicyBenchArgs {
             train_batch: a.train_batch.clone(),
             envs: a.envs,
             repeats: a.repeats,
+        }
+    }
+}
+
+/// Arguments of `disco bench roofline`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct RooflineBenchArgs {
+    /// Timed repetitions per network (after one untimed warm-up); the median is reported.
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+    /// Only the networks whose id contains one of these, comma-separated (`unet-cpu,resnet`).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+    /// Also write the figures as JSON, for `scripts/bench_table.py`.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+impl RooflineBenchArgs {
+    /// The spec these flags ask for, computing on `device` (the command line's `--device`).
+    pub fn spec(&self, device: ComputeDevice) -> RooflineBenchSpec {
+        RooflineBenchSpec {
+            repeats: self.repeats,
+            only: self.only.clone(),
+            out: self.out.clone(),
+            device,
         }
     }
 }
