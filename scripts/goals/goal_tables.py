@@ -7,6 +7,7 @@ data, the student with switch_on held out, beside each task's single-task ranked
 
     scripts/goals/goal_student.sh 0 16000               # runs/goals
     HOLDOUT=switch_on scripts/goals/goal_student.sh 0 14000
+    DROPOUT=0.1 GUIDANCE="1.5 2 3" scripts/goals/goal_student.sh 0 16000
     scripts/goals/collect.sh                            # copies the cells here
     python3 scripts/goals/goal_tables.py 0
 """
@@ -49,6 +50,11 @@ def main(seed):
             CELLS / f"goal8_s{seed}_u16000" / cell(t, "__shown-none")),
         "goal guidance W = 2 (16,000, no dropout)": lambda t: strict(
             CELLS / f"goal8_s{seed}_u16000-gg2" / cell(t)),
+        "dropout 0.1 (16,000)": lambda t: strict(CELLS / f"goal8-d0.1_s{seed}_u16000" / cell(t)),
+        "dropout 0.1, no goal": lambda t: strict(
+            CELLS / f"goal8-d0.1_s{seed}_u16000" / cell(t, "__shown-none")),
+        **{f"dropout 0.1, W = {w}": (lambda w: lambda t: strict(
+            CELLS / f"goal8-d0.1_s{seed}_u16000-gg{w}" / cell(t)))(w) for w in ("1.5", "2", "3")},
         "switch_on held out, 14,000": lambda t: strict(
             CELLS / f"goal7-switch_on_s{seed}_u14000" / cell(t)),
         "single-task ranked": lambda t: strict(

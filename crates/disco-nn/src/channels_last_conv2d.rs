@@ -102,7 +102,9 @@ mod tests {
 
     use super::*;
     use crate::keys::{keyed_tensors, load_keyed, KeyNaming};
-    use crate::test_util::{assert_close, project, values};
+    use crate::test_util::{
+        assert_close, assert_close_to, assert_same_output_and_input_gradient, values,
+    };
 
     /// The trunk's layer shapes (7×7/2, 3×3/1, 3×3/2, 1×1/2) and odd sides, on a transposed
     /// (non-contiguous) input: fused equals burn's convolution, output and every gradient.
@@ -130,20 +132,13 @@ mod tests {
             .require_grad();
             assert!(fused::supports(&x));
             let (fused, want) = (layer.forward(x.clone()), layer.forward_reference(x.clone()));
-            assert_eq!(fused.dims(), want.dims(), "{k}×{k}/{s}");
-            assert_close("output", values(fused.clone()), values(want.clone()));
-            let (g_fused, g_ref) = (project(fused).backward(), project(want).backward());
+            let (g_fused, g_ref) = assert_same_output_and_input_gradient(&x, fused, want);
             let kernel = layer.weight.val();
-            for (what, ours, theirs) in [
-                ("input", x.grad(&g_fused), x.grad(&g_ref)),
-                ("kernel", kernel.grad(&g_fused), kernel.grad(&g_ref)),
-            ] {
-                assert_close(
-                    &format!("{what} gradient, {k}×{k}/{s}"),
-                    values(ours.unwrap()),
-                    values(theirs.unwrap()),
-                );
-            }
+            assert_close(
+                &format!("kernel gradient, {k}×{k}/{s}"),
+                values(kernel.grad(&g_fused).unwrap()),
+                values(kernel.grad(&g_ref).unwrap()),
+            );
         }
     }
 
@@ -164,14 +159,8 @@ mod tests {
         let x = Tensor::<4>::random([32, 48, 48, 16], Distribution::Normal(0.0, 1.0), &device)
             .require_grad();
         let (fused, want) = (layer.forward(x.clone()), layer.forward_reference(x.clone()));
-        assert_close("output", values(fused.clone()), values(want.clone()));
-        let (g_fused, g_ref) = (project(fused).backward(), project(want).backward());
-        assert_close(
-            "input gradient",
-            values(x.grad(&g_fused).unwrap()),
-            values(x.grad(&g_ref).unwrap()),
-        );
-        crate::test_util::assert_close_to(
+        let (g_fused, g_ref) = assert_same_output_and_input_gradient(&x, fused, want);
+        assert_close_to(
             "kernel gradient",
             values(layer.weight.val().grad(&g_fused).unwrap()),
             values(layer.weight.val().grad(&g_ref).unwrap()),

@@ -382,7 +382,9 @@ mod tests {
 
     use super::*;
     use crate::keys::keyed_tensors;
-    use crate::test_util::{assert_close_to, keyed_gradients, project, values};
+    use crate::test_util::{
+        assert_close_to, assert_same_output_and_input_gradient, keyed_gradients, values,
+    };
 
     #[test]
     fn resnet18_group_norms_have_channels_over_16_groups() {
@@ -489,19 +491,7 @@ mod tests {
                 block.run(x.clone(), Kernels::Fused),
                 block.run(x.clone(), Kernels::Reference),
             );
-            assert_close_to(
-                "output",
-                values(fused.clone()),
-                values(reference.clone()),
-                1e-5,
-            );
-            let (g_fused, g_ref) = (project(fused).backward(), project(reference).backward());
-            assert_close_to(
-                "input gradient",
-                values(x.grad(&g_fused).unwrap()),
-                values(x.grad(&g_ref).unwrap()),
-                1e-5,
-            );
+            let (g_fused, g_ref) = assert_same_output_and_input_gradient(&x, fused, reference);
             let (ours, theirs) = (
                 keyed_gradients(&block, &g_fused),
                 keyed_gradients(&block, &g_ref),

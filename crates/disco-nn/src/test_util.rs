@@ -33,6 +33,24 @@ pub fn project<const D: usize>(y: Tensor<D>) -> Tensor<1> {
     (y * w).sum()
 }
 
+/// Asserts `ours` equals `reference` (at [`assert_close`]'s 1e-5) and that both send `x` the
+/// same gradient through [`project`]; returns both gradient sets for the parameters' checks.
+pub fn assert_same_output_and_input_gradient<const D: usize, const E: usize>(
+    x: &Tensor<D>,
+    ours: Tensor<E>,
+    reference: Tensor<E>,
+) -> (burn::tensor::Gradients, burn::tensor::Gradients) {
+    assert_eq!(ours.dims(), reference.dims(), "output shapes");
+    assert_close("output", values(ours.clone()), values(reference.clone()));
+    let (g_ours, g_ref) = (project(ours).backward(), project(reference).backward());
+    assert_close(
+        "input gradient",
+        values(x.grad(&g_ours).expect("our input gradient")),
+        values(x.grad(&g_ref).expect("the reference's input gradient")),
+    );
+    (g_ours, g_ref)
+}
+
 /// Every parameter's gradient in `grads`, with its key, in key order (parameters without one
 /// are left out).
 pub fn keyed_gradients<M: KeyedModule + Clone>(

@@ -192,7 +192,7 @@ mod tests {
 
     use super::PoolSettings;
     use crate::fused::{max_pool2d as fused_max_pool2d, supports};
-    use crate::test_util::{assert_close, project, values};
+    use crate::test_util::assert_same_output_and_input_gradient;
 
     /// burn's pool on `[B, C, H, W]` around the transposes, the reference.
     fn reference(x: Tensor<4>, s: PoolSettings) -> Tensor<4> {
@@ -224,15 +224,8 @@ mod tests {
                 .require_grad();
             assert!(supports(&x));
             let (fused, want) = (fused_max_pool2d(x.clone(), s), reference(x.clone(), s));
-            assert_eq!(fused.dims(), want.dims(), "{s:?}");
-            assert_eq!(fused.dims()[1], s.out_side(side));
-            assert_close("output", values(fused.clone()), values(want.clone()));
-            let (g_fused, g_ref) = (project(fused).backward(), project(want).backward());
-            assert_close(
-                "input gradient",
-                values(x.grad(&g_fused).unwrap()),
-                values(x.grad(&g_ref).unwrap()),
-            );
+            assert_eq!(fused.dims()[1], s.out_side(side), "{s:?}");
+            assert_same_output_and_input_gradient(&x, fused, want);
         }
     }
 }
