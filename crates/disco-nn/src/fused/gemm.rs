@@ -3,12 +3,12 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Floating-point operations (2·m·n·k per product) of every product computed here since the
-/// process started: how `disco bench roofline` counts the FLOPs of a network built on the
-/// fused ops (one relaxed add per product, nothing next to the product).
+/// The running count behind [`counted_flops`].
 static FLOPS: AtomicU64 = AtomicU64::new(0);
 
-/// The running count of [`FLOPS`].
+/// Floating-point operations (2·m·n·k per product) of every product the fused ops computed
+/// since the process started: how `disco bench roofline` counts the FLOPs of a network built
+/// on them (one relaxed add per product, nothing next to the product).
 pub fn counted_flops() -> u64 {
     FLOPS.load(Ordering::Relaxed)
 }
