@@ -168,31 +168,6 @@ mod tests {
         );
     }
 
-    /// On the tape-free device a 3×3 stride-1 convolution over enough tiles runs by Winograd
-    /// F(2×2, 3×3) (odd sides included); it equals burn's convolution to f32 rounding.
-    #[test]
-    fn tape_free_three_by_three_convolutions_match_burns() {
-        let device = Device::flex();
-        let init = Initializer::Normal {
-            mean: 0.0,
-            std: 0.1,
-        };
-        for (c, side, batch) in [(16, 21, 3), (64, 11, 2), (8, 16, 1)] {
-            let layer = ChannelsLastConv2d::new([c, 2 * c], 3, 1, 1, &init, &device);
-            let x = Tensor::<4>::random(
-                [batch, side, side + 1, c],
-                Distribution::Normal(0.0, 1.0),
-                &device,
-            );
-            assert_close_to(
-                &format!("{c} channels, {side} px, batch {batch}"),
-                values(layer.forward(x.clone())),
-                values(layer.forward_reference(x)),
-                1e-5,
-            );
-        }
-    }
-
     /// A PyTorch-layout kernel `[C_out, C_in, Kh, Kw]` loads into `[Kh, Kw, C_in, C_out]` and
     /// saves back unchanged.
     #[test]

@@ -453,8 +453,8 @@ mod tests {
         );
     }
 
-    /// The fused trunk (channels-last GEMM and Winograd convolutions, fused norms and pool)
-    /// gives the features of the same trunk on burn's ops.
+    /// The fused trunk (channels-last GEMM convolutions, fused norms and pool) gives the
+    /// features of the same trunk on burn's ops.
     ///
     /// Gradients are compared block by block (next test), not through the whole trunk: the
     /// two paths sum in different orders, and a pre-activation within ~1e-6 of ReLU's kink
@@ -465,9 +465,7 @@ mod tests {
         let device = Device::flex();
         device.seed(11);
         let trunk = ResNet18Config::new().init(&device);
-        // 64 × 60 px: layer 1's 16 × 15 maps have 128 tiles, so its convolutions run by
-        // Winograd on this tape-free device (the later layers' maps are too small).
-        let x = Tensor::<4>::random([2, 3, 64, 60], Distribution::Normal(0.5, 0.3), &device);
+        let x = Tensor::<4>::random([2, 3, 40, 36], Distribution::Normal(0.5, 0.3), &device);
         let (fused, reference) = (trunk.forward(x.clone()), trunk.forward_reference(x));
         assert_eq!(fused.dims(), [2, 512, 2, 2]);
         assert_close_to("features", values(fused), values(reference), 1e-4);

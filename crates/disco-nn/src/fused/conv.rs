@@ -26,7 +26,6 @@ use std::ops::Range;
 
 use super::gemm::{matmul, matmul_add, Strided, Threads};
 use super::panels::{self, MIN_PANEL_KERNEL, PANEL};
-use super::winograd;
 use super::{contiguous, record_ternary, tensor, PARALLEL_ELEMENTS};
 
 /// Where the kernel taps read along one axis: a convolution of `kernel` taps and `stride`
@@ -504,16 +503,14 @@ impl Problem {
     }
 }
 
-/// `y = im2col(x) · W + b`. `inference` (the tape-free device's forward, whose result no
-/// backward reads) lets few-row products read a large kernel from its panel copy (see
-/// [`panels`]) and 3×3 stride-1 convolutions over enough tiles run by Winograd
-/// ([`winograd`]).
+/// `y = im2col(x) · W + b`; `use_panels` lets few-row products read a large kernel from its
+/// panel copy (sampling on the tape-free device only, see [`panels`]).
 pub(super) fn forward(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: &FlexTensor,
     geometry: ConvGeometry2d,
-    inference: bool,
+    use_panels: bool,
 ) -> FlexTensor {
     let problem = Problem::new(x, weight, geometry);
     let (x, weight, bias) = (contiguous(x), contiguous(weight), contiguous(bias));
@@ -523,17 +520,7 @@ pub(super) fn forward(
     let (kc, c_out, rows) = (problem.cols(), problem.c_out, problem.rows());
     assert_eq!(b.len(), c_out, "bias length against output channels");
     let dims = problem.y_dims();
-    let [height, width] = problem.input;
-    let tiles = problem.batch * height.div_ceil(2) * width.div_ceil(2);
-    if inference
-        && problem.x_dims.len() == 4
-        && geometry == ConvGeometry2d::square(3, 1, 1)
-        && tiles >= winograd::MIN_TILES
-    {
-        let shape = [problem.batch, height, width, problem.c_in];
-        return tensor(winograd::conv3x3(xs, shape, w, c_out, b), &dims);
-    }
-    if inference && rows <= FEW_ROWS && kc * c_out >= MIN_PANEL_KERNEL {
+    if use_panels && rows <= FEW_ROWS && kc * c_out >= MIN_PANEL_KERNEL {
         let cols = problem.matrix(xs, 0..problem.batch);
         let lhs = Strided::new(&cols, kc as isize, 1);
         let panels = panels::panels(&weight, kc, c_out);

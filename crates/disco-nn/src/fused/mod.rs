@@ -20,7 +20,6 @@ mod gemm;
 mod group_norm;
 mod max_pool;
 mod panels;
-mod winograd;
 
 pub use conv::{ConvGeometry, ConvGeometry2d};
 pub use gemm::counted_flops;
