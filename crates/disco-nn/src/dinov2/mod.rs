@@ -24,12 +24,14 @@
 //! recomputes it on every forward), and the parameters do not require gradients. The forward
 //! pass is still differentiable in the *input* on an autodiff device.
 
+mod host;
 mod naming;
 mod resample;
 #[cfg(test)]
 mod tests;
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
 
 use burn::config::Config;
 use burn::module::{Module, Param};
@@ -38,6 +40,7 @@ use burn::tensor::activation::{gelu, softmax};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::error::WeightsError;
+use crate::fused;
 use crate::keys::{join_key, keyed_tensors, load_keyed, KeyMapper, KeyNaming, KeyedModule, Layout};
 use crate::seeded_init::{Init, SeededInit};
 use crate::tensor_map::TensorMap;
@@ -324,6 +327,9 @@ pub struct Dinov2 {
     /// The position embedding at the configured image size, `[1, 1 + grid², W]`, CLS row first.
     pos: Tensor<3>,
     device: Device,
+    /// The weights laid out for the tape-free host forward, copied on its first call and
+    /// shared by clones (the encoder is frozen, so they never go stale).
+    host: Arc<OnceLock<host::HostDinov2>>,
 }
 
 impl Dinov2 {
@@ -343,6 +349,7 @@ impl Dinov2 {
             config: config.clone(),
             pos,
             device: device.clone(),
+            host: Arc::default(),
         }
     }
 
@@ -427,16 +434,38 @@ impl Dinov2 {
     }
 
     /// Every final-normed token, `[B, 1 + grid², W]`: the CLS token (`x_norm_clstoken`) first,
-    /// then the patch tokens.
+    /// then the patch tokens. On burn's Flex CPU backend without autodiff this runs the fused
+    /// host forward (`results/performance.md`); elsewhere, and on autodiff devices (where it is
+    /// differentiable in the images), [`forward_tokens_reference`](Self::forward_tokens_reference).
     pub fn forward_tokens(&self, images: Tensor<4>) -> Tensor<3> {
+        self.check_images(&images);
+        if !fused::supports(&images) || images.is_autodiff() {
+            return self.forward_tokens_reference(images);
+        }
         let c = &self.config;
-        let [b, channels, h, w] = images.dims();
-        assert_eq!(
-            [channels, h, w],
-            [3, c.image_size, c.image_size],
-            "Dinov2: images must be [B, 3, {0}, {0}]",
-            c.image_size
-        );
+        let host = self.host.get_or_init(|| {
+            let pos = self
+                .pos
+                .to_data()
+                .try_into_vec_as::<f32>()
+                .expect("float position embedding");
+            host::HostDinov2::new(c, &self.weights, &pos)
+        });
+        let batch = images.dims()[0];
+        let pixels = images
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("float images");
+        let tokens = host.forward_tokens(&pixels, c.image_size);
+        let shape = [batch, c.num_patches() + 1, c.width];
+        Tensor::from_data(TensorData::new(tokens, shape), &self.device)
+    }
+
+    /// [`forward_tokens`](Self::forward_tokens) composed of burn tensor ops, on any device.
+    pub fn forward_tokens_reference(&self, images: Tensor<4>) -> Tensor<3> {
+        self.check_images(&images);
+        let c = &self.config;
+        let b = images.dims()[0];
         let patches = self.embed_patches(images);
         let cls = self.weights.cls_token.val().expand([b, 1, c.width]);
         let x = Tensor::cat(vec![cls, patches], 1) + self.pos.clone();
@@ -446,6 +475,17 @@ impl Dinov2 {
             .iter()
             .fold(x, |x, block| block.forward(x));
         self.weights.norm.forward(x)
+    }
+
+    fn check_images(&self, images: &Tensor<4>) {
+        let c = &self.config;
+        let [_, channels, h, w] = images.dims();
+        assert_eq!(
+            [channels, h, w],
+            [3, c.image_size, c.image_size],
+            "Dinov2: images must be [B, 3, {0}, {0}]",
+            c.image_size
+        );
     }
 
     /// The patch embedding `[B, grid², W]`: a Conv2d with kernel = stride = patch has no

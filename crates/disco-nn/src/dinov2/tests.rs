@@ -528,6 +528,20 @@ fn dinov2_batch_of_two_gives_each_image_its_batch_of_one_tokens() {
 }
 
 #[test]
+fn dinov2_host_forward_equals_the_burn_op_forward() {
+    let device = Device::flex();
+    let model = scramble(tiny().init(&device, 17), 18, 0.5);
+    let x = random_images(3, 42, 19, &device);
+    let host = values(model.forward_tokens(x.clone()));
+    let reference = values(model.forward_tokens_reference(x));
+    assert_eq!(host.len(), 3 * 10 * 32);
+    let diff = max_abs_diff(&host, &reference);
+    assert!(diff < 2e-5, "host vs burn ops: {diff}");
+    // A clone shares the host weights, built on the first call.
+    assert!(model.clone().host.get().is_some());
+}
+
+#[test]
 fn dinov2_patch_embedding_is_burns_conv2d() {
     let device = Device::flex();
     let model = scramble(tiny().init(&device, 12), 13, 0.5);

@@ -1,6 +1,7 @@
 //! Fused operations on burn's Flex CPU backend, each with a hand-written backward pass: the
 //! channels-last convolution (1-D for the U-Net, 2-D for the ResNet trunk), GroupNorm with
-//! its activation, and max pooling.
+//! its activation, and max pooling; and, tape free on host buffers, the pre-norm ViT block
+//! (DINOv2's inference).
 //!
 //! The U-Net built from burn tensor ops spends most of a training update outside its GEMMs:
 //! in re-layout copies, zero-filled allocations and one element-wise pass per op, forward and
@@ -20,11 +21,14 @@ mod gemm;
 mod group_norm;
 mod max_pool;
 mod panels;
+mod pointwise;
+mod vit_block;
 
 pub use conv::{ConvGeometry, ConvGeometry2d};
 pub use gemm::counted_flops;
 pub use group_norm::{Activation, NormSettings};
 pub use max_pool::PoolSettings;
+pub(crate) use vit_block::{HostLayerNorm, HostLinear, PreNormBlock};
 
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::ops::{Backward, OpsKind};
