@@ -5,7 +5,9 @@
 //! took ~18 % of a DINOv2 forward (`results/performance.md`). The polynomial forms here are
 //! branch-free, so the compiler vectorises every loop: `exp` is Cephes' `expf` (degree-6
 //! polynomial after reducing by ln 2, ≤ 2 ulp), `erf` is Abramowitz & Stegun 7.1.26 (absolute
-//! error ≤ 1.5e-7), the same form PyTorch's vectorised CPU `erf` uses.
+//! error ≤ 1.5e-7), the same form PyTorch's vectorised CPU `erf` uses. The build targets
+//! baseline x86-64 (SSE2), so each kernel runs through [`vectorized`], which compiles it for
+//! AVX-512 or AVX2 where the CPU has them.
 
 /// 1.5 · 2²³: adding it to |v| < 2²² rounds v to the nearest integer, which then sits in the
 /// low mantissa bits (no `round` call, which baseline x86-64 cannot vectorise).
@@ -41,35 +43,51 @@ pub(super) fn erf(x: f32) -> f32 {
     (1.0 - poly * exp(-a * a)).copysign(x)
 }
 
-/// `v ← GELU(v + bias[column])` over rows of `bias.len()` values: the exact (erf) GELU,
-/// `x/2 · (1 + erf(x/√2))`, DINOv2's `nn.GELU()`.
-pub(super) fn bias_gelu(values: &mut [f32], bias: &[f32]) {
-    for row in values.chunks_exact_mut(bias.len()) {
-        for (v, b) in row.iter_mut().zip(bias) {
-            let x = *v + b;
-            *v = 0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
+/// `f()` compiled for AVX-512F or AVX2 + FMA when the CPU has them (checked once and cached
+/// by std), for baseline x86-64 otherwise: `f` and the `#[inline(always)]` kernels it calls
+/// are inlined into the feature-enabled function and vectorised there.
+#[inline(always)]
+fn vectorized<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { avx512(f) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has AVX2 and FMA.
+            return unsafe { avx2(f) };
         }
     }
+    f()
 }
 
-/// Each row of `cols` values replaced by `softmax(scale · row)`.
-pub(super) fn softmax_rows(values: &mut [f32], cols: usize, scale: f32) {
-    for row in values.chunks_exact_mut(cols) {
-        let max = max(row);
-        let mut sum = 0.0;
-        for v in row.iter_mut() {
-            *v = exp((*v - max) * scale);
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
-        row.iter_mut().for_each(|v| *v *= inv);
+/// `Σ f(v)`, in eight lanes (a plain `sum` is one sequential chain, which does not vectorise).
+#[inline(always)]
+fn sum_of(values: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let chunks = values.chunks_exact(8);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        lanes.iter_mut().zip(chunk).for_each(|(l, &v)| *l += f(v));
     }
+    lanes.iter().sum::<f32>() + rest.iter().map(|&v| f(v)).sum::<f32>()
 }
 
-/// The largest value, eight lanes at a time (a plain `fold(f32::max)` does not vectorise).
-fn max(row: &[f32]) -> f32 {
+/// The largest value, in eight lanes (a plain `fold(f32::max)` does not vectorise).
+#[inline(always)]
+fn max(values: &[f32]) -> f32 {
     let mut lanes = [f32::NEG_INFINITY; 8];
-    let chunks = row.chunks_exact(8);
+    let chunks = values.chunks_exact(8);
     let rest = chunks.remainder();
     for chunk in chunks {
         for (l, &v) in lanes.iter_mut().zip(chunk) {
@@ -80,6 +98,31 @@ fn max(row: &[f32]) -> f32 {
         .into_iter()
         .chain(rest.iter().copied())
         .fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// `v ← GELU(v + bias[column])` over rows of `bias.len()` values: the exact (erf) GELU,
+/// `x/2 · (1 + erf(x/√2))`, DINOv2's `nn.GELU()`.
+pub(super) fn bias_gelu(values: &mut [f32], bias: &[f32]) {
+    vectorized(|| {
+        for row in values.chunks_exact_mut(bias.len()) {
+            for (v, b) in row.iter_mut().zip(bias) {
+                let x = *v + b;
+                *v = 0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
+            }
+        }
+    })
+}
+
+/// Each row of `cols` values replaced by `softmax(scale · row)`.
+pub(super) fn softmax_rows(values: &mut [f32], cols: usize, scale: f32) {
+    vectorized(|| {
+        for row in values.chunks_exact_mut(cols) {
+            let max = max(row);
+            row.iter_mut().for_each(|v| *v = exp((*v - max) * scale));
+            let inv = 1.0 / sum_of(row, |v| v);
+            row.iter_mut().for_each(|v| *v *= inv);
+        }
+    })
 }
 
 /// `out` = LayerNorm of each row of `x` (`gamma.len()` values), with the biased variance and
@@ -96,14 +139,17 @@ pub(super) fn layer_norm_rows(
         x.len() == out.len() && x.len() % width == 0 && beta.len() == width,
         "layer norm shapes"
     );
-    for (row, out) in x.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
-        let mean = row.iter().sum::<f32>() / width as f32;
-        let variance = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / width as f32;
-        let inv = 1.0 / (variance + epsilon).sqrt();
-        for (((o, v), g), b) in out.iter_mut().zip(row).zip(gamma).zip(beta) {
-            *o = (v - mean) * inv * g + b;
+    vectorized(|| {
+        for (row, out) in x.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
+            let mean = sum_of(row, |v| v) / width as f32;
+            out.iter_mut().zip(row).for_each(|(o, v)| *o = v - mean);
+            let variance = sum_of(out, |d| d * d) / width as f32;
+            let inv = 1.0 / (variance + epsilon).sqrt();
+            for ((o, g), b) in out.iter_mut().zip(gamma).zip(beta) {
+                *o = *o * inv * g + b;
+            }
         }
-    }
+    })
 }
 
 #[cfg(test)]
