@@ -136,7 +136,7 @@ pub(super) fn layer_norm_rows(
 ) {
     let width = gamma.len();
     assert!(
-        x.len() == out.len() && x.len() % width == 0 && beta.len() == width,
+        x.len() == out.len() && x.len().is_multiple_of(width) && beta.len() == width,
         "layer norm shapes"
     );
     vectorized(|| {

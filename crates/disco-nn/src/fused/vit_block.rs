@@ -38,7 +38,7 @@ impl HostLinear {
     pub(crate) fn new(weight: Vec<f32>, bias: Vec<f32>) -> Self {
         let outputs = bias.len();
         assert!(
-            outputs > 0 && weight.len() % outputs == 0,
+            outputs > 0 && weight.len().is_multiple_of(outputs),
             "linear weight of {} values for {outputs} outputs",
             weight.len()
         );
