@@ -10,6 +10,10 @@
 # - goal8/cells/RUN/: the goal-conditioned and merged students' cells, labelled by run without
 #   its seed (goal8_s0_u16000 → goal8_u16000), so seeds aggregate.
 #
+# A teacher summary or student cell already in results/goals/ranked is kept (delete it to
+# replace it): a teacher collected again by a later build (item 3 collects its own) may differ
+# in floating-point summation from the committed one, which item 1's tables rest on.
+#
 # Paths under this checkout are written relative to it and the binary as `disco` (the files
 # record the machine, the revision and the command; no absolute path of the machine that ran
 # them).
@@ -31,6 +35,7 @@ for t in "$runs"/teacher/*_k${K:-4}_${SELECT:-fastest-half}; do
   name=$(basename "$t"); unit=${name%_k*}; task=${unit%_s*}; seed=${unit##*_s}
   summary=$t/meta/disco_teacher.json
   [ -f "$summary" ] || continue
+  [ -f "$out/teachers/${task}_seed${seed}.json" ] && continue
   relative < "$summary" > "$out/teachers/${task}_seed${seed}.json"
   rollouts < "$out/teachers/${task}_seed${seed}.json" | label ranked-teacher > "$out/teacher_cells/${task}_seed${seed}.json"
   cell="$runs/eval/$name/${task}__none__seed$((1000 + seed)).json"

@@ -3,7 +3,8 @@
 # (scripts/goals/collect.sh writes them): results/goals/report/ranked/ (item 1: the ranked and
 # unranked fastest-half teachers' own rollouts and their students, with the base, per task,
 # mean ± std over teacher seeds) and results/goals/report/goal8/ (item 2: the goal-conditioned
-# students, their no-goal and shuffled-goal controls, the merges).
+# students, their no-goal and shuffled-goal controls, the merges) and results/goals/report/multitask/
+# (item 3).
 set -euo pipefail
 repo=$(cd "$(dirname "$0")/../.." && pwd)
 B=${DISCO_BIN:-$repo/target/release/disco}
@@ -17,3 +18,11 @@ $B report "$r/teacher_cells" "$r/unranked_teacher_cells" "$r/cells" "$u/student"
 $B report results/goals/goal8/cells \
   --title "One goal-conditioned student for the eight articulated tasks, its controls and the merge" \
   --out results/goals/report/goal8
+# Item 3: the hard three's single-task students, the merged student and the goal-conditioned
+# merged student, each on every task, over the teacher seeds collected
+# (scripts/goals/collect_multitask.sh).
+if [ -d results/goals/multitask/cells ]; then
+  $B report results/goals/multitask/cells \
+    --title "The hard three (switch_on, drawer_close, door_left): single-task, merged and goal-conditioned merged students on every task" \
+    --out results/goals/report/multitask
+fi
