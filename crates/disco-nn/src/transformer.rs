@@ -24,6 +24,7 @@ use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, RngCore};
 
+use crate::fused;
 use crate::keys::{join_key, KeyMapper, KeyedModule, Layout};
 use crate::seeded_init::{Init, SeededInit};
 
@@ -131,11 +132,46 @@ pub struct PostNormEncoder {
 }
 
 impl PostNormEncoder {
-    /// `[B, T, W]` → `[B, T, W]` through every layer.
+    /// `[B, T, W]` → `[B, T, W]` through every layer. Without dropout, with weights that take
+    /// no gradient (off the autodiff device: DynaGuide's model) and on burn's Flex CPU backend,
+    /// the layers run as one fused op on host buffers (`fused::frozen_post_norm_encoder`),
+    /// whose backward gives `x` its gradient; otherwise as burn ops
+    /// ([`forward_reference`](Self::forward_reference)).
     pub fn forward(&self, x: Tensor<3>, dropout: &mut DropoutMasks) -> Tensor<3> {
+        let frozen = self
+            .layers
+            .first()
+            .is_some_and(|l| !l.in_proj.weight.val().is_autodiff());
+        if frozen && !dropout.is_active() && fused::supports(&x) {
+            return fused::frozen_post_norm_encoder(x, self.frozen());
+        }
+        self.forward_reference(x, dropout)
+    }
+
+    /// [`forward`](Self::forward) composed of burn tensor ops, on any device.
+    pub fn forward_reference(&self, x: Tensor<3>, dropout: &mut DropoutMasks) -> Tensor<3> {
         self.layers
             .iter()
             .fold(x, |x, layer| layer.forward(x, dropout))
+    }
+
+    /// The layers' weights copied onto the host for the fused op. Copied on every call, so
+    /// they can never be stale: ~2 % of a paper-size guided call (`results/performance.md`).
+    fn frozen(&self) -> fused::FrozenEncoder {
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| fused::PostNormLayer {
+                in_proj: fused::HostLinear::from_burn(&l.in_proj),
+                out_proj: fused::HostLinear::from_burn(&l.out_proj),
+                linear1: fused::HostLinear::from_burn(&l.linear1),
+                linear2: fused::HostLinear::from_burn(&l.linear2),
+                norm1: fused::HostLayerNorm::from_burn(&l.norm1, LAYER_NORM_EPS),
+                norm2: fused::HostLayerNorm::from_burn(&l.norm2, LAYER_NORM_EPS),
+                heads: l.heads,
+            })
+            .collect();
+        fused::FrozenEncoder(std::sync::Arc::new(layers))
     }
 
     /// Number of layers.
@@ -156,6 +192,9 @@ impl KeyedModule for PostNormEncoder {
         self
     }
 }
+
+/// `nn.TransformerEncoderLayer`'s LayerNorm ε (PyTorch's and burn's default).
+const LAYER_NORM_EPS: f64 = 1e-5;
 
 /// One `nn.TransformerEncoderLayer(d_model, nhead, dim_feedforward, dropout, activation=relu,
 /// batch_first=True, norm_first=False)`, LayerNorm ε = 1e-5.
@@ -184,8 +223,12 @@ impl PostNormEncoderLayer {
             out_proj: init.linear_zero_bias(w, w, Init::Uniform(out_bound)),
             linear1: init.linear(w, ff),
             linear2: init.linear(ff, w),
-            norm1: LayerNormConfig::new(w).init(device),
-            norm2: LayerNormConfig::new(w).init(device),
+            norm1: LayerNormConfig::new(w)
+                .with_epsilon(LAYER_NORM_EPS)
+                .init(device),
+            norm2: LayerNormConfig::new(w)
+                .with_epsilon(LAYER_NORM_EPS)
+                .init(device),
             heads: shape.heads,
             dropout: shape.dropout,
         }
@@ -398,6 +441,28 @@ mod tests {
         for (g, e) in got.iter().zip(&expected) {
             assert!((f64::from(*g) - e).abs() < 1e-5, "{got:?} vs {expected:?}");
         }
+    }
+
+    #[test]
+    fn frozen_encoder_equals_the_burn_ops_in_output_and_input_gradient() {
+        let shape = PostNormEncoderShape {
+            width: 8,
+            layers: 2,
+            heads: 2,
+            feed_forward: 6,
+            dropout: 0.1,
+        };
+        // Weights off the tape (as DynaGuide's model), the input on it.
+        let encoder = scramble(shape.init(&Device::flex(), 4), 12);
+        let tape = Device::flex().autodiff();
+        let x: Vec<f32> = (0..2 * 5 * 8)
+            .map(|i| ((i * 13 % 17) as f32 - 8.0) * 0.2)
+            .collect();
+        let x = Tensor::<3>::from_data(TensorData::new(x, [2, 5, 8]), &tape).require_grad();
+        assert!(fused::supports(&x), "the fused op takes autodiff Flex inputs");
+        let fused = encoder.forward(x.clone(), &mut DropoutMasks::none());
+        let reference = encoder.forward_reference(x.clone(), &mut DropoutMasks::none());
+        crate::test_util::assert_same_output_and_input_gradient(&x, fused, reference);
     }
 
     #[test]

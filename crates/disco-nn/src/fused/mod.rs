@@ -1,7 +1,8 @@
 //! Fused operations on burn's Flex CPU backend, each with a hand-written backward pass: the
 //! channels-last convolution (1-D for the U-Net, 2-D for the ResNet trunk), GroupNorm with
-//! its activation, and max pooling; and, tape free on host buffers, the pre-norm ViT block
-//! (DINOv2's inference).
+//! its activation, max pooling, and the post-norm transformer encoder with frozen weights
+//! (the dynamics model under DynaGuide: the gradient to its input only); and, tape free on
+//! host buffers, the pre-norm ViT block (DINOv2's inference).
 //!
 //! The U-Net built from burn tensor ops spends most of a training update outside its GEMMs:
 //! in re-layout copies, zero-filled allocations and one element-wise pass per op, forward and
@@ -16,19 +17,25 @@
 //! for `Flex` (forward) and for `Autodiff<Flex>` (forward + recorded backward), called on the
 //! dispatch backend.
 
+mod attention;
 mod conv;
 mod gemm;
 mod group_norm;
+mod host_layers;
 mod max_pool;
 mod panels;
 mod pointwise;
+mod post_norm_encoder;
 mod vit_block;
 
 pub use conv::{ConvGeometry, ConvGeometry2d};
 pub use gemm::counted_flops;
 pub use group_norm::{Activation, NormSettings};
+pub(crate) use host_layers::{HostLayerNorm, HostLinear};
 pub use max_pool::PoolSettings;
-pub(crate) use vit_block::{HostLayerNorm, HostLinear, PreNormBlock};
+pub use post_norm_encoder::FrozenEncoder;
+pub(crate) use post_norm_encoder::PostNormLayer;
+pub(crate) use vit_block::PreNormBlock;
 
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::ops::{Backward, OpsKind};
@@ -127,6 +134,15 @@ pub fn max_pool2d(x: Tensor<4>, settings: PoolSettings) -> Tensor<4> {
     ))
 }
 
+/// `x` `[B, T, W]` through `encoder`'s layers (weights frozen: on an autodiff device only
+/// `x` gets a gradient). The caller checks [`supports`].
+pub fn frozen_post_norm_encoder(x: Tensor<3>, encoder: FrozenEncoder) -> Tensor<3> {
+    Tensor::from_dispatch(<Dispatch as FusedBackend>::frozen_post_norm_encoder(
+        x.into_dispatch(),
+        encoder,
+    ))
+}
+
 /// The fused ops as backend operations, so autodiff records each as one node.
 #[backend_extension(Flex, Autodiff)]
 pub trait FusedBackend: Backend {
@@ -145,6 +161,8 @@ pub trait FusedBackend: Backend {
     ) -> FloatTensor<Self>;
 
     fn channels_last_max_pool2d(x: FloatTensor<Self>, settings: PoolSettings) -> FloatTensor<Self>;
+
+    fn frozen_post_norm_encoder(x: FloatTensor<Self>, encoder: FrozenEncoder) -> FloatTensor<Self>;
 }
 
 impl FusedBackend for Flex {
@@ -169,6 +187,10 @@ impl FusedBackend for Flex {
     fn channels_last_max_pool2d(x: FlexTensor, settings: PoolSettings) -> FlexTensor {
         max_pool::forward(&x, settings)
     }
+
+    fn frozen_post_norm_encoder(x: FlexTensor, encoder: FrozenEncoder) -> FlexTensor {
+        post_norm_encoder::forward(&x, &encoder)
+    }
 }
 
 impl<C: CheckpointStrategy> FusedBackend for Autodiff<Flex, C> {
@@ -192,6 +214,10 @@ impl<C: CheckpointStrategy> FusedBackend for Autodiff<Flex, C> {
 
     fn channels_last_max_pool2d(x: FloatTensor<Self>, settings: PoolSettings) -> FloatTensor<Self> {
         max_pool::record::<C>(x, settings)
+    }
+
+    fn frozen_post_norm_encoder(x: FloatTensor<Self>, encoder: FrozenEncoder) -> FloatTensor<Self> {
+        post_norm_encoder::record::<C>(x, encoder)
     }
 }
 

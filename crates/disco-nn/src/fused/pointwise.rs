@@ -152,6 +152,52 @@ pub(super) fn layer_norm_rows(
     })
 }
 
+/// `dx` of LayerNorm over rows of `x` (the forward's input, whose statistics are recomputed:
+/// one pass, cheaper than storing them) for the output gradient `dy`:
+/// `rstd · (g − mean(g) − x̂ · mean(g ⊙ x̂))` with `g = dy ⊙ γ`.
+pub(super) fn layer_norm_backward_rows(
+    x: &[f32],
+    dy: &[f32],
+    gamma: &[f32],
+    epsilon: f32,
+    dx: &mut [f32],
+) {
+    let width = gamma.len();
+    assert!(
+        x.len() == dy.len() && x.len() == dx.len() && x.len().is_multiple_of(width),
+        "layer norm backward shapes"
+    );
+    vectorized(|| {
+        for ((row, dy), dx) in x
+            .chunks_exact(width)
+            .zip(dy.chunks_exact(width))
+            .zip(dx.chunks_exact_mut(width))
+        {
+            let n = width as f32;
+            let mean = sum_of(row, |v| v) / n;
+            dx.iter_mut().zip(row).for_each(|(d, v)| *d = v - mean);
+            let rstd = 1.0 / (sum_of(dx, |d| d * d) / n + epsilon).sqrt();
+            // dx holds x − mean; x̂ = (x − mean)·rstd.
+            let (mut g_sum, mut gx_sum) = (0.0f32, 0.0f32);
+            let mut lanes = [[0.0f32; 2]; 8];
+            for (i, ((d, dy), g)) in dx.iter().zip(dy).zip(gamma).enumerate() {
+                let g = dy * g;
+                lanes[i % 8][0] += g;
+                lanes[i % 8][1] += g * d * rstd;
+            }
+            for [a, b] in lanes {
+                g_sum += a;
+                gx_sum += b;
+            }
+            let (g_mean, gx_mean) = (g_sum / n, gx_sum / n);
+            for ((d, dy), g) in dx.iter_mut().zip(dy).zip(gamma) {
+                let x_hat = *d * rstd;
+                *d = rstd * (dy * g - g_mean - x_hat * gx_mean);
+            }
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -228,6 +274,44 @@ mod tests {
                 let want = ((*a as f64 - m) * 0.125).exp() / z;
                 assert!((*p as f64 - want).abs() < 1e-6, "{p} vs {want}");
             }
+        }
+    }
+
+    #[test]
+    fn layer_norm_backward_matches_finite_differences() {
+        let gamma = [1.0f32, 2.0, 0.5, -1.0, 3.0, 0.7];
+        let x: Vec<f32> = (0..12)
+            .map(|i| ((i * 7) % 5) as f32 * 0.3 - 0.4 + i as f32 * 0.05)
+            .collect();
+        let dy: Vec<f32> = (0..12).map(|i| (i as f32 * 0.9).cos()).collect();
+        let mut dx = vec![0.0; 12];
+        layer_norm_backward_rows(&x, &dy, &gamma, 1e-5, &mut dx);
+        // L = Σ dy ⊙ LN(x), differentiated numerically in f64.
+        let loss = |x: &[f64]| -> f64 {
+            x.chunks(6)
+                .zip(dy.chunks(6))
+                .map(|(row, dy)| {
+                    let mean = row.iter().sum::<f64>() / 6.0;
+                    let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 6.0;
+                    row.iter()
+                        .zip(dy)
+                        .zip(&gamma)
+                        .map(|((v, d), g)| (v - mean) / (var + 1e-5).sqrt() * *g as f64 * *d as f64)
+                        .sum::<f64>()
+                })
+                .sum()
+        };
+        let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+        for i in 0..12 {
+            let (mut up, mut down) = (x64.clone(), x64.clone());
+            up[i] += 1e-6;
+            down[i] -= 1e-6;
+            let numeric = (loss(&up) - loss(&down)) / 2e-6;
+            assert!(
+                (dx[i] as f64 - numeric).abs() < 1e-3,
+                "dx[{i}] = {} vs {numeric}",
+                dx[i]
+            );
         }
     }
 
