@@ -133,7 +133,8 @@ pub struct PostNormEncoder {
 
 impl PostNormEncoder {
     /// `[B, T, W]` → `[B, T, W]` through every layer. Without dropout, with weights that take
-    /// no gradient (off the autodiff device: DynaGuide's model) and on burn's Flex CPU backend,
+    /// no gradient (DynaGuide's model: off the autodiff device, or on it after `no_grad`) and
+    /// on burn's Flex CPU backend,
     /// the layers run as one fused op on host buffers (`fused::frozen_post_norm_encoder`),
     /// whose backward gives `x` its gradient; otherwise as burn ops
     /// ([`forward_reference`](Self::forward_reference)).
@@ -141,7 +142,7 @@ impl PostNormEncoder {
         let frozen = self
             .layers
             .first()
-            .is_some_and(|l| !l.in_proj.weight.val().is_autodiff());
+            .is_some_and(|l| !l.in_proj.weight.val().is_require_grad());
         if frozen && !dropout.is_active() && fused::supports(&x) {
             return fused::frozen_post_norm_encoder(x, self.frozen());
         }
@@ -459,10 +460,19 @@ mod tests {
             .map(|i| ((i * 13 % 17) as f32 - 8.0) * 0.2)
             .collect();
         let x = Tensor::<3>::from_data(TensorData::new(x, [2, 5, 8]), &tape).require_grad();
-        assert!(fused::supports(&x), "the fused op takes autodiff Flex inputs");
+        assert!(
+            fused::supports(&x),
+            "the fused op takes autodiff Flex inputs"
+        );
         let fused = encoder.forward(x.clone(), &mut DropoutMasks::none());
         let reference = encoder.forward_reference(x.clone(), &mut DropoutMasks::none());
         crate::test_util::assert_same_output_and_input_gradient(&x, fused, reference);
+        // Weights that train take the burn ops, so they get their gradients.
+        let trainable = shape.init(&tape, 4);
+        assert!(trainable.layers[0].in_proj.weight.val().is_require_grad());
+        let y = trainable.forward(x, &mut DropoutMasks::none());
+        let grads = y.sum().backward();
+        assert!(trainable.layers[1].linear2.weight.grad(&grads).is_some());
     }
 
     #[test]
