@@ -64,7 +64,7 @@ impl PostNormLayer {
         let mut z = x1;
         self.linear2.add_into(&hidden, None, &mut z);
         let y = self.norm2.forward(&z);
-        let tape = keep.then(|| LayerTape {
+        let tape = keep.then_some(LayerTape {
             qkv,
             probs,
             u,
