@@ -135,7 +135,7 @@ impl PostNormEncoder {
     /// `[B, T, W]` → `[B, T, W]` through every layer. Without dropout, with weights that take
     /// no gradient (DynaGuide's model: off the autodiff device, or on it after `no_grad`) and
     /// on burn's Flex CPU backend,
-    /// the layers run as one fused op on host buffers (`fused::frozen_post_norm_encoder`),
+    /// each layer runs as one fused op on host buffers (`fused::frozen_post_norm_layer`),
     /// whose backward gives `x` its gradient; otherwise as burn ops
     /// ([`forward_reference`](Self::forward_reference)).
     pub fn forward(&self, x: Tensor<3>, dropout: &mut DropoutMasks) -> Tensor<3> {
@@ -144,7 +144,13 @@ impl PostNormEncoder {
             .first()
             .is_some_and(|l| !l.in_proj.weight.val().is_require_grad());
         if frozen && !dropout.is_active() && fused::supports(&x) {
-            return fused::frozen_post_norm_encoder(x, self.frozen());
+            return self.layers.iter().fold(x, |x, l| {
+                let settings = fused::LayerSettings {
+                    heads: l.heads,
+                    epsilon: LAYER_NORM_EPS,
+                };
+                fused::frozen_post_norm_layer(x, l.weights(), settings)
+            });
         }
         self.forward_reference(x, dropout)
     }
@@ -154,30 +160,6 @@ impl PostNormEncoder {
         self.layers
             .iter()
             .fold(x, |x, layer| layer.forward(x, dropout))
-    }
-
-    /// The layers' weights copied onto the host for the fused op. Copied on every call, so
-    /// they can never be stale: ~2 % of a paper-size guided call (`results/performance.md`).
-    fn frozen(&self) -> fused::FrozenEncoder {
-        let layers = self
-            .layers
-            .iter()
-            .map(|l| fused::PostNormLayer {
-                in_proj: fused::HostLinear::from_burn(&l.in_proj),
-                out_proj: fused::HostLinear::from_burn(&l.out_proj),
-                linear1: fused::HostLinear::from_burn(&l.linear1),
-                linear2: fused::HostLinear::from_burn(&l.linear2),
-                norm1: fused::HostLayerNorm::from_burn(&l.norm1, LAYER_NORM_EPS),
-                norm2: fused::HostLayerNorm::from_burn(&l.norm2, LAYER_NORM_EPS),
-                heads: l.heads,
-            })
-            .collect();
-        fused::FrozenEncoder(std::sync::Arc::new(layers))
-    }
-
-    /// Number of layers.
-    pub fn num_layers(&self) -> usize {
-        self.layers.len()
     }
 }
 
@@ -232,6 +214,32 @@ impl PostNormEncoderLayer {
                 .init(device),
             heads: shape.heads,
             dropout: shape.dropout,
+        }
+    }
+
+    /// The weights as the fused op takes them.
+    fn weights(&self) -> fused::PostNormWeights {
+        let linear = |l: &Linear| {
+            let bias = l
+                .bias
+                .as_ref()
+                .expect("the encoder's linear layers have biases");
+            (l.weight.val(), bias.val())
+        };
+        let norm = |n: &LayerNorm| {
+            let beta = n
+                .beta
+                .as_ref()
+                .expect("the encoder's LayerNorms have a bias");
+            (n.gamma.val(), beta.val())
+        };
+        fused::PostNormWeights {
+            in_proj: linear(&self.in_proj),
+            out_proj: linear(&self.out_proj),
+            linear1: linear(&self.linear1),
+            linear2: linear(&self.linear2),
+            norm1: norm(&self.norm1),
+            norm2: norm(&self.norm2),
         }
     }
 

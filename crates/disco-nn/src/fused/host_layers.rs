@@ -1,6 +1,8 @@
-//! Linear layers and LayerNorms copied out of burn modules onto host f32 buffers, for the
-//! tape-free transformer paths (DINOv2's blocks, the frozen post-norm encoder): forward, and
-//! the gradient with respect to the input only (the weights are frozen there).
+//! Linear layers and LayerNorms on host f32 buffers, for the transformer paths outside burn's
+//! ops (DINOv2's blocks, whose weights are copied out once; the frozen post-norm encoder,
+//! which reads the weights' own storage): forward, and the gradient with respect to the
+//! input only (the weights are frozen there). `W` is the storage: owned `Vec<f32>` or a
+//! borrowed `&[f32]`.
 
 use burn::module::Param;
 use burn::nn::{LayerNorm, Linear};
@@ -19,34 +21,35 @@ pub(super) fn host<const D: usize>(param: &Param<Tensor<D>>) -> Vec<f32> {
 
 /// A linear layer's weight `[inputs, outputs]` (burn's layout: the GEMM's right operand as
 /// stored) and bias.
-pub(crate) struct HostLinear {
-    weight: Vec<f32>,
-    pub(super) bias: Vec<f32>,
+pub(crate) struct HostLinear<W = Vec<f32>> {
+    weight: W,
+    pub(super) bias: W,
     pub(super) inputs: usize,
 }
 
 impl HostLinear {
-    pub(crate) fn new(weight: Vec<f32>, bias: Vec<f32>) -> Self {
-        let outputs = bias.len();
+    pub(crate) fn from_burn(linear: &Linear) -> Self {
+        let bias = linear.bias.as_ref().expect("a linear layer with a bias");
+        Self::new(host(&linear.weight), host(bias))
+    }
+}
+
+impl<W: AsRef<[f32]>> HostLinear<W> {
+    pub(crate) fn new(weight: W, bias: W) -> Self {
+        let (w, outputs) = (weight.as_ref().len(), bias.as_ref().len());
         assert!(
-            outputs > 0 && weight.len().is_multiple_of(outputs),
-            "linear weight of {} values for {outputs} outputs",
-            weight.len()
+            outputs > 0 && w.is_multiple_of(outputs),
+            "linear weight of {w} values for {outputs} outputs"
         );
         Self {
-            inputs: weight.len() / outputs,
+            inputs: w / outputs,
             weight,
             bias,
         }
     }
 
-    pub(crate) fn from_burn(linear: &Linear) -> Self {
-        let bias = linear.bias.as_ref().expect("a linear layer with a bias");
-        Self::new(host(&linear.weight), host(bias))
-    }
-
     pub(super) fn outputs(&self) -> usize {
-        self.bias.len()
+        self.bias.as_ref().len()
     }
 
     /// `x [rows, inputs] · weight`, without the bias (the caller fuses it into its next pass).
@@ -57,7 +60,7 @@ impl HostLinear {
             n,
             k,
             Strided::new(x, k as isize, 1),
-            Strided::new(&self.weight, n as isize, 1),
+            Strided::new(self.weight.as_ref(), n as isize, 1),
             Threads::Shared,
         )
     }
@@ -66,7 +69,9 @@ impl HostLinear {
     pub(crate) fn forward(&self, x: &[f32]) -> Vec<f32> {
         let mut y = self.product(x);
         for row in y.chunks_exact_mut(self.outputs()) {
-            row.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
+            row.iter_mut()
+                .zip(self.bias.as_ref())
+                .for_each(|(v, b)| *v += b);
         }
         y
     }
@@ -78,12 +83,12 @@ impl HostLinear {
         for (r, y) in residual.chunks_exact_mut(n).zip(y.chunks_exact(n)) {
             match scale {
                 Some(scale) => {
-                    for (((r, y), b), s) in r.iter_mut().zip(y).zip(&self.bias).zip(scale) {
+                    for (((r, y), b), s) in r.iter_mut().zip(y).zip(self.bias.as_ref()).zip(scale) {
                         *r += s * (y + b);
                     }
                 }
                 None => {
-                    for ((r, y), b) in r.iter_mut().zip(y).zip(&self.bias) {
+                    for ((r, y), b) in r.iter_mut().zip(y).zip(self.bias.as_ref()) {
                         *r += y + b;
                     }
                 }
@@ -99,16 +104,16 @@ impl HostLinear {
             n,
             k,
             Strided::new(dy, k as isize, 1),
-            Strided::new(&self.weight, 1, k as isize),
+            Strided::new(self.weight.as_ref(), 1, k as isize),
             Threads::Shared,
         )
     }
 }
 
 /// A LayerNorm's γ, β and ε.
-pub(crate) struct HostLayerNorm {
-    gamma: Vec<f32>,
-    beta: Vec<f32>,
+pub(crate) struct HostLayerNorm<W = Vec<f32>> {
+    gamma: W,
+    beta: W,
     epsilon: f32,
 }
 
@@ -120,6 +125,17 @@ impl HostLayerNorm {
             .beta
             .as_ref()
             .map_or_else(|| vec![0.0; gamma.len()], host);
+        Self::new(gamma, beta, epsilon)
+    }
+}
+
+impl<W: AsRef<[f32]>> HostLayerNorm<W> {
+    pub(super) fn new(gamma: W, beta: W, epsilon: f64) -> Self {
+        assert_eq!(
+            gamma.as_ref().len(),
+            beta.as_ref().len(),
+            "layer norm γ and β"
+        );
         Self {
             gamma,
             beta,
@@ -130,14 +146,20 @@ impl HostLayerNorm {
     /// Each row of `x` normalised, as a new buffer.
     pub(crate) fn forward(&self, x: &[f32]) -> Vec<f32> {
         let mut out = vec![0.0; x.len()];
-        layer_norm_rows(x, &self.gamma, &self.beta, self.epsilon, &mut out);
+        layer_norm_rows(
+            x,
+            self.gamma.as_ref(),
+            self.beta.as_ref(),
+            self.epsilon,
+            &mut out,
+        );
         out
     }
 
     /// The gradient with respect to `x` (the input the forward normalised) of `dy`.
     pub(super) fn input_gradient(&self, x: &[f32], dy: &[f32]) -> Vec<f32> {
         let mut dx = vec![0.0; x.len()];
-        layer_norm_backward_rows(x, dy, &self.gamma, self.epsilon, &mut dx);
+        layer_norm_backward_rows(x, dy, self.gamma.as_ref(), self.epsilon, &mut dx);
         dx
     }
 }

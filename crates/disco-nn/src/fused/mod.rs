@@ -33,8 +33,7 @@ pub use gemm::counted_flops;
 pub use group_norm::{Activation, NormSettings};
 pub(crate) use host_layers::{HostLayerNorm, HostLinear};
 pub use max_pool::PoolSettings;
-pub use post_norm_encoder::FrozenEncoder;
-pub(crate) use post_norm_encoder::PostNormLayer;
+pub use post_norm_encoder::LayerSettings;
 pub(crate) use vit_block::PreNormBlock;
 
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -134,12 +133,48 @@ pub fn max_pool2d(x: Tensor<4>, settings: PoolSettings) -> Tensor<4> {
     ))
 }
 
-/// `x` `[B, T, W]` through `encoder`'s layers (weights frozen: on an autodiff device only
-/// `x` gets a gradient). The caller checks [`supports`].
-pub fn frozen_post_norm_encoder(x: Tensor<3>, encoder: FrozenEncoder) -> Tensor<3> {
-    Tensor::from_dispatch(<Dispatch as FusedBackend>::frozen_post_norm_encoder(
+/// A post-norm encoder layer's weights for [`frozen_post_norm_layer`], in burn's layouts:
+/// each linear layer's weight `[in, out]` and bias, each LayerNorm's γ and β.
+pub struct PostNormWeights {
+    pub in_proj: (Tensor<2>, Tensor<1>),
+    pub out_proj: (Tensor<2>, Tensor<1>),
+    pub linear1: (Tensor<2>, Tensor<1>),
+    pub linear2: (Tensor<2>, Tensor<1>),
+    pub norm1: (Tensor<1>, Tensor<1>),
+    pub norm2: (Tensor<1>, Tensor<1>),
+}
+
+/// `x` `[B, T, W]` through one post-norm encoder layer (ReLU, no dropout) whose weights are
+/// frozen: on an autodiff device only `x` gets a gradient. The caller checks [`supports`] and
+/// that no weight requires a gradient.
+pub fn frozen_post_norm_layer(
+    x: Tensor<3>,
+    weights: PostNormWeights,
+    settings: LayerSettings,
+) -> Tensor<3> {
+    let PostNormWeights {
+        in_proj,
+        out_proj,
+        linear1,
+        linear2,
+        norm1,
+        norm2,
+    } = weights;
+    Tensor::from_dispatch(<Dispatch as FusedBackend>::frozen_post_norm_layer(
         x.into_dispatch(),
-        encoder,
+        in_proj.0.into_dispatch(),
+        in_proj.1.into_dispatch(),
+        out_proj.0.into_dispatch(),
+        out_proj.1.into_dispatch(),
+        linear1.0.into_dispatch(),
+        linear1.1.into_dispatch(),
+        linear2.0.into_dispatch(),
+        linear2.1.into_dispatch(),
+        norm1.0.into_dispatch(),
+        norm1.1.into_dispatch(),
+        norm2.0.into_dispatch(),
+        norm2.1.into_dispatch(),
+        settings,
     ))
 }
 
@@ -162,7 +197,23 @@ pub trait FusedBackend: Backend {
 
     fn channels_last_max_pool2d(x: FloatTensor<Self>, settings: PoolSettings) -> FloatTensor<Self>;
 
-    fn frozen_post_norm_encoder(x: FloatTensor<Self>, encoder: FrozenEncoder) -> FloatTensor<Self>;
+    #[allow(clippy::too_many_arguments)]
+    fn frozen_post_norm_layer(
+        x: FloatTensor<Self>,
+        in_w: FloatTensor<Self>,
+        in_b: FloatTensor<Self>,
+        out_w: FloatTensor<Self>,
+        out_b: FloatTensor<Self>,
+        l1_w: FloatTensor<Self>,
+        l1_b: FloatTensor<Self>,
+        l2_w: FloatTensor<Self>,
+        l2_b: FloatTensor<Self>,
+        n1_g: FloatTensor<Self>,
+        n1_b: FloatTensor<Self>,
+        n2_g: FloatTensor<Self>,
+        n2_b: FloatTensor<Self>,
+        settings: LayerSettings,
+    ) -> FloatTensor<Self>;
 }
 
 impl FusedBackend for Flex {
@@ -188,8 +239,26 @@ impl FusedBackend for Flex {
         max_pool::forward(&x, settings)
     }
 
-    fn frozen_post_norm_encoder(x: FlexTensor, encoder: FrozenEncoder) -> FlexTensor {
-        post_norm_encoder::forward(&x, &encoder)
+    fn frozen_post_norm_layer(
+        x: FlexTensor,
+        in_w: FlexTensor,
+        in_b: FlexTensor,
+        out_w: FlexTensor,
+        out_b: FlexTensor,
+        l1_w: FlexTensor,
+        l1_b: FlexTensor,
+        l2_w: FlexTensor,
+        l2_b: FlexTensor,
+        n1_g: FlexTensor,
+        n1_b: FlexTensor,
+        n2_g: FlexTensor,
+        n2_b: FlexTensor,
+        settings: LayerSettings,
+    ) -> FlexTensor {
+        let weights = [
+            &in_w, &in_b, &out_w, &out_b, &l1_w, &l1_b, &l2_w, &l2_b, &n1_g, &n1_b, &n2_g, &n2_b,
+        ];
+        post_norm_encoder::forward(&x, weights, settings)
     }
 }
 
@@ -216,8 +285,26 @@ impl<C: CheckpointStrategy> FusedBackend for Autodiff<Flex, C> {
         max_pool::record::<C>(x, settings)
     }
 
-    fn frozen_post_norm_encoder(x: FloatTensor<Self>, encoder: FrozenEncoder) -> FloatTensor<Self> {
-        post_norm_encoder::record::<C>(x, encoder)
+    fn frozen_post_norm_layer(
+        x: FloatTensor<Self>,
+        in_w: FloatTensor<Self>,
+        in_b: FloatTensor<Self>,
+        out_w: FloatTensor<Self>,
+        out_b: FloatTensor<Self>,
+        l1_w: FloatTensor<Self>,
+        l1_b: FloatTensor<Self>,
+        l2_w: FloatTensor<Self>,
+        l2_b: FloatTensor<Self>,
+        n1_g: FloatTensor<Self>,
+        n1_b: FloatTensor<Self>,
+        n2_g: FloatTensor<Self>,
+        n2_b: FloatTensor<Self>,
+        settings: LayerSettings,
+    ) -> FloatTensor<Self> {
+        let weights = [
+            in_w, in_b, out_w, out_b, l1_w, l1_b, l2_w, l2_b, n1_g, n1_b, n2_g, n2_b,
+        ];
+        post_norm_encoder::record::<C>(x, weights, settings)
     }
 }
 

@@ -1,15 +1,16 @@
-//! PyTorch's post-norm `nn.TransformerEncoder` (ReLU, no dropout) with frozen weights as one
-//! op on host buffers — the dynamics model's encoder as DynaGuide runs it: forward from the
-//! (noisy) action chunk's tokens, then the gradient with respect to those tokens only. On an
-//! autodiff device the op is one tape node whose backward is written out here; the weights
-//! are constants, so no weight gradient is computed.
+//! One layer of PyTorch's post-norm `nn.TransformerEncoder` (ReLU, no dropout) with frozen
+//! weights as one op on host buffers — the dynamics model's encoder as DynaGuide runs it:
+//! forward from the (noisy) action chunk's tokens, then the gradient with respect to those
+//! tokens only. On an autodiff device the op is one tape node whose backward is written out
+//! here; the weights are constants, so no weight gradient is computed. The op reads the
+//! weights' own storage (no copy, so nothing can go stale) and its backward keeps them by
+//! reference count.
 //!
 //! Per layer: `u = x + out_proj(Attn(in_proj x))`, `x₁ = LN₁(u)`,
 //! `z = x₁ + linear2(relu(linear1 x₁))`, `y = LN₂(z)`. The backward keeps each layer's input,
 //! `qkv`, attention probabilities, `u`, ReLU output and `z`.
 
 use std::fmt;
-use std::sync::Arc;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -23,15 +24,28 @@ use super::attention::{self, Heads};
 use super::host_layers::{HostLayerNorm, HostLinear};
 use super::{contiguous, tensor};
 
+/// The layer's weights, in this order: `in_proj` weight `[W, 3W]` and bias, `out_proj`,
+/// `linear1`, `linear2` (weight `[in, out]`, bias), `norm1` γ and β, `norm2` γ and β.
+pub const LAYER_WEIGHTS: usize = 12;
+
+/// What the op needs besides its tensors.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LayerSettings {
+    /// Attention heads.
+    pub heads: usize,
+    /// Both LayerNorms' ε.
+    pub epsilon: f64,
+}
+
 /// One `nn.TransformerEncoderLayer(norm_first=False, activation=relu)` on the host.
-pub(crate) struct PostNormLayer {
-    pub(crate) in_proj: HostLinear,
-    pub(crate) out_proj: HostLinear,
-    pub(crate) linear1: HostLinear,
-    pub(crate) linear2: HostLinear,
-    pub(crate) norm1: HostLayerNorm,
-    pub(crate) norm2: HostLayerNorm,
-    pub(crate) heads: usize,
+struct PostNormLayer<'a> {
+    in_proj: HostLinear<&'a [f32]>,
+    out_proj: HostLinear<&'a [f32]>,
+    linear1: HostLinear<&'a [f32]>,
+    linear2: HostLinear<&'a [f32]>,
+    norm1: HostLayerNorm<&'a [f32]>,
+    norm2: HostLayerNorm<&'a [f32]>,
+    heads: usize,
 }
 
 /// What one layer's backward reads.
@@ -44,7 +58,21 @@ struct LayerTape {
     z: Vec<f32>,
 }
 
-impl PostNormLayer {
+impl<'a> PostNormLayer<'a> {
+    /// The layer over `weights` (contiguous, in [`LAYER_WEIGHTS`] order).
+    fn new(weights: &'a [FlexTensor; LAYER_WEIGHTS], settings: LayerSettings) -> Self {
+        let w = |i: usize| weights[i].as_slice::<f32>().expect("contiguous f32 weight");
+        Self {
+            in_proj: HostLinear::new(w(0), w(1)),
+            out_proj: HostLinear::new(w(2), w(3)),
+            linear1: HostLinear::new(w(4), w(5)),
+            linear2: HostLinear::new(w(6), w(7)),
+            norm1: HostLayerNorm::new(w(8), w(9), settings.epsilon),
+            norm2: HostLayerNorm::new(w(10), w(11), settings.epsilon),
+            heads: settings.heads,
+        }
+    }
+
     fn shape(&self, tokens: usize) -> Heads {
         Heads {
             tokens,
@@ -92,95 +120,93 @@ impl PostNormLayer {
     }
 }
 
-/// The frozen encoder's layers, shared by the op and its backward.
-#[derive(Clone)]
-pub struct FrozenEncoder(pub(crate) Arc<Vec<PostNormLayer>>);
-
-impl fmt::Debug for FrozenEncoder {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "FrozenEncoder({} layers)", self.0.len())
-    }
+fn contiguous_weights(weights: [&FlexTensor; LAYER_WEIGHTS]) -> [FlexTensor; LAYER_WEIGHTS] {
+    weights.map(contiguous)
 }
 
-/// `[B, T, W]` through every layer; with the tapes when `keep`.
-fn run(x: &FlexTensor, encoder: &FrozenEncoder, keep: bool) -> (FlexTensor, Vec<LayerTape>) {
+/// `x` `[B, T, W]` through the layer; with its tape when `keep`.
+fn run(
+    x: &FlexTensor,
+    weights: &[FlexTensor; LAYER_WEIGHTS],
+    settings: LayerSettings,
+    keep: bool,
+) -> (FlexTensor, Option<LayerTape>) {
     let x = contiguous(x);
     let shape = x.layout().shape().to_vec();
     let [_, tokens, _] = shape[..] else {
-        panic!("the frozen encoder takes [B, T, W], not {shape:?}")
+        panic!("the frozen encoder layer takes [B, T, W], not {shape:?}")
     };
-    let mut values = x.as_slice::<f32>().expect("contiguous").to_vec();
-    let mut tapes = Vec::new();
-    for layer in encoder.0.iter() {
-        let (y, tape) = layer.forward(&values, tokens, keep);
-        tapes.extend(tape);
-        values = y;
-    }
-    (tensor(values, &shape), tapes)
+    let layer = PostNormLayer::new(weights, settings);
+    let (y, tape) = layer.forward(x.as_slice::<f32>().expect("contiguous"), tokens, keep);
+    (tensor(y, &shape), tape)
 }
 
-pub(super) fn forward(x: &FlexTensor, encoder: &FrozenEncoder) -> FlexTensor {
-    run(x, encoder, false).0
+pub(super) fn forward(
+    x: &FlexTensor,
+    weights: [&FlexTensor; LAYER_WEIGHTS],
+    settings: LayerSettings,
+) -> FlexTensor {
+    run(x, &contiguous_weights(weights), settings, false).0
 }
 
 pub(super) fn record<C: CheckpointStrategy>(
     x: FloatTensor<Autodiff<Flex, C>>,
-    encoder: FrozenEncoder,
+    weights: [FloatTensor<Autodiff<Flex, C>>; LAYER_WEIGHTS],
+    settings: LayerSettings,
 ) -> FloatTensor<Autodiff<Flex, C>> {
-    let prep = FrozenEncoderBackward
+    let weights = contiguous_weights(std::array::from_fn(|i| weights[i].primitive()));
+    let prep = FrozenLayerBackward
         .prepare::<C>([x.node()])
         .compute_bound()
         .stateful();
     match prep {
         OpsKind::Tracked(prep) => {
-            let (y, tapes) = run(x.primitive(), &encoder, true);
-            let shape = x.primitive().layout().shape().to_vec();
-            prep.finish(
-                EncoderState {
-                    encoder,
-                    tapes,
-                    shape,
-                },
-                y,
-            )
+            let (y, tape) = run(x.primitive(), &weights, settings, true);
+            let state = LayerState {
+                weights,
+                settings,
+                tape: tape.expect("kept"),
+                shape: x.primitive().layout().shape().to_vec(),
+            };
+            prep.finish(state, y)
         }
-        OpsKind::UnTracked(prep) => prep.finish(forward(x.primitive(), &encoder)),
+        OpsKind::UnTracked(prep) => prep.finish(run(x.primitive(), &weights, settings, false).0),
     }
 }
 
 #[derive(Clone)]
-struct EncoderState {
-    encoder: FrozenEncoder,
-    tapes: Vec<LayerTape>,
+struct LayerState {
+    weights: [FlexTensor; LAYER_WEIGHTS],
+    settings: LayerSettings,
+    tape: LayerTape,
     shape: Vec<usize>,
 }
 
-impl fmt::Debug for EncoderState {
+impl fmt::Debug for LayerState {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "EncoderState({:?}, {:?})", self.encoder, self.shape)
+        write!(f, "LayerState({:?}, {:?})", self.settings, self.shape)
     }
 }
 
 #[derive(Debug)]
-struct FrozenEncoderBackward;
+struct FrozenLayerBackward;
 
-impl Backward<Flex, 1> for FrozenEncoderBackward {
-    type State = EncoderState;
+impl Backward<Flex, 1> for FrozenLayerBackward {
+    type State = LayerState;
 
-    fn backward(self, ops: Ops<EncoderState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+    fn backward(self, ops: Ops<LayerState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [x_node] = ops.parents;
         let dy = grads.consume::<Flex>(&ops.node);
         let Some(node) = x_node else { return };
-        let EncoderState {
-            encoder,
-            tapes,
+        let LayerState {
+            weights,
+            settings,
+            tape,
             shape,
         } = ops.state;
         let dy = contiguous(&dy);
-        let mut d = dy.as_slice::<f32>().expect("contiguous").to_vec();
-        for (layer, tape) in encoder.0.iter().zip(&tapes).rev() {
-            d = layer.backward(tape, &d, shape[1]);
-        }
-        grads.register::<Flex>(node.id, tensor(d, &shape));
+        let layer = PostNormLayer::new(&weights, settings);
+        let dx = layer.backward(&tape, dy.as_slice::<f32>().expect("contiguous"), shape[1]);
+        grads.register::<Flex>(node.id, tensor(dx, &shape));
     }
 }

@@ -47,7 +47,7 @@ impl PreNormBlock {
         let (context, _) = attention::forward(&qkv, shape, false);
         self.proj.add_into(&context, Some(&self.ls1), x);
         let mut hidden = self.fc1.product(&self.norm2.forward(x));
-        bias_gelu(&mut hidden, &self.fc1.bias);
+        bias_gelu(&mut hidden, self.fc1.bias.as_ref());
         self.fc2.add_into(&hidden, Some(&self.ls2), x);
     }
 }
