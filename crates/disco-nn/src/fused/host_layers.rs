@@ -9,7 +9,11 @@ use burn::nn::{LayerNorm, Linear};
 use burn::tensor::Tensor;
 
 use super::gemm::{matmul, Strided, Threads};
-use super::pointwise::{layer_norm_backward_rows, layer_norm_rows};
+use super::pointwise::{few_rows_times_transposed, layer_norm_backward_rows, layer_norm_rows};
+
+/// Up to this many rows the input gradient is dot products over the weight's rows
+/// ([`few_rows_times_transposed`]): a batch-1 state model's ~10 tokens.
+const FEW_ROWS: usize = 16;
 
 pub(super) fn host<const D: usize>(param: &Param<Tensor<D>>) -> Vec<f32> {
     param
@@ -99,6 +103,9 @@ impl<W: AsRef<[f32]>> HostLinear<W> {
     /// `dy [rows, outputs] · weightᵀ`: the gradient with respect to the input.
     pub(super) fn input_gradient(&self, dy: &[f32]) -> Vec<f32> {
         let (k, n) = (self.outputs(), self.inputs);
+        if dy.len() / k <= FEW_ROWS {
+            return few_rows_times_transposed(dy, self.weight.as_ref(), k);
+        }
         matmul(
             dy.len() / k,
             n,

@@ -9,6 +9,8 @@
 //! baseline x86-64 (SSE2), so each kernel runs through [`vectorized`], which compiles it for
 //! AVX-512 or AVX2 where the CPU has them.
 
+use rayon::prelude::*;
+
 /// 1.5 · 2²³: adding it to |v| < 2²² rounds v to the nearest integer, which then sits in the
 /// low mantissa bits (no `round` call, which baseline x86-64 cannot vectorise).
 const ROUNDING: f32 = 12_582_912.0;
@@ -98,6 +100,54 @@ fn max(values: &[f32]) -> f32 {
         .into_iter()
         .chain(rest.iter().copied())
         .fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// `Σ a ⊙ b` in eight lanes.
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let rest: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for ((l, x), y) in lanes.iter_mut().zip(x).zip(y) {
+            *l += x * y;
+        }
+    }
+    lanes.iter().sum::<f32>() + rest
+}
+
+/// `dy [rows, outputs] · weightᵀ` for a row-major `weight` `[inputs, outputs]` and a few rows:
+/// each weight row is read once, front to back, for every row of `dy` (dot products), the
+/// weight rows shared out over rayon's threads. For a handful of rows this beats a GEMM,
+/// which would pack the whole transposed weight first.
+pub(super) fn few_rows_times_transposed(dy: &[f32], weight: &[f32], outputs: usize) -> Vec<f32> {
+    const BLOCK: usize = 64;
+    let (rows, inputs) = (dy.len() / outputs, weight.len() / outputs);
+    let mut transposed = vec![0.0; inputs * rows];
+    transposed
+        .par_chunks_mut(rows * BLOCK)
+        .zip(weight.par_chunks(outputs * BLOCK))
+        .for_each(|(t, w)| {
+            vectorized(|| {
+                for (t, w) in t.chunks_exact_mut(rows).zip(w.chunks_exact(outputs)) {
+                    for (v, dy) in t.iter_mut().zip(dy.chunks_exact(outputs)) {
+                        *v = dot(dy, w);
+                    }
+                }
+            })
+        });
+    let mut out = vec![0.0; rows * inputs];
+    for (j, column) in transposed.chunks_exact(rows).enumerate() {
+        for (r, v) in column.iter().enumerate() {
+            out[r * inputs + j] = *v;
+        }
+    }
+    out
 }
 
 /// `v ← GELU(v + bias[column])` over rows of `bias.len()` values: the exact (erf) GELU,
@@ -312,6 +362,26 @@ mod tests {
                 "dx[{i}] = {} vs {numeric}",
                 dx[i]
             );
+        }
+    }
+
+    #[test]
+    fn few_rows_times_transposed_is_the_product() {
+        let (rows, inputs, outputs) = (3, 130, 21);
+        let dy: Vec<f32> = (0..rows * outputs)
+            .map(|i| (i as f32 * 0.37).sin())
+            .collect();
+        let w: Vec<f32> = (0..inputs * outputs)
+            .map(|i| (i as f32 * 0.11).cos())
+            .collect();
+        let got = few_rows_times_transposed(&dy, &w, outputs);
+        for r in 0..rows {
+            for j in 0..inputs {
+                let want: f64 = (0..outputs)
+                    .map(|o| dy[r * outputs + o] as f64 * w[j * outputs + o] as f64)
+                    .sum();
+                assert!((got[r * inputs + j] as f64 - want).abs() < 1e-4);
+            }
         }
     }
 
