@@ -7,8 +7,8 @@
 //! reference count.
 //!
 //! Per layer: `u = x + out_proj(Attn(in_proj x))`, `x₁ = LN₁(u)`,
-//! `z = x₁ + linear2(relu(linear1 x₁))`, `y = LN₂(z)`. The backward keeps each layer's input,
-//! `qkv`, attention probabilities, `u`, ReLU output and `z`.
+//! `z = x₁ + linear2(relu(linear1 x₁))`, `y = LN₂(z)`. The backward keeps `qkv`, the
+//! attention probabilities, `u`, the ReLU output and `z`.
 
 use std::fmt;
 
@@ -26,7 +26,7 @@ use super::{contiguous, tensor};
 
 /// The layer's weights, in this order: `in_proj` weight `[W, 3W]` and bias, `out_proj`,
 /// `linear1`, `linear2` (weight `[in, out]`, bias), `norm1` γ and β, `norm2` γ and β.
-pub const LAYER_WEIGHTS: usize = 12;
+pub(super) const LAYER_WEIGHTS: usize = 12;
 
 /// What the op needs besides its tensors.
 #[derive(Clone, Copy, Debug, PartialEq)]
