@@ -175,6 +175,16 @@ pub(super) fn softmax_rows(values: &mut [f32], cols: usize, scale: f32) {
     })
 }
 
+/// Writes `row − mean(row)` into `centred` and returns `1/√(variance + ε)` (the biased
+/// variance): the statistics LayerNorm's forward and backward share.
+#[inline(always)]
+fn centre(row: &[f32], epsilon: f32, centred: &mut [f32]) -> f32 {
+    let n = row.len() as f32;
+    let mean = sum_of(row, |v| v) / n;
+    centred.iter_mut().zip(row).for_each(|(c, v)| *c = v - mean);
+    1.0 / (sum_of(centred, |d| d * d) / n + epsilon).sqrt()
+}
+
 /// `out` = LayerNorm of each row of `x` (`gamma.len()` values), with the biased variance and
 /// `epsilon` inside the root, as `torch.nn.LayerNorm`.
 pub(super) fn layer_norm_rows(
@@ -191,10 +201,7 @@ pub(super) fn layer_norm_rows(
     );
     vectorized(|| {
         for (row, out) in x.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
-            let mean = sum_of(row, |v| v) / width as f32;
-            out.iter_mut().zip(row).for_each(|(o, v)| *o = v - mean);
-            let variance = sum_of(out, |d| d * d) / width as f32;
-            let inv = 1.0 / (variance + epsilon).sqrt();
+            let inv = centre(row, epsilon, out);
             for ((o, g), b) in out.iter_mut().zip(gamma).zip(beta) {
                 *o = *o * inv * g + b;
             }
@@ -224,9 +231,7 @@ pub(super) fn layer_norm_backward_rows(
             .zip(dx.chunks_exact_mut(width))
         {
             let n = width as f32;
-            let mean = sum_of(row, |v| v) / n;
-            dx.iter_mut().zip(row).for_each(|(d, v)| *d = v - mean);
-            let rstd = 1.0 / (sum_of(dx, |d| d * d) / n + epsilon).sqrt();
+            let rstd = centre(row, epsilon, dx);
             // dx holds x − mean; x̂ = (x − mean)·rstd.
             let (mut g_sum, mut gx_sum) = (0.0f32, 0.0f32);
             let mut lanes = [[0.0f32; 2]; 8];
