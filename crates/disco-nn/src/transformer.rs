@@ -134,10 +134,9 @@ pub struct PostNormEncoder {
 impl PostNormEncoder {
     /// `[B, T, W]` → `[B, T, W]` through every layer. Without dropout, with weights that take
     /// no gradient (DynaGuide's model: off the autodiff device, or on it after `no_grad`) and
-    /// on burn's Flex CPU backend,
-    /// each layer runs as one fused op on host buffers (`fused::frozen_post_norm_layer`),
-    /// whose backward gives `x` its gradient; otherwise as burn ops
-    /// ([`forward_reference`](Self::forward_reference)).
+    /// on burn's Flex CPU backend, each layer runs as one fused op on host buffers
+    /// (`fused::frozen_post_norm_layer`), whose backward gives `x` its gradient; otherwise as
+    /// burn ops ([`forward_reference`](Self::forward_reference)).
     pub fn forward(&self, x: Tensor<3>, dropout: &mut DropoutMasks) -> Tensor<3> {
         let frozen = self
             .layers
@@ -160,6 +159,11 @@ impl PostNormEncoder {
         self.layers
             .iter()
             .fold(x, |x, layer| layer.forward(x, dropout))
+    }
+
+    /// Number of layers.
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
     }
 }
 
