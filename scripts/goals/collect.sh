@@ -22,11 +22,7 @@ repo=$(cd "$(dirname "$0")/../.." && pwd)
 runs=${DISCO_RUNS:-$repo/runs}/goals
 out=$repo/results/goals/ranked
 mkdir -p "$out/teachers" "$out/cells" "$out/teacher_cells" "$out/unranked_teacher_cells"
-# Any binary the command was run by, wherever it lay (this run's or an earlier copy's), is
-# written as `disco`.
-relative() {
-  sed -e "s#$repo/##g" -e "s#$runs/##g" -E -e 's#"command": "/[^" ]*/disco[^" /]* #"command": "disco #'
-}
+. "$(dirname "$0")/relative.sh"
 # label NAME: the cell on stdin with its top-level label set to NAME.
 label() { python3 -c 'import json,sys; c=json.load(sys.stdin); c["label"]=sys.argv[1]; print(json.dumps(c, indent=2))' "$1"; }
 # rollouts: a teacher summary on stdin → its rollouts cell.

@@ -15,9 +15,7 @@ repo=$(cd "$(dirname "$0")/../.." && pwd)
 runs=${DISCO_RUNS:-$repo/runs}
 mt=$runs/goals-pipeline/multitask-hard3
 out=$repo/results/goals/multitask
-relative() {
-  sed -e "s#$repo/##g" -e "s#$runs/##g" -E -e 's#"command": "/[^" ]*/disco[^" /]* #"command": "disco #'
-}
+. "$(dirname "$0")/relative.sh"
 mkdir -p "$out/teachers"
 for seed_dir in "$mt"/seed*; do
   [ -d "$seed_dir/eval" ] || continue
