@@ -47,6 +47,7 @@ mod tensor_map;
 mod test_util;
 mod transformer;
 mod unet;
+mod weight_precision;
 
 pub use channels_last_conv2d::ChannelsLastConv2d;
 pub use conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
@@ -78,6 +79,7 @@ pub use step_embedding::{DiffusionStepEncoder, SinusoidalPosEmb};
 pub use tensor_map::{HostTensor, TensorMap};
 pub use transformer::{DropoutMasks, PostNormEncoder, PostNormEncoderLayer, PostNormEncoderShape};
 pub use unet::{ConditionalUnet1D, ConditionalUnet1DConfig};
+pub use weight_precision::WeightPrecision;
 
 /// Re-exported so dependents build against the same burn (0.22: no backend type parameters;
 /// the backend is chosen at run time through [`burn::tensor::Device`]).

@@ -4,7 +4,7 @@
 use crate::mish::mish;
 use burn::config::Config;
 use burn::module::Module;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{DType, Device, Tensor};
 
 use crate::channels_last::ChannelsLastConv1d;
 use crate::conv1d_block::{Conv1dBlock, Conv1dBlockConfig};
@@ -14,6 +14,7 @@ use crate::resample::{Downsample1d, Upsample1d};
 use crate::residual_block::{ConditionalResidualBlock1D, ConditionalResidualBlock1DConfig};
 use crate::step_embedding::DiffusionStepEncoder;
 use crate::tensor_map::TensorMap;
+use crate::weight_precision::{with_kernel_precision, WeightPrecision};
 
 /// Configuration of a [`ConditionalUnet1D`]. Field names and defaults are the reference
 /// constructor's, so the reference's model kwargs (and our checkpoint sidecars) deserialise
@@ -164,6 +165,22 @@ impl ConditionalUnet1D {
     /// U-Net file, `"model."` to match the reference policy's state dict).
     pub fn to_tensors(&self, prefix: &str) -> TensorMap {
         keyed_tensors(self, prefix)
+    }
+
+    /// This network with its convolution kernels stored in `precision` (for sampling: see
+    /// [`WeightPrecision`]) where it computes on the CPU (Flex); on another device the kernels
+    /// stay f32. Back to f32, the kernels keep their rounded values.
+    pub fn with_weight_precision(self, precision: WeightPrecision) -> Self {
+        with_kernel_precision(self, precision)
+    }
+
+    /// How the convolution kernels are stored ([`Self::with_weight_precision`]).
+    pub fn weight_precision(&self) -> WeightPrecision {
+        if self.final_conv.weight.val().dtype() == DType::BF16 {
+            WeightPrecision::Bf16
+        } else {
+            WeightPrecision::F32
+        }
     }
 
     /// The configuration this network was built with.

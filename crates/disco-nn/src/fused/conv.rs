@@ -18,12 +18,14 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Flex};
+use burn::tensor::DType;
 use burn_flex::FlexTensor;
 use rayon::prelude::*;
 use std::borrow::Cow;
 use std::mem::MaybeUninit;
 use std::ops::Range;
 
+use super::bf16;
 use super::gemm::{matmul, matmul_add, Strided, Threads};
 use super::panels::{self, MIN_PANEL_KERNEL, PANEL};
 use super::{contiguous, record_ternary, tensor, PARALLEL_ELEMENTS};
@@ -461,7 +463,7 @@ impl Problem {
 
     /// `dx = col2im(dy · Wᵀ)`, shaped like the input; a 1×1 convolution's is `dy · Wᵀ`.
     fn input_grad(&self, weight: &FlexTensor, dy: &[f32]) -> FlexTensor {
-        let weight = contiguous(weight);
+        let weight = kernel_values(weight);
         let w = weight.as_slice::<f32>().expect("contiguous");
         let pointwise = self.geometry.is_pointwise();
         let zeros = || vec![0.0f32; self.batch * self.steps() * self.c_in];
@@ -504,7 +506,8 @@ impl Problem {
 }
 
 /// `y = im2col(x) · W + b`; `use_panels` lets few-row products read a large kernel from its
-/// panel copy (sampling on the tape-free device only, see [`panels`]).
+/// panel copy, or a bf16 kernel from its strips (sampling on the tape-free device only, see
+/// [`panels`]); a bf16 kernel's other products use its values widened to f32.
 pub(super) fn forward(
     x: &FlexTensor,
     weight: &FlexTensor,
@@ -513,13 +516,23 @@ pub(super) fn forward(
     use_panels: bool,
 ) -> FlexTensor {
     let problem = Problem::new(x, weight, geometry);
-    let (x, weight, bias) = (contiguous(x), contiguous(weight), contiguous(bias));
+    let (x, bias) = (contiguous(x), contiguous(bias));
     let xs = x.as_slice::<f32>().expect("contiguous");
-    let w = weight.as_slice::<f32>().expect("contiguous");
     let b = bias.as_slice::<f32>().expect("contiguous");
     let (kc, c_out, rows) = (problem.cols(), problem.c_out, problem.rows());
     assert_eq!(b.len(), c_out, "bias length against output channels");
     let dims = problem.y_dims();
+    let bf16 = weight.dtype() == DType::BF16;
+    if use_panels && rows <= FEW_ROWS && bf16 {
+        let cols = problem.matrix(xs, 0..problem.batch);
+        let strips = panels::strips(weight, kc, c_out);
+        return tensor(
+            bf16::few_row_product(&cols, rows, kc, c_out, b, &strips),
+            &dims,
+        );
+    }
+    let weight = kernel_values(weight);
+    let w = weight.as_slice::<f32>().expect("contiguous");
     if use_panels && rows <= FEW_ROWS && kc * c_out >= MIN_PANEL_KERNEL {
         let cols = problem.matrix(xs, 0..problem.batch);
         let lhs = Strided::new(&cols, kc as isize, 1);
@@ -544,6 +557,15 @@ pub(super) fn forward(
             .for_each(|(i, y)| product(y, problem.block(i, per_block), Threads::One)),
     }
     tensor(y, &dims)
+}
+
+/// The kernel's f32 values, contiguous: a bf16 kernel's widened copy ([`panels::widened`]).
+fn kernel_values(weight: &FlexTensor) -> FlexTensor {
+    if weight.dtype() == DType::BF16 {
+        panels::widened(weight)
+    } else {
+        contiguous(weight)
+    }
 }
 
 /// Products with at most this many rows (batch-1 sampling: 16, 8 or 4 steps) may read a large

@@ -13,6 +13,11 @@ pub fn counted_flops() -> u64 {
     FLOPS.load(Ordering::Relaxed)
 }
 
+/// Adds one product's `flops` to [`counted_flops`] (also for products computed without gemm).
+pub(super) fn count_flops(flops: usize) {
+    FLOPS.fetch_add(flops as u64, Ordering::Relaxed);
+}
+
 /// burn Flex's threshold for a multi-threaded GEMM (m·n·k ≥ 192³), kept so the fused ops
 /// split work as burn's matmul does.
 const PARALLEL_GEMM_OPS: usize = 192 * 192 * 192;
@@ -110,7 +115,7 @@ unsafe fn product(
         lhs.fits(m, k) && rhs.fits(k, n),
         "matmul operand out of bounds"
     );
-    FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
+    count_flops(2 * m * n * k);
     let parallelism = if threads == Threads::Shared
         && m.saturating_mul(n).saturating_mul(k) >= PARALLEL_GEMM_OPS
     {

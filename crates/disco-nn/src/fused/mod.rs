@@ -18,6 +18,7 @@
 //! dispatch backend.
 
 mod attention;
+mod bf16;
 mod conv;
 mod gemm;
 mod group_norm;
@@ -62,7 +63,13 @@ pub fn row_major_matmul(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32]) 
 
 /// Whether the fused ops can run on `x`'s device and dtype.
 pub fn supports<const D: usize>(x: &Tensor<D>) -> bool {
-    x.dtype() == DType::F32 && matches!(x.device().inner().as_dispatch(), DispatchDevice::Flex(_))
+    x.dtype() == DType::F32 && on_flex(x)
+}
+
+/// Whether `x` lives on the Flex CPU backend (with or without autodiff), where the fused ops
+/// run.
+pub(crate) fn on_flex<const D: usize>(x: &Tensor<D>) -> bool {
+    matches!(x.device().inner().as_dispatch(), DispatchDevice::Flex(_))
 }
 
 /// `x` `[B, T, C_in]` convolved with `weight` `[K, C_in, C_out]` plus `bias` `[C_out]`:

@@ -1,5 +1,5 @@
 //! Large convolution kernels copied once into column panels, for the few-row products of
-//! batch-1 sampling.
+//! batch-1 sampling, and bf16 kernels' copies.
 //!
 //! Why: at batch 1 the U-Net's products have 16, 8 or 4 rows against kernels up to
 //! `[5·1024, 1024]`. gemm then walks the kernel 64 columns at a time, one 4 KiB-strided row
@@ -8,18 +8,24 @@
 //! `[K·C_in, 64]` contiguous and read front to back by one gemm call (the panels shared out
 //! over the threads), the chunk takes 185–200 ms (`results/policy.md`).
 //!
+//! The same registry keeps a bf16 kernel's copies ([`crate::WeightPrecision::Bf16`]): its
+//! strips for few-row products ([`super::bf16`]) and, for every other product, its values
+//! widened to f32.
+//!
 //! The copies live in a process-wide registry keyed by the kernel's storage. An entry holds a
 //! clone of the kernel tensor, so its storage stays shared: Flex writes to shared storage by
 //! copying (copy on write), so a kernel that is changed — by an optimiser step, say — gets new
 //! storage and no longer matches its entry, and can never be read stale. Entries whose kernel
 //! nobody else holds any more are dropped on the next lookup. Only the tape-free device uses
-//! the registry (sampling); training keeps the plain path.
+//! the panels (sampling); training keeps the plain path.
 
+use std::any::Any;
 use std::sync::{Arc, Mutex};
 
+use burn::tensor::{DType, TensorData};
 use burn_flex::FlexTensor;
 
-use super::contiguous;
+use super::{bf16, contiguous};
 
 /// Columns per panel: the AVX-512 micro-kernel's 64 rows of the transposed product.
 pub(super) const PANEL: usize = 64;
@@ -28,11 +34,21 @@ pub(super) const PANEL: usize = 64;
 /// largest, `[5·256, 256]`, stays below this.
 pub(super) const MIN_PANEL_KERNEL: usize = 1 << 20;
 
+/// Which copy of a kernel an entry holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Form {
+    /// f32 panels of [`PANEL`] columns.
+    Panels,
+    /// bf16 strips of [`bf16::STRIP`] columns.
+    Strips,
+    /// A bf16 kernel's values as f32, in the kernel's own layout.
+    Widened,
+}
+
 struct Entry {
     source: FlexTensor,
-    rows: usize,
-    cols: usize,
-    panels: Arc<Vec<f32>>,
+    form: Form,
+    copy: Arc<dyn Any + Send + Sync>,
 }
 
 static REGISTRY: Mutex<Vec<Entry>> = Mutex::new(Vec::new());
@@ -41,29 +57,70 @@ fn same_storage(a: &FlexTensor, b: &FlexTensor) -> bool {
     Arc::ptr_eq(&a.data_arc(), &b.data_arc()) && a.layout() == b.layout()
 }
 
-/// `weight` viewed as `[rows, cols]` (row-major) in panels of [`PANEL`] columns — panel `p`
-/// holds columns `p·PANEL ..` as a contiguous `[rows, width]` block — made on first use.
-pub(super) fn panels(weight: &FlexTensor, rows: usize, cols: usize) -> Arc<Vec<f32>> {
+/// `weight`'s copy in `form`, made by `make` on first use.
+fn copy_of<T: Any + Send + Sync>(
+    weight: &FlexTensor,
+    form: Form,
+    make: impl FnOnce() -> T,
+) -> Arc<T> {
     let mut registry = REGISTRY.lock().unwrap_or_else(|e| e.into_inner());
     // Held only by the entry (and the temporary `data_arc` clone): the model is gone.
     registry.retain(|e| Arc::strong_count(&e.source.data_arc()) > 2);
     if let Some(entry) = registry
         .iter()
-        .find(|e| (e.rows, e.cols) == (rows, cols) && same_storage(&e.source, weight))
+        .find(|e| e.form == form && same_storage(&e.source, weight))
     {
-        return entry.panels.clone();
+        return entry.copy.clone().downcast().expect("one type per form");
     }
-    let kernel = contiguous(weight);
-    let w = kernel.as_slice::<f32>().expect("contiguous");
-    assert_eq!(w.len(), rows * cols, "kernel size");
-    let panels = Arc::new(to_panels(w, rows, cols));
+    let copy = Arc::new(make());
     registry.push(Entry {
         source: weight.clone(),
-        rows,
-        cols,
-        panels: panels.clone(),
+        form,
+        copy: copy.clone(),
     });
-    panels
+    copy
+}
+
+/// The f32 `weight` viewed as `[rows, cols]` (row-major) in panels of [`PANEL`] columns —
+/// panel `p` holds columns `p·PANEL ..` as a contiguous `[rows, width]` block.
+pub(super) fn panels(weight: &FlexTensor, rows: usize, cols: usize) -> Arc<Vec<f32>> {
+    copy_of(weight, Form::Panels, || {
+        let kernel = contiguous(weight);
+        let w = kernel.as_slice::<f32>().expect("contiguous");
+        assert_eq!(w.len(), rows * cols, "kernel size");
+        to_panels(w, rows, cols)
+    })
+}
+
+/// The bf16 `weight` viewed as `[rows, cols]` in strips ([`bf16::to_strips`]).
+pub(super) fn strips(weight: &FlexTensor, rows: usize, cols: usize) -> Arc<Vec<u16>> {
+    copy_of(weight, Form::Strips, || {
+        bf16::to_strips(&bf16_bits(weight), rows, cols)
+    })
+}
+
+/// The bf16 `weight`'s values as an f32 tensor of its shape (exact: every bf16 is an f32).
+pub(super) fn widened(weight: &FlexTensor) -> FlexTensor {
+    let copy = copy_of(weight, Form::Widened, || {
+        let values = bf16_bits(weight)
+            .into_iter()
+            .map(|b| f32::from_bits(u32::from(b) << 16))
+            .collect::<Vec<_>>();
+        FlexTensor::from_data(TensorData::new(values, weight.layout().shape().clone()))
+    });
+    (*copy).clone()
+}
+
+/// A bf16 tensor's values as raw bits, in row-major order.
+fn bf16_bits(weight: &FlexTensor) -> Vec<u16> {
+    assert_eq!(weight.dtype(), DType::BF16, "a bf16 kernel");
+    let kernel = if weight.as_slice::<burn::tensor::bf16>().is_some() {
+        weight.clone()
+    } else {
+        weight.to_contiguous()
+    };
+    let values = kernel.as_slice::<burn::tensor::bf16>().expect("contiguous");
+    values.iter().map(|v| v.to_bits()).collect()
 }
 
 /// Row-major `[rows, cols]` → consecutive `[rows, width]` panels.
@@ -118,8 +175,11 @@ mod tests {
         let other = FlexTensor::from_data(TensorData::new(vec![2.0f32; 4 * 70], [4, 70]));
         panels(&other, 4, 70);
         let registry = REGISTRY.lock().unwrap();
-        assert!(registry
-            .iter()
-            .all(|e| !Arc::ptr_eq(&e.panels, &first) && !Arc::ptr_eq(&e.panels, &second)));
+        assert!(registry.iter().all(|e| {
+            let copy = e.copy.clone().downcast::<Vec<f32>>();
+            copy.map_or(true, |c| {
+                !Arc::ptr_eq(&c, &first) && !Arc::ptr_eq(&c, &second)
+            })
+        }));
     }
 }

@@ -49,7 +49,7 @@ pub(super) fn erf(x: f32) -> f32 {
 /// by std), for baseline x86-64 otherwise: `f` and the `#[inline(always)]` kernels it calls
 /// are inlined into the feature-enabled function and vectorised there.
 #[inline(always)]
-fn vectorized<R>(f: impl FnOnce() -> R) -> R {
+pub(super) fn vectorized<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]

@@ -1,0 +1,253 @@
+//! Few-row products against bf16 kernels: batch-1 sampling with half the weight bytes.
+//!
+//! Why: at batch 1 the paper U-Net's DDIM-10 chunk reads its 265 MB of f32 kernels ten times
+//! and does little arithmetic per byte (16, 8 or 4 rows), so its time is the time to read
+//! them (`results/performance.md`). Stored as bf16 ([`crate::WeightPrecision::Bf16`]) the
+//! kernels are half the bytes. The product widens each weight to f32 in registers (a 16-bit
+//! shift: bf16 is the top half of an f32) and multiplies and accumulates in f32 with the
+//! activations as they are, so the only rounding is the weights' own. The CPU's bf16
+//! dot-product instructions (`vdpbf16ps`) would also round the activations to bf16, for
+//! arithmetic this product does not run short of.
+//!
+//! The kernel `[kc, c_out]` is read from a copy in strips of [`STRIP`] columns, each strip
+//! `[kc, STRIP]` contiguous (the last one zero-padded): every strip is one front-to-back
+//! stream, the strips shared out over rayon's threads.
+
+use rayon::prelude::*;
+
+use super::gemm;
+
+/// Columns per strip: one 512-bit register of f32 accumulators per row.
+pub(super) const STRIP: usize = 16;
+
+/// How far ahead of the k loop the strip is prefetched, in weights (16 KiB). The hardware
+/// prefetchers alone left the 4-row products (the 1024-channel level) reading ~18 GB/s from
+/// memory; 1, 4, 16, 32 and 64 KiB ahead gave 22, 31, 39, 41 and 40 GB/s (2 threads, ten
+/// `[5·1024, 1024]` kernels in turn, so none stays in cache).
+const PREFETCH_AHEAD: usize = 8192;
+
+/// Row-major bf16 bits `[rows, cols]` → `cols.div_ceil(STRIP)` strips `[rows, STRIP]`, the last
+/// one's missing columns zero.
+pub(super) fn to_strips(w: &[u16], rows: usize, cols: usize) -> Vec<u16> {
+    assert_eq!(w.len(), rows * cols, "kernel size");
+    let strips = cols.div_ceil(STRIP);
+    let mut out = vec![0u16; strips * rows * STRIP];
+    for (s, strip) in out.chunks_exact_mut(rows * STRIP).enumerate() {
+        let (start, width) = (s * STRIP, STRIP.min(cols - s * STRIP));
+        for (r, dst) in strip.chunks_exact_mut(STRIP).enumerate() {
+            dst[..width].copy_from_slice(&w[r * cols + start..r * cols + start + width]);
+        }
+    }
+    out
+}
+
+/// `lhs [rows, kc] · W + bias` (row-major, `[rows, c_out]`) with `W` `[kc, c_out]` as
+/// bf16 strips ([`to_strips`]).
+///
+/// # Panics
+/// If `rows` exceeds [`super::conv`]'s few-row bound of 16 or a size disagrees.
+pub(super) fn few_row_product(
+    lhs: &[f32],
+    rows: usize,
+    kc: usize,
+    c_out: usize,
+    bias: &[f32],
+    strips: &[u16],
+) -> Vec<f32> {
+    assert!(rows <= 16, "few-row bf16 product of {rows} rows");
+    assert!(
+        lhs.len() == rows * kc
+            && bias.len() == c_out
+            && strips.len() == c_out.div_ceil(STRIP) * kc * STRIP,
+        "few-row bf16 product operand sizes"
+    );
+    gemm::count_flops(2 * rows * kc * c_out);
+    // k-major activations: each step of the k loop reads its `rows` values side by side.
+    let mut lhs_t = vec![0.0f32; kc * rows];
+    for (r, row) in lhs.chunks_exact(kc).enumerate() {
+        for (k, &v) in row.iter().enumerate() {
+            lhs_t[k * rows + r] = v;
+        }
+    }
+    let blocks: Vec<[[f32; STRIP]; 16]> = strips
+        .par_chunks_exact(kc * STRIP)
+        .map(|strip| strip_product(&lhs_t, rows, strip))
+        .collect();
+    let mut y = Vec::with_capacity(rows * c_out);
+    for r in 0..rows {
+        for (s, block) in blocks.iter().enumerate() {
+            let (start, width) = (s * STRIP, STRIP.min(c_out - s * STRIP));
+            let row = &block[r][..width];
+            y.extend(
+                row.iter()
+                    .zip(&bias[start..start + width])
+                    .map(|(v, b)| v + b),
+            );
+        }
+    }
+    y
+}
+
+/// One strip's `[rows, STRIP]` block of the product: AVX-512F where the CPU has it, portable
+/// code otherwise. Each row count has its own instance, so the accumulators are a fixed set
+/// kept in registers.
+fn strip_product(lhs_t: &[f32], rows: usize, strip: &[u16]) -> [[f32; STRIP]; 16] {
+    let mut out = [[0.0f32; STRIP]; 16];
+    macro_rules! by_rows {
+        ($kernel:ident) => {
+            seq_rows!($kernel; 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16)
+        };
+    }
+    macro_rules! seq_rows {
+        ($kernel:ident; $($r:literal)*) => {
+            match rows {
+                $($r => out[..$r].copy_from_slice(&$kernel::<$r>(lhs_t, strip)),)*
+                _ => unreachable!("rows checked ≤ 16"),
+            }
+        };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F.
+        unsafe { by_rows!(strip_rows_avx512) };
+        return out;
+    }
+    by_rows!(strip_rows);
+    out
+}
+
+/// `Σ_k lhs_t[k, r] · widen(strip[k, :])` for `R` rows, in 16 f32 lanes (one zmm register a
+/// row: the weights widened by a shift, the activation broadcast, one fused multiply-add).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn strip_rows_avx512<const R: usize>(lhs_t: &[f32], strip: &[u16]) -> [[f32; STRIP]; R] {
+    use std::arch::x86_64::*;
+    let kc = strip.len() / STRIP;
+    assert!(lhs_t.len() >= kc * R, "activations for every k");
+    let mut acc = [_mm512_setzero_ps(); R];
+    for k in 0..kc {
+        // SAFETY: k < kc, so the 16 weights at k·STRIP lie in `strip` and the R
+        // activations at k·R in `lhs_t` (asserted above).
+        let (bits, a) = unsafe {
+            (
+                _mm256_loadu_si256(strip.as_ptr().add(k * STRIP).cast()),
+                lhs_t.as_ptr().add(k * R),
+            )
+        };
+        // A prefetch hint never faults, in bounds or not.
+        _mm_prefetch::<_MM_HINT_T0>(
+            strip
+                .as_ptr()
+                .wrapping_add(k * STRIP + PREFETCH_AHEAD)
+                .cast(),
+        );
+        let w = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(bits)));
+        for (r, acc) in acc.iter_mut().enumerate() {
+            // SAFETY: r < R (see above).
+            *acc = _mm512_fmadd_ps(_mm512_set1_ps(unsafe { *a.add(r) }), w, *acc);
+        }
+    }
+    let mut out = [[0.0f32; STRIP]; R];
+    for (out, acc) in out.iter_mut().zip(acc) {
+        // SAFETY: `out` holds STRIP = 16 f32.
+        unsafe { _mm512_storeu_ps(out.as_mut_ptr(), acc) };
+    }
+    out
+}
+
+/// [`strip_rows_avx512`] in portable code, for CPUs without AVX-512F.
+#[inline(always)]
+fn strip_rows<const R: usize>(lhs_t: &[f32], strip: &[u16]) -> [[f32; STRIP]; R] {
+    let mut acc = [[0.0f32; STRIP]; R];
+    for (bits, a) in strip.chunks_exact(STRIP).zip(lhs_t.chunks_exact(R)) {
+        let w: [f32; STRIP] = std::array::from_fn(|j| f32::from_bits(u32::from(bits[j]) << 16));
+        for (acc, &a) in acc.iter_mut().zip(a) {
+            for (acc, w) in acc.iter_mut().zip(w) {
+                *acc += a * w;
+            }
+        }
+    }
+    acc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bf16_bits(v: f32) -> u16 {
+        burn::tensor::bf16::from_f32(v).to_bits()
+    }
+
+    fn portable_strip(lhs_t: &[f32], rows: usize, strip: &[u16]) -> Vec<[f32; STRIP]> {
+        macro_rules! call {
+            ($($r:literal)*) => {
+                match rows {
+                    $($r => strip_rows::<$r>(lhs_t, strip).to_vec(),)*
+                    _ => unreachable!(),
+                }
+            };
+        }
+        call!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16)
+    }
+
+    #[test]
+    fn strips_hold_column_blocks_zero_padded() {
+        let (rows, cols) = (3, 20);
+        let w: Vec<u16> = (0..rows * cols).map(|i| i as u16).collect();
+        let s = to_strips(&w, rows, cols);
+        assert_eq!(s.len(), 2 * rows * STRIP);
+        // Strip 0, row 1: columns 0..16 of row 1.
+        assert_eq!(s[STRIP], 20);
+        assert_eq!(s[2 * STRIP - 1], 35);
+        // Strip 1, row 0: columns 16..20, then zeros.
+        let strip1 = &s[rows * STRIP..];
+        assert_eq!(&strip1[..5], &[16, 17, 18, 19, 0]);
+        assert!(strip1[4..STRIP].iter().all(|&v| v == 0));
+    }
+
+    /// Every row count the dispatch has, and the portable kernel, against the product in f64
+    /// of the same rounded weights: the widening is exact, so only the f32 accumulation differs.
+    #[test]
+    fn product_equals_f64_of_the_rounded_weights() {
+        let (kc, c_out) = (37, 41);
+        let weights: Vec<f32> = (0..kc * c_out)
+            .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 0.3)
+            .collect();
+        let bits: Vec<u16> = weights.iter().map(|&v| bf16_bits(v)).collect();
+        let rounded: Vec<f64> = bits
+            .iter()
+            .map(|&b| f64::from(f32::from_bits(u32::from(b) << 16)))
+            .collect();
+        let strips = to_strips(&bits, kc, c_out);
+        let bias: Vec<f32> = (0..c_out).map(|j| j as f32 * 0.01).collect();
+        for rows in 1..=16 {
+            let lhs: Vec<f32> = (0..rows * kc)
+                .map(|i| (i * 104_729 % 997) as f32 / 498.5 - 1.0)
+                .collect();
+            let y = few_row_product(&lhs, rows, kc, c_out, &bias, &strips);
+            // The portable kernel (CPUs without AVX-512F) on the first strip.
+            let mut lhs_t = vec![0.0f32; kc * rows];
+            for (i, &v) in lhs.iter().enumerate() {
+                lhs_t[(i % kc) * rows + i / kc] = v;
+            }
+            let portable = portable_strip(&lhs_t, rows, &strips[..kc * STRIP]);
+            for r in 0..rows {
+                for j in 0..c_out {
+                    let want: f64 = f64::from(bias[j])
+                        + (0..kc)
+                            .map(|k| f64::from(lhs[r * kc + k]) * rounded[k * c_out + j])
+                            .sum::<f64>();
+                    let got = f64::from(y[r * c_out + j]);
+                    if j < STRIP {
+                        let portable = f64::from(portable[r][j] + bias[j]);
+                        assert!((portable - want).abs() < 1e-5, "portable [{r}, {j}]");
+                    }
+                    assert!(
+                        (got - want).abs() < 1e-5,
+                        "rows {rows} [{r}, {j}]: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}
