@@ -41,14 +41,18 @@ class Policy:
         env: Any = None,
         n_action_steps: int | None = None,
         device: str = "cpu",
+        weights: str = "f32",
     ) -> "Policy":
         """The newest checkpoint of the run directory ``run_dir`` (or a checkpoint sidecar
         ``step-N.json``), for the playtable or, given ``env`` (a gymnasium environment or
         vector environment of another world), for that environment's observations.
         ``task`` is told to a task-conditioned policy; ``n_action_steps`` overrides the
-        actions executed per chunk; ``device`` is ``cpu`` or ``cuda:N``."""
+        actions executed per chunk; ``device`` is ``cpu`` or ``cuda:N``; ``weights="bf16"``
+        stores the U-Net's convolution kernels in bf16 (on the CPU: half the bytes a
+        one-environment chunk reads, the arithmetic still f32)."""
         playtable, proprio = _target(env)
-        core = _disco.PolicyCore(os.fspath(run_dir), task, None, n_action_steps, device, playtable, proprio)
+        core = _disco.PolicyCore(os.fspath(run_dir), task, None, n_action_steps, device, playtable, proprio,
+                                 weights)
         return cls(core)
 
     # LeRobot's interface -------------------------------------------------------------------
@@ -213,6 +217,7 @@ class DynaGuide(Policy):
 
     For another environment (``env``), ``task`` is the label of the goal examples to steer
     towards, and settings left None take DynaGuide's defaults (scale 1.5, α 30, M 4).
+    ``weights="bf16"`` stores the base policy's U-Net kernels in bf16, as in ``Policy.load``.
     """
 
     def __init__(
@@ -232,6 +237,7 @@ class DynaGuide(Policy):
         max_examples: int | None = None,
         n_action_steps: int | None = None,
         device: str = "cpu",
+        weights: str = "f32",
     ):
         path = policy.checkpoint if isinstance(policy, Policy) else os.fspath(policy)
         guide = guide_settings(
@@ -246,4 +252,5 @@ class DynaGuide(Policy):
             max_examples=max_examples,
         )
         playtable, proprio = _target(env)
-        super().__init__(_disco.PolicyCore(path, task, guide, n_action_steps, device, playtable, proprio))
+        super().__init__(_disco.PolicyCore(path, task, guide, n_action_steps, device, playtable, proprio,
+                                           weights))

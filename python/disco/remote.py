@@ -67,12 +67,14 @@ def serve(
     queue: int = 256,
     token_file: str | os.PathLike | None = None,
     device: str = "cpu",
+    weights: str = "f32",
     **guidance: Any,
 ) -> Server:
     """Serves the policy in ``run_dir`` on ``addr`` (port 0: a free port) from a thread of
     this process, as ``disco serve`` would; DynaGuide-steered towards ``task`` when
-    ``dynamics`` and ``examples`` are given (with ``disco.DynaGuide``'s settings as keywords).
-    Use it as a context manager, or call ``stop()``."""
+    ``dynamics`` and ``examples`` are given (with ``disco.DynaGuide``'s settings as keywords);
+    ``weights="bf16"`` as in ``disco.Policy.load``. Use it as a context manager, or call
+    ``stop()``."""
     guide = None
     if dynamics is not None or examples is not None:
         if dynamics is None or examples is None:
@@ -83,7 +85,7 @@ def serve(
     core = _disco.ServerCore(
         os.fspath(run_dir), task, guide, n_action_steps, device, True, None, addr,
         float(batch_window_ms), int(max_batch), int(queue),
-        None if token_file is None else os.fspath(token_file),
+        None if token_file is None else os.fspath(token_file), weights,
     )
     return Server(core)
 

@@ -115,6 +115,18 @@ def test_batched_calls_and_chunks(runs):
         policy.select_action(obs[:3])
 
 
+def test_bf16_weights_sample_what_f32_samples_to_their_rounding(runs):
+    obs, _ = disco.PlaytableVectorEnv(num_envs=1).reset(seed=1)
+    chunks = []
+    for weights in ("f32", "bf16"):
+        policy = disco.Policy.load(runs["policy"], weights=weights)
+        policy.reset(seed=1)
+        chunks.append(policy.predict_action_chunk(obs))
+    f32, bf16 = chunks
+    assert not np.array_equal(f32, bf16), "the kernels were not rounded"
+    np.testing.assert_allclose(bf16, f32, atol=1e-2)
+
+
 def test_bad_input_names_the_value(runs, tmp_path):
     policy = disco.Policy.load(runs["policy"])
     with pytest.raises(ValueError, match=r"shape \(31,\)"):
@@ -127,6 +139,8 @@ def test_bad_input_names_the_value(runs, tmp_path):
         policy.select_action({"pixels": np.zeros((8, 8, 3), np.uint8)})
     with pytest.raises(ValueError, match="fly_away"):
         disco.Policy.load(runs["policy"], task="fly_away")
+    with pytest.raises(ValueError, match='weights="fp16"'):
+        disco.Policy.load(runs["policy"], weights="fp16")
     with pytest.raises(disco.DiscoError, match=str(runs["play"])):
         disco.Policy.load(runs["play"])
     with pytest.raises(disco.DiscoError, match="nowhere"):

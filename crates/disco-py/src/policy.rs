@@ -14,7 +14,7 @@ use std::path::PathBuf;
 
 use disco::guidance::{GuideSpec, Negatives, Steering, Strength};
 use disco::rollout::{episode_rngs, ActionSelector, Policy};
-use disco_nn::ComputeDevice;
+use disco_nn::{ComputeDevice, WeightPrecision};
 use disco_sim::Task;
 use numpy::ndarray::{Array2, Array3};
 use numpy::{
@@ -74,6 +74,13 @@ impl GuideArgs {
 /// playtable (with `task` told to a task-conditioned policy) or another environment's frame
 /// (`task` the goal examples' label, `proprio_dim` its `observation.state` width), DynaGuide
 /// when `guide` is given (which needs a task).
+/// `weights=` as a [`WeightPrecision`], a bad value named.
+pub fn weight_precision(weights: &str) -> PyResult<WeightPrecision> {
+    weights
+        .parse()
+        .map_err(|e: String| bad_value(format!("weights={weights:?}: {e}")))
+}
+
 pub fn loading(
     task: Option<&str>,
     guide: Option<&GuideArgs>,
@@ -129,7 +136,7 @@ impl PolicyCore {
     /// task-conditioned policy is told `task` too; elsewhere `task` is the goal examples'
     /// label and `proprio_dim` the width of `observation.state` in the frame.
     #[new]
-    #[pyo3(signature = (path, task = None, guide = None, executed_steps = None, device = "cpu", playtable = true, proprio_dim = None))]
+    #[pyo3(signature = (path, task = None, guide = None, executed_steps = None, device = "cpu", playtable = true, proprio_dim = None, weights = "f32"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -140,7 +147,9 @@ impl PolicyCore {
         device: &str,
         playtable: bool,
         proprio_dim: Option<usize>,
+        weights: &str,
     ) -> PyResult<Self> {
+        let weights = weight_precision(weights)?;
         let (target, steering, device) = loading(
             task.as_deref(),
             guide.as_ref(),
@@ -151,7 +160,8 @@ impl PolicyCore {
         let (selector, meta) = py
             .detach(|| -> anyhow::Result<_> {
                 let device = device.device()?;
-                let loaded = deploy::load(&path, &target, &steering, executed_steps, &device)?;
+                let loaded =
+                    deploy::load(&path, &target, &steering, executed_steps, weights, &device)?;
                 let m = &loaded.meta;
                 let selector = ActionSelector::new(loaded.policy, m.obs_dim, m.action_dim)?;
                 Ok((selector, loaded.meta))

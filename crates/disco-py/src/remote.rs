@@ -15,7 +15,7 @@ use pyo3::create_exception;
 use pyo3::prelude::*;
 
 use crate::errors::{bad_value, failed, DiscoError};
-use crate::policy::{loading, GuideArgs};
+use crate::policy::{loading, weight_precision, GuideArgs};
 
 create_exception!(
     _disco,
@@ -341,7 +341,7 @@ impl ServerCore {
     /// Loads the policy at `path` as `disco.Policy.load` does (steered when `guide` is
     /// given) and serves it on `addr` (port 0: any free port).
     #[new]
-    #[pyo3(signature = (path, task = None, guide = None, executed_steps = None, device = "cpu", playtable = true, proprio_dim = None, addr = "127.0.0.1:0", batch_window_ms = 2.0, max_batch = 64, queue = 256, token_file = None))]
+    #[pyo3(signature = (path, task = None, guide = None, executed_steps = None, device = "cpu", playtable = true, proprio_dim = None, addr = "127.0.0.1:0", batch_window_ms = 2.0, max_batch = 64, queue = 256, token_file = None, weights = "f32"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -357,7 +357,9 @@ impl ServerCore {
         max_batch: usize,
         queue: usize,
         token_file: Option<PathBuf>,
+        weights: &str,
     ) -> PyResult<Self> {
+        let weights = weight_precision(weights)?;
         let (target, steering, device) = loading(
             task.as_deref(),
             guide.as_ref(),
@@ -388,7 +390,8 @@ impl ServerCore {
         let thread = std::thread::spawn(move || -> anyhow::Result<()> {
             let started = (|| {
                 let device = device.device()?;
-                let loaded = deploy::load(&path, &target, &steering, executed_steps, &device)?;
+                let loaded =
+                    deploy::load(&path, &target, &steering, executed_steps, weights, &device)?;
                 let runtime = tokio::runtime::Runtime::new()?;
                 let server = runtime.block_on(Server::bind(loaded, &spec))?;
                 anyhow::Ok((runtime, server))

@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 use disco_nn::burn::tensor::{Device, Tensor, TensorData};
-use disco_nn::ComputeDevice;
 use disco_nn::{rgb_to_unit, AdamW, ImageEncoderConfig, LinearNormalizer, NoiseSchedule};
+use disco_nn::{ComputeDevice, WeightPrecision};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -47,6 +47,8 @@ pub struct PolicyBenchSpec {
     pub repeats: usize,
     /// Where the networks compute (`cpu`, `cuda:N`; the command line's `--device`).
     pub device: ComputeDevice,
+    /// How the sampling network stores its convolution kernels, each timed in turn.
+    pub weights: Vec<WeightPrecision>,
 }
 
 /// Every bench's first lines, so a pasted table keeps where it was measured: the machine
@@ -83,18 +85,24 @@ pub fn run_policy_bench(args: &PolicyBenchSpec) -> Result<()> {
         // The playtable's shapes: 32-D observation rows, 7-D actions.
         let config = preset.policy(32, 7);
         let dims = format!("{:?}", config.unet.down_dims);
-        let policy = random_policy(&config, &device)?;
-        for &batch in &args.batch {
-            let t = time_median(args.repeats, || {
-                chunk_call(&policy, batch);
-            });
-            let what = format!("DDIM-{} chunk", config.num_inference_steps);
-            crate::say!(
-                "| {preset:?} | {dims} | {what} | {batch} | {:.1} ms | {:.1} ms | {:.2} ms |",
-                ms(t.0),
-                ms(t.1),
-                ms(t.0) / batch as f64
-            );
+        let mut policy = random_policy(&config, &device)?;
+        for &weights in &args.weights {
+            policy.set_weight_precision(weights)?;
+            for &batch in &args.batch {
+                let t = time_median(args.repeats, || {
+                    chunk_call(&policy, batch);
+                });
+                let what = format!(
+                    "DDIM-{} chunk, {weights} kernels",
+                    config.num_inference_steps
+                );
+                crate::say!(
+                    "| {preset:?} | {dims} | {what} | {batch} | {:.1} ms | {:.1} ms | {:.2} ms |",
+                    ms(t.0),
+                    ms(t.1),
+                    ms(t.0) / batch as f64
+                );
+            }
         }
         if args.train_batch > 0 {
             let mut update = TrainingUpdate::new(&config, preset, args.train_batch, &device);

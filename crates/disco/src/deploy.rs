@@ -17,6 +17,7 @@ use crate::rollout::{DiffusionActor, Policy};
 use anyhow::{bail, Context, Result};
 use disco_data::{OBS_ENV_STATE, OBS_STATE};
 use disco_nn::burn::tensor::Device;
+use disco_nn::WeightPrecision;
 use disco_sim::Task;
 
 /// What a loaded policy is (what the Python getters and the server's `Describe` report).
@@ -57,18 +58,21 @@ pub enum Target {
 }
 
 /// Loads the policy at `path` for `target`, steered as `steering` says, executing
-/// `executed_steps` actions per chunk when given.
+/// `executed_steps` actions per chunk when given, its convolution kernels stored in `weights`
+/// ([`DiffusionPolicy::set_weight_precision`]).
 pub fn load(
     path: &Path,
     target: &Target,
     steering: &Steering,
     executed_steps: Option<usize>,
+    weights: WeightPrecision,
     device: &Device,
 ) -> Result<Loaded> {
     let (policy, meta): (Box<dyn Policy + Send + Sync>, Meta) = match target {
         Target::Playtable(task) => {
             let tasks: Vec<Task> = task.iter().copied().collect();
             let mut actor = SweepActor::load(path, steering, &tasks, executed_steps, device)?;
+            actor.set_weight_precision(weights)?;
             if let Some(t) = task {
                 actor.retarget(*t)?;
             }
@@ -98,6 +102,7 @@ pub fn load(
             *proprio_dim,
             steering,
             executed_steps,
+            weights,
             device,
         )?,
     };
@@ -134,10 +139,14 @@ fn other(
     proprio_dim: Option<usize>,
     steering: &Steering,
     executed_steps: Option<usize>,
+    weights: WeightPrecision,
     device: &Device,
 ) -> Result<(Box<dyn Policy + Send + Sync>, Meta)> {
     let sidecar = checkpoint::resolve(path)?;
-    let policy = DiffusionPolicy::load(&sidecar, device)?;
+    let mut policy = DiffusionPolicy::load(&sidecar, device)?;
+    policy
+        .set_weight_precision(weights)
+        .with_context(|| sidecar.display().to_string())?;
     let key = PolicyKey::of(&sidecar)?;
     let c = policy.config();
     let (obs_dim, action_dim, horizon, step) =

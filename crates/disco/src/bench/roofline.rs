@@ -12,11 +12,12 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use disco_nn::burn::module::Module;
+use disco_nn::burn::module::{Module, ModuleVisitor, Param};
 use disco_nn::burn::tensor::{Device, Distribution, Tensor};
 use disco_nn::{
     counted_flops, row_major_matmul, ComputeDevice, Dinov2Config, Dinov2Naming, DropoutMasks,
     DynamicsModelConfig, DynamicsObservation, ImageEncoderConfig, Modality, TokenLayout,
+    WeightPrecision,
 };
 use rayon::prelude::*;
 use serde::Serialize;
@@ -117,6 +118,20 @@ fn weight_bytes(params: usize, passes: usize) -> f64 {
     (params * passes * size_of::<f32>()) as f64
 }
 
+/// Bytes of `module`'s parameters as stored (a bf16 kernel's values two bytes each).
+fn stored_bytes<M: Module>(module: &M) -> usize {
+    struct Bytes(usize);
+    impl ModuleVisitor for Bytes {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let value = param.val();
+            self.0 += value.shape().num_elements() * value.dtype().size();
+        }
+    }
+    let mut bytes = Bytes(0);
+    module.visit(&mut bytes);
+    bytes.0
+}
+
 /// The networks, each built only when `wanted` says so.
 fn run_cases(
     args: &RooflineBenchSpec,
@@ -140,6 +155,19 @@ fn run_cases(
                     call: Box::new(move || chunk_call(&policy, batch)),
                 })?;
             }
+        }
+        // bf16 kernels where they pay: batch 1, whose time is the time to read the weights.
+        let id = format!("unet-{name}-chunk-b1-bf16");
+        if wanted(&id) {
+            let mut policy = random_policy(&config, device)?;
+            policy.set_weight_precision(WeightPrecision::Bf16)?;
+            let bytes = (stored_bytes(policy.unet()) * passes) as f64;
+            record(Case {
+                id,
+                batch: 1,
+                bytes,
+                call: Box::new(move || chunk_call(&policy, 1)),
+            })?;
         }
         let id = format!("unet-{name}-train-b256");
         if wanted(&id) {

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use disco_sim::{EarlyStop, Task};
 
-use disco_nn::ComputeDevice;
+use disco_nn::{ComputeDevice, WeightPrecision};
 
 use crate::bench::{
     GuidanceBenchSpec, ImageEncoderBenchSpec, ImagePolicyBenchSpec, PolicyBenchSpec,
@@ -27,6 +27,10 @@ pub struct PolicyBenchArgs {
     /// Timed repetitions per cell (after one untimed warm-up); the median is reported.
     #[arg(long, default_value_t = 5)]
     pub repeats: usize,
+    /// How the sampling network stores its convolution kernels, each timed in turn
+    /// (`f32`, `bf16`: half the bytes a batch-1 chunk reads, the arithmetic in f32).
+    #[arg(long, value_delimiter = ',', default_values_t = [WeightPrecision::F32])]
+    pub weights: Vec<WeightPrecision>,
 }
 
 impl PolicyBenchArgs {
@@ -39,6 +43,7 @@ impl PolicyBenchArgs {
             batch: a.batch.clone(),
             train_batch: a.train_batch,
             repeats: a.repeats,
+            weights: a.weights.clone(),
         }
     }
 }

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use disco_nn::ComputeDevice;
+use disco_nn::{ComputeDevice, WeightPrecision};
 use disco_sim::{EarlyStop, Task};
 
 use super::guide::{GuideArgs, GuideEncoderArgs};
@@ -63,6 +63,10 @@ pub struct EvalArgs {
     /// W·(ε(task) − ε(no task)), for a student trained with --condition-dropout (1: none).
     #[arg(long, value_name = "W")]
     pub goal_guidance: Option<f32>,
+    /// How the policy stores its convolution kernels while it samples: `f32` (as trained) or
+    /// `bf16` (half the bytes a batch-1 chunk reads; the arithmetic stays f32).
+    #[arg(long, default_value_t = WeightPrecision::F32)]
+    pub weights: WeightPrecision,
     /// DynaGuide steering (none by default).
     #[command(flatten)]
     pub guide: GuideArgs,
@@ -95,6 +99,7 @@ impl EvalArgs {
                 self.shown.clone()
             },
             goal_guidance: self.goal_guidance,
+            weights: self.weights,
             ..EvalSpec::new(&self.policy, self.task.clone(), &self.out)
         })
     }

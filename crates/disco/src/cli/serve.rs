@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Result;
+use disco_nn::WeightPrecision;
 use disco_sim::Task;
 
 use super::guide::GuideArgs;
@@ -30,6 +31,10 @@ pub struct ServeArgs {
     /// reference's guided path).
     #[arg(long)]
     pub executed_steps: Option<usize>,
+    /// How the policy stores its convolution kernels while it samples: `f32` (as trained) or
+    /// `bf16` (half the bytes a batch-1 chunk reads; the arithmetic stays f32).
+    #[arg(long, default_value_t = WeightPrecision::F32)]
+    pub weights: WeightPrecision,
     /// Address to listen on; loopback unless another interface is named (0.0.0.0 for all).
     #[arg(long, default_value_t = ServeSpec::default().addr)]
     pub addr: SocketAddr,
@@ -115,6 +120,7 @@ impl ServeArgs {
             target,
             steering,
             executed_steps: self.executed_steps,
+            weights: self.weights,
             serve,
         })
     }

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use disco_nn::WeightPrecision;
 use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
@@ -66,6 +67,13 @@ pub struct EvalCell {
     /// The classifier-free goal guidance weight the policy sampled with (absent: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub goal_guidance: Option<f32>,
+    /// How the policy stored its convolution kernels (absent: f32, as trained).
+    #[serde(default, skip_serializing_if = "is_f32")]
+    pub weights: WeightPrecision,
+}
+
+fn is_f32(weights: &WeightPrecision) -> bool {
+    *weights == WeightPrecision::F32
 }
 
 impl EvalCell {

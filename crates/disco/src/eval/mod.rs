@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use disco_nn::ComputeDevice;
+use disco_nn::{ComputeDevice, WeightPrecision};
 use disco_sim::{EarlyStop, Task};
 use serde::{Deserialize, Serialize};
 
@@ -74,6 +74,10 @@ pub struct EvalSpec {
     /// None: the conditioned prediction alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub goal_guidance: Option<f32>,
+    /// How the policy stores its convolution kernels while it samples
+    /// ([`DiffusionPolicy::set_weight_precision`](crate::policy::DiffusionPolicy::set_weight_precision)).
+    #[serde(default)]
+    pub weights: WeightPrecision,
 }
 
 impl EvalSpec {
@@ -95,6 +99,7 @@ impl EvalSpec {
             device: ComputeDevice::Cpu,
             shown: Vec::new(),
             goal_guidance: None,
+            weights: WeightPrecision::F32,
         }
     }
 
@@ -210,12 +215,13 @@ impl EvalSpec {
             self.rollouts.episodes,
             self.rollouts.horizon,
         ) && existing.goal_guidance == self.goal_guidance
+            && existing.weights == self.weights
             && same_guidance(&existing.guidance, planned)
         {
             return Ok(Some(existing));
         }
         bail!(
-            "{} holds a cell with other settings (policy weights, episodes, horizon, guidance or goal guidance): pass --overwrite or another --out",
+            "{} holds a cell with other settings (policy weights or their precision, episodes, horizon, guidance or goal guidance): pass --overwrite or another --out",
             path.display()
         )
     }
@@ -273,6 +279,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
     if let Some(w) = args.goal_guidance {
         actor.set_goal_guidance(w)?;
     }
+    actor.set_weight_precision(args.weights)?;
     let label = args.label.clone().unwrap_or_else(|| actor.default_label());
     let paths = args.cell_paths(&cells)?;
     args.prepare_out(&paths)?;
@@ -300,6 +307,7 @@ pub fn run_eval_shard(args: &EvalSpec, shard: Option<Shard>) -> Result<Vec<EvalC
         let label = spec.shown.label(&label);
         let (mut cell, recorded) = run_cell(&mut actor, &cfg, &label, guidance, None)?;
         cell.goal_guidance = args.goal_guidance;
+        cell.weights = args.weights;
         if spec.shown != Shown::Own {
             let success = match spec.shown {
                 Shown::Task(task) => Some(ShownSuccess::judge(&cfg, task, &recorded)?),
@@ -391,6 +399,7 @@ pub fn run_cell(
         chunk_ranking,
         shown: None,
         goal_guidance: None,
+        weights: WeightPrecision::F32,
     };
     Ok((cell, recorded))
 }

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use disco_nn::burn::tensor::Device;
+use disco_nn::WeightPrecision;
 use disco_sim::Task;
 
 use super::cell::{GuidanceRecord, PolicyKey};
@@ -234,6 +235,16 @@ impl SweepActor {
         self.actor
             .policy_mut()
             .set_goal_guidance(weight)
+            .context(what)
+    }
+
+    /// Samples with the base policy's convolution kernels stored in `precision` from now on
+    /// ([`DiffusionPolicy::set_weight_precision`]).
+    pub fn set_weight_precision(&mut self, precision: WeightPrecision) -> Result<()> {
+        let what = format!("{}", self.key.sidecar.display());
+        self.actor
+            .policy_mut()
+            .set_weight_precision(precision)
             .context(what)
     }
 

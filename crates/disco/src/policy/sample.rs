@@ -8,7 +8,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use disco_nn::burn;
 use disco_nn::lora::{adapters, merge_adapters};
-use disco_nn::{ConditionalUnet1D, DdimScheduler};
+use disco_nn::{ConditionalUnet1D, DdimScheduler, WeightPrecision};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
@@ -268,6 +268,22 @@ impl DiffusionPolicy {
         }
         self.goal_guidance = (weight != 1.0).then_some(weight);
         Ok(())
+    }
+
+    /// Stores the denoising network's convolution kernels in `precision` from now on
+    /// ([`WeightPrecision`]: bf16 halves the bytes a batch-1 chunk reads, which bounds its
+    /// time on a CPU). Fails off the CPU, where the kernels stay f32.
+    pub fn set_weight_precision(&mut self, precision: WeightPrecision) -> Result<()> {
+        self.unet = self.unet.clone().with_weight_precision(precision);
+        if self.unet.weight_precision() != precision {
+            bail!("{precision} weights need the CPU device (the fused kernels read them)");
+        }
+        Ok(())
+    }
+
+    /// How the denoising network's convolution kernels are stored.
+    pub fn weight_precision(&self) -> WeightPrecision {
+        self.unet.weight_precision()
     }
 
     pub fn config(&self) -> &PolicyConfig {

@@ -26,6 +26,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
+use disco_nn::WeightPrecision;
 use disco_rpc::v1::policy_service_server::PolicyServiceServer;
 use disco_rpc::v1::{Camera, Feature, PolicyInfo};
 use tokio::sync::watch;
@@ -327,6 +328,8 @@ pub struct ServePolicySpec {
     pub target: Target,
     pub steering: Steering,
     pub executed_steps: Option<usize>,
+    /// How the policy stores its convolution kernels while it samples.
+    pub weights: WeightPrecision,
     pub serve: ServeSpec,
 }
 
@@ -339,6 +342,7 @@ pub fn run_serve(spec: &ServePolicySpec, device: &disco_nn::burn::tensor::Device
         &spec.target,
         &spec.steering,
         spec.executed_steps,
+        spec.weights,
         device,
     )?;
     let runtime = tokio::runtime::Builder::new_multi_thread()

@@ -615,7 +615,7 @@ fn an_image_policy_is_served_from_raw_png_or_jpeg_frames_as_it_acts_locally() {
     use disco::modality::ModalityChoice;
     use disco::policy::stage::{run_train_policy, ScheduleOverrides, TrainPolicySpec};
     use disco::rollout::ImageHistories;
-    use disco_nn::{cpu_device, ComputeDevice};
+    use disco_nn::{cpu_device, ComputeDevice, WeightPrecision};
 
     const SIDE: usize = 40;
     let tmp = tempfile::tempdir().unwrap();
@@ -646,7 +646,15 @@ fn an_image_policy_is_served_from_raw_png_or_jpeg_frames_as_it_acts_locally() {
     .unwrap();
     let load = || {
         let target = Target::Playtable(Some(disco_sim::Task::DrawerOpen));
-        disco::deploy::load(&run, &target, &Steering::None, None, &cpu_device()).unwrap()
+        disco::deploy::load(
+            &run,
+            &target,
+            &Steering::None,
+            None,
+            WeightPrecision::F32,
+            &cpu_device(),
+        )
+        .unwrap()
     };
     let server = start_serving(load(), ServeSpec::default());
     let client = connect(server.addr);
