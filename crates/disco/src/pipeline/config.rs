@@ -99,6 +99,23 @@ pub struct DynamicsStage {
     /// from the directory `disco pipeline` runs in.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dinov2: Option<PathBuf>,
+    /// What a run does when `dinov2` names no file: stop before any stage (the default), or
+    /// `random`: seeded random ViT-S/14 weights, written once under the run directory and
+    /// named by every checkpoint and by the report's title — a run of the pipeline, not of
+    /// the method, which needs DINOv2's pretrained features.
+    #[serde(skip_serializing_if = "is_default")]
+    pub dinov2_missing: Dinov2Missing,
+}
+
+/// What a pipeline does without its DINOv2 weights file (`[dynamics] dinov2_missing`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Dinov2Missing {
+    /// Stop before the first stage, saying where to put the file.
+    #[default]
+    Stop,
+    /// Seeded random weights (`dynamics.seed`), which the report names.
+    Random,
 }
 
 /// The progress model (`disco train progress`) on the play data: one for every task and seed.
@@ -351,6 +368,7 @@ impl Default for DynamicsStage {
             checkpoint_every: 1000,
             modality: ModalityChoice::State,
             dinov2: None,
+            dinov2_missing: Dinov2Missing::Stop,
         }
     }
 }
@@ -716,6 +734,11 @@ impl PipelineConfig {
             (ModalityChoice::State, Some(_)) => {
                 bail!("`dynamics.dinov2` is for `dynamics.modality = \"image\"` (a state model reads no images)")
             }
+            (ModalityChoice::State, None) | (ModalityChoice::Image, None)
+                if self.dynamics.dinov2_missing != Dinov2Missing::Stop =>
+            {
+                bail!("`dynamics.dinov2_missing` is for the file `dynamics.dinov2` names")
+            }
             (ModalityChoice::State, None) => {}
             (ModalityChoice::Image, None) => bail!(
                 "`dynamics.modality = \"image\"` needs `dynamics.dinov2`: the path of DINOv2 ViT-S/14 weights (safetensors)"
@@ -769,11 +792,12 @@ mod tests {
             visual.dynamics.dinov2.as_deref(),
             Some(Path::new("weights/dinov2_vits14.safetensors"))
         );
+        assert_eq!(visual.dynamics.dinov2_missing, Dinov2Missing::Random);
         assert_eq!(PipelineConfig::parse(&visual.to_toml()).unwrap(), visual);
         // A state configuration (the quick one, or a file stored before the visual fields)
         // writes none of them, so it reads back as it was stored.
         let text = PipelineConfig::default().to_toml();
-        for field in ["cameras", "modality", "dinov2"] {
+        for field in ["cameras", "modality", "dinov2", "dinov2_missing"] {
             assert!(!text.contains(field), "{field} in\n{text}");
         }
     }
@@ -795,6 +819,12 @@ mod tests {
                 "state policies",
             ),
             ("[dynamics]\nmodality = \"image\"\n", "needs `dynamics.dinov2`"),
+            ("[dynamics]\ndinov2_missing = \"random\"\n", "`dynamics.dinov2_missing` is for"),
+            (
+                "[dynamics]\nmodality = \"image\"\ndinov2_missing = \"random\"\n",
+                "`dynamics.dinov2_missing` is for",
+            ),
+            ("[dynamics]\ndinov2_missing = \"zeros\"\n", "zeros"),
             ("[dynamics]\ndinov2 = \"w.safetensors\"\n", "`dynamics.dinov2` is for"),
             (
                 "[dynamics]\nmodality = \"image\"\ndinov2 = \"w.safetensors\"\n",

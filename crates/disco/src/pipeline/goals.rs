@@ -11,7 +11,9 @@ use anyhow::{bail, Result};
 use disco_nn::ComputeDevice;
 use disco_sim::Task;
 
-use super::{train_student, GoalStudentStage, Layout, PipelineConfig, Resolved, StudentRun};
+use super::{
+    train_student, GoalStudentStage, Layout, PipelineConfig, Resolved, StageClock, StudentRun,
+};
 use crate::eval::{shuffled_goals, EvalSpec, Shown};
 use crate::policy::stage::{Adapters, Condition};
 use crate::policy::TaskConditionKind;
@@ -127,13 +129,14 @@ pub(super) fn train(
     resolved: &Resolved,
     layout: &Layout,
     device: ComputeDevice,
+    clock: &mut StageClock,
 ) -> Result<()> {
     let Some(stage) = &config.goal_student else {
         return Ok(());
     };
     for &seed in &config.seeds {
         for run in runs(stage, config, resolved, layout, seed) {
-            super::stage(&format!("{}: seed {seed}", run.label));
+            clock.begin(&format!("{}: seed {seed}", run.label))?;
             train_student(
                 StudentRun {
                     data: run.data,

@@ -38,8 +38,10 @@
 //! [`Unit`] describe; `scripts/slurm/` wires them into job arrays.
 
 mod config;
+mod dinov2;
 mod goals;
 mod parts;
+mod stage_clock;
 
 use std::path::{Path, PathBuf};
 
@@ -49,12 +51,15 @@ use disco_sim::play::PlayConfig;
 use disco_sim::{EarlyStop, Task};
 
 pub use config::{
-    BaseStage, DynamicsStage, EvalStage, GoalStudentStage, NoiseMatchingStage, PipelineConfig,
-    PlayStage, ProgressStage, Resolved, StudentStage, TeacherStage,
+    BaseStage, Dinov2Missing, DynamicsStage, EvalStage, GoalStudentStage, NoiseMatchingStage,
+    PipelineConfig, PlayStage, ProgressStage, Resolved, StudentStage, TeacherStage,
 };
 pub(crate) use goals::goal_condition;
 pub use goals::{GOAL_STUDENT_LABEL, MERGED_STUDENT_LABEL};
 pub use parts::{units, Stage, Unit};
+pub use stage_clock::STAGE_TIMES_FILE;
+
+use stage_clock::StageClock;
 
 use crate::dynamics::{DynamicsModality, TrainDynamicsSpec};
 use crate::eval::{run_eval, EvalSpec};
@@ -173,21 +178,23 @@ pub fn checked_toml(config: &PipelineConfig) -> Result<String> {
 /// Runs a pipeline (`disco pipeline`) and returns the report it ends with (none for a shard
 /// or a stage other than the report).
 pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
-    let (config, device) = (&args.config, args.device);
-    let resolved = config.resolve()?;
-    if let Some(weights) = &config.dynamics.dinov2 {
-        // Hours of play data and training would come first: fail before them.
-        if !weights.exists() {
-            return Err(disco_nn::Dinov2LoadError::NotFound {
-                path: weights.clone(),
-            })
-            .context("`dynamics.dinov2`");
-        }
+    let (stored, device) = (&args.config, args.device);
+    let resolved = stored.resolve()?;
+    // Hours of play data and training would come first: a missing file fails before them.
+    let dinov2 = dinov2::resolve(&stored.dynamics, &args.out)?;
+    adopt_directory(&args.out, stored)?;
+    let mut effective = stored.clone();
+    if let Some(w) = dinov2.as_ref().filter(|w| w.instead_of.is_some()) {
+        dinov2::write_random(&w.path, stored.dynamics.seed)?;
+        effective.dynamics.dinov2 = Some(w.path.clone());
     }
-    adopt_directory(&args.out, config)?;
+    let config = &effective;
+    let note = dinov2.as_ref().and_then(|w| w.note());
     let layout = Layout {
         root: args.out.clone(),
     };
+    let mut clock = StageClock::new(&layout.root);
+    let clock = &mut clock;
     let units = parts::owned(units(config, &resolved), args.shard, resolved.tasks.len())?;
     match args.stage {
         Some(Stage::Report) => {
@@ -195,17 +202,19 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
             let template = eval_template(config, &resolved, device);
             all.extend(goals::sweeps(config, &resolved, &layout, &template));
             parts::require_evaluated(&all)?;
-            return report(config, &resolved, &layout).map(Some);
+            return report(config, &resolved, &layout, note, clock).map(Some);
         }
         Some(Stage::Goals) => {
             goals::require_teachers(config, &resolved, &layout)?;
-            goals::train(config, &resolved, &layout, device)?;
-            stage("evaluation");
+            goals::train(config, &resolved, &layout, device, clock)?;
+            clock.begin("evaluation")?;
             goals::evaluate(config, &resolved, &layout, device)?;
+            clock.end()?;
             return Ok(None);
         }
         Some(only) => {
-            shared(config, &resolved, &layout, only, device)?;
+            shared(config, &resolved, &layout, only, device, clock)?;
+            clock.end()?;
             return Ok(None);
         }
         None => {}
@@ -215,7 +224,7 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
             parts::require_shared(config, &layout, s)?;
             check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
         }
-        _ => shared(config, &resolved, &layout, Stage::Shared, device)?,
+        _ => shared(config, &resolved, &layout, Stage::Shared, device, clock)?,
     }
     for &Unit { task, seed } in &units {
         for round in 1..=config.teacher.rounds {
@@ -223,10 +232,10 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
                 1 => String::new(),
                 r => format!(", round {r}"),
             };
-            stage(&format!(
+            clock.begin(&format!(
                 "teacher and student: {} seed {seed}{what}",
                 task.name()
-            ));
+            ))?;
             teacher(config, &resolved, &layout, (task, seed, round), device)?;
             student(config, &layout, (task, seed, round), device)?;
         }
@@ -235,9 +244,9 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
         }
     }
     if args.shard.is_none() {
-        goals::train(config, &resolved, &layout, device)?;
+        goals::train(config, &resolved, &layout, device, clock)?;
     }
-    stage("evaluation");
+    clock.begin("evaluation")?;
     for sweep in sweeps(config, &resolved, &layout, &units, device)? {
         run_eval(&sweep)?;
     }
@@ -249,12 +258,13 @@ pub fn run_pipeline(args: &PipelineSpec) -> Result<Option<Report>> {
             Some(_) => "train the goal-conditioned students with `--stage goals`, then ",
             None => "",
         };
+        clock.end()?;
         crate::say!(
             "shard {s} done: once every shard is, {goals}write the report with `disco pipeline --stage report`"
         );
         return Ok(None);
     }
-    report(config, &resolved, &layout).map(Some)
+    report(config, &resolved, &layout, note, clock).map(Some)
 }
 
 /// The shared stages `which` asks for (`Stage::Shared`: all three), each skipped when done;
@@ -265,40 +275,53 @@ fn shared(
     layout: &Layout,
     which: Stage,
     device: ComputeDevice,
+    clock: &mut StageClock,
 ) -> Result<()> {
     let all = which == Stage::Shared;
     if all || which == Stage::Play {
-        stage("play data");
+        clock.begin("play data")?;
         play(&config.play, &resolved.play_cameras, &layout.play())?;
     }
     parts::require_play(layout, "the base and the dynamics model")?;
     check_goal_examples(&layout.play(), &config.play, &resolved.tasks)?;
     if all || which == Stage::Base {
-        stage("base policy");
+        clock.begin("base policy")?;
         base(&config.base, layout, device)?;
     }
     if all || which == Stage::Dynamics {
-        stage("dynamics model");
+        clock.begin("dynamics model")?;
         dynamics(&config.dynamics, layout, device)?;
     }
     if let Some(p) = config.progress.as_ref().filter(|_| all) {
-        stage("progress model");
+        clock.begin("progress model")?;
         progress(p, layout, device)?;
     }
     Ok(())
 }
 
-/// The report over every cell in `eval/`, with the headline table.
-fn report(config: &PipelineConfig, resolved: &Resolved, layout: &Layout) -> Result<Report> {
-    stage("report");
+/// The report over every cell in `eval/`, with the headline table; `note` (random DINOv2
+/// weights) goes into its title.
+fn report(
+    config: &PipelineConfig,
+    resolved: &Resolved,
+    layout: &Layout,
+    note: Option<String>,
+    clock: &mut StageClock,
+) -> Result<Report> {
+    clock.begin("report")?;
+    let title = match note {
+        Some(note) => format!("DiSCo pipeline — {note}"),
+        None => "DiSCo pipeline".to_string(),
+    };
     let report = run_report(&ReportSpec {
         inputs: vec![layout.root.join("eval")],
         out: layout.root.join("report"),
-        title: Some("DiSCo pipeline".into()),
+        title: Some(title),
         headline: headline(config, resolved),
         reference: None,
         keep: DEFAULT_KEEP,
     })?;
+    clock.end()?;
     crate::say!("report: {}", report.markdown.display());
     Ok(report)
 }
@@ -350,10 +373,6 @@ fn round_label(stage: &str, round: u32) -> String {
         1 => stage.to_string(),
         r => format!("{stage}-r{r}"),
     }
-}
-
-fn stage(name: &str) {
-    crate::say!("== {name}");
 }
 
 /// Makes `out` this configuration's directory: stores the configuration on the first run,

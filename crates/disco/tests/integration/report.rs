@@ -68,6 +68,7 @@ fn cell(label: &str, task: &str, seed: u64, strict: usize, target: usize) -> Eva
         chunk_ranking: None,
         shown: None,
         goal_guidance: None,
+        weights: Default::default(),
     }
 }
 

@@ -305,8 +305,27 @@ fn a_tiny_visual_pipeline_runs_every_stage_in_the_image_modality() {
     for label in ["base", "base+dynaguide", "student"] {
         assert!(labels.contains(&label), "{label}: {labels:?}");
     }
-    // A rerun finds every stage done.
+    // A rerun finds every stage done; each run records its stages' wall times.
     run_pipeline(&args).unwrap();
+    let times = std::fs::read_to_string(out.join(disco::pipeline::STAGE_TIMES_FILE)).unwrap();
+    let stages: Vec<String> = times
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            assert!(v["seconds"].as_f64().unwrap() >= 0.0, "{l}");
+            v["stage"].as_str().unwrap().to_string()
+        })
+        .collect();
+    for stage in [
+        "play data",
+        "base policy",
+        "dynamics model",
+        "evaluation",
+        "report",
+    ] {
+        let runs = stages.iter().filter(|s| *s == stage).count();
+        assert_eq!(runs, 2, "{stage} once per run: {stages:?}");
+    }
 }
 
 #[test]
