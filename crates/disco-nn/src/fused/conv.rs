@@ -25,9 +25,9 @@ use std::borrow::Cow;
 use std::mem::MaybeUninit;
 use std::ops::Range;
 
-use super::bf16;
+use super::copies::{self, MIN_STRIP_KERNEL};
 use super::gemm::{matmul, matmul_add, Strided, Threads};
-use super::panels::{self, MIN_PANEL_KERNEL, PANEL};
+use super::strips;
 use super::{contiguous, record_ternary, tensor, PARALLEL_ELEMENTS};
 
 /// Where the kernel taps read along one axis: a convolution of `kernel` taps and `stride`
@@ -505,15 +505,15 @@ impl Problem {
     }
 }
 
-/// `y = im2col(x) · W + b`; `use_panels` lets few-row products read a large kernel from its
-/// panel copy, or a bf16 kernel from its strips (sampling on the tape-free device only, see
-/// [`panels`]); a bf16 kernel's other products use its values widened to f32.
+/// `y = im2col(x) · W + b`. With `use_strips` (sampling on the tape-free device), products of
+/// at most [`FEW_ROWS`] rows read a large f32 kernel, or any bf16 one, from its strips
+/// ([`copies`], [`strips`]); a bf16 kernel's other products use its values widened to f32.
 pub(super) fn forward(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: &FlexTensor,
     geometry: ConvGeometry2d,
-    use_panels: bool,
+    use_strips: bool,
 ) -> FlexTensor {
     let problem = Problem::new(x, weight, geometry);
     let (x, bias) = (contiguous(x), contiguous(bias));
@@ -522,23 +522,21 @@ pub(super) fn forward(
     let (kc, c_out, rows) = (problem.cols(), problem.c_out, problem.rows());
     assert_eq!(b.len(), c_out, "bias length against output channels");
     let dims = problem.y_dims();
-    let bf16 = weight.dtype() == DType::BF16;
-    if use_panels && rows <= FEW_ROWS && bf16 {
-        let cols = problem.matrix(xs, 0..problem.batch);
-        let strips = panels::strips(weight, kc, c_out);
-        return tensor(
-            bf16::few_row_product(&cols, rows, kc, c_out, b, &strips),
-            &dims,
-        );
+    if use_strips && rows <= FEW_ROWS {
+        let cols = || problem.matrix(xs, 0..problem.batch);
+        if weight.dtype() == DType::BF16 {
+            let strips = copies::bf16_strips(weight, kc, c_out);
+            let y = strips::few_row_product(&cols(), rows, kc, c_out, b, &strips);
+            return tensor(y, &dims);
+        }
+        if kc * c_out >= MIN_STRIP_KERNEL {
+            let strips = copies::f32_strips(weight, kc, c_out);
+            let y = strips::few_row_product(&cols(), rows, kc, c_out, b, &strips);
+            return tensor(y, &dims);
+        }
     }
     let weight = kernel_values(weight);
     let w = weight.as_slice::<f32>().expect("contiguous");
-    if use_panels && rows <= FEW_ROWS && kc * c_out >= MIN_PANEL_KERNEL {
-        let cols = problem.matrix(xs, 0..problem.batch);
-        let lhs = Strided::new(&cols, kc as isize, 1);
-        let panels = panels::panels(&weight, kc, c_out);
-        return tensor(few_row_product(lhs, rows, kc, c_out, b, &panels), &dims);
-    }
     let mut y: Vec<f32> = Vec::with_capacity(rows * c_out);
     for _ in 0..rows {
         y.extend_from_slice(b);
@@ -559,54 +557,18 @@ pub(super) fn forward(
     tensor(y, &dims)
 }
 
-/// The kernel's f32 values, contiguous: a bf16 kernel's widened copy ([`panels::widened`]).
+/// The kernel's f32 values, contiguous: a bf16 kernel's widened copy ([`copies::widened`]).
 fn kernel_values(weight: &FlexTensor) -> FlexTensor {
     if weight.dtype() == DType::BF16 {
-        panels::widened(weight)
+        copies::widened(weight)
     } else {
         contiguous(weight)
     }
 }
 
-/// Products with at most this many rows (batch-1 sampling: 16, 8 or 4 steps) may read a large
-/// kernel from its panels ([`panels`]).
+/// Products with at most this many rows (batch-1 sampling: 16, 8 or 4 steps) may read their
+/// kernel from its strips.
 const FEW_ROWS: usize = 16;
-
-/// `lhs [rows, kc] · W + bias` with `W` `[kc, c_out]` given as panels of [`PANEL`] columns:
-/// one gemm call per panel, the panels shared out over rayon's threads.
-fn few_row_product(
-    lhs: Strided,
-    rows: usize,
-    kc: usize,
-    c_out: usize,
-    bias: &[f32],
-    panels: &[f32],
-) -> Vec<f32> {
-    let starts: Vec<usize> = (0..c_out).step_by(PANEL).collect();
-    let blocks: Vec<Vec<f32>> = starts
-        .par_iter()
-        .map(|&start| {
-            let width = PANEL.min(c_out - start);
-            // Every panel before this one is full width: `start · kc` values.
-            let panel = &panels[start * kc..start * kc + kc * width];
-            let mut out = Vec::with_capacity(rows * width);
-            for _ in 0..rows {
-                out.extend_from_slice(&bias[start..start + width]);
-            }
-            let rhs = Strided::new(panel, width as isize, 1);
-            matmul_add(&mut out, rows, width, kc, lhs, rhs, Threads::Shared);
-            out
-        })
-        .collect();
-    let mut y = vec![0.0f32; rows * c_out];
-    for (&start, block) in starts.iter().zip(&blocks) {
-        let width = PANEL.min(c_out - start);
-        for (r, src) in block.chunks_exact(width).enumerate() {
-            y[r * c_out + start..r * c_out + start + width].copy_from_slice(src);
-        }
-    }
-    y
-}
 
 #[cfg(test)]
 mod tests {
@@ -693,14 +655,14 @@ mod tests {
     /// Batch-1 sampling with a large kernel reads it from its panel copy (a partial last
     /// panel too: 1000 = 15·64 + 40 columns); the result equals the reference path.
     #[test]
-    fn few_row_products_read_large_kernels_from_panels() {
+    fn few_row_products_read_large_kernels_from_strips() {
         let device = Device::flex();
         for c_out in [1024, 1000] {
             let layer = ChannelsLastConv1d::new(256, c_out, 5, 1, 2, &device);
             let x = input(1, 16, 256, &device);
-            assert!(5 * 256 * c_out >= super::MIN_PANEL_KERNEL);
+            assert!(5 * 256 * c_out >= super::MIN_STRIP_KERNEL);
             for _ in 0..2 {
-                // The second call finds the panels made by the first.
+                // The second call finds the strips made by the first.
                 assert_close(
                     "output",
                     values(layer.forward(x.clone())),

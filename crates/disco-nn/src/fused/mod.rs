@@ -18,15 +18,15 @@
 //! dispatch backend.
 
 mod attention;
-mod bf16;
 mod conv;
+mod copies;
 mod gemm;
 mod group_norm;
 mod host_layers;
 mod max_pool;
-mod panels;
 mod pointwise;
 mod post_norm_encoder;
+mod strips;
 mod vit_block;
 
 pub use conv::{ConvGeometry, ConvGeometry2d};

@@ -1,17 +1,17 @@
-//! Few-row products against bf16 kernels: batch-1 sampling with half the weight bytes.
+//! Few-row products (batch-1 sampling: 16, 8 or 4 rows) against a kernel copied into strips
+//! of 16 columns, stored f32 or bf16.
 //!
-//! Why: at batch 1 the paper U-Net's DDIM-10 chunk reads its 265 MB of f32 kernels ten times
-//! and does little arithmetic per byte (16, 8 or 4 rows), so its time is the time to read
-//! them (`results/performance.md`). Stored as bf16 ([`crate::WeightPrecision::Bf16`]) the
-//! kernels are half the bytes. The product widens each weight to f32 in registers (a 16-bit
-//! shift: bf16 is the top half of an f32) and multiplies and accumulates in f32 with the
-//! activations as they are, so the only rounding is the weights' own. The CPU's bf16
-//! dot-product instructions (`vdpbf16ps`) would also round the activations to bf16, for
-//! arithmetic this product does not run short of.
+//! Why: at batch 1 the U-Net's products do little arithmetic per weight, so a chunk's time is
+//! the time to read its kernels (the paper U-Net reads 265 MB of f32 ten times a chunk;
+//! `results/performance.md`). Each strip `[kc, 16]` is contiguous, read front to back with a
+//! software prefetch ahead of it, the strips shared out over rayon's threads; one 512-bit
+//! register of f32 accumulators per row.
 //!
-//! The kernel `[kc, c_out]` is read from a copy in strips of [`STRIP`] columns, each strip
-//! `[kc, STRIP]` contiguous (the last one zero-padded): every strip is one front-to-back
-//! stream, the strips shared out over rayon's threads.
+//! Stored as bf16 ([`crate::WeightPrecision::Bf16`]) the kernels are half the bytes. Each
+//! weight is widened to f32 in a register (a 16-bit shift: bf16 is the top half of an f32) and
+//! multiplied and accumulated in f32 with the activations as they are, so the weights'
+//! rounding is the only one. The CPU's bf16 dot-product instructions (`vdpbf16ps`) would also
+//! round the activations to bf16, for arithmetic this product does not run short of.
 
 use rayon::prelude::*;
 
@@ -20,18 +20,40 @@ use super::gemm;
 /// Columns per strip: one 512-bit register of f32 accumulators per row.
 pub(super) const STRIP: usize = 16;
 
-/// How far ahead of the k loop the strip is prefetched, in weights (16 KiB). The hardware
-/// prefetchers alone left the 4-row products (the 1024-channel level) reading ~18 GB/s from
-/// memory; 1, 4, 16, 32 and 64 KiB ahead gave 22, 31, 39, 41 and 40 GB/s (2 threads, ten
+/// How far ahead of the k loop the strip is prefetched (16 KiB). The hardware prefetchers
+/// alone left the 4-row bf16 products (the 1024-channel level) reading ~18 GB/s from memory;
+/// 1, 4, 16, 32 and 64 KiB ahead gave 22, 31, 39, 41 and 40 GB/s (2 threads, ten
 /// `[5·1024, 1024]` kernels in turn, so none stays in cache).
-const PREFETCH_AHEAD: usize = 8192;
+const PREFETCH_BYTES: usize = 16 << 10;
 
-/// Row-major bf16 bits `[rows, cols]` → `cols.div_ceil(STRIP)` strips `[rows, STRIP]`, the last
-/// one's missing columns zero.
-pub(super) fn to_strips(w: &[u16], rows: usize, cols: usize) -> Vec<u16> {
+/// A kernel value as a strip stores it: f32, or bf16 as its bits.
+pub(super) trait StripValue: Copy + Default + Send + Sync + 'static {
+    /// bf16 bits (widened by a shift) rather than f32.
+    const BF16: bool;
+    /// The value as f32 (exact).
+    fn widen(self) -> f32;
+}
+
+impl StripValue for f32 {
+    const BF16: bool = false;
+    fn widen(self) -> f32 {
+        self
+    }
+}
+
+impl StripValue for u16 {
+    const BF16: bool = true;
+    fn widen(self) -> f32 {
+        f32::from_bits(u32::from(self) << 16)
+    }
+}
+
+/// Row-major `[rows, cols]` → `cols.div_ceil(STRIP)` strips `[rows, STRIP]`, the last one's
+/// missing columns zero.
+pub(super) fn to_strips<W: StripValue>(w: &[W], rows: usize, cols: usize) -> Vec<W> {
     assert_eq!(w.len(), rows * cols, "kernel size");
     let strips = cols.div_ceil(STRIP);
-    let mut out = vec![0u16; strips * rows * STRIP];
+    let mut out = vec![W::default(); strips * rows * STRIP];
     for (s, strip) in out.chunks_exact_mut(rows * STRIP).enumerate() {
         let (start, width) = (s * STRIP, STRIP.min(cols - s * STRIP));
         for (r, dst) in strip.chunks_exact_mut(STRIP).enumerate() {
@@ -42,17 +64,17 @@ pub(super) fn to_strips(w: &[u16], rows: usize, cols: usize) -> Vec<u16> {
 }
 
 /// `lhs [rows, kc] · W + bias` (row-major, `[rows, c_out]`) with `W` `[kc, c_out]` as
-/// bf16 strips ([`to_strips`]).
+/// strips ([`to_strips`]).
 ///
 /// # Panics
 /// If `rows` exceeds [`super::conv`]'s few-row bound of 16 or a size disagrees.
-pub(super) fn few_row_product(
+pub(super) fn few_row_product<W: StripValue>(
     lhs: &[f32],
     rows: usize,
     kc: usize,
     c_out: usize,
     bias: &[f32],
-    strips: &[u16],
+    strips: &[W],
 ) -> Vec<f32> {
     assert!(rows <= 16, "few-row bf16 product of {rows} rows");
     assert!(
@@ -91,7 +113,7 @@ pub(super) fn few_row_product(
 /// One strip's `[rows, STRIP]` block of the product: AVX-512F where the CPU has it, portable
 /// code otherwise. Each row count has its own instance, so the accumulators are a fixed set
 /// kept in registers.
-fn strip_product(lhs_t: &[f32], rows: usize, strip: &[u16]) -> [[f32; STRIP]; 16] {
+fn strip_product<W: StripValue>(lhs_t: &[f32], rows: usize, strip: &[W]) -> [[f32; STRIP]; 16] {
     let mut out = [[0.0f32; STRIP]; 16];
     macro_rules! by_rows {
         ($kernel:ident) => {
@@ -101,7 +123,7 @@ fn strip_product(lhs_t: &[f32], rows: usize, strip: &[u16]) -> [[f32; STRIP]; 16
     macro_rules! seq_rows {
         ($kernel:ident; $($r:literal)*) => {
             match rows {
-                $($r => out[..$r].copy_from_slice(&$kernel::<$r>(lhs_t, strip)),)*
+                $($r => out[..$r].copy_from_slice(&$kernel::<$r, W>(lhs_t, strip)),)*
                 _ => unreachable!("rows checked ≤ 16"),
             }
         };
@@ -117,10 +139,14 @@ fn strip_product(lhs_t: &[f32], rows: usize, strip: &[u16]) -> [[f32; STRIP]; 16
 }
 
 /// `Σ_k lhs_t[k, r] · widen(strip[k, :])` for `R` rows, in 16 f32 lanes (one zmm register a
-/// row: the weights widened by a shift, the activation broadcast, one fused multiply-add).
+/// row: the weights loaded — bf16 widened by a shift —, the activation broadcast, one fused
+/// multiply-add).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn strip_rows_avx512<const R: usize>(lhs_t: &[f32], strip: &[u16]) -> [[f32; STRIP]; R] {
+fn strip_rows_avx512<const R: usize, W: StripValue>(
+    lhs_t: &[f32],
+    strip: &[W],
+) -> [[f32; STRIP]; R] {
     use std::arch::x86_64::*;
     let kc = strip.len() / STRIP;
     assert!(lhs_t.len() >= kc * R, "activations for every k");
@@ -128,20 +154,17 @@ fn strip_rows_avx512<const R: usize>(lhs_t: &[f32], strip: &[u16]) -> [[f32; STR
     for k in 0..kc {
         // SAFETY: k < kc, so the 16 weights at k·STRIP lie in `strip` and the R
         // activations at k·R in `lhs_t` (asserted above).
-        let (bits, a) = unsafe {
-            (
-                _mm256_loadu_si256(strip.as_ptr().add(k * STRIP).cast()),
-                lhs_t.as_ptr().add(k * R),
-            )
-        };
+        let (values, a) = unsafe { (strip.as_ptr().add(k * STRIP), lhs_t.as_ptr().add(k * R)) };
         // A prefetch hint never faults, in bounds or not.
-        _mm_prefetch::<_MM_HINT_T0>(
-            strip
-                .as_ptr()
-                .wrapping_add(k * STRIP + PREFETCH_AHEAD)
-                .cast(),
-        );
-        let w = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(bits)));
+        _mm_prefetch::<_MM_HINT_T0>(values.cast::<i8>().wrapping_add(PREFETCH_BYTES));
+        let w = if W::BF16 {
+            // SAFETY: 16 bf16 values at `values` (see above).
+            let bits = unsafe { _mm256_loadu_si256(values.cast()) };
+            _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(bits)))
+        } else {
+            // SAFETY: 16 f32 values at `values` (see above).
+            unsafe { _mm512_loadu_ps(values.cast()) }
+        };
         for (r, acc) in acc.iter_mut().enumerate() {
             // SAFETY: r < R (see above).
             *acc = _mm512_fmadd_ps(_mm512_set1_ps(unsafe { *a.add(r) }), w, *acc);
@@ -157,10 +180,10 @@ fn strip_rows_avx512<const R: usize>(lhs_t: &[f32], strip: &[u16]) -> [[f32; STR
 
 /// [`strip_rows_avx512`] in portable code, for CPUs without AVX-512F.
 #[inline(always)]
-fn strip_rows<const R: usize>(lhs_t: &[f32], strip: &[u16]) -> [[f32; STRIP]; R] {
+fn strip_rows<const R: usize, W: StripValue>(lhs_t: &[f32], strip: &[W]) -> [[f32; STRIP]; R] {
     let mut acc = [[0.0f32; STRIP]; R];
-    for (bits, a) in strip.chunks_exact(STRIP).zip(lhs_t.chunks_exact(R)) {
-        let w: [f32; STRIP] = std::array::from_fn(|j| f32::from_bits(u32::from(bits[j]) << 16));
+    for (values, a) in strip.chunks_exact(STRIP).zip(lhs_t.chunks_exact(R)) {
+        let w: [f32; STRIP] = std::array::from_fn(|j| values[j].widen());
         for (acc, &a) in acc.iter_mut().zip(a) {
             for (acc, w) in acc.iter_mut().zip(w) {
                 *acc += a * w;
@@ -182,12 +205,54 @@ mod tests {
         macro_rules! call {
             ($($r:literal)*) => {
                 match rows {
-                    $($r => strip_rows::<$r>(lhs_t, strip).to_vec(),)*
+                    $($r => strip_rows::<$r, u16>(lhs_t, strip).to_vec(),)*
                     _ => unreachable!(),
                 }
             };
         }
         call!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16)
+    }
+
+    /// f32 strips: the product and the portable kernel against f64, for a few row counts.
+    #[test]
+    fn f32_product_equals_f64() {
+        let (kc, c_out) = (29, 35);
+        let w: Vec<f32> = (0..kc * c_out)
+            .map(|i| (i * 31 % 101) as f32 / 50.0 - 1.0)
+            .collect();
+        let strips = to_strips(&w, kc, c_out);
+        let bias = vec![0.25f32; c_out];
+        for rows in [1, 4, 8, 16] {
+            let lhs: Vec<f32> = (0..rows * kc)
+                .map(|i| (i * 17 % 23) as f32 / 11.0 - 1.0)
+                .collect();
+            let y = few_row_product(&lhs, rows, kc, c_out, &bias, &strips);
+            let mut lhs_t = vec![0.0f32; kc * rows];
+            for (i, &v) in lhs.iter().enumerate() {
+                lhs_t[(i % kc) * rows + i / kc] = v;
+            }
+            let portable: Vec<[f32; STRIP]> = match rows {
+                1 => strip_rows::<1, f32>(&lhs_t, &strips[..kc * STRIP]).to_vec(),
+                4 => strip_rows::<4, f32>(&lhs_t, &strips[..kc * STRIP]).to_vec(),
+                8 => strip_rows::<8, f32>(&lhs_t, &strips[..kc * STRIP]).to_vec(),
+                _ => strip_rows::<16, f32>(&lhs_t, &strips[..kc * STRIP]).to_vec(),
+            };
+            for r in 0..rows {
+                for j in 0..c_out {
+                    let want = 0.25
+                        + (0..kc)
+                            .map(|k| f64::from(lhs[r * kc + k]) * f64::from(w[k * c_out + j]))
+                            .sum::<f64>();
+                    assert!(
+                        (f64::from(y[r * c_out + j]) - want).abs() < 1e-5,
+                        "[{r}, {j}]"
+                    );
+                    if j < STRIP {
+                        assert!((f64::from(portable[r][j]) + 0.25 - want).abs() < 1e-5);
+                    }
+                }
+            }
+        }
     }
 
     #[test]
