@@ -652,8 +652,8 @@ mod tests {
         );
     }
 
-    /// Batch-1 sampling with a large kernel reads it from its panel copy (a partial last
-    /// panel too: 1000 = 15·64 + 40 columns); the result equals the reference path.
+    /// Batch-1 sampling with a large kernel reads it from its strips (a partial last strip
+    /// too: 1000 = 62·16 + 8 columns); the result equals the reference path.
     #[test]
     fn few_row_products_read_large_kernels_from_strips() {
         let device = Device::flex();
