@@ -84,13 +84,7 @@ pub(super) fn few_row_product<W: StripValue>(
         "few-row bf16 product operand sizes"
     );
     gemm::count_flops(2 * rows * kc * c_out);
-    // k-major activations: each step of the k loop reads its `rows` values side by side.
-    let mut lhs_t = vec![0.0f32; kc * rows];
-    for (r, row) in lhs.chunks_exact(kc).enumerate() {
-        for (k, &v) in row.iter().enumerate() {
-            lhs_t[k * rows + r] = v;
-        }
-    }
+    let lhs_t = k_major(lhs, rows, kc);
     let blocks: Vec<[[f32; STRIP]; 16]> = strips
         .par_chunks_exact(kc * STRIP)
         .map(|strip| strip_product(&lhs_t, rows, strip))
@@ -108,6 +102,18 @@ pub(super) fn few_row_product<W: StripValue>(
         }
     }
     y
+}
+
+/// `lhs [rows, kc]` transposed to `[kc, rows]`: each step of the k loop reads its `rows`
+/// activations side by side.
+fn k_major(lhs: &[f32], rows: usize, kc: usize) -> Vec<f32> {
+    let mut lhs_t = vec![0.0f32; kc * rows];
+    for (r, row) in lhs.chunks_exact(kc).enumerate() {
+        for (k, &v) in row.iter().enumerate() {
+            lhs_t[k * rows + r] = v;
+        }
+    }
+    lhs_t
 }
 
 /// One strip's `[rows, STRIP]` block of the product: AVX-512F where the CPU has it, portable
@@ -201,11 +207,11 @@ mod tests {
         burn::tensor::bf16::from_f32(v).to_bits()
     }
 
-    fn portable_strip(lhs_t: &[f32], rows: usize, strip: &[u16]) -> Vec<[f32; STRIP]> {
+    fn portable_strip<W: StripValue>(lhs_t: &[f32], rows: usize, strip: &[W]) -> Vec<[f32; STRIP]> {
         macro_rules! call {
             ($($r:literal)*) => {
                 match rows {
-                    $($r => strip_rows::<$r, u16>(lhs_t, strip).to_vec(),)*
+                    $($r => strip_rows::<$r, W>(lhs_t, strip).to_vec(),)*
                     _ => unreachable!(),
                 }
             };
@@ -213,46 +219,58 @@ mod tests {
         call!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16)
     }
 
-    /// f32 strips: the product and the portable kernel against f64, for a few row counts.
+    /// The product (every row count in `rows`) and the portable kernel (its first strip)
+    /// against the f64 product of the stored values, which widen exactly: only the f32
+    /// accumulation differs.
+    fn assert_matches_f64<W: StripValue>(w: &[W], kc: usize, c_out: usize, rows: &[usize]) {
+        let strips = to_strips(w, kc, c_out);
+        let bias: Vec<f32> = (0..c_out).map(|j| j as f32 * 0.01).collect();
+        for &rows in rows {
+            let lhs: Vec<f32> = (0..rows * kc)
+                .map(|i| (i * 104_729 % 997) as f32 / 498.5 - 1.0)
+                .collect();
+            let y = few_row_product(&lhs, rows, kc, c_out, &bias, &strips);
+            let portable = portable_strip(&k_major(&lhs, rows, kc), rows, &strips[..kc * STRIP]);
+            for r in 0..rows {
+                for j in 0..c_out {
+                    let want = f64::from(bias[j])
+                        + (0..kc)
+                            .map(|k| {
+                                f64::from(lhs[r * kc + k]) * f64::from(w[k * c_out + j].widen())
+                            })
+                            .sum::<f64>();
+                    let got = f64::from(y[r * c_out + j]);
+                    assert!(
+                        (got - want).abs() < 1e-5,
+                        "rows {rows} [{r}, {j}]: {got} vs {want}"
+                    );
+                    if j < STRIP {
+                        let portable = f64::from(portable[r][j] + bias[j]);
+                        assert!((portable - want).abs() < 1e-5, "portable [{r}, {j}]");
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn f32_product_equals_f64() {
         let (kc, c_out) = (29, 35);
         let w: Vec<f32> = (0..kc * c_out)
             .map(|i| (i * 31 % 101) as f32 / 50.0 - 1.0)
             .collect();
-        let strips = to_strips(&w, kc, c_out);
-        let bias = vec![0.25f32; c_out];
-        for rows in [1, 4, 8, 16] {
-            let lhs: Vec<f32> = (0..rows * kc)
-                .map(|i| (i * 17 % 23) as f32 / 11.0 - 1.0)
-                .collect();
-            let y = few_row_product(&lhs, rows, kc, c_out, &bias, &strips);
-            let mut lhs_t = vec![0.0f32; kc * rows];
-            for (i, &v) in lhs.iter().enumerate() {
-                lhs_t[(i % kc) * rows + i / kc] = v;
-            }
-            let portable: Vec<[f32; STRIP]> = match rows {
-                1 => strip_rows::<1, f32>(&lhs_t, &strips[..kc * STRIP]).to_vec(),
-                4 => strip_rows::<4, f32>(&lhs_t, &strips[..kc * STRIP]).to_vec(),
-                8 => strip_rows::<8, f32>(&lhs_t, &strips[..kc * STRIP]).to_vec(),
-                _ => strip_rows::<16, f32>(&lhs_t, &strips[..kc * STRIP]).to_vec(),
-            };
-            for r in 0..rows {
-                for j in 0..c_out {
-                    let want = 0.25
-                        + (0..kc)
-                            .map(|k| f64::from(lhs[r * kc + k]) * f64::from(w[k * c_out + j]))
-                            .sum::<f64>();
-                    assert!(
-                        (f64::from(y[r * c_out + j]) - want).abs() < 1e-5,
-                        "[{r}, {j}]"
-                    );
-                    if j < STRIP {
-                        assert!((f64::from(portable[r][j]) + 0.25 - want).abs() < 1e-5);
-                    }
-                }
-            }
-        }
+        assert_matches_f64(&w, kc, c_out, &[1, 4, 8, 16]);
+    }
+
+    /// Every row count the dispatch has, on rounded weights.
+    #[test]
+    fn bf16_product_equals_f64_of_the_rounded_weights() {
+        let (kc, c_out) = (37, 41);
+        let bits: Vec<u16> = (0..kc * c_out)
+            .map(|i| bf16_bits(((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 0.3))
+            .collect();
+        let rows: Vec<usize> = (1..=16).collect();
+        assert_matches_f64(&bits, kc, c_out, &rows);
     }
 
     #[test]
@@ -268,51 +286,5 @@ mod tests {
         let strip1 = &s[rows * STRIP..];
         assert_eq!(&strip1[..5], &[16, 17, 18, 19, 0]);
         assert!(strip1[4..STRIP].iter().all(|&v| v == 0));
-    }
-
-    /// Every row count the dispatch has, and the portable kernel, against the product in f64
-    /// of the same rounded weights: the widening is exact, so only the f32 accumulation differs.
-    #[test]
-    fn product_equals_f64_of_the_rounded_weights() {
-        let (kc, c_out) = (37, 41);
-        let weights: Vec<f32> = (0..kc * c_out)
-            .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 0.3)
-            .collect();
-        let bits: Vec<u16> = weights.iter().map(|&v| bf16_bits(v)).collect();
-        let rounded: Vec<f64> = bits
-            .iter()
-            .map(|&b| f64::from(f32::from_bits(u32::from(b) << 16)))
-            .collect();
-        let strips = to_strips(&bits, kc, c_out);
-        let bias: Vec<f32> = (0..c_out).map(|j| j as f32 * 0.01).collect();
-        for rows in 1..=16 {
-            let lhs: Vec<f32> = (0..rows * kc)
-                .map(|i| (i * 104_729 % 997) as f32 / 498.5 - 1.0)
-                .collect();
-            let y = few_row_product(&lhs, rows, kc, c_out, &bias, &strips);
-            // The portable kernel (CPUs without AVX-512F) on the first strip.
-            let mut lhs_t = vec![0.0f32; kc * rows];
-            for (i, &v) in lhs.iter().enumerate() {
-                lhs_t[(i % kc) * rows + i / kc] = v;
-            }
-            let portable = portable_strip(&lhs_t, rows, &strips[..kc * STRIP]);
-            for r in 0..rows {
-                for j in 0..c_out {
-                    let want: f64 = f64::from(bias[j])
-                        + (0..kc)
-                            .map(|k| f64::from(lhs[r * kc + k]) * rounded[k * c_out + j])
-                            .sum::<f64>();
-                    let got = f64::from(y[r * c_out + j]);
-                    if j < STRIP {
-                        let portable = f64::from(portable[r][j] + bias[j]);
-                        assert!((portable - want).abs() < 1e-5, "portable [{r}, {j}]");
-                    }
-                    assert!(
-                        (got - want).abs() < 1e-5,
-                        "rows {rows} [{r}, {j}]: {got} vs {want}"
-                    );
-                }
-            }
-        }
     }
 }
