@@ -35,7 +35,8 @@ pub(crate) fn fixed_scale(text: &str, teacher_extra: &str) -> String {
     )
 }
 
-/// Every file under `dir` with its modification time.
+/// Every file under `dir` with its modification time, but the pipeline's log of runs
+/// ([`disco::pipeline::STAGE_TIMES_FILE`]), which every run appends to.
 pub(crate) fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
@@ -44,7 +45,7 @@ pub(crate) fn mtimes(dir: &Path) -> Vec<(PathBuf, SystemTime)> {
             let p = e.unwrap().path();
             if p.is_dir() {
                 stack.push(p);
-            } else {
+            } else if !p.ends_with(disco::pipeline::STAGE_TIMES_FILE) {
                 let t = std::fs::metadata(&p).unwrap().modified().unwrap();
                 out.push((p, t));
             }
