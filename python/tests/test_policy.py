@@ -124,7 +124,9 @@ def test_bf16_weights_sample_what_f32_samples_to_their_rounding(runs):
         chunks.append(policy.predict_action_chunk(obs))
     f32, bf16 = chunks
     assert not np.array_equal(f32, bf16), "the kernels were not rounded"
-    np.testing.assert_allclose(bf16, f32, atol=1e-2)
+    # One U-Net call stays within 1e-2 of f32 (the Rust tests); ten denoising steps compound
+    # the rounding, still far below a wrong kernel's error (of the order of the actions).
+    np.testing.assert_allclose(bf16, f32, atol=3e-2)
 
 
 def test_bad_input_names_the_value(runs, tmp_path):
