@@ -76,12 +76,12 @@ pub(super) fn few_row_product<W: StripValue>(
     bias: &[f32],
     strips: &[W],
 ) -> Vec<f32> {
-    assert!(rows <= 16, "few-row bf16 product of {rows} rows");
+    assert!(rows <= 16, "few-row strip product of {rows} rows");
     assert!(
         lhs.len() == rows * kc
             && bias.len() == c_out
             && strips.len() == c_out.div_ceil(STRIP) * kc * STRIP,
-        "few-row bf16 product operand sizes"
+        "few-row strip product operand sizes"
     );
     gemm::count_flops(2 * rows * kc * c_out);
     let lhs_t = k_major(lhs, rows, kc);

@@ -274,6 +274,9 @@ impl DiffusionPolicy {
     /// ([`WeightPrecision`]: bf16 halves the bytes a batch-1 chunk reads, which bounds its
     /// time on a CPU). Fails off the CPU, where the kernels stay f32.
     pub fn set_weight_precision(&mut self, precision: WeightPrecision) -> Result<()> {
+        if self.weight_precision() == precision {
+            return Ok(());
+        }
         self.unet = self.unet.clone().with_weight_precision(precision);
         if self.unet.weight_precision() != precision {
             bail!("{precision} weights need the CPU device (the fused kernels read them)");
